@@ -1,0 +1,88 @@
+"""Checks at the public boundary, in plain Python, raising errors that name the argument.
+
+Kernels never validate: they trust their inputs.  Public entry points call these helpers on
+concrete (host) values before tracing, so that a bad argument fails with a message such as
+``ValueError: resolution must be > 0, got -0.1`` instead of producing a silently wrong map.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def is_concrete(x) -> bool:
+    """True when ``x`` holds values on the host (not a tracer inside ``jit``)."""
+    try:
+        np.asarray(x)
+    except Exception:  # jax tracers refuse conversion
+        return False
+    return True
+
+
+def positive(name: str, value) -> float:
+    """Return ``value`` as a float, raising ``ValueError`` unless it is finite and > 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
+    if not math.isfinite(v) or v <= 0.0:
+        raise ValueError(f"{name} must be > 0, got {value!r}")
+    return v
+
+
+def shape_tuple(name: str, shape, ndim: int) -> tuple[int, ...]:
+    """Return ``shape`` as a tuple of ``ndim`` positive ints, or raise ``ValueError``."""
+    try:
+        t = tuple(int(s) for s in shape)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a tuple of {ndim} ints, got {shape!r}") from None
+    if len(t) != ndim or any(s <= 0 for s in t) or any(int(s) != s for s in shape):
+        raise ValueError(f"{name} must be {ndim} positive ints, got {shape!r}")
+    return t
+
+
+def array(name: str, value, *, shape: tuple | None = None, ndim: int | None = None,
+          floating: bool = True, finite: bool = False) -> np.ndarray:
+    """Return ``value`` as a NumPy array after checking its rank, shape and dtype.
+
+    ``shape`` may hold ``None`` for a free axis.  Integer input is accepted where floats are
+    expected; booleans, strings and objects are not.
+    """
+    if not is_concrete(value):
+        return value  # traced inside a user's jit: shapes were checked when it was traced
+    a = np.asarray(value)
+    if a.dtype.kind not in ("f", "i", "u") or (not floating and a.dtype.kind == "f"):
+        kind = "floating-point" if floating else "integer"
+        raise ValueError(f"{name} must be a {kind} array, got dtype {a.dtype}")
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {a.shape}")
+    if shape is not None:
+        if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+            want = tuple("*" if s is None else s for s in shape)
+            raise ValueError(f"{name} must have shape {want}, got {a.shape}")
+    if finite and a.size and not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} must be finite, got {a.ravel()[~np.isfinite(a.ravel())][0]}")
+    return a
+
+
+def probability(name: str, value) -> float:
+    """Return ``value`` as a float strictly inside (0, 1), or raise ``ValueError``."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}") from None
+    if not (0.0 < v < 1.0):
+        raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}")
+    return v
+
+
+def probabilities(name: str, value) -> None:
+    """Raise ``ValueError`` unless every entry of a concrete ``value`` lies in (0, 1)."""
+    if not is_concrete(value):
+        return
+    a = np.asarray(value, dtype=np.float64)
+    bad = ~((a > 0.0) & (a < 1.0))
+    if np.any(bad):
+        raise ValueError(f"{name} must lie in (0, 1), got {a[bad].ravel()[0]!r}")

@@ -1,0 +1,22 @@
+"""Test configuration: strict promotion as optimistix runs its tests, warnings are errors
+(set in pyproject.toml), fixed seeds, and a fixture for the shared real recordings."""
+
+import os
+import pathlib
+
+import jax
+import pytest
+
+jax.config.update("jax_numpy_dtype_promotion", "strict")
+jax.config.update("jax_numpy_rank_promotion", "raise")
+
+DATA = pathlib.Path(os.environ.get("JAXFUSION_DATA",
+                                   pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+
+
+@pytest.fixture
+def shared_data():
+    """Path to ``../shared/data``; skips the test with a reason where that folder is absent."""
+    if not DATA.is_dir():
+        pytest.skip(f"real recordings not available: {DATA} is absent")
+    return DATA.resolve()

@@ -1,6 +1,21 @@
-"""jaxfusion: occupancy-grid mapping from ultrasound and sonar, fused with depth cameras, in JAX."""
+"""jaxfusion: occupancy-grid mapping from ultrasound and sonar, fused with depth cameras, in JAX.
 
+The public API is re-exported here name by name; the modules behind it are private and follow
+the pipeline: ``_grid`` (storage and coordinates), ``_beams`` (readings and their rules),
+``_raster`` (which cells a beam touches), ``_models`` (inverse sensor models), ``_update``
+(log-odds updates).
+"""
+
+from ._beams import (HIT, IGNORED, KIND_NAMES, NO_ECHO, TOO_CLOSE, Beams, ReadingCounts,
+                     classify_readings, count_kinds, make_beams)
 from ._grid import (Grid, cell_centres, flat_index, grid_2d, make_grid, recentre, recentre_on,
                     shift_cells, world_to_cell)
+from ._models import (ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel,
+                      check_model)
+from ._raster import (CLEARING, IRRELEVANT, MARKING, ConeWindow, Raster, bearing, cone_window,
+                      gather_runs, rasterise, run_buffer, scatter_runs)
+from ._update import (BeamUpdates, UpdateConfig, apply_batched, apply_sequential, beam_updates,
+                      empty_logodds, expit, gated_delta, integrate_batched, integrate_sequential,
+                      logit, make_config)
 
 __version__ = "0.1.0"

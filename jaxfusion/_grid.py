@@ -88,12 +88,13 @@ def world_to_cell(grid: Grid, points: Float[Array, "... ndim"]) -> tuple[Int[Arr
     to cell 0.  NaN coordinates are out of bounds.
     """
     p = jnp.asarray(points, jnp.float32)
-    g = (p - grid.origin) / jnp.float32(grid.resolution)
+    o = jnp.reshape(grid.origin, (1,) * (p.ndim - 1) + (grid.ndim,))
+    g = (p - o) / jnp.float32(grid.resolution)
     finite = jnp.all(jnp.isfinite(g), axis=-1)
     g = jnp.where(jnp.isfinite(g), g, -1.0)
     g = jnp.clip(g, -2.0**30, 2.0**30)
     idx = jnp.floor(g).astype(jnp.int32)
-    size = jnp.asarray(grid.size_xyz, jnp.int32)
+    size = jnp.asarray(grid.size_xyz, jnp.int32).reshape((1,) * (p.ndim - 1) + (grid.ndim,))
     inb = jnp.all((idx >= 0) & (idx < size), axis=-1) & finite
     return idx, inb
 

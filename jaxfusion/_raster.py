@@ -1,0 +1,355 @@
+"""Cone rasterisation: which grid cells a beam touches, at what range and bearing, in what class.
+
+Geometry only: no sensor model, no map values (OctoMap's split of "which cells" from "what
+update").  Each beam is rasterised into a **fixed window** whose shape is static, sized from
+the largest reach (``max_range`` plus the marking band) over the resolution and the widest
+opening angle, never from the data.
+
+The window hugs the cone.  The beam is first turned by a multiple of 90 degrees (an exact
+relabelling of grid indices) so that its axis lies within 45 degrees of the window's ``u`` axis;
+the window then holds ``n_u`` columns across ``u`` and, in each column, a run of ``n_v``
+consecutive cells along ``v`` starting where the cone enters that column.  For a 35 degree cone
+of 3 m at 0.03 m this is 103 x 70 cells instead of the 201 x 201 square around the sensor.
+Inside the window the class of each cell is decided exactly, on the cell centre, with dot and
+cross products (no ``atan2``):
+
+* inside the opening angle:  ``d . a >= |d| cos(fov / 2)``, ``d`` = centre - sensor, ``a`` = axis;
+* marking:   inside, ``|r - R| <= band`` and the reading marks;
+* clearing:  inside, ``r < clear_limit`` (``R - band`` for a hit, ``max_range`` for no echo);
+* irrelevant otherwise, or outside the grid (its flat index is then the sentinel ``H * W``).
+
+In 3D (:func:`rasterise_3d`) the window is a box of columns in ``(u, w)`` with a run along the
+third axis; the cone is elliptical with half-angles ``fov / 2`` across and ``fov_v / 2`` along
+the vertical, tested by the same dot products in the beam frame.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from . import _validate as V
+from ._beams import HIT, NO_ECHO, TOO_CLOSE
+from ._grid import Grid
+
+IRRELEVANT, CLEARING, MARKING = 0, 1, 2
+
+
+class ConeWindow(eqx.Module):
+    """Static shape of the per-beam window (2D).
+
+    Attributes:
+        resolution: grid resolution (m).
+        reach: farthest distance from the sensor a cell can be touched at (m):
+            the largest ``max_range`` plus the largest marking band.
+        max_half_angle: widest half opening angle the window covers (rad).
+        u_start: first column relative to the sensor's column (cells, <= 0).
+        n_u, n_v: number of columns, and of cells per column.
+    """
+
+    resolution: float = eqx.field(static=True)
+    reach: float = eqx.field(static=True)
+    max_half_angle: float = eqx.field(static=True)
+    u_start: int = eqx.field(static=True)
+    n_u: int = eqx.field(static=True)
+    n_v: int = eqx.field(static=True)
+
+    @property
+    def size(self) -> int:
+        return self.n_u * self.n_v
+
+
+def _max_column_span(reach_cells: float, half_angle: float) -> float:
+    """Largest length (cells) of a column's intersection with a cone of radius ``reach_cells``
+    and half angle ``half_angle`` whose axis is within 45 degrees of the column normal,
+    sampled densely (the span is Lipschitz in both arguments; a 1-cell margin is added by the
+    caller)."""
+    phi = np.linspace(-np.pi / 4, np.pi / 4, 721)[:, None]
+    lo_u = -reach_cells if half_angle > np.pi / 4 else 0.0
+    du = np.linspace(lo_u, reach_cells, 4001)[None, :]
+    lo, hi = _column_interval_np(du, phi, half_angle, reach_cells)
+    return float(np.max(np.where(hi > lo, hi - lo, 0.0)))
+
+
+def _column_interval_np(du, phi, half_angle, reach):
+    """NumPy twin of :func:`_column_interval` (for sizing the window)."""
+    a1, a2 = phi - half_angle, phi + half_angle
+    c1, s1, c2, s2 = np.cos(a1), np.sin(a1), np.cos(a2), np.sin(a2)
+    big = 4.0 * reach + 4.0
+    chord = np.sqrt(np.maximum(reach**2 - du**2, 0.0))
+    lo, hi = -chord, chord
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # cross(d1, p) >= 0  <=>  c1 v >= s1 du
+        b1 = np.where(np.abs(c1) > 1e-9, s1 * du / c1, 0.0)
+        lo = np.where(c1 > 1e-9, np.maximum(lo, b1), lo)
+        hi = np.where(c1 < -1e-9, np.minimum(hi, b1), hi)
+        # cross(p, d2) >= 0  <=>  c2 v <= s2 du
+        b2 = np.where(np.abs(c2) > 1e-9, s2 * du / c2, 0.0)
+        hi = np.where(c2 > 1e-9, np.minimum(hi, b2), hi)
+        lo = np.where(c2 < -1e-9, np.maximum(lo, b2), lo)
+    lo = np.clip(lo, -big, big)
+    hi = np.clip(hi, -big, big)
+    return lo, hi
+
+
+def cone_window(resolution: float, max_range: float, max_fov: float, max_band: float = 0.0) -> ConeWindow:
+    """Size the static 2D window for beams up to ``max_range`` (m), ``max_fov`` (rad) and a
+    marking band of half-width up to ``max_band`` (m) at ``resolution`` (m).
+
+    Raises:
+        ValueError: for a non-positive resolution or range, a negative band, or an opening
+            angle outside (0, pi).
+    """
+    res = V.positive("resolution", resolution)
+    rmax = V.positive("max_range", max_range)
+    fov = float(max_fov)
+    if not (0.0 < fov < math.pi):
+        raise ValueError(f"max_fov must lie in (0, pi) rad, got {max_fov!r}")
+    band = float(max_band)
+    if not (band >= 0.0 and math.isfinite(band)):
+        raise ValueError(f"max_band must be >= 0, got {max_band!r}")
+    half = fov / 2.0
+    reach = rmax + band
+    rc = reach / res
+    span = _max_column_span(rc, half)
+    n_v = int(math.ceil(span)) + 3
+    if half > math.pi / 4:
+        u_start, n_u = -int(math.ceil(rc)) - 1, 2 * int(math.ceil(rc)) + 3
+    else:
+        u_start, n_u = -1, int(math.ceil(rc)) + 3
+    return ConeWindow(resolution=res, reach=reach, max_half_angle=half, u_start=u_start, n_u=n_u, n_v=n_v)
+
+
+def _column_interval(du, c1, s1, c2, s2, reach):
+    """Interval ``[lo, hi]`` (same units as ``du``) of ``v`` where the vertical line ``u = du``
+    meets the wedge between directions ``(c1, s1)`` and ``(c2, s2)`` (counter-clockwise) and
+    the disc of radius ``reach``."""
+    chord = jnp.sqrt(jnp.maximum(reach * reach - du * du, 0.0))
+    lo, hi = -chord, chord
+    eps = 1e-7
+    safe1 = jnp.where(jnp.abs(c1) > eps, c1, 1.0)
+    safe2 = jnp.where(jnp.abs(c2) > eps, c2, 1.0)
+    b1 = s1 * du / safe1
+    b2 = s2 * du / safe2
+    lo = jnp.where(c1 > eps, jnp.maximum(lo, b1), lo)
+    hi = jnp.where(c1 < -eps, jnp.minimum(hi, b1), hi)
+    hi = jnp.where(c2 > eps, jnp.minimum(hi, b2), hi)
+    lo = jnp.where(c2 < -eps, jnp.maximum(lo, b2), lo)
+    return lo, hi
+
+
+_TAN_PI_8 = 0.41421356237309503
+
+
+def bearing(across, along):
+    """Angle (rad, in [0, pi]) between the beam axis and a cell: ``atan2(|across|, along)``.
+
+    XLA's CPU ``atan2`` is scalar code (~18 ns an element here, 40x a ``log``), so this is a
+    vectorisable minimax evaluation instead: reduce to ``t = min / max`` in [0, 1], fold
+    ``t > tan(pi / 8)`` onto ``(t - 1) / (t + 1)``, a degree-9 odd polynomial (the classic
+    Cephes ``atanf`` coefficients), then undo the folds.  Agrees with ``numpy.arctan2`` to
+    within 3e-7 rad (tested), i.e. float32 rounding.
+    """
+    ya = jnp.abs(across)
+    xa = jnp.abs(along)
+    big = jnp.maximum(ya, xa)
+    small = jnp.minimum(ya, xa)
+    t = small / jnp.where(big > 0, big, 1.0)
+    fold = t > _TAN_PI_8
+    t = jnp.where(fold, (t - 1.0) / (t + 1.0), t)
+    z = t * t
+    poly = ((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1
+    a = t + t * z * poly
+    a = jnp.where(fold, a + jnp.float32(np.pi / 4), a)
+    a = jnp.where(ya > xa, jnp.float32(np.pi / 2) - a, a)
+    return jnp.where(along < 0, jnp.float32(np.pi) - a, a)
+
+
+class Raster(eqx.Module):
+    """The cells of one beam's window (with a leading ``B`` axis for a batch).
+
+    The window is ``n_u`` runs of ``n_v`` cells.  Run ``i`` covers consecutive grid cells along
+    x (an "x-run", a piece of grid row ``iy``) or along y (a "y-run", a piece of grid column
+    ``ix``), in increasing grid index.  The runs are addressed in a *run buffer*
+    (:func:`run_buffer_shape`): rows ``0 .. H-1`` are the grid's rows padded by ``n_v`` cells
+    on both sides, rows ``H .. H+W-1`` its columns (the transposed grid, padded the same
+    way), and row ``H + W`` is a dump row for runs that miss the grid.  A run is then one
+    contiguous slice ``buffer[row, start:start + n_v]``, so updates are slice scatters, not
+    per-cell scatters.
+
+    Attributes:
+        row: ``(n_u,)`` int32 run-buffer row of each run.
+        start: ``(n_u,)`` int32 run-buffer column of each run's first cell.
+        flat: ``(n_u, n_v)`` int32 row-major grid index of each cell, or ``H * W`` (sentinel)
+            where the cell is irrelevant or outside the grid.
+        r: ``(n_u, n_v)`` float32 distance (m) from the sensor to the cell centre.
+        a2: ``(n_u, n_v)`` float32 squared normalised bearing ``(theta / half_angle) ** 2``.
+        theta: ``(n_u, n_v)`` float32 bearing from the beam axis (rad, >= 0).
+        klass: ``(n_u, n_v)`` int8 class: 0 irrelevant (or outside the grid), 1 clearing,
+            2 marking.
+        cone: ``(n_u, n_v)`` int8 class ignoring the grid's bounds (cells outside the grid
+            fall into the run buffer's padding, so updates need no bounds test).
+    """
+
+    row: Int[Array, "... U"]
+    start: Int[Array, "... U"]
+    flat: Int[Array, "... U V"]
+    r: Float[Array, "... U V"]
+    a2: Float[Array, "... U V"]
+    theta: Float[Array, "... U V"]
+    klass: Int[Array, "... U V"]
+    cone: Int[Array, "... U V"]
+
+
+def beam_limits(kind, R, max_range, band):
+    """Per-beam: does it mark, does it clear, and up to what range it clears (m)."""
+    marks = (kind == HIT) | (kind == TOO_CLOSE)
+    clear_limit = jnp.where(kind == HIT, R - band, jnp.where(kind == NO_ECHO, max_range, 0.0))
+    clears = (kind == HIT) | (kind == NO_ECHO)
+    return marks, clears, clear_limit
+
+
+def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> Raster:
+    """Rasterise one 2D beam into its static window (pure; ``vmap`` it over beams).
+
+    Args:
+        window: static window shape from :func:`cone_window`.
+        grid: a 2D grid.
+        x, y, yaw: sensor pose in the map frame (m, m, rad), scalars.
+        half_angle: half opening angle (rad), at most ``window.max_half_angle``.
+        R: effective range (m) from :func:`classify_readings`.
+        band: marking half-width (m) around ``R``.
+        kind: reading kind (``HIT``, ``NO_ECHO``, ``TOO_CLOSE``, ``IGNORED``).
+        max_range: the sensor's maximum range (m).
+
+    Returns:
+        A :class:`Raster` of ``window.n_u`` runs of ``window.n_v`` cells.
+    """
+    res = jnp.float32(grid.resolution)
+    H, W = grid.shape
+    n_v = window.n_v
+    gx = (x - grid.origin[0]) / res
+    gy = (y - grid.origin[1]) / res
+    # turn by k quarter turns so the axis is within 45 degrees of u; (u, v) are then
+    # k=0: (x, y)   k=1: (y, -x)   k=2: (-x, -y)   k=3: (-y, x)
+    k = jnp.mod(jnp.round(yaw / (jnp.pi / 2)).astype(jnp.int32), 4)
+    phi = yaw - k.astype(jnp.float32) * jnp.float32(jnp.pi / 2)
+    phi = jnp.arctan2(jnp.sin(phi), jnp.cos(phi))  # scalar per beam: in [-pi/4, pi/4]
+    su = jnp.select([k == 0, k == 1, k == 2], [gx, gy, -gx], -gy)
+    sv = jnp.select([k == 0, k == 1, k == 2], [gy, -gx, -gy], gx)
+    cphi, sphi = jnp.cos(phi), jnp.sin(phi)
+    ca, sa = jnp.cos(half_angle), jnp.sin(half_angle)
+    c1, s1 = cphi * ca + sphi * sa, sphi * ca - cphi * sa  # edge at phi - alpha
+    c2, s2 = cphi * ca - sphi * sa, sphi * ca + cphi * sa  # edge at phi + alpha
+
+    col = jnp.floor(su).astype(jnp.int32) + window.u_start + jnp.arange(window.n_u, dtype=jnp.int32)
+    du_cells = col.astype(jnp.float32) + 0.5 - su
+    lo, _ = _column_interval(du_cells, c1, s1, c2, s2, jnp.float32(window.reach) / res)
+    j0 = jnp.floor(lo + sv - 0.5).astype(jnp.int32) - 1  # first v index of each column
+    # where v runs against the grid index (k = 1, 2), walk the run backwards so that index t
+    # always increases with the grid index
+    flip = (k == 1) | (k == 2)
+    jfirst = jnp.where(flip, j0 + (n_v - 1), j0)  # v index of the run's cell t = 0
+    step = jnp.where(flip, -res, res)  # dv per step of t (m)
+    # per-column quantities (n_u,), then per-cell ones by one multiply-add each
+    du = du_cells * res
+    dv0 = (jfirst.astype(jnp.float32) + 0.5 - sv) * res
+    along0 = du * cphi + dv0 * sphi
+    across0 = dv0 * cphi - du * sphi
+    # materialise the per-beam and per-column values: otherwise XLA fuses (and recomputes)
+    # them inside the per-cell loop, which tripled its cost
+    du, dv0, along0, across0, step, cphi, sphi, ca = jax.lax.optimization_barrier(
+        (du, dv0, along0, across0, step, cphi, sphi, ca))
+    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :]
+    dv = dv0[:, None] + tf * step
+    along = along0[:, None] + tf * (step * sphi)
+    across = across0[:, None] + tf * (step * cphi)
+    r = jnp.sqrt(du[:, None] * du[:, None] + dv * dv)
+    inside = along >= r * ca
+    theta = bearing(across, along)
+    a2 = jnp.square(theta * (1.0 / half_angle))
+
+    marks, clears, clear_limit = beam_limits(kind, R, max_range, band)
+    is_mark = inside & marks & (jnp.abs(r - R) <= band)
+    is_clear = inside & clears & (r < clear_limit) & ~is_mark
+    cone = jnp.where(is_mark, MARKING, jnp.where(is_clear, CLEARING, IRRELEVANT)).astype(jnp.int8)
+
+    # grid indices (only needed by consumers of ``flat`` / ``klass``; dropped under jit otherwise)
+    t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
+    j = jfirst[:, None] + jnp.where(flip, -t, t)
+    c = col[:, None]
+    ix = jnp.select([k == 0, k == 1, k == 2], [c, -j - 1, -c - 1], j)
+    iy = jnp.select([k == 0, k == 1, k == 2], [j, c, -j - 1], -c - 1)
+    inb = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    cls = jnp.where(inb, cone, IRRELEVANT).astype(jnp.int8)
+    flat = jnp.where(cls > 0, iy * W + ix, H * W).astype(jnp.int32)
+
+    # run addresses: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
+    first = jnp.where(flip, -j0 - n_v, j0)  # lowest grid index along the run
+    line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
+    run_len = jnp.where((k == 1) | (k == 3), W, H)
+    line_ok = jnp.where((k == 1) | (k == 3), (line >= 0) & (line < H),
+                        (line >= H) & (line < H + W))
+    start_ok = (first >= -n_v) & (first <= run_len)
+    ok = line_ok & start_ok
+    row = jnp.where(ok, line, H + W).astype(jnp.int32)
+    start = jnp.where(ok, first + n_v, 0).astype(jnp.int32)
+    return Raster(row=row, start=start, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
+
+
+def run_buffer_shape(grid: Grid, window: ConeWindow) -> tuple[int, int]:
+    """Shape ``(H + W + 1, max(H, W) + 2 n_v)`` of the run buffer (see :class:`Raster`)."""
+    H, W = grid.shape
+    return H + W + 1, max(H, W) + 2 * window.n_v
+
+
+_RUN_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_window_dims=(0,),
+                                          scatter_dims_to_operand_dims=(0, 1))
+_RUN_GDN = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,),
+                                          start_index_map=(0, 1))
+
+
+def scatter_runs(grid: Grid, window: ConeWindow, row, start, values) -> Float[Array, "H W"]:
+    """Sum run values into an ``(H, W)`` grid: one slice scatter-add of ``n_v`` cells per run.
+
+    Args:
+        row, start: ``(..., n_u)`` run addresses from :func:`rasterise`.
+        values: ``(..., n_u, n_v)`` float32 per-cell values (0 where a cell is not updated).
+    """
+    H, W = grid.shape
+    n_v = window.n_v
+    idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
+    buf = jnp.zeros(run_buffer_shape(grid, window), jnp.float32)
+    buf = jax.lax.scatter_add(buf, idx, values.reshape(-1, n_v), _RUN_DN,
+                              mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    return buf[:H, n_v:n_v + W] + buf[H:H + W, n_v:n_v + H].T
+
+
+def run_buffer(grid: Grid, window: ConeWindow, field, fill) -> Array:
+    """Lay an ``(H, W)`` field out as a run buffer (rows, then columns, padded with ``fill``)."""
+    H, W = grid.shape
+    n_v = window.n_v
+    rows_n, width = run_buffer_shape(grid, window)
+    top = jnp.pad(field, ((0, 0), (n_v, width - W - n_v)), constant_values=fill)
+    mid = jnp.pad(field.T, ((0, 0), (n_v, width - H - n_v)), constant_values=fill)
+    dump = jnp.full((1, width), fill, field.dtype)
+    return jnp.concatenate([top, mid, dump], axis=0)
+
+
+def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
+    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses."""
+    idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
+    out = jax.lax.gather(buffer, idx, _RUN_GDN, slice_sizes=(1, window.n_v),
+                         mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+    return out.reshape(row.shape + (window.n_v,))
+
+
+__all__ = ["ConeWindow", "cone_window", "Raster", "rasterise", "beam_limits", "bearing",
+           "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
+           "IRRELEVANT", "CLEARING", "MARKING"]
+_ = jax

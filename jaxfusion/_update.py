@@ -1,0 +1,223 @@
+"""Log-odds updates of a grid from batches of beams (add, then clamp; OctoMap's rule).
+
+* :func:`beam_updates` turns beams into per-cell log-odds increments in their windows
+  (rasterise, then ask the sensor model); each cell is touched at most once per beam because
+  the window holds each grid cell at most once.
+* :func:`integrate_batched` adds the increments of all ``B`` beams at once (one scatter-add),
+  then clamps: the order of beams within the batch does not matter.
+* :func:`integrate_sequential` applies beams one by one through ``lax.scan``, clamping after
+  each, as a ROS layer would.  The two agree whenever no clamp bound is reached.
+
+``delta = logit(p) - logit(prior)``.  Log-odds are float32; clamping bounds default to
+OctoMap's ``[-2.0, 3.5]``.  Conversions clip probabilities to ``[1e-6, 1 - 1e-6]`` and log-odds
+to ``[-30, 30]``, so they never give NaN or inf.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from . import _validate as V
+from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
+from ._grid import Grid
+from ._models import SensorModel, check_model
+from ._raster import CLEARING, MARKING, ConeWindow, cone_window, rasterise, scatter_runs
+
+P_EPS = 1e-6
+
+
+def logit(p):
+    """Log-odds of probability ``p`` (clipped to ``[1e-6, 1 - 1e-6]``; never inf or NaN)."""
+    p = jnp.clip(jnp.nan_to_num(jnp.asarray(p, jnp.float32), nan=0.5), P_EPS, 1.0 - P_EPS)
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def expit(l):
+    """Probability from log-odds ``l`` (NaN maps to 0.5)."""
+    l = jnp.clip(jnp.nan_to_num(jnp.asarray(l, jnp.float32), nan=0.0), -30.0, 30.0)
+    return jax.nn.sigmoid(l)
+
+
+def _logit_fast(p):
+    """Log-odds of a probability already inside (0, 1) (models clip their output)."""
+    return jnp.log(p / (1.0 - p))
+
+
+class UpdateConfig(eqx.Module):
+    """Static settings of a log-odds update.
+
+    Attributes:
+        window: the static per-beam window.
+        prior: prior occupancy probability (the map's "unknown").
+        clamp_min, clamp_max: log-odds clamping bounds.
+    """
+
+    window: ConeWindow
+    prior: float = eqx.field(static=True, default=0.5)
+    clamp_min: float = eqx.field(static=True, default=-2.0)
+    clamp_max: float = eqx.field(static=True, default=3.5)
+
+
+def make_config(resolution: float, max_range: float, max_fov: float, model: SensorModel, *,
+                prior: float = 0.5, clamp_min: float = -2.0, clamp_max: float = 3.5) -> UpdateConfig:
+    """Build an :class:`UpdateConfig` whose window fits beams up to ``max_range`` (m) and
+    ``max_fov`` (rad) with ``model``'s marking band, checking every argument.
+
+    Raises:
+        ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
+            a prior whose log-odds lie outside the clamp, or a bad resolution / range / angle.
+    """
+    p = V.probability("prior", prior)
+    lo, hi = float(clamp_min), float(clamp_max)
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo >= hi:
+        raise ValueError(f"clamp_min must be < clamp_max, got clamp_min={clamp_min} >= clamp_max={clamp_max}")
+    l0 = float(np.log(p) - np.log1p(-p))
+    if not lo <= l0 <= hi:
+        raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
+    check_model(model)
+    res = V.positive("resolution", resolution)
+    band = model.max_band(V.positive("max_range", max_range), res)
+    return UpdateConfig(window=cone_window(res, max_range, max_fov, band), prior=p, clamp_min=lo, clamp_max=hi)
+
+
+class BeamUpdates(eqx.Module):
+    """Per-cell log-odds increments of a batch of beams.
+
+    Attributes:
+        row, start: ``(B, n_u)`` int32 run addresses (see :class:`jaxfusion.Raster`).
+        flat: ``(B, n_u, n_v)`` int32 flat cell index (``H * W`` where the cell is not touched).
+        delta: ``(B, n_u, n_v)`` float32 log-odds increment (0 where not touched).
+        marking: ``(B, n_u, n_v)`` bool, the cell is in the beam's marking area.
+        clearing: ``(B, n_u, n_v)`` bool, the cell is in the beam's clearing area.
+        kind: ``(B,)`` int32 reading kind.
+    """
+
+    row: Int[Array, "B U"]
+    start: Int[Array, "B U"]
+    flat: Int[Array, "B U V"]
+    delta: Float[Array, "B U V"]
+    marking: Bool[Array, "B U V"]
+    clearing: Bool[Array, "B U V"]
+    kind: Int[Array, " B"]
+
+
+def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams) -> BeamUpdates:
+    """Rasterise ``beams`` and evaluate ``model`` on their cells (pure kernel, not jitted)."""
+    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+    res = grid.resolution
+    band = model.band(R, res)
+    l_prior = logit(config.prior)
+
+    def one(x, y, yaw, fov, R, band, kind, rmax, conf):
+        ras = rasterise(config.window, grid, x, y, yaw, fov / 2, R, band, kind, rmax)
+        marking = ras.cone == MARKING
+        p = model.prob(ras.r, ras.a2, ras.theta, R, conf, marking, res)
+        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        return ras.row, ras.start, ras.flat, delta, marking, ras.cone == CLEARING
+
+    row, start, flat, delta, marking, clearing = jax.vmap(one)(
+        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range, beams.confidence)
+    return BeamUpdates(row=row, start=start, flat=flat, delta=delta, marking=marking,
+                       clearing=clearing, kind=kind)
+
+
+def gated_delta(upd: BeamUpdates, mark_ok: Bool[Array, " B"] | None) -> Float[Array, "B U V"]:
+    """Increments with the marking cells of beams whose ``mark_ok`` is False zeroed."""
+    if mark_ok is None:
+        return upd.delta
+    return jnp.where(upd.marking & ~mark_ok[:, None, None], 0.0, upd.delta)
+
+
+def apply_batched(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
+                  mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
+    """Add all increments at once, then clamp.  ``mark_ok`` (per beam) suppresses marking cells."""
+    acc = scatter_runs(grid, config.window, upd.row, upd.start, gated_delta(upd, mark_ok))
+    return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+
+
+def apply_sequential(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
+                     mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
+    """Apply beams one at a time with ``lax.scan``, clamping after each."""
+    H, W = logodds.shape
+
+    def body(flat_map, xs):
+        f, d = xs
+        # the window holds each grid cell at most once, so this touches each cell once
+        flat_map = flat_map.at[f.reshape(-1)].add(d.reshape(-1), mode="drop", unique_indices=True)
+        return jnp.clip(flat_map, config.clamp_min, config.clamp_max), None
+
+    out, _ = jax.lax.scan(body, logodds.reshape(-1), (upd.flat, gated_delta(upd, mark_ok)))
+    return out.reshape(H, W)
+
+
+def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams, logodds):
+    if grid.ndim != 2:
+        raise ValueError(f"grid must be 2D, got shape {grid.shape}")
+    if abs(grid.resolution - config.window.resolution) > 1e-12:
+        raise ValueError(f"grid.resolution {grid.resolution} differs from the config's {config.window.resolution}")
+    if not isinstance(model, SensorModel):
+        raise ValueError(f"model must be a SensorModel, got {type(model).__name__}")
+    lo = V.array("logodds", logodds, shape=grid.shape)
+    if V.is_concrete(logodds) and np.asarray(lo).dtype != np.float32:
+        raise ValueError(f"logodds must be float32, got {np.asarray(lo).dtype}")
+    if V.is_concrete(beams.max_range) and beams.n:
+        rmax = float(np.max(np.asarray(beams.max_range)))
+        reach = rmax + model.max_band(rmax, grid.resolution)
+        if reach > config.window.reach + 1e-6:
+            raise ValueError(f"beams.max_range {rmax} plus the model's band exceeds the window's reach "
+                             f"{config.window.reach}; build the config with a larger max_range")
+        fmax = float(np.max(np.asarray(beams.fov)))
+        if fmax / 2 > config.window.max_half_angle + 1e-6:
+            raise ValueError(f"beams.fov {fmax} exceeds the window's max_fov {2 * config.window.max_half_angle}")
+
+
+@eqx.filter_jit
+def _integrate(config, grid, model, beams, logodds, sequential: bool):
+    upd = beam_updates(config, grid, model, beams)
+    fn = apply_sequential if sequential else apply_batched
+    return fn(config, grid, logodds, upd), count_kinds(upd.kind)
+
+
+def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                      logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+    """Integrate ``B`` beams at once: sum their log-odds increments, then clamp.
+
+    Args:
+        config: window and clamping settings (:func:`make_config`).
+        grid: the 2D grid the map lives on.
+        model: the inverse sensor model.
+        beams: ``B`` readings (:func:`make_beams`).
+        logodds: ``(H, W)`` float32 map.
+
+    Returns:
+        ``(new_logodds, counts)``: the clamped map and how many readings of each kind the batch
+        held (NaN / out-of-range readings are counted as ignored and never touch the map).
+
+    Raises:
+        ValueError: for a map of the wrong shape or dtype, a grid whose resolution differs from
+            the config's, or beams that reach past the config's window.
+    """
+    _check_inputs(config, grid, model, beams, logodds)
+    return _integrate(config, grid, model, beams, logodds, False)
+
+
+def integrate_sequential(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                         logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+    """Integrate beams one by one (``lax.scan``), clamping after each.  Same arguments and
+    returns as :func:`integrate_batched`."""
+    _check_inputs(config, grid, model, beams, logodds)
+    return _integrate(config, grid, model, beams, logodds, True)
+
+
+def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
+    """A map at the prior, float32 of ``grid.shape``."""
+    return jnp.full(grid.shape, logit(V.probability("prior", prior)), jnp.float32)
+
+
+__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
+           "gated_delta", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
+           "empty_logodds"]

@@ -1,0 +1,1 @@
+"""Slow, obviously-correct NumPy / plain-Python ports that jaxfusion's JAX kernels are tested against."""

@@ -151,17 +151,20 @@ def bearing(across, along):
 
     XLA's CPU ``atan2`` is scalar code (~18 ns an element here, 40x a ``log``), so this is a
     vectorisable minimax evaluation instead: reduce to ``t = min / max`` in [0, 1], fold
-    ``t > tan(pi / 8)`` onto ``(t - 1) / (t + 1)``, a degree-9 odd polynomial (the classic
-    Cephes ``atanf`` coefficients), then undo the folds.  Agrees with ``numpy.arctan2`` to
+    ``t > tan(pi / 8)`` onto ``(t - 1) / (t + 1) = (min - max) / (min + max)`` (one division
+    either way), a degree-9 odd polynomial (the classic Cephes ``atanf`` coefficients), then
+    undo the folds.  Agrees with ``numpy.arctan2`` to
     within 3e-7 rad (tested), i.e. float32 rounding.
     """
     ya = jnp.abs(across)
     xa = jnp.abs(along)
     big = jnp.maximum(ya, xa)
     small = jnp.minimum(ya, xa)
-    t = small / jnp.where(big > 0, big, 1.0)
-    fold = t > _TAN_PI_8
-    t = jnp.where(fold, (t - 1.0) / (t + 1.0), t)
+    # t = small / big, folded onto (t - 1) / (t + 1) past tan(pi / 8): one division either way
+    fold = small > jnp.float32(_TAN_PI_8) * big
+    num = jnp.where(fold, small - big, small)
+    den = jnp.where(fold, small + big, big)
+    t = num / jnp.where(den > 0, den, 1.0)
     z = t * t
     poly = ((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1
     a = t + t * z * poly
@@ -214,22 +217,38 @@ def beam_limits(kind, R, max_range, band):
     return marks, clears, clear_limit
 
 
-def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> Raster:
-    """Rasterise one 2D beam into its static window (pure; ``vmap`` it over beams).
+class BeamPrep(eqx.Module):
+    """Per-beam and per-column quantities of a beam's window (the cheap part of rasterising).
 
-    Args:
-        window: static window shape from :func:`cone_window`.
-        grid: a 2D grid.
-        x, y, yaw: sensor pose in the map frame (m, m, rad), scalars.
-        half_angle: half opening angle (rad), at most ``window.max_half_angle``.
-        R: effective range (m) from :func:`classify_readings`.
-        band: marking half-width (m) around ``R``.
-        kind: reading kind (``HIT``, ``NO_ECHO``, ``TOO_CLOSE``, ``IGNORED``).
-        max_range: the sensor's maximum range (m).
-
-    Returns:
-        A :class:`Raster` of ``window.n_u`` runs of ``window.n_v`` cells.
+    Computed once per beam so that the per-cell stage (:func:`cells`) reads them as inputs:
+    left to itself XLA fuses this arithmetic into the per-cell loop and recomputes it there.
+    Scalars per beam, ``(n_u,)`` arrays per column (leading ``B`` axis for a batch).
     """
+
+    k: Int[Array, "..."]
+    flip: Array
+    cphi: Float[Array, "..."]
+    sphi: Float[Array, "..."]
+    cos_half: Float[Array, "..."]
+    inv_half: Float[Array, "..."]
+    step: Float[Array, "..."]
+    R: Float[Array, "..."]
+    band: Float[Array, "..."]
+    clear_limit: Float[Array, "..."]
+    marks: Array
+    clears: Array
+    col: Int[Array, "... U"]
+    jfirst: Int[Array, "... U"]
+    du: Float[Array, "... U"]
+    dv0: Float[Array, "... U"]
+    along0: Float[Array, "... U"]
+    across0: Float[Array, "... U"]
+    row: Int[Array, "... U"]
+    start: Int[Array, "... U"]
+
+
+def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
+    """Per-beam stage of :func:`rasterise` (same arguments); ``vmap`` it over beams."""
     res = jnp.float32(grid.resolution)
     H, W = grid.shape
     n_v = window.n_v
@@ -255,51 +274,73 @@ def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, ki
     # always increases with the grid index
     flip = (k == 1) | (k == 2)
     jfirst = jnp.where(flip, j0 + (n_v - 1), j0)  # v index of the run's cell t = 0
-    step = jnp.where(flip, -res, res)  # dv per step of t (m)
-    # per-column quantities (n_u,), then per-cell ones by one multiply-add each
     du = du_cells * res
     dv0 = (jfirst.astype(jnp.float32) + 0.5 - sv) * res
-    along0 = du * cphi + dv0 * sphi
-    across0 = dv0 * cphi - du * sphi
-    # materialise the per-beam and per-column values: otherwise XLA fuses (and recomputes)
-    # them inside the per-cell loop, which tripled its cost
-    du, dv0, along0, across0, step, cphi, sphi, ca = jax.lax.optimization_barrier(
-        (du, dv0, along0, across0, step, cphi, sphi, ca))
-    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :]
-    dv = dv0[:, None] + tf * step
-    along = along0[:, None] + tf * (step * sphi)
-    across = across0[:, None] + tf * (step * cphi)
-    r = jnp.sqrt(du[:, None] * du[:, None] + dv * dv)
-    inside = along >= r * ca
-    theta = bearing(across, along)
-    a2 = jnp.square(theta * (1.0 / half_angle))
 
+    # run addresses: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
+    first = jnp.where(flip, -j0 - n_v, j0)  # lowest grid index along the run
+    line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
+    x_run = (k == 1) | (k == 3)
+    run_len = jnp.where(x_run, W, H)
+    line_ok = jnp.where(x_run, (line >= 0) & (line < H), (line >= H) & (line < H + W))
+    ok = line_ok & (first >= -n_v) & (first <= run_len)
     marks, clears, clear_limit = beam_limits(kind, R, max_range, band)
-    is_mark = inside & marks & (jnp.abs(r - R) <= band)
-    is_clear = inside & clears & (r < clear_limit) & ~is_mark
+    return BeamPrep(
+        k=k, flip=flip, cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
+        step=jnp.where(flip, -res, res), R=jnp.asarray(R, jnp.float32), band=jnp.asarray(band, jnp.float32),
+        clear_limit=clear_limit, marks=marks, clears=clears, col=col, jfirst=jfirst, du=du, dv0=dv0,
+        along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
+        row=jnp.where(ok, line, H + W).astype(jnp.int32),
+        start=jnp.where(ok, first + n_v, 0).astype(jnp.int32))
+
+
+def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
+    """Per-cell stage of :func:`rasterise` for one beam's :class:`BeamPrep`."""
+    H, W = grid.shape
+    n_v = window.n_v
+    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :]
+    dv = pp.dv0[:, None] + tf * pp.step
+    along = pp.along0[:, None] + tf * (pp.step * pp.sphi)
+    across = pp.across0[:, None] + tf * (pp.step * pp.cphi)
+    du = pp.du[:, None]
+    r = jnp.sqrt(du * du + dv * dv)
+    inside = along >= r * pp.cos_half
+    theta = bearing(across, along)
+    a2 = jnp.square(theta * pp.inv_half)
+    is_mark = inside & pp.marks & (jnp.abs(r - pp.R) <= pp.band)
+    is_clear = inside & pp.clears & (r < pp.clear_limit) & ~is_mark
     cone = jnp.where(is_mark, MARKING, jnp.where(is_clear, CLEARING, IRRELEVANT)).astype(jnp.int8)
 
     # grid indices (only needed by consumers of ``flat`` / ``klass``; dropped under jit otherwise)
+    k = pp.k
     t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
-    j = jfirst[:, None] + jnp.where(flip, -t, t)
-    c = col[:, None]
+    j = pp.jfirst[:, None] + jnp.where(pp.flip, -t, t)
+    c = pp.col[:, None]
     ix = jnp.select([k == 0, k == 1, k == 2], [c, -j - 1, -c - 1], j)
     iy = jnp.select([k == 0, k == 1, k == 2], [j, c, -j - 1], -c - 1)
     inb = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
     cls = jnp.where(inb, cone, IRRELEVANT).astype(jnp.int8)
     flat = jnp.where(cls > 0, iy * W + ix, H * W).astype(jnp.int32)
+    return Raster(row=pp.row, start=pp.start, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
 
-    # run addresses: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
-    first = jnp.where(flip, -j0 - n_v, j0)  # lowest grid index along the run
-    line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
-    run_len = jnp.where((k == 1) | (k == 3), W, H)
-    line_ok = jnp.where((k == 1) | (k == 3), (line >= 0) & (line < H),
-                        (line >= H) & (line < H + W))
-    start_ok = (first >= -n_v) & (first <= run_len)
-    ok = line_ok & start_ok
-    row = jnp.where(ok, line, H + W).astype(jnp.int32)
-    start = jnp.where(ok, first + n_v, 0).astype(jnp.int32)
-    return Raster(row=row, start=start, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
+
+def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> Raster:
+    """Rasterise one 2D beam into its static window (pure; ``vmap`` it over beams).
+
+    Args:
+        window: static window shape from :func:`cone_window`.
+        grid: a 2D grid.
+        x, y, yaw: sensor pose in the map frame (m, m, rad), scalars.
+        half_angle: half opening angle (rad), at most ``window.max_half_angle``.
+        R: effective range (m) from :func:`classify_readings`.
+        band: marking half-width (m) around ``R``.
+        kind: reading kind (``HIT``, ``NO_ECHO``, ``TOO_CLOSE``, ``IGNORED``).
+        max_range: the sensor's maximum range (m).
+
+    Returns:
+        A :class:`Raster` of ``window.n_u`` runs of ``window.n_v`` cells.
+    """
+    return cells(window, grid, prepare(window, grid, x, y, yaw, half_angle, R, band, kind, max_range))
 
 
 def run_buffer_shape(grid: Grid, window: ConeWindow) -> tuple[int, int]:
@@ -349,7 +390,7 @@ def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
     return out.reshape(row.shape + (window.n_v,))
 
 
-__all__ = ["ConeWindow", "cone_window", "Raster", "rasterise", "beam_limits", "bearing",
+__all__ = ["ConeWindow", "cone_window", "Raster", "BeamPrep", "prepare", "cells", "rasterise", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
            "IRRELEVANT", "CLEARING", "MARKING"]
 _ = jax

@@ -25,7 +25,8 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import CLEARING, MARKING, ConeWindow, cone_window, rasterise, scatter_runs
+from ._raster import (_RUN_DN, CLEARING, MARKING, ConeWindow, cells, cone_window, gather_runs, prepare,
+                      rasterise, run_buffer, run_buffer_shape, scatter_runs)
 
 P_EPS = 1e-6
 
@@ -175,11 +176,101 @@ def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: B
             raise ValueError(f"beams.fov {fmax} exceeds the window's max_fov {2 * config.window.max_half_angle}")
 
 
+GATE_NONE, GATE_A, GATE_B, GATE_C = 0, 1, 2, 3
+GATE_NAMES = ("none", "A", "B", "C")
+
+
+def gate_cases(marking, clearing, camera_occupied, marks) -> Int[Array, " B"]:
+    """Seed 000's plausibility gate (Fig. 4), per beam, from its cells.
+
+    * A: a camera-occupied cell inside the marking area (both sensors saw the object);
+    * B: otherwise, a camera-occupied cell inside the clearing area (the ultrasound echo should
+      have come from the object in front of it, so it is implausible);
+    * C: neither: the echo comes from something the camera missed; only then does the beam mark.
+
+    Beams that do not mark (no echo, ignored) get ``GATE_NONE``.  Arrays are ``(B, ...)``.
+    """
+    ax = tuple(range(1, marking.ndim))
+    a = jnp.any(marking & camera_occupied, axis=ax)
+    b = jnp.any(clearing & camera_occupied, axis=ax)
+    case = jnp.where(a, GATE_A, jnp.where(b, GATE_B, GATE_C))
+    return jnp.where(marks, case, GATE_NONE).astype(jnp.int32)
+
+
+def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                 logodds: Float[Array, "H W"], camera_occupied: Bool[Array, "H W"] | None = None,
+                 chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
+    """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
+
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`), then a
+    ``lax.scan`` over chunks of ``chunk`` beams evaluates their cells and adds them into a run
+    buffer, so the ``(B, n_u, n_v)`` cell arrays never exist at once.  With
+    ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
+    (case C only); clearing cells always count.
+
+    Returns:
+        ``(new_logodds, kind, gate)``: the clamped map, each beam's reading kind and its gate
+        case (``GATE_C`` for every marking beam when there is no camera layer).
+    """
+    window = config.window
+    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+    res = grid.resolution
+    band = model.band(R, res)
+    prep = jax.vmap(lambda x, y, yaw, fov, R, band, kind, rmax: prepare(
+        window, grid, x, y, yaw, fov / 2, R, band, kind, rmax))(
+        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range)
+    B = beams.range.shape[0]
+    C = max(1, min(chunk, B))
+    n_chunks = -(-B // C)
+    pad = n_chunks * C - B
+
+    def padded(a):
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
+        return a.reshape((n_chunks, C) + a.shape[1:])
+
+    # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
+    xs = (jax.tree_util.tree_map(padded, prep), padded(beams.confidence), padded(jnp.ones(B, bool)))
+    l_prior = logit(config.prior)
+    cam_buf = None
+    if camera_occupied is not None:
+        cam_buf = run_buffer(grid, window, camera_occupied, False)
+
+    def body(buf, x):
+        pp, conf, real = x
+        ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
+        marking = ras.cone == MARKING
+        clearing = ras.cone == CLEARING
+        p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
+        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        marks = pp.marks & real
+        if cam_buf is None:
+            case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
+        else:
+            cam = gather_runs(cam_buf, window, pp.row, pp.start)
+            case = gate_cases(marking, clearing, cam, marks)
+            delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
+        delta = jnp.where(real[:, None, None], delta, 0.0)
+        idx = jnp.stack([pp.row.reshape(-1), pp.start.reshape(-1)], axis=-1)
+        buf = jax.lax.scatter_add(buf, idx, delta.reshape(-1, window.n_v), _RUN_DN,
+                                  mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+        return buf, case
+
+    buf0 = jnp.zeros(run_buffer_shape(grid, window), jnp.float32)
+    buf, cases = jax.lax.scan(body, buf0, xs)
+    H, W = grid.shape
+    n_v = window.n_v
+    acc = buf[:H, n_v:n_v + W] + buf[H:H + W, n_v:n_v + H].T
+    out = jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+    return out, kind, cases.reshape(-1)[:B]
+
+
 @eqx.filter_jit
 def _integrate(config, grid, model, beams, logodds, sequential: bool):
-    upd = beam_updates(config, grid, model, beams)
-    fn = apply_sequential if sequential else apply_batched
-    return fn(config, grid, logodds, upd), count_kinds(upd.kind)
+    if sequential:
+        upd = beam_updates(config, grid, model, beams)
+        return apply_sequential(config, grid, logodds, upd), count_kinds(upd.kind)
+    out, kind, _ = fused_update(config, grid, model, beams, logodds)
+    return out, count_kinds(kind)
 
 
 def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
@@ -219,5 +310,6 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
 
 
 __all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
-           "gated_delta", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
+           "gated_delta", "gate_cases", "fused_update", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
+           "GATE_NAMES", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
            "empty_logodds"]

@@ -1,0 +1,86 @@
+"""Benchmark of the batched log-odds update (issue: core kernels).
+
+Batches of 1, 64, 1024 and 8192 beams into a 200 x 200 grid at 0.03 m (6 m x 6 m), max range
+3 m, 35 degree cone, Nav2's sensor model, warm, plus compile time; the same workload through
+the NumPy reference (``jaxfusion.reference.update_numpy.integrate_numpy``) in the same run,
+and the ratio.  Prints a table; the last line is one JSON object with the headline figures.
+
+    python benchmarks/bench_update.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import jax
+import numpy as np
+
+import jaxfusion as jf
+from jaxfusion.reference.update_numpy import integrate_numpy, nav2_prob_np
+
+from _common import last_line, machine, peak_rss_mib, table, timed
+
+RES, SIZE, MAX_RANGE, FOV = 0.03, 200, 3.0, math.radians(35)
+
+
+def beams(rng, n):
+    x = rng.uniform(0.5, 5.5, n)
+    y = rng.uniform(0.5, 5.5, n)
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    r = rng.uniform(0.2, MAX_RANGE, n)
+    return x, y, yaw, r
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    grid = jf.make_grid((0.0, 0.0), RES, (SIZE, SIZE))
+    model = jf.Nav2RangeModel()
+    cfg = jf.make_config(RES, MAX_RANGE, FOV, model)
+    L0 = jf.empty_logodds(grid)
+    cone_cells = None
+    rows = []
+    for B in (1, 64, 1024, 8192):
+        x, y, yaw, r = beams(rng, B)
+        b = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=MAX_RANGE, fov=FOV)
+        if cone_cells is None or B == 1024:
+            upd = jax.jit(lambda bb: jf.beam_updates(cfg, grid, model, bb))(b)
+            cone_cells = float(np.mean(np.sum(np.asarray(upd.flat) < SIZE * SIZE, axis=(1, 2))))
+        fn = lambda bb, L: jf.integrate_batched(cfg, grid, model, bb, L)[0]  # noqa: E731
+        comp, med, _ = timed(fn, b, L0, repeats=3 if args.quick else 9, min_time=0.2 if args.quick else 1.0)
+        rows.append(dict(batch=B, impl="jax", compile_s=comp, ms=med * 1e3, beams_per_s=B / med,
+                         cells_per_s=B * cone_cells / med, window_cells_per_s=B * cfg.window.size / med))
+    # NumPy reference on a sample of beams (its cost is linear in beams)
+    n_np = 64 if args.quick else 256
+    x, y, yaw, r = beams(rng, n_np)
+    dicts = [dict(x=x[i], y=y[i], yaw=yaw[i], range=r[i], min_range=0.02, max_range=MAX_RANGE, fov=FOV,
+                  confidence=1.0) for i in range(n_np)]
+    model_np = lambda rr, t, R, h, m, c: np.clip(nav2_prob_np(rr, t, R, h, RES), 1e-4, 1 - 1e-4)  # noqa: E731
+    ts = []
+    for _ in range(1 if args.quick else 3):
+        t = time.perf_counter()
+        integrate_numpy(np.zeros((SIZE, SIZE)), (0.0, 0.0), RES, dicts, model_np, lambda R: RES * R,
+                        reach_margin=0.1)
+        ts.append(time.perf_counter() - t)
+    np_bps = n_np / float(np.median(ts))
+    rows.append(dict(batch=n_np, impl="numpy", ms=float(np.median(ts)) * 1e3, beams_per_s=np_bps,
+                     cells_per_s=np_bps * cone_cells))
+    for row in rows:
+        row["x_numpy"] = row["beams_per_s"] / np_bps
+    print(f"machine: {machine()}")
+    print(f"grid {SIZE}x{SIZE} at {RES} m, max range {MAX_RANGE} m, cone {math.degrees(FOV):.0f} deg, "
+          f"window {cfg.window.n_u}x{cfg.window.n_v} = {cfg.window.size} cells, "
+          f"{cone_cells:.0f} cells touched per beam on average")
+    print(table(rows, ["batch", "impl", "compile_s", "ms", "beams_per_s", "cells_per_s", "window_cells_per_s", "x_numpy"]))
+    print(f"peak RSS {peak_rss_mib():.0f} MiB")
+    bps = {r_["batch"]: r_["beams_per_s"] for r_ in rows if r_["impl"] == "jax"}
+    last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_8192": round(bps[8192]),
+               "ratio_vs_numpy": round(bps[8192] / np_bps, 1)})
+
+
+if __name__ == "__main__":
+    main()

@@ -50,6 +50,9 @@ class ConeWindow(eqx.Module):
         max_half_angle: widest half opening angle the window covers (rad).
         u_start: first column relative to the sensor's column (cells, <= 0).
         n_u, n_v: number of columns, and of cells per column.
+        pad_v: padding of the run buffer (cells, >= ``n_v``); windows of one
+            :func:`cone_windows` set share the largest ``n_v`` as their padding so that they
+            write into the same buffer.
     """
 
     resolution: float = eqx.field(static=True)
@@ -58,21 +61,34 @@ class ConeWindow(eqx.Module):
     u_start: int = eqx.field(static=True)
     n_u: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
+    pad_v: int = eqx.field(static=True, default=0)
+
+    def __check_init__(self):
+        if self.pad_v and self.pad_v < self.n_v:
+            raise ValueError(f"pad_v {self.pad_v} must be >= n_v {self.n_v}")
+
+    @property
+    def pad(self) -> int:
+        return self.pad_v or self.n_v
 
     @property
     def size(self) -> int:
         return self.n_u * self.n_v
 
 
-def _max_column_span(reach_cells: float, half_angle: float) -> float:
+def _max_column_span(reach_cells: float, half_angle: float, start_reach: float | None = None) -> float:
     """Largest length (cells) of a column's intersection with a cone of radius ``reach_cells``
     and half angle ``half_angle`` whose axis is within 45 degrees of the column normal,
     sampled densely (the span is Lipschitz in both arguments; a 1-cell margin is added by the
-    caller)."""
+    caller).  With ``start_reach``, runs start where a cone of that (larger) radius enters the
+    column, as they do for the smaller windows of a :func:`cone_windows` set."""
     phi = np.linspace(-np.pi / 4, np.pi / 4, 721)[:, None]
     lo_u = -reach_cells if half_angle > np.pi / 4 else 0.0
     du = np.linspace(lo_u, reach_cells, 4001)[None, :]
     lo, hi = _column_interval_np(du, phi, half_angle, reach_cells)
+    if start_reach is not None:
+        lo_start, _ = _column_interval_np(du, phi, half_angle, start_reach)
+        return float(np.max(np.where(hi > lo, hi - lo_start, 0.0)))
     return float(np.max(np.where(hi > lo, hi - lo, 0.0)))
 
 
@@ -123,6 +139,35 @@ def cone_window(resolution: float, max_range: float, max_fov: float, max_band: f
     else:
         u_start, n_u = -1, int(math.ceil(rc)) + 3
     return ConeWindow(resolution=res, reach=reach, max_half_angle=half, u_start=u_start, n_u=n_u, n_v=n_v)
+
+
+def cone_windows(resolution: float, max_range: float, max_fov: float, max_band: float = 0.0,
+                 buckets: int = 4) -> tuple[ConeWindow, ...]:
+    """A set of ``buckets`` static windows of growing reach (``reach * k / buckets``), the last
+    one equal to :func:`cone_window`'s.
+
+    The batched update sorts beams by how far they reach and gives each chunk of beams the
+    smallest window that holds them all (``lax.switch`` between static shapes), so a 0.5 m
+    echo is not evaluated over a 3 m window.  The windows share their first columns and their
+    run-buffer padding.  Cones wider than 90 degrees get a single window.
+    """
+    full = cone_window(resolution, max_range, max_fov, max_band)
+    if int(buckets) < 1:
+        raise ValueError(f"buckets must be >= 1, got {buckets!r}")
+    if full.max_half_angle > math.pi / 4 or buckets == 1:
+        return (full,)
+    res = full.resolution
+    rc = full.reach / res
+    out = []
+    for k in range(1, int(buckets)):
+        reach_k = full.reach * k / buckets
+        span = _max_column_span(reach_k / res, full.max_half_angle, start_reach=rc)
+        out.append(ConeWindow(resolution=res, reach=reach_k, max_half_angle=full.max_half_angle,
+                              u_start=full.u_start, n_u=int(math.ceil(reach_k / res)) + 3,
+                              n_v=min(int(math.ceil(span)) + 3, full.n_v), pad_v=full.n_v))
+    out.append(ConeWindow(resolution=res, reach=full.reach, max_half_angle=full.max_half_angle,
+                          u_start=full.u_start, n_u=full.n_u, n_v=full.n_v, pad_v=full.n_v))
+    return tuple(out)
 
 
 def _column_interval(du, c1, s1, c2, s2, reach):
@@ -176,18 +221,20 @@ def bearing(across, along):
 class Raster(eqx.Module):
     """The cells of one beam's window (with a leading ``B`` axis for a batch).
 
-    The window is ``n_u`` runs of ``n_v`` cells.  Run ``i`` covers consecutive grid cells along
-    x (an "x-run", a piece of grid row ``iy``) or along y (a "y-run", a piece of grid column
-    ``ix``), in increasing grid index.  The runs are addressed in a *run buffer*
-    (:func:`run_buffer_shape`): rows ``0 .. H-1`` are the grid's rows padded by ``n_v`` cells
-    on both sides, rows ``H .. H+W-1`` its columns (the transposed grid, padded the same
-    way), and row ``H + W`` is a dump row for runs that miss the grid.  A run is then one
-    contiguous slice ``buffer[row, start:start + n_v]``, so updates are slice scatters, not
-    per-cell scatters.
+    The window is ``n_u`` columns of ``n_v`` cells, cell ``t`` of a column at ``v`` index
+    ``j0 + t``.  Each column is one *run* of consecutive grid cells along x (an "x-run", a
+    piece of grid row ``iy``) or along y (a "y-run", a piece of grid column ``ix``).  Runs
+    are addressed in a *run buffer* (:func:`run_buffer_shape`): rows ``0 .. H-1`` are the
+    grid's rows padded by ``pad`` cells on both sides, rows ``H .. H+W-1`` its columns (the
+    transposed grid, padded the same way), and row ``H + W`` is a dump row for runs that miss
+    the grid.  A run is one contiguous slice ``buffer[row, start:start + n_v]``, so updates are
+    slice scatters, not per-cell scatters.  Where ``v`` runs against the grid index
+    (``flip``), a column's cells lie in the run in reverse order: :func:`run_order` converts.
 
     Attributes:
-        row: ``(n_u,)`` int32 run-buffer row of each run.
+        row: ``(n_u,)`` int32 run-buffer row of each column's run.
         start: ``(n_u,)`` int32 run-buffer column of each run's first cell.
+        flip: ``()`` bool, the runs hold the columns' cells in reverse order.
         flat: ``(n_u, n_v)`` int32 row-major grid index of each cell, or ``H * W`` (sentinel)
             where the cell is irrelevant or outside the grid.
         r: ``(n_u, n_v)`` float32 distance (m) from the sensor to the cell centre.
@@ -201,12 +248,20 @@ class Raster(eqx.Module):
 
     row: Int[Array, "... U"]
     start: Int[Array, "... U"]
+    flip: Array
     flat: Int[Array, "... U V"]
     r: Float[Array, "... U V"]
     a2: Float[Array, "... U V"]
     theta: Float[Array, "... U V"]
     klass: Int[Array, "... U V"]
     cone: Int[Array, "... U V"]
+
+
+def run_order(flip, values):
+    """Reorder ``(..., n_u, n_v)`` cell values between column order and run order (an
+    involution: reverse along the run where ``flip``)."""
+    f = jnp.reshape(flip, jnp.shape(flip) + (1,) * (values.ndim - jnp.ndim(flip)))
+    return jnp.where(f, values[..., ::-1], values)
 
 
 def beam_limits(kind, R, max_range, band):
@@ -223,6 +278,7 @@ class BeamPrep(eqx.Module):
     Computed once per beam so that the per-cell stage (:func:`cells`) reads them as inputs:
     left to itself XLA fuses this arithmetic into the per-cell loop and recomputes it there.
     Scalars per beam, ``(n_u,)`` arrays per column (leading ``B`` axis for a batch).
+    ``reach`` is how far the beam touches cells (m), for choosing a window of a set.
     """
 
     k: Int[Array, "..."]
@@ -231,27 +287,27 @@ class BeamPrep(eqx.Module):
     sphi: Float[Array, "..."]
     cos_half: Float[Array, "..."]
     inv_half: Float[Array, "..."]
-    step: Float[Array, "..."]
     R: Float[Array, "..."]
     band: Float[Array, "..."]
     clear_limit: Float[Array, "..."]
     marks: Array
     clears: Array
+    reach: Float[Array, "..."]
     col: Int[Array, "... U"]
-    jfirst: Int[Array, "... U"]
+    j0: Int[Array, "... U"]
     du: Float[Array, "... U"]
     dv0: Float[Array, "... U"]
     along0: Float[Array, "... U"]
     across0: Float[Array, "... U"]
-    row: Int[Array, "... U"]
-    start: Int[Array, "... U"]
+    line: Int[Array, "... U"]
+    line_ok: Array
 
 
 def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
-    """Per-beam stage of :func:`rasterise` (same arguments); ``vmap`` it over beams."""
+    """Per-beam stage of :func:`rasterise` (same arguments); ``vmap`` it over beams.  With a
+    window set, prepare with the largest window: the smaller ones use its first columns."""
     res = jnp.float32(grid.resolution)
     H, W = grid.shape
-    n_v = window.n_v
     gx = (x - grid.origin[0]) / res
     gy = (y - grid.origin[1]) / res
     # turn by k quarter turns so the axis is within 45 degrees of u; (u, v) are then
@@ -270,38 +326,43 @@ def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind
     du_cells = col.astype(jnp.float32) + 0.5 - su
     lo, _ = _column_interval(du_cells, c1, s1, c2, s2, jnp.float32(window.reach) / res)
     j0 = jnp.floor(lo + sv - 0.5).astype(jnp.int32) - 1  # first v index of each column
-    # where v runs against the grid index (k = 1, 2), walk the run backwards so that index t
-    # always increases with the grid index
-    flip = (k == 1) | (k == 2)
-    jfirst = jnp.where(flip, j0 + (n_v - 1), j0)  # v index of the run's cell t = 0
     du = du_cells * res
-    dv0 = (jfirst.astype(jnp.float32) + 0.5 - sv) * res
-
-    # run addresses: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
-    first = jnp.where(flip, -j0 - n_v, j0)  # lowest grid index along the run
+    dv0 = (j0.astype(jnp.float32) + 0.5 - sv) * res
+    # run lines: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
     line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
     x_run = (k == 1) | (k == 3)
-    run_len = jnp.where(x_run, W, H)
     line_ok = jnp.where(x_run, (line >= 0) & (line < H), (line >= H) & (line < H + W))
-    ok = line_ok & (first >= -n_v) & (first <= run_len)
     marks, clears, clear_limit = beam_limits(kind, R, max_range, band)
+    R = jnp.asarray(R, jnp.float32)
+    band = jnp.asarray(band, jnp.float32)
+    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
     return BeamPrep(
-        k=k, flip=flip, cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
-        step=jnp.where(flip, -res, res), R=jnp.asarray(R, jnp.float32), band=jnp.asarray(band, jnp.float32),
-        clear_limit=clear_limit, marks=marks, clears=clears, col=col, jfirst=jfirst, du=du, dv0=dv0,
-        along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
-        row=jnp.where(ok, line, H + W).astype(jnp.int32),
-        start=jnp.where(ok, first + n_v, 0).astype(jnp.int32))
+        k=k, flip=(k == 1) | (k == 2), cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
+        R=R, band=band, clear_limit=clear_limit, marks=marks, clears=clears, reach=reach, col=col,
+        j0=j0, du=du, dv0=dv0, along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
+        line=line.astype(jnp.int32), line_ok=line_ok)
+
+
+def columns(pp: BeamPrep, n_u: int) -> BeamPrep:
+    """The first ``n_u`` columns of a :class:`BeamPrep` (for a smaller window of a set)."""
+    cut = lambda a: a[..., :n_u]  # noqa: E731
+    return eqx.tree_at(lambda p: (p.col, p.j0, p.du, p.dv0, p.along0, p.across0, p.line, p.line_ok), pp,
+                       tuple(cut(a) for a in (pp.col, pp.j0, pp.du, pp.dv0, pp.along0, pp.across0, pp.line,
+                                              pp.line_ok)))
 
 
 def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
-    """Per-cell stage of :func:`rasterise` for one beam's :class:`BeamPrep`."""
+    """Per-cell stage of :func:`rasterise` for one beam's :class:`BeamPrep` (its first
+    ``window.n_u`` columns are used)."""
+    if pp.col.shape[-1] != window.n_u:
+        pp = columns(pp, window.n_u)
     H, W = grid.shape
     n_v = window.n_v
-    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :]
-    dv = pp.dv0[:, None] + tf * pp.step
-    along = pp.along0[:, None] + tf * (pp.step * pp.sphi)
-    across = pp.across0[:, None] + tf * (pp.step * pp.cphi)
+    res = jnp.float32(grid.resolution)
+    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :] * res
+    dv = pp.dv0[:, None] + tf
+    along = pp.along0[:, None] + tf * pp.sphi
+    across = pp.across0[:, None] + tf * pp.cphi
     du = pp.du[:, None]
     r = jnp.sqrt(du * du + dv * dv)
     inside = along >= r * pp.cos_half
@@ -313,15 +374,22 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
 
     # grid indices (only needed by consumers of ``flat`` / ``klass``; dropped under jit otherwise)
     k = pp.k
-    t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
-    j = pp.jfirst[:, None] + jnp.where(pp.flip, -t, t)
+    j = pp.j0[:, None] + jnp.arange(n_v, dtype=jnp.int32)[None, :]
     c = pp.col[:, None]
     ix = jnp.select([k == 0, k == 1, k == 2], [c, -j - 1, -c - 1], j)
     iy = jnp.select([k == 0, k == 1, k == 2], [j, c, -j - 1], -c - 1)
     inb = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
     cls = jnp.where(inb, cone, IRRELEVANT).astype(jnp.int8)
     flat = jnp.where(cls > 0, iy * W + ix, H * W).astype(jnp.int32)
-    return Raster(row=pp.row, start=pp.start, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
+
+    # run addresses: the lowest grid index along the run, padded
+    first = jnp.where(pp.flip, -pp.j0 - n_v, pp.j0)
+    run_len = jnp.where((k == 1) | (k == 3), W, H)
+    pad = window.pad
+    ok = pp.line_ok & (first >= -pad) & (first <= run_len)
+    row = jnp.where(ok, pp.line, H + W).astype(jnp.int32)
+    start = jnp.where(ok, first + pad, 0).astype(jnp.int32)
+    return Raster(row=row, start=start, flip=pp.flip, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
 
 
 def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> Raster:
@@ -344,9 +412,9 @@ def rasterise(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, ki
 
 
 def run_buffer_shape(grid: Grid, window: ConeWindow) -> tuple[int, int]:
-    """Shape ``(H + W + 1, max(H, W) + 2 n_v)`` of the run buffer (see :class:`Raster`)."""
+    """Shape ``(H + W + 1, max(H, W) + 2 pad)`` of the run buffer (see :class:`Raster`)."""
     H, W = grid.shape
-    return H + W + 1, max(H, W) + 2 * window.n_v
+    return H + W + 1, max(H, W) + 2 * window.pad
 
 
 _RUN_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_window_dims=(0,),
@@ -360,37 +428,49 @@ def scatter_runs(grid: Grid, window: ConeWindow, row, start, values) -> Float[Ar
 
     Args:
         row, start: ``(..., n_u)`` run addresses from :func:`rasterise`.
-        values: ``(..., n_u, n_v)`` float32 per-cell values (0 where a cell is not updated).
+        values: ``(..., n_u, n_v)`` float32 per-cell values in run order (:func:`run_order`;
+            0 where a cell is not updated).
     """
-    H, W = grid.shape
-    n_v = window.n_v
-    idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
     buf = jnp.zeros(run_buffer_shape(grid, window), jnp.float32)
-    buf = jax.lax.scatter_add(buf, idx, values.reshape(-1, n_v), _RUN_DN,
-                              mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-    return buf[:H, n_v:n_v + W] + buf[H:H + W, n_v:n_v + H].T
+    return crop_runs(grid, window, add_runs(buf, window, row, start, values))
+
+
+def add_runs(buf, window: ConeWindow, row, start, values):
+    """Slice scatter-add of ``(..., n_u, n_v)`` run-order values into a run buffer."""
+    idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
+    return jax.lax.scatter_add(buf, idx, values.reshape(-1, values.shape[-1]), _RUN_DN,
+                               mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
+
+
+def crop_runs(grid: Grid, window: ConeWindow, buf) -> Float[Array, "H W"]:
+    """Fold a run buffer back onto the ``(H, W)`` grid (rows plus transposed columns)."""
+    H, W = grid.shape
+    pad = window.pad
+    return buf[:H, pad:pad + W] + buf[H:H + W, pad:pad + H].T
 
 
 def run_buffer(grid: Grid, window: ConeWindow, field, fill) -> Array:
     """Lay an ``(H, W)`` field out as a run buffer (rows, then columns, padded with ``fill``)."""
     H, W = grid.shape
-    n_v = window.n_v
+    pad = window.pad
     rows_n, width = run_buffer_shape(grid, window)
-    top = jnp.pad(field, ((0, 0), (n_v, width - W - n_v)), constant_values=fill)
-    mid = jnp.pad(field.T, ((0, 0), (n_v, width - H - n_v)), constant_values=fill)
+    top = jnp.pad(field, ((0, 0), (pad, width - W - pad)), constant_values=fill)
+    mid = jnp.pad(field.T, ((0, 0), (pad, width - H - pad)), constant_values=fill)
     dump = jnp.full((1, width), fill, field.dtype)
     return jnp.concatenate([top, mid, dump], axis=0)
 
 
 def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
-    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses."""
+    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses,
+    in run order (:func:`run_order` turns them into column order)."""
     idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
     out = jax.lax.gather(buffer, idx, _RUN_GDN, slice_sizes=(1, window.n_v),
                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
     return out.reshape(row.shape + (window.n_v,))
 
 
-__all__ = ["ConeWindow", "cone_window", "Raster", "BeamPrep", "prepare", "cells", "rasterise", "beam_limits", "bearing",
+__all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
+           "rasterise", "run_order", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
            "IRRELEVANT", "CLEARING", "MARKING"]
 _ = jax

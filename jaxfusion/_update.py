@@ -25,8 +25,8 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import (_RUN_DN, CLEARING, MARKING, ConeWindow, cells, cone_window, gather_runs, prepare,
-                      rasterise, run_buffer, run_buffer_shape, scatter_runs)
+from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, cone_windows, crop_runs, gather_runs,
+                      prepare, rasterise, run_buffer, run_buffer_shape, run_order, scatter_runs)
 
 P_EPS = 1e-6
 
@@ -52,21 +52,29 @@ class UpdateConfig(eqx.Module):
     """Static settings of a log-odds update.
 
     Attributes:
-        window: the static per-beam window.
+        windows: the static per-beam windows, of growing reach (:func:`cone_windows`); the
+            last one holds any beam.
         prior: prior occupancy probability (the map's "unknown").
         clamp_min, clamp_max: log-odds clamping bounds.
     """
 
-    window: ConeWindow
+    windows: tuple[ConeWindow, ...]
     prior: float = eqx.field(static=True, default=0.5)
     clamp_min: float = eqx.field(static=True, default=-2.0)
     clamp_max: float = eqx.field(static=True, default=3.5)
 
+    @property
+    def window(self) -> ConeWindow:
+        """The largest window (the one every beam fits)."""
+        return self.windows[-1]
+
 
 def make_config(resolution: float, max_range: float, max_fov: float, model: SensorModel, *,
-                prior: float = 0.5, clamp_min: float = -2.0, clamp_max: float = 3.5) -> UpdateConfig:
+                prior: float = 0.5, clamp_min: float = -2.0, clamp_max: float = 3.5,
+                buckets: int = 4) -> UpdateConfig:
     """Build an :class:`UpdateConfig` whose window fits beams up to ``max_range`` (m) and
-    ``max_fov`` (rad) with ``model``'s marking band, checking every argument.
+    ``max_fov`` (rad) with ``model``'s marking band, checking every argument.  ``buckets``
+    windows of growing reach let short readings use small windows (1 = a single window).
 
     Raises:
         ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
@@ -82,7 +90,8 @@ def make_config(resolution: float, max_range: float, max_fov: float, model: Sens
     check_model(model)
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)
-    return UpdateConfig(window=cone_window(res, max_range, max_fov, band), prior=p, clamp_min=lo, clamp_max=hi)
+    windows = cone_windows(res, max_range, max_fov, band, buckets)
+    return UpdateConfig(windows=windows, prior=p, clamp_min=lo, clamp_max=hi)
 
 
 class BeamUpdates(eqx.Module):
@@ -90,6 +99,7 @@ class BeamUpdates(eqx.Module):
 
     Attributes:
         row, start: ``(B, n_u)`` int32 run addresses (see :class:`jaxfusion.Raster`).
+        flip: ``(B,)`` bool, the beam's runs hold its cells in reverse order.
         flat: ``(B, n_u, n_v)`` int32 flat cell index (``H * W`` where the cell is not touched).
         delta: ``(B, n_u, n_v)`` float32 log-odds increment (0 where not touched).
         marking: ``(B, n_u, n_v)`` bool, the cell is in the beam's marking area.
@@ -99,6 +109,7 @@ class BeamUpdates(eqx.Module):
 
     row: Int[Array, "B U"]
     start: Int[Array, "B U"]
+    flip: Bool[Array, " B"]
     flat: Int[Array, "B U V"]
     delta: Float[Array, "B U V"]
     marking: Bool[Array, "B U V"]
@@ -118,11 +129,11 @@ def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
         marking = ras.cone == MARKING
         p = model.prob(ras.r, ras.a2, ras.theta, R, conf, marking, res)
         delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
-        return ras.row, ras.start, ras.flat, delta, marking, ras.cone == CLEARING
+        return ras.row, ras.start, ras.flip, ras.flat, delta, marking, ras.cone == CLEARING
 
-    row, start, flat, delta, marking, clearing = jax.vmap(one)(
+    row, start, flip, flat, delta, marking, clearing = jax.vmap(one)(
         beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range, beams.confidence)
-    return BeamUpdates(row=row, start=start, flat=flat, delta=delta, marking=marking,
+    return BeamUpdates(row=row, start=start, flip=flip, flat=flat, delta=delta, marking=marking,
                        clearing=clearing, kind=kind)
 
 
@@ -136,7 +147,7 @@ def gated_delta(upd: BeamUpdates, mark_ok: Bool[Array, " B"] | None) -> Float[Ar
 def apply_batched(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
                   mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
     """Add all increments at once, then clamp.  ``mark_ok`` (per beam) suppresses marking cells."""
-    acc = scatter_runs(grid, config.window, upd.row, upd.start, gated_delta(upd, mark_ok))
+    acc = scatter_runs(grid, config.window, upd.row, upd.start, run_order(upd.flip, gated_delta(upd, mark_ok)))
     return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
 
 
@@ -202,66 +213,81 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
                  chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
 
-    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`), then a
-    ``lax.scan`` over chunks of ``chunk`` beams evaluates their cells and adds them into a run
-    buffer, so the ``(B, n_u, n_v)`` cell arrays never exist at once.  With
-    ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and
+    sorted by how far they reach; a ``lax.scan`` over chunks of ``chunk`` beams then picks, per
+    chunk, the smallest static window of ``config.windows`` that holds its farthest beam
+    (``lax.switch``), evaluates the cells and adds them into a run buffer.  The ``(B, n_u,
+    n_v)`` cell arrays never exist at once, and a short echo is not evaluated over a long
+    window.  The sum does not depend on the order, so sorting changes nothing but speed.
+    With ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
     (case C only); clearing cells always count.
 
     Returns:
         ``(new_logodds, kind, gate)``: the clamped map, each beam's reading kind and its gate
-        case (``GATE_C`` for every marking beam when there is no camera layer).
+        case (``GATE_C`` for every marking beam when there is no camera layer), both in the
+        beams' original order.
     """
-    window = config.window
+    windows = config.windows
+    big = windows[-1]
     kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
     res = grid.resolution
     band = model.band(R, res)
     prep = jax.vmap(lambda x, y, yaw, fov, R, band, kind, rmax: prepare(
-        window, grid, x, y, yaw, fov / 2, R, band, kind, rmax))(
+        big, grid, x, y, yaw, fov / 2, R, band, kind, rmax))(
         beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range)
     B = beams.range.shape[0]
     C = max(1, min(chunk, B))
     n_chunks = -(-B // C)
     pad = n_chunks * C - B
+    order = jnp.argsort(prep.reach) if len(windows) > 1 else jnp.arange(B)
 
-    def padded(a):
+    def chunked(a):
+        a = a[order]
         a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
         return a.reshape((n_chunks, C) + a.shape[1:])
 
     # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
-    xs = (jax.tree_util.tree_map(padded, prep), padded(beams.confidence), padded(jnp.ones(B, bool)))
+    xs = (jax.tree_util.tree_map(chunked, prep), chunked(beams.confidence), chunked(jnp.ones(B, bool)))
+    reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None
     if camera_occupied is not None:
-        cam_buf = run_buffer(grid, window, camera_occupied, False)
+        cam_buf = run_buffer(grid, big, camera_occupied, False)
+
+    def branch(window):
+        def go(buf, pp, conf, real):
+            ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
+            marking = ras.cone == MARKING
+            clearing = ras.cone == CLEARING
+            p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
+            delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+            marks = pp.marks & real
+            if cam_buf is None:
+                case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
+            else:
+                cam = run_order(ras.flip, gather_runs(cam_buf, window, ras.row, ras.start))
+                case = gate_cases(marking, clearing, cam, marks)
+                delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
+            delta = jnp.where(real[:, None, None], delta, 0.0)
+            return add_runs(buf, window, ras.row, ras.start, run_order(ras.flip, delta)), case
+        return go
+
+    branches = [branch(w) for w in windows]
+    if len(branches) == 1:
+        # a conditional keeps the per-chunk slices of the scanned inputs materialised: inlined,
+        # XLA fuses the dynamic-slices into the per-cell loop and runs 7x slower
+        branches = branches * 2
 
     def body(buf, x):
         pp, conf, real = x
-        ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
-        marking = ras.cone == MARKING
-        clearing = ras.cone == CLEARING
-        p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
-        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
-        marks = pp.marks & real
-        if cam_buf is None:
-            case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
-        else:
-            cam = gather_runs(cam_buf, window, pp.row, pp.start)
-            case = gate_cases(marking, clearing, cam, marks)
-            delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
-        delta = jnp.where(real[:, None, None], delta, 0.0)
-        idx = jnp.stack([pp.row.reshape(-1), pp.start.reshape(-1)], axis=-1)
-        buf = jax.lax.scatter_add(buf, idx, delta.reshape(-1, window.n_v), _RUN_DN,
-                                  mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-        return buf, case
+        which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
+        return jax.lax.switch(which, branches, buf, pp, conf, real)
 
-    buf0 = jnp.zeros(run_buffer_shape(grid, window), jnp.float32)
+    buf0 = jnp.zeros(run_buffer_shape(grid, big), jnp.float32)
     buf, cases = jax.lax.scan(body, buf0, xs)
-    H, W = grid.shape
-    n_v = window.n_v
-    acc = buf[:H, n_v:n_v + W] + buf[H:H + W, n_v:n_v + H].T
-    out = jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
-    return out, kind, cases.reshape(-1)[:B]
+    out = jnp.clip(logodds + crop_runs(grid, big, buf), config.clamp_min, config.clamp_max)
+    cases = jnp.zeros(B, jnp.int32).at[order].set(cases.reshape(-1)[:B])
+    return out, kind, cases
 
 
 @eqx.filter_jit

@@ -64,7 +64,8 @@ def _check_against_brute_force(g, window, x, y, yaw, rng_, fov, band, min_range,
         np.testing.assert_allclose(th, th_np.ravel()[flat[touched]], atol=2e-4)
         # the run layout addresses the same cells: slice-scatter of the class mask
         ones = (np.asarray(ras.cone[b]) > 0).astype(np.float32)
-        via_runs = np.asarray(jf.scatter_runs(g, window, ras.row[b], ras.start[b], jnp.asarray(ones)))
+        via_runs = np.asarray(jf.scatter_runs(g, window, ras.row[b], ras.start[b],
+                                              jf.run_order(ras.flip[b], jnp.asarray(ones))))
         np.testing.assert_array_equal(via_runs.ravel() > 0, got > 0)
         assert via_runs.max() <= 1.0
 
@@ -122,7 +123,7 @@ def test_gather_runs_reads_the_cells_the_raster_names():
     buf = jf.run_buffer(g, window, field, 0.0)
     for yaw in np.linspace(-3, 3, 9):
         ras = jf.rasterise(window, g, 1.0, 0.7, float(yaw), 0.26, 0.8, 0.05, jnp.int32(jf.HIT), 1.0)
-        got = np.asarray(jf.gather_runs(buf, window, ras.row, ras.start))
+        got = np.asarray(jf.run_order(ras.flip, jf.gather_runs(buf, window, ras.row, ras.start)))
         flat = np.asarray(ras.flat)
         m = flat < g.shape[0] * g.shape[1]
         np.testing.assert_array_equal(got[m], np.asarray(field).ravel()[flat[m]])
@@ -157,3 +158,32 @@ def test_rasterise_covers_the_widest_column_span_at_diagonal_headings(quadrant):
     y = rng.uniform(0.7, 2.55, n)
     _check_against_brute_force(g, window, x, y, yaw, np.full(n, 1.199), np.full(n, math.radians(40)),
                                0.1, 0.02, 1.2)
+
+
+def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    windows = jf.cone_windows(0.05, 1.2, math.radians(40), 0.1, buckets=4)
+    assert [w.n_u for w in windows] == sorted(w.n_u for w in windows) and len(windows) == 4
+    assert windows[-1].size == jf.cone_window(0.05, 1.2, math.radians(40), 0.1).size
+    assert windows[0].size < windows[-1].size / 4
+    big = windows[-1]
+    cx, cy = _grid_centres(g)
+    H, W = g.shape
+    rng = np.random.default_rng(5)
+    for w in windows:
+        n = 12
+        yaw = rng.integers(0, 4, n) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, n)
+        x, y = rng.uniform(-0.4, 1.8, n), rng.uniform(0.7, 2.55, n)
+        R = np.full(n, w.reach - 0.1 - 1e-3)
+        for b in range(n):
+            pp = jf.prepare(big, g, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jnp.int32(jf.HIT), 1.2)
+            assert float(pp.reach) <= w.reach
+            ras = jf.cells(w, g, pp)
+            flat, cls = np.asarray(ras.flat).ravel(), np.asarray(ras.klass).ravel()
+            got = np.zeros(H * W, np.int32)
+            got[flat[flat < H * W]] = cls[flat < H * W]
+            want, *_, margin = classify_cells_np(cx, cy, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jf.HIT, 1.2)
+            assert not ((got.reshape(H, W) != want) & (margin > TOL)).any()
+            ones = (np.asarray(ras.cone) > 0).astype(np.float32)
+            via = np.asarray(jf.scatter_runs(g, w, ras.row, ras.start, jf.run_order(ras.flip, jnp.asarray(ones))))
+            np.testing.assert_array_equal(via.ravel() > 0, got > 0)

@@ -54,11 +54,13 @@ class UpdateConfig(eqx.Module):
     Attributes:
         windows: the static per-beam windows, of growing reach (:func:`cone_windows`); the
             last one holds any beam.
+        max_range: the largest sensor range the windows were sized for (m).
         prior: prior occupancy probability (the map's "unknown").
         clamp_min, clamp_max: log-odds clamping bounds.
     """
 
     windows: tuple[ConeWindow, ...]
+    max_range: float = eqx.field(static=True, default=0.0)
     prior: float = eqx.field(static=True, default=0.5)
     clamp_min: float = eqx.field(static=True, default=-2.0)
     clamp_max: float = eqx.field(static=True, default=3.5)
@@ -91,7 +93,7 @@ def make_config(resolution: float, max_range: float, max_fov: float, model: Sens
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)
     windows = cone_windows(res, max_range, max_fov, band, buckets)
-    return UpdateConfig(windows=windows, prior=p, clamp_min=lo, clamp_max=hi)
+    return UpdateConfig(windows=windows, max_range=float(max_range), prior=p, clamp_min=lo, clamp_max=hi)
 
 
 class BeamUpdates(eqx.Module):

@@ -172,17 +172,11 @@ def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, spee
         else:
             _, cx, cy, d = sg
             ang = local[m] / r_turn  # 0..pi
-            # start at (cx, cy - r) heading +x (d > 0) or -x (d < 0), turning counter-clockwise
-            # for d > 0 (left), clockwise for d < 0
-            phi0 = -math.pi / 2
-            if d > 0:
-                phi = phi0 + ang
-                x[m], y[m] = cx + r_turn * np.cos(phi), cy + r_turn * np.sin(phi)
-                hd[m] = phi + math.pi / 2
-            else:
-                phi = -math.pi / 2 - ang
-                x[m], y[m] = cx + r_turn * np.cos(phi + math.pi), cy + r_turn * np.sin(-phi)
-                hd[m] = math.pi - ang
+            # start at (cx, cy - r): a left (counter-clockwise) half-turn at the east end, a
+            # right (clockwise) one at the west end
+            phi = -math.pi / 2 + d * ang
+            x[m], y[m] = cx + r_turn * np.cos(phi), cy + r_turn * np.sin(phi)
+            hd[m] = phi + d * math.pi / 2
     rng = np.random.default_rng(seed)
     n = len(s_all)
     walk = np.cumsum(rng.normal(0, gps_walk_m * math.sqrt(dt_s), (n, 2)), axis=0)
@@ -325,5 +319,89 @@ def simulate_pings(lake: Lake, route: Route, scan: MechanicalScan, *, seed: int 
                  source_level=source_level)
 
 
-__all__ = ["Lake", "make_lake", "Route", "lawnmower", "straight_segments", "Pings", "simulate_pings",
+__all__ = ["Lake", "make_lake", "Route", "lawnmower", "straight_segments", "Pings", "simulate_pings", "SurveyMap", "map_survey",
            "MATERIALS"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SurveyMap:
+    """The result of :func:`map_survey`.
+
+    Attributes:
+        grid: the 3D grid; logodds: its ``(D, H, W)`` map (NumPy float32).
+        keep: ``(P,)`` bool, pings kept by the straight-segment filter with a finite range.
+        confidence: ``(P,)`` ``p_confidence`` of every ping.
+        raw: ``(K, 3)`` raw sonar points of the kept pings.
+        grid_points: ``(M, 3)`` centres of the occupied cells.
+        terrain: ``(H, W)`` elevation of the occupied surface (NaN where unobserved).
+        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion._sonar3d.DepthStats`).
+        counts: reading kinds integrated.
+    """
+
+    grid: object
+    logodds: np.ndarray
+    keep: np.ndarray
+    confidence: np.ndarray
+    raw: np.ndarray
+    grid_points: np.ndarray
+    terrain: np.ndarray
+    raw_stats: object
+    grid_stats: object
+    counts: dict
+
+
+def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, resolution: float = 0.1,
+               column_m: float = 1.0, threshold: float = 0.7, batch: int = 4096, on_batch=None) -> SurveyMap:
+    """Seed 001's pipeline on a simulated survey: straight-segment filter, ``p_confidence`` from
+    the echo profiles, the 3D log-odds update with :class:`jaxfusion.LeeSonarModel`, the grid
+    terrain and the Table 4 metrics of raw points and grid (``column_m`` columns).
+
+    ``threshold`` is the occupancy probability a cell must exceed to count as terrain: above a
+    single weak (low-confidence) mark, below a single confident one.  ``on_batch(i, grid,
+    logodds, sl)`` is called after every batch of pings (for visualisation).
+    """
+    import jax.numpy as jnp
+
+    from .._beams import make_beams
+    from .._grid import make_grid
+    from .._models import LeeSonarModel
+    from .._sonar3d import (depth_std_and_coverage, integrate_batched_3d, make_sonar_config, occupied_points,
+                            ping_confidence, raw_points, terrain_from_grid)
+
+    straight = straight_segments(route.heading_meas, route.t)
+    finite = np.isfinite(pings.range_m)
+    keep = straight & finite
+    r_eff = np.where(finite, pings.range_m, 0.0)
+    conf = np.asarray(ping_confidence(pings.profile, r_eff, spacing_m=pings.spacing_m, bottom=pings.reflection_c,
+                                      source_level=pings.source_level))
+    depth = lake.d_max + 1.0
+    D = int(math.ceil(depth / resolution))
+    H = int(math.ceil(lake.height / resolution))
+    W = int(math.ceil(lake.width / resolution))
+    grid = make_grid((0.0, 0.0, -D * resolution), resolution, (D, H, W))
+    model = LeeSonarModel()
+    fov, fov_v = math.radians(scan.fov_deg), math.radians(scan.fov_v_deg)
+    # GPS / compass noise tilts nothing: the head's tilt is the scan angle
+    cfg = make_sonar_config(resolution, scan.max_range_m, fov, fov_v, model, max_tilt=scan.max_tilt + 1e-3)
+    L = jnp.zeros(grid.shape, jnp.float32)
+    idx = np.nonzero(keep)[0]
+    counts = None
+    for i, s0 in enumerate(range(0, len(idx), batch)):
+        sl = idx[s0:s0 + batch]
+        beams = make_beams(pings.bx[sl], pings.by[sl], pings.yaw[sl], pings.range_m[sl], z=pings.bz[sl],
+                           pitch=pings.pitch[sl], min_range=scan.min_range_m, max_range=scan.max_range_m,
+                           fov=fov, fov_v=fov_v, confidence=np.clip(conf[sl], 0, 1))
+        L, c = integrate_batched_3d(cfg, grid, model, beams, L)
+        counts = c if counts is None else counts + c
+        if on_batch is not None:
+            on_batch(i, grid, L, sl)
+    Ln = np.asarray(L)
+    raw = raw_points(pings.bx[keep], pings.by[keep], pings.bz[keep], pings.yaw[keep], pings.pitch[keep],
+                     pings.range_m[keep])
+    gp = occupied_points(grid, Ln, threshold=threshold)
+    terrain, _ = terrain_from_grid(grid, Ln, threshold=threshold)
+    ext = (lake.width, lake.height)
+    return SurveyMap(grid=grid, logodds=Ln, keep=keep, confidence=conf, raw=raw, grid_points=gp, terrain=terrain,
+                     raw_stats=depth_std_and_coverage(raw, column_m=column_m, extent_xy=ext),
+                     grid_stats=depth_std_and_coverage(gp, column_m=column_m, extent_xy=ext),
+                     counts=counts.as_dict() if counts is not None else {})

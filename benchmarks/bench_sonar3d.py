@@ -1,0 +1,85 @@
+"""Benchmark of the 3D sonar update (issue 6): pings/s into a 200 x 200 x 100 grid at 0.1 m.
+
+A mechanically scanned 20 x 1.8 deg pencil beam (seed 001's Imagenex 881L at 675 kHz), looking
+down and swept +-30 deg across track, from random positions and headings over the 20 x 20 m
+grid (10 m deep), ranges 1-9.5 m to the bed, seed 001's model with per-ping confidence; batches
+of 2048 pings through :func:`jaxfusion._sonar3d.integrate_batched_3d`, warm (compile time
+listed apart), median of repeats; the same pings through the NumPy reference
+(:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
+bounding box) on a sample in the same run, and the ratio.  Rows for the sonar set to 10 m (the
+headline: the grid's depth) and to 5 m.  Prints a table, peak memory and the machine; the last
+line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...}`` (10 m row).
+
+    python benchmarks/bench_sonar3d.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxfusion as jf
+from jaxfusion import _sonar3d as S
+from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
+
+from _common import last_line, machine, peak_rss_mib, table, timed
+
+RES, SHAPE = 0.1, (100, 200, 200)
+FOV, FOV_V = math.radians(20), math.radians(1.8)
+
+
+def pings(rng, n, max_range):
+    scan = S.MechanicalScan(max_range_m=max_range)
+    ang, _ = S.scan_angles(scan, n)
+    x, y = rng.uniform(1, 19, n), rng.uniform(1, 19, n)
+    bx, by, bz, yaw, pitch = S.scan_beam_poses(x, y, rng.uniform(-np.pi, np.pi, n), ang)
+    r = np.minimum(rng.uniform(1.0, 0.95 * max_range, n) / np.cos(ang), max_range * 0.99)
+    conf = rng.uniform(0.3, 1.0, n)
+    return scan, dict(x=bx, y=by, z=bz, yaw=yaw, pitch=pitch, r=r, conf=conf)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    grid = jf.make_grid((0.0, 0.0, -10.0), RES, SHAPE)
+    model = jf.LeeSonarModel()
+    B = 2048
+    n_np = 4 if args.quick else 12
+    rows, head = [], None
+    for max_range in (10.0, 5.0):
+        scan, p = pings(rng, B, max_range)
+        cfg = S.make_sonar_config(RES, max_range, FOV, FOV_V, model, max_tilt=scan.max_tilt + 1e-3)
+        beams = jf.make_beams(p["x"], p["y"], p["yaw"], p["r"], z=p["z"], pitch=p["pitch"], min_range=0.3,
+                              max_range=max_range, fov=FOV, fov_v=FOV_V, confidence=p["conf"])
+        L0 = jnp.zeros(grid.shape, jnp.float32)
+        fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
+        comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
+        dicts = [dict(x=p["x"][i], y=p["y"][i], z=p["z"][i], yaw=p["yaw"][i], pitch=p["pitch"][i], range=p["r"][i],
+                      min_range=0.3, max_range=max_range, fov=FOV, fov_v=FOV_V, confidence=p["conf"][i])
+                 for i in range(n_np)]
+        t = time.perf_counter()
+        integrate_3d_numpy(np.zeros(SHAPE), np.asarray(grid.origin, np.float64), RES, dicts)
+        np_rate = n_np / (time.perf_counter() - t)
+        w = cfg.window
+        row = {"max_range_m": max_range, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,
+               "compile_s": comp, "pings_per_s": B / med, "ns_per_cell": med / B / w.size * 1e9,
+               "numpy_pings_per_s": np_rate, "ratio_vs_numpy": (B / med) / np_rate}
+        rows.append(row)
+        head = head or row
+    print(f"machine: {machine()}")
+    print(f"peak RSS: {peak_rss_mib():.0f} MiB; grid {SHAPE[2]} x {SHAPE[1]} x {SHAPE[0]} at {RES} m; "
+          f"target 20,000 pings/s")
+    print(table(rows, ["max_range_m", "batch", "window", "cells_per_ping", "compile_s", "pings_per_s", "ns_per_cell",
+                       "numpy_pings_per_s", "ratio_vs_numpy"]))
+    last_line({"pings_per_s": round(head["pings_per_s"], 1), "ratio_vs_numpy": round(head["ratio_vs_numpy"], 1)})
+
+
+if __name__ == "__main__":
+    main()

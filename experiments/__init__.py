@@ -1,0 +1,1 @@
+"""Experiments: scripts reproducing the seed papers' tables and figures, one script each."""

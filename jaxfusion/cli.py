@@ -1,0 +1,439 @@
+"""The ``jaxfusion`` command.
+
+Subcommands (``jaxfusion SUBCOMMAND --help`` for each):
+
+``demo``         scenario 1 of the glass-pane experiment end to end (table, PNG, ``.rrd``)
+``replay``       replay logs through the fusion pipeline; maps, a summary and recordings
+``sweep``        replay logs under a grid of parameter settings (vmapped), one table
+``calibrate``    fit sensor-model parameters to a simulated or logged run (optimistix)
+``experiment``   run a named experiment: glass_panes, lake_survey, calibrate_sensors
+``convert``      convert a ROS 1 / ROS 2 bag to a jaxfusion log
+``terrain``      build a terrain grid from a Humminbird recording or an NMEA depth log
+``inspect``      list a rerun recording's entities, time range and frames, and check it loads
+``export``       export a map as costmap, occupancy-grid (PGM + YAML) or geotiff
+
+Exit codes: 0 success; 1 the work ran but failed (a log, a fit or a check failed; the message
+says which); 2 bad usage (argparse); 3 bad input (a file that is missing or cannot be parsed;
+the message names the file and the place).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import pathlib
+import sys
+import time
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INPUT = 0, 1, 2, 3
+
+
+class InputError(Exception):
+    """A file that is missing or cannot be parsed (exit code 3)."""
+
+
+def _progress(label: str):
+    """A small progress bar on stderr (no dependency): ``callback(done, total)``."""
+    start = time.perf_counter()
+    tty = sys.stderr.isatty()
+
+    def cb(done, total):
+        frac = done / max(total, 1)
+        bar = "#" * int(30 * frac)
+        msg = f"\r{label} [{bar:<30}] {done}/{total} {time.perf_counter() - start:6.1f} s"
+        if tty or done == total:
+            sys.stderr.write(msg + ("\n" if done == total else ""))
+            sys.stderr.flush()
+
+    return cb
+
+
+def _write_json(path: pathlib.Path, obj) -> None:
+    from ._export import _atomic_bytes
+
+    _atomic_bytes(path, json.dumps(obj, indent=2, default=float).encode())
+
+
+def _params_from(args):
+    import jaxfusion as jf
+
+    kw = {}
+    if getattr(args, "config", None):
+        try:
+            kw.update(json.loads(pathlib.Path(args.config).read_text()))
+        except FileNotFoundError:
+            raise InputError(f"{args.config}: no such config file") from None
+        except json.JSONDecodeError as e:
+            raise InputError(f"{args.config}: line {e.lineno} column {e.colno}: {e.msg}") from None
+    model = None
+    if getattr(args, "params", None):
+        try:
+            import calib
+
+            model = calib.model_from_params(args.params)
+        except (ValueError, OSError) as e:
+            raise InputError(str(e)) from None
+    allowed = {"threshold", "gate", "use_camera", "use_ultrasound", "rolling", "prior", "clamp_min", "clamp_max",
+               "max_range", "max_fov", "resolution"}
+    bad = set(kw) - allowed
+    if bad:
+        raise InputError(f"{args.config}: unknown setting(s) {sorted(bad)}; allowed: {sorted(allowed)}")
+    if model is not None:
+        kw["model"] = model
+    return jf.fusion_params(**kw)
+
+
+def _sources(paths):
+    missing = [p for p in paths if not pathlib.Path(p).exists()]
+    if missing and len(missing) == len(paths):
+        raise InputError(f"{missing[0]}: no such log")
+    return [pathlib.Path(p) for p in paths]
+
+
+# ---- subcommands ------------------------------------------------------------------------------
+
+def cmd_demo(args) -> int:
+    from experiments import glass_panes
+
+    glass_panes.demo(args.out)
+    return EXIT_OK
+
+
+def _fixed_grid_for(src, params, margin: float):
+    """A fixed grid covering a source's poses plus ``margin`` metres."""
+    import numpy as np
+
+    import jaxfusion as jf
+
+    if hasattr(src, "_poses"):
+        xs, ys = src._poses.x, src._poses.y
+    else:
+        r = np.asarray(src._obs.robot)
+        xs, ys = r[:, 0], r[:, 1]
+    res = params.update.window.resolution
+    x0, y0 = float(np.min(xs)) - margin, float(np.min(ys)) - margin
+    w, h = float(np.max(xs)) - x0 + margin, float(np.max(ys)) - y0 + margin
+    return jf.grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
+
+
+def cmd_replay(args) -> int:
+    import equinox as eqx
+    import numpy as np
+
+    import jaxfusion as jf
+    from . import _replay as R
+    from ._export import save_map
+
+    params = _params_from(args)
+    paths = _sources(args.logs)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    summary = {"logs": {}, "failed": {}}
+    n_failed = 0
+    for path in paths:  # one log at a time so each gets its own fixed map grid and recording
+        try:
+            src = R.FileLogSource(path, dt=args.dt, chunk_s=args.chunk_s)
+        except (ValueError, KeyError, OSError) as e:
+            summary["failed"][str(path)] = str(e)
+            print(f"FAILED {path}: {e}", file=sys.stderr)
+            n_failed += 1
+            continue
+        p = params
+        grid = None
+        if not args.rolling:
+            grid = _fixed_grid_for(src, params, params.update.max_range + 0.5)
+            p = dataclasses.replace(params, rolling=False)
+        recorder = None
+        if args.record_every > 0 and grid is not None:
+            from ._record import MapRecorder
+
+            recorder = MapRecorder(out / f"{src.name}.rrd", grid)
+
+        def on_chunk(ci, states, m, recorder=recorder, p=p):
+            if recorder is None or ci % args.record_every:
+                return
+            import jax
+
+            st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
+            mm = jf.merged(p, st)
+            layer = np.where(np.asarray(mm.camera_occupied), 254, 0).astype(np.uint8)
+            recorder.set_time(ci, (ci + 1) * args.chunk_s)
+            recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
+            recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
+                                  "gate_C": float(m[0, 0, :, 6].sum()), "gate_A": float(m[0, 0, :, 4].sum()),
+                                  "gate_B": float(m[0, 0, :, 5].sum())})
+
+        try:
+            res = R.replay([src], p, dt=args.dt, chunk_s=args.chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
+                           resume=args.resume, on_chunk=on_chunk, progress=_progress(src.name))
+        except (ValueError, KeyError, OSError) as e:
+            summary["failed"][str(path)] = str(e)
+            print(f"FAILED {path}: {e}", file=sys.stderr)
+            n_failed += 1
+            if recorder is not None:
+                recorder.close()
+            continue
+        if recorder is not None:
+            recorder.close()
+        m = res.merged(p)
+        st = res.states
+        origin = np.asarray(st.grid.origin)[0, 0]
+        map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
+                            resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
+        sm = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
+        summary["logs"][str(path)] = dict(map=str(map_path), occupied_cells=int(np.asarray(m.occupied).sum()),
+                                          known_cells=int(np.asarray(m.known).sum()), readings=sm,
+                                          points_cut=src.points_cut,
+                                          recording=str(out / f"{src.name}.rrd") if recorder is not None else None)
+        print(f"{src.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
+              f"{sm['gate_C']}; map {map_path}")
+    _write_json(out / "replay_summary.json", summary)
+    if n_failed:
+        print(f"{n_failed} of {len(paths)} logs failed; see {out / 'replay_summary.json'}", file=sys.stderr)
+    return EXIT_FAILED if n_failed else EXIT_OK
+
+
+def _floats(s: str):
+    try:
+        return [float(v) for v in s.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {s!r}") from None
+
+
+def cmd_sweep(args) -> int:
+    import itertools
+
+    import numpy as np
+
+    from . import _replay as R
+
+    params = _params_from(args)
+    combos = list(itertools.product(args.threshold, args.sigma_r))
+    ps = R.sweep_params(params, threshold=[c[0] for c in combos], model__sigma_r=[c[1] for c in combos])
+    res = R.replay(_sources(args.logs), ps, dt=args.dt, chunk_s=args.chunk_s, progress=_progress("sweep"))
+    for name, err in res.failed:
+        print(f"FAILED {name}: {err}", file=sys.stderr)
+    if not res.names:
+        return EXIT_FAILED
+    rows = []
+    for c, (thr, sig) in enumerate(combos):
+        occ = [int(np.asarray(res.merged(ps, i, c).occupied).sum()) for i in range(len(res.names))]
+        gate_c = int(res.step_metrics["gate_C"][:, c].sum())
+        rows.append(dict(threshold=thr, sigma_r=sig, occupied_cells=occ, gate_C=gate_c))
+        print(f"threshold {thr:5.2f}  sigma_r {sig:6.3f}  occupied {occ}  gate C {gate_c}")
+    if args.out:
+        _write_json(pathlib.Path(args.out) / "sweep.json", {"logs": res.names, "rows": rows,
+                                                             "failed": dict(res.failed)})
+    return EXIT_FAILED if res.failed else EXIT_OK
+
+
+def cmd_calibrate(args) -> int:
+    import calib
+
+    return calib.cli_calibrate(args)
+
+
+def cmd_experiment(args) -> int:
+    import importlib
+
+    mod = importlib.import_module(f"experiments.{args.name}")
+    rest = list(args.rest)
+    if args.out:
+        rest = ["--out", args.out] + rest
+    mod.main(rest)
+    return EXIT_OK
+
+
+def cmd_convert(args) -> int:
+    from .io.rosbag import BagError, convert
+
+    try:
+        rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame)
+    except BagError as e:
+        raise InputError(str(e)) from None
+    print(rep.summary())
+    return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
+
+
+def cmd_terrain(args) -> int:
+    from . import _terrain_io as T
+    from ._export import save_terrain
+
+    src = pathlib.Path(args.source)
+    if not src.exists():
+        raise InputError(f"{src}: no such recording")
+    try:
+        if src.suffix.lower() in (".log", ".nmea", ".txt"):
+            res = T.nmea_terrain(src, resolution=args.resolution)
+        else:
+            res = T.humminbird_terrain(src, resolution=args.resolution)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    path = save_terrain(args.output, res)
+    import numpy as np
+
+    d = res.depth[np.isfinite(res.depth)]
+    print(f"terrain {path}: coverage {res.coverage_m2:.1f} m^2 (raw {res.raw_coverage_m2:.1f} m^2), "
+          f"depth {d.min():.2f}-{d.max():.2f} m, EPSG:{res.epsg}")
+    return EXIT_OK
+
+
+def inspect_recording(path) -> dict:
+    """Entities, time range and frame count of a ``.rrd``, read with ``rerun.chunk.RrdReader``.
+
+    Raises:
+        InputError: naming the file when it is missing or does not load.
+    """
+    from rerun.chunk import RrdReader
+
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise InputError(f"{p}: no such recording")
+    entities: dict[str, set] = {}
+    steps, times = set(), []
+    try:
+        for chunk in RrdReader(os.fspath(p)).stream():
+            rb = chunk.to_record_batch()
+            ent = str(chunk.entity_path)
+            comps = entities.setdefault(ent, set())
+            for name in rb.schema.names:
+                if ":" in name:
+                    comps.add(name.split(":")[0])
+            if "step" in rb.schema.names:
+                steps.update(v for v in rb.column("step").to_pylist() if v is not None)
+            if "time" in rb.schema.names:
+                col = rb.column("time")
+                vals = col.cast("int64").to_pylist() if str(col.type).startswith("duration") else col.to_pylist()
+                times.extend(v for v in vals if v is not None)
+    except Exception as e:  # the reader raises its own error types
+        raise InputError(f"{p}: does not load as a rerun recording ({type(e).__name__}: {e})") from None
+    span = None
+    if times:
+        scale = 1e-9 if max(abs(t) for t in times) > 1e6 else 1.0
+        span = (min(times) * scale, max(times) * scale)
+    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
+            "frames": len(steps), "time_range_s": span}
+
+
+def cmd_inspect(args) -> int:
+    info = inspect_recording(args.recording)
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return EXIT_OK
+    print(f"{info['file']}: loads; {len(info['entities'])} entities, {info['frames']} frames (step timeline)")
+    if info["time_range_s"]:
+        print(f"time range {info['time_range_s'][0]:.2f} - {info['time_range_s'][1]:.2f} s")
+    for ent, comps in info["entities"].items():
+        print(f"  {ent}: {', '.join(comps)}")
+    return EXIT_OK
+
+
+def cmd_export(args) -> int:
+    from . import _export as E
+
+    try:
+        m = E.load_map(args.map)
+    except ValueError as e:
+        raise InputError(str(e)) from None
+    out = args.output or str(pathlib.Path(args.map).with_suffix("")).removesuffix(".map")
+    fn = {"costmap": E.export_costmap, "occupancy-grid": E.export_occupancy_grid, "geotiff": E.export_geotiff}[args.format]
+    try:
+        files = fn(m, out)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    for f in files:
+        print(f)
+    return EXIT_OK
+
+
+# ---- parser -----------------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="jaxfusion", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    sub = ap.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
+
+    p = sub.add_parser("demo", help="glass-pane scenario 1 end to end: table, PNG, rerun recording")
+    p.add_argument("--out", default="out", help="output folder (default: out)")
+    p.set_defaults(fn=cmd_demo)
+
+    def replay_args(p):
+        p.add_argument("logs", nargs="+", metavar="LOG", help="jaxfusion log directories")
+        p.add_argument("--config", help="JSON file of fusion settings (threshold, gate, use_camera, ...)")
+        p.add_argument("--params", help="JSON file of calibrated sensor-model parameters (from `calibrate`)")
+        p.add_argument("--dt", type=float, default=0.1, help="step length in seconds (default 0.1)")
+        p.add_argument("--chunk-s", type=float, default=30.0, help="seconds of log per streamed chunk (default 30)")
+
+    p = sub.add_parser("replay", help="replay logs through the fusion pipeline")
+    replay_args(p)
+    p.add_argument("--out", default="out/replay", help="output folder (maps, summary, recordings, state)")
+    p.add_argument("--rolling", action="store_true", help="map in a 6 m rolling window instead of a fixed map")
+    p.add_argument("--record-every", type=int, default=1, metavar="N",
+                   help="log the map to a rerun recording every N chunks (0: no recording)")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
+    p.set_defaults(fn=cmd_replay)
+
+    p = sub.add_parser("sweep", help="replay logs under a grid of parameter settings at once")
+    replay_args(p)
+    p.add_argument("--threshold", type=_floats, default=[0.55, 0.6, 0.65, 0.7], help="comma-separated thresholds")
+    p.add_argument("--sigma-r", type=_floats, default=[0.03, 0.04, 0.05, 0.06], help="comma-separated marking widths (m)")
+    p.add_argument("--out", help="folder for sweep.json")
+    p.set_defaults(fn=cmd_sweep)
+
+    p = sub.add_parser("calibrate", help="fit sensor-model parameters (optimistix)")
+    p.add_argument("what", choices=["ultrasound", "inverse", "underwater"], help="which fit")
+    p.add_argument("--log", help="a jaxfusion log to fit (default: a simulated run)")
+    p.add_argument("--out", default="out/calibration.json", help="where to write the fitted parameters")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(fn=cmd_calibrate)
+
+    p = sub.add_parser("experiment", help="run a named experiment")
+    p.add_argument("name", choices=["glass_panes", "lake_survey", "calibrate_sensors"])
+    p.add_argument("--out", help="output folder")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the experiment")
+    p.set_defaults(fn=cmd_experiment)
+
+    p = sub.add_parser("convert", help="convert a ROS 1 (.bag) or ROS 2 (.db3/.mcap) bag to a jaxfusion log")
+    p.add_argument("bag")
+    p.add_argument("-o", "--output", required=True, help="log directory to write")
+    p.add_argument("--topics", nargs="*", help="topic names or message types to convert (default: all supported)")
+    p.add_argument("--base-frame", default="base_link")
+    p.add_argument("--strict", action="store_true", help="exit 1 if any message could not be converted")
+    p.set_defaults(fn=cmd_convert)
+
+    p = sub.add_parser("terrain", help="terrain grid from a Humminbird recording (.DAT/folder) or NMEA log")
+    p.add_argument("source")
+    p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
+    p.add_argument("--resolution", type=float, default=0.5, help="cell size in metres")
+    p.set_defaults(fn=cmd_terrain)
+
+    p = sub.add_parser("inspect", help="entities, time range and frames of a rerun recording")
+    p.add_argument("recording")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_inspect)
+
+    p = sub.add_parser("export", help="export a map (.map.npz from replay or terrain)")
+    p.add_argument("map")
+    p.add_argument("--format", required=True, choices=["costmap", "occupancy-grid", "geotiff"])
+    p.add_argument("-o", "--output", help="output path without extension (default: next to the map)")
+    p.set_defaults(fn=cmd_export)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.fn(args) or 0)
+    except InputError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,41 @@
+"""calib: sensor-model parameters fitted to logged runs with optimistix.
+
+The public API is re-exported here name by name; the modules behind it are private:
+
+* ``_beam_mixture``: the ultrasound range model of Probabilistic Robotics 6.3 (hit Gaussian
+  around the ray-cast expected range inside the cone, short exponential, max spike, uniform
+  floor, range scale and bias, opening angle), maximum likelihood by BFGS, all sensors at once;
+* ``_inverse``: inverse-model parameters by Levenberg-Marquardt against empirical occupancy
+  frequencies of the cells around each beam (seed 000's Fig. 3);
+* ``_underwater``: absorption (dB/m) and reflection coefficients from echo intensity against
+  range (Levenberg-Marquardt in the log domain);
+* ``_result``: :class:`FitResult` (parameters, standard errors, result code, steps);
+* ``_params_io``: the JSON file the mapping pipeline reads;
+* ``_scenes``: seeded simulated calibration runs with known truth;
+* ``_pioneer``: the real 8-sonar Pioneer log and its reference map.
+
+Fits never raise for a solver failure (``throw=False``): the result code says so.
+"""
+
+from ._beam_mixture import (PARAM_NAMES, BeamMixture, RangeData, Segments, beam_mixture, expected_range,
+                            fit_range_model, log_likelihood, pack, range_data, range_data_from_simlog,
+                            segments_from_occupancy, segments_from_world, unpack)
+from ._inverse import InverseFit, OccupancyTable, fit_inverse_model, occupancy_table, predicted, target
+from ._params_io import (FORMAT, MODEL_TYPES, VERSION, beam_fov, fusion_kwargs, load_params, model_from_params,
+                         model_to_params, save_params, validate_params)
+from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, occupied_iou, pioneer_grid,
+                       read_pioneer, reference_map)
+from ._result import FitResult, result_message, result_name
+from ._scenes import (SRF08_RING, EchoLog, calibration_route, calibration_world, echo_intensity_log,
+                      srf08_calibration_log)
+from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
+
+__all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",
+           "fit_range_model", "log_likelihood", "pack", "range_data", "range_data_from_simlog",
+           "segments_from_occupancy", "segments_from_world", "unpack", "InverseFit", "OccupancyTable",
+           "fit_inverse_model", "occupancy_table", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
+           "beam_fov", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
+           "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
+           "pioneer_grid", "read_pioneer", "reference_map", "FitResult", "result_message", "result_name",
+           "SRF08_RING", "EchoLog", "calibration_route", "calibration_world", "echo_intensity_log",
+           "srf08_calibration_log", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials"]

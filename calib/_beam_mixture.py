@@ -1,0 +1,480 @@
+"""Ultrasound range model per sensor: the beam mixture of Probabilistic Robotics, section 6.3.
+
+For a reading taken from a known pose in a known map, the expected range ``mu(half_angle)`` is
+the first echo inside the cone: rays are cast at fixed fractions ``f_k = linspace(-1, 1, K)``
+of the half-angle (the simulator's own ray pattern) against the map's segments, each ray
+ends at its first surface (lost when it meets that surface past its specular threshold), and
+the rays are combined by a soft minimum of temperature ``tau`` (m).  ``mu`` is therefore a
+differentiable function of the opening angle.  The reading ``z`` then follows the mixture
+
+* ``hit``: ``N(z; scale * mu + bias, sigma^2)`` (range scale = speed-of-sound error, bias),
+* ``short``: ``lambda exp(-lambda z) / (1 - exp(-lambda mu'))`` on ``z < mu'``,
+* ``max``: a spike at "no echo" (``+inf`` or ``z >= max_range``),
+* ``rand``: uniform on ``[0, max_range]``,
+
+with weights ``w`` (a softmax).  A Gaussian hit beyond ``max_range`` is a "no echo" too, and
+anything below ``min_range`` is "too close" (``-inf``), so the likelihood is a mixed
+discrete/continuous one and the simulator's clipping is part of the model.
+
+Parameters are fitted by maximum likelihood with ``optimistix.minimise`` (BFGS) in an
+unconstrained vector ``u = [logit(half / (pi/2)), log sigma, log scale, bias, log lambda,
+z_hit, z_short, z_max]`` (``z_rand = 0``), every sensor of an array at once (``vmap``).
+A tiny ridge (``1e-4``) on the mixture logits and ``log lambda`` keeps unused components
+from drifting to ``-inf``.  The vertical extent of objects is ignored (every surface is
+assumed to span the sensor's height).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.scipy.special import log_ndtr
+from jaxtyping import Array, Bool, Float
+
+from ._result import FitResult, result_code, safe_inverse
+
+PARAM_NAMES = ("fov", "sigma", "scale", "bias", "lambda_short", "w_hit", "w_short", "w_max", "w_rand")
+PARAM_UNITS = ("rad", "m", "", "m", "1/m", "", "", "", "")
+_BIG = 1.0e3  # sentinel range (m) of a ray that meets nothing
+_RIDGE = 1.0e-4
+_HALF_MAX = math.pi / 2
+
+
+class Segments(eqx.Module):
+    """The known map as line segments (m).
+
+    Attributes:
+        a, b: ``(M, 2)`` float32 end points.
+        cos_max: ``(M,)`` float32 cosine of each surface's specular threshold (0 = diffuse).
+    """
+
+    a: Float[Array, "M 2"]
+    b: Float[Array, "M 2"]
+    cos_max: Float[Array, " M"]
+
+
+def segments_from_world(world) -> Segments:
+    """The packed edges of a :class:`jaxfusion.sim.indoor.World` (with their specular
+    thresholds)."""
+    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    return Segments(a=f32(world.seg_a), b=f32(world.seg_b), cos_max=f32(np.clip(world.seg_cos_max, 0.0, 1.0)))
+
+
+def segments_from_occupancy(occupied, origin, resolution: float) -> Segments:
+    """Boundary edges of the occupied cells of a 2D mask, merged into maximal straight runs.
+
+    Args:
+        occupied: ``(H, W)`` bool, row ``i`` at ``y = origin[1] + i * resolution`` (m).
+        origin: ``(2,)`` map corner of cell ``(0, 0)`` (m).
+        resolution: cell size (m).
+    """
+    occ = np.asarray(occupied, bool)
+    if occ.ndim != 2:
+        raise ValueError(f"occupied must be a 2D mask, got shape {occ.shape}")
+    res = float(resolution)
+    ox, oy = (float(v) for v in origin)
+    pad = np.pad(occ, 1)
+    a, b = [], []
+    # horizontal edges between rows i-1 and i (y = i): runs along x
+    hor = pad[1:, 1:-1] != pad[:-1, 1:-1]  # (H + 1, W)
+    for i in range(hor.shape[0]):  # a loop over grid lines, not cells
+        row = np.concatenate([[False], hor[i], [False]]).astype(np.int8)
+        d = np.diff(row)
+        for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+            a.append((ox + s * res, oy + i * res))
+            b.append((ox + e * res, oy + i * res))
+    ver = pad[1:-1, 1:] != pad[1:-1, :-1]  # (H, W + 1)
+    for j in range(ver.shape[1]):
+        col = np.concatenate([[False], ver[:, j], [False]]).astype(np.int8)
+        d = np.diff(col)
+        for s, e in zip(np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]):
+            a.append((ox + j * res, oy + s * res))
+            b.append((ox + j * res, oy + e * res))
+    if not a:
+        raise ValueError("occupied has no occupied cell")
+    return Segments(a=jnp.asarray(np.asarray(a, np.float32)), b=jnp.asarray(np.asarray(b, np.float32)),
+                    cos_max=jnp.zeros(len(a), jnp.float32))
+
+
+class RangeData(eqx.Module):
+    """Readings of an array of ``S`` sensors, padded to ``N`` per sensor.
+
+    Attributes:
+        x, y, yaw: ``(S, N)`` float32 sensor poses in the map frame (m, m, rad).
+        range: ``(S, N)`` float32 readings (m; ``+inf`` no echo, ``-inf`` too close).
+        mask: ``(S, N)`` bool, True for a real reading (False for padding and NaN readings).
+        min_range, max_range: the sensors' valid interval (m), host floats.
+    """
+
+    x: Float[Array, "S N"]
+    y: Float[Array, "S N"]
+    yaw: Float[Array, "S N"]
+    range: Float[Array, "S N"]
+    mask: Bool[Array, "S N"]
+    min_range: float = eqx.field(static=True)
+    max_range: float = eqx.field(static=True)
+
+    @property
+    def n_sensors(self) -> int:
+        return int(self.range.shape[0])
+
+
+def range_data(sensor, x, y, yaw, range_, *, min_range: float, max_range: float,
+               n_sensors: int | None = None) -> RangeData:
+    """Group flat readings by sensor into a padded :class:`RangeData`.
+
+    Args:
+        sensor: ``(K,)`` int sensor index of each reading (0 .. S-1).
+        x, y, yaw: ``(K,)`` sensor poses (m, m, rad).
+        range_: ``(K,)`` readings (m; ``+inf`` no echo, ``-inf`` too close, NaN ignored).
+        min_range, max_range: valid interval (m), ``0 <= min_range < max_range``.
+        n_sensors: number of sensors (default ``max(sensor) + 1``).
+
+    Raises:
+        ValueError: naming the argument, for mismatched shapes, negative indices, non-finite
+            poses, or a bad range interval.
+    """
+    s = np.asarray(sensor)
+    if s.ndim != 1 or not np.issubdtype(s.dtype, np.integer):
+        raise ValueError(f"sensor must be a 1D int array, got dtype {s.dtype} shape {s.shape}")
+    arrs = {}
+    for name, v in (("x", x), ("y", y), ("yaw", yaw), ("range", range_)):
+        a = np.asarray(v, np.float64)
+        if a.shape != s.shape:
+            raise ValueError(f"{name} must have shape {s.shape}, got {a.shape}")
+        if name != "range" and not np.all(np.isfinite(a)):
+            raise ValueError(f"{name} must be finite")
+        arrs[name] = a
+    if s.size and s.min() < 0:
+        raise ValueError(f"sensor indices must be >= 0, got {s.min()}")
+    lo, hi = float(min_range), float(max_range)
+    if not (0.0 <= lo < hi and math.isfinite(hi)):
+        raise ValueError(f"need 0 <= min_range < max_range, got min_range={min_range!r}, max_range={max_range!r}")
+    n_s = int(s.max()) + 1 if n_sensors is None else int(n_sensors)
+    counts = np.bincount(s, minlength=n_s)[:n_s]
+    n = max(int(counts.max()) if counts.size else 1, 1)
+    out = {k: np.zeros((n_s, n), np.float32) for k in arrs}
+    mask = np.zeros((n_s, n), bool)
+    for i in range(n_s):  # a loop over sensors
+        sel = np.nonzero(s == i)[0]
+        for k, a in arrs.items():
+            out[k][i, :len(sel)] = a[sel]
+        mask[i, :len(sel)] = ~np.isnan(arrs["range"][sel])
+    out["range"] = np.where(mask, out["range"], np.float32(hi))
+    j = lambda a: jnp.asarray(a)  # noqa: E731
+    return RangeData(x=j(out["x"]), y=j(out["y"]), yaw=j(out["yaw"]), range=j(out["range"]),
+                     mask=j(mask), min_range=lo, max_range=hi)
+
+
+def range_data_from_simlog(log, *, true_poses: bool = True) -> RangeData:
+    """The ultrasound readings of a :class:`jaxfusion.sim.indoor.SimLog` by sensor."""
+    p = log.us_pose_true if true_poses else log.us_pose
+    us = log.ultrasound
+    return range_data(log.us_sensor, p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range,
+                      max_range=us.max_range, n_sensors=us.n)
+
+
+class BeamMixture(eqx.Module):
+    """Physical parameters of the beam mixture (float32 scalars, or ``(S,)`` for an array).
+
+    Attributes:
+        fov: effective full opening angle (rad).
+        sigma: range noise of the hit Gaussian (m).
+        scale, bias: reading = ``scale * expected + bias`` (-, m).
+        lambda_short: rate of the short-reading exponential (1/m).
+        w_hit, w_short, w_max, w_rand: mixture weights (sum 1).
+    """
+
+    fov: Float[Array, "..."]
+    sigma: Float[Array, "..."]
+    scale: Float[Array, "..."]
+    bias: Float[Array, "..."]
+    lambda_short: Float[Array, "..."]
+    w_hit: Float[Array, "..."]
+    w_short: Float[Array, "..."]
+    w_max: Float[Array, "..."]
+    w_rand: Float[Array, "..."]
+
+
+def beam_mixture(*, fov=math.radians(30.0), sigma=0.05, scale=1.0, bias=0.0, lambda_short=1.0,
+                 w_hit=0.7, w_short=0.1, w_max=0.1, w_rand=0.1) -> BeamMixture:
+    """A :class:`BeamMixture` (weights renormalised), checking every value.
+
+    Raises:
+        ValueError: naming the argument, for ``fov`` outside (0, pi), a non-positive sigma,
+            scale or rate, or a weight that is not positive.
+    """
+    vals = dict(fov=fov, sigma=sigma, scale=scale, bias=bias, lambda_short=lambda_short, w_hit=w_hit,
+                w_short=w_short, w_max=w_max, w_rand=w_rand)
+    arr = {k: np.asarray(v, np.float64) for k, v in vals.items()}
+    for k, a in arr.items():
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{k} must be finite, got {vals[k]!r}")
+    if np.any((arr["fov"] <= 0) | (arr["fov"] >= math.pi)):
+        raise ValueError(f"fov must lie in (0, pi) rad, got {fov!r}")
+    for k in ("sigma", "scale", "lambda_short", "w_hit", "w_short", "w_max", "w_rand"):
+        if np.any(arr[k] <= 0):
+            raise ValueError(f"{k} must be > 0, got {vals[k]!r}")
+    tot = arr["w_hit"] + arr["w_short"] + arr["w_max"] + arr["w_rand"]
+    for k in ("w_hit", "w_short", "w_max", "w_rand"):
+        arr[k] = arr[k] / tot
+    return BeamMixture(**{k: jnp.asarray(a, jnp.float32) for k, a in arr.items()})
+
+
+def pack(m: BeamMixture) -> Float[Array, "... 8"]:
+    """Unconstrained vector ``u`` of a :class:`BeamMixture` (see the module docs)."""
+    h = m.fov / 2 / _HALF_MAX
+    lr = jnp.log(m.w_rand)
+    return jnp.stack([jnp.log(h) - jnp.log1p(-h), jnp.log(m.sigma), jnp.log(m.scale), m.bias,
+                      jnp.log(m.lambda_short), jnp.log(m.w_hit) - lr, jnp.log(m.w_short) - lr,
+                      jnp.log(m.w_max) - lr], axis=-1)
+
+
+def unpack(u: Float[Array, "... 8"]) -> BeamMixture:
+    """:class:`BeamMixture` of an unconstrained vector ``u``."""
+    half = _HALF_MAX * jax.nn.sigmoid(u[..., 0])
+    z = jnp.concatenate([u[..., 5:8], jnp.zeros_like(u[..., :1])], axis=-1)
+    w = jax.nn.softmax(z, axis=-1)
+    return BeamMixture(fov=2 * half, sigma=jnp.exp(u[..., 1]), scale=jnp.exp(u[..., 2]), bias=u[..., 3],
+                       lambda_short=jnp.exp(u[..., 4]), w_hit=w[..., 0], w_short=w[..., 1], w_max=w[..., 2],
+                       w_rand=w[..., 3])
+
+
+def as_vector(m: BeamMixture) -> Float[Array, "... 9"]:
+    """Physical parameters in :data:`PARAM_NAMES` order."""
+    return jnp.stack([getattr(m, n) for n in PARAM_NAMES], axis=-1)
+
+
+def _first_surface(ang, x, y, seg: Segments):
+    """Index of the first segment each ray meets and whether it meets one (no gradient).
+
+    ``ang`` is ``(N, K)`` ray headings (rad) from ``(x, y)`` ``(N,)``."""
+    dx, dy = jnp.cos(ang)[..., None], jnp.sin(ang)[..., None]  # (N, K, 1)
+    e = seg.b - seg.a
+    ex, ey = e[None, None, :, 0], e[None, None, :, 1]
+    wx = (seg.a[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, M)
+    wy = (seg.a[None, :, 1] - y[:, None])[:, None, :]
+    denom = dx * ey - dy * ex
+    ok = jnp.abs(denom) > 1e-9
+    safe = jnp.where(ok, denom, 1.0)
+    t = (wx * ey - wy * ex) / safe
+    s = (wx * dy - wy * dx) / safe
+    hit = ok & (t > 1e-6) & (s >= 0.0) & (s <= 1.0)
+    # one integer min-reduction finds both the nearest crossing and its segment: the key is
+    # the range quantised to 0.1 mm with the segment index in the low bits (a variadic
+    # argmin does not vectorise on CPU)
+    m = seg.a.shape[0]
+    bits = max(1, int(m - 1).bit_length())
+    q = jnp.floor(jnp.clip(t, 0.0, _BIG) * 1e4).astype(jnp.int32)
+    limit = (2**31 - 1) >> bits
+    key = jnp.where(hit & (q < limit), q, limit) * (1 << bits) + jnp.arange(m, dtype=jnp.int32)[None, None, :]
+    kmin = jnp.min(key, axis=-1)
+    return kmin & ((1 << bits) - 1), (kmin >> bits) < limit
+
+
+def expected_range(half_angle, x, y, yaw, seg: Segments, *, n_rays: int = 15, tau: float = 0.002):
+    """First echo (m) inside a cone of half-angle ``half_angle`` (rad), soft-min over rays.
+
+    Pure and differentiable in ``half_angle``: which segment each ray meets first is found
+    without gradient (piecewise constant in the angle), then the crossing with that segment
+    is recomputed with gradient (a double ``where`` around every division), so the backward
+    pass costs ``N x K``, not ``N x K x M``.
+
+    Args:
+        half_angle: scalar half opening angle (rad).
+        x, y, yaw: ``(N,)`` sensor poses (m, m, rad).
+        seg: the map's :class:`Segments`.
+        n_rays: rays at fractions ``linspace(-1, 1, n_rays)`` of the half-angle (static).
+        tau: soft-min temperature (m); 0 gives the hard minimum.
+
+    Returns:
+        ``(N,)`` float32 expected range (m); ``1e3`` where no ray meets a surface.
+    """
+    f = jnp.linspace(-1.0, 1.0, n_rays, dtype=jnp.float32) if n_rays > 1 else jnp.zeros(1, jnp.float32)
+    ang = yaw[:, None] + f[None, :] * half_angle  # (N, K)
+    first, has = jax.lax.stop_gradient(_first_surface(ang, x, y, seg))
+    dx, dy = jnp.cos(ang), jnp.sin(ang)
+    a, b = seg.a[first], seg.b[first]  # (N, K, 2)
+    ex, ey = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    wx, wy = a[..., 0] - x[:, None], a[..., 1] - y[:, None]
+    denom = dx * ey - dy * ex
+    ok = has & (jnp.abs(denom) > 1e-9)
+    t = (wx * ey - wy * ex) / jnp.where(ok, denom, 1.0)
+    # specular loss at the first surface: incidence against the surface normal
+    elen = jnp.sqrt(jnp.square(ex) + jnp.square(ey))
+    elen = jnp.where(elen > 0, elen, 1.0)
+    cos_inc = jnp.abs(dx * (-ey / elen) + dy * (ex / elen))
+    lost = jax.lax.stop_gradient(cos_inc < seg.cos_max[first] - 1e-6)
+    t_ray = jnp.where(ok & ~lost, t, _BIG)
+    if tau <= 0 or n_rays == 1:
+        return jnp.min(t_ray, axis=-1)
+    tau32 = jnp.float32(tau)
+    return -tau32 * jax.nn.logsumexp(-t_ray / tau32, axis=-1)
+
+
+def log_likelihood(m: BeamMixture, mu, z, min_range: float, max_range: float):
+    """Per-reading log-likelihood of readings ``z`` (m, ``(N,)``) with expected ranges ``mu``
+    under one sensor's mixture ``m`` (scalar fields).  See the module docs."""
+    zmin, zmax = jnp.float32(min_range), jnp.float32(max_range)
+    no_echo = (z >= zmax) | jnp.isposinf(z)
+    close = (z < zmin) | jnp.isneginf(z)
+    zc = jnp.where(no_echo | close, 0.5 * (zmin + zmax), z)
+    mu_p = jnp.maximum(m.scale * mu + m.bias, 1e-3)
+    sig = m.sigma
+    lam = m.lambda_short
+    lw = jnp.log(jnp.stack([m.w_hit, m.w_short, m.w_max, m.w_rand]))
+    # continuous readings
+    l_hit = -0.5 * jnp.square((zc - mu_p) / sig) - jnp.log(sig) - 0.5 * jnp.log(2 * jnp.float32(math.pi))
+    log_norm_short = jnp.log(-jnp.expm1(-lam * mu_p))  # log(1 - exp(-lambda mu'))
+    l_short = jnp.where(zc < mu_p, jnp.log(lam) - lam * zc - log_norm_short, -jnp.inf)
+    l_rand = -jnp.log(zmax)
+    cont = jnp.logaddexp(jnp.logaddexp(lw[0] + l_hit, lw[1] + l_short), lw[3] + l_rand)
+    # no echo: the spike plus the Gaussian's mass beyond max_range
+    l_tail = log_ndtr((mu_p - zmax) / sig)
+    ne = jnp.logaddexp(lw[2], lw[0] + l_tail)
+    # too close: the masses below min_range
+    zmin_s = jnp.maximum(zmin, 1e-6)
+    l_hit_c = log_ndtr((zmin_s - mu_p) / sig)
+    l_short_c = jnp.log(-jnp.expm1(-lam * jnp.minimum(zmin_s, mu_p))) - log_norm_short
+    l_rand_c = jnp.log(zmin_s) - jnp.log(zmax)
+    tc = jnp.logaddexp(jnp.logaddexp(lw[0] + l_hit_c, lw[1] + l_short_c), lw[3] + l_rand_c)
+    return jnp.where(no_echo, ne, jnp.where(close, tc, cont))
+
+
+def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau):
+    m = unpack(u)
+    mu = expected_range(m.fov / 2, xs, y, yaw, seg, n_rays=n_rays, tau=tau)
+    ll = log_likelihood(m, mu, z, min_range, max_range)
+    return -jnp.sum(jnp.where(mask, ll, 0.0))
+
+
+_GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
+
+
+def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau):
+    """A data-driven start: for each opening angle of a coarse grid, the robust bias
+    (median of ``z - mu``) and noise (1.4826 MAD) of the echoes, scale 1; the grid point of
+    lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``."""
+    echo = mask & (z >= min_range) & (z < max_range)
+
+    def at(fov):
+        mu = jax.lax.stop_gradient(expected_range(fov / 2, xs, y, yaw, seg, n_rays=n_rays, tau=tau))
+        use = echo & (mu < max_range)
+        r = jnp.where(use, z - mu, jnp.nan)
+        b = jnp.nanmedian(r)
+        sd = 1.4826 * jnp.nanmedian(jnp.abs(r - b))
+        b = jnp.where(jnp.isfinite(b), b, 0.0)
+        sd = jnp.clip(jnp.where(jnp.isfinite(sd), sd, 0.05), 0.003, 1.0)
+        h = fov / 2 / _HALF_MAX
+        u = u_init.at[0].set(jnp.log(h) - jnp.log1p(-h)).at[1].set(jnp.log(sd)).at[2].set(0.0).at[3].set(b)
+        return u, _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau)
+
+    fovs = jnp.radians(jnp.asarray(_GRID_FOV_DEG, jnp.float32))
+    us, nll = jax.lax.map(at, fovs)
+    nll = jnp.where(jnp.isfinite(nll), nll, jnp.inf)
+    return us[jnp.argmin(nll)]
+
+
+def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau, rtol, atol, max_steps,
+             starts):
+    n = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
+    ridge_w = jnp.asarray([0, 0, 0, 0, 1, 1, 1, 1], jnp.float32) * _RIDGE
+
+    def objective(u, centre):
+        nll = _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau) / n
+        return nll + jnp.sum(ridge_w * jnp.square(u - centre))
+
+    def solve(start):
+        sol = optx.minimise(objective, optx.BFGS(rtol=rtol, atol=atol), start, args=start, max_steps=max_steps,
+                            throw=False)
+        return sol.value, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32), objective(sol.value, start)
+
+    cand = []
+    if starts in ("init", "both"):
+        cand.append(u0)
+    if starts in ("grid", "both"):
+        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau))
+    us, codes, steps, losses = jax.vmap(solve)(jnp.stack(cand))
+    # keep the successful start of lowest objective (a failure only when every start failed)
+    rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
+    best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank), jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
+    u, code, loss = us[best], codes[best], losses[best]
+    hess = jax.hessian(lambda v: _nll_sum(v, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau))(u)
+    hess = 0.5 * (hess + hess.T)
+    cov_u = safe_inverse(hess)
+    # physical parameters and the Jacobian of the (non-diagonal) map u -> physical, for the delta method
+    phys = lambda v: as_vector(unpack(v))  # noqa: E731
+    jac = jax.jacfwd(phys)(u)  # (9, 8)
+    var = jnp.einsum("ij,jk,ik->i", jac, jnp.where(jnp.isfinite(cov_u), cov_u, 0.0), jac)
+    bad = jnp.einsum("ij,j->i", jnp.abs(jac), (~jnp.isfinite(jnp.diagonal(cov_u))).astype(jnp.float32)) > 0
+    se = jnp.where(bad | (var < 0), jnp.nan, jnp.sqrt(jnp.maximum(var, 0.0)))
+    return phys(u), se, code, jnp.sum(steps), loss, jnp.sum(mask).astype(jnp.int32)
+
+
+@eqx.filter_jit
+def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
+               max_steps: int, starts: str):
+    fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
+        u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
+        rtol=rtol, atol=atol, max_steps=max_steps, starts=starts)
+    return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask)
+
+
+def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | None = None,
+                    n_rays: int = 15, tau: float = 0.002, rtol: float = 1e-4, atol: float = 1e-4,
+                    max_steps: int = 200, starts: str | None = None) -> FitResult:
+    """Fit the beam mixture of every sensor of ``data`` by maximum likelihood (BFGS, ``vmap``).
+
+    Args:
+        data: readings by sensor (:func:`range_data`), poses known (the map frame).
+        segments: the known map (:func:`segments_from_world`, :func:`segments_from_occupancy`).
+        init: starting point (scalar fields, or ``(S,)`` per sensor); default
+            :func:`beam_mixture` ``()`` (30 deg, 5 cm).
+        starts: ``"init"`` (BFGS from ``init`` only), ``"grid"`` (from a data-driven start: a
+            coarse grid of opening angles with the robust bias and noise of each, the best by
+            likelihood) or ``"both"`` (both starts, the successful one of lower objective
+            kept); default ``"grid"`` without ``init`` and ``"both"`` with one.
+        n_rays: rays per cone in the expected range (static).
+        tau: soft-min temperature (m).
+        rtol, atol: BFGS tolerances (on the unconstrained vector and the mean NLL).
+        max_steps: BFGS step limit; reaching it is reported as a result code.
+
+    Returns:
+        A :class:`FitResult` (``steps`` summed over the starts) with ``(S, 9)`` parameters in :data:`PARAM_NAMES` order (``fov`` in
+        rad, ``sigma`` and ``bias`` in m), standard errors from the inverse Hessian of the
+        summed negative log-likelihood, and per-sensor result codes.  Never raises for a fit
+        that fails: see :attr:`FitResult.result`.
+
+    Raises:
+        ValueError: for a bad argument (before any fit runs).
+    """
+    if not isinstance(data, RangeData):
+        raise ValueError(f"data must be a RangeData, got {type(data).__name__}")
+    if not isinstance(segments, Segments):
+        raise ValueError(f"segments must be Segments, got {type(segments).__name__}")
+    if isinstance(n_rays, bool) or not isinstance(n_rays, int) or n_rays < 1:
+        raise ValueError(f"n_rays must be a positive int, got {n_rays!r}")
+    if not (float(tau) >= 0 and math.isfinite(float(tau))):
+        raise ValueError(f"tau must be >= 0, got {tau!r}")
+    if starts is None:
+        starts = "grid" if init is None else "both"
+    if starts not in ("init", "grid", "both"):
+        raise ValueError(f"starts must be 'init', 'grid' or 'both', got {starts!r}")
+    init = beam_mixture() if init is None else init
+    u0 = jnp.broadcast_to(pack(init), (data.n_sensors, 8)).astype(jnp.float32)
+    if not bool(jnp.all(jnp.isfinite(u0))):
+        raise ValueError("init must hold finite parameters with fov in (0, pi) and positive sigma, scale, weights")
+    p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
+                                             float(atol), int(max_steps), starts)
+    return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
+                     loss=loss, n=n)
+
+
+__all__ = ["PARAM_NAMES", "Segments", "segments_from_world", "segments_from_occupancy", "RangeData",
+           "range_data", "range_data_from_simlog", "BeamMixture", "beam_mixture", "pack", "unpack",
+           "expected_range", "log_likelihood", "fit_range_model"]

@@ -1,0 +1,207 @@
+"""Fitted parameters on disk: one JSON file the mapping pipeline reads.
+
+Layout (``format = "jaxfusion.calibration"``, ``version = 1``)::
+
+    {
+      "format": "jaxfusion.calibration", "version": 1,
+      "inverse_model": {"type": "ForouherGaussian", "params": {"amp_occ": 0.37, ...}},
+      "fov": 0.61,                                   # optional: beam opening angle (rad)
+      "range_model": {"sensors": [{"fov": ..., "sigma": ..., ...}, ...]},   # optional
+      "underwater": {"absorption_db_per_m": 0.2, "reflection": {"Clay": 0.67}},  # optional
+      "fits": {...}                                  # optional: FitResult.to_json() records
+    }
+
+:func:`save_params` writes atomically (a temporary file in the same folder, then
+``os.replace``); :func:`load_params` checks the layout and raises ``ValueError`` naming the
+file and the place (line and column of a syntax error, or the key path of a bad value).
+:func:`model_from_params` and :func:`fusion_kwargs` turn a loaded file into a
+:class:`jaxfusion.SensorModel` and keyword arguments of :func:`jaxfusion.fusion_params`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import tempfile
+
+from jaxfusion._models import ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel, check_model
+
+FORMAT = "jaxfusion.calibration"
+VERSION = 1
+MODEL_TYPES = {"ForouherGaussian": ForouherGaussian, "LeeSonarModel": LeeSonarModel,
+               "TextbookModel": TextbookModel, "Nav2RangeModel": Nav2RangeModel}
+
+
+def model_to_params(model: SensorModel) -> dict:
+    """``{"type": ..., "params": {...}}`` of a model's array fields (host floats)."""
+    name = type(model).__name__
+    if name not in MODEL_TYPES:
+        raise ValueError(f"model must be one of {sorted(MODEL_TYPES)}, got {name}")
+    fields = [f for f in model.__dataclass_fields__]
+    return {"type": name, "params": {f: float(getattr(model, f)) for f in fields}}
+
+
+def save_params(path, params: dict) -> pathlib.Path:
+    """Write ``params`` (a dict in the layout above; ``format``/``version`` are added) to
+    ``path`` atomically.  Non-finite floats are written as ``null``.
+
+    Raises:
+        ValueError: when ``params`` does not pass :func:`validate_params`.
+    """
+    p = pathlib.Path(path)
+    doc = {"format": FORMAT, "version": VERSION, **{k: v for k, v in params.items() if k not in ("format", "version")}}
+    doc = _clean(doc)
+    validate_params(doc, str(p))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return p
+
+
+def _clean(v):
+    if isinstance(v, dict):
+        return {str(k): _clean(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_clean(x) for x in v]
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if hasattr(v, "item") and getattr(v, "ndim", 1) == 0:
+        return _clean(v.item())
+    if hasattr(v, "tolist"):
+        return _clean(v.tolist())
+    return v
+
+
+def load_params(path) -> dict:
+    """Read and check a calibration file.
+
+    Raises:
+        ValueError: naming the file and the place: ``"<file>: line 3 column 5: ..."`` for
+            malformed JSON, ``"<file>: at inverse_model.params.sigma_r: ..."`` for a bad value.
+        FileNotFoundError: when the file does not exist.
+    """
+    p = pathlib.Path(path)
+    text = p.read_text()
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: line {e.lineno} column {e.colno}: not valid JSON ({e.msg})") from None
+    validate_params(doc, str(p))
+    return doc
+
+
+def _num(doc_name, place, v, *, positive=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+        raise ValueError(f"{doc_name}: at {place}: must be a finite number, got {v!r}")
+    if positive and float(v) <= 0:
+        raise ValueError(f"{doc_name}: at {place}: must be > 0, got {v!r}")
+    return float(v)
+
+
+def validate_params(doc, name: str = "<params>") -> dict:
+    """Check the layout of a calibration dict (see the module docs); returns it.
+
+    Raises:
+        ValueError: ``"<name>: at <key path>: <problem>"``.
+    """
+    if not isinstance(doc, dict):
+        raise ValueError(f"{name}: at top level: must be a JSON object, got {type(doc).__name__}")
+    if doc.get("format") != FORMAT:
+        raise ValueError(f"{name}: at format: must be {FORMAT!r}, got {doc.get('format')!r}")
+    if doc.get("version") != VERSION:
+        raise ValueError(f"{name}: at version: must be {VERSION}, got {doc.get('version')!r}")
+    inv = doc.get("inverse_model")
+    if inv is not None:
+        if not isinstance(inv, dict):
+            raise ValueError(f"{name}: at inverse_model: must be an object")
+        t = inv.get("type")
+        if t not in MODEL_TYPES:
+            raise ValueError(f"{name}: at inverse_model.type: must be one of {sorted(MODEL_TYPES)}, got {t!r}")
+        ps = inv.get("params", {})
+        if not isinstance(ps, dict):
+            raise ValueError(f"{name}: at inverse_model.params: must be an object")
+        fields = MODEL_TYPES[t].__dataclass_fields__
+        for k, v in ps.items():
+            if k not in fields:
+                raise ValueError(f"{name}: at inverse_model.params.{k}: {t} has no parameter {k!r}")
+            _num(name, f"inverse_model.params.{k}", v)
+        try:
+            check_model(MODEL_TYPES[t](**ps))
+        except ValueError as e:
+            raise ValueError(f"{name}: at inverse_model.params: {e}") from None
+    if "fov" in doc and doc["fov"] is not None:
+        f = _num(name, "fov", doc["fov"], positive=True)
+        if f >= math.pi:
+            raise ValueError(f"{name}: at fov: must lie in (0, pi) rad, got {f!r}")
+    rm = doc.get("range_model")
+    if rm is not None:
+        if not isinstance(rm, dict) or not isinstance(rm.get("sensors"), list):
+            raise ValueError(f"{name}: at range_model.sensors: must be a list of objects")
+        for i, s in enumerate(rm["sensors"]):
+            if not isinstance(s, dict):
+                raise ValueError(f"{name}: at range_model.sensors[{i}]: must be an object")
+            for k, v in s.items():
+                if v is not None:
+                    _num(name, f"range_model.sensors[{i}].{k}", v)
+    uw = doc.get("underwater")
+    if uw is not None:
+        if not isinstance(uw, dict):
+            raise ValueError(f"{name}: at underwater: must be an object")
+        if "absorption_db_per_m" in uw:
+            a = _num(name, "underwater.absorption_db_per_m", uw["absorption_db_per_m"])
+            if a < 0:
+                raise ValueError(f"{name}: at underwater.absorption_db_per_m: must be >= 0, got {a!r}")
+        for k, v in (uw.get("reflection") or {}).items():
+            _num(name, f"underwater.reflection.{k}", v)
+    return doc
+
+
+def _as_doc(params) -> dict:
+    if isinstance(params, (str, os.PathLike)):
+        return load_params(params)
+    return validate_params(params)
+
+
+def model_from_params(params) -> SensorModel:
+    """The :class:`jaxfusion.SensorModel` of a calibration (a loaded dict or a path).
+
+    Raises:
+        ValueError: when the calibration holds no ``inverse_model`` (or is malformed).
+    """
+    doc = _as_doc(params)
+    inv = doc.get("inverse_model")
+    if inv is None:
+        raise ValueError("params hold no inverse_model")
+    return check_model(MODEL_TYPES[inv["type"]](**inv.get("params", {})))
+
+
+def fusion_kwargs(params) -> dict:
+    """Keyword arguments of :func:`jaxfusion.fusion_params` from a calibration: ``model`` and,
+    when the file has a ``fov``, ``max_fov`` (the beams must be built with ``beam_fov``)."""
+    doc = _as_doc(params)
+    out = {"model": model_from_params(doc)}
+    if doc.get("fov") is not None:
+        out["max_fov"] = float(doc["fov"])
+    return out
+
+
+def beam_fov(params, default: float) -> float:
+    """The calibrated beam opening angle (rad), or ``default`` when the file has none."""
+    doc = _as_doc(params)
+    return float(doc["fov"]) if doc.get("fov") is not None else float(default)
+
+
+__all__ = ["FORMAT", "VERSION", "MODEL_TYPES", "model_to_params", "save_params", "load_params",
+           "validate_params", "model_from_params", "fusion_kwargs", "beam_fov"]

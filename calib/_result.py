@@ -1,0 +1,135 @@
+"""The result of a fit: parameters, standard errors and the solver's verdict, per fitted unit.
+
+Every fit of :mod:`calib` returns a :class:`FitResult`.  Batched fits (one per sensor) carry a
+leading axis on every array; a failed fit is a result code, never an exception, so one bad
+sensor does not stop a batch.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float, Int
+
+_MESSAGES = tuple(getattr(optx.RESULTS, "_index_to_message", ()))
+_NAMES = {int(v._value): k for k, v in getattr(optx.RESULTS, "_name_to_item", {}).items()}
+
+
+def result_name(code: int) -> str:
+    """Name of an optimistix result code (``"successful"``, ``"max_steps_reached"``, ...)."""
+    return _NAMES.get(int(code), f"code {int(code)}")
+
+
+def result_message(code: int) -> str:
+    """optimistix's message for a result code (``""`` for success)."""
+    c = int(code)
+    if 0 <= c < len(_MESSAGES):
+        return _MESSAGES[c]
+    return f"optimistix result code {c}"
+
+
+def result_code(sol) -> Int[Array, "..."]:
+    """The integer code of an ``optimistix.Solution``'s result (batched under ``vmap``)."""
+    return jnp.asarray(sol.result._value, jnp.int32)
+
+
+class FitResult(eqx.Module):
+    """Fitted parameters of one or a batch of fits.
+
+    Attributes:
+        names: parameter names, in the order of the last axis of ``params``.
+        units: their units (``"m"``, ``"rad"``, ``"dB/m"``, ``""``).
+        params: ``(..., P)`` fitted values in physical units.
+        stderr: ``(..., P)`` standard errors (from ``(J^T J)^-1 sigma^2`` for least squares or
+            the inverse Hessian of the negative log-likelihood for maximum likelihood, mapped
+            to physical units by the delta method); NaN where the curvature is singular.
+        result: ``(...)`` int32 optimistix result code (0 = successful).
+        steps: ``(...)`` int32 number of solver steps.
+        loss: ``(...)`` final objective (mean negative log-likelihood, or half the sum of
+            squared residuals).
+        n: ``(...)`` int32 number of observations used.
+    """
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    units: tuple[str, ...] = eqx.field(static=True)
+    params: Float[Array, "... P"]
+    stderr: Float[Array, "... P"]
+    result: Int[Array, "..."]
+    steps: Int[Array, "..."]
+    loss: Float[Array, "..."]
+    n: Int[Array, "..."]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """Host bool array: the solver succeeded and every parameter is finite."""
+        return (np.asarray(self.result) == 0) & np.all(np.isfinite(np.asarray(self.params)), axis=-1)
+
+    def messages(self) -> list[str]:
+        """One line per fit: ``"successful"`` or the solver's name and message."""
+        codes = np.atleast_1d(np.asarray(self.result))
+        finite = np.atleast_1d(np.all(np.isfinite(np.asarray(self.params)), axis=-1))
+        out = []
+        for c, f in zip(codes.ravel(), finite.ravel()):
+            if c == 0 and f:
+                out.append("successful")
+            elif c == 0:
+                out.append("non-finite parameters at the optimum")
+            else:
+                out.append(f"{result_name(c)}: {result_message(c)}")
+        return out
+
+    def value(self, name: str) -> np.ndarray:
+        """Host array of the parameter called ``name`` (``(...)``)."""
+        return np.asarray(self.params)[..., self._index(name)]
+
+    def error(self, name: str) -> np.ndarray:
+        """Host array of the standard error of ``name``."""
+        return np.asarray(self.stderr)[..., self._index(name)]
+
+    def _index(self, name: str) -> int:
+        if name not in self.names:
+            raise ValueError(f"name must be one of {self.names}, got {name!r}")
+        return self.names.index(name)
+
+    def to_json(self) -> dict:
+        """A JSON-ready dict: per parameter value and stderr (lists for a batch), result codes,
+        messages, steps, loss and counts."""
+        p, e = np.asarray(self.params, np.float64), np.asarray(self.stderr, np.float64)
+
+        def clean(a):
+            a = np.where(np.isfinite(a), a, np.nan)
+            return [None if np.isnan(v) else float(v) for v in a.ravel()] if a.ndim else (
+                None if np.isnan(a) else float(a))
+
+        params = {n: {"value": clean(p[..., i]), "stderr": clean(e[..., i]), "unit": u}
+                  for i, (n, u) in enumerate(zip(self.names, self.units))}
+        res = np.asarray(self.result)
+        return {"params": params, "result": np.asarray(res).tolist(), "message": self.messages(),
+                "steps": np.asarray(self.steps).tolist(), "loss": clean(np.asarray(self.loss, np.float64)),
+                "n": np.asarray(self.n).tolist()}
+
+
+def delta_stderr(cov_u, jac_diag):
+    """Standard errors of physical parameters ``p = g(u)`` (elementwise maps) from the
+    covariance ``cov_u`` ``(P, P)`` of the unconstrained ``u`` and ``dg/du`` ``(P,)``."""
+    var = jnp.diagonal(cov_u) * jnp.square(jac_diag)
+    return jnp.where(jnp.isfinite(var) & (var >= 0), jnp.sqrt(jnp.where(var >= 0, var, 0.0)), jnp.nan)
+
+
+def safe_inverse(m):
+    """Pseudo-inverse of a symmetric ``(P, P)`` matrix by eigen-decomposition.  Eigenvalues
+    below ``1e-6`` of the largest are dropped, and the diagonal of every parameter that loads
+    on a dropped direction is set to NaN (no fake precision for an unidentified parameter)."""
+    w, v = jnp.linalg.eigh(m)
+    good = w > 1e-6 * jnp.max(jnp.abs(w))
+    inv_w = jnp.where(good, 1.0 / jnp.where(good, w, 1.0), 0.0)
+    cov = (v * inv_w[..., None, :]) @ jnp.swapaxes(v, -1, -2)
+    bad_load = jnp.sum(jnp.square(v) * (~good)[..., None, :].astype(v.dtype), axis=-1)
+    d = jnp.where(bad_load > 1e-3, jnp.nan, jnp.diagonal(cov, axis1=-2, axis2=-1))
+    eye = jnp.eye(m.shape[-1], dtype=bool)
+    return jnp.where(eye, d[..., :, None] * jnp.ones_like(cov), cov)
+
+
+__all__ = ["FitResult", "result_name", "result_message", "result_code"]

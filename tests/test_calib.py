@@ -1,0 +1,168 @@
+"""Tests of calib: recovery of simulated parameters, failure reporting, outliers, JSON I/O."""
+
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import calib
+import jaxfusion as jf
+from jaxfusion._metrics import ground_truth
+
+TRUE_FOV = math.radians(35.0)
+TRUE_SIGMA = 0.02
+
+
+def _log(**kw):
+    return calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, scale=1.02, bias=0.03,
+                                       duration=40.0, seed=11, **kw)
+
+
+@pytest.fixture(scope="module")
+def clean():
+    log = _log()
+    data = calib.range_data_from_simlog(log)
+    seg = calib.segments_from_world(log.world)
+    return log, data, seg, calib.fit_range_model(data, seg)
+
+
+def test_expected_range_matches_the_simulator_at_the_true_angle(clean):
+    log, data, seg, _ = clean
+    f = jax.jit(lambda h, x, y, yaw: calib.expected_range(h, x, y, yaw, seg, tau=0.0))
+    mu = np.asarray(f(jnp.float32(TRUE_FOV / 2), data.x[0], data.y[0], data.yaw[0]))
+    true = log.us_true_range[log.us_sensor == 0]
+    fin = np.isfinite(true)
+    np.testing.assert_allclose(mu[:true.size][fin], true[fin], atol=1e-4)
+
+
+def test_expected_range_is_differentiable_in_the_angle(clean):
+    _, data, seg, _ = clean
+    g = jax.grad(lambda h: jnp.sum(calib.expected_range(h, data.x[0], data.y[0], data.yaw[0], seg)))
+    d = g(jnp.float32(0.3))
+    assert np.isfinite(float(d)) and float(d) < 0  # a wider cone sees nearer surfaces
+
+
+def test_range_fit_recovers_opening_angle_and_noise_within_5_percent(clean):
+    _, data, _, fit = clean
+    assert fit.ok.all(), fit.messages()
+    fov = fit.value("fov")
+    assert np.all(np.abs(fov / TRUE_FOV - 1) < 0.05), np.degrees(fov)
+    assert abs(np.median(fit.value("sigma")) / TRUE_SIGMA - 1) < 0.05
+    assert abs(np.median(fit.value("bias")) - 0.03) < 0.01
+    assert np.all(np.isfinite(fit.error("fov"))) and np.all(fit.error("fov") > 0)
+    assert fit.params.shape == (data.n_sensors, len(calib.PARAM_NAMES))
+
+
+def test_fit_from_a_bad_start_converges_or_reports_failure(clean):
+    _, data, seg, _ = clean
+    bad = calib.beam_mixture(fov=math.radians(120.0), sigma=0.5, bias=0.4, scale=0.8)
+    fit = calib.fit_range_model(data, seg, init=bad)  # never raises
+    codes = np.asarray(fit.result)
+    msgs = fit.messages()
+    for ok, code, msg, fov in zip(fit.ok, codes, msgs, fit.value("fov")):
+        if ok:
+            assert abs(fov / TRUE_FOV - 1) < 0.05
+        else:
+            assert msg != "successful" and (code != 0 or "non-finite" in msg)
+
+
+def test_outliers_do_not_move_sigma_by_more_than_10_percent(clean):
+    _, _, seg, fit = clean
+    noisy = calib.range_data_from_simlog(_log(outlier_fraction=0.1))
+    fit_o = calib.fit_range_model(noisy, seg)
+    assert fit_o.ok.all(), fit_o.messages()
+    s0, s1 = np.median(fit.value("sigma")), np.median(fit_o.value("sigma"))
+    assert abs(s1 / s0 - 1) < 0.10, (s0, s1)
+    assert np.median(fit_o.value("w_rand")) > 0.05  # the uniform floor took the outliers
+
+
+def test_range_data_rejects_mismatched_shapes():
+    with pytest.raises(ValueError, match="range must have shape"):
+        calib.range_data(np.zeros(3, np.int32), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(2),
+                         min_range=0.03, max_range=3.0)
+
+
+def test_beam_mixture_rejects_a_bad_opening_angle():
+    with pytest.raises(ValueError, match="fov"):
+        calib.beam_mixture(fov=4.0)
+
+
+@pytest.mark.parametrize("a", [0.2, 0.6])
+def test_absorption_is_recovered_within_5_percent(a):
+    log = calib.echo_intensity_log(n=3000, absorption_db_per_m=a, seed=4)
+    fit = calib.fit_absorption(log.range, log.intensity, log.material, materials=log.materials)
+    assert fit.ok.all(), fit.messages()
+    assert abs(fit.value("absorption_db_per_m") / a - 1) < 0.05
+    for name, c in zip(log.materials, log.reflection):
+        assert abs(fit.value(f"C_{name}") - c) < 0.05
+    assert 0 < fit.error("absorption_db_per_m") < 0.05 * a
+
+
+def test_a_fit_out_of_steps_is_reported_not_raised():
+    log = calib.echo_intensity_log(n=500, seed=1)
+    fit = calib.fit_absorption(log.range, log.intensity, log.material, init_db_per_m=20.0, max_steps=1)
+    assert int(fit.result) != 0
+    assert not fit.ok.all()
+    assert "max" in fit.messages()[0]
+
+
+def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
+    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=15.0, seed=2)
+    grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
+    p, us = log.us_pose_true, log.ultrasound
+    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
+                          fov=us.fov)
+    table = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.6, d_max=0.12)
+    assert float(table.base_rate) < 0.2
+    t = np.asarray(calib.target(table))
+    assert t[: t.shape[0] // 2].max() < 0.2  # well in front of the echo: free
+    inv = calib.fit_inverse_model(table, jf.ForouherGaussian())
+    assert inv.fit.ok.all(), inv.fit.messages()
+    assert 0.005 < float(inv.model.sigma_r) < 0.08
+    jf.check_model(inv.model)
+
+
+def test_json_round_trip(tmp_path):
+    model = jf.ForouherGaussian(sigma_r=0.025, amp_occ=0.4)
+    path = calib.save_params(tmp_path / "cal.json", {"inverse_model": calib.model_to_params(model), "fov": 0.6,
+                                                     "underwater": {"absorption_db_per_m": 0.2,
+                                                                    "reflection": {"Clay": 0.67}}})
+    assert [p.name for p in tmp_path.iterdir()] == ["cal.json"]  # no temporary file left
+    back = calib.model_from_params(path)
+    assert isinstance(back, jf.ForouherGaussian)
+    assert float(back.sigma_r) == pytest.approx(0.025) and float(back.amp_occ) == pytest.approx(0.4)
+    kw = calib.fusion_kwargs(calib.load_params(path))
+    assert kw["max_fov"] == pytest.approx(0.6)
+    jf.fusion_params(**kw)  # the pipeline accepts it
+
+
+def test_malformed_json_names_the_file_and_the_line(tmp_path):
+    p = tmp_path / "broken.json"
+    p.write_text('{"format": "jaxfusion.calibration",\n "version": 1,\n "fov": }\n')
+    with pytest.raises(ValueError, match=r"broken\.json: line 3 column"):
+        calib.load_params(p)
+
+
+def test_bad_value_names_the_file_and_the_key(tmp_path):
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"format": "jaxfusion.calibration", "version": 1,
+                             "inverse_model": {"type": "LeeSonarModel", "params": {"eps": "wide"}}}))
+    with pytest.raises(ValueError, match=r"bad\.json: at inverse_model\.params\.eps"):
+        calib.load_params(p)
+    p.write_text(json.dumps({"format": "jaxfusion.calibration", "version": 1,
+                             "inverse_model": {"type": "Sonar9000", "params": {}}}))
+    with pytest.raises(ValueError, match=r"bad\.json: at inverse_model\.type"):
+        calib.load_params(p)
+
+
+def test_save_refuses_invalid_params_and_keeps_the_old_file(tmp_path):
+    p = tmp_path / "cal.json"
+    calib.save_params(p, {"fov": 0.5})
+    with pytest.raises(ValueError, match="fov"):
+        calib.save_params(p, {"fov": 5.0})
+    assert calib.load_params(p)["fov"] == 0.5
+    assert sorted(os.listdir(tmp_path)) == ["cal.json"]

@@ -110,8 +110,13 @@ def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: 
                   model: SensorModel | None = None, voxels: cam.VoxelLayerParams | None = None,
                   threshold: float = 0.6, gate: bool = True, use_camera: bool = True,
                   use_ultrasound: bool = True, rolling: bool = True, prior: float = 0.5,
-                  clamp_min: float = -2.0, clamp_max: float = 3.5, chunk: int = 64) -> FusionParams:
+                  clamp_min: float = -2.0, clamp_max: float = 3.5, chunk: int = 64,
+                  buckets: int = 4) -> FusionParams:
     """Build :class:`FusionParams` with the paper's defaults (SRF08, 0.03 m, OctoMap clamps).
+
+    ``buckets`` windows of growing reach let short echoes use small windows (see
+    :func:`jaxfusion.cone_windows`); under ``vmap`` over logs (replay) every bucket's branch
+    runs, so replay of many logs does best with ``buckets=1``.
 
     Raises:
         ValueError: naming the argument for a threshold outside (0, 1) or bad update settings.
@@ -119,7 +124,7 @@ def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: 
     model = ForouherGaussian() if model is None else model
     V.probability("threshold", threshold)
     upd = make_config(resolution, max_range, max_fov, model, prior=prior, clamp_min=clamp_min,
-                      clamp_max=clamp_max)
+                      clamp_max=clamp_max, buckets=buckets)
     vox = cam.voxel_layer_params() if voxels is None else voxels
     return FusionParams(update=upd, model=model, voxels=vox, threshold=jnp.float32(threshold), gate=gate,
                         use_camera=use_camera, use_ultrasound=use_ultrasound, rolling=rolling,
@@ -266,7 +271,8 @@ def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[Fu
         l0 = logit(params.update.prior)
         new_grid, L = recentre_on(grid, L, obs.robot[:2], l0)
         _, seen = recentre_on(grid, seen, obs.robot[:2], False)
-        _, vox = recentre_on(grid, vox, obs.robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
+        if params.use_camera:  # without a camera the voxel layer stays empty: no need to move it
+            _, vox = recentre_on(grid, vox, obs.robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
         grid = new_grid
 
     zero_counts = cam.CameraCounts(*(jnp.zeros((), jnp.int32),) * 4)
@@ -275,14 +281,15 @@ def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[Fu
             return cam.update_kernel(v, grid, obs.cloud, obs.cloud_mask, obs.camera_pose, params.voxels)
 
         vox, ccounts = jax.lax.cond(obs.has_frame, with_frame, lambda v: (v, zero_counts), vox)
+        layer = cam.camera_layer_kernel(vox, params.voxels)
     else:
         ccounts = zero_counts
-    layer = cam.camera_layer_kernel(vox, params.voxels)
+        layer = None
 
     beams = obs.beams
     if not params.use_ultrasound:
         beams = eqx.tree_at(lambda b: b.range, beams, jnp.full_like(beams.range, jnp.nan))
-    cam_occ = (layer == cam.OCCUPIED) if (params.gate and params.use_camera) else None
+    cam_occ = (layer == cam.OCCUPIED) if (params.gate and layer is not None) else None
     L_new, kind, gate = fused_update(params.update, grid, params.model, beams, L, cam_occ, chunk=params.chunk)
     seen = seen | (L_new != L)
     info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts)

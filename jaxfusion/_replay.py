@@ -301,11 +301,14 @@ METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "g
                 "observed_cells")
 
 
+# logs outer, configurations inner: states (N, C, ...), observations (N, T, ...); built once
+# at import so that every replay reuses the compilations of earlier ones with the same shapes
+_RUN_SINGLE = eqx.filter_jit(jax.vmap(jax.vmap(_scan_chunk, in_axes=(None, 0, None)), in_axes=(None, 0, 0)))
+_RUN_SWEEP = eqx.filter_jit(jax.vmap(jax.vmap(_scan_chunk, in_axes=(0, 0, None)), in_axes=(None, 0, 0)))
+
+
 def _runner(params: FusionParams, stacked: bool):
-    # logs outer, configurations inner: states (N, C, ...), observations (N, T, ...)
-    per_cfg = jax.vmap(_scan_chunk, in_axes=(0 if stacked else None, 0, None))
-    per_log = jax.vmap(per_cfg, in_axes=(None, 0, 0))
-    return eqx.filter_jit(per_log)
+    return _RUN_SWEEP if stacked else _RUN_SINGLE
 
 
 def _save_state(path: pathlib.Path, states, chunk: int, key: str) -> None:

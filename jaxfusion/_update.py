@@ -249,7 +249,8 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
         return a.reshape((n_chunks, C) + a.shape[1:])
 
     # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
-    xs = (jax.tree_util.tree_map(chunked, prep), chunked(beams.confidence), chunked(jnp.ones(B, bool)))
+    xs = (jax.tree_util.tree_map(chunked, prep), chunked(beams.confidence), chunked(jnp.ones(B, bool)),
+          jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None
@@ -281,8 +282,13 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
         branches = branches * 2
 
     def body(buf, x):
-        pp, conf, real = x
-        which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
+        pp, conf, real, ci = x
+        if len(windows) == 1:
+            # an index that is never batched (the chunk counter) but not a constant either, so
+            # the conditional stays a real one under vmap and is not folded away
+            which = (ci < 0).astype(jnp.int32)
+        else:
+            which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
         return jax.lax.switch(which, branches, buf, pp, conf, real)
 
     buf0 = jnp.zeros(run_buffer_shape(grid, big), jnp.float32)

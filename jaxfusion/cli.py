@@ -5,7 +5,7 @@ Subcommands (``jaxfusion SUBCOMMAND --help`` for each):
 ``demo``         scenario 1 of the glass-pane experiment end to end (table, PNG, ``.rrd``)
 ``replay``       replay logs through the fusion pipeline; maps, a summary and recordings
 ``sweep``        replay logs under a grid of parameter settings (vmapped), one table
-``calibrate``    fit sensor-model parameters to a simulated or logged run (optimistix)
+``calibrate``    fit sensor-model parameters on a seeded simulated run (optimistix)
 ``experiment``   run a named experiment: glass_panes, lake_survey, calibrate_sensors
 ``convert``      convert a ROS 1 / ROS 2 bag to a jaxfusion log
 ``terrain``      build a terrain grid from a Humminbird recording or an NMEA depth log
@@ -230,9 +230,33 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    import calib
+    """Fit on a seeded simulated calibration run (the SRF08 ring or the 881L echo log) and
+    write the parameters JSON that ``replay --params`` reads; exit 1 with optimistix's message
+    when a fit fails."""
+    import numpy as np
 
-    return calib.cli_calibrate(args)
+    import calib
+    from experiments import calibrate_sensors as C
+
+    if args.what == "ultrasound":
+        log, rfit, _ = C.calibrate_srf08(args.quick, seed=args.seed)
+        inv, fov = C.calibrate_inverse(log, rfit)
+        fits = {"range_model": rfit, "inverse_model": inv.fit}
+        doc = {"inverse_model": calib.model_to_params(inv.model), "fov": fov,
+               "range_model": {"sensors": [{n: float(v) for n, v in zip(rfit.names, row)}
+                                           for row in np.asarray(rfit.params)]}}
+    else:
+        ufit = C.calibrate_underwater(args.quick)
+        fits = {"underwater": ufit}
+        doc = {"underwater": {"absorption_db_per_m": float(ufit.value("absorption_db_per_m")),
+                              "reflection": {n[2:]: float(ufit.value(n)) for n in ufit.names[1:]}}}
+    doc["fits"] = {k: f.to_json() for k, f in fits.items()}
+    failed = [(k, m) for k, f in fits.items() for m in f.messages() if m != "successful"]
+    path = calib.save_params(args.out, doc)
+    print(f"wrote {path}")
+    for what, msg in failed:
+        print(f"fit failed ({what}): {msg}", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_OK
 
 
 def cmd_experiment(args) -> int:
@@ -242,8 +266,8 @@ def cmd_experiment(args) -> int:
     rest = list(args.rest)
     if args.out:
         rest = ["--out", args.out] + rest
-    mod.main(rest)
-    return EXIT_OK
+    rc = mod.main(rest)
+    return rc if isinstance(rc, int) else EXIT_OK
 
 
 def cmd_convert(args) -> int:
@@ -383,11 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for sweep.json")
     p.set_defaults(fn=cmd_sweep)
 
-    p = sub.add_parser("calibrate", help="fit sensor-model parameters (optimistix)")
-    p.add_argument("what", choices=["ultrasound", "inverse", "underwater"], help="which fit")
-    p.add_argument("--log", help="a jaxfusion log to fit (default: a simulated run)")
-    p.add_argument("--out", default="out/calibration.json", help="where to write the fitted parameters")
-    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("calibrate", help="fit sensor-model parameters on a seeded simulated run (optimistix)")
+    p.add_argument("what", choices=["ultrasound", "underwater"],
+                   help="ultrasound: SRF08 beam-mixture range model + inverse model; underwater: absorption, reflection")
+    p.add_argument("--out", default="out/params.json", help="where to write the fitted parameters (JSON)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--quick", action="store_true", help="a shorter simulated run")
     p.set_defaults(fn=cmd_calibrate)
 
     p = sub.add_parser("experiment", help="run a named experiment")

@@ -16,7 +16,7 @@ from ._grid import (Grid, cell_centres, flat_index, grid_2d, make_grid, recentre
 from ._models import (ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel,
                       check_model)
 from ._raster import (CLEARING, IRRELEVANT, MARKING, BeamPrep, ConeWindow, Raster, bearing, cells, cone_window,
-                      cone_windows, gather_runs, prepare, rasterise, run_buffer, run_order, scatter_runs)
+                      cone_windows, gather_runs, prepare, rasterise, run_buffer, scatter_runs)
 from ._nav2 import Nav2RangeParams, nav2_range_costmap
 from ._update import (GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE, BeamUpdates, fused_update, gate_cases, UpdateConfig, apply_batched, apply_sequential, beam_updates,
                       empty_logodds, expit, gated_delta, integrate_batched, integrate_sequential,

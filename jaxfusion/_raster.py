@@ -228,13 +228,15 @@ class Raster(eqx.Module):
     grid's rows padded by ``pad`` cells on both sides, rows ``H .. H+W-1`` its columns (the
     transposed grid, padded the same way), and row ``H + W`` is a dump row for runs that miss
     the grid.  A run is one contiguous slice ``buffer[row, start:start + n_v]``, so updates are
-    slice scatters, not per-cell scatters.  Where ``v`` runs against the grid index
-    (``flip``), a column's cells lie in the run in reverse order: :func:`run_order` converts.
+    slice scatters, not per-cell scatters.  Cells are laid out in run order: where ``v`` runs
+    against the grid index (``flip``), cell ``t`` of a column is at ``v`` index
+    ``j0 + n_v - 1 - t``, so per-cell values scatter as they are (no reversal, which would
+    make XLA compute them twice).
 
     Attributes:
         row: ``(n_u,)`` int32 run-buffer row of each column's run.
         start: ``(n_u,)`` int32 run-buffer column of each run's first cell.
-        flip: ``()`` bool, the runs hold the columns' cells in reverse order.
+        flip: ``()`` bool, the beam's ``v`` axis runs against the grid index.
         flat: ``(n_u, n_v)`` int32 row-major grid index of each cell, or ``H * W`` (sentinel)
             where the cell is irrelevant or outside the grid.
         r: ``(n_u, n_v)`` float32 distance (m) from the sensor to the cell centre.
@@ -255,13 +257,6 @@ class Raster(eqx.Module):
     theta: Float[Array, "... U V"]
     klass: Int[Array, "... U V"]
     cone: Int[Array, "... U V"]
-
-
-def run_order(flip, values):
-    """Reorder ``(..., n_u, n_v)`` cell values between column order and run order (an
-    involution: reverse along the run where ``flip``)."""
-    f = jnp.reshape(flip, jnp.shape(flip) + (1,) * (values.ndim - jnp.ndim(flip)))
-    return jnp.where(f, values[..., ::-1], values)
 
 
 def beam_limits(kind, R, max_range, band):
@@ -359,10 +354,17 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
     H, W = grid.shape
     n_v = window.n_v
     res = jnp.float32(grid.resolution)
-    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :] * res
-    dv = pp.dv0[:, None] + tf
-    along = pp.along0[:, None] + tf * pp.sphi
-    across = pp.across0[:, None] + tf * pp.cphi
+    # cells are laid out in run order (increasing grid index): where v runs against the grid
+    # index (flip), cell t of a column sits at v index j0 + n_v - 1 - t
+    back = jnp.where(pp.flip, jnp.float32(n_v - 1) * res, 0.0)
+    step = jnp.where(pp.flip, -res, res)
+    dv0 = pp.dv0 + back
+    along0 = pp.along0 + back * pp.sphi
+    across0 = pp.across0 + back * pp.cphi
+    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :] * step
+    dv = dv0[:, None] + tf
+    along = along0[:, None] + tf * pp.sphi
+    across = across0[:, None] + tf * pp.cphi
     du = pp.du[:, None]
     r = jnp.sqrt(du * du + dv * dv)
     inside = along >= r * pp.cos_half
@@ -374,7 +376,8 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
 
     # grid indices (only needed by consumers of ``flat`` / ``klass``; dropped under jit otherwise)
     k = pp.k
-    j = pp.j0[:, None] + jnp.arange(n_v, dtype=jnp.int32)[None, :]
+    t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
+    j = pp.j0[:, None] + jnp.where(pp.flip, n_v - 1 - t, t)
     c = pp.col[:, None]
     ix = jnp.select([k == 0, k == 1, k == 2], [c, -j - 1, -c - 1], j)
     iy = jnp.select([k == 0, k == 1, k == 2], [j, c, -j - 1], -c - 1)
@@ -428,8 +431,7 @@ def scatter_runs(grid: Grid, window: ConeWindow, row, start, values) -> Float[Ar
 
     Args:
         row, start: ``(..., n_u)`` run addresses from :func:`rasterise`.
-        values: ``(..., n_u, n_v)`` float32 per-cell values in run order (:func:`run_order`;
-            0 where a cell is not updated).
+        values: ``(..., n_u, n_v)`` float32 per-cell values (0 where a cell is not updated).
     """
     buf = jnp.zeros(run_buffer_shape(grid, window), jnp.float32)
     return crop_runs(grid, window, add_runs(buf, window, row, start, values))
@@ -461,8 +463,8 @@ def run_buffer(grid: Grid, window: ConeWindow, field, fill) -> Array:
 
 
 def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
-    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses,
-    in run order (:func:`run_order` turns them into column order)."""
+    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses
+    (in the layout of :func:`cells`)."""
     idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
     out = jax.lax.gather(buffer, idx, _RUN_GDN, slice_sizes=(1, window.n_v),
                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
@@ -470,7 +472,7 @@ def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
 
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
-           "rasterise", "run_order", "add_runs", "crop_runs", "beam_limits", "bearing",
+           "rasterise", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
            "IRRELEVANT", "CLEARING", "MARKING"]
 _ = jax

@@ -26,7 +26,7 @@ from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
 from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, cone_windows, crop_runs, gather_runs,
-                      prepare, rasterise, run_buffer, run_buffer_shape, run_order, scatter_runs)
+                      prepare, rasterise, run_buffer, run_buffer_shape, scatter_runs)
 
 P_EPS = 1e-6
 
@@ -149,7 +149,7 @@ def gated_delta(upd: BeamUpdates, mark_ok: Bool[Array, " B"] | None) -> Float[Ar
 def apply_batched(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
                   mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
     """Add all increments at once, then clamp.  ``mark_ok`` (per beam) suppresses marking cells."""
-    acc = scatter_runs(grid, config.window, upd.row, upd.start, run_order(upd.flip, gated_delta(upd, mark_ok)))
+    acc = scatter_runs(grid, config.window, upd.row, upd.start, gated_delta(upd, mark_ok))
     return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
 
 
@@ -268,11 +268,11 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
             if cam_buf is None:
                 case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
             else:
-                cam = run_order(ras.flip, gather_runs(cam_buf, window, ras.row, ras.start))
+                cam = gather_runs(cam_buf, window, ras.row, ras.start)
                 case = gate_cases(marking, clearing, cam, marks)
                 delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
             delta = jnp.where(real[:, None, None], delta, 0.0)
-            return add_runs(buf, window, ras.row, ras.start, run_order(ras.flip, delta)), case
+            return add_runs(buf, window, ras.row, ras.start, delta), case
         return go
 
     branches = [branch(w) for w in windows]

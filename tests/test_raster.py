@@ -65,7 +65,7 @@ def _check_against_brute_force(g, window, x, y, yaw, rng_, fov, band, min_range,
         # the run layout addresses the same cells: slice-scatter of the class mask
         ones = (np.asarray(ras.cone[b]) > 0).astype(np.float32)
         via_runs = np.asarray(jf.scatter_runs(g, window, ras.row[b], ras.start[b],
-                                              jf.run_order(ras.flip[b], jnp.asarray(ones))))
+                                              jnp.asarray(ones)))
         np.testing.assert_array_equal(via_runs.ravel() > 0, got > 0)
         assert via_runs.max() <= 1.0
 
@@ -123,7 +123,7 @@ def test_gather_runs_reads_the_cells_the_raster_names():
     buf = jf.run_buffer(g, window, field, 0.0)
     for yaw in np.linspace(-3, 3, 9):
         ras = jf.rasterise(window, g, 1.0, 0.7, float(yaw), 0.26, 0.8, 0.05, jnp.int32(jf.HIT), 1.0)
-        got = np.asarray(jf.run_order(ras.flip, jf.gather_runs(buf, window, ras.row, ras.start)))
+        got = np.asarray(jf.gather_runs(buf, window, ras.row, ras.start))
         flat = np.asarray(ras.flat)
         m = flat < g.shape[0] * g.shape[1]
         np.testing.assert_array_equal(got[m], np.asarray(field).ravel()[flat[m]])
@@ -185,5 +185,5 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
             want, *_, margin = classify_cells_np(cx, cy, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jf.HIT, 1.2)
             assert not ((got.reshape(H, W) != want) & (margin > TOL)).any()
             ones = (np.asarray(ras.cone) > 0).astype(np.float32)
-            via = np.asarray(jf.scatter_runs(g, w, ras.row, ras.start, jf.run_order(ras.flip, jnp.asarray(ones))))
+            via = np.asarray(jf.scatter_runs(g, w, ras.row, ras.start, jnp.asarray(ones)))
             np.testing.assert_array_equal(via.ravel() > 0, got > 0)

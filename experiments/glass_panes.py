@@ -33,10 +33,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import sys
-import tempfile
 import time
 
 import equinox as eqx
@@ -45,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
+from jaxfusion._atomic import atomic_bytes
 from jaxfusion import _camera
 from jaxfusion import _metrics as M
 from jaxfusion._timeline import observations_from_simlog
@@ -258,18 +257,8 @@ def _json_safe(v):
 
 
 def _write_json(path: pathlib.Path, data) -> str:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return str(path)
+    """Write ``data`` as JSON atomically; returns the path."""
+    return str(atomic_bytes(path, json.dumps(data, indent=1, sort_keys=True).encode()))
 
 
 def run_experiment(out_dir="out", scenarios=None, seed: int = 0, record: bool = True, figures: bool = True,

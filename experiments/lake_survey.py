@@ -29,24 +29,11 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 import time
 
 import numpy as np
 
-
-def _atomic(path: pathlib.Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+from jaxfusion._atomic import atomic_write
 
 
 def _colour(depth, lo, hi):
@@ -160,7 +147,7 @@ def main(argv=None) -> dict:
     for ang in (0, 30, 50, 70, 90):
         for name, pts in (("raw", m.raw), ("grid", m.grid_points)):
             img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi)
-            _atomic(out / f"lake_{name}_{ang}.png", lambda tmp, img=img: img.save(tmp, format="PNG"))
+            atomic_write(out / f"lake_{name}_{ang}.png", lambda tmp, img=img: img.save(tmp, format="PNG"))
 
     rs, gs = m.raw_stats, m.grid_stats
     result = {
@@ -174,7 +161,7 @@ def main(argv=None) -> dict:
         "threshold": threshold, "seed": args.seed, "quick": bool(args.quick),
         "paper": {"raw_std_m": 0.7115, "grid_std_m": 0.464, "raw_coverage_m2": 231, "grid_coverage_m2": 135},
     }
-    _atomic(out / "lake_survey.json", lambda tmp: pathlib.Path(tmp).write_text(json.dumps(result, indent=2)))
+    atomic_write(out / "lake_survey.json", lambda tmp: pathlib.Path(tmp).write_text(json.dumps(result, indent=2)))
     print("Table 4 (simulated lake; paper's values in brackets)")
     print(f"{'':28s} {'raw sonar data':>18s} {'grid map result':>18s}")
     print(f"{'depth std average (m)':28s} {rs.std_mean_m:11.4f} [0.7115] {gs.std_mean_m:11.4f} [0.464]")

@@ -16,23 +16,11 @@ Every file is written to a temporary name and moved into place.
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
-
-def _atomic_bytes(path: pathlib.Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        pathlib.Path(tmp).unlink(missing_ok=True)
-        raise
+from ._atomic import atomic_bytes as _atomic_bytes
 
 
 def save_map(path, *, costmap, origin, resolution, us_prob=None, elevation=None, crs=None) -> pathlib.Path:

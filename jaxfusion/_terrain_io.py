@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import pathlib
-import tempfile
 
 import numpy as np
 
+from ._atomic import atomic_write
 from . import _validate as V
 from ._geo import to_local_metres
 
@@ -339,20 +338,6 @@ def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: f
 # ---------------------------------------------------------------------------------------------
 
 
-def _atomic_write(path: pathlib.Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _raster_of(result: TerrainResult):
     """North-up float32 raster (rows from north to south), its west / north edge and cell size."""
     g = result.grid
@@ -394,11 +379,11 @@ def write_geotiff(path, result: TerrainResult) -> pathlib.Path:
     def w(tmp):
         tifffile.imwrite(tmp, img, photometric="minisblack", extratags=extratags)
 
-    _atomic_write(p, w)
+    atomic_write(p, w)
     tfw = f"{res:.6f}\n0.0\n0.0\n{-res:.6f}\n{west + res / 2:.4f}\n{north - res / 2:.4f}\n"
-    _atomic_write(p.with_suffix(".tfw"), lambda tmp: pathlib.Path(tmp).write_text(tfw))
+    atomic_write(p.with_suffix(".tfw"), lambda tmp: pathlib.Path(tmp).write_text(tfw))
     if result.crs_wkt:
-        _atomic_write(p.with_suffix(".prj"), lambda tmp: pathlib.Path(tmp).write_text(result.crs_wkt))
+        atomic_write(p.with_suffix(".prj"), lambda tmp: pathlib.Path(tmp).write_text(result.crs_wkt))
     return p
 
 
@@ -436,7 +421,7 @@ def write_xyz(path, result: TerrainResult) -> pathlib.Path:
     def w(tmp):
         np.savetxt(tmp, arr, fmt="%.3f", header=f"easting northing depth_m  EPSG:{result.epsg}")
 
-    _atomic_write(p, w)
+    atomic_write(p, w)
     return p
 
 

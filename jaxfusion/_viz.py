@@ -18,12 +18,11 @@ half a PNG.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from ._atomic import atomic_write
 from ._grid import Grid
 
 #: height (px) of the text header above the map
@@ -179,20 +178,7 @@ def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None,
 def save_png(image: Image.Image, path) -> str:
     """Write ``image`` to ``path`` atomically (temporary file, then ``os.replace``); returns
     the path as a string.  The folder is created if needed."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".png", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            image.save(f, format="PNG")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return str(atomic_write(path, lambda tmp: image.save(tmp, format="PNG")))
 
 
 def write_map_png(path, grid: Grid, occupied, **kwargs) -> str:

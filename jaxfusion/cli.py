@@ -119,7 +119,6 @@ def _fixed_grid_for(src, params, margin: float):
 
 
 def cmd_replay(args) -> int:
-    import equinox as eqx
     import numpy as np
 
     import jaxfusion as jf

@@ -7,7 +7,8 @@ of 2048 pings through :func:`jaxfusion._sonar3d.integrate_batched_3d`, warm (com
 listed apart), median of repeats; the same pings through the NumPy reference
 (:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
 bounding box) on a sample in the same run, and the ratio.  Rows for the sonar set to 10 m (the
-headline: the grid's depth) and to 5 m.  Prints a table, peak memory and the machine; the last
+headline: the grid's depth) and to 5 m; ``mean_cells_evaluated`` counts the cells of the window
+segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints a table, peak memory and the machine; the last
 line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...}`` (10 m row).
 
     python benchmarks/bench_sonar3d.py [--quick]
@@ -25,6 +26,7 @@ import numpy as np
 
 import jaxfusion as jf
 from jaxfusion import _sonar3d as S
+from jaxfusion._raster import beam_limits
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
 
 from _common import last_line, machine, peak_rss_mib, table, timed
@@ -68,15 +70,26 @@ def main(argv=None):
         integrate_3d_numpy(np.zeros(SHAPE), np.asarray(grid.origin, np.float64), RES, dicts)
         np_rate = n_np / (time.perf_counter() - t)
         w = cfg.window
+        # cells evaluated per ping: the leading segments each chunk of reach-sorted beams needs
+        kind, R = jf.classify_readings(beams.range, beams.min_range, beams.max_range)
+        band = model.band(R, RES)
+        marks, clears, clear_limit = beam_limits(kind, R, beams.max_range, band)
+        reach = np.sort(np.asarray(jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))))
+        C = min(cfg.chunk, B)
+        need = np.asarray(S.segments_needed_3d(cfg.segments, reach.reshape(-1, C).max(1)))
+        sizes = np.cumsum([sg.size for sg in cfg.segments])
+        cells = float(sizes[need - 1].mean())
         row = {"max_range_m": max_range, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,
-               "compile_s": comp, "pings_per_s": B / med, "ns_per_cell": med / B / w.size * 1e9,
+               "segments": len(cfg.segments), "mean_cells_evaluated": cells,
+               "compile_s": comp, "pings_per_s": B / med, "ns_per_cell": med / B / cells * 1e9,
                "numpy_pings_per_s": np_rate, "ratio_vs_numpy": (B / med) / np_rate}
         rows.append(row)
         head = head or row
     print(f"machine: {machine()}")
     print(f"peak RSS: {peak_rss_mib():.0f} MiB; grid {SHAPE[2]} x {SHAPE[1]} x {SHAPE[0]} at {RES} m; "
           f"target 20,000 pings/s")
-    print(table(rows, ["max_range_m", "batch", "window", "cells_per_ping", "compile_s", "pings_per_s", "ns_per_cell",
+    print(table(rows, ["max_range_m", "batch", "window", "cells_per_ping", "segments", "mean_cells_evaluated",
+                       "compile_s", "pings_per_s", "ns_per_cell",
                        "numpy_pings_per_s", "ratio_vs_numpy"]))
     last_line({"pings_per_s": round(head["pings_per_s"], 1), "ratio_vs_numpy": round(head["ratio_vs_numpy"], 1)})
 

@@ -68,6 +68,9 @@ class ConeWindow3D(eqx.Module):
         max_half_h, max_half_v: widest half opening angles the window covers (rad).
         max_tilt: largest angle (rad) between a beam axis and its dominant grid axis.
         n_u: slices along the dominant axis; n_w: columns per slice; n_v: cells per run.
+        u_start: the first slice (a *segment* of a window holds slices ``u_start`` to
+            ``u_start + n_u - 1``, see :func:`cone_segments_3d`); 0 for a whole window.
+        pad_v: run-buffer padding shared by all segments of a window (0: ``n_v``).
     """
 
     resolution: float = eqx.field(static=True)
@@ -78,6 +81,13 @@ class ConeWindow3D(eqx.Module):
     n_u: int = eqx.field(static=True)
     n_w: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
+    u_start: int = eqx.field(static=True, default=0)
+    pad_v: int = eqx.field(static=True, default=0)
+
+    @property
+    def pad(self) -> int:
+        """Run-buffer padding (cells each side of a line): the full window's ``n_v``."""
+        return self.pad_v or self.n_v
 
     @property
     def size(self) -> int:
@@ -199,6 +209,60 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
                         max_tilt=tilt, n_u=n_u, n_w=n_w, n_v=n_v)
 
 
+def cone_segments_3d(window: ConeWindow3D, segments: int = 6) -> tuple[ConeWindow3D, ...]:
+    """Split ``window`` along its dominant axis into ``segments`` windows whose cross-section
+    grows with their distance from the sensor (the cone widens linearly).
+
+    Segment ``s`` holds slices ``u_start`` to ``u_start + n_u - 1`` of ``window``; its
+    ``n_w`` and ``n_v`` are sized as :func:`cone_window_3d` sizes the whole window but for the
+    segment's farthest slice, so together they hold every cell the whole window holds that a
+    beam can touch.  All share ``window``'s run-buffer padding (``pad_v``).  A beam whose cells
+    all lie within ``rho`` cells of the sensor needs only the segments with
+    ``u_start < rho + 1`` (:func:`segments_needed_3d`), so the same set doubles as a set of
+    windows of growing reach.  Short windows get fewer segments (at least 4 slices each).
+    """
+    k = int(segments)
+    if k < 1:
+        raise ValueError(f"segments must be >= 1, got {segments!r}")
+    full = window
+    k = max(1, min(k, full.n_u // 4))  # at least 4 slices a segment (compile time vs gain)
+    if k == 1:
+        return (ConeWindow3D(resolution=full.resolution, reach=full.reach, max_half_h=full.max_half_h,
+                             max_half_v=full.max_half_v, max_tilt=full.max_tilt, n_u=full.n_u, n_w=full.n_w,
+                             n_v=full.n_v, u_start=0, pad_v=full.pad),)
+    rc = full.reach / full.resolution
+    span_v, span_w = _size_np(full.max_half_h, full.max_half_v, full.max_tilt)
+
+    def dims(u0, u1):  # slices u0 .. u1 - 1: centres at most u1 - 0.5 cells away along u
+        rho = min(u1 - 0.5, rc + 1.0)
+        n_v = min(int(math.floor(rho * span_v * 1.01)) + 3, full.n_v)
+        n_w = min(int(math.floor(rho * span_w * 1.01)) + 3, full.n_w)
+        return n_w, n_v
+
+    # boundaries at n (i / k)^(2/3): finer near the sensor than equal lengths, as beams of every
+    # reach use the first segments (measured on the benchmark's ranges: fewer cells on average)
+    n = full.n_u
+    cuts = sorted({0, n} | {int(round(n * (i / k) ** (1.0 / 1.5))) for i in range(1, k)})
+    out = []
+    for u0, u1 in zip(cuts[:-1], cuts[1:]):
+        n_w, n_v = dims(u0, u1)
+        out.append(ConeWindow3D(resolution=full.resolution, reach=min((u1 + 0.5) * full.resolution, full.reach),
+                                max_half_h=full.max_half_h, max_half_v=full.max_half_v, max_tilt=full.max_tilt,
+                                n_u=u1 - u0, n_w=n_w, n_v=n_v, u_start=u0, pad_v=full.pad))
+    return tuple(out)
+
+
+def segments_needed_3d(segments: tuple[ConeWindow3D, ...], reach_m):
+    """How many leading segments of a :func:`cone_segments_3d` set hold every cell of beams
+    that touch cells up to ``reach_m`` (m) from the sensor (traced, elementwise; at least 1)."""
+    res = segments[0].resolution
+    starts = jnp.asarray([s.u_start for s in segments[1:]], jnp.float32)
+    # a cell of slice k lies more than k - 0.5 cells from the sensor along u; 0.5 cells of slack
+    rho = jnp.asarray(reach_m, jnp.float32)[..., None] / res + 1.0
+    starts = starts.reshape((1,) * (rho.ndim - 1) + starts.shape)
+    return 1 + jnp.sum(starts < rho, axis=-1).astype(jnp.int32)
+
+
 class Raster3D(eqx.Module):
     """The cells of one beam's 3D window (with a leading ``B`` axis for a batch).
 
@@ -267,13 +331,13 @@ def run_buffer_size_3d(grid: Grid, window: ConeWindow3D) -> int:
     """Length of the flat run buffer: x-lines ``D*H*(W+2n_v)``, y-lines ``D*W*(H+2n_v)``,
     z-lines ``H*W*(D+2n_v)``, then one dump run of ``n_v`` cells."""
     D, H, W = grid.shape
-    n = window.n_v
+    n = window.pad
     return D * H * (W + 2 * n) + D * W * (H + 2 * n) + H * W * (D + 2 * n) + n
 
 
 def _run_offsets(grid: Grid, window: ConeWindow3D):
     D, H, W = grid.shape
-    n = window.n_v
+    n = window.pad
     base_y = D * H * (W + 2 * n)
     base_z = base_y + D * W * (H + 2 * n)
     dump = base_z + H * W * (D + 2 * n)
@@ -315,7 +379,7 @@ def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
     hw1 = jnp.sqrt(k1 * avv / det)  # half extent of the section along w at unit distance
 
     gu, gv, gw = P(g, u), P(g, v), P(g, w)
-    kk = jnp.arange(n_u, dtype=jnp.int32)
+    kk = window.u_start + jnp.arange(n_u, dtype=jnp.int32)
     si = jnp.where(s > 0, 1, -1).astype(jnp.int32)
     iu = jnp.floor(gu).astype(jnp.int32) + si * kk  # (n_u,)
     rho = s * (iu.astype(jnp.float32) + 0.5 - gu)  # distance along the beam's u direction
@@ -331,7 +395,8 @@ def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
     disc = B * B - avv * C
     vlo = (-B - jnp.sqrt(jnp.maximum(disc, 0.0))) / avv
     iv0 = jnp.ceil(gv + vlo - 0.5).astype(jnp.int32) - 1
-    iv0 = jnp.clip(iv0, -2 * n_v - 2, 2**20)  # far-off columns: keep the arithmetic bounded
+    n_p = window.pad
+    iv0 = jnp.clip(iv0, -2 * n_p - 2, 2**20)  # far-off columns: keep the arithmetic bounded
     dv0 = iv0.astype(jnp.float32) + 0.5 - gv
     du = jnp.broadcast_to(rr * s, dw.shape)
     # the offset of the first cell in (x, y, z) order
@@ -350,10 +415,10 @@ def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
     first = _pick(idx, v)
     ok_u = (_pick(idx, u) >= 0) & (_pick(idx, u) < _pick(size, u))
     ok_w = (_pick(idx, w) >= 0) & (_pick(idx, w) < _pick(size, w))
-    ok = ok_u & ok_w & (first >= -n_v) & (first <= line_len)
-    off_x = (iz * H + iy) * (W + 2 * n_v) + ix + n_v
-    off_y = base_y + (iz * W + ix) * (H + 2 * n_v) + iy + n_v
-    off_z = base_z + (iy * W + ix) * (D + 2 * n_v) + iz + n_v
+    ok = ok_u & ok_w & (first >= -n_p) & (first <= line_len + n_p - n_v)
+    off_x = (iz * H + iy) * (W + 2 * n_p) + ix + n_p
+    off_y = base_y + (iz * W + ix) * (H + 2 * n_p) + iy + n_p
+    off_z = base_z + (iy * W + ix) * (D + 2 * n_p) + iz + n_p
     start = jnp.where(v == 0, off_x, jnp.where(v == 1, off_y, off_z))
     start = jnp.where(ok, start, dump).astype(jnp.int32)
     step = (_pick(a, v), _pick(h, v), _pick(b, v))
@@ -428,7 +493,7 @@ def scatter_runs_into(buffer, window: ConeWindow3D, start, values):
 def runs_to_grid(grid: Grid, window: ConeWindow3D, buffer) -> Float[Array, "D H W"]:
     """Fold a flat run buffer back onto the ``(D, H, W)`` grid (sum of its three layouts)."""
     D, H, W = grid.shape
-    n = window.n_v
+    n = window.pad
     base_y, base_z, dump = _run_offsets(grid, window)
     bx = buffer[:base_y].reshape(D, H, W + 2 * n)[:, :, n:n + W]
     by = buffer[base_y:base_z].reshape(D, W, H + 2 * n)[:, :, n:n + H]
@@ -447,7 +512,7 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
     return runs_to_grid(grid, window, scatter_runs_into(buf, window, start, values))
 
 
-__all__ = ["ConeWindow3D", "cone_window_3d", "Raster3D", "Columns3D", "rasterise_3d", "columns_3d",
+__all__ = ["ConeWindow3D", "cone_window_3d", "cone_segments_3d", "segments_needed_3d", "Raster3D", "Columns3D", "rasterise_3d", "columns_3d",
            "cells_3d", "beam_frame", "run_buffer_size_3d", "scatter_runs_3d", "scatter_runs_into",
            "runs_to_grid", "ALL_TILTS"]
 _ = np

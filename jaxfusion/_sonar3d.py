@@ -37,9 +37,9 @@ from ._acoustics import AbsorptionModel, material, paper_absorption, sonar_confi
 from ._beams import IGNORED, Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import LeeSonarModel, SensorModel, check_model
-from ._raster import CLEARING, MARKING
-from ._raster3d import (ALL_TILTS, ConeWindow3D, cells_3d, columns_3d, cone_window_3d, rasterise_3d,
-                        run_buffer_size_3d, runs_to_grid, scatter_runs_into)
+from ._raster import CLEARING, MARKING, beam_limits
+from ._raster3d import (ALL_TILTS, ConeWindow3D, cells_3d, columns_3d, cone_segments_3d, cone_window_3d, rasterise_3d,
+                        run_buffer_size_3d, runs_to_grid, scatter_runs_into, segments_needed_3d)
 from ._update import logit
 
 # ---------------------------------------------------------------------------------------------
@@ -180,27 +180,36 @@ class Sonar3DConfig(eqx.Module):
         window: the static per-beam window (:func:`jaxfusion._raster3d.cone_window_3d`).
         prior: prior occupancy probability; clamp_min, clamp_max: log-odds bounds.
         chunk: beams rasterised together inside the scan over a batch (memory vs overhead).
-        group: beams whose per-column values are computed together before the chunks run.
+        group: kept for compatibility (a positive multiple of ``chunk``); the segmented update
+            computes per-column values per chunk and segment.
+        segments: the window split along the beam axis (:func:`cone_segments_3d`); each chunk
+            of beams sorted by reach runs only the leading segments it reaches.
     """
 
     window: ConeWindow3D
     prior: float = eqx.field(static=True, default=0.5)
     clamp_min: float = eqx.field(static=True, default=-2.0)
     clamp_max: float = eqx.field(static=True, default=3.5)
-    chunk: int = eqx.field(static=True, default=16)
+    chunk: int = eqx.field(static=True, default=128)
     group: int = eqx.field(static=True, default=256)
+    segments: tuple[ConeWindow3D, ...] = ()
 
 
 def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: float,
                       model: SensorModel, *, prior: float = 0.5, clamp_min: float = -2.0,
-                      clamp_max: float = 3.5, max_tilt: float | None = None, chunk: int = 16,
-                      group: int = 256) -> Sonar3DConfig:
+                      clamp_max: float = 3.5, max_tilt: float | None = None, chunk: int = 128,
+                      group: int = 256, segments: int = 12) -> Sonar3DConfig:
     """Build a :class:`Sonar3DConfig` for beams up to ``max_range`` (m) and openings ``fov``
     (across) x ``fov_v`` (vertical) (rad), with ``model``'s marking band.
 
     Args:
         max_tilt: largest angle (rad) of a beam axis from its dominant grid axis (see
             :func:`jaxfusion._raster3d.cone_window_3d`); ``None`` = any orientation.
+        chunk: beams per step of the scan over a batch.
+        segments: how many segments of growing cross-section the window is split into along
+            the beam axis (1 = one window); more cut the cells evaluated per beam (12: 2.3x
+            fewer for a full-range beam, ~5x on ranges spread over [0, max]) at the cost of
+            compile time.
 
     Raises:
         ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
@@ -222,7 +231,9 @@ def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: fl
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)
     win = cone_window_3d(res, max_range, fov, fov_v, band, max_tilt)
-    return Sonar3DConfig(window=win, prior=p, clamp_min=lo, clamp_max=hi, chunk=int(chunk), group=int(group))
+    segs = cone_segments_3d(win, segments)
+    return Sonar3DConfig(window=win, prior=p, clamp_min=lo, clamp_max=hi, chunk=int(chunk), group=int(group),
+                         segments=segs)
 
 
 class BeamUpdates3D(eqx.Module):
@@ -284,44 +295,69 @@ def accumulate_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: 
                   ) -> tuple[Float[Array, "D H W"], Int[Array, " B"]]:
     """Sum of all beams' log-odds increments on the grid, and the reading kinds (pure kernel).
 
-    Beams are padded to a multiple of ``config.group`` with ignored readings.  Per group the
-    per-column values of every beam are computed first (materialised as the inputs of a
-    ``lax.scan``), then chunks of ``config.chunk`` beams are rasterised cell by cell and
-    slice-scattered into one run buffer carried through the scans.
+    Beams are sorted by how far they reach (a few scalars each), padded to a multiple of
+    ``config.chunk`` with ignored readings and run through a ``lax.scan`` over chunks.  The
+    window is split along the beam axis into segments whose cross-section grows with range
+    (``config.segments``, :func:`jaxfusion._raster3d.cone_segments_3d`); each chunk runs only
+    the segments its farthest beam reaches (one ``lax.cond`` per segment): per segment the
+    per-column values, then the cells, slice-scattered into one run buffer carried through the
+    scan.  The sum does not depend on the order, so sorting changes nothing but speed.
     """
     res = grid.resolution
     win = config.window
+    segs = config.segments or (win,)
     kind, R, band, (x, y, z, yaw, pitch, fov, fov_v, conf, rmax) = _sanitise(beams, model, res)
     n = kind.shape[0]
-    G, C = config.group, config.chunk
-    G = min(G, max(C, -(-n // C) * C))  # small batches: one group just big enough
-    n_pad = -(-n // G) * G
-    per_beam = [x, y, z, yaw, pitch, fov / 2, fov_v / 2, R, band, kind, rmax, conf]
-    fills = [0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.05, 0.0, 0.0, IGNORED, 1.0, 0.0]
+    C = max(1, min(config.chunk, n))
+    n_chunks = -(-n // C)
+    n_pad = n_chunks * C
+    marks, clears, clear_limit = beam_limits(kind, R, rmax, band)
+    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+    per_beam = [x, y, z, yaw, pitch, fov / 2, fov_v / 2, R, band, kind, rmax, conf, reach]
+    if len(segs) > 1:
+        order = jnp.argsort(reach)
+        per_beam = [v[order] for v in per_beam]
+    fills = [0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.05, 0.0, 0.0, IGNORED, 1.0, 0.0, 0.0]
     per_beam = [jnp.concatenate([v, jnp.full((n_pad - n,), f, v.dtype)]) for v, f in zip(per_beam, fills)]
-    per_beam = [v.reshape(n_pad // G, G // C, C) for v in per_beam]
+    per_beam = [v.reshape(n_chunks, C) for v in per_beam]
     l0 = logit(config.prior)
     resf = jnp.float32(res)
 
+    def segment(seg):
+        def columns(x, y, z, yaw, pitch, hh, hv):
+            return jax.vmap(lambda *a: columns_3d(seg, grid, *a))(x, y, z, yaw, pitch, hh, hv)
+
+        def go(buf, m, x, y, z, yaw, pitch, hh, hv, R, band, kind, rmax, conf):
+            # materialise the per-column values (a conditional's result) so that the per-cell
+            # loop reads them instead of recomputing them per cell
+            col = jax.lax.cond(m >= 0, columns, columns, x, y, z, yaw, pitch, hh, hv)
+
+            def cells(col, hh, hv, R, band, kind, rmax, conf):
+                r, a2, theta, cone = cells_3d(seg, resf, col, hh, hv, R, band, kind, rmax)
+                p = model.prob(r, a2, theta, R, conf, cone == MARKING, res)
+                return jnp.where(cone > 0, jnp.log(p / (1.0 - p)) - l0, 0.0)
+
+            delta = jax.vmap(cells)(col, hh, hv, R, band, kind, rmax, conf)
+            return scatter_runs_into(buf, seg, col.start, delta)
+        return go
+
+    def skip(buf, *args):
+        return buf
+
+    gos = [segment(sg) for sg in segs]
+
     def chunk_body(buf, xs):
-        col, (hh, hv, R, band, kind, rmax, conf) = xs
-
-        def cells(col, hh, hv, R, band, kind, rmax, conf):
-            r, a2, theta, cone = cells_3d(win, resf, col, hh, hv, R, band, kind, rmax)
-            p = model.prob(r, a2, theta, R, conf, cone == MARKING, res)
-            return jnp.where(cone > 0, jnp.log(p / (1.0 - p)) - l0, 0.0)
-
-        delta = jax.vmap(cells)(col, hh, hv, R, band, kind, rmax, conf)
-        return scatter_runs_into(buf, win, col.start, delta), None
-
-    def group_body(buf, xs):
-        x, y, z, yaw, pitch, hh, hv, R, band, kind, rmax, conf = xs
-        col = jax.vmap(jax.vmap(lambda *a: columns_3d(win, grid, *a)))(x, y, z, yaw, pitch, hh, hv)
-        buf, _ = jax.lax.scan(chunk_body, buf, (col, (hh, hv, R, band, kind, rmax, conf)))
+        *args, reach, ci = xs
+        # with one segment: an index that is not a constant (the chunk counter), so the
+        # conditional stays and keeps the chunk's inputs materialised (inlined, XLA fuses the
+        # dynamic-slices into the per-cell loop and runs several times slower)
+        m = segments_needed_3d(segs, jnp.max(reach)) if len(segs) > 1 else (ci >= 0).astype(jnp.int32)
+        for s, go in enumerate(gos):
+            buf = jax.lax.cond(m > s, go, skip, buf, m, *args)
         return buf, None
 
     buf = jnp.zeros((run_buffer_size_3d(grid, win),), jnp.float32)
-    buf, _ = jax.lax.scan(group_body, buf, tuple(per_beam))
+    buf, _ = jax.lax.scan(chunk_body, buf, (*per_beam, jnp.arange(n_chunks, dtype=jnp.int32)))
     return runs_to_grid(grid, win, buf), kind
 
 

@@ -8,9 +8,11 @@ import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion._raster3d import ALL_TILTS, cone_window_3d, rasterise_3d, scatter_runs_3d
+from jaxfusion._raster3d import (ALL_TILTS, cone_segments_3d, cone_window_3d, rasterise_3d, scatter_runs_3d,
+                                segments_needed_3d)
 from jaxfusion.reference.sonar3d_numpy import classify_cells_3d_np
 from jaxfusion.reference.update_numpy import classify_readings_np
+from jaxfusion._raster import beam_limits
 
 TOL = 1e-4  # m
 RES = 0.1
@@ -108,6 +110,57 @@ def test_scatter_runs_3d_puts_each_value_in_its_cell():
     ok = flat < want.size
     np.add.at(want, flat[ok], np.asarray(vals).ravel()[ok])
     np.testing.assert_allclose(got.ravel(), want, atol=1e-5)
+
+
+def _cells(window, args):
+    fn = jax.jit(jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX))))
+    ras = fn(*args)
+    return np.asarray(ras.flat), np.asarray(ras.klass)
+
+
+@pytest.mark.parametrize("tilt", [None, math.radians(30)])
+def test_each_segment_set_covers_the_beams_it_is_chosen_for(tilt):
+    """The segments a beam's reach selects hold exactly the cells the whole window classifies
+    (itself checked against brute force above), each once; the others hold none of them."""
+    rng = np.random.default_rng(7)
+    window = cone_window_3d(RES, RMAX, math.radians(40), math.radians(20), BAND, tilt)
+    segs = cone_segments_3d(window, 12)
+    assert len(segs) > 2 and segs[0].u_start == 0 and segs[-1].u_start + segs[-1].n_u == window.n_u
+    assert all(a.u_start + a.n_u == b.u_start for a, b in zip(segs[:-1], segs[1:]))
+    assert sum(s.size for s in segs) < window.size
+    x, y, z, yaw, pitch, fh, fv, r = _beams(rng, 160, spread=0.6)
+    if tilt is not None:  # keep the axes within the window's tilt
+        from jaxfusion._sonar3d import scan_beam_poses
+        s = rng.uniform(-tilt, tilt, len(x))
+        x, y, _, yaw, pitch = scan_beam_poses(x, y, rng.uniform(-4, 4, len(x)), s)
+    kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, RMAX)
+    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    band = jnp.full(len(x), BAND, jnp.float32)
+    args = [f32(v) for v in (x, y, z, yaw, pitch, fh / 2, fv / 2)] + [R, band, kind]
+    marks, clears, clear_limit = beam_limits(kind, R, jnp.float32(RMAX), band)
+    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+    need = np.asarray(segments_needed_3d(segs, reach))
+    assert need.min() >= 1 and need.max() <= len(segs) and len(set(need.tolist())) > 2
+    full_flat, full_cls = _cells(window, args)
+    per_seg = [_cells(sg, args) for sg in segs]
+    D, H, W = GRID.shape
+    n_cells = 0
+    for b in range(len(x)):
+        ok = full_flat[b] < D * H * W
+        want = dict(zip(full_flat[b][ok].tolist(), full_cls[b][ok].tolist()))
+        got = {}
+        for s_i, (flat, cls) in enumerate(per_seg):
+            ok = flat[b] < D * H * W
+            cells = flat[b][ok].tolist()
+            if s_i >= need[b]:
+                assert not cells, f"beam {b}: segment {s_i} not chosen but touches {len(cells)} cells"
+                continue
+            for c, k in zip(cells, cls[b][ok].tolist()):
+                assert c not in got, f"beam {b}: cell {c} in two segments"
+                got[c] = k
+        assert got == want, f"beam {b}: segments differ from the whole window"
+        n_cells += len(want)
+    assert n_cells > 300
 
 
 @pytest.mark.parametrize("kw, match", [

@@ -25,7 +25,7 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, cone_windows, crop_runs, gather_runs,
+from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, cone_windows, crop_runs, gather_runs,
                       prepare, rasterise, run_buffer, run_buffer_shape, scatter_runs)
 
 P_EPS = 1e-6
@@ -234,34 +234,23 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
     kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
     res = grid.resolution
     band = model.band(R, res)
+    prep = jax.vmap(lambda x, y, yaw, fov, R, band, kind, rmax: prepare(
+        big, grid, x, y, yaw, fov / 2, R, band, kind, rmax))(
+        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range)
     B = beams.range.shape[0]
     C = max(1, min(chunk, B))
     n_chunks = -(-B // C)
     pad = n_chunks * C - B
-    # sort the beams (a few scalars each) by reach before preparing them, so that the
-    # per-column arrays are built in chunk order and never gathered
-    if len(windows) > 1:
-        marks, clears, clear_limit = beam_limits(kind, R, beams.max_range, band)
-        order = jnp.argsort(jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0)))
-    else:
-        order = jnp.arange(B)
-
-    def sorted_padded(a):
-        a = a[order]
-        return jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
-
-    # padding beams (zeros: kind HIT at range 0 but ``real`` False) have their increments zeroed
-    x, y, yaw, fov, Rs, bands, kinds, rmax, conf = (sorted_padded(a) for a in (
-        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range, beams.confidence))
-    fov = jnp.where(fov > 0, fov, 1.0)
-    real = sorted_padded(jnp.ones(B, bool))
-    prep = jax.vmap(lambda *a: prepare(big, grid, a[0], a[1], a[2], a[3] / 2, *a[4:]))(
-        x, y, yaw, fov, Rs, bands, kinds, rmax)
+    order = jnp.argsort(prep.reach) if len(windows) > 1 else jnp.arange(B)
 
     def chunked(a):
+        a = a[order]
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
         return a.reshape((n_chunks, C) + a.shape[1:])
 
-    xs = (jax.tree_util.tree_map(chunked, prep), chunked(conf), chunked(real), jnp.arange(n_chunks, dtype=jnp.int32))
+    # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
+    xs = (jax.tree_util.tree_map(chunked, prep), chunked(beams.confidence), chunked(jnp.ones(B, bool)),
+          jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None

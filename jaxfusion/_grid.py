@@ -14,9 +14,7 @@ Conventions (as ROS costmap_2d / nav_msgs/OccupancyGrid):
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from . import _validate as V
@@ -174,4 +172,3 @@ def recentre_on(grid: Grid, data: Array, centre, fill) -> tuple[Grid, Array]:
 
 __all__ = ["Grid", "make_grid", "grid_2d", "world_to_cell", "flat_index", "cell_centres",
            "shift_cells", "recentre", "recentre_on"]
-_ = np, jax

@@ -475,4 +475,3 @@ __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "p
            "rasterise", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
            "IRRELEVANT", "CLEARING", "MARKING"]
-_ = jax

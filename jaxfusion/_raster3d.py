@@ -464,7 +464,7 @@ def rasterise_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, 
     col = columns_3d(window, grid, x, y, z, yaw, pitch, half_h, half_v)
     r, a2, theta, cone = cells_3d(window, jnp.float32(grid.resolution), col, half_h, half_v, R, band,
                                   kind, max_range)
-    u, v, w = col.perm[0], col.perm[1], col.perm[2]
+    u, v = col.perm[0], col.perm[1]
     t = jnp.arange(window.n_v, dtype=jnp.int32)[None, None, :]
     iv = col.iv0[..., None] + t
     iu = col.iu[..., None]
@@ -515,4 +515,3 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
 __all__ = ["ConeWindow3D", "cone_window_3d", "cone_segments_3d", "segments_needed_3d", "Raster3D", "Columns3D", "rasterise_3d", "columns_3d",
            "cells_3d", "beam_frame", "run_buffer_size_3d", "scatter_runs_3d", "scatter_runs_into",
            "runs_to_grid", "ALL_TILTS"]
-_ = np

@@ -356,15 +356,13 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
     res = jnp.float32(grid.resolution)
     # cells are laid out in run order (increasing grid index): where v runs against the grid
     # index (flip), cell t of a column sits at v index j0 + n_v - 1 - t
-    back = jnp.where(pp.flip, jnp.float32(n_v - 1) * res, 0.0)
-    step = jnp.where(pp.flip, -res, res)
-    dv0 = pp.dv0 + back
-    along0 = pp.along0 + back * pp.sphi
-    across0 = pp.across0 + back * pp.cphi
-    tf = jnp.arange(n_v, dtype=jnp.float32)[None, :] * step
-    dv = dv0[:, None] + tf
-    along = along0[:, None] + tf * pp.sphi
-    across = across0[:, None] + tf * pp.cphi
+    # (the offset from j0 is formed as an integer, so a cell gets bit-identical geometry in
+    # every window of a set and in either walking direction)
+    fwd = jnp.arange(n_v, dtype=jnp.float32)[None, :]
+    tf = jnp.where(pp.flip, jnp.float32(n_v - 1) - fwd, fwd) * res
+    dv = pp.dv0[:, None] + tf
+    along = pp.along0[:, None] + tf * pp.sphi
+    across = pp.across0[:, None] + tf * pp.cphi
     du = pp.du[:, None]
     r = jnp.sqrt(du * du + dv * dv)
     inside = along >= r * pp.cos_half

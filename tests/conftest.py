@@ -6,6 +6,11 @@ import pathlib
 
 import jax
 import pytest
+from hypothesis import settings
+
+# property tests draw the same examples on every run (fixed seeds), as CI must be repeatable
+settings.register_profile("jaxfusion", derandomize=True, print_blob=True)
+settings.load_profile("jaxfusion")
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")

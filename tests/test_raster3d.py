@@ -86,7 +86,6 @@ def test_rasterise_3d_sonar_fan_with_limited_tilt():
     window = cone_window_3d(RES, RMAX, math.radians(20), math.radians(1.8), BAND, math.radians(30))
     k = 60
     x, y = rng.uniform(0, 1.8, k), rng.uniform(0, 1.6, k)
-    z = np.full(k, 1.35)
     s = rng.uniform(-math.radians(30), math.radians(30), k)
     from jaxfusion._sonar3d import scan_beam_poses
     bx, by, bz, yaw, pitch = scan_beam_poses(x, y, rng.uniform(-4, 4, k), s, mount_depth_m=-1.35)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .update_numpy import HIT, IGNORED, NO_ECHO, TOO_CLOSE, classify_readings_np, logit_np
+from .update_numpy import HIT, IGNORED, NO_ECHO, TOO_CLOSE, classes_np, classify_readings_np, logit_np
 
 
 def beam_frame_np(yaw, pitch):
@@ -44,12 +44,7 @@ def classify_cells_3d_np(cx, cy, cz, x, y, z, yaw, pitch, half_h, half_v, R, ban
     """
     r, a2, theta, along, th, tv = cell_geometry_3d_np(cx, cy, cz, x, y, z, yaw, pitch, half_h, half_v)
     inside = (along > 0) & (a2 <= 1.0)
-    marks = kind in (HIT, TOO_CLOSE)
-    clears = kind in (HIT, NO_ECHO)
-    clear_limit = R - band if kind == HIT else (max_range if kind == NO_ECHO else 0.0)
-    mark = inside & marks & (np.abs(r - R) <= band)
-    clear = inside & clears & (r < clear_limit) & ~mark
-    cls = np.where(mark, 2, np.where(clear, 1, 0))
+    cls, clear_limit = classes_np(inside, r, R, band, kind, max_range)
     # |d a2 / d angle| <= 2 sqrt(a2) / min(half)  ->  angle distance to a2 = 1
     ang = np.abs(a2 - 1.0) / (2.0 * np.sqrt(np.maximum(a2, 1e-12)) / min(half_h, half_v) + 1e-12)
     margin = np.minimum.reduce([r * np.minimum(ang, 1.0), np.abs(np.abs(r - R) - band),

@@ -41,6 +41,17 @@ def cell_geometry_np(cx, cy, x, y, yaw):
     return r, along, across
 
 
+def classes_np(inside, r, R, band, kind, max_range):
+    """Class of cells inside (or not) a beam: 2 marking, 1 clearing, 0 irrelevant, and the
+    range the beam clears to (m), by the reading rules of ``jaxfusion._beams``."""
+    marks = kind in (HIT, TOO_CLOSE)
+    clears = kind in (HIT, NO_ECHO)
+    clear_limit = R - band if kind == HIT else (max_range if kind == NO_ECHO else 0.0)
+    mark = inside & marks & (np.abs(r - R) <= band)
+    clear = inside & clears & (r < clear_limit) & ~mark
+    return np.where(mark, 2, np.where(clear, 1, 0)), clear_limit
+
+
 def classify_cells_np(cx, cy, x, y, yaw, half_angle, R, band, kind, max_range):
     """Class of every cell (0 irrelevant, 1 clearing, 2 marking) and its (r, theta, margin).
 
@@ -50,12 +61,7 @@ def classify_cells_np(cx, cy, x, y, yaw, half_angle, R, band, kind, max_range):
     r, along, across = cell_geometry_np(cx, cy, x, y, yaw)
     theta = np.arctan2(np.abs(across), along)
     inside = theta <= half_angle
-    marks = kind in (HIT, TOO_CLOSE)
-    clears = kind in (HIT, NO_ECHO)
-    clear_limit = R - band if kind == HIT else (max_range if kind == NO_ECHO else 0.0)
-    mark = inside & marks & (np.abs(r - R) <= band)
-    clear = inside & clears & (r < clear_limit) & ~mark
-    cls = np.where(mark, 2, np.where(clear, 1, 0))
+    cls, clear_limit = classes_np(inside, r, R, band, kind, max_range)
     margin = np.minimum.reduce([np.abs(r * np.sin(theta - half_angle)) + (theta > np.pi / 2) * 1e9,
                                 np.abs(np.abs(r - R) - band), np.abs(r - clear_limit)])
     return cls, r, theta, margin

@@ -76,13 +76,15 @@ class ForouherGaussian(SensorModel):
         return jnp.broadcast_to(self.band_sigmas * self.sigma_r, jnp.shape(R))
 
     def prob(self, r, a2, theta, R, confidence, marking, resolution):
-        ang_occ = jnp.exp(-jnp.square(theta) / (2 * jnp.square(self.sigma_theta)))
-        occ = 0.5 + self.amp_occ * jnp.exp(-jnp.square(r - R) / (2 * jnp.square(self.sigma_r))) * ang_occ
+        # one exp per cell: the product of the radial and angular Gaussians is the exp of the
+        # sum of their exponents, and each cell needs only its own class's bump (4x fewer
+        # exps than evaluating both bumps and both factors; the per-cell exp dominated the update)
         width = jnp.maximum(self.free_scale * R, 1e-3)
-        ang_free = jnp.exp(-jnp.square(theta) / (2 * jnp.square(self.sigma_theta_free)))
-        free = 0.5 - self.amp_free * jnp.exp(-jnp.square(r) / (2 * jnp.square(width))) * ang_free
-        p = jnp.where(marking, occ, free)
-        p = 0.5 + (p - 0.5) * confidence
+        k_r = jnp.where(marking, 0.5 / jnp.square(self.sigma_r), 0.5 / jnp.square(width))
+        k_t = jnp.where(marking, 0.5 / jnp.square(self.sigma_theta), 0.5 / jnp.square(self.sigma_theta_free))
+        dr = jnp.where(marking, r - R, r)
+        amp = jnp.where(marking, self.amp_occ, -self.amp_free)
+        p = 0.5 + amp * jnp.exp(-(k_r * jnp.square(dr) + k_t * jnp.square(theta))) * confidence
         return jnp.clip(p, self.p_min, self.p_max)
 
 

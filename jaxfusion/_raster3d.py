@@ -54,6 +54,8 @@ from . import _validate as V
 from ._grid import Grid
 from ._raster import CLEARING, IRRELEVANT, MARKING, beam_limits, bearing
 
+_SLACK, _MARGIN = 1.03, 2
+
 #: Largest tilt (rad) of any direction from its dominant grid axis: ``acos(1 / sqrt(3))``.
 ALL_TILTS = math.acos(1.0 / math.sqrt(3.0))
 
@@ -202,8 +204,8 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
     span_v, span_w = _size_np(fh / 2, fv / 2, tilt)
     # cell centres up to reach + sqrt(3)/2 cells from the sensor may matter along u
     rho = rc + 1.0
-    n_v = int(math.floor(rho * span_v * 1.01)) + 3
-    n_w = int(math.floor(rho * span_w * 1.01)) + 3
+    n_v = int(math.floor(rho * span_v * _SLACK)) + _MARGIN
+    n_w = int(math.floor(rho * span_w * _SLACK)) + _MARGIN
     n_u = int(math.ceil(rc)) + 2
     return ConeWindow3D(resolution=res, reach=reach, max_half_h=fh / 2, max_half_v=fv / 2,
                         max_tilt=tilt, n_u=n_u, n_w=n_w, n_v=n_v)
@@ -235,8 +237,8 @@ def cone_segments_3d(window: ConeWindow3D, segments: int = 6) -> tuple[ConeWindo
 
     def dims(u0, u1):  # slices u0 .. u1 - 1: centres at most u1 - 0.5 cells away along u
         rho = min(u1 - 0.5, rc + 1.0)
-        n_v = min(int(math.floor(rho * span_v * 1.01)) + 3, full.n_v)
-        n_w = min(int(math.floor(rho * span_w * 1.01)) + 3, full.n_w)
+        n_v = min(int(math.floor(rho * span_v * _SLACK)) + _MARGIN, full.n_v)
+        n_w = min(int(math.floor(rho * span_w * _SLACK)) + _MARGIN, full.n_w)
         return n_w, n_v
 
     # boundaries at n (i / k)^(2/3): finer near the sensor than equal lengths, as beams of every

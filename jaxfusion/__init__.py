@@ -10,7 +10,7 @@ from ._beams import (HIT, IGNORED, KIND_NAMES, NO_ECHO, TOO_CLOSE, Beams, Readin
                      classify_readings, count_kinds, make_beams)
 from ._fusion import (FREE_COST, LETHAL, NO_INFORMATION, FusionParams, FusionState, MergedMap, Observation, StepInfo, beams_from_mounts,
                       fusion_params, init_state, make_observation, merge, merged, merged_jit,
-                      neighbour_filter, run, step, step_jit)
+                      neighbour_filter, run, step, step_jit, step_many)
 from ._grid import (Grid, cell_centres, flat_index, grid_2d, make_grid, recentre, recentre_on,
                     shift_cells, world_to_cell)
 from ._models import (ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel,

@@ -27,7 +27,8 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, count_kinds
 from ._grid import Grid, grid_2d, recentre_on
 from ._models import ForouherGaussian, SensorModel
-from ._update import GATE_A, GATE_B, GATE_C, GATE_NONE, UpdateConfig, expit, fused_update, logit, make_config
+from ._update import (GATE_A, GATE_B, GATE_C, GATE_NONE, UpdateConfig, expit, fused_update, fused_update_many,
+                      logit, make_config)
 
 LETHAL, FREE_COST, NO_INFORMATION = 254, 0, 255
 
@@ -115,8 +116,9 @@ def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: 
     """Build :class:`FusionParams` with the paper's defaults (SRF08, 0.03 m, OctoMap clamps).
 
     ``buckets`` windows of growing reach let short echoes use small windows (see
-    :func:`jaxfusion.cone_windows`); under ``vmap`` over logs (replay) every bucket's branch
-    runs, so replay of many logs does best with ``buckets=1``.
+    :func:`jaxfusion.cone_windows`).  Replay steps many logs with :func:`step_many`, whose one
+    batch of beams keeps the window choice a real conditional; under a ``vmap`` over logs
+    every window's branch would run for every chunk.
 
     Raises:
         ValueError: naming the argument for a threshold outside (0, 1) or bad update settings.
@@ -263,22 +265,28 @@ class StepInfo(eqx.Module):
     camera: cam.CameraCounts
 
 
-def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
-    """One pure time step of the fusion pipeline (see the module docs for the stages)."""
+def _move(params: FusionParams, state: FusionState, robot) -> FusionState:
+    """Stage 1 of :func:`step`: the rolling window follows the robot (``robot``: ``(3,)``)."""
+    if not params.rolling:
+        return state
     grid = state.grid
-    L, seen, vox = state.us_logodds, state.us_observed, state.voxels
-    if params.rolling:
-        l0 = logit(params.update.prior)
-        new_grid, L = recentre_on(grid, L, obs.robot[:2], l0)
-        _, seen = recentre_on(grid, seen, obs.robot[:2], False)
-        if params.use_camera:  # without a camera the voxel layer stays empty: no need to move it
-            _, vox = recentre_on(grid, vox, obs.robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
-        grid = new_grid
+    l0 = logit(params.update.prior)
+    new_grid, L = recentre_on(grid, state.us_logodds, robot[:2], l0)
+    _, seen = recentre_on(grid, state.us_observed, robot[:2], False)
+    vox = state.voxels
+    if params.use_camera:  # without a camera the voxel layer stays empty: no need to move it
+        _, vox = recentre_on(grid, vox, robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
+    return FusionState(grid=new_grid, us_logodds=L, us_observed=seen, voxels=vox)
 
+
+def _see(params: FusionParams, state: FusionState, obs: Observation):
+    """Stage 2 of :func:`step`: integrate the camera frame.  Returns the voxels, the camera
+    counts, the camera-occupied mask the gate uses (or None) and the beams to integrate."""
+    vox = state.voxels
     zero_counts = cam.CameraCounts(*(jnp.zeros((), jnp.int32),) * 4)
     if params.use_camera:
         def with_frame(v):
-            return cam.update_kernel(v, grid, obs.cloud, obs.cloud_mask, obs.camera_pose, params.voxels)
+            return cam.update_kernel(v, state.grid, obs.cloud, obs.cloud_mask, obs.camera_pose, params.voxels)
 
         vox, ccounts = jax.lax.cond(obs.has_frame, with_frame, lambda v: (v, zero_counts), vox)
         layer = cam.camera_layer_kernel(vox, params.voxels)
@@ -290,10 +298,34 @@ def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[Fu
     if not params.use_ultrasound:
         beams = eqx.tree_at(lambda b: b.range, beams, jnp.full_like(beams.range, jnp.nan))
     cam_occ = (layer == cam.OCCUPIED) if (params.gate and layer is not None) else None
-    L_new, kind, gate = fused_update(params.update, grid, params.model, beams, L, cam_occ, chunk=params.chunk)
-    seen = seen | (L_new != L)
+    return vox, ccounts, cam_occ, beams
+
+
+def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
+    """One pure time step of the fusion pipeline (see the module docs for the stages)."""
+    state = _move(params, state, obs.robot)
+    vox, ccounts, cam_occ, beams = _see(params, state, obs)
+    L = state.us_logodds
+    L_new, kind, gate = fused_update(params.update, state.grid, params.model, beams, L, cam_occ,
+                                     chunk=params.chunk)
+    seen = state.us_observed | (L_new != L)
     info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts)
-    return FusionState(grid=grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
+    return FusionState(grid=state.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
+
+
+def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
+    """:func:`step` of ``N`` runs at once (leaves of ``states`` and ``obs`` with a leading
+    ``N`` axis): the per-run stages under ``vmap``, the ultrasound update of all runs' beams as
+    one batch (:func:`jaxfusion._update.fused_update_many`).  Each run's result equals
+    :func:`step` on it alone; this is what :func:`jaxfusion.replay` scans over time."""
+    states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
+    vox, ccounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
+    L = states.us_logodds
+    L_new, kind, gate = fused_update_many(params.update, states.grid, params.model, beams, L, cam_occ,
+                                          chunk=params.chunk)
+    seen = states.us_observed | (L_new != L)
+    info = StepInfo(counts=jax.vmap(count_kinds)(kind), gate=gate, camera=ccounts)
+    return FusionState(grid=states.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
 
 
 def merged(params: FusionParams, state: FusionState) -> MergedMap:
@@ -318,5 +350,5 @@ step_jit = eqx.filter_jit(step)
 merged_jit = eqx.filter_jit(merged)
 
 __all__ = ["neighbour_filter", "MergedMap", "merge", "FusionParams", "fusion_params", "FusionState",
-           "init_state", "Observation", "make_observation", "beams_from_mounts", "StepInfo", "step", "merged", "run", "step_jit", "merged_jit",
+           "init_state", "Observation", "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit", "merged_jit",
            "LETHAL", "FREE_COST", "NO_INFORMATION", "GATE_A", "GATE_B", "GATE_C", "GATE_NONE"]

@@ -14,6 +14,7 @@ Conventions (as ROS costmap_2d / nav_msgs/OccupancyGrid):
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
@@ -122,6 +123,8 @@ def shift_cells(data: Array, shift, fill) -> Array:
     """
     shift = jnp.asarray(shift, jnp.int32)
     nd = shift.shape[0]
+    if nd == 2:
+        return _shift_cells_2d(data, shift, fill)
     out = data
     for d in range(nd):  # static loop over axes (2 or 3), not over cells
         axis = data.ndim - 1 - d
@@ -134,6 +137,24 @@ def shift_cells(data: Array, shift, fill) -> Array:
         bshape[axis] = n
         out = jnp.where(ok.reshape(bshape), out, jnp.asarray(fill, out.dtype))
     return out
+
+
+def _shift_cells_2d(data: Array, shift, fill) -> Array:
+    """:func:`shift_cells` over the trailing ``(H, W)`` axes as one shift of the flattened
+    plane (a single contiguous dynamic slice of a padded copy) plus a column mask.  Rows moved
+    off the plane read the padding; columns that would wrap into a neighbouring row are masked.
+    Several times faster than two ``roll`` + mask passes, and under ``vmap`` it stays a
+    gather of whole planes rather than of single cells."""
+    H, W = data.shape[-2:]
+    lead = data.shape[:-2]
+    sx = jnp.clip(shift[0], -W, W)
+    sy = jnp.clip(shift[1], -H, H)
+    fill_v = jnp.asarray(fill, data.dtype)
+    flat = data.reshape(lead + (H * W,))
+    padded = jnp.pad(flat, [(0, 0)] * len(lead) + [(H * W + W, H * W + W)], constant_values=fill_v)
+    out = jax.lax.dynamic_slice_in_dim(padded, H * W + W + sy * W + sx, H * W, axis=-1).reshape(data.shape)
+    col = jnp.arange(W, dtype=jnp.int32) + sx
+    return jnp.where((col >= 0) & (col < W), out, fill_v)
 
 
 def recentre(grid: Grid, data: Array, new_origin, fill) -> tuple[Grid, Array]:

@@ -39,7 +39,7 @@ import numpy as np
 
 from . import _camera as cam
 from ._beams import Beams
-from ._fusion import FusionParams, FusionState, Observation, init_state, merged, step
+from ._fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
 from ._grid import Grid
 from ._timeline import build_timeline, observations_from_simlog
 
@@ -285,26 +285,41 @@ def _is_stacked(params: FusionParams) -> bool:
     return jnp.ndim(params.threshold) == 1
 
 
-def _scan_chunk(params: FusionParams, state: FusionState, obs: Observation):
+def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation):
+    """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``;
+    returns the states and ``(N, T, metrics)`` int32."""
+    obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
+
     def body(s, o):
-        s2, info = step(params, s, o)
+        s2, info = step_many(params, s, o)
         g = info.gate
-        m = jnp.stack([info.counts.hit, info.counts.no_echo, info.counts.too_close, info.counts.ignored,
-                       jnp.sum(g == 1), jnp.sum(g == 2), jnp.sum(g == 3), info.camera.n_valid,
-                       jnp.sum(s2.us_observed)]).astype(jnp.int32)
+        c = info.counts
+        m = jnp.stack([c.hit, c.no_echo, c.too_close, c.ignored, jnp.sum(g == 1, axis=-1),
+                       jnp.sum(g == 2, axis=-1), jnp.sum(g == 3, axis=-1), info.camera.n_valid,
+                       jnp.sum(s2.us_observed, axis=(-2, -1))], axis=-1).astype(jnp.int32)
         return s2, m
 
-    return jax.lax.scan(body, state, obs)
+    states, m = jax.lax.scan(body, states, obs_t)
+    return states, jnp.swapaxes(m, 0, 1)
 
 
 METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "gate_C", "camera_points",
                 "observed_cells")
 
 
-# logs outer, configurations inner: states (N, C, ...), observations (N, T, ...); built once
-# at import so that every replay reuses the compilations of earlier ones with the same shapes
-_RUN_SINGLE = eqx.filter_jit(jax.vmap(jax.vmap(_scan_chunk, in_axes=(None, 0, None)), in_axes=(None, 0, 0)))
-_RUN_SWEEP = eqx.filter_jit(jax.vmap(jax.vmap(_scan_chunk, in_axes=(0, 0, None)), in_axes=(None, 0, 0)))
+# states (N, C, ...), observations (N, T, ...): ``vmap`` over configurations (axis 1), the
+# logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
+# window choice stays a real conditional); built once at import so that every replay reuses
+# the compilations of earlier ones with the same shapes
+def _scan_single(params: FusionParams, states: FusionState, obs: Observation):
+    # one configuration: drop the C axis rather than vmap over it (a size-1 vmap still turns
+    # every dynamic slice into a gather)
+    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs)
+    return jax.tree_util.tree_map(lambda a: a[:, None], s), m[:, None]
+
+
+_RUN_SINGLE = eqx.filter_jit(_scan_single)
+_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None), out_axes=(1, 1)))
 
 
 def _runner(params: FusionParams, stacked: bool):

@@ -229,37 +229,75 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
         case (``GATE_C`` for every marking beam when there is no camera layer), both in the
         beams' original order.
     """
+    one = lambda a: a[None]  # noqa: E731
+    grids = Grid(origin=grid.origin[None], resolution=grid.resolution, shape=grid.shape)
+    L, kind, gate = fused_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
+                                      None if camera_occupied is None else camera_occupied[None], chunk=chunk)
+    return L[0], kind[0], gate[0]
+
+
+def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
+                      logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
+                      chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
+    """:func:`fused_update` of ``N`` maps at once, one batch of ``B`` beams each.
+
+    Args:
+        grids: the maps' grids: one static shape and resolution, ``(N, 2)`` origins (m).
+        beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
+        logodds: ``(N, H, W)`` maps; camera_occupied: ``(N, H, W)`` camera layers or None.
+
+    All ``N * B`` beams are sorted by reach (stably) and run through one scan over chunks, so
+    each chunk picks its window with a real ``lax.switch`` (under ``vmap`` over maps every
+    window would run for every chunk).  Each beam is rasterised in its own map's frame and
+    added into its map's rows of one stacked run buffer.  A map's beams keep their relative
+    order and a cell's geometry is bit-identical in every window of a set, so every map gets
+    exactly the sums it would get alone.
+
+    Returns:
+        ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
+    """
     windows = config.windows
     big = windows[-1]
-    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
-    res = grid.resolution
+    N, B = beams.range.shape
+    H, W = grid_shape = grids.shape
+    res = grids.resolution
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((N * B,) + a.shape[2:]), beams)
+    map_of = jnp.repeat(jnp.arange(N, dtype=jnp.int32), B)
+    kind, R = classify_readings(flat.range, flat.min_range, flat.max_range)
     band = model.band(R, res)
-    prep = jax.vmap(lambda x, y, yaw, fov, R, band, kind, rmax: prepare(
-        big, grid, x, y, yaw, fov / 2, R, band, kind, rmax))(
-        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range)
-    B = beams.range.shape[0]
-    C = max(1, min(chunk, B))
-    n_chunks = -(-B // C)
-    pad = n_chunks * C - B
-    order = jnp.argsort(prep.reach) if len(windows) > 1 else jnp.arange(B)
+    origin = grids.origin[map_of]
+
+    def prep_one(org, x, y, yaw, fov, R, band, kind, rmax):
+        g = Grid(origin=org, resolution=res, shape=grid_shape)
+        return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
+
+    prep = jax.vmap(prep_one)(origin, flat.x, flat.y, flat.yaw, flat.fov, R, band, kind, flat.max_range)
+    grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
+    n = N * B
+    C = max(1, min(chunk, n))
+    n_chunks = -(-n // C)
+    pad = n_chunks * C - n
+    order = jnp.argsort(prep.reach, stable=True) if len(windows) > 1 else jnp.arange(n)
 
     def chunked(a):
         a = a[order]
         a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
         return a.reshape((n_chunks, C) + a.shape[1:])
 
+    rows_n, width = run_buffer_shape(grid, big)
     # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
-    xs = (jax.tree_util.tree_map(chunked, prep), chunked(beams.confidence), chunked(jnp.ones(B, bool)),
-          jnp.arange(n_chunks, dtype=jnp.int32))
+    xs = (jax.tree_util.tree_map(chunked, prep), chunked(flat.confidence), chunked(jnp.ones(n, bool)),
+          chunked(map_of * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None
     if camera_occupied is not None:
-        cam_buf = run_buffer(grid, big, camera_occupied, False)
+        cam_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(camera_occupied).reshape(N * rows_n, width)
 
     def branch(window):
-        def go(buf, pp, conf, real):
+        def go(buf, pp, conf, real, row0):
             ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
+            row = ras.row + row0[:, None]
             marking = ras.cone == MARKING
             clearing = ras.cone == CLEARING
             p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
@@ -268,11 +306,11 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
             if cam_buf is None:
                 case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
             else:
-                cam = gather_runs(cam_buf, window, ras.row, ras.start)
+                cam = gather_runs(cam_buf, window, row, ras.start)
                 case = gate_cases(marking, clearing, cam, marks)
                 delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
             delta = jnp.where(real[:, None, None], delta, 0.0)
-            return add_runs(buf, window, ras.row, ras.start, delta), case
+            return add_runs(buf, window, row, ras.start, delta), case
         return go
 
     branches = [branch(w) for w in windows]
@@ -282,23 +320,23 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
         branches = branches * 2
 
     def body(buf, x):
-        pp, conf, real, ci = x
+        pp, conf, real, row0, ci = x
         if len(windows) == 1:
             # an index that is never batched (the chunk counter) but not a constant either, so
             # the conditional stays a real one under vmap and is not folded away
             which = (ci < 0).astype(jnp.int32)
         else:
             which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
-        return jax.lax.switch(which, branches, buf, pp, conf, real)
+        return jax.lax.switch(which, branches, buf, pp, conf, real, row0)
 
-    buf0 = jnp.zeros(run_buffer_shape(grid, big), jnp.float32)
+    buf0 = jnp.zeros((N * rows_n, width), jnp.float32)
     buf, cases = jax.lax.scan(body, buf0, xs)
-    out = jnp.clip(logodds + crop_runs(grid, big, buf), config.clamp_min, config.clamp_max)
-    cases = jnp.zeros(B, jnp.int32).at[order].set(cases.reshape(-1)[:B])
-    return out, kind, cases
+    acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
+    out = jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+    cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])
+    return out, kind.reshape(N, B), cases.reshape(N, B)
 
 
-@eqx.filter_jit
 def _integrate(config, grid, model, beams, logodds, sequential: bool):
     if sequential:
         upd = beam_updates(config, grid, model, beams)
@@ -344,6 +382,6 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
 
 
 __all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
-           "gated_delta", "gate_cases", "fused_update", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
+           "gated_delta", "gate_cases", "fused_update", "fused_update_many", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
            "GATE_NAMES", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
            "empty_logodds"]

@@ -226,3 +226,29 @@ def test_make_observation_rejects_bad_input(kwargs, match):
 def test_fusion_params_rejects_bad_threshold():
     with pytest.raises(ValueError, match=r"threshold must be a probability in \(0, 1\)"):
         jf.fusion_params(threshold=1.5)
+
+
+def test_step_many_equals_stepping_each_run_alone():
+    """Two runs stepped together (their beams as one batch) end where each ends alone."""
+    from jaxfusion.sim.scenarios import run_scenario
+    from jaxfusion._timeline import observations_from_simlog
+
+    params = jf.fusion_params()
+    runs = []
+    for seed in (0, 1):
+        obs, _ = observations_from_simlog(run_scenario("scenario2", seed, duration=1.0), dt=0.1)
+        runs.append(obs)
+    T = min(int(o.robot.shape[0]) for o in runs)
+    runs = [jax.tree_util.tree_map(lambda a: a[:T], o) for o in runs]
+    states = [jf.init_state(params, centre=tuple(np.asarray(o.robot[0, :2]))) for o in runs]
+    alone = [jf.run(params, s, o)[0] for s, o in zip(states, runs)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    step_many = jax.jit(lambda s, o: jf.step_many(params, s, o))
+    st = stack(states)
+    obs = stack(runs)
+    for t in range(T):
+        st, info = step_many(st, jax.tree_util.tree_map(lambda a: a[:, t], obs))
+    for n in range(2):
+        np.testing.assert_array_equal(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds))
+        np.testing.assert_array_equal(np.asarray(st.voxels[n]), np.asarray(alone[n].voxels))
+        np.testing.assert_array_equal(np.asarray(st.grid.origin[n]), np.asarray(alone[n].grid.origin))

@@ -79,3 +79,24 @@ def test_shift_cells_handles_leading_axes_and_3d():
 def test_make_grid_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
         jf.make_grid(**kwargs)
+
+
+@pytest.mark.parametrize("shift", [(0, 0), (3, -2), (-7, 5), (11, 0), (0, -9), (12, 9), (-12, -9), (40, 1), (2, -30)])
+def test_shift_cells_2d_matches_a_cell_by_cell_reference(shift):
+    """The flat-plane shift equals moving every cell on its own, for shifts past the edges too
+    (with a leading channel axis, under jit and vmap)."""
+    rng = np.random.default_rng(5)
+    H, W = 9, 12
+    data = rng.integers(0, 200, (3, H, W)).astype(np.uint8)
+    want = np.full_like(data, 255)
+    for iy in range(H):
+        for ix in range(W):
+            oy, ox = iy + shift[1], ix + shift[0]
+            if 0 <= oy < H and 0 <= ox < W:
+                want[:, iy, ix] = data[:, oy, ox]
+    got = jax.jit(jf.shift_cells)(jnp.asarray(data), jnp.asarray(shift), jnp.uint8(255))
+    np.testing.assert_array_equal(np.asarray(got), want)
+    both = jax.vmap(jf.shift_cells, in_axes=(0, 0, None))(jnp.stack([data, data]), jnp.asarray([shift, (0, 0)]),
+                                                          jnp.uint8(255))
+    np.testing.assert_array_equal(np.asarray(both[0]), want)
+    np.testing.assert_array_equal(np.asarray(both[1]), data)

@@ -20,7 +20,8 @@ Fits never raise for a solver failure (``throw=False``): the result code says so
 from ._beam_mixture import (PARAM_NAMES, BeamMixture, RangeData, Segments, beam_mixture, expected_range,
                             fit_range_model, log_likelihood, pack, range_data, range_data_from_simlog,
                             segments_from_occupancy, segments_from_world, unpack)
-from ._inverse import InverseFit, OccupancyTable, fit_inverse_model, occupancy_table, predicted, target
+from ._inverse import (ANGLE_BOUND, FREE_SCALE_BOUND, PIN_FRACTION, InverseFit, OccupancyTable, fit_inverse_model,
+                       occupancy_table, predicted, target)
 from ._params_io import (FORMAT, MODEL_TYPES, VERSION, beam_fov, fusion_kwargs, load_params, model_from_params,
                          model_to_params, save_params, validate_params)
 from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, occupied_iou, pioneer_grid,
@@ -32,7 +33,8 @@ from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
 
 __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",
            "fit_range_model", "log_likelihood", "pack", "range_data", "range_data_from_simlog",
-           "segments_from_occupancy", "segments_from_world", "unpack", "InverseFit", "OccupancyTable",
+           "segments_from_occupancy", "segments_from_world", "unpack", "ANGLE_BOUND", "FREE_SCALE_BOUND",
+           "PIN_FRACTION", "InverseFit", "OccupancyTable",
            "fit_inverse_model", "occupancy_table", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
            "beam_fov", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",

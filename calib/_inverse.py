@@ -9,8 +9,13 @@ fits a model's parameters to those frequencies, taken as odds against the base r
 (``optimistix.least_squares``, Levenberg-Marquardt), each bin weighted by the square root of
 its cell count:
 
-* :class:`jaxfusion.ForouherGaussian`: ``amp_occ``, ``amp_free`` (in (0, 0.5) through a
-  logistic), ``sigma_r``, ``sigma_theta``, ``sigma_theta_free``, ``free_scale`` (logs);
+* :class:`jaxfusion.ForouherGaussian`: ``amp_occ``, ``amp_free`` in (0, 0.5), ``sigma_theta``
+  and ``sigma_theta_free`` in (0, :data:`ANGLE_BOUND` x the table's half opening angle) and
+  ``free_scale`` in (0, :data:`FREE_SCALE_BOUND`), each through a scaled logistic, and
+  ``sigma_r`` through a log.  The bounds are what makes this fit well posed: a Gaussian
+  much wider than the cone is flat across it, so once the data show no fall-off with bearing
+  (or with range on the clearing side) any larger width fits as well, and without a bound
+  the width runs off (to 7.8 rad on the simulated SRF08 run) with an undefined standard error;
 * :class:`jaxfusion.LeeSonarModel`: ``eps`` and the angular width ``W`` (rad, in (0, pi/2);
   ``a2 = (theta / W)^2``, the cone ends at ``W``);
 * :class:`jaxfusion.TextbookModel`: ``p_occ`` in (0.5, 1), ``p_free`` in (0, 0.5), the
@@ -20,25 +25,33 @@ The marking band and the cone's edge are hard steps in the models; in the fit th
 softened with logistic steps of width ``resolution / 2`` (band) and 1 deg (edge) so that
 band widths and ``W`` have gradients.  Outside the cone (``theta > W``) a model predicts the
 prior 0.5.  A fitted ``W`` is used for mapping as the beam's half opening angle.
+
+Standard errors are Gauss-Newton, ``s^2 (J^T J)^-1`` in the unconstrained parameters, taken to
+physical units by the delta method through each transform.  A bounded parameter that ends
+within :data:`PIN_FRACTION` of its interval from a bound is reported as pinned there
+(:attr:`FitResult.at_bound`, :meth:`FitResult.notes`): the data only say it is at least (at
+most) that value.  It is held at the bound for the covariance of the others, and its own
+standard error is NaN, since a symmetric error bar means nothing at a bound.
 """
 
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
-from jaxtyping import Array, Float
+from jaxtyping import Array, Float, Int
 
 from jaxfusion._beams import HIT, Beams, classify_readings
 from jaxfusion._grid import Grid
 from jaxfusion._models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
 from jaxfusion._raster import cone_window, rasterise
 
-from ._result import FitResult, result_code, safe_inverse
+from ._result import FitResult, delta_stderr, result_code, safe_inverse
 
 _SOFT_EDGE = math.radians(1.0)
 
@@ -144,58 +157,113 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
 
 _SIG = jax.nn.sigmoid
 _W_MAX = math.pi / 2
+#: upper bound of a Forouher angular width, in units of the table's half opening angle
+ANGLE_BOUND = 2.0
+#: upper bound of Forouher's ``free_scale`` (clearing width as a multiple of the reading)
+FREE_SCALE_BOUND = 4.0
+#: a fitted value within this fraction of its bounded interval from a bound is "at the bound"
+PIN_FRACTION = 0.01
+_START_FRACTION = 0.02
 
 
-def _w_to_u(half):
-    h = jnp.float32(half / _W_MAX)
-    return jnp.log(h) - jnp.log1p(-h)
+class _Spec(NamedTuple):
+    """How one model type is fitted: parameter names, units, ``(lower, upper)`` bounds (an
+    infinite upper bound means a log transform on ``(0, inf)``, a finite one
+    ``lower + (upper - lower) * sigmoid(u)``), a setter ``build(model, values, half) -> (model, W)``,
+    and whether the fit moves the cone's half-angle ``W``."""
+
+    names: tuple[str, ...]
+    units: tuple[str, ...]
+    bounds: tuple[tuple[float, float], ...]
+    build: Callable
+    uses_width: bool
 
 
-def _forouher_spec(m: ForouherGaussian, half):
-    names = ("amp_occ", "amp_free", "sigma_r", "sigma_theta", "sigma_theta_free", "free_scale")
-    units = ("", "", "m", "rad", "rad", "")
+def _to_u(spec: _Spec, values) -> Float[Array, " P"]:
+    """Unconstrained start from physical ``values`` (host floats).  Bounded values are moved
+    inside ``[lower + f (upper - lower), upper - f (upper - lower)]`` with ``f`` = 2 %: a start
+    at or beyond a bound has no gradient through the logistic, and a start is only a start.
 
-    def to_u(mm):
-        lg = lambda p: jnp.log(2 * p) - jnp.log1p(-2 * p)  # noqa: E731  (0, 0.5) -> R
-        return jnp.stack([lg(mm.amp_occ), lg(mm.amp_free), jnp.log(mm.sigma_r), jnp.log(mm.sigma_theta),
-                          jnp.log(mm.sigma_theta_free), jnp.log(mm.free_scale)])
-
-    def from_u(u):
-        model = eqx.tree_at(lambda q: (q.amp_occ, q.amp_free, q.sigma_r, q.sigma_theta, q.sigma_theta_free,
-                                       q.free_scale), m,
-                            (0.5 * _SIG(u[0]), 0.5 * _SIG(u[1]), jnp.exp(u[2]), jnp.exp(u[3]), jnp.exp(u[4]),
-                             jnp.exp(u[5])))
-        return model, jnp.float32(half), jnp.stack([model.amp_occ, model.amp_free, model.sigma_r,
-                                                    model.sigma_theta, model.sigma_theta_free, model.free_scale])
-    return names, units, to_u(m), from_u, False
-
-
-def _lee_spec(m: LeeSonarModel, half):
-    def from_u(u):
-        model = eqx.tree_at(lambda q: q.eps, m, jnp.exp(u[0]))
-        w = _W_MAX * _SIG(u[1])
-        return model, w, jnp.stack([model.eps, w])
-    return ("eps", "W"), ("m", "rad"), jnp.stack([jnp.log(m.eps), _w_to_u(half)]), from_u, True
+    Raises:
+        ValueError: naming the parameter when a log-transformed value is not positive.
+    """
+    u = []
+    for n, v, (lo, hi) in zip(spec.names, values, spec.bounds):
+        v = float(v)
+        if math.isinf(hi):
+            if not v > 0:
+                raise ValueError(f"model.{n} must be > 0 to start a fit, got {v!r}")
+            u.append(math.log(v))
+        else:
+            f = min(max((v - lo) / (hi - lo), _START_FRACTION), 1 - _START_FRACTION)
+            u.append(math.log(f) - math.log1p(-f))
+    return jnp.asarray(u, jnp.float32)
 
 
-def _textbook_spec(m: TextbookModel, half):
-    def from_u(u):
-        model = eqx.tree_at(lambda q: (q.p_occ, q.p_free, q.alpha), m,
-                            (0.5 + 0.5 * _SIG(u[0]), 0.5 * _SIG(u[1]), jnp.exp(u[2])))
-        w = _W_MAX * _SIG(u[3])
-        return model, w, jnp.stack([model.p_occ, model.p_free, model.alpha, w])
-    lg = lambda p: jnp.log(p) - jnp.log1p(-p)  # noqa: E731
-    u0 = jnp.stack([lg(2 * m.p_occ - 1), lg(2 * m.p_free), jnp.log(m.alpha), _w_to_u(half)])
-    return ("p_occ", "p_free", "alpha", "W"), ("", "", "m", "rad"), u0, from_u, True
+def _values(spec: _Spec, u) -> Float[Array, " P"]:
+    """Physical values of the unconstrained ``u`` ``(P,)`` (differentiable, elementwise)."""
+    out = []
+    for i, (lo, hi) in enumerate(spec.bounds):
+        out.append(jnp.exp(u[i]) if math.isinf(hi) else lo + (hi - lo) * _SIG(u[i]))
+    return jnp.stack(out)
 
 
-def _spec(model: SensorModel, half):
+def _at_bound(spec: _Spec, values) -> Int[Array, " P"]:
+    """``-1`` / ``+1`` where a bounded value lies within :data:`PIN_FRACTION` of its lower /
+    upper bound, else 0 (log-transformed values are never flagged)."""
+    flags = []
+    for i, (lo, hi) in enumerate(spec.bounds):
+        if math.isinf(hi):
+            flags.append(jnp.int8(0))
+            continue
+        f = (values[i] - lo) / (hi - lo)
+        flags.append(jnp.where(f > 1 - PIN_FRACTION, 1, jnp.where(f < PIN_FRACTION, -1, 0)).astype(jnp.int8))
+    return jnp.stack(flags)
+
+
+_FOROUHER = ("amp_occ", "amp_free", "sigma_r", "sigma_theta", "sigma_theta_free", "free_scale")
+
+
+def _forouher_build(m, v, half):
+    return eqx.tree_at(lambda q: tuple(getattr(q, n) for n in _FOROUHER), m, tuple(v[i] for i in range(6))), \
+        jnp.float32(half)
+
+
+def _lee_build(m, v, half):
+    return eqx.tree_at(lambda q: q.eps, m, v[0]), v[1]
+
+
+def _textbook_build(m, v, half):
+    return eqx.tree_at(lambda q: (q.p_occ, q.p_free, q.alpha), m, (v[0], v[1], v[2])), v[3]
+
+
+def _forouher_spec(half: float) -> _Spec:
+    wmax = ANGLE_BOUND * half
+    return _Spec(_FOROUHER, ("", "", "m", "rad", "rad", ""),
+                 ((0.0, 0.5), (0.0, 0.5), (0.0, math.inf), (0.0, wmax), (0.0, wmax), (0.0, FREE_SCALE_BOUND)),
+                 _forouher_build, False)
+
+
+def _lee_spec(half: float) -> _Spec:
+    return _Spec(("eps", "W"), ("m", "rad"), ((0.0, math.inf), (0.0, _W_MAX)), _lee_build, True)
+
+
+def _textbook_spec(half: float) -> _Spec:
+    return _Spec(("p_occ", "p_free", "alpha", "W"), ("", "", "m", "rad"),
+                 ((0.5, 1.0), (0.0, 0.5), (0.0, math.inf), (0.0, _W_MAX)), _textbook_build, True)
+
+
+def _spec(model: SensorModel, half: float) -> tuple[_Spec, Float[Array, " P"]]:
+    """The model's :class:`_Spec` and the unconstrained start from ``model`` (and ``half``)."""
     if isinstance(model, ForouherGaussian):
-        return _forouher_spec(model, half)
+        spec = _forouher_spec(half)
+        return spec, _to_u(spec, [float(getattr(model, n)) for n in _FOROUHER])
     if isinstance(model, LeeSonarModel):
-        return _lee_spec(model, half)
+        spec = _lee_spec(half)
+        return spec, _to_u(spec, [float(model.eps), half])
     if isinstance(model, TextbookModel):
-        return _textbook_spec(model, half)
+        spec = _textbook_spec(half)
+        return spec, _to_u(spec, [float(model.p_occ), float(model.p_free), float(model.alpha), half])
     raise ValueError(f"model must be a ForouherGaussian, LeeSonarModel or TextbookModel, got {type(model).__name__}")
 
 
@@ -235,29 +303,39 @@ def predicted(model: SensorModel, width, table: OccupancyTable, uses_width: bool
 
 
 @eqx.filter_jit
-def _fit(u0, table: OccupancyTable, from_u, uses_width, rtol, atol, max_steps):
+def _fit(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
     w = jnp.sqrt(table.count / jnp.maximum(jnp.mean(table.count), 1.0))
     goal = target(table)
 
+    def model_of(u):
+        u = jnp.where(frozen, u0, u)  # parameters pinned in an earlier round stay at their bound
+        return spec.build(start, _values(spec, u), table.half_angle)
+
     def resid(u, _):
-        model, width, _ = from_u(u)
-        return (w * (predicted(model, width, table, uses_width) - goal)).reshape(-1)
+        model, width = model_of(u)
+        return (w * (predicted(model, width, table, spec.uses_width) - goal)).reshape(-1)
 
     sol = optx.least_squares(resid, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u0, max_steps=max_steps,
                              throw=False)
-    u = sol.value
+    u = jnp.where(frozen, u0, sol.value)
+    vals = _values(spec, u)
+    pinned = _at_bound(spec, vals)
+    free = pinned == 0
     r = resid(u, None)
-    jac = jax.jacfwd(resid)(u, None)
+    # Gauss-Newton covariance of the parameters inside their bounds, with those at a bound held
+    # there (their columns are ~0 through the flat logistic and would make J^T J singular).
+    jac = jax.jacfwd(resid)(u, None) * free[None, :].astype(jnp.float32)
     n_eff = jnp.sum(table.count > 0)
-    dof = jnp.maximum(n_eff - u.shape[0], 1).astype(jnp.float32)
+    dof = jnp.maximum(n_eff - jnp.sum(free), 1).astype(jnp.float32)
     s2 = jnp.sum(jnp.square(r)) / dof
-    cov_u = safe_inverse(jac.T @ jac) * s2
-    phys = lambda v: from_u(v)[2]  # noqa: E731
-    jp = jax.jacfwd(phys)(u)
-    var = jnp.einsum("ij,jk,ik->i", jp, jnp.where(jnp.isfinite(cov_u), cov_u, 0.0), jp)
-    bad = jnp.einsum("ij,j->i", jnp.abs(jp), (~jnp.isfinite(jnp.diagonal(cov_u))).astype(jnp.float32)) > 0
-    se = jnp.where(bad, jnp.nan, jnp.sqrt(jnp.maximum(var, 0.0)))
-    return (u, phys(u), se, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32),
+    jtj = jac.T @ jac
+    scale = jnp.maximum(jnp.max(jnp.diagonal(jtj)), 1e-12)
+    cov_u = safe_inverse(jtj + jnp.diag((~free).astype(jnp.float32) * scale)) * s2
+    # delta method through the transform (elementwise: dp/du is diagonal)
+    dp = jnp.diagonal(jax.jacfwd(lambda v: _values(spec, v))(u))
+    se = delta_stderr(cov_u, dp)
+    se = jnp.where(free, se, jnp.nan)
+    return (u, vals, se, pinned, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32),
             0.5 * jnp.sum(jnp.square(r)), n_eff.astype(jnp.int32))
 
 
@@ -268,7 +346,7 @@ class InverseFit(eqx.Module):
         model: the model with the fitted parameters.
         width: the fitted half opening angle ``W`` (rad) for Lee and textbook models, the
             table's half-angle for Forouher's (not fitted).
-        fit: the :class:`FitResult`.
+        fit: the :class:`FitResult`, with the parameters' ``bounds`` and ``at_bound`` flags.
     """
 
     model: SensorModel
@@ -281,24 +359,40 @@ def fit_inverse_model(table: OccupancyTable, model: SensorModel, *, rounds: int 
     """Fit ``model``'s parameters to ``table`` by Levenberg-Marquardt (see the module docs).
 
     ``model`` is the starting point; its output limits (``p_min``, ``p_max``) and
-    ``band_sigmas`` stay fixed.  ``rounds`` restarts from the previous optimum (the band moves
-    with the parameters).  Never raises for a failed fit: see ``fit.result``.
+    ``band_sigmas`` stay fixed.  A bounded starting value within 2 % of its interval from a
+    bound (or beyond it) is moved to 2 % inside, where the logistic still has a gradient.
+    ``rounds`` restarts from the previous optimum (the band moves with the parameters);
+    each restart holds the parameters that the previous round left at a bound there (a value
+    creeping towards a bound through a flattening logistic would otherwise use up the step
+    limit), and while the last round ran out of steps and pinned a further parameter, one
+    more round is run (at most one per parameter).
+    Never raises for a failed fit: see ``fit.result``; parameters that end at a bound are
+    listed by ``fit.notes()``.
 
     Raises:
-        ValueError: for an unsupported model type or ``rounds < 1``.
+        ValueError: for an unsupported model type, ``rounds < 1``, or a non-positive start
+            for a log-transformed parameter (``sigma_r``, ``eps``, ``alpha``).
     """
     if not isinstance(table, OccupancyTable):
         raise ValueError(f"table must be an OccupancyTable, got {type(table).__name__}")
     if int(rounds) < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds!r}")
-    names, units, u, from_u, uses_width = _spec(model, table.half_angle)
+    spec, u = _spec(model, table.half_angle)
     steps_total = 0
-    for _ in range(int(rounds)):  # a few restarts
-        u, p, se, code, steps, loss, n = _fit(u, table, from_u, uses_width, float(rtol), float(atol), int(max_steps))
+    frozen = np.zeros(len(spec.names), bool)
+    for k in range(int(rounds) + len(spec.names)):  # restarts, then one per newly pinned parameter
+        u, p, se, pinned, code, steps, loss, n = _fit(u, jnp.asarray(frozen), model, table, spec, float(rtol),
+                                                      float(atol), int(max_steps))
         steps_total = steps_total + steps
-    fitted, width, _ = from_u(u)
-    fr = FitResult(names=names, units=units, params=p, stderr=se, result=code, steps=steps_total, loss=loss, n=n)
+        now = np.asarray(pinned) != 0
+        if k + 1 >= int(rounds) and (int(code) == 0 or np.array_equal(now, frozen)):
+            break
+        frozen = now
+    fitted, width = spec.build(model, p, table.half_angle)
+    fr = FitResult(names=spec.names, units=spec.units, params=p, stderr=se, result=code, steps=steps_total,
+                   loss=loss, n=n, bounds=spec.bounds, at_bound=pinned)
     return InverseFit(model=fitted, width=jnp.asarray(width, jnp.float32), fit=fr)
 
 
-__all__ = ["OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model"]
+__all__ = ["OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
+           "FREE_SCALE_BOUND", "PIN_FRACTION"]

@@ -7,6 +7,8 @@ sensor does not stop a batch.
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
@@ -50,6 +52,12 @@ class FitResult(eqx.Module):
         loss: ``(...)`` final objective (mean negative log-likelihood, or half the sum of
             squared residuals).
         n: ``(...)`` int32 number of observations used.
+        bounds: per parameter ``(lower, upper)`` in physical units for a fit in bounded
+            form (``-inf`` / ``inf`` where a side is open), or None when no parameter is bounded.
+        at_bound: ``(..., P)`` int8: ``-1`` where the fitted value sits at its lower bound,
+            ``+1`` at its upper bound, ``0`` inside; None when ``bounds`` is None.  A
+            parameter at a bound is not identified by the data beyond "at least (most) this":
+            its standard error is NaN and :meth:`notes` names it.
     """
 
     names: tuple[str, ...] = eqx.field(static=True)
@@ -60,6 +68,8 @@ class FitResult(eqx.Module):
     steps: Int[Array, "..."]
     loss: Float[Array, "..."]
     n: Int[Array, "..."]
+    bounds: tuple[tuple[float, float], ...] | None = eqx.field(static=True, default=None)
+    at_bound: Int[Array, "... P"] | None = None
 
     @property
     def ok(self) -> np.ndarray:
@@ -80,6 +90,30 @@ class FitResult(eqx.Module):
                 out.append(f"{result_name(c)}: {result_message(c)}")
         return out
 
+    def pinned(self, name: str) -> np.ndarray:
+        """Host int array: ``-1`` / ``+1`` where ``name`` sits at its lower / upper bound, else 0."""
+        i = self._index(name)
+        if self.at_bound is None:
+            return np.zeros(np.shape(np.asarray(self.params)[..., i]), np.int8)
+        return np.asarray(self.at_bound)[..., i]
+
+    def notes(self) -> list[str]:
+        """One line per fit naming every parameter at a bound (``""`` when none is), e.g.
+        ``"sigma_theta at its upper bound 0.611 rad"``."""
+        p = np.asarray(self.params)
+        flags = np.zeros(p.shape, np.int8) if self.at_bound is None else np.asarray(self.at_bound)
+        flags = flags.reshape(-1, p.shape[-1])
+        out = []
+        for row in flags:
+            parts = []
+            for i in np.nonzero(row)[0]:
+                lo, hi = self.bounds[i]
+                side, b = ("upper", hi) if row[i] > 0 else ("lower", lo)
+                unit = f" {self.units[i]}" if self.units[i] else ""
+                parts.append(f"{self.names[i]} at its {side} bound {b:.4g}{unit}")
+            out.append("; ".join(parts))
+        return out
+
     def value(self, name: str) -> np.ndarray:
         """Host array of the parameter called ``name`` (``(...)``)."""
         return np.asarray(self.params)[..., self._index(name)]
@@ -95,7 +129,8 @@ class FitResult(eqx.Module):
 
     def to_json(self) -> dict:
         """A JSON-ready dict: per parameter value and stderr (lists for a batch), result codes,
-        messages, steps, loss and counts."""
+        messages, steps, loss, counts and :meth:`notes` (with bounds and ``at_bound`` per parameter
+        for a bounded fit)."""
         p, e = np.asarray(self.params, np.float64), np.asarray(self.stderr, np.float64)
 
         def clean(a):
@@ -105,10 +140,17 @@ class FitResult(eqx.Module):
 
         params = {n: {"value": clean(p[..., i]), "stderr": clean(e[..., i]), "unit": u}
                   for i, (n, u) in enumerate(zip(self.names, self.units))}
+        if self.bounds is not None:
+            side = {-1: "lower", 0: None, 1: "upper"}
+            for i, n in enumerate(self.names):
+                lo, hi = self.bounds[i]
+                params[n]["bounds"] = [lo if math.isfinite(lo) else None, hi if math.isfinite(hi) else None]
+                fl = self.pinned(n)
+                params[n]["at_bound"] = [side[int(v)] for v in fl.ravel()] if fl.ndim else side[int(fl)]
         res = np.asarray(self.result)
         return {"params": params, "result": np.asarray(res).tolist(), "message": self.messages(),
                 "steps": np.asarray(self.steps).tolist(), "loss": clean(np.asarray(self.loss, np.float64)),
-                "n": np.asarray(self.n).tolist()}
+                "n": np.asarray(self.n).tolist(), "notes": self.notes()}
 
 
 def delta_stderr(cov_u, jac_diag):

@@ -6,7 +6,9 @@ What it does and prints:
    opening angle, range noise, range scale and bias, fits the beam-mixture range model of
    every sensor at once (BFGS) and prints true against fitted values with standard errors.
 2. Fits seed 000's inverse model (:class:`jaxfusion.ForouherGaussian`) to the empirical
-   occupancy frequencies of that run (Levenberg-Marquardt) and prints its parameters.
+   occupancy frequencies of that run (Levenberg-Marquardt, widths and amplitudes bounded) and
+   prints its parameters with their bounds; a parameter that ends at its bound is printed as
+   such (the data do not identify it) instead of with a standard error.
 3. Simulates 881L-like echo intensities over Table 2 bottoms and fits the absorption (dB/m)
    and reflection coefficients, printed beside the paper's 0.2 dB/m and Table 2.
 4. Maps seed 000's glass-pane scenarios 1 and 2 (ultrasound only, fixed grid) with the
@@ -76,9 +78,13 @@ def calibrate_inverse(log, fit):
     inv = calib.fit_inverse_model(table, jf.ForouherGaussian())
     print("\n== ForouherGaussian inverse model from empirical occupancy (LM) ==")
     default = jf.ForouherGaussian()
-    for n, v, e in zip(inv.fit.names, np.asarray(inv.fit.params), np.asarray(inv.fit.stderr)):
-        print(f"{n:<17} default {float(getattr(default, n)):8.4f}   fitted {_fmt(float(v), float(e))}")
+    for n, (lo, hi), v, e in zip(inv.fit.names, inv.fit.bounds, np.asarray(inv.fit.params), np.asarray(inv.fit.stderr)):
+        side = {1: "upper", -1: "lower"}.get(int(inv.fit.pinned(n)))
+        shown = f"{float(v):.4f} at its {side} bound (not identified)" if side else _fmt(float(v), float(e))
+        print(f"{n:<17} default {float(getattr(default, n)):8.4f}   bounds ({lo:g}, {hi:.4g})   fitted {shown}")
     print("solver:", inv.fit.messages()[0], f"({int(inv.fit.steps)} steps)")
+    if inv.fit.notes()[0]:
+        print("at a bound:", inv.fit.notes()[0])
     return inv, fov
 
 

@@ -4,6 +4,7 @@ import json
 import math
 import os
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -124,6 +125,72 @@ def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
     assert inv.fit.ok.all(), inv.fit.messages()
     assert 0.005 < float(inv.model.sigma_r) < 0.08
     jf.check_model(inv.model)
+    _check_bounded_fit(inv.fit, table.half_angle)
+
+
+def _check_bounded_fit(fit, half):
+    """Every value inside its bound, every error finite unless its parameter is flagged as
+    pinned, and every pinned parameter named in the notes."""
+    wmax = calib.ANGLE_BOUND * half
+    lims = {"amp_occ": 0.5, "amp_free": 0.5, "sigma_theta": wmax, "sigma_theta_free": wmax,
+            "free_scale": calib.FREE_SCALE_BOUND, "sigma_r": np.inf}
+    for name, hi in lims.items():
+        v = float(fit.value(name))
+        assert 0 < v <= hi * (1 + 1e-6), (name, v)
+        if fit.pinned(name) == 0:
+            assert np.isfinite(fit.error(name)) and fit.error(name) > 0, (name, fit.error(name))
+        else:
+            assert name in fit.notes()[0]
+    doc = fit.to_json()
+    assert doc["params"]["sigma_theta"]["bounds"] == [0.0, pytest.approx(wmax)]
+
+
+def _forouher_table(true, half, *, count=2000, base=0.1, seed=0):
+    """A table of Bernoulli draws whose occupancy odds follow ``true`` exactly: ``count``
+    cells per (d, theta) bin at R = 1 m, 0.03 m bins, occupied with the frequency whose
+    odds against ``base`` give the model's probability (the inverse of :func:`calib.target`)."""
+    res = 0.03
+    d = jnp.asarray(-0.9 + (np.arange(34) + 0.5) * res, jnp.float32)
+    th = jnp.asarray((np.arange(6) + 0.5) * half / 6, jnp.float32)
+    R = jnp.ones((34, 6), jnp.float32)
+    n = jnp.full((34, 6), float(count), jnp.float32)
+    empty = calib.OccupancyTable(d=d, theta=th, freq=jnp.zeros_like(R), count=n, R=R, base_rate=jnp.float32(base),
+                                 half_angle=half, resolution=res)
+    p = np.asarray(calib.predicted(true, jnp.float32(half), empty, False), np.float64)
+    logit = lambda x: np.log(x) - np.log1p(-x)  # noqa: E731
+    freq = 1 / (1 + np.exp(-(logit(p) + logit(base))))
+    k = np.random.default_rng(seed).binomial(count, freq)
+    return eqx.tree_at(lambda t: t.freq, empty, jnp.asarray(k / count, jnp.float32))
+
+
+def test_inverse_fit_recovers_in_range_forouher_widths_with_calibrated_errors():
+    half = math.radians(17.5)
+    true = jf.ForouherGaussian(amp_occ=0.3, amp_free=0.25, sigma_r=0.03, sigma_theta=0.15, sigma_theta_free=0.2,
+                               free_scale=0.7)
+    fit = calib.fit_inverse_model(_forouher_table(true, half, seed=5), jf.ForouherGaussian()).fit
+    assert fit.ok.all(), fit.messages()
+    assert fit.notes() == [""]  # nothing pinned
+    for name in fit.names:
+        t, v, e = float(getattr(true, name)), float(fit.value(name)), float(fit.error(name))
+        # 2000 draws per bin give 1-5 % errors (seeds 0-5 land within 2 sigma); 10 % and
+        # 4 sigma leave room without hiding a bias or a wrong error bar
+        assert abs(v / t - 1) < 0.10, (name, t, v)
+        assert np.isfinite(e) and abs(v - t) < 4 * e, (name, t, v, e)
+
+
+def test_inverse_fit_pins_a_width_the_data_cannot_see_at_its_bound():
+    half = math.radians(17.5)
+    flat = jf.ForouherGaussian(amp_occ=0.3, amp_free=0.25, sigma_r=0.03, sigma_theta=50.0, sigma_theta_free=0.2,
+                               free_scale=0.7)  # no fall-off with bearing on the marking side
+    fit = calib.fit_inverse_model(_forouher_table(flat, half, seed=1), jf.ForouherGaussian()).fit
+    assert fit.ok.all(), fit.messages()
+    assert fit.pinned("sigma_theta") == 1
+    assert float(fit.value("sigma_theta")) <= calib.ANGLE_BOUND * half * (1 + 1e-6)
+    assert np.isnan(fit.error("sigma_theta"))
+    assert "sigma_theta at its upper bound" in fit.notes()[0]
+    assert fit.to_json()["params"]["sigma_theta"]["at_bound"] == "upper"
+    _check_bounded_fit(fit, half)
+    assert abs(float(fit.value("sigma_r")) / 0.03 - 1) < 0.10  # the others are still recovered
 
 
 def test_json_round_trip(tmp_path):

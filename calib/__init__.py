@@ -24,8 +24,8 @@ from ._inverse import (ANGLE_BOUND, FREE_SCALE_BOUND, PIN_FRACTION, InverseFit, 
                        occupancy_table, predicted, target)
 from ._params_io import (FORMAT, MODEL_TYPES, VERSION, beam_fov, fusion_kwargs, load_params, model_from_params,
                          model_to_params, save_params, validate_params)
-from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, occupied_iou, pioneer_grid,
-                       read_pioneer, reference_map)
+from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, class_agreement, occupied_iou,
+                       pioneer_grid, read_pioneer, reference_map, udacity_reference_map)
 from ._result import FitResult, result_message, result_name
 from ._scenes import (SRF08_RING, EchoLog, calibration_route, calibration_world, echo_intensity_log,
                       srf08_calibration_log)
@@ -38,6 +38,6 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "fit_inverse_model", "occupancy_table", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
            "beam_fov", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
-           "pioneer_grid", "read_pioneer", "reference_map", "FitResult", "result_message", "result_name",
+           "pioneer_grid", "read_pioneer", "reference_map", "udacity_reference_map", "class_agreement", "FitResult", "result_message", "result_name",
            "SRF08_RING", "EchoLog", "calibration_route", "calibration_world", "echo_intensity_log",
            "srf08_calibration_log", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials"]

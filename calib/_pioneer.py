@@ -52,6 +52,7 @@ class PioneerLog:
         range: ``(T, 8)`` float64 readings (m; ``+inf`` no echo).
         raw_mm: ``(T, 8)`` int readings as logged (mm).
         bearing: ``(8,)`` float64 sensor bearings (rad).
+        raw_pose: ``(T, 3)`` int poses as logged (x mm, y mm, heading in 0.1 deg, 0..3599).
     """
 
     time: np.ndarray
@@ -59,6 +60,7 @@ class PioneerLog:
     range: np.ndarray
     raw_mm: np.ndarray
     bearing: np.ndarray
+    raw_pose: np.ndarray
 
     @property
     def n_readings(self) -> int:
@@ -72,11 +74,26 @@ class PioneerLog:
         return {"lines": int(self.time.size), "readings": self.n_readings, "echo": int(echo.sum()),
                 "no_echo": int(no.sum()), "out_of_range": int((~no & ~echo).sum())}
 
-    def beams(self, fov: float = BEAM_WIDTH_RAD, index=None) -> Beams:
+    def beams(self, fov: float = BEAM_WIDTH_RAD, index=None, *, no_echo: str = "clear") -> Beams:
         """All readings (line-major, sensor-minor) as :class:`jaxfusion.Beams` (sensors at the
-        robot's centre)."""
+        robot's centre).
+
+        Args:
+            fov: the cones' opening angle (rad).
+            index: an index or slice of lines (None: all).
+            no_echo: what a 5110 mm reading does: ``"clear"`` (``+inf``, REP-117: the cone is
+                cleared out to ``Zmax``) or ``"ignore"`` (NaN, skipped, as ROS
+                range_sensor_layer's ``clear_on_max_reading=False`` and Udacity's solution do).
+
+        Raises:
+            ValueError: for another ``no_echo``.
+        """
+        if no_echo not in ("clear", "ignore"):
+            raise ValueError(f"no_echo must be 'clear' or 'ignore', got {no_echo!r}")
         sel = slice(None) if index is None else index
         pose, rng = self.pose[sel], self.range[sel]
+        if no_echo == "ignore":
+            rng = np.where(np.isposinf(rng), np.nan, rng)
         t, n = rng.shape
         x = np.repeat(pose[:, 0], n)
         y = np.repeat(pose[:, 1], n)
@@ -128,12 +145,16 @@ def read_pioneer(folder) -> PioneerLog:
     yaw = np.radians(poses[:, 3] / 10.0)
     pose = np.stack([poses[:, 1] / 1000.0, poses[:, 2] / 1000.0, (yaw + np.pi) % (2 * np.pi) - np.pi], axis=-1)
     return PioneerLog(time=(meas[:, 0] - meas[0, 0]) / 1000.0, pose=pose, range=rng, raw_mm=raw,
-                      bearing=np.radians(np.asarray(BEARINGS_DEG)))
+                      bearing=np.radians(np.asarray(BEARINGS_DEG)), raw_pose=poses[:, 1:].copy())
 
 
 def pioneer_grid() -> Grid:
     """The reference map's grid in the world frame: origin (-6, -10) m, 0.1 m, 150 x 300."""
     return make_grid(GRID_ORIGIN, RESOLUTION_M, GRID_SHAPE)
+
+
+_PHASE_X = -0.75  # see reference_map
+_PHASE_Y = -0.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -152,8 +173,16 @@ class ReferenceMap:
 def reference_map(path) -> ReferenceMap:
     """Read ``Map_reference_output.png`` (a matplotlib figure) into cells.
 
-    The axes are located as the bounding box of the green ("unknown") pixels; each cell's
-    colour is sampled at its centre.
+    The axes are located as the bounding box of the green ("unknown") pixels (it ends at the
+    axes' spines).  The figure is not an image of cells but one dot marker per cell, centred
+    on the cell's integer index, on axes that run from 0 to 300 (150): the first column's
+    dots are half cut off by the spine, and each dot is partly painted over by the next one
+    drawn.  A cell's visible colour therefore lies before the middle of its 1/300 (1/150) of
+    the axes: it is sampled at ``(i - 0.75) / 300`` across and ``(j - 0.25) / 150`` up.  Those
+    phases were measured, not derived: sampling at the middle, ``(i + 0.5)``, reads every cell
+    one cell to the side in x and in y (occupied IoU 0.45 with :func:`udacity_reference_map`,
+    0.95 after a one-cell shift); over phases in quarter cells the chosen ones agree best with
+    that re-implementation (99.8 % of cells, occupied IoU 0.97).
 
     Raises:
         ValueError: naming the file when it is not an image with the expected colours.
@@ -173,9 +202,9 @@ def reference_map(path) -> ReferenceMap:
         raise ValueError(f"{p}: found no green (unknown) plot area")
     r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
     h, w = GRID_SHAPE
-    cx = np.clip((c0 + (np.arange(w) + 0.5) / w * (c1 - c0)).astype(int), 0, im.shape[1] - 1)
-    # plot row j (y index, 0 at the bottom) at pixel r1 - (j + 0.5) / h * (r1 - r0)
-    ry = np.clip((r1 - (np.arange(h) + 0.5) / h * (r1 - r0)).astype(int), 0, im.shape[0] - 1)
+    # cell i of plot column (j of plot row, 0 at the bottom) at pixel c0 + (i + PHASE_X) / w (c1 - c0)
+    cx = np.clip(np.round(c0 + (np.arange(w) + _PHASE_X) / w * (c1 - c0)).astype(int), 0, im.shape[1] - 1)
+    ry = np.clip(np.round(r1 - (np.arange(h) + _PHASE_Y) / h * (r1 - r0)).astype(int), 0, im.shape[0] - 1)
     px = im[ry[:, None], cx[None, :]]  # (h plot rows, w), plot row 0 at the bottom
     black = px.max(-1) < 60
     red = (px[..., 0] > 150) & (px[..., 1] < 80) & (px[..., 2] < 80)
@@ -204,5 +233,91 @@ def occupied_iou(a, b, *, max_shift: int = 0) -> tuple[float, tuple[int, int]]:
     return best, arg
 
 
+def udacity_reference_map(log: PioneerLog, *, theta_scale: float = math.pi / 1800.0, half_angle: float | None = None,
+                          no_echo: str = "ignore") -> tuple[ReferenceMap, np.ndarray]:
+    """A NumPy re-implementation of the rules by which Udacity's quiz solution drew
+    ``Map_reference_output.png``, on :func:`pioneer_grid`; it checks our reader and frames.
+
+    What that solution does, in our words:
+
+    * the map is 300 x 150 cells of 100 mm; cell ``(i, j)`` has its centre at
+      ``x = 100 i + 50 - 6000`` mm, ``y = 5000 - (100 j + 50)`` mm (so plot row ``j`` is our
+      grid row ``149 - j``);
+    * for every log line, every cell whose centre lies within ``Zmax`` = 5000 mm of the robot
+      gets the inverse model's log-odds added (prior 0, no clamping);
+    * the inverse model takes the cell's distance ``r`` and its bearing ``phi = atan2(dy, dx) -
+      theta`` relative to the heading ``theta`` (the logged 0.1 deg units taken to radians),
+      without wrapping ``phi`` into ``[-pi, pi]``, and picks the one sensor whose bearing is
+      nearest to ``phi`` (the first on a tie);
+    * it adds nothing when ``r > min(Zmax, Z + alpha / 2)`` (``alpha`` = 200 mm), or the
+      reading ``Z`` is above ``Zmax`` or below ``Zmin`` = 170 mm.  Its angular test compares
+      ``|phi - theta_k|`` with a beam width of 20 written in degrees against radians, so it
+      never rejects a cell: every cell belongs to its nearest bearing, with no cone edge;
+    * otherwise it adds ``+0.4`` when ``Z < Zmax`` and ``|r - Z| < alpha / 2``, and ``-0.4``
+      when ``r <= Z``.  A no-echo reading (5110 mm > ``Zmax``) therefore adds nothing at all:
+      it clears no cell;
+    * the plot is black where ``l > 0``, red where ``l < 0`` and green where ``l == 0``.
+
+    Args:
+        log: the log from :func:`read_pioneer` (its ``raw_mm`` readings are used).
+        theta_scale: radians per logged heading unit (default 0.1 deg; exposed to test the
+            frame, not to be changed).
+        half_angle: None for the reference's behaviour; a half opening angle (rad) adds the
+            angular limit it meant to have (``|phi - theta_k| <= half_angle``), to measure
+            what the nearest-bearing sectors contribute.
+        no_echo: ``"ignore"`` for the reference's behaviour; ``"clear"`` treats 5110 mm as a
+            reading at ``Zmax`` that clears out to it (REP-117 ``+inf``), to measure that rule.
+
+    Raises:
+        ValueError: for another ``no_echo``.
+
+    Returns:
+        ``(ReferenceMap, logodds)``: the classes and the ``(150, 300)`` float64 log-odds sums,
+        both in the world frame of :func:`pioneer_grid` (row ``k`` at ``y = -10 + 0.1 (k + 0.5)``).
+    """
+    if no_echo not in ("clear", "ignore"):
+        raise ValueError(f"no_echo must be 'clear' or 'ignore', got {no_echo!r}")
+    h, w = GRID_SHAPE
+    zmax, zmin, alpha = 1000 * MAX_RANGE_M, 1000 * MIN_RANGE_M, 1000 * THICKNESS_M
+    xs = 100.0 * np.arange(w) + 50 - 6000  # (W,) mm, plot column i
+    ys = 5000 - (100.0 * np.arange(h) + 50)  # (H,) mm, plot row j
+    cx, cy = np.meshgrid(xs, ys)  # (H, W) plot frame
+    bearing = np.radians(np.asarray(BEARINGS_DEG))
+    pose = np.asarray(log.raw_pose, np.float64)
+    lo = np.zeros((h, w))
+    raw = log.raw_mm.astype(np.float64)
+    if no_echo == "clear":
+        raw = np.where(log.raw_mm == NO_ECHO_MM, zmax, raw)
+    for (x, y, th), z in zip(pose, raw):  # a loop over the 413 lines (host)
+        dx, dy = cx - x, cy - y
+        r = np.hypot(dx, dy)
+        near = r <= zmax
+        phi = np.arctan2(dy, dx) - th * theta_scale
+        k = np.argmin(np.abs(phi[..., None] - bearing), axis=-1)  # first wins a tie
+        zk = z[k]
+        skip = (r > np.minimum(zmax, zk + alpha / 2)) | (zk > zmax) | (zk < zmin)
+        if half_angle is not None:
+            skip |= np.abs(phi - bearing[k]) > half_angle
+        occ = (zk < zmax) & (np.abs(r - zk) < alpha / 2)
+        free = ~occ & (r <= zk)
+        lo += np.where(near & ~skip, np.where(occ, 0.4, np.where(free, -0.4, 0.0)), 0.0)
+    lo = lo[::-1].copy()  # plot row j -> grid row 149 - j
+    return ReferenceMap(occupied=lo > 0, free=lo < 0, unknown=lo == 0), lo
+
+
+def class_agreement(a: ReferenceMap, b: ReferenceMap) -> dict[str, float]:
+    """IoU of each class (occupied, free, unknown) between two maps, and the fraction of all
+    cells whose class agrees."""
+    out = {}
+    for name in ("occupied", "free", "unknown"):
+        x, y = np.asarray(getattr(a, name), bool), np.asarray(getattr(b, name), bool)
+        union = np.sum(x | y)
+        out[name] = float(np.sum(x & y) / union) if union else 1.0
+    cls = lambda m: np.where(m.occupied, 1, np.where(m.free, -1, 0))  # noqa: E731
+    out["cells_agreeing"] = float(np.mean(cls(a) == cls(b)))
+    return out
+
+
 __all__ = ["BEARINGS_DEG", "NO_ECHO_MM", "MIN_RANGE_M", "MAX_RANGE_M", "BEAM_WIDTH_RAD", "THICKNESS_M",
-           "PioneerLog", "read_pioneer", "pioneer_grid", "ReferenceMap", "reference_map", "occupied_iou"]
+           "PioneerLog", "read_pioneer", "pioneer_grid", "ReferenceMap", "reference_map", "occupied_iou",
+           "udacity_reference_map", "class_agreement"]

@@ -93,7 +93,7 @@ def _raster_cells(window, grid, beams: Beams, band):
 
 
 def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, d_max: float = 0.2,
-                    n_theta: int = 6, chunk: int = 512) -> OccupancyTable:
+                    n_theta: int = 6, chunk: int = 512, mask=None) -> OccupancyTable:
     """Bin the cone cells of every echo in ``beams`` and count the occupied ones.
 
     Args:
@@ -105,6 +105,8 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
         d_min, d_max: range of ``r - R`` binned (m), in cells of the grid's resolution.
         n_theta: bearing bins over ``[0, half_angle]``.
         chunk: beams rasterised at a time (memory).
+        mask: optional ``(H, W)`` bool: only cells where it is True are binned (e.g. one half of
+            a map, to fit there and score on the other half).
 
     Raises:
         ValueError: for a mask of the wrong shape, mixed opening angles, or no echo.
@@ -123,6 +125,13 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
     window = cone_window(res, rmax, float(fov[0]), d_max)
     n_d = int(round((d_max - d_min) / res))
     flat_occ = np.concatenate([occ.reshape(-1), [False]])
+    if mask is None:
+        flat_use = np.ones(occ.size + 1, bool)
+    else:
+        m = np.asarray(mask, bool)
+        if m.shape != occ.shape:
+            raise ValueError(f"mask must have the grid's shape {grid.shape}, got {m.shape}")
+        flat_use = np.concatenate([m.reshape(-1), [False]])
     cnt = np.zeros((n_d, n_theta))
     hit = np.zeros((n_d, n_theta))
     rsum = np.zeros((n_d, n_theta))
@@ -134,7 +143,7 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
         d = r - R[:, None, None]
         i = np.floor((d - d_min) / res).astype(np.int64)
         j = np.minimum(np.floor(th / half * n_theta).astype(np.int64), n_theta - 1)
-        use &= (i >= 0) & (i < n_d) & (j >= 0)
+        use &= (i >= 0) & (i < n_d) & (j >= 0) & flat_use[np.minimum(flat, occ.size)]
         idx = (i * n_theta + j)[use]
         o = flat_occ[np.minimum(flat[use], occ.size)]
         cnt += np.bincount(idx, minlength=n_d * n_theta).reshape(n_d, n_theta)

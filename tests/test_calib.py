@@ -233,3 +233,20 @@ def test_save_refuses_invalid_params_and_keeps_the_old_file(tmp_path):
         calib.save_params(p, {"fov": 5.0})
     assert calib.load_params(p)["fov"] == 0.5
     assert sorted(os.listdir(tmp_path)) == ["cal.json"]
+
+
+def test_occupancy_table_counts_only_masked_cells_and_checks_the_mask_shape():
+    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=10.0, seed=2)
+    grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
+    p, us = log.us_pose_true, log.ultrasound
+    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
+                          fov=us.fov)
+    occ = ground_truth(log.world, grid).any
+    full = calib.occupancy_table(grid, occ, beams)
+    west = np.zeros(grid.shape, bool)
+    west[:, : grid.shape[1] // 2] = True
+    a = calib.occupancy_table(grid, occ, beams, mask=west)
+    b = calib.occupancy_table(grid, occ, beams, mask=~west)
+    np.testing.assert_allclose(np.asarray(a.count) + np.asarray(b.count), np.asarray(full.count))
+    with pytest.raises(ValueError, match="mask must have the grid's shape"):
+        calib.occupancy_table(grid, occ, beams, mask=west[:-1])

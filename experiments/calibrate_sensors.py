@@ -11,12 +11,18 @@ What it does and prints:
    such (the data do not identify it) instead of with a standard error.
 3. Simulates 881L-like echo intensities over Table 2 bottoms and fits the absorption (dB/m)
    and reflection coefficients, printed beside the paper's 0.2 dB/m and Table 2.
-4. Maps seed 000's glass-pane scenarios 1 and 2 (ultrasound only, fixed grid) with the
-   default and the calibrated inverse model and prints :func:`jaxfusion._metrics.map_metrics`.
-5. Maps the real 8-sonar Pioneer log (``../shared/data/pioneer-8-sonar``; skipped when absent)
-   with the default textbook model and with one calibrated against the reference map, and
-   prints the occupied-cell IoU with ``Map_reference_output.png`` (frames aligned by the
-   README's grid; also the best over shifts of up to 2 cells).
+4. Maps seed 000's glass-pane scenarios 1 and 2 the way ``experiments.glass_panes`` does
+   (ultrasound only and fused) with the default and the calibrated inverse model, prints the
+   metrics and, per scenario, PASS or FAIL under the stated rule :func:`no_worse` (a FAIL
+   names the broken conditions; it does not change the exit status, which is about fits).
+5. The real 8-sonar Pioneer log (``../shared/data/pioneer-8-sonar``; skipped when absent):
+   first Udacity's own rules re-implemented (:func:`calib.udacity_reference_map`) against
+   ``Map_reference_output.png`` (IoU of occupied, free and unknown cells: checks the reader
+   and the frames), and those rules with a 20 deg cone limit or with no-echo clearing (what
+   each difference from our mapping costs); then our library's maps (default textbook model;
+   no-echo readings ignored; calibrated against the reference map in-sample) and a held-out
+   score: fitted on the cells west of the median x of the reference's occupied cells and
+   scored on the east.
 
 Writes ``<out>/calibration.json`` (the file the mapping pipeline loads with
 :func:`calib.load_params` / :func:`calib.fusion_kwargs`).  Exits non-zero with the solver's
@@ -104,31 +110,74 @@ def calibrate_underwater(quick: bool):
     return fit
 
 
-def glass_pane(model_default, model_cal, fov_cal, quick: bool):
-    import jaxfusion as jf
-    from jaxfusion._metrics import ground_truth, map_metrics
-    from jaxfusion._timeline import observations_from_simlog
-    from jaxfusion.sim.scenarios import run_scenario
-    rows = {}
-    print("\n== glass-pane metrics, ultrasound only, fixed grid (default vs calibrated) ==")
+#: one grid cell of the glass-pane maps (m): a width error may grow by this much and still count as no worse
+WIDTH_TOLERANCE_M = 0.03
+#: detection fractions may drop by this much and still count as no worse (rounding only)
+DETECTION_TOLERANCE = 0.005
+
+
+def no_worse(default: dict, calibrated: dict) -> list[str]:
+    """The rule for "calibrated no worse" on one map kind of one scenario, as printed.
+
+    Calibrated is no worse when (1) the pane's detection and (2) the mean detection of the other
+    objects are not lower by more than :data:`DETECTION_TOLERANCE`, (3) the false-positive
+    cells are not more, and (4) the pane's width error ``|apparent - real|`` is not larger by
+    more than one cell (:data:`WIDTH_TOLERANCE_M`).
+
+    Args:
+        default, calibrated: :func:`experiments.glass_panes._summary` dicts of the two maps.
+
+    Returns:
+        One line per broken condition (empty: no worse).
+    """
+    bad = []
+    for key, what in (("pane_detection", "pane detection"), ("other_detection", "other-object detection")):
+        d, c = default[key], calibrated[key]
+        if np.isfinite(d) and (not np.isfinite(c) or c < d - DETECTION_TOLERANCE):
+            bad.append(f"{what} {c:.3f} < {d:.3f}")
+    if calibrated["false_positive_cells"] > default["false_positive_cells"]:
+        bad.append(f"false positives {calibrated['false_positive_cells']} > {default['false_positive_cells']}")
+    ed = abs(default["pane_width"] - default["pane_real_width"])
+    ec = abs(calibrated["pane_width"] - calibrated["pane_real_width"])
+    if not ec <= ed + WIDTH_TOLERANCE_M:
+        bad.append(f"pane width error {ec:.2f} m > {ed:.2f} m + {WIDTH_TOLERANCE_M:.2f}")
+    return bad
+
+
+def glass_pane(model_cal, quick: bool):
+    """Seed 000's scenarios 1 and 2 mapped as users run them (:func:`experiments.glass_panes.run_scenario_maps`:
+    0.1 s steps, 0.03 m fixed grid, filter threshold 0.9), ultrasound only and fused, with the
+    default :class:`ForouherGaussian` of :data:`experiments.glass_panes.SETTINGS` and with the
+    calibrated model; prints the metrics and a PASS/FAIL line per scenario under :func:`no_worse`."""
+    from experiments import glass_panes as G
+    kinds = ("ultrasound", "fused")
+    rows, verdict = {}, {}
+    print("\n== glass-pane metrics, experiments.glass_panes pipeline, seed 0 (default vs calibrated) ==")
+    print(f"rule 'no worse': pane and other-object detection not lower by more than {DETECTION_TOLERANCE}, "
+          f"false-positive cells not more, |pane width - real| not larger by more than one cell "
+          f"({WIDTH_TOLERANCE_M:.2f} m); every rule, both kinds")
+    print(f"{'scenario':<10} {'kind':<11} {'model':<11} {'pane det':>8} {'other det':>9} {'FP cells':>8} "
+          f"{'FP frac':>8} {'pane width':>10} {'real':>5}")
     for name in ("scenario1", "scenario2"):
-        log = run_scenario(name, seed=0, duration=None)
-        obs, _ = observations_from_simlog(log, dt=0.25, true_poses=True, use_camera=False)
-        for tag, model in (("default", model_default), ("calibrated", model_cal)):
-            params = jf.fusion_params(model=model, use_camera=False, rolling=False, max_fov=max(math.radians(40), fov_cal))
-            st = jf.init_state(params, size_m=6.6, centre=(3.0, 2.0))
-            st, _ = jf.run(params, st, obs)
-            mm = jf.merged_jit(params, st)
-            truth = ground_truth(log.world, st.grid)
-            met = map_metrics(np.asarray(mm.occupied), np.asarray(st.us_observed), truth, pane="pane")
-            rows[(name, tag)] = met
-            print(f"{name:<10} {tag:<10} pane detected {met['detection'].get('pane', float('nan')):.3f}  "
-                  f"pane width {met['pane_width']:.3f} m (real {met['pane_real_width']:.2f})  "
-                  f"false-positive fraction {met['false_positive_fraction']:.4f}  occupied {met['occupied_cells']}")
-    return rows
+        res = {tag: G.run_scenario_maps(name, 0, model=m, kinds=kinds)["summary"]
+               for tag, m in (("default", None), ("calibrated", model_cal))}
+        broken = []
+        for kind in kinds:
+            for tag in ("default", "calibrated"):
+                sm = res[tag][kind]
+                rows[f"{name}/{kind}/{tag}"] = sm
+                print(f"{name:<10} {kind:<11} {tag:<11} {sm['pane_detection']:>8.3f} {sm['other_detection']:>9.3f} "
+                      f"{sm['false_positive_cells']:>8d} {sm['false_positive_fraction']:>8.4f} "
+                      f"{sm['pane_width']:>10.2f} {sm['pane_real_width']:>5.2f}")
+            broken += [f"{kind}: {b}" for b in no_worse(res["default"][kind], res["calibrated"][kind])]
+        verdict[name] = {"pass": not broken, "broken": broken}
+        print(f"{name}: {'PASS' if not broken else 'FAIL'} calibrated no worse than default"
+              + ("" if not broken else " -- " + "; ".join(broken)))
+    return rows, verdict
 
 
 def pioneer(data_dir: pathlib.Path):
+    """Section 5: the real Pioneer log against Udacity's reference map (see the module docs)."""
     import jaxfusion as jf
     import calib
     folder = data_dir / "pioneer-8-sonar"
@@ -139,30 +188,77 @@ def pioneer(data_dir: pathlib.Path):
     ref = calib.reference_map(folder / "Map_reference_output.png")
     grid = calib.pioneer_grid()
     print(f"\n== Pioneer 8-sonar log: {log.counts()} ==")
+    r3 = lambda d: {k: round(v, 3) for k, v in d.items()}  # noqa: E731
+    out = {"reference_occupied": int(ref.occupied.sum())}
 
-    def build(model, fov):
+    udacity, _ = calib.udacity_reference_map(log)
+    out["reimplementation"] = calib.class_agreement(udacity, ref)
+    print("Udacity's rules re-implemented (NumPy) vs the PNG, IoU per class:", r3(out["reimplementation"]))
+    out["reference_rules_variants"] = {}
+    for tag, kw in (("with 20 deg cones", dict(half_angle=calib.BEAM_WIDTH_RAD / 2)),
+                    ("with no-echo clearing", dict(no_echo="clear"))):
+        m, _ = calib.udacity_reference_map(log, **kw)
+        out["reference_rules_variants"][tag] = calib.class_agreement(m, ref)
+        print(f"  the same rules {tag:<22} vs the PNG:", r3(out["reference_rules_variants"][tag]))
+
+    def build(model, fov, no_echo="clear"):
+        fov = min(fov, math.radians(170))
         cfg = jf.make_config(grid.resolution, calib._pioneer.MAX_RANGE_M, fov, model)
-        lo, _ = jf.integrate_sequential(cfg, grid, model, log.beams(fov), jf.empty_logodds(grid))
-        return np.asarray(lo) > 1e-6
+        lo, _ = jf.integrate_sequential(cfg, grid, model, log.beams(fov, no_echo=no_echo), jf.empty_logodds(grid))
+        lo = np.asarray(lo)
+        return calib.ReferenceMap(occupied=lo > 1e-6, free=lo < -1e-6, unknown=np.abs(lo) <= 1e-6)
 
-    out = {}
+    def fit(mask=None):
+        table = calib.occupancy_table(grid, ref.occupied, log.beams(calib.BEAM_WIDTH_RAD), d_min=-1.5, d_max=0.3,
+                                      n_theta=4, mask=mask)
+        return calib.fit_inverse_model(table, jf.TextbookModel(alpha=0.2))
+
+    def iou(m, half=None):
+        if half is None:
+            return calib.occupied_iou(m.occupied, ref.occupied)[0]
+        return calib.occupied_iou(m.occupied & half, ref.occupied & half)[0]
+
+    print("our library (jaxfusion.integrate_sequential, 20 deg cones, TextbookModel, occupied = log-odds > 0):")
     default = jf.TextbookModel()
-    beams = log.beams(calib.BEAM_WIDTH_RAD)
-    table = calib.occupancy_table(grid, ref.occupied, beams, d_min=-1.5, d_max=0.3, n_theta=4)
-    inv = calib.fit_inverse_model(table, jf.TextbookModel(alpha=0.2))
-    fov_cal = float(2 * inv.width)
-    for tag, model, fov in (("default", default, calib.BEAM_WIDTH_RAD), ("calibrated", inv.model, fov_cal)):
-        occ = build(model, min(fov, math.radians(170)))
-        iou0, _ = calib.occupied_iou(occ, ref.occupied)
-        iou, shift = calib.occupied_iou(occ, ref.occupied, max_shift=2)
-        out[tag] = {"iou": iou0, "iou_best_shift": iou, "shift_cells": shift, "occupied": int(occ.sum())}
-        print(f"{tag:<10} fov {math.degrees(fov):6.2f} deg  IoU {iou0:.3f}  (best {iou:.3f} at shift {shift})"
-              f"  occupied cells {int(occ.sum())} (reference {int(ref.occupied.sum())})")
-    print("calibrated textbook model:", ", ".join(f"{n} {_fmt(float(v), float(e), digits=3)}"
-                                                  for n, v, e in zip(inv.fit.names, np.asarray(inv.fit.params),
-                                                                     np.asarray(inv.fit.stderr))),
-          f"[{inv.fit.messages()[0]}]")
-    print("note: the calibrated model is fitted against the same reference map it is scored on (in-sample).")
+    maps = {"default": build(default, calib.BEAM_WIDTH_RAD),
+            "default, no-echo ignored (5110 -> NaN)": build(default, calib.BEAM_WIDTH_RAD, "ignore")}
+    inv = fit()
+    maps["calibrated in-sample"] = build(inv.model, float(2 * inv.width))
+    out["library"] = {}
+    for tag, m in maps.items():
+        out["library"][tag] = dict(calib.class_agreement(m, ref), occupied_cells=int(m.occupied.sum()))
+        print(f"  {tag:<40} IoU occupied {out['library'][tag]['occupied']:.3f}  free {out['library'][tag]['free']:.3f}"
+              f"  unknown {out['library'][tag]['unknown']:.3f}  occupied cells {int(m.occupied.sum())}")
+    print("  calibrated textbook model (in-sample):", ", ".join(
+        f"{n} {_fmt(float(v), float(e), digits=3)}" for n, v, e in zip(inv.fit.names, np.asarray(inv.fit.params),
+                                                                        np.asarray(inv.fit.stderr))),
+          f"[{inv.fit.messages()[0]}{'; ' + inv.fit.notes()[0] if inv.fit.notes()[0] else ''}]")
+
+    # out of sample: fit on the cells west of the median x of the reference's occupied cells, score east
+    xc = grid.origin[0] + (np.arange(grid.shape[1]) + 0.5) * grid.resolution
+    x_med = float(np.median(np.broadcast_to(xc, grid.shape)[ref.occupied]))
+    west = np.broadcast_to(xc < x_med, grid.shape)
+    east = ~west
+    inv_w = fit(west)
+    cal_w = build(inv_w.model, float(2 * inv_w.width))
+    held = {"split_x_m": x_med, "default_east": iou(maps["default"], east),
+            "calibrated_west_scored_east": iou(cal_w, east),
+            "calibrated_in_sample_east": iou(maps["calibrated in-sample"], east),
+            "fit_west": inv_w.fit.to_json()}
+    out["held_out"] = held
+    print(f"  held out: fitted on x < {x_med:.2f} m, occupied IoU on x >= {x_med:.2f} m: default "
+          f"{held['default_east']:.3f}, calibrated (west) {held['calibrated_west_scored_east']:.3f}, "
+          f"calibrated in-sample {held['calibrated_in_sample_east']:.3f}")
+    print(f"summary, occupied IoU vs the PNG: default {out['library']['default']['occupied']:.3f}, calibrated in-sample "
+          f"{out['library']['calibrated in-sample']['occupied']:.3f}, calibrated held-out (east half) "
+          f"{held['calibrated_west_scored_east']:.3f} (default there {held['default_east']:.3f}), "
+          f"re-implemented reference {out['reimplementation']['occupied']:.3f}")
+    print("why our maps differ: the reference gives every cell to its nearest bearing with no angular limit "
+          "(the side sensors' sectors reach behind the robot); adding a 20 deg limit to its own rules drops "
+          f"its occupied IoU to {out['reference_rules_variants']['with 20 deg cones']['occupied']:.3f}. "
+          "It also ignores no-echo readings, where REP-117 +inf clears the cone (its own rules with clearing: "
+          f"{out['reference_rules_variants']['with no-echo clearing']['occupied']:.3f}); and it sums +-0.4 without clamping, "
+          "while we clamp to [-2, 3.5].")
     out["fit"] = inv.fit.to_json()
     return out
 
@@ -182,7 +278,7 @@ def main(argv=None) -> int:
     ufit = calibrate_underwater(args.quick)
     failed = [(what, m) for what, f in (("range model", rfit), ("inverse model", inv.fit), ("underwater", ufit))
               for m in f.messages() if m != "successful"]
-    pane = glass_pane(jf.ForouherGaussian(), inv.model, fov, args.quick)
+    pane, pane_verdict = glass_pane(inv.model, args.quick)
     pio = pioneer(pathlib.Path(args.data))
 
     doc = {"inverse_model": calib.model_to_params(inv.model), "fov": fov,
@@ -191,7 +287,9 @@ def main(argv=None) -> int:
            "underwater": {"absorption_db_per_m": float(ufit.value("absorption_db_per_m")),
                           "reflection": {n[2:]: float(ufit.value(n)) for n in ufit.names[1:]}},
            "fits": {"range_model": rfit.to_json(), "inverse_model": inv.fit.to_json(), "underwater": ufit.to_json()},
-           "glass_pane": {f"{k[0]}/{k[1]}": v for k, v in pane.items()}, "pioneer": pio}
+           "glass_pane": {"metrics": pane, "no_worse": pane_verdict,
+                          "rule": {"detection_tolerance": DETECTION_TOLERANCE, "width_tolerance_m": WIDTH_TOLERANCE_M}},
+           "pioneer": pio}
     path = calib.save_params(pathlib.Path(args.out) / "calibration.json", doc)
     print(f"\nwrote {path}")
     if failed:

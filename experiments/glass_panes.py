@@ -64,7 +64,7 @@ SETTINGS = {
 }
 
 
-def kind_params(kind: str, settings: dict | None = None) -> jf.FusionParams:
+def kind_params(kind: str, settings: dict | None = None, model: jf.SensorModel | None = None) -> jf.FusionParams:
     """The :class:`FusionParams` of one map kind on a fixed (non-rolling) grid.
 
     One departure from :func:`jaxfusion.fusion_params`' defaults, measured on the seeded
@@ -78,14 +78,24 @@ def kind_params(kind: str, settings: dict | None = None) -> jf.FusionParams:
     keep their detection (scenario 1: 0.985 at 0.6, 0.955 at 0.9).  A narrower angular
     model or a thinner marking band cut the false positives too, but cost more of the panes.
 
+    Args:
+        kind: one of :data:`KINDS`.
+        settings: overrides of :data:`SETTINGS`.
+        model: the ultrasound inverse model; None builds :class:`ForouherGaussian` from the
+            settings' ``sigma_r`` and ``band_sigmas`` (a calibrated model, from
+            :func:`calib.fit_inverse_model` or :func:`calib.model_from_params`, replaces it).
+
     Raises:
-        ValueError: for an unknown kind.
+        ValueError: for an unknown kind or a model that is not a :class:`SensorModel`.
     """
     s = dict(SETTINGS, **(settings or {}))
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if model is not None and not isinstance(model, jf.SensorModel):
+        raise ValueError(f"model must be a SensorModel or None, got {type(model).__name__}")
     kw = {"camera": dict(use_ultrasound=False), "ultrasound": dict(use_camera=False), "fused": {}}[kind]
-    model = jf.ForouherGaussian(sigma_r=s["sigma_r"], band_sigmas=s["band_sigmas"])
+    if model is None:
+        model = jf.ForouherGaussian(sigma_r=s["sigma_r"], band_sigmas=s["band_sigmas"])
     vox = _camera.voxel_layer_params(min_obstacle_height=s["min_obstacle_height"])
     return jf.fusion_params(resolution=s["resolution"], rolling=False, model=model, voxels=vox,
                             threshold=s["threshold"], **kw)
@@ -151,13 +161,17 @@ def _summary(m: dict, pane: str | None) -> dict:
 
 
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
-                      figures_dir=None, verbose: bool = False) -> dict:
+                      figures_dir=None, verbose: bool = False, model: jf.SensorModel | None = None,
+                      kinds: tuple[str, ...] = KINDS) -> dict:
     """Map one scenario three ways; optionally record it and draw the figures.
 
     Args:
         name: a scenario of :data:`SCENARIO_NAMES`.
         seed: the simulator's seed.
         settings: overrides of :data:`SETTINGS`.
+        model: the ultrasound inverse model of every kind (see :func:`kind_params`).
+        kinds: the map kinds to build, a subset of :data:`KINDS` (figures are drawn for the
+            kinds built; a recording's gate cases and cones come with ``"fused"``).
         recording: a ``.rrd`` path to write (None: no recording).
         figures_dir: a folder for the PNG figures (None: none).
 
@@ -169,6 +183,9 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     from jaxfusion._record import MapRecorder
 
     t0 = time.perf_counter()
+    kinds = tuple(kinds)
+    if not kinds or any(k not in KINDS for k in kinds):
+        raise ValueError(f"kinds must be a non-empty subset of {KINDS}, got {kinds!r}")
     s = dict(SETTINGS, **(settings or {}))
     sc = get_scenario(name)
     log = run_scenario(name, seed)
@@ -183,8 +200,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     step_time = np.asarray(info.step_time)
     out = {"metrics": {}, "summary": {}, "maps": {}, "grid": grid, "truth": truth, "log": log, "files": []}
     try:
-        for kind in KINDS:
-            params = kind_params(kind, s)
+        for kind in kinds:
+            params = kind_params(kind, s, model)
             state = initial_state(params, grid)
             for end, state, infos in run_chunked(params, state, obs, every):
                 mm = jf.merged_jit(params, state)
@@ -220,7 +237,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         last = jax.tree_util.tree_map(lambda x: np.asarray(x[-1]), beams)
         r = _cone_radius(last)
         cones = [cone_polygon(*v) for v in zip(last.x, last.y, last.yaw, last.fov, r) if np.isfinite(v[-1])]
-        for kind in KINDS:
+        for kind in kinds:
             m = out["maps"][kind]
             sm = out["summary"][kind]
             title = (f"{name} (seed {seed}), {kind}: pane detection {sm['pane_detection']:.2f}, "

@@ -170,8 +170,9 @@ _W_MAX = math.pi / 2
 ANGLE_BOUND = 2.0
 #: upper bound of Forouher's ``free_scale`` (clearing width as a multiple of the reading)
 FREE_SCALE_BOUND = 4.0
-#: a fitted value within this fraction of its bounded interval from a bound is "at the bound"
-PIN_FRACTION = 0.01
+#: a fitted value within this fraction of its bounded interval from a bound is "at the bound": out there
+#: the logistic's slope is under a fifth of its peak, and on the simulated SRF08 run widths stalled at 97-99 %
+PIN_FRACTION = 0.05
 _START_FRACTION = 0.02
 
 

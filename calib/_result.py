@@ -110,7 +110,8 @@ class FitResult(eqx.Module):
                 lo, hi = self.bounds[i]
                 side, b = ("upper", hi) if row[i] > 0 else ("lower", lo)
                 unit = f" {self.units[i]}" if self.units[i] else ""
-                parts.append(f"{self.names[i]} at its {side} bound {b:.4g}{unit}")
+                v = float(p.reshape(-1, p.shape[-1])[len(out), i])
+                parts.append(f"{self.names[i]} at its {side} bound {b:.4g}{unit} (fitted {v:.4g})")
             out.append("; ".join(parts))
         return out
 

@@ -285,12 +285,16 @@ def _is_stacked(params: FusionParams) -> bool:
     return jnp.ndim(params.threshold) == 1
 
 
-def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation):
-    """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``;
-    returns the states and ``(N, T, metrics)`` int32."""
+def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid):
+    """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``,
+    ``n_valid`` ``(N,)`` int32 steps of each log in this chunk (the rest is padding); returns
+    the states and ``(N, T, metrics)`` int32.  A step that is padding for every log (the tail
+    of the last chunk) is skipped (a real ``lax.cond``): padding changes nothing, and would
+    otherwise cost as much as a full step."""
     obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
+    T = obs.robot.shape[1]
 
-    def body(s, o):
+    def live(s, o):
         s2, info = step_many(params, s, o)
         g = info.gate
         c = info.counts
@@ -299,7 +303,16 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation):
                        jnp.sum(s2.us_observed, axis=(-2, -1))], axis=-1).astype(jnp.int32)
         return s2, m
 
-    states, m = jax.lax.scan(body, states, obs_t)
+    def idle(s, o):
+        seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
+        zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
+        return s, jnp.concatenate([zeros, seen[..., None]], axis=-1)
+
+    def body(s, x):
+        o, t = x
+        return jax.lax.cond(jnp.any(t < n_valid), live, idle, s, o)
+
+    states, m = jax.lax.scan(body, states, (obs_t, jnp.arange(T, dtype=jnp.int32)))
     return states, jnp.swapaxes(m, 0, 1)
 
 
@@ -311,15 +324,15 @@ METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "g
 # logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
 # window choice stays a real conditional); built once at import so that every replay reuses
 # the compilations of earlier ones with the same shapes
-def _scan_single(params: FusionParams, states: FusionState, obs: Observation):
+def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid):
     # one configuration: drop the C axis rather than vmap over it (a size-1 vmap still turns
     # every dynamic slice into a gather)
-    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs)
+    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid)
     return jax.tree_util.tree_map(lambda a: a[:, None], s), m[:, None]
 
 
 _RUN_SINGLE = eqx.filter_jit(_scan_single)
-_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None), out_axes=(1, 1)))
+_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None, None), out_axes=(1, 1)))
 
 
 def _runner(params: FusionParams, stacked: bool):
@@ -439,7 +452,10 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         obs = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *chunk)
         if sharding is not None:
             obs = jax.device_put(obs, sharding)
-        states, m = run(params, states, obs)
+        n_valid = jnp.asarray([min(steps, max(0, s.n_steps - ci * steps)) for s in srcs], jnp.int32)
+        if sharding is not None:
+            n_valid = jax.device_put(n_valid, sharding)
+        states, m = run(params, states, obs, n_valid)
         m = np.asarray(m)  # (N, C, steps, metrics)
         metrics.append(m)
         if state_file is not None:

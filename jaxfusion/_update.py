@@ -236,6 +236,10 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
     return L[0], kind[0], gate[0]
 
 
+#: run buffers up to this size (bytes) are scattered into inside the window's conditional
+_SCATTER_IN_BRANCH_BYTES = 4 << 20
+
+
 def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
                       logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
                       chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
@@ -250,8 +254,10 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     each chunk picks its window with a real ``lax.switch`` (under ``vmap`` over maps every
     window would run for every chunk).  Each beam is rasterised in its own map's frame and
     added into its map's rows of one stacked run buffer.  A map's beams keep their relative
-    order and a cell's geometry is bit-identical in every window of a set, so every map gets
-    exactly the sums it would get alone.
+    order (a stable sort) and a cell's geometry is bit-identical in every window of a set, so
+    every map gets the sums it would get alone, the gate cases and reading kinds exactly and
+    the log-odds to float rounding (XLA may contract a window's per-cell arithmetic into
+    fused multiply-adds differently from another's: 1 ulp in a few cells, measured).
 
     Returns:
         ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
@@ -294,8 +300,17 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     if camera_occupied is not None:
         cam_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(camera_occupied).reshape(N * rows_n, width)
 
+    # where the scatter runs: inside each window's branch while the run buffer is small, after
+    # the conditional once it is large (XLA copies a conditional's large operands, and with
+    # many maps that copy dominated: 1.65 ms a chunk at 64 maps); the branches then return the
+    # largest window's shape, extra columns going to the map's dump row and extra cells of a
+    # run adding 0 past its end (inside the padding).  Measured (sonar replay, ms a step per
+    # map, outside / inside): 2 maps 1.81 / 1.72, 8 maps 1.16 / 1.24, 16 maps 0.89 / 1.21,
+    # 64 maps 1.0 / 3.3; one map, 1024 beams: 27k / 55k beams/s.
+    inside = N * rows_n * width * 4 <= _SCATTER_IN_BRANCH_BYTES
+
     def branch(window):
-        def go(buf, pp, conf, real, row0):
+        def cells_of(pp, conf, real, row0):
             ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
             row = ras.row + row0[:, None]
             marking = ras.cone == MARKING
@@ -310,8 +325,23 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
                 case = gate_cases(marking, clearing, cam, marks)
                 delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
             delta = jnp.where(real[:, None, None], delta, 0.0)
-            return add_runs(buf, window, row, ras.start, delta), case
-        return go
+            return row, ras.start, delta, case
+
+        def scatter_here(buf, pp, conf, real, row0):
+            row, start, delta, case = cells_of(pp, conf, real, row0)
+            return add_runs(buf, window, row, start, delta), case
+
+        def padded(pp, conf, real, row0):
+            row, start, delta, case = cells_of(pp, conf, real, row0)
+            du, dv = big.n_u - window.n_u, big.n_v - window.n_v
+            if du or dv:
+                delta = jnp.pad(delta, ((0, 0), (0, du), (0, dv)))
+                dump = (row0 + (rows_n - 1))[:, None]
+                row = jnp.concatenate([row, jnp.broadcast_to(dump, (row.shape[0], du))], axis=1)
+                start = jnp.pad(start, ((0, 0), (0, du)))
+            return row, start, delta, case
+
+        return scatter_here if inside else padded
 
     branches = [branch(w) for w in windows]
     if len(branches) == 1:
@@ -327,7 +357,10 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
             which = (ci < 0).astype(jnp.int32)
         else:
             which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
-        return jax.lax.switch(which, branches, buf, pp, conf, real, row0)
+        if inside:
+            return jax.lax.switch(which, branches, buf, pp, conf, real, row0)
+        row, start, delta, case = jax.lax.switch(which, branches, pp, conf, real, row0)
+        return add_runs(buf, big, row, start, delta), case
 
     buf0 = jnp.zeros((N * rows_n, width), jnp.float32)
     buf, cases = jax.lax.scan(body, buf0, xs)

@@ -370,6 +370,7 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     return out, kind.reshape(N, B), cases.reshape(N, B)
 
 
+@eqx.filter_jit
 def _integrate(config, grid, model, beams, logodds, sequential: bool):
     if sequential:
         upd = beam_updates(config, grid, model, beams)

@@ -111,12 +111,18 @@ def test_a_fit_out_of_steps_is_reported_not_raised():
     assert "max" in fit.messages()[0]
 
 
-def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
-    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=15.0, seed=2)
+def _calibration_run(duration: float):
+    """A seeded SRF08 calibration log, its room's grid and its readings as beams (true poses)."""
+    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=duration, seed=2)
     grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
     p, us = log.us_pose_true, log.ultrasound
     beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
                           fov=us.fov)
+    return log, grid, beams
+
+
+def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
+    log, grid, beams = _calibration_run(15.0)
     table = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.6, d_max=0.12)
     assert float(table.base_rate) < 0.2
     t = np.asarray(calib.target(table))
@@ -236,11 +242,7 @@ def test_save_refuses_invalid_params_and_keeps_the_old_file(tmp_path):
 
 
 def test_occupancy_table_counts_only_masked_cells_and_checks_the_mask_shape():
-    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=10.0, seed=2)
-    grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
-    p, us = log.us_pose_true, log.ultrasound
-    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
-                          fov=us.fov)
+    log, grid, beams = _calibration_run(10.0)
     occ = ground_truth(log.world, grid).any
     full = calib.occupancy_table(grid, occ, beams)
     west = np.zeros(grid.shape, bool)

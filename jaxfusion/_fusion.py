@@ -317,7 +317,8 @@ def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tu
     """:func:`step` of ``N`` runs at once (leaves of ``states`` and ``obs`` with a leading
     ``N`` axis): the per-run stages under ``vmap``, the ultrasound update of all runs' beams as
     one batch (:func:`jaxfusion._update.fused_update_many`).  Each run's result equals
-    :func:`step` on it alone; this is what :func:`jaxfusion.replay` scans over time."""
+    :func:`step` on it alone (gate cases exactly, log-odds to float rounding); this is what
+    :func:`jaxfusion.replay` scans over time."""
     states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
     vox, ccounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
     L = states.us_logodds

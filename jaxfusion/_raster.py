@@ -53,6 +53,8 @@ class ConeWindow(eqx.Module):
         pad_v: padding of the run buffer (cells, >= ``n_v``); windows of one
             :func:`cone_windows` set share the largest ``n_v`` as their padding so that they
             write into the same buffer.
+        own_start: a smaller window of a set, whose runs start where a cone of its own reach
+            enters each column rather than the largest window's (:func:`run_offset`).
     """
 
     resolution: float = eqx.field(static=True)
@@ -62,6 +64,7 @@ class ConeWindow(eqx.Module):
     n_u: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
     pad_v: int = eqx.field(static=True, default=0)
+    own_start: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.pad_v and self.pad_v < self.n_v:
@@ -157,14 +160,13 @@ def cone_windows(resolution: float, max_range: float, max_fov: float, max_band: 
     if full.max_half_angle > math.pi / 4 or buckets == 1:
         return (full,)
     res = full.resolution
-    rc = full.reach / res
     out = []
     for k in range(1, int(buckets)):
         reach_k = full.reach * k / buckets
-        span = _max_column_span(reach_k / res, full.max_half_angle, start_reach=rc)
+        span = _max_column_span(reach_k / res, full.max_half_angle)  # runs start at the own reach
         out.append(ConeWindow(resolution=res, reach=reach_k, max_half_angle=full.max_half_angle,
                               u_start=full.u_start, n_u=int(math.ceil(reach_k / res)) + 3,
-                              n_v=min(int(math.ceil(span)) + 3, full.n_v), pad_v=full.n_v))
+                              n_v=min(int(math.ceil(span)) + 3, full.n_v), pad_v=full.n_v, own_start=True))
     out.append(ConeWindow(resolution=res, reach=full.reach, max_half_angle=full.max_half_angle,
                           u_start=full.u_start, n_u=full.n_u, n_v=full.n_v, pad_v=full.n_v))
     return tuple(out)
@@ -296,6 +298,8 @@ class BeamPrep(eqx.Module):
     across0: Float[Array, "... U"]
     line: Int[Array, "... U"]
     line_ok: Array
+    du_cells: Float[Array, "... U"]
+    sv: Float[Array, "..."]
 
 
 def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
@@ -335,20 +339,36 @@ def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind
         k=k, flip=(k == 1) | (k == 2), cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
         R=R, band=band, clear_limit=clear_limit, marks=marks, clears=clears, reach=reach, col=col,
         j0=j0, du=du, dv0=dv0, along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
-        line=line.astype(jnp.int32), line_ok=line_ok)
+        line=line.astype(jnp.int32), line_ok=line_ok, du_cells=du_cells, sv=sv)
 
 
 def columns(pp: BeamPrep, n_u: int) -> BeamPrep:
     """The first ``n_u`` columns of a :class:`BeamPrep` (for a smaller window of a set)."""
     cut = lambda a: a[..., :n_u]  # noqa: E731
-    return eqx.tree_at(lambda p: (p.col, p.j0, p.du, p.dv0, p.along0, p.across0, p.line, p.line_ok), pp,
-                       tuple(cut(a) for a in (pp.col, pp.j0, pp.du, pp.dv0, pp.along0, pp.across0, pp.line,
-                                              pp.line_ok)))
+    return eqx.tree_at(lambda p: (p.col, p.j0, p.du, p.dv0, p.along0, p.across0, p.line, p.line_ok, p.du_cells),
+                       pp, tuple(cut(a) for a in (pp.col, pp.j0, pp.du, pp.dv0, pp.along0, pp.across0, pp.line,
+                                                  pp.line_ok, pp.du_cells)))
 
 
-def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
+def run_offset(window: ConeWindow, pp: BeamPrep) -> Int[Array, "... U"]:
+    """Cells (>= 0) by which each column's run in ``window`` starts after the prepared one.
+
+    :func:`prepare` starts a column's run where the largest window's cone enters it; a smaller
+    window of a set only holds beams reaching ``window.reach``, whose cone enters the column
+    no earlier than the disc of that radius does: ``j0_k = max(j0, floor(sv - chord_k - 0.5) -
+    1)``, the largest window's rule with its own reach.  The offset is an integer, so a cell's
+    geometry (formed from its integer distance to ``j0``) is the same in every window."""
+    rc = jnp.float32(window.reach / window.resolution)
+    chord = jnp.sqrt(jnp.maximum(rc * rc - pp.du_cells * pp.du_cells, 0.0))
+    j0k = jnp.floor(pp.sv[..., None] - chord - 0.5).astype(jnp.int32) - 1
+    return jnp.maximum(j0k - pp.j0, 0)
+
+
+def cells(window: ConeWindow, grid: Grid, pp: BeamPrep, off: Int[Array, " U"] | None = None) -> Raster:
     """Per-cell stage of :func:`rasterise` for one beam's :class:`BeamPrep` (its first
-    ``window.n_u`` columns are used)."""
+    ``window.n_u`` columns are used).  ``off``: the window's :func:`run_offset` when already
+    computed (computed here otherwise; batched callers compute it per beam beforehand, or XLA
+    fuses the per-column square root into the per-cell loop)."""
     if pp.col.shape[-1] != window.n_u:
         pp = columns(pp, window.n_u)
     H, W = grid.shape
@@ -358,8 +378,14 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
     # index (flip), cell t of a column sits at v index j0 + n_v - 1 - t
     # (the offset from j0 is formed as an integer, so a cell gets bit-identical geometry in
     # every window of a set and in either walking direction)
-    fwd = jnp.arange(n_v, dtype=jnp.float32)[None, :]
-    tf = jnp.where(pp.flip, jnp.float32(n_v - 1) - fwd, fwd) * res
+    # offset of each column's run from j0 (0 in the largest window, see :func:`run_offset`)
+    if not window.own_start:
+        off = jnp.zeros((window.n_u, 1), jnp.int32)
+    else:
+        off = (run_offset(window, pp) if off is None else off[:window.n_u])[:, None]
+    t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
+    o = off + jnp.where(pp.flip, n_v - 1 - t, t)  # v index - j0 of cell t
+    tf = o.astype(jnp.float32) * res
     dv = pp.dv0[:, None] + tf
     along = pp.along0[:, None] + tf * pp.sphi
     across = pp.across0[:, None] + tf * pp.cphi
@@ -374,8 +400,7 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
 
     # grid indices (only needed by consumers of ``flat`` / ``klass``; dropped under jit otherwise)
     k = pp.k
-    t = jnp.arange(n_v, dtype=jnp.int32)[None, :]
-    j = pp.j0[:, None] + jnp.where(pp.flip, n_v - 1 - t, t)
+    j = pp.j0[:, None] + o
     c = pp.col[:, None]
     ix = jnp.select([k == 0, k == 1, k == 2], [c, -j - 1, -c - 1], j)
     iy = jnp.select([k == 0, k == 1, k == 2], [j, c, -j - 1], -c - 1)
@@ -384,7 +409,8 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep) -> Raster:
     flat = jnp.where(cls > 0, iy * W + ix, H * W).astype(jnp.int32)
 
     # run addresses: the lowest grid index along the run, padded
-    first = jnp.where(pp.flip, -pp.j0 - n_v, pp.j0)
+    j0 = pp.j0 + off[:, 0]
+    first = jnp.where(pp.flip, -j0 - n_v, j0)
     run_len = jnp.where((k == 1) | (k == 3), W, H)
     pad = window.pad
     ok = pp.line_ok & (first >= -pad) & (first <= run_len)
@@ -470,6 +496,6 @@ def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
 
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
-           "rasterise", "add_runs", "crop_runs", "beam_limits", "bearing",
+           "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
            "IRRELEVANT", "CLEARING", "MARKING"]

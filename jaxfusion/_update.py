@@ -25,8 +25,8 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, cone_windows, crop_runs, gather_runs,
-                      prepare, rasterise, run_buffer, run_buffer_shape, scatter_runs)
+from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, columns, cone_windows, crop_runs, gather_runs,
+                      prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
 
 P_EPS = 1e-6
 
@@ -236,10 +236,6 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
     return L[0], kind[0], gate[0]
 
 
-#: run buffers up to this size (bytes) are scattered into inside the window's conditional
-_SCATTER_IN_BRANCH_BYTES = 4 << 20
-
-
 def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
                       logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
                       chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
@@ -278,6 +274,11 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
 
     prep = jax.vmap(prep_one)(origin, flat.x, flat.y, flat.yaw, flat.fov, R, band, kind, flat.max_range)
+    # each smaller window's run offsets, per beam here (inside a branch XLA would recompute
+    # them in the per-cell loop): (n, K, n_u) for the K windows that start at their own reach
+    own = [w for w in windows if w.own_start]
+    offs = (jax.vmap(lambda p: jnp.stack([jnp.pad(run_offset(w, columns(p, w.n_u)), (0, big.n_u - w.n_u))
+                                          for w in own]))(prep) if own else jnp.zeros((N * B, 0, big.n_u), jnp.int32))
     grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
     n = N * B
     C = max(1, min(chunk, n))
@@ -292,78 +293,63 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
 
     rows_n, width = run_buffer_shape(grid, big)
     # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
-    xs = (jax.tree_util.tree_map(chunked, prep), chunked(flat.confidence), chunked(jnp.ones(n, bool)),
-          chunked(map_of * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
+    xs = ((jax.tree_util.tree_map(chunked, prep), chunked(offs)), chunked(flat.confidence),
+          chunked(jnp.ones(n, bool)), chunked(map_of * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None
     if camera_occupied is not None:
         cam_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(camera_occupied).reshape(N * rows_n, width)
 
-    # where the scatter runs: inside each window's branch while the run buffer is small, after
-    # the conditional once it is large (XLA copies a conditional's large operands, and with
-    # many maps that copy dominated: 1.65 ms a chunk at 64 maps); the branches then return the
-    # largest window's shape, extra columns going to the map's dump row and extra cells of a
-    # run adding 0 past its end (inside the padding).  Measured (sonar replay, ms a step per
-    # map, outside / inside): 2 maps 1.81 / 1.72, 8 maps 1.16 / 1.24, 16 maps 0.89 / 1.21,
-    # 64 maps 1.0 / 3.3; one map, 1024 beams: 27k / 55k beams/s.
-    inside = N * rows_n * width * 4 <= _SCATTER_IN_BRANCH_BYTES
-
-    def branch(window):
-        def cells_of(pp, conf, real, row0):
-            ras = jax.vmap(lambda p: cells(window, grid, p))(pp)
-            row = ras.row + row0[:, None]
-            marking = ras.cone == MARKING
-            clearing = ras.cone == CLEARING
-            p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
-            delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
-            marks = pp.marks & real
-            if cam_buf is None:
-                case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
-            else:
-                cam = gather_runs(cam_buf, window, row, ras.start)
-                case = gate_cases(marking, clearing, cam, marks)
-                delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
-            delta = jnp.where(real[:, None, None], delta, 0.0)
-            return row, ras.start, delta, case
-
-        def scatter_here(buf, pp, conf, real, row0):
-            row, start, delta, case = cells_of(pp, conf, real, row0)
-            return add_runs(buf, window, row, start, delta), case
-
-        def padded(pp, conf, real, row0):
-            row, start, delta, case = cells_of(pp, conf, real, row0)
-            du, dv = big.n_u - window.n_u, big.n_v - window.n_v
-            if du or dv:
-                delta = jnp.pad(delta, ((0, 0), (0, du), (0, dv)))
-                dump = (row0 + (rows_n - 1))[:, None]
-                row = jnp.concatenate([row, jnp.broadcast_to(dump, (row.shape[0], du))], axis=1)
-                start = jnp.pad(start, ((0, 0), (0, du)))
-            return row, start, delta, case
-
-        return scatter_here if inside else padded
-
-    branches = [branch(w) for w in windows]
-    if len(branches) == 1:
-        # a conditional keeps the per-chunk slices of the scanned inputs materialised: inlined,
-        # XLA fuses the dynamic-slices into the per-cell loop and runs 7x slower
-        branches = branches * 2
-
-    def body(buf, x):
-        pp, conf, real, row0, ci = x
-        if len(windows) == 1:
-            # an index that is never batched (the chunk counter) but not a constant either, so
-            # the conditional stays a real one under vmap and is not folded away
-            which = (ci < 0).astype(jnp.int32)
+    def cells_of(window, k, ppo, conf, real, row0):
+        pp, off = ppo
+        ras = jax.vmap(lambda p, o: cells(window, grid, p, None if k is None else o[k]))(pp, off)
+        row = ras.row + row0[:, None]
+        marking = ras.cone == MARKING
+        clearing = ras.cone == CLEARING
+        p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
+        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        marks = pp.marks & real
+        if cam_buf is None:
+            case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
         else:
-            which = jnp.minimum(jnp.searchsorted(reaches, jnp.max(pp.reach), side="left"), len(windows) - 1)
-        if inside:
-            return jax.lax.switch(which, branches, buf, pp, conf, real, row0)
-        row, start, delta, case = jax.lax.switch(which, branches, pp, conf, real, row0)
-        return add_runs(buf, big, row, start, delta), case
+            cam = gather_runs(cam_buf, window, row, ras.start)
+            case = gate_cases(marking, clearing, cam, marks)
+            delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
+        delta = jnp.where(real[:, None, None], delta, 0.0)
+        return row, ras.start, delta, case
 
-    buf0 = jnp.zeros((N * rows_n, width), jnp.float32)
-    buf, cases = jax.lax.scan(body, buf0, xs)
+    # Chunks of beams sorted by reach need windows that never shrink, so the chunks of each
+    # window are one contiguous range: one loop per window (its static shape), no switch.
+    # Inside a loop the chunk's cells are computed under a conditional whose two branches are
+    # the same: its boundary keeps the chunk's inputs materialised (inlined, XLA fuses their
+    # dynamic-slices into the per-cell loop, 7x slower) and the run buffer stays outside it
+    # (XLA copies a conditional's large operands: 1.65 ms a chunk at 64 maps, measured).  A
+    # switch between windows instead had to pad every branch's cells to the largest window,
+    # and a pad fused into the per-cell loop ran at 15 ns a cell against 1.7 (measured).
+    chunk_reach = jnp.max(xs[0][0].reach, axis=1)
+    which = jnp.minimum(jnp.searchsorted(reaches, chunk_reach, side="left"), len(windows) - 1)
+    ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(windows) - 1)] + [jnp.int32(n_chunks)]
+
+    def window_loop(k, window, lo, hi, carry):
+        kk = own.index(window) if window.own_start else None
+        f = lambda ppo, conf, real, row0: cells_of(window, kk, ppo, conf, real, row0)  # noqa: E731
+
+        def body(ci, carry):
+            buf, cases = carry
+            x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
+            ppo, conf, real, row0, cidx = x
+            row, start, delta, case = jax.lax.cond(cidx < 0, f, f, ppo, conf, real, row0)
+            return add_runs(buf, window, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
+
+        return jax.lax.fori_loop(lo, hi, body, carry)
+
+    carry = (jnp.zeros((N * rows_n, width), jnp.float32), jnp.zeros((n_chunks, C), jnp.int32))
+    lo = jnp.int32(0)
+    for k, (window, hi) in enumerate(zip(windows, ends)):
+        carry = window_loop(k, window, lo, hi, carry)
+        lo = hi
+    buf, cases = carry
     acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
     out = jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
     cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])

@@ -171,10 +171,11 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
     H, W = g.shape
     rng = np.random.default_rng(5)
     for w in windows:
-        n = 12
-        yaw = rng.integers(0, 4, n) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, n)
+        n = 36  # a third at the diagonals (the widest column spans), the rest at any heading
+        yaw = np.concatenate([rng.integers(0, 4, 12) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 12),
+                              rng.uniform(-np.pi, np.pi, n - 12)])
         x, y = rng.uniform(-0.4, 1.8, n), rng.uniform(0.7, 2.55, n)
-        R = np.full(n, w.reach - 0.1 - 1e-3)
+        R = np.concatenate([np.full(24, w.reach - 0.1 - 1e-3), rng.uniform(0.05, w.reach - 0.1 - 1e-3, n - 24)])
         for b in range(n):
             pp = jf.prepare(big, g, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jnp.int32(jf.HIT), 1.2)
             assert float(pp.reach) <= w.reach

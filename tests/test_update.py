@@ -170,17 +170,13 @@ def test_integrate_rejects_bad_maps_and_beams_past_the_window():
         jf.integrate_batched(cfg, jf.make_grid((0, 0), 0.1, (48, 60)), m, b, jf.empty_logodds(GRID))
 
 
-@pytest.mark.parametrize("scatter_in_branch", [True, False])
-@pytest.mark.parametrize("buckets, chunk", [(1, 16), (4, 16), (4, 128)])
-def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk, scatter_in_branch, monkeypatch):
+@pytest.mark.parametrize("buckets, chunk", [(1, 16), (4, 16), (4, 128), (6, 8)])
+def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk):
     """N maps updated as one batch of N * B beams (sorted across maps, one window per chunk)
     give every map what it gets alone: gate cases and reading kinds exactly, log-odds to float
     rounding (a beam may run in a different window of the set, compiled separately)."""
-    from jaxfusion import _update
     from jaxfusion._update import fused_update, fused_update_many
 
-    # both places the scatter can run (inside each window's branch, or after the switch on
-    # padded runs, as for large run buffers); the maps alone always scatter in the branch
     rng = np.random.default_rng(11)
     N, B, res = 3, 40, 0.05
     cfg = jf.make_config(res, 2.0, math.radians(35), jf.ForouherGaussian(), buckets=buckets)
@@ -194,9 +190,7 @@ def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk, scatter
     grids = jf.Grid(origin=jnp.asarray(origins), resolution=res, shape=shape)
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *beams)
     many = jax.jit(lambda b, L, c: fused_update_many(cfg, grids, jf.ForouherGaussian(), b, L, c, chunk=chunk))
-    monkeypatch.setattr(_update, "_SCATTER_IN_BRANCH_BYTES", 1 << 40 if scatter_in_branch else 0)
     out, kind, gate = many(stacked, L, camera)
-    monkeypatch.undo()
     assert out.shape == (N,) + shape and kind.shape == gate.shape == (N, B)
     for n in range(N):
         g = jf.make_grid(tuple(origins[n]), res, shape)

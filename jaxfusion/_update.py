@@ -25,7 +25,7 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, cells, columns, cone_windows, crop_runs, gather_runs,
+from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, columns, cone_windows, crop_runs, gather_runs,
                       prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
 
 P_EPS = 1e-6
@@ -273,28 +273,31 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         g = Grid(origin=org, resolution=res, shape=grid_shape)
         return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
 
-    prep = jax.vmap(prep_one)(origin, flat.x, flat.y, flat.yaw, flat.fov, R, band, kind, flat.max_range)
-    # each smaller window's run offsets, per beam here (inside a branch XLA would recompute
-    # them in the per-cell loop): (n, K, n_u) for the K windows that start at their own reach
-    own = [w for w in windows if w.own_start]
-    offs = (jax.vmap(lambda p: jnp.stack([jnp.pad(run_offset(w, columns(p, w.n_u)), (0, big.n_u - w.n_u))
-                                          for w in own]))(prep) if own else jnp.zeros((N * B, 0, big.n_u), jnp.int32))
     grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
     n = N * B
     C = max(1, min(chunk, n))
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
-    order = jnp.argsort(prep.reach, stable=True) if len(windows) > 1 else jnp.arange(n)
+    # sort the beams' scalars by reach and prepare them in that order (gathering the prepared
+    # per-column arrays instead cost 4.6 ms a step at 64 maps); the chunks' padding repeats the
+    # farthest beam with ``real`` False, which zeroes its increments and its gate case
+    marks, clears, clear_limit = beam_limits(kind, R, flat.max_range, band)
+    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+    order = jnp.argsort(reach, stable=True) if len(windows) > 1 else jnp.arange(n)
+    take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
+    prep = jax.vmap(prep_one)(origin[take], flat.x[take], flat.y[take], flat.yaw[take], flat.fov[take], R[take],
+                              band[take], kind[take], flat.max_range[take])
+    # each smaller window's run offsets, per beam here (inside a branch XLA would recompute
+    # them in the per-cell loop): (n, K, n_u) for the K windows that start at their own reach
+    own = [w for w in windows if w.own_start]
+    offs = tuple(jax.vmap(lambda p, w=w: run_offset(w, columns(p, w.n_u)))(prep) for w in own)
 
     def chunked(a):
-        a = a[order]
-        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0) if pad else a
         return a.reshape((n_chunks, C) + a.shape[1:])
 
     rows_n, width = run_buffer_shape(grid, big)
-    # padding beams (zeros) neither mark nor clear, and ``real`` zeroes their increments
-    xs = ((jax.tree_util.tree_map(chunked, prep), chunked(offs)), chunked(flat.confidence),
-          chunked(jnp.ones(n, bool)), chunked(map_of * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
+    xs = ((jax.tree_util.tree_map(chunked, prep), tuple(map(chunked, offs))), chunked(flat.confidence[take]),
+          chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
     cam_buf = None
@@ -303,7 +306,7 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
 
     def cells_of(window, k, ppo, conf, real, row0):
         pp, off = ppo
-        ras = jax.vmap(lambda p, o: cells(window, grid, p, None if k is None else o[k]))(pp, off)
+        ras = jax.vmap(lambda p, o: cells(window, grid, p, o))(pp, None if k is None else off[k])
         row = ras.row + row0[:, None]
         marking = ras.cone == MARKING
         clearing = ras.cone == CLEARING

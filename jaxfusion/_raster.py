@@ -79,6 +79,16 @@ class ConeWindow(eqx.Module):
         return self.n_u * self.n_v
 
 
+#: runs are a multiple of this many cells: XLA's CPU loops over a run's cells in blocks of 16
+#: float32 lanes and finishes the remainder one cell at a time, so a 70-cell run cost more
+#: than an 80-cell one (1.34 against 0.92 ms for 64 beams of 106 runs, measured)
+RUN_LANES = 16
+
+
+def _lanes(n: int) -> int:
+    return -(-int(n) // RUN_LANES) * RUN_LANES
+
+
 def _max_column_span(reach_cells: float, half_angle: float, start_reach: float | None = None) -> float:
     """Largest length (cells) of a column's intersection with a cone of radius ``reach_cells``
     and half angle ``half_angle`` whose axis is within 45 degrees of the column normal,
@@ -136,7 +146,7 @@ def cone_window(resolution: float, max_range: float, max_fov: float, max_band: f
     reach = rmax + band
     rc = reach / res
     span = _max_column_span(rc, half)
-    n_v = int(math.ceil(span)) + 3
+    n_v = _lanes(int(math.ceil(span)) + 3)
     if half > math.pi / 4:
         u_start, n_u = -int(math.ceil(rc)) - 1, 2 * int(math.ceil(rc)) + 3
     else:
@@ -166,7 +176,7 @@ def cone_windows(resolution: float, max_range: float, max_fov: float, max_band: 
         span = _max_column_span(reach_k / res, full.max_half_angle)  # runs start at the own reach
         out.append(ConeWindow(resolution=res, reach=reach_k, max_half_angle=full.max_half_angle,
                               u_start=full.u_start, n_u=int(math.ceil(reach_k / res)) + 3,
-                              n_v=min(int(math.ceil(span)) + 3, full.n_v), pad_v=full.n_v, own_start=True))
+                              n_v=min(_lanes(int(math.ceil(span)) + 3), full.n_v), pad_v=full.n_v, own_start=True))
     out.append(ConeWindow(resolution=res, reach=full.reach, max_half_angle=full.max_half_angle,
                           u_start=full.u_start, n_u=full.n_u, n_v=full.n_v, pad_v=full.n_v))
     return tuple(out)
@@ -218,6 +228,24 @@ def bearing(across, along):
     a = jnp.where(fold, a + jnp.float32(np.pi / 4), a)
     a = jnp.where(ya > xa, jnp.float32(np.pi / 2) - a, a)
     return jnp.where(along < 0, jnp.float32(np.pi) - a, a)
+
+
+def bearing_narrow(across, along):
+    """:func:`bearing` for cells known to lie within ``pi / 8`` of the axis when it matters.
+
+    Where ``|across| <= tan(pi / 8) * along`` this equals :func:`bearing` (the same polynomial
+    without the fold, the same division); elsewhere it returns a finite value of no meaning
+    (``pi / 2`` at or behind the sensor, the polynomial at ``t = 1`` past 45 degrees).  Cones of half angle up to ``pi / 8`` (22.5 deg)
+    use it: only their inside cells' bearings are read.  Cheaper by the fold's compare,
+    selects and min / max, and XLA keeps it in one fusion with the rest of the per-cell work
+    (the folded version's division and fold became four separate loops).
+    """
+    ya = jnp.abs(across)
+    ahead = along > 0
+    t = jnp.minimum(ya / jnp.where(ahead, along, 1.0), 1.0)
+    z = t * t
+    poly = ((8.05374449538e-2 * z - 1.38776856032e-1) * z + 1.99777106478e-1) * z - 3.33329491539e-1
+    return jnp.where(ahead, t + t * z * poly, jnp.float32(np.pi / 2))
 
 
 class Raster(eqx.Module):
@@ -392,7 +420,8 @@ def cells(window: ConeWindow, grid: Grid, pp: BeamPrep, off: Int[Array, " U"] | 
     du = pp.du[:, None]
     r = jnp.sqrt(du * du + dv * dv)
     inside = along >= r * pp.cos_half
-    theta = bearing(across, along)
+    # inside a cone of half angle <= pi / 8 every cell is within pi / 8 of the axis
+    theta = bearing_narrow(across, along) if window.max_half_angle <= np.pi / 8 else bearing(across, along)
     a2 = jnp.square(theta * pp.inv_half)
     is_mark = inside & pp.marks & (jnp.abs(r - pp.R) <= pp.band)
     is_clear = inside & pp.clears & (r < pp.clear_limit) & ~is_mark

@@ -229,7 +229,9 @@ def test_fusion_params_rejects_bad_threshold():
 
 
 def test_step_many_equals_stepping_each_run_alone():
-    """Two runs stepped together (their beams as one batch) end where each ends alone."""
+    """Two runs stepped together (their beams as one batch) end where each ends alone: the
+    camera layers exactly, the ultrasound log-odds to float rounding (a beam may be evaluated
+    in another window of the set, compiled separately, as :func:`jaxfusion.step_many` says)."""
     from jaxfusion.sim.scenarios import run_scenario
     from jaxfusion._timeline import observations_from_simlog
 
@@ -249,6 +251,6 @@ def test_step_many_equals_stepping_each_run_alone():
     for t in range(T):
         st, info = step_many(st, jax.tree_util.tree_map(lambda a: a[:, t], obs))
     for n in range(2):
-        np.testing.assert_array_equal(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds))
+        np.testing.assert_allclose(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds), rtol=0, atol=1e-6)
         np.testing.assert_array_equal(np.asarray(st.voxels[n]), np.asarray(alone[n].voxels))
         np.testing.assert_array_equal(np.asarray(st.grid.origin[n]), np.asarray(alone[n].grid.origin))

@@ -103,7 +103,8 @@ def test_cone_window_hugs_the_cone():
     square = (2 * math.ceil(3.1 / 0.03) + 1) ** 2
     assert w.size < square / 5
     cone_cells = math.pi * (3.1 / 0.03) ** 2 * 35 / 360
-    assert w.size < 2.6 * cone_cells
+    # runs are whole blocks of 16 cells (the vector loop's width): 107 x 80, of which 70 needed
+    assert w.n_v % 16 == 0 and w.n_u * (w.n_v - 16) < 2.3 * cone_cells and w.size < 2.7 * cone_cells
 
 
 def test_bearing_matches_arctan2():
@@ -114,6 +115,21 @@ def test_bearing_matches_arctan2():
     a[10:20] = 0.0
     got = np.asarray(jax.jit(jf.bearing)(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(got, np.arctan2(np.abs(a.astype(np.float64)), b), atol=3e-7)
+
+
+def test_narrow_bearing_equals_the_folded_one_within_pi_over_8_and_stays_finite():
+    from jaxfusion._raster import bearing_narrow
+    rng = np.random.default_rng(1)
+    a = rng.normal(size=100_000).astype(np.float32)
+    b = rng.normal(size=100_000).astype(np.float32)
+    b[:10] = 0.0
+    a[10:20] = 0.0
+    got = np.asarray(jax.jit(bearing_narrow)(jnp.asarray(a), jnp.asarray(b)))
+    folded = np.asarray(jax.jit(jf.bearing)(jnp.asarray(a), jnp.asarray(b)))
+    near = np.abs(a) <= np.float32(np.tan(np.pi / 8)) * b
+    assert near.sum() > 10_000 and np.isfinite(got).all()
+    np.testing.assert_array_equal(got[near], folded[near])
+    np.testing.assert_allclose(got[near], np.arctan2(np.abs(a[near].astype(np.float64)), b[near]), atol=3e-7)
 
 
 def test_gather_runs_reads_the_cells_the_raster_names():

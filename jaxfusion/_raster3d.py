@@ -52,7 +52,7 @@ from jaxtyping import Array, Float, Int
 
 from . import _validate as V
 from ._grid import Grid
-from ._raster import CLEARING, IRRELEVANT, MARKING, beam_limits, bearing
+from ._raster import CLEARING, IRRELEVANT, MARKING, beam_limits, bearing, bearing_narrow
 
 _SLACK, _MARGIN = 1.03, 2
 
@@ -437,15 +437,21 @@ def cells_3d(window: ConeWindow3D, res, col: Columns3D, half_h, half_v, R, band,
     pb = col.b0[..., None] + t * col.step_b
     r_cells = jnp.sqrt(along * along + ph * ph + pb * pb)
     r = r_cells * res
-    th = bearing(ph, along)
-    tv = bearing(pb, along)
+    # both half angles <= pi / 8 (the 881L's 10 x 0.9 deg): the bearing without the fold equals
+    # the folded one wherever both angles are within pi / 8, and past that it exceeds 0.39 rad
+    # (it grows monotonically to 0.81 at 45 deg, pi / 2 behind), so the cone test below
+    # classifies every cell as the folded bearing would
+    narrow = window.max_half_h <= np.pi / 8 and window.max_half_v <= np.pi / 8
+    bear = bearing_narrow if narrow else bearing
+    th = bear(ph, along)
+    tv = bear(pb, along)
     a2 = jnp.square(th * (1.0 / half_h)) + jnp.square(tv * (1.0 / half_v))
     inside = (along > 0) & (a2 <= 1.0)
     marks, clears, clear_limit = beam_limits(kind, R, max_range, band)
     is_mark = inside & marks & (jnp.abs(r - R) <= band)
     is_clear = inside & clears & (r < clear_limit) & ~is_mark
     cone = jnp.where(is_mark, MARKING, jnp.where(is_clear, CLEARING, IRRELEVANT)).astype(jnp.int8)
-    theta = bearing(jnp.sqrt(ph * ph + pb * pb), along)
+    theta = bear(jnp.sqrt(ph * ph + pb * pb), along)
     return r, a2, theta, cone
 
 

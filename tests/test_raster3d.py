@@ -81,6 +81,20 @@ def test_rasterise_3d_equals_brute_force_in_every_orientation_and_over_the_edges
     assert n > 300  # the beams really touched the grid
 
 
+def test_rasterise_3d_wide_window_takes_the_folded_bearing_and_equals_brute_force():
+    # half angles past pi / 8 use the folded bearing (the narrow one is exact only within
+    # pi / 8): the windows above use the narrow one, this one the folded
+    rng = np.random.default_rng(2)
+    window = cone_window_3d(RES, 1.0, math.radians(56), math.radians(20), BAND)
+    assert window.max_half_h > math.pi / 8
+    x, y, z, yaw, pitch, fh, fv, r = _beams(rng, 60, spread=0.4)
+    fh = rng.uniform(math.radians(30), math.radians(56), 60)
+    fv = rng.uniform(0.02, math.radians(20), 60)
+    r = np.where(np.isfinite(r), np.minimum(np.abs(r), 1.0), r)
+    n = _check(x, y, z, yaw, pitch, fh, fv, r, window)
+    assert n > 300
+
+
 def test_rasterise_3d_sonar_fan_with_limited_tilt():
     rng = np.random.default_rng(3)
     window = cone_window_3d(RES, RMAX, math.radians(20), math.radians(1.8), BAND, math.radians(30))

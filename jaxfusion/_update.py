@@ -353,8 +353,15 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         carry = window_loop(k, window, lo, hi, carry)
         lo = hi
     buf, cases = carry
-    acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
-    out = jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+    # the fold under a conditional (whose two branches are the same): its output is then
+    # materialised once; fused into each consumer instead (the caller's ``new != old`` as well
+    # as the new map), XLA re-read the run buffer and its transposed half for each, 2.2 ms a
+    # step apiece at 64 maps (profile)
+    def fold(buf, logodds):
+        acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
+        return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+
+    out = jax.lax.cond(ends[0] < 0, fold, fold, buf, logodds)
     cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])
     return out, kind.reshape(N, B), cases.reshape(N, B)
 

@@ -8,8 +8,10 @@ opening angle, never from the data.
 The window hugs the cone.  The beam is first turned by a multiple of 90 degrees (an exact
 relabelling of grid indices) so that its axis lies within 45 degrees of the window's ``u`` axis;
 the window then holds ``n_u`` columns across ``u`` and, in each column, a run of ``n_v``
-consecutive cells along ``v`` starting where the cone enters that column.  For a 35 degree cone
-of 3 m at 0.03 m this is 103 x 70 cells instead of the 201 x 201 square around the sensor.
+consecutive cells along ``v`` starting where the cone enters that column, ``n_v`` rounded up
+to whole blocks of :data:`RUN_LANES` cells (the width of XLA's vector loop).  For a 35 degree
+cone of 3 m at 0.03 m this is 106 x 80 cells instead of the 201 x 201 square around the sensor;
+the smaller windows of a set (:func:`cone_windows`) start their runs at their own reach.
 Inside the window the class of each cell is decided exactly, on the cell centre, with dot and
 cross products (no ``atan2``):
 

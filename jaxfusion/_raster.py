@@ -91,19 +91,16 @@ def _lanes(n: int) -> int:
     return -(-int(n) // RUN_LANES) * RUN_LANES
 
 
-def _max_column_span(reach_cells: float, half_angle: float, start_reach: float | None = None) -> float:
+def _max_column_span(reach_cells: float, half_angle: float) -> float:
     """Largest length (cells) of a column's intersection with a cone of radius ``reach_cells``
     and half angle ``half_angle`` whose axis is within 45 degrees of the column normal,
     sampled densely (the span is Lipschitz in both arguments; a 1-cell margin is added by the
-    caller).  With ``start_reach``, runs start where a cone of that (larger) radius enters the
-    column, as they do for the smaller windows of a :func:`cone_windows` set."""
+    caller).  Every window's runs start where a cone of its own reach enters the column
+    (:func:`run_offset` for the smaller windows of a :func:`cone_windows` set)."""
     phi = np.linspace(-np.pi / 4, np.pi / 4, 721)[:, None]
     lo_u = -reach_cells if half_angle > np.pi / 4 else 0.0
     du = np.linspace(lo_u, reach_cells, 4001)[None, :]
     lo, hi = _column_interval_np(du, phi, half_angle, reach_cells)
-    if start_reach is not None:
-        lo_start, _ = _column_interval_np(du, phi, half_angle, start_reach)
-        return float(np.max(np.where(hi > lo, hi - lo_start, 0.0)))
     return float(np.max(np.where(hi > lo, hi - lo, 0.0)))
 
 
@@ -162,9 +159,10 @@ def cone_windows(resolution: float, max_range: float, max_fov: float, max_band: 
     one equal to :func:`cone_window`'s.
 
     The batched update sorts beams by how far they reach and gives each chunk of beams the
-    smallest window that holds them all (``lax.switch`` between static shapes), so a 0.5 m
+    smallest window that holds them all (one loop per window over its chunks), so a 0.5 m
     echo is not evaluated over a 3 m window.  The windows share their first columns and their
-    run-buffer padding.  Cones wider than 90 degrees get a single window.
+    run-buffer padding; the smaller ones start each column's run at their own reach
+    (:func:`run_offset`).  Cones wider than 90 degrees get a single window.
     """
     full = cone_window(resolution, max_range, max_fov, max_band)
     if int(buckets) < 1:
@@ -237,8 +235,8 @@ def bearing_narrow(across, along):
 
     Where ``|across| <= tan(pi / 8) * along`` this equals :func:`bearing` (the same polynomial
     without the fold, the same division); elsewhere it returns a finite value of no meaning
-    (``pi / 2`` at or behind the sensor, the polynomial at ``t = 1`` past 45 degrees).  Cones of half angle up to ``pi / 8`` (22.5 deg)
-    use it: only their inside cells' bearings are read.  Cheaper by the fold's compare,
+    (``pi / 2`` at or behind the sensor, the polynomial at ``t = 1`` past 45 degrees).  Cones
+    of half angle up to ``pi / 8`` (22.5 deg) use it: only their inside cells' bearings are read.  Cheaper by the fold's compare,
     selects and min / max, and XLA keeps it in one fusion with the rest of the per-cell work
     (the folded version's division and fold became four separate loops).
     """

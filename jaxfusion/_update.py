@@ -25,8 +25,8 @@ from . import _validate as V
 from ._beams import Beams, ReadingCounts, classify_readings, count_kinds
 from ._grid import Grid
 from ._models import SensorModel, check_model
-from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, columns, cone_windows, crop_runs, gather_runs,
-                      prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
+from ._raster import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, columns, cone_windows, crop_runs,
+                      gather_runs, prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
 
 P_EPS = 1e-6
 
@@ -216,11 +216,11 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
     """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
 
     Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and
-    sorted by how far they reach; a ``lax.scan`` over chunks of ``chunk`` beams then picks, per
-    chunk, the smallest static window of ``config.windows`` that holds its farthest beam
-    (``lax.switch``), evaluates the cells and adds them into a run buffer.  The ``(B, n_u,
-    n_v)`` cell arrays never exist at once, and a short echo is not evaluated over a long
-    window.  The sum does not depend on the order, so sorting changes nothing but speed.
+    sorted by how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in
+    the smallest static window of ``config.windows`` that holds its farthest beam (one loop
+    per window over its chunks, which are contiguous once sorted), evaluates the cells and
+    adds them into a run buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a
+    short echo is not evaluated over a long window.  The sum does not depend on the order, so sorting changes nothing but speed.
     With ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
     (case C only); clearing cells always count.
 
@@ -246,9 +246,8 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
         logodds: ``(N, H, W)`` maps; camera_occupied: ``(N, H, W)`` camera layers or None.
 
-    All ``N * B`` beams are sorted by reach (stably) and run through one scan over chunks, so
-    each chunk picks its window with a real ``lax.switch`` (under ``vmap`` over maps every
-    window would run for every chunk).  Each beam is rasterised in its own map's frame and
+    All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop
+    of its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is rasterised in its own map's frame and
     added into its map's rows of one stacked run buffer.  A map's beams keep their relative
     order (a stable sort) and a cell's geometry is bit-identical in every window of a set, so
     every map gets the sums it would get alone, the gate cases and reading kinds exactly and
@@ -287,8 +286,8 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
     prep = jax.vmap(prep_one)(origin[take], flat.x[take], flat.y[take], flat.yaw[take], flat.fov[take], R[take],
                               band[take], kind[take], flat.max_range[take])
-    # each smaller window's run offsets, per beam here (inside a branch XLA would recompute
-    # them in the per-cell loop): (n, K, n_u) for the K windows that start at their own reach
+    # each smaller window's run offsets, per beam here (inside a loop XLA would recompute them
+    # in the per-cell loop): one (n, n_u) array per window that starts at its own reach
     own = [w for w in windows if w.own_start]
     offs = tuple(jax.vmap(lambda p, w=w: run_offset(w, columns(p, w.n_u)))(prep) for w in own)
 

@@ -107,23 +107,25 @@ def test_cone_window_hugs_the_cone():
     assert w.n_v % 16 == 0 and w.n_u * (w.n_v - 16) < 2.3 * cone_cells and w.size < 2.7 * cone_cells
 
 
-def test_bearing_matches_arctan2():
-    rng = np.random.default_rng(0)
+def _bearing_inputs(seed):
+    """Random (across, along) pairs with some zeros in each."""
+    rng = np.random.default_rng(seed)
     a = rng.normal(size=100_000).astype(np.float32)
     b = rng.normal(size=100_000).astype(np.float32)
     b[:10] = 0.0
     a[10:20] = 0.0
+    return a, b
+
+
+def test_bearing_matches_arctan2():
+    a, b = _bearing_inputs(0)
     got = np.asarray(jax.jit(jf.bearing)(jnp.asarray(a), jnp.asarray(b)))
     np.testing.assert_allclose(got, np.arctan2(np.abs(a.astype(np.float64)), b), atol=3e-7)
 
 
 def test_narrow_bearing_equals_the_folded_one_within_pi_over_8_and_stays_finite():
     from jaxfusion._raster import bearing_narrow
-    rng = np.random.default_rng(1)
-    a = rng.normal(size=100_000).astype(np.float32)
-    b = rng.normal(size=100_000).astype(np.float32)
-    b[:10] = 0.0
-    a[10:20] = 0.0
+    a, b = _bearing_inputs(1)
     got = np.asarray(jax.jit(bearing_narrow)(jnp.asarray(a), jnp.asarray(b)))
     folded = np.asarray(jax.jit(jf.bearing)(jnp.asarray(a), jnp.asarray(b)))
     near = np.abs(a) <= np.float32(np.tan(np.pi / 8)) * b

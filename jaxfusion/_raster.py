@@ -235,10 +235,11 @@ def bearing_narrow(across, along):
 
     Where ``|across| <= tan(pi / 8) * along`` this equals :func:`bearing` (the same polynomial
     without the fold, the same division); elsewhere it returns a finite value of no meaning
-    (``pi / 2`` at or behind the sensor, the polynomial at ``t = 1`` past 45 degrees).  Cones
-    of half angle up to ``pi / 8`` (22.5 deg) use it: only their inside cells' bearings are read.  Cheaper by the fold's compare,
-    selects and min / max, and XLA keeps it in one fusion with the rest of the per-cell work
-    (the folded version's division and fold became four separate loops).
+    (``pi / 2`` at or behind the sensor, the polynomial at ``t = 1`` past 45 degrees).  Cones of
+    half angle up to ``pi / 8`` (22.5 deg) use it: only their inside cells' bearings are read.
+    Cheaper by the fold's compare, selects and min / max, and XLA keeps it in one fusion with
+    the rest of the per-cell work (the folded version's division and fold became four separate
+    loops).
     """
     ya = jnp.abs(across)
     ahead = along > 0

@@ -215,12 +215,13 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
                  chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
 
-    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and
-    sorted by how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in
-    the smallest static window of ``config.windows`` that holds its farthest beam (one loop
-    per window over its chunks, which are contiguous once sorted), evaluates the cells and
-    adds them into a run buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a
-    short echo is not evaluated over a long window.  The sum does not depend on the order, so sorting changes nothing but speed.
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and sorted by
+    how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in the smallest
+    static window of ``config.windows`` that holds its farthest beam (one loop per window over
+    its chunks, which are contiguous once sorted), evaluates the cells and adds them into a run
+    buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo is not
+    evaluated over a long window.  The sum does not depend on the order, so sorting changes
+    nothing but speed.
     With ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
     (case C only); clearing cells always count.
 
@@ -246,13 +247,14 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
         logodds: ``(N, H, W)`` maps; camera_occupied: ``(N, H, W)`` camera layers or None.
 
-    All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop
-    of its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is rasterised in its own map's frame and
-    added into its map's rows of one stacked run buffer.  A map's beams keep their relative
-    order (a stable sort) and a cell's geometry is bit-identical in every window of a set, so
-    every map gets the sums it would get alone, the gate cases and reading kinds exactly and
-    the log-odds to float rounding (XLA may contract a window's per-cell arithmetic into
-    fused multiply-adds differently from another's: 1 ulp in a few cells, measured).
+    All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop of
+    its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is
+    rasterised in its own map's frame and added into its map's rows of one stacked run buffer.
+    A map's beams keep their relative order (a stable sort) and a cell's geometry is
+    bit-identical in every window of a set, so every map gets the sums it would get alone, the
+    gate cases and reading kinds exactly and the log-odds to float rounding (XLA may contract a
+    window's per-cell arithmetic into fused multiply-adds differently from another's: 1 ulp in a
+    few cells, measured).
 
     Returns:
         ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.

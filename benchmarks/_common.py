@@ -23,7 +23,9 @@ def machine() -> str:
     except OSError:
         pass
     dev = ", ".join(sorted({d.device_kind for d in jax.devices()}))
-    return f"{cpu}; {os.cpu_count()} cores; jax {jax.__version__} on {jax.default_backend()} ({dev})"
+    flags = os.environ.get("XLA_FLAGS", "")
+    opts = f"; XLA_FLAGS {flags}" if flags else ""
+    return f"{cpu}; {os.cpu_count()} cores; jax {jax.__version__} on {jax.default_backend()} ({dev}){opts}"
 
 
 def peak_rss_mib() -> float:

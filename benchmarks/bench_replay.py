@@ -112,12 +112,13 @@ def main(argv=None):
     ap.add_argument("--dt", type=float, default=0.2, help="step (s) with the camera (0.2: one 5 Hz frame a step)")
     ap.add_argument("--sonar-dt", type=float, default=0.5, help="step (s) without the camera")
     ap.add_argument("--quick", action="store_true", help="8 logs of 1 minute")
+    ap.add_argument("--sonar-only", action="store_true", help="only the pipeline without the camera")
     args = ap.parse_args(argv)
     if args.quick:
         args.logs, args.minutes = 8, 1.0
     log_s = args.minutes * 60.0 * args.logs
     rows, rtf = [], {}
-    for camera in (True, False):
+    for camera in ((False,) if args.sonar_only else (True, False)):
         dt = args.dt if camera else args.sonar_dt
         t = time.perf_counter()
         made = [make_log(s, args.minutes, args.points, camera, dt) for s in range(args.logs)]
@@ -145,8 +146,8 @@ def main(argv=None):
     print(table(rows, ["pipeline", "logs", "dt_s", "log_min", "generate_s", "compile_s", "wall_s", "beams_per_s",
                        "frames_per_s", "realtime_factor"]))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
-    last_line({"realtime_factor": round(rtf[True], 1), "realtime_factor_sonar_only": round(rtf[False], 1),
-               "beams_per_s": round(rows[1]["beams_per_s"])})
+    last_line({"realtime_factor": round(rtf[True], 1) if True in rtf else None,
+               "realtime_factor_sonar_only": round(rtf[False], 1), "beams_per_s": round(rows[-1]["beams_per_s"])})
 
 
 def _head(src: ObservationSource, steps: int):

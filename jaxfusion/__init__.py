@@ -6,6 +6,7 @@ the pipeline: ``_grid`` (storage and coordinates), ``_beams`` (readings and thei
 (log-odds updates).
 """
 
+from . import _xla_flags  # first: XLA flags must be set before JAX starts its CPU backend
 from ._beams import (HIT, IGNORED, KIND_NAMES, NO_ECHO, TOO_CLOSE, Beams, ReadingCounts,
                      classify_readings, count_kinds, make_beams)
 from ._fusion import (FREE_COST, LETHAL, NO_INFORMATION, FusionParams, FusionState, MergedMap, Observation, StepInfo, beams_from_mounts,

@@ -81,9 +81,9 @@ def test_rasterise_3d_equals_brute_force_in_every_orientation_and_over_the_edges
     assert n > 300  # the beams really touched the grid
 
 
-def test_rasterise_3d_wide_window_takes_the_folded_bearing_and_equals_brute_force():
-    # half angles past pi / 8 use the folded bearing (the narrow one is exact only within
-    # pi / 8): the windows above use the narrow one, this one the folded
+def test_rasterise_3d_wide_window_equals_brute_force():
+    # half angles past pi / 8 run the folded bearing (the narrow one is exact only within
+    # pi / 8): the windows above cover the narrow path, this one the folded path's classification
     rng = np.random.default_rng(2)
     window = cone_window_3d(RES, 1.0, math.radians(56), math.radians(20), BAND)
     assert window.max_half_h > math.pi / 8

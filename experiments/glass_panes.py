@@ -4,7 +4,8 @@ cases), on the seeded indoor simulator.
 Every scenario of :data:`jaxfusion.sim.scenarios.SCENARIO_NAMES` (``scenario1``: the 2 x 1 m
 pane across the path, Fig. 8; ``scenario2``: the 1 x 0.5 m pane at right angles to a wall,
 Fig. 9; ``scenario3``: scenario 2 with the cameras blinded, Fig. 10; ``rotated_pane`` and
-``wall_protrusions``: section V) is simulated with ``--seed`` and mapped three ways on a fixed
+``wall_protrusions``: section V; ``side_approach``: scenario 2's pane approached at right angles
+to the wall, a failure case of the gate found here) is simulated with ``--seed`` and mapped three ways on a fixed
 0.03 m grid covering the room: **camera** only, **ultrasound** only, and **fused** (the A/B/C
 gate, the 4-neighbour filter, the merge).  Each map is scored against the rasterised ground
 truth (:mod:`jaxfusion._metrics`): per-object detection, false-positive cells, and the pane's

@@ -12,12 +12,12 @@ from experiments import glass_panes as G
 from jaxfusion import _metrics as M
 from jaxfusion import _record, _viz
 
-SCENARIOS = ("scenario1", "scenario2", "scenario3")
+SCENARIOS = ("scenario1", "scenario2", "scenario3", "side_approach")
 
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):
-    """Scenarios 1-3 with seed 0, figures and recordings (one compiled scan per map kind is
+    """Scenarios 1-3 and the side approach with seed 0, figures and recordings (one compiled scan per map kind is
     shared by the three: same grid, same step shapes)."""
     out = tmp_path_factory.mktemp("glass_panes")
     res = G.run_experiment(out, scenarios=SCENARIOS, seed=0, record=True, figures=True)
@@ -34,14 +34,7 @@ def test_pane_invisible_to_the_camera(experiment, name):
     assert _summary(res, name, "camera")["pane_detection"] <= 0.1
 
 
-@pytest.mark.parametrize("name", [
-    "scenario1",
-    pytest.param("scenario2", marks=pytest.mark.xfail(strict=True, reason=(
-        "fused pane detection is 0.857 (30 of 35 cells): the pane's foot (y 0.08-0.20 m, next to "
-        "the wall) is only echoed by beams whose marking arc also covers the camera-seen wall, "
-        "so the gate files them as case A and drops their marking while their clearing stays; "
-        "no threshold, band, angular width, clamp or dt tried reaches 0.9 (best 0.886)"))),
-])
+@pytest.mark.parametrize("name", ["scenario1", "scenario2"])
 def test_pane_detected_when_fused(experiment, name):
     _, res = experiment
     assert _summary(res, name, "fused")["pane_detection"] >= 0.9
@@ -70,12 +63,12 @@ def test_fusion_adds_few_false_positives(experiment, name):
 
 @pytest.mark.parametrize("kind", ["ultrasound", "fused"])
 def test_blinded_camera_pane_and_wall_ahead_from_ultrasound(experiment, kind):
-    # Scenario 3: the robot ends at (2.3, 1.1) facing the bottom wall (y = 0) with the pane
-    # (x = 3, y 0-1) to its front-left, where the sensors point (-15 ... 75 deg).  "The wall in
-    # front of the robot" is the wall between the robot's x and the pane, x in [2.0, 3.0]:
-    # the cones of the sensors at -15 ... 30 deg reach it within 1.5 m and at less than the
-    # wall's 60 deg specular limit.  Both must be seen from ultrasound alone; the camera
-    # layer is empty (blinded), so the fused map is the ultrasound one.
+    # Scenario 3: the robot drives west along the bottom wall (y = 0) at y = 0.5 and ends at
+    # (3.8, 0.5) facing the pane (x = 3, y 0-1) with the wall on its left, where the sensors
+    # point (-15 ... 75 deg).  "The wall in front of the robot" is the wall between the
+    # robot's x and the pane, x in [3.0, 3.8], which the cones of the left sensors meet at
+    # less than the wall's 60 deg specular limit.  Both must be seen from ultrasound alone;
+    # the camera layer is empty (blinded), so the fused map is the ultrasound one.
     _, res = experiment
     r = res["results"]["scenario3"]
     grid, truth = r["grid"], r["truth"]
@@ -84,8 +77,24 @@ def test_blinded_camera_pane_and_wall_ahead_from_ultrasound(experiment, kind):
     det = M.detection(occ, truth)
     assert det["pane"] >= 0.9
     xs = np.asarray(grid.origin)[0] + (np.arange(grid.shape[1]) + 0.5) * grid.resolution
-    ahead = np.broadcast_to((xs >= 2.0) & (xs <= 3.0), grid.shape)
+    ahead = np.broadcast_to((xs >= 3.0) & (xs <= 3.8), grid.shape)
     assert M.detection(occ, truth, within=ahead)["wall"] >= 0.9
+
+
+def test_side_approach_fused_map_misses_the_pane_foot_that_ultrasound_sees(experiment):
+    # The failure case found here: approaching at right angles to the wall, beams that graze
+    # the pane clear its foot, and the later echoes that cover the foot are at the range of
+    # the camera-seen wall (case A), so the fused map never marks it again.
+    _, res = experiment
+    r = res["results"]["side_approach"]
+    grid, truth = r["grid"], r["truth"]
+    assert _summary(res, "side_approach", "ultrasound")["pane_detection"] >= 0.9
+    assert _summary(res, "side_approach", "fused")["pane_detection"] < 0.9
+    near = M.dilate(r["maps"]["fused"]["occupied"], 1)
+    missed = truth.outlines[truth.names.index("pane")] & ~near
+    iy, _ = np.nonzero(missed)
+    y = np.asarray(grid.origin)[1] + (iy + 0.5) * grid.resolution
+    assert missed.sum() > 0 and np.all(y < 0.25)  # the foot: the cells next to the wall
 
 
 def test_figures_written_at_the_map_size(experiment):

@@ -4,6 +4,7 @@
   camera like the ASUS Xtion Pro Live, an array of Devantech SRF08 ultrasound sensors, and a
   robot driven along waypoints (after Forouher et al., sections III-V).
 * :mod:`jaxfusion.sim.scenarios`: the named, seeded configurations of that paper
-  (``scenario1``-``scenario3``, ``rotated_pane``, ``wall_protrusions``) and
+  (``scenario1``-``scenario3``, and the failure cases ``rotated_pane``, ``side_approach`` and
+  ``wall_protrusions``) and
   :func:`~jaxfusion.sim.scenarios.run_scenario`.
 """

@@ -14,9 +14,13 @@ diffuse.  Map frame in metres; headings in radians counter-clockwise from +x.
     right, south to (2.0, 0.9) (the pane on the robot's left, where the sensors point).
 ``scenario2`` (IV-B, Fig. 9)
     Room 6 x 4 m.  A 1.0 m long, 0.5 m tall ``pane`` at right angles to the bottom ``wall``
-    (y = 0) with no gap, from (3.0, 0.0) to (3.0, 1.0).  Route: (1.0, 2.6) east to
-    (2.3, 2.6), turn right, south to (2.3, 1.1) facing the wall with the pane to the
-    front-left, wait 2 s.
+    (y = 0) with no gap, from (3.0, 0.0) to (3.0, 1.0).  Route: (1.0, 2.6) east past the
+    pane's free end to (4.6, 2.6), turn right, south to (4.6, 0.5), turn right and west along
+    the wall to (3.8, 0.5), facing the pane 0.8 m ahead with the wall on the left, where the
+    front-left sensors point, and wait 2 s.  This is the layout Fig. 10 describes (the wall at
+    the bottom, the pane on the left, the front-left sensors updating the map in front of
+    the robot).  The other approach, at right angles to the wall beside the pane, is the
+    failure case ``side_approach``.
 ``scenario3`` (IV-C, Fig. 10)
     ``scenario2`` with the cameras blinded (frames with no returns).
 ``rotated_pane`` (V)
@@ -25,6 +29,14 @@ diffuse.  Map frame in metres; headings in radians counter-clockwise from +x.
     and waits 3 s.  Every ray that meets the pane meets it past the threshold, so the pane
     never echoes: the sensors report the farther stands, box and walls
     (``specular="lost"``) or a longer mirrored path (``"multipath"``).
+``side_approach`` (V, found here, not in the paper)
+    ``scenario2``'s room and pane, the robot driving (1.0, 2.6) east to (2.3, 2.6), turning
+    right and south to (2.3, 1.1), facing the wall with the pane to the front-left, and
+    waiting 2 s.  While it turns at (2.3, 2.6) its cones meet the pane at about 74 deg, past
+    the threshold, and echo off the wall beyond, so they clear the pane's foot (the 0.2 m
+    next to the wall).  Every later echo that covers the foot is at the range of the
+    camera-seen wall, so the gate files it as case A and drops its marking: the fused map
+    misses the foot (pane detection 0.86) while the ultrasound-only map has it.
 ``wall_protrusions`` (V)
     A corridor 6 x 3 m: the left ``wall`` at y = 1.2 with three 0.2 x 0.15 m, 1.0 m tall
     protrusions (``protrusion_1`` ... ``_3`` at x = 1.5, 2.7, 3.9, against the wall); the robot
@@ -46,7 +58,8 @@ import numpy as np
 from .._grid import Grid, make_grid
 from . import indoor as I
 
-SCENARIO_NAMES = ("scenario1", "scenario2", "scenario3", "rotated_pane", "wall_protrusions")
+SCENARIO_NAMES = ("scenario1", "scenario2", "scenario3", "rotated_pane", "side_approach",
+                  "wall_protrusions")
 
 #: specular threshold of painted walls for ultrasound (rad)
 WALL_MAX_INCIDENCE = math.radians(60.0)
@@ -122,10 +135,14 @@ def _build(name: str) -> Scenario:
         route = I.make_route([(0.5, 2.4), (2.0, 2.4), (2.0, 0.9)])
         desc = "2.0 x 1.0 m acrylic pane across the path, a stand at each end, a box behind it"
         pane_name, origin, extent = "pane", (-0.2, -0.2), (6.4, 4.4)
-    elif name in ("scenario2", "scenario3"):
+    elif name in ("scenario2", "scenario3", "side_approach"):
         objs = _room(6.0, 4.0) + [I.pane("pane", (3.0, 0.0), (3.0, 1.0), z_min=0.0, z_max=0.5)]
-        route = I.make_route([(1.0, 2.6), (2.3, 2.6), (2.3, 1.1)], dwell=2.0)
         desc = "1.0 x 0.5 m acrylic pane at right angles to a wall, no gap"
+        if name == "side_approach":
+            route = I.make_route([(1.0, 2.6), (2.3, 2.6), (2.3, 1.1)], dwell=2.0)
+            desc += ", approached at right angles to the wall beside the pane"
+        else:
+            route = I.make_route([(1.0, 2.6), (4.6, 2.6), (4.6, 0.5), (3.8, 0.5)], dwell=2.0)
         if name == "scenario3":
             cam = dataclasses.replace(cam, blinded=True)
             desc += "; the depth cameras blinded"

@@ -4,6 +4,11 @@
   every sensor sees surfaces obliquely (the opening angle shows in the readings).
 * :func:`srf08_calibration_log`: a run of an 8-sensor SRF08 array through that room with a
   chosen opening angle, range noise, range scale and bias, and optional random outliers.
+* :func:`office_world` and :func:`office_calibration_log`: the glass-pane robot of seed 000
+  (the Fig. 5 array of :func:`jaxfusion.sim.indoor.ultrasound_array`) on a loop through an
+  office with the glass-pane scenarios' surfaces (painted walls specular past 60 deg, a glass
+  pane past 50 deg, boxes) in another layout: the logged run with a known map that the
+  inverse model of that robot is fitted to before it maps the scenarios.
 * :func:`echo_intensity_log`: peak echo intensity against range of an 881L-like pencil-beam
   sonar over bottoms of Table 2 materials (two-way absorption, reflection, log-normal speckle,
   a noise floor), built from :mod:`jaxfusion._acoustics`.
@@ -82,6 +87,40 @@ def srf08_calibration_log(*, fov: float = math.radians(35.0), range_noise: float
         pick = rng.random(r.shape) < outlier_fraction
         r = np.where(pick, rng.uniform(us.min_range, us.max_range, r.shape), r)
     return dataclasses.replace(log, us_range=r.astype(np.float32))
+
+
+def office_world() -> I.World:
+    """A 6 x 4 m office: painted walls (specular past
+    :data:`jaxfusion.sim.scenarios.WALL_MAX_INCIDENCE`), a 1.4 m glass pane at 34 deg
+    (specular past 50 deg) and two boxes."""
+    from jaxfusion.sim.scenarios import WALL_MAX_INCIDENCE
+    return I.make_world([
+        I.wall("room", [(0.0, 0.0), (6.0, 0.0), (6.0, 4.0), (0.0, 4.0)], closed=True,
+               max_incidence=WALL_MAX_INCIDENCE),
+        I.pane("glass", (1.6, 3.0), (2.8, 2.2), z_max=1.0),
+        I.box("box_a", (4.3, 1.0), (0.6, 0.4), yaw=0.3, z_max=1.0),
+        I.box("box_b", (1.5, 1.2), (0.5, 0.5), yaw=-0.4, z_max=1.0),
+    ])
+
+
+def office_route() -> I.Route:
+    """A loop through :func:`office_world` (about 63 s at 0.3 m/s with the turns)."""
+    return I.make_route([(0.6, 0.5), (3.2, 0.4), (5.4, 0.5), (5.5, 2.2), (5.2, 3.5), (3.4, 3.5),
+                         (3.5, 1.8), (2.7, 1.6), (0.6, 2.0), (0.6, 0.6)], speed=0.3, turn_rate=0.8)
+
+
+def office_calibration_log(*, duration: float | None = None, seed: int = 11) -> I.SimLog:
+    """Simulate the glass-pane robot's ultrasound array (no camera) on :func:`office_route`.
+
+    Args:
+        duration: seconds (default one loop, about 63 s; longer runs repeat the loop).
+        seed: seeds the run.
+    """
+    route = office_route()
+    if duration is None:
+        duration = route.duration
+    return I.simulate(office_world(), _looped(route, float(duration)), I.ultrasound_array(), None,
+                      duration=float(duration), seed=seed, name="office_calibration")
 
 
 @dataclasses.dataclass(frozen=True)

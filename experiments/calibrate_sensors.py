@@ -5,10 +5,16 @@ What it does and prints:
 1. Simulates an 8-sensor SRF08 array (:func:`calib.srf08_calibration_log`) with a known
    opening angle, range noise, range scale and bias, fits the beam-mixture range model of
    every sensor at once (BFGS) and prints true against fitted values with standard errors.
-2. Fits seed 000's inverse model (:class:`jaxfusion.ForouherGaussian`) to the empirical
-   occupancy frequencies of that run (Levenberg-Marquardt, widths and amplitudes bounded) and
-   prints its parameters with their bounds; a parameter that ends at its bound is printed as
-   such (the data do not identify it) instead of with a standard error.
+2. Fits seed 000's inverse model (:class:`jaxfusion.ForouherGaussian`) for the glass-pane
+   robot to the empirical occupancy frequencies of its own calibration run
+   (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with painted
+   walls, a glass pane and boxes, a layout unlike the scenarios'; Levenberg-Marquardt, widths
+   and amplitudes bounded) and prints its parameters with their bounds; a parameter that ends
+   at its bound is printed as such (the data do not identify it) instead of with a standard
+   error.  The run is the robot's own, in rooms like the ones it maps: in a room of diffuse
+   surfaces every cell short of the first echo is free, while painted walls and glass that a
+   beam meets past their specular limit leave occupied cells there (about 0.8 % of them),
+   which the clearing amplitude and its angular width are fitted to.
 3. Simulates 881L-like echo intensities over Table 2 bottoms and fits the absorption (dB/m)
    and reflection coefficients, printed beside the paper's 0.2 dB/m and Table 2.
 4. Maps seed 000's glass-pane scenarios 1 and 2 the way ``experiments.glass_panes`` does
@@ -67,22 +73,23 @@ def calibrate_srf08(quick: bool, seed: int = 1):
     return log, fit, truth
 
 
-def calibrate_inverse(log, fit):
+def calibrate_inverse(fit, quick: bool, seed: int = 11):
+    """Seed 000's inverse model for the glass-pane robot, fitted on its own calibration run
+    (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with the
+    scenarios' kinds of surface in another layout), with the opening angle of the range fit."""
     import jaxfusion as jf
     import calib
     from jaxfusion._metrics import ground_truth
-    scale = float(np.median(fit.value("scale")))
-    bias = float(np.median(fit.value("bias")))
     fov = float(np.median(fit.value("fov")))
-    r = log.us_range.astype(np.float64)
-    r = np.where(np.isfinite(r), (np.where(np.isfinite(r), r, 0.0) - bias) / scale, r)  # corrected readings
+    log = calib.office_calibration_log(duration=None if quick else 2 * calib.office_route().duration, seed=seed)
     p, us = log.us_pose_true, log.ultrasound
-    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], r.astype(np.float32), min_range=us.min_range,
+    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range,
                           max_range=us.max_range, fov=fov)
     grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
     table = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.9, d_max=0.12)
     inv = calib.fit_inverse_model(table, jf.ForouherGaussian())
-    print("\n== ForouherGaussian inverse model from empirical occupancy (LM) ==")
+    print(f"\n== ForouherGaussian inverse model from empirical occupancy (LM): the glass-pane robot's "
+          f"{log.us_range.size} readings in the office run ==")
     default = jf.ForouherGaussian()
     for n, (lo, hi), v, e in zip(inv.fit.names, inv.fit.bounds, np.asarray(inv.fit.params), np.asarray(inv.fit.stderr)):
         side = {1: "upper", -1: "lower"}.get(int(inv.fit.pinned(n)))
@@ -161,7 +168,7 @@ def glass_pane(model_cal, quick: bool):
     for name in ("scenario1", "scenario2"):
         res = {tag: G.run_scenario_maps(name, 0, model=m, kinds=kinds)["summary"]
                for tag, m in (("default", None), ("calibrated", model_cal))}
-        broken = []
+        broken, by_kind = [], {}
         for kind in kinds:
             for tag in ("default", "calibrated"):
                 sm = res[tag][kind]
@@ -169,10 +176,12 @@ def glass_pane(model_cal, quick: bool):
                 print(f"{name:<10} {kind:<11} {tag:<11} {sm['pane_detection']:>8.3f} {sm['other_detection']:>9.3f} "
                       f"{sm['false_positive_cells']:>8d} {sm['false_positive_fraction']:>8.4f} "
                       f"{sm['pane_width']:>10.2f} {sm['pane_real_width']:>5.2f}")
-            broken += [f"{kind}: {b}" for b in no_worse(res["default"][kind], res["calibrated"][kind])]
-        verdict[name] = {"pass": not broken, "broken": broken}
-        print(f"{name}: {'PASS' if not broken else 'FAIL'} calibrated no worse than default"
-              + ("" if not broken else " -- " + "; ".join(broken)))
+            by_kind[kind] = no_worse(res["default"][kind], res["calibrated"][kind])
+            broken += [f"{kind}: {b}" for b in by_kind[kind]]
+        verdict[name] = {"pass": not broken, "broken": broken, "pass_by_kind": {k: not v for k, v in by_kind.items()}}
+        for kind in kinds:
+            print(f"{name} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
+                  + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
     return rows, verdict
 
 
@@ -273,8 +282,8 @@ def main(argv=None) -> int:
     import jaxfusion as jf
     import calib
 
-    log, rfit, truth = calibrate_srf08(args.quick)
-    inv, fov = calibrate_inverse(log, rfit)
+    _, rfit, truth = calibrate_srf08(args.quick)
+    inv, fov = calibrate_inverse(rfit, args.quick)
     ufit = calibrate_underwater(args.quick)
     failed = [(what, m) for what, f in (("range model", rfit), ("inverse model", inv.fit), ("underwater", ufit))
               for m in f.messages() if m != "successful"]

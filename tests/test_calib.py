@@ -13,6 +13,7 @@ import pytest
 import calib
 import jaxfusion as jf
 from jaxfusion._metrics import ground_truth
+from jaxfusion.sim import indoor as I
 
 TRUE_FOV = math.radians(35.0)
 TRUE_SIGMA = 0.02
@@ -134,6 +135,30 @@ def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
     _check_bounded_fit(inv.fit, table.half_angle)
 
 
+def _occupied_before_the_echo(log) -> float:
+    grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
+    p, us = log.us_pose_true, log.ultrasound
+    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
+                          fov=us.fov)
+    t = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.6, d_max=0.12)
+    d, f, n = np.asarray(t.d), np.asarray(t.freq, np.float64), np.asarray(t.count, np.float64)
+    m = d < -0.1
+    return float((f[m] * n[m]).sum() / n[m].sum())
+
+
+def test_office_run_has_occupied_cells_before_the_echo_where_the_diffuse_room_has_none():
+    # In the diffuse room every surface in the cone echoes, so every cell short of the first
+    # echo is free; the office's painted walls and glass, met past their specular limits,
+    # leave occupied cells there, which is what the glass-pane robot's clearing must be fitted to.
+    diffuse = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=15.0, seed=2)
+    office = calib.office_calibration_log(duration=15.0, seed=2)
+    assert office.ultrasound.n == I.ultrasound_array().n  # the glass-pane robot's array
+    assert _occupied_before_the_echo(diffuse) == 0.0
+    assert _occupied_before_the_echo(office) > 0.004
+    again = calib.office_calibration_log(duration=15.0, seed=2)
+    np.testing.assert_array_equal(again.us_range, office.us_range)
+
+
 def _check_bounded_fit(fit, half):
     """Every value inside its bound, every error finite unless its parameter is flagged as
     pinned, and every pinned parameter named in the notes."""
@@ -252,3 +277,15 @@ def test_occupancy_table_counts_only_masked_cells_and_checks_the_mask_shape():
     np.testing.assert_allclose(np.asarray(a.count) + np.asarray(b.count), np.asarray(full.count))
     with pytest.raises(ValueError, match="mask must have the grid's shape"):
         calib.occupancy_table(grid, occ, beams, mask=west[:-1])
+
+
+def test_no_worse_rule_names_each_broken_condition():
+    from experiments.calibrate_sensors import no_worse
+    base = {"pane_detection": 0.95, "other_detection": 0.50, "false_positive_cells": 40,
+            "pane_width": 1.20, "pane_real_width": 1.00}
+    assert no_worse(base, dict(base, pane_detection=0.946, false_positive_cells=10, pane_width=1.22)) == []
+    broken = no_worse(base, dict(base, pane_detection=0.94, other_detection=0.49, false_positive_cells=41,
+                                 pane_width=0.76))
+    assert [b.split(" ")[0] for b in broken] == ["pane", "other-object", "false", "pane"]
+    assert "0.24 m > 0.20 m" in broken[-1]
+    assert no_worse(base, dict(base, pane_detection=float("nan")))[0].startswith("pane detection nan")

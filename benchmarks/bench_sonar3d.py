@@ -3,13 +3,22 @@
 A mechanically scanned 20 x 1.8 deg pencil beam (seed 001's Imagenex 881L at 675 kHz), looking
 down and swept +-30 deg across track, from random positions and headings over the 20 x 20 m
 grid (10 m deep), ranges 1-9.5 m to the bed, seed 001's model with per-ping confidence; batches
-of 2048 pings through :func:`jaxfusion._sonar3d.integrate_batched_3d`, warm (compile time
-listed apart), median of repeats; the same pings through the NumPy reference
+of 2048 pings, warm (compile time listed apart), median of repeats.  Two ways to call it:
+
+* ``batches_per_call = 8``: 8 batches through
+  :func:`jaxfusion._sonar3d.integrate_batches_3d` in one call, the path ``jaxfusion terrain``
+  and the lake survey take (the headline);
+* ``batches_per_call = 1``: one batch per call of
+  :func:`jaxfusion._sonar3d.integrate_batched_3d`.  Each call maps its 53 MB run buffer
+  fresh from the C allocator and faults in its 13,000 pages, which costs 10-20 % here.
+
+The same pings through the NumPy reference
 (:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
 bounding box) on a sample in the same run, and the ratio.  Rows for the sonar set to 10 m (the
 headline: the grid's depth) and to 5 m; ``mean_cells_evaluated`` counts the cells of the window
 segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints a table, peak memory and the machine; the last
-line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...}`` (10 m row).
+line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...,
+"pings_per_s_one_batch_per_call": ...}`` (the 10 m rows).
 
     python benchmarks/bench_sonar3d.py [--quick]
 """
@@ -49,20 +58,26 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
     args = ap.parse_args(argv)
-    rng = np.random.default_rng(0)
     grid = jf.make_grid((0.0, 0.0, -10.0), RES, SHAPE)
     model = jf.LeeSonarModel()
     B = 2048
     n_np = 4 if args.quick else 12
     rows, head = [], None
-    for max_range in (10.0, 5.0):
-        scan, p = pings(rng, B, max_range)
+    K = 8  # batches per call on the survey path
+    for max_range, per_call in ((10.0, K), (10.0, 1), (5.0, K), (5.0, 1)):
+        scan, p = pings(np.random.default_rng(int(max_range)), B * per_call, max_range)
         cfg = S.make_sonar_config(RES, max_range, FOV, FOV_V, model, max_tilt=scan.max_tilt + 1e-3)
         beams = jf.make_beams(p["x"], p["y"], p["yaw"], p["r"], z=p["z"], pitch=p["pitch"], min_range=0.3,
                               max_range=max_range, fov=FOV, fov_v=FOV_V, confidence=p["conf"])
         L0 = jnp.zeros(grid.shape, jnp.float32)
-        fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
+        if per_call == 1:
+            fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
+        else:
+            fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_batches(cfg, grid, model, b, L, B)[0])
         comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
+        med = med / per_call
+        p = {k: v[:B] for k, v in p.items()}
+        beams = jf.Beams(**{k: getattr(beams, k)[:B] for k in beams.__dataclass_fields__})
         dicts = [dict(x=p["x"][i], y=p["y"][i], z=p["z"][i], yaw=p["yaw"][i], pitch=p["pitch"][i], range=p["r"][i],
                       min_range=0.3, max_range=max_range, fov=FOV, fov_v=FOV_V, confidence=p["conf"][i])
                  for i in range(n_np)]
@@ -79,7 +94,7 @@ def main(argv=None):
         need = np.asarray(S.segments_needed_3d(cfg.segments, reach.reshape(-1, C).max(1)))
         sizes = np.cumsum([sg.size for sg in cfg.segments])
         cells = float(sizes[need - 1].mean())
-        row = {"max_range_m": max_range, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,
+        row = {"max_range_m": max_range, "batches_per_call": per_call, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,
                "segments": len(cfg.segments), "mean_cells_evaluated": cells,
                "compile_s": comp, "pings_per_s": B / med, "ns_per_cell": med / B / cells * 1e9,
                "numpy_pings_per_s": np_rate, "ratio_vs_numpy": (B / med) / np_rate}
@@ -88,10 +103,12 @@ def main(argv=None):
     print(f"machine: {machine()}")
     print(f"peak RSS: {peak_rss_mib():.0f} MiB; grid {SHAPE[2]} x {SHAPE[1]} x {SHAPE[0]} at {RES} m; "
           f"target 20,000 pings/s")
-    print(table(rows, ["max_range_m", "batch", "window", "cells_per_ping", "segments", "mean_cells_evaluated",
+    print(table(rows, ["max_range_m", "batches_per_call", "batch", "window", "cells_per_ping", "segments", "mean_cells_evaluated",
                        "compile_s", "pings_per_s", "ns_per_cell",
                        "numpy_pings_per_s", "ratio_vs_numpy"]))
-    last_line({"pings_per_s": round(head["pings_per_s"], 1), "ratio_vs_numpy": round(head["ratio_vs_numpy"], 1)})
+    one = rows[1]
+    last_line({"pings_per_s": round(head["pings_per_s"], 1), "ratio_vs_numpy": round(head["ratio_vs_numpy"], 1),
+               "pings_per_s_one_batch_per_call": round(one["pings_per_s"], 1)})
 
 
 if __name__ == "__main__":

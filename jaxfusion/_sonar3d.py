@@ -445,6 +445,62 @@ def integrate_batched_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, 
     return _integrate(config, grid, model, beams, logodds, False)
 
 
+@eqx.filter_jit
+def _integrate_batches(config, grid, model, beams, logodds, batch: int):
+    n = beams.n
+    k = -(-n // batch)
+    pad = k * batch - n
+
+    def split(v, fill):
+        v = jnp.concatenate([v, jnp.full((pad,), fill, v.dtype)]) if pad else v
+        return v.reshape(k, batch)
+
+    # padding readings are NaN with a zero opening: IGNORED, they touch no cell
+    fills = {"range": jnp.nan}
+    stacked = Beams(**{f: split(getattr(beams, f), fills.get(f, 0.0)) for f in beams.__dataclass_fields__})
+    lo, hi = config.clamp_min, config.clamp_max
+
+    def body(L, b):
+        acc, kind = accumulate_3d(config, grid, model, b)
+        return jnp.clip(L + acc, lo, hi), count_kinds(kind)
+
+    out, counts = jax.lax.scan(body, logodds, stacked)
+    total = jax.tree_util.tree_map(lambda c: jnp.sum(c, axis=0), counts)
+    return out, ReadingCounts(total.hit, total.no_echo, total.too_close, total.ignored - pad)
+
+
+def integrate_batches_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams,
+                         logodds: Float[Array, "D H W"], *, batch: int = 2048
+                         ) -> tuple[Float[Array, "D H W"], ReadingCounts]:
+    """Integrate ``B`` pings as consecutive batches of ``batch`` in one call (a ``lax.scan``).
+
+    The result equals calling :func:`integrate_batched_3d` on ``beams[0:batch]``,
+    ``beams[batch:2 * batch]``, ... in turn (each batch's increments summed, then clamped), but
+    the scratch memory of the update (a run buffer of three grid layouts) is allocated once
+    per call instead of once per batch: for a 200 x 200 x 100 grid that buffer is 53 MB, which
+    the C allocator maps fresh, and the kernel then zero-fills 13,000 new pages on every call.
+    Use it for a survey's pings when no host work is needed between batches.
+
+    Args:
+        config, grid, model, logodds: as :func:`integrate_batched_3d`.
+        beams: ``B`` readings in time order; the last batch may be shorter.
+        batch: pings summed before each clamp (a positive int).
+
+    Returns:
+        ``(new_logodds, counts)`` as :func:`integrate_batched_3d`, counts over all ``B``.
+
+    Raises:
+        ValueError: as :func:`integrate_batched_3d`, and for a ``batch`` that is not a positive
+            int.
+    """
+    if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 1:
+        raise ValueError(f"batch must be a positive int, got {batch!r}")
+    _check_inputs(config, grid, model, beams, logodds)
+    if not beams.n:
+        return jnp.clip(jnp.asarray(logodds), config.clamp_min, config.clamp_max), ReadingCounts.zeros()
+    return _integrate_batches(config, grid, model, beams, logodds, int(min(batch, beams.n)))
+
+
 def integrate_sequential_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams,
                             logodds: Float[Array, "D H W"]) -> tuple[Float[Array, "D H W"], ReadingCounts]:
     """Integrate pings one by one (``lax.scan``), clamping after each.  Same arguments,
@@ -590,5 +646,6 @@ def default_lee_model(eps: float = 0.15) -> LeeSonarModel:
 
 __all__ = ["MechanicalScan", "scan_angles", "scan_beam_poses", "beam_axis", "ping_confidence",
            "Sonar3DConfig", "make_sonar_config", "BeamUpdates3D", "beam_updates_3d", "accumulate_3d",
-           "apply_sequential_3d", "integrate_batched_3d", "integrate_sequential_3d", "terrain_from_grid",
+           "apply_sequential_3d", "integrate_batched_3d", "integrate_batches_3d", "integrate_sequential_3d",
+           "terrain_from_grid",
            "occupied_points", "DepthStats", "depth_std_and_coverage", "raw_points", "default_lee_model"]

@@ -102,7 +102,7 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     from ._beams import make_beams
     from ._grid import make_grid
     from ._models import LeeSonarModel
-    from ._sonar3d import integrate_batched_3d, make_sonar_config, terrain_from_grid
+    from ._sonar3d import integrate_batches_3d, make_sonar_config, terrain_from_grid
 
     x, y, d = (np.asarray(V.array(n, v, ndim=1), np.float64) for n, v in (("x", x), ("y", y), ("depth", depth)))
     if not (x.shape == y.shape == d.shape):
@@ -131,13 +131,10 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     fov = math.radians(fov_deg)
     cfg = make_sonar_config(res, max_range, fov, fov, model, max_tilt=math.radians(1.0))
     L = jnp.zeros(grid.shape, jnp.float32)
-    for s0 in range(0, len(x), batch):
-        sl = slice(s0, s0 + batch)
-        n = len(x[sl])
-        beams = make_beams(x[sl], y[sl], hd[sl], d[sl], z=np.full(n, -transducer_depth_m),
-                           pitch=np.full(n, -math.pi / 2), min_range=0.1, max_range=max_range, fov=fov,
-                           fov_v=fov, confidence=conf[sl])
-        L, _ = integrate_batched_3d(cfg, grid, model, beams, L)
+    n = len(x)
+    beams = make_beams(x, y, hd, d, z=np.full(n, -transducer_depth_m), pitch=np.full(n, -math.pi / 2),
+                       min_range=0.1, max_range=max_range, fov=fov, fov_v=fov, confidence=conf)
+    L, _ = integrate_batches_3d(cfg, grid, model, beams, L, batch=batch)
     Ln = np.asarray(L)
     elev, obs = terrain_from_grid(grid, Ln, threshold=threshold)
     depth_map = (-elev).astype(np.float32)

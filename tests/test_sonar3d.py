@@ -65,6 +65,21 @@ def test_batched_equals_sequential_without_clamping(seed, n):
     np.testing.assert_allclose(np.asarray(a), np.asarray(s), atol=1e-4)
 
 
+@pytest.mark.parametrize("batch", [7, 10, 40])
+def test_batches_in_one_call_equal_batched_calls_one_after_another(batch):
+    # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch
+    b, _ = _beams(np.random.default_rng(4), 23)
+    L0 = jnp.asarray(np.random.default_rng(5).uniform(-3.0, 4.0, GRID.shape), jnp.float32)  # clamps on the way
+    want, total = L0, jf.ReadingCounts.zeros()
+    for s in range(0, 23, batch):
+        part = jf.Beams(**{k: getattr(b, k)[s:s + batch] for k in b.__dataclass_fields__})
+        want, c = S.integrate_batched_3d(CFG, GRID, MODEL, part, want)
+        total = total + c
+    got, counts = S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=batch)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert counts.as_dict() == total.as_dict() and sum(counts.as_dict().values()) == 23
+
+
 def test_nan_and_inf_readings_never_reach_the_map():
     b, _ = _beams(np.random.default_rng(1), 24)
     r = np.full(24, np.nan)
@@ -141,6 +156,11 @@ def test_errors_name_the_argument():
         S.integrate_batched_3d(CFG, jf.make_grid((0.0, 0.0, 0.0), 0.2, GRID.shape), MODEL, b, L0)
     with pytest.raises(ValueError, match="model must be a SensorModel"):
         S.integrate_batched_3d(CFG, GRID, object(), b, L0)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="batch must be a positive int"):
+            S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=bad)
+    with pytest.raises(ValueError, match="logodds must have shape"):
+        S.integrate_batches_3d(CFG, GRID, MODEL, b, jnp.zeros((2, 2, 2), jnp.float32))
     far = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[0.0], min_range=0.0, max_range=5.0, fov=FOV,
                         fov_v=FOV_V)
     with pytest.raises(ValueError, match="exceeds the window's reach"):

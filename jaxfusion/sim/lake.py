@@ -365,8 +365,9 @@ def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, 
     from .._beams import make_beams
     from .._grid import make_grid
     from .._models import LeeSonarModel
-    from .._sonar3d import (depth_std_and_coverage, integrate_batched_3d, make_sonar_config, occupied_points,
-                            ping_confidence, raw_points, terrain_from_grid)
+    from .._sonar3d import (depth_std_and_coverage, integrate_batched_3d, integrate_batches_3d,
+                            make_sonar_config, occupied_points, ping_confidence, raw_points,
+                            terrain_from_grid)
 
     straight = straight_segments(route.heading_meas, route.t)
     finite = np.isfinite(pings.range_m)
@@ -385,15 +386,20 @@ def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, 
     cfg = make_sonar_config(resolution, scan.max_range_m, fov, fov_v, model, max_tilt=scan.max_tilt + 1e-3)
     L = jnp.zeros(grid.shape, jnp.float32)
     idx = np.nonzero(keep)[0]
-    counts = None
-    for i, s0 in enumerate(range(0, len(idx), batch)):
-        sl = idx[s0:s0 + batch]
-        beams = make_beams(pings.bx[sl], pings.by[sl], pings.yaw[sl], pings.range_m[sl], z=pings.bz[sl],
-                           pitch=pings.pitch[sl], min_range=scan.min_range_m, max_range=scan.max_range_m,
-                           fov=fov, fov_v=fov_v, confidence=np.clip(conf[sl], 0, 1))
-        L, c = integrate_batched_3d(cfg, grid, model, beams, L)
-        counts = c if counts is None else counts + c
-        if on_batch is not None:
+
+    def beams_of(sl):
+        return make_beams(pings.bx[sl], pings.by[sl], pings.yaw[sl], pings.range_m[sl], z=pings.bz[sl],
+                          pitch=pings.pitch[sl], min_range=scan.min_range_m, max_range=scan.max_range_m,
+                          fov=fov, fov_v=fov_v, confidence=np.clip(conf[sl], 0, 1))
+
+    if on_batch is None:  # one call: the update's scratch memory is allocated once
+        L, counts = integrate_batches_3d(cfg, grid, model, beams_of(idx), L, batch=batch)
+    else:
+        counts = None
+        for i, s0 in enumerate(range(0, len(idx), batch)):
+            sl = idx[s0:s0 + batch]
+            L, c = integrate_batched_3d(cfg, grid, model, beams_of(sl), L)
+            counts = c if counts is None else counts + c
             on_batch(i, grid, L, sl)
     Ln = np.asarray(L)
     raw = raw_points(pings.bx[keep], pings.by[keep], pings.bz[keep], pings.yaw[keep], pings.pitch[keep],

@@ -7,6 +7,11 @@ parameter sweeps, ``vmap`` over ``C`` configurations.  Time is streamed: only on
 observations (``chunk_s`` seconds) is on the device at a time, so an hour-long log never
 has to fit in device memory.
 
+On the CPU the logs are split into ``workers`` contiguous groups (default: one per usable
+core), each stepped by its own host thread; a step's per-cell loops run on one XLA thread, so
+this is what uses the other cores.  Steps a log spends past its end (padding) report no
+readings, whichever logs share them.
+
 With several devices (GPUs, or CPU devices forced with
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the log axis is sharded over a
 one-axis ``jax.sharding.Mesh`` with an ``Auto`` axis; the results equal the unsharded run.
@@ -30,6 +35,7 @@ import math
 import os
 import pathlib
 import tempfile
+from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
 import equinox as eqx
@@ -294,23 +300,26 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_v
     obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
     T = obs.robot.shape[1]
 
-    def live(s, o):
+    def idle(s, o, t):
+        seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
+        zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
+        return s, jnp.concatenate([zeros, seen[..., None]], axis=-1)
+
+    def live(s, o, t):
         s2, info = step_many(params, s, o)
         g = info.gate
         c = info.counts
         m = jnp.stack([c.hit, c.no_echo, c.too_close, c.ignored, jnp.sum(g == 1, axis=-1),
                        jnp.sum(g == 2, axis=-1), jnp.sum(g == 3, axis=-1), info.camera.n_valid,
                        jnp.sum(s2.us_observed, axis=(-2, -1))], axis=-1).astype(jnp.int32)
-        return s2, m
-
-    def idle(s, o):
-        seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
-        zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
-        return s, jnp.concatenate([zeros, seen[..., None]], axis=-1)
+        # a log past its end steps on padding, which changes nothing: report it as idle (its
+        # padded readings are not readings), whichever logs it shares the step with
+        live_log = (t < n_valid).reshape((-1,) + (1,) * (m.ndim - 1))
+        return s2, jnp.where(live_log, m, idle(s2, o, t)[1])
 
     def body(s, x):
         o, t = x
-        return jax.lax.cond(jnp.any(t < n_valid), live, idle, s, o)
+        return jax.lax.cond(jnp.any(t < n_valid), live, idle, s, o, t)
 
     states, m = jax.lax.scan(body, states, (obs_t, jnp.arange(T, dtype=jnp.int32)))
     return states, jnp.swapaxes(m, 0, 1)
@@ -339,6 +348,16 @@ def _runner(params: FusionParams, stacked: bool):
     return _RUN_SWEEP if stacked else _RUN_SINGLE
 
 
+def _default_workers() -> int:
+    """Host threads for :func:`replay`: the usable cores on the CPU backend, else 1."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
 def _save_state(path: pathlib.Path, states, chunk: int, key: str) -> None:
     leaves = jax.tree_util.tree_leaves(states)
     tmp = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".replay_state.", suffix=".npz", delete=False)
@@ -365,7 +384,8 @@ def _load_state(path: pathlib.Path, like, key: str):
 
 def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s: float = 30.0,
            grid: Grid | None = None, out_dir=None, resume: bool = False, shard: bool | None = None,
-           on_chunk: Callable | None = None, progress: Callable | None = None) -> ReplayResult:
+           on_chunk: Callable | None = None, progress: Callable | None = None,
+           workers: int | None = None) -> ReplayResult:
     """Replay ``N`` logs through the fusion pipeline at once (see the module docs).
 
     Args:
@@ -383,10 +403,22 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         on_chunk: ``callback(chunk_index, states, metrics)`` after each chunk (host side, e.g.
             for rerun recordings).
         progress: ``callback(done, total)`` for progress bars.
+        workers: host threads that each step a contiguous group of the logs (a positive int;
+            default: on the CPU backend, the cores this process may use, at most ``N``; else
+            1).  XLA runs most of a step's per-cell loops on one thread, so on a 2-core CPU
+            two groups of 32 logs replay 1.3 times faster than one of 64.  A log's result
+            does not depend on its group beyond float rounding (its beams are summed in
+            another order).  Ignored (1) when the log axis is sharded.
 
     Returns:
         A :class:`ReplayResult`.
+
+    Raises:
+        ValueError: for ``workers`` that is not a positive int.
     """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
     failed, srcs = [], []
     for s in sources:
         try:
@@ -441,32 +473,63 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             if sharding is not None:
                 states = jax.device_put(states, sharding)
     run = _runner(params, stacked)
+    if sharded:
+        workers = 1
+    elif workers is None:
+        workers = _default_workers()
+    G = max(1, min(int(workers), N))
+    cuts = [round(g * N / G) for g in range(G + 1)]
+    groups = [(cuts[g], cuts[g + 1]) for g in range(G)]
+    gstates = [jax.tree_util.tree_map(lambda a, a0=a0, a1=a1: a[a0:a1], states) for a0, a1 in groups] if G > 1 \
+        else [states]
+    pool = ThreadPoolExecutor(max_workers=G, thread_name_prefix="jaxfusion-replay") if G > 1 else None
+
+    def run_group(g, obs, n_valid):
+        st, m = run(params, gstates[g], obs, n_valid)
+        return st, np.asarray(m)  # waits for the group's computation in its own thread
+
+    def joined():
+        return gstates[0] if G == 1 else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *gstates)
+
     metrics = []
     if start:
         prev = pathlib.Path(out_dir) / "replay_metrics.npz"
         if prev.exists():
             with np.load(prev, allow_pickle=False) as z:
                 metrics = [z["m"]]
-    for ci in range(start, n_chunks):
-        chunk = [s.chunk(ci, steps, max_beams, max_points) for s in srcs]
-        obs = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *chunk)
-        if sharding is not None:
-            obs = jax.device_put(obs, sharding)
-        n_valid = jnp.asarray([min(steps, max(0, s.n_steps - ci * steps)) for s in srcs], jnp.int32)
-        if sharding is not None:
-            n_valid = jax.device_put(n_valid, sharding)
-        states, m = run(params, states, obs, n_valid)
-        m = np.asarray(m)  # (N, C, steps, metrics)
-        metrics.append(m)
-        if state_file is not None:
-            _save_state(state_file, states, ci + 1, key)
-            tmp = state_file.parent / ".replay_metrics.tmp.npz"
-            np.savez(tmp, m=np.concatenate(metrics, axis=2))
-            os.replace(tmp, state_file.parent / "replay_metrics.npz")
-        if on_chunk is not None:
-            on_chunk(ci, states, m)
-        if progress is not None:
-            progress(ci + 1, n_chunks)
+    try:
+        for ci in range(start, n_chunks):
+            chunk = [s.chunk(ci, steps, max_beams, max_points) for s in srcs]
+            nv = [min(steps, max(0, s.n_steps - ci * steps)) for s in srcs]
+            args = []
+            for a0, a1 in groups:
+                obs = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *chunk[a0:a1])
+                n_valid = jnp.asarray(nv[a0:a1], jnp.int32)
+                if sharding is not None:
+                    obs, n_valid = jax.device_put(obs, sharding), jax.device_put(n_valid, sharding)
+                args.append((obs, n_valid))
+            if pool is None:
+                done = [run_group(0, *args[0])]
+            else:
+                done = [f.result() for f in [pool.submit(run_group, g, *a) for g, a in enumerate(args)]]
+            gstates = [d[0] for d in done]
+            m = np.concatenate([d[1] for d in done])  # (N, C, steps, metrics)
+            metrics.append(m)
+            if state_file is not None or on_chunk is not None:
+                states = joined()
+            if state_file is not None:
+                _save_state(state_file, states, ci + 1, key)
+                tmp = state_file.parent / ".replay_metrics.tmp.npz"
+                np.savez(tmp, m=np.concatenate(metrics, axis=2))
+                os.replace(tmp, state_file.parent / "replay_metrics.npz")
+            if on_chunk is not None:
+                on_chunk(ci, states, m)
+            if progress is not None:
+                progress(ci + 1, n_chunks)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
+    states = joined()
     allm = np.concatenate(metrics, axis=2) if metrics else np.zeros((N, C, 0, len(METRIC_NAMES)), np.int32)
     step_metrics = {name: allm[..., i] for i, name in enumerate(METRIC_NAMES)}
     return ReplayResult(names=[s.name for s in srcs], states=states, step_metrics=step_metrics, failed=failed,

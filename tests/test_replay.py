@@ -25,7 +25,7 @@ def params():
 
 
 def test_batched_replay_equals_each_log_alone(logs, params):
-    both = replay(logs, params, chunk_s=1.0)
+    both = replay(logs, params, chunk_s=1.0, workers=1)  # one group: both logs stepped together
     for i, log in enumerate(logs):
         alone = replay([log], params, chunk_s=1.0)
         np.testing.assert_array_equal(np.asarray(both.merged(params, i).costmap), np.asarray(alone.merged(params).costmap))
@@ -34,6 +34,21 @@ def test_batched_replay_equals_each_log_alone(logs, params):
     # the shorter log was padded with steps that change nothing
     n1 = simlog_source(logs[1]).n_steps
     assert both.step_metrics["hit"].shape[2] > n1 and both.step_metrics["hit"][1, 0, n1:].sum() == 0
+    assert both.step_metrics["ignored"][1, 0, n1:].sum() == 0  # padded readings are not counted
+
+
+def test_worker_threads_give_the_result_of_one_group(logs, params):
+    one = replay(logs, params, chunk_s=1.0, workers=1)
+    two = replay(logs, params, chunk_s=1.0, workers=2)  # one log per thread
+    assert two.states.us_logodds.shape == one.states.us_logodds.shape
+    for i in range(len(logs)):
+        np.testing.assert_array_equal(np.asarray(two.merged(params, i).costmap), np.asarray(one.merged(params, i).costmap))
+    for k, v in one.step_metrics.items():
+        np.testing.assert_array_equal(two.step_metrics[k], v, err_msg=k)
+    np.testing.assert_allclose(np.asarray(two.states.us_logodds), np.asarray(one.states.us_logodds), atol=1e-5)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be a positive int"):
+            replay(logs, params, chunk_s=1.0, workers=bad)
 
 
 def test_chunking_does_not_change_the_result(logs, params):

@@ -7,7 +7,7 @@ of 2048 pings, warm (compile time listed apart), median of repeats.  Two ways to
 
 * ``batches_per_call = 8``: 8 batches through
   :func:`jaxfusion._sonar3d.integrate_batches_3d` in one call, the path ``jaxfusion terrain``
-  and the lake survey take (the headline);
+  and :func:`jaxfusion.sim.lake.map_survey` without a callback take (the headline);
 * ``batches_per_call = 1``: one batch per call of
   :func:`jaxfusion._sonar3d.integrate_batched_3d`.  Each call maps its 53 MB run buffer
   fresh from the C allocator and faults in its 13,000 pages, which costs 10-20 % here.

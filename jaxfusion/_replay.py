@@ -315,7 +315,8 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_v
         # a log past its end steps on padding, which changes nothing: report it as idle (its
         # padded readings are not readings), whichever logs it shares the step with
         live_log = (t < n_valid).reshape((-1,) + (1,) * (m.ndim - 1))
-        return s2, jnp.where(live_log, m, idle(s2, o, t)[1])
+        observed = (jnp.arange(m.shape[-1]) == len(METRIC_NAMES) - 1).reshape((1,) * (m.ndim - 1) + (-1,))
+        return s2, jnp.where(live_log | observed, m, 0)
 
     def body(s, x):
         o, t = x

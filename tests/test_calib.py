@@ -112,14 +112,19 @@ def test_a_fit_out_of_steps_is_reported_not_raised():
     assert "max" in fit.messages()[0]
 
 
-def _calibration_run(duration: float):
-    """A seeded SRF08 calibration log, its room's grid and its readings as beams (true poses)."""
-    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=duration, seed=2)
+def _grid_and_beams(log):
+    """The 6 x 4 m rooms' grid and a log's readings as beams (true poses)."""
     grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
     p, us = log.us_pose_true, log.ultrasound
     beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
                           fov=us.fov)
-    return log, grid, beams
+    return grid, beams
+
+
+def _calibration_run(duration: float):
+    """A seeded SRF08 calibration log, its room's grid and its readings as beams (true poses)."""
+    log = calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, duration=duration, seed=2)
+    return (log, *_grid_and_beams(log))
 
 
 def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
@@ -136,10 +141,7 @@ def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
 
 
 def _occupied_before_the_echo(log) -> float:
-    grid = jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
-    p, us = log.us_pose_true, log.ultrasound
-    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range, max_range=us.max_range,
-                          fov=us.fov)
+    grid, beams = _grid_and_beams(log)
     t = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.6, d_max=0.12)
     d, f, n = np.asarray(t.d), np.asarray(t.freq, np.float64), np.asarray(t.count, np.float64)
     m = d < -0.1

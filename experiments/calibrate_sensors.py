@@ -73,14 +73,15 @@ def calibrate_srf08(quick: bool, seed: int = 1):
     return log, fit, truth
 
 
-def calibrate_inverse(fit, quick: bool, seed: int = 11):
+def calibrate_inverse(fov: float, quick: bool, seed: int = 11):
     """Seed 000's inverse model for the glass-pane robot, fitted on its own calibration run
     (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with the
-    scenarios' kinds of surface in another layout), with the opening angle of the range fit."""
+    scenarios' kinds of surface in another layout), with the opening angle ``fov`` (rad) that
+    the range fit found.  Returns ``(InverseFit, fov)``."""
     import jaxfusion as jf
     import calib
     from jaxfusion._metrics import ground_truth
-    fov = float(np.median(fit.value("fov")))
+    fov = float(fov)
     log = calib.office_calibration_log(duration=None if quick else 2 * calib.office_route().duration, seed=seed)
     p, us = log.us_pose_true, log.ultrasound
     beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range,
@@ -283,7 +284,7 @@ def main(argv=None) -> int:
     import calib
 
     _, rfit, truth = calibrate_srf08(args.quick)
-    inv, fov = calibrate_inverse(rfit, args.quick)
+    inv, fov = calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
     ufit = calibrate_underwater(args.quick)
     failed = [(what, m) for what, f in (("range model", rfit), ("inverse model", inv.fit), ("underwater", ufit))
               for m in f.messages() if m != "successful"]

@@ -229,17 +229,18 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    """Fit on a seeded simulated calibration run (the SRF08 ring or the 881L echo log) and
-    write the parameters JSON that ``replay --params`` reads; exit 1 with optimistix's message
-    when a fit fails."""
+    """Fit on seeded simulated calibration runs (ultrasound: the SRF08 ring's range model, then
+    the glass-pane robot's inverse model on its office run with the fitted opening angle;
+    underwater: the 881L echo log) and write the parameters JSON that ``replay --params``
+    reads; exit 1 with optimistix's message when a fit fails."""
     import numpy as np
 
     import calib
     from experiments import calibrate_sensors as C
 
     if args.what == "ultrasound":
-        log, rfit, _ = C.calibrate_srf08(args.quick, seed=args.seed)
-        inv, fov = C.calibrate_inverse(log, rfit)
+        _, rfit, _ = C.calibrate_srf08(args.quick, seed=args.seed)
+        inv, fov = C.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
         fits = {"range_model": rfit, "inverse_model": inv.fit}
         doc = {"inverse_model": calib.model_to_params(inv.model), "fov": fov,
                "range_model": {"sensors": [{n: float(v) for n, v in zip(rfit.names, row)}

@@ -28,7 +28,7 @@ from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, c
                        pioneer_grid, read_pioneer, reference_map, udacity_reference_map)
 from ._result import FitResult, result_message, result_name
 from ._scenes import (SRF08_RING, EchoLog, calibration_route, calibration_world, echo_intensity_log,
-                      office_calibration_log, office_route, office_world, srf08_calibration_log)
+                      office_calibration_log, office_holdout_route, office_route, office_world, srf08_calibration_log)
 from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
 
 __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",
@@ -40,4 +40,4 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
            "pioneer_grid", "read_pioneer", "reference_map", "udacity_reference_map", "class_agreement", "FitResult", "result_message", "result_name",
            "SRF08_RING", "EchoLog", "calibration_route", "calibration_world", "echo_intensity_log",
-           "srf08_calibration_log", "office_world", "office_route", "office_calibration_log", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials"]
+           "srf08_calibration_log", "office_world", "office_route", "office_holdout_route", "office_calibration_log", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials"]

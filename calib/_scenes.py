@@ -8,7 +8,9 @@
   (the Fig. 5 array of :func:`jaxfusion.sim.indoor.ultrasound_array`) on a loop through an
   office with the glass-pane scenarios' surfaces (painted walls specular past 60 deg, a glass
   pane past 50 deg, boxes) in another layout: the logged run with a known map that the
-  inverse model of that robot is fitted to before it maps the scenarios.
+  inverse model of that robot is fitted to before it maps the scenarios;
+  :func:`office_holdout_route` is another loop through the same office (other waypoints, the
+  other way round), whose run scores a fitted model on readings it was not fitted to.
 * :func:`echo_intensity_log`: peak echo intensity against range of an 881L-like pencil-beam
   sonar over bottoms of Table 2 materials (two-way absorption, reflection, log-normal speckle,
   a noise floor), built from :mod:`jaxfusion._acoustics`.
@@ -109,16 +111,36 @@ def office_route() -> I.Route:
                          (3.5, 1.8), (2.7, 1.6), (0.6, 2.0), (0.6, 0.6)], speed=0.3, turn_rate=0.8)
 
 
-def office_calibration_log(*, duration: float | None = None, seed: int = 11) -> I.SimLog:
-    """Simulate the glass-pane robot's ultrasound array (no camera) on :func:`office_route`.
+def office_holdout_route() -> I.Route:
+    """A second loop through :func:`office_world`, for scoring a model fitted on
+    :func:`office_route`: other waypoints, anticlockwise where that one runs clockwise, past
+    the pane's other face and between the boxes (about 77 s)."""
+    return I.make_route([(5.3, 3.4), (3.8, 3.5), (3.0, 2.9), (1.2, 3.5), (0.5, 2.6), (0.5, 0.5), (2.6, 0.5),
+                         (2.4, 1.7), (4.0, 1.9), (5.4, 1.6), (5.5, 0.5), (5.6, 2.6), (5.3, 3.4)],
+                        speed=0.3, turn_rate=0.8)
+
+
+def office_calibration_log(*, duration: float | None = None, seed: int = 11, route: I.Route | None = None) -> I.SimLog:
+    """Simulate the glass-pane robot's ultrasound array (no camera) on a loop through :func:`office_world`.
 
     Args:
-        duration: seconds (default one loop, about 63 s; longer runs repeat the loop).
+        duration: seconds (default one loop; longer runs repeat the loop).
         seed: seeds the run.
+        route: the loop (default :func:`office_route`, about 63 s; :func:`office_holdout_route`
+            for a held-out run).
+
+    Raises:
+        ValueError: for a route that is not a :class:`jaxfusion.sim.indoor.Route` or a
+            non-positive duration.
     """
-    route = office_route()
+    if route is None:
+        route = office_route()
+    if not isinstance(route, I.Route):
+        raise ValueError(f"route must be a jaxfusion.sim.indoor.Route, got {type(route).__name__}")
     if duration is None:
         duration = route.duration
+    if not float(duration) > 0:
+        raise ValueError(f"duration must be > 0 s, got {duration!r}")
     return I.simulate(office_world(), _looped(route, float(duration)), I.ultrasound_array(), None,
                       duration=float(duration), seed=seed, name="office_calibration")
 

@@ -161,6 +161,17 @@ def test_office_run_has_occupied_cells_before_the_echo_where_the_diffuse_room_ha
     np.testing.assert_array_equal(again.us_range, office.us_range)
 
 
+def test_office_holdout_route_is_another_loop_and_bad_arguments_are_named():
+    a, b = calib.office_route(), calib.office_holdout_route()
+    assert a.waypoints.shape != b.waypoints.shape or not np.allclose(a.waypoints, b.waypoints)
+    log = calib.office_calibration_log(duration=5.0, seed=3, route=b)
+    np.testing.assert_allclose(log.pose_true[0, :2], b.waypoints[0], atol=1e-6)
+    with pytest.raises(ValueError, match="route must be a jaxfusion.sim.indoor.Route, got list"):
+        calib.office_calibration_log(route=[(0.0, 0.0), (1.0, 0.0)])
+    with pytest.raises(ValueError, match="duration must be > 0 s, got -1.0"):
+        calib.office_calibration_log(duration=-1.0)
+
+
 def _check_bounded_fit(fit, half):
     """Every value inside its bound, every error finite unless its parameter is flagged as
     pinned, and every pinned parameter named in the notes."""

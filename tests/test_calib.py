@@ -172,6 +172,31 @@ def test_office_holdout_route_is_another_loop_and_bad_arguments_are_named():
         calib.office_calibration_log(duration=-1.0)
 
 
+@pytest.fixture(scope="module")
+def office_fit():
+    """The glass-pane robot's inverse model fitted on one loop of the office run, as the
+    experiment fits it (its quick setting)."""
+    from experiments.calibrate_sensors import calibrate_inverse
+    inv, _ = calibrate_inverse(TRUE_FOV, quick=True)  # the opening angle the range fit recovers
+    assert inv.fit.messages() == ["successful"]
+    return inv
+
+
+def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(office_fit):
+    # The experiment's claim: fitted on the office run, the model maps seed 000's scenarios 1
+    # and 2 through the fused pipeline no worse than the default (every condition of
+    # no_worse), and it halves the ultrasound-only maps' false positives.
+    from experiments import glass_panes as G
+    from experiments.calibrate_sensors import no_worse
+    for name in ("scenario1", "scenario2"):
+        d = G.run_scenario_maps(name, 0, kinds=("ultrasound", "fused"))["summary"]
+        c = G.run_scenario_maps(name, 0, model=office_fit.model, kinds=("ultrasound", "fused"))["summary"]
+        assert no_worse(d["fused"], c["fused"]) == [], name
+        assert c["fused"]["false_positive_cells"] < d["fused"]["false_positive_cells"], name
+        assert c["ultrasound"]["false_positive_cells"] < 0.6 * d["ultrasound"]["false_positive_cells"], name
+        assert c["ultrasound"]["pane_detection"] >= d["ultrasound"]["pane_detection"], name
+
+
 def _check_bounded_fit(fit, half):
     """Every value inside its bound, every error finite unless its parameter is flagged as
     pinned, and every pinned parameter named in the notes."""

@@ -78,6 +78,12 @@ def calibrate_srf08(quick: bool, seed: int = 1):
     return log, fit, truth
 
 
+def office_grid():
+    """The 0.03 m grid over :func:`calib.office_world` that the inverse model is fitted on."""
+    import jaxfusion as jf
+    return jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
+
+
 def calibrate_inverse(fov: float, quick: bool, seed: int = 11):
     """Seed 000's inverse model for the glass-pane robot, fitted on its own calibration run
     (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with the
@@ -185,7 +191,8 @@ def glass_pane(model_cal, quick: bool):
     few cells of small objects.  The default's widths and the filter threshold were chosen on
     these scenarios (:func:`experiments.glass_panes.kind_params`).  In the fused map the gate
     keeps what the camera sees and decides where the pane ends, and there the calibrated
-    model is no worse.
+    model is no worse (seed 0, which this maps; over seeds 1-3 in 5 of 6 runs, the sixth
+    reading scenario 2's pane 6 cm wider).
 
     Returns:
         ``(rows, verdict)``: the summaries by ``"<scenario>/<kind>/<model>"``, and per scenario
@@ -253,12 +260,6 @@ def office_holdout(model_cal, seed: int = 23):
     print(f"office ultrasound: {'PASS' if not broken else 'FAIL'} calibrated no worse than default (shown)"
           + ("" if not broken else " -- " + "; ".join(broken)))
     return rows, {"pass_by_kind": {"ultrasound": not broken}, "broken_by_kind": {"ultrasound": broken}}
-
-
-def office_grid():
-    """The 0.03 m grid over :func:`calib.office_world` that the inverse model is fitted on."""
-    import jaxfusion as jf
-    return jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
 
 
 def pioneer(data_dir: pathlib.Path):

@@ -185,7 +185,7 @@ def office_fit():
 def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(office_fit):
     # The experiment's claim: fitted on the office run, the model maps seed 000's scenarios 1
     # and 2 through the fused pipeline no worse than the default (every condition of
-    # no_worse), and it halves the ultrasound-only maps' false positives.
+    # no_worse), and it cuts the ultrasound-only maps' false positives by more than 40 %.
     from experiments import glass_panes as G
     from experiments.calibrate_sensors import no_worse
     for name in ("scenario1", "scenario2"):

@@ -77,14 +77,14 @@ def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):
     assert "unknown setting(s) ['thresh']" in capsys.readouterr().err
 
 
-def test_calibrate_ultrasound_writes_params_that_replay_maps_with(replayed, tmp_path, capsys):
+def test_calibrate_ultrasound_writes_params_that_replay_maps_with(replayed, tmp_path):
     import calib
+    import jaxfusion as jf
     d, log, out, rc = replayed
     params = tmp_path / "params.json"
     assert cli.main(["calibrate", "ultrasound", "--quick", "--out", str(params)]) == cli.EXIT_OK
     doc = calib.load_params(params)
-    model = calib.model_from_params(doc)
-    assert type(model).__name__ == "ForouherGaussian"
+    assert isinstance(calib.model_from_params(doc), jf.ForouherGaussian)
     assert abs(doc["fov"] - np.radians(35.0)) < 0.05 * np.radians(35.0)
     assert doc["fits"]["inverse_model"]["message"] == ["successful"]
     rc = cli.main(["replay", str(log), "--params", str(params), "--out", str(tmp_path / "o"), "--chunk-s", "1.5",

@@ -118,80 +118,106 @@ def _fixed_grid_for(src, params, margin: float):
     return jf.grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
 
 
-def cmd_replay(args) -> int:
+def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[dict | None, str | None]:
+    """Map one log as ``jaxfusion replay`` does: its own fixed grid (unless ``--rolling``),
+    recording, map file and state folder.  Returns ``(summary entry, None)`` or
+    ``(None, error message)``; prints its result line."""
     import numpy as np
 
     import jaxfusion as jf
     from . import _replay as R
     from ._export import save_map
 
+    try:
+        src = R.FileLogSource(path, dt=args.dt, chunk_s=args.chunk_s)
+    except (ValueError, KeyError, OSError) as e:
+        print(f"FAILED {path}: {e}", file=sys.stderr)
+        return None, str(e)
+    p = params
+    grid = None
+    if not args.rolling:
+        grid = _fixed_grid_for(src, params, params.update.max_range + 0.5)
+        p = dataclasses.replace(params, rolling=False)
+    recorder = None
+    if args.record_every > 0 and grid is not None:
+        from ._record import MapRecorder
+
+        recorder = MapRecorder(out / f"{src.name}.rrd", grid)
+
+    def on_chunk(ci, states, m):
+        if recorder is None or ci % args.record_every:
+            return
+        import jax
+
+        st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
+        mm = jf.merged(p, st)
+        layer = np.where(np.asarray(mm.camera_occupied), 254, 0).astype(np.uint8)
+        recorder.set_time(ci, (ci + 1) * args.chunk_s)
+        recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
+        recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
+                              "gate_C": float(m[0, 0, :, 6].sum()), "gate_A": float(m[0, 0, :, 4].sum()),
+                              "gate_B": float(m[0, 0, :, 5].sum())})
+
+    try:
+        res = R.replay([src], p, dt=args.dt, chunk_s=args.chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
+                       resume=args.resume, on_chunk=on_chunk, progress=_progress(src.name), workers=1)
+    except (ValueError, KeyError, OSError) as e:
+        print(f"FAILED {path}: {e}", file=sys.stderr)
+        return None, str(e)
+    finally:
+        if recorder is not None:
+            recorder.close()
+    m = res.merged(p)
+    origin = np.asarray(res.states.grid.origin)[0, 0]
+    map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
+                        resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
+    sm = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
+    print(f"{src.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
+          f"{sm['gate_C']}; map {map_path}")
+    return dict(map=str(map_path), occupied_cells=int(np.asarray(m.occupied).sum()),
+                known_cells=int(np.asarray(m.known).sum()), readings=sm, points_cut=src.points_cut,
+                recording=str(out / f"{src.name}.rrd") if recorder is not None else None), None
+
+
+def cmd_replay(args) -> int:
+    """Map every log on its own grid, ``--workers`` logs at a time in host threads (XLA runs
+    most of a step's per-cell loops on one thread, so a second log keeps a second core busy;
+    each log's map is the same as when it is mapped alone)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from . import _replay as R
+
     params = _params_from(args)
     paths = _sources(args.logs)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    workers = min(args.workers if args.workers is not None else R._default_workers(), len(paths))
+    if workers > 1:
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxfusion-cli-replay") as pool:
+            results = list(pool.map(lambda path: _replay_log(path, args, params, out), paths))
+    else:
+        results = [_replay_log(path, args, params, out) for path in paths]
     summary = {"logs": {}, "failed": {}}
-    n_failed = 0
-    for path in paths:  # one log at a time so each gets its own fixed map grid and recording
-        try:
-            src = R.FileLogSource(path, dt=args.dt, chunk_s=args.chunk_s)
-        except (ValueError, KeyError, OSError) as e:
-            summary["failed"][str(path)] = str(e)
-            print(f"FAILED {path}: {e}", file=sys.stderr)
-            n_failed += 1
-            continue
-        p = params
-        grid = None
-        if not args.rolling:
-            grid = _fixed_grid_for(src, params, params.update.max_range + 0.5)
-            p = dataclasses.replace(params, rolling=False)
-        recorder = None
-        if args.record_every > 0 and grid is not None:
-            from ._record import MapRecorder
-
-            recorder = MapRecorder(out / f"{src.name}.rrd", grid)
-
-        def on_chunk(ci, states, m, recorder=recorder, p=p):
-            if recorder is None or ci % args.record_every:
-                return
-            import jax
-
-            st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
-            mm = jf.merged(p, st)
-            layer = np.where(np.asarray(mm.camera_occupied), 254, 0).astype(np.uint8)
-            recorder.set_time(ci, (ci + 1) * args.chunk_s)
-            recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
-            recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
-                                  "gate_C": float(m[0, 0, :, 6].sum()), "gate_A": float(m[0, 0, :, 4].sum()),
-                                  "gate_B": float(m[0, 0, :, 5].sum())})
-
-        try:
-            res = R.replay([src], p, dt=args.dt, chunk_s=args.chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
-                           resume=args.resume, on_chunk=on_chunk, progress=_progress(src.name))
-        except (ValueError, KeyError, OSError) as e:
-            summary["failed"][str(path)] = str(e)
-            print(f"FAILED {path}: {e}", file=sys.stderr)
-            n_failed += 1
-            if recorder is not None:
-                recorder.close()
-            continue
-        if recorder is not None:
-            recorder.close()
-        m = res.merged(p)
-        st = res.states
-        origin = np.asarray(st.grid.origin)[0, 0]
-        map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
-                            resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
-        sm = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
-        summary["logs"][str(path)] = dict(map=str(map_path), occupied_cells=int(np.asarray(m.occupied).sum()),
-                                          known_cells=int(np.asarray(m.known).sum()), readings=sm,
-                                          points_cut=src.points_cut,
-                                          recording=str(out / f"{src.name}.rrd") if recorder is not None else None)
-        print(f"{src.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
-              f"{sm['gate_C']}; map {map_path}")
+    for path, (entry, error) in zip(paths, results):  # the summary lists the logs in the order given
+        if error is None:
+            summary["logs"][str(path)] = entry
+        else:
+            summary["failed"][str(path)] = error
     _write_json(out / "replay_summary.json", summary)
+    n_failed = len(summary["failed"])
     if n_failed:
         print(f"{n_failed} of {len(paths)} logs failed; see {out / 'replay_summary.json'}", file=sys.stderr)
     return EXIT_FAILED if n_failed else EXIT_OK
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {s!r}")
+    return v
 
 
 def _floats(s: str):
@@ -398,6 +424,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="log the map to a rerun recording every N chunks (0: no recording)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
+    p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
+                   help="logs mapped at once, each in its own host thread (default: the usable cores on the CPU)")
     p.set_defaults(fn=cmd_replay)
 
     p = sub.add_parser("sweep", help="replay logs under a grid of parameter settings at once")

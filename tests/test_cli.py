@@ -61,6 +61,33 @@ def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed
     assert str(log) in summary["logs"] and len(summary["failed"]) == 1
 
 
+def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path):
+    d, log, out, rc = replayed
+    other = tmp_path / "s1.jflog"
+    write_simlog(run_scenario("scenario1", 1, duration=2.0), other)
+    runs = {}
+    for workers in ("1", "2"):
+        o = tmp_path / f"w{workers}"
+        assert cli.main(["replay", str(log), str(other), "--out", str(o), "--chunk-s", "1.5", "--record-every", "0",
+                         "--workers", workers]) == cli.EXIT_OK
+        runs[workers] = json.loads((o / "replay_summary.json").read_text())["logs"]
+    assert list(runs["2"]) == [str(log), str(other)]  # the order given, whichever log finished first
+    for path in (log, other):
+        one, two = runs["1"][str(path)], runs["2"][str(path)]
+        assert {k: v for k, v in one.items() if k != "map"} == {k: v for k, v in two.items() if k != "map"}
+        a, b = load_map(one["map"]), load_map(two["map"])
+        np.testing.assert_array_equal(a["costmap"], b["costmap"])
+        np.testing.assert_array_equal(a["us_prob"], b["us_prob"])
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "two"])
+def test_replay_workers_must_be_a_positive_integer(bad, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["replay", "some.jflog", "--workers", bad])
+    assert e.value.code == cli.EXIT_USAGE
+    assert f"expected a positive integer, got '{bad}'" in capsys.readouterr().err
+
+
 def test_replay_of_only_missing_logs_is_an_input_error(tmp_path, capsys):
     assert cli.main(["replay", str(tmp_path / "nope.jflog")]) == cli.EXIT_INPUT
     assert "nope.jflog: no such log" in capsys.readouterr().err

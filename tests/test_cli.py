@@ -61,16 +61,26 @@ def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed
     assert str(log) in summary["logs"] and len(summary["failed"]) == 1
 
 
-def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path):
+def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path, monkeypatch):
+    import threading
     d, log, out, rc = replayed
     other = tmp_path / "s1.jflog"
     write_simlog(run_scenario("scenario1", 1, duration=2.0), other)
+    one_log, threads = cli._replay_log, {}
+
+    def recording_thread(path, *a):
+        threads.setdefault(workers, set()).add(threading.current_thread().name)
+        return one_log(path, *a)
+
+    monkeypatch.setattr(cli, "_replay_log", recording_thread)
     runs = {}
     for workers in ("1", "2"):
         o = tmp_path / f"w{workers}"
         assert cli.main(["replay", str(log), str(other), "--out", str(o), "--chunk-s", "1.5", "--record-every", "0",
                          "--workers", workers]) == cli.EXIT_OK
         runs[workers] = json.loads((o / "replay_summary.json").read_text())["logs"]
+    assert threads["1"] == {threading.main_thread().name}
+    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-cli-replay") for t in threads["2"])
     assert list(runs["2"]) == [str(log), str(other)]  # the order given, whichever log finished first
     for path in (log, other):
         one, two = runs["1"][str(path)], runs["2"][str(path)]

@@ -26,8 +26,8 @@ import time
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion._replay import ObservationSource, _default_workers, replay
-from jaxfusion._timeline import build_timeline
+from jaxfusion.replay.driver import ObservationSource, _default_workers, replay
+from jaxfusion.replay.timeline import build_timeline
 
 from _common import last_line, machine, peak_rss_mib, table
 

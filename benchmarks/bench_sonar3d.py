@@ -6,10 +6,10 @@ grid (10 m deep), ranges 1-9.5 m to the bed, seed 001's model with per-ping conf
 of 2048 pings, warm (compile time listed apart), median of repeats.  Two ways to call it:
 
 * ``batches_per_call = 8``: 8 batches through
-  :func:`jaxfusion._sonar3d.integrate_batches_3d` in one call, the path ``jaxfusion terrain``
+  :func:`jaxfusion.underwater.sonar3d.integrate_batches_3d` in one call, the path ``jaxfusion terrain``
   and :func:`jaxfusion.sim.lake.map_survey` without a callback take (the headline);
 * ``batches_per_call = 1``: one batch per call of
-  :func:`jaxfusion._sonar3d.integrate_batched_3d`.  Each call maps its 53 MB run buffer
+  :func:`jaxfusion.underwater.sonar3d.integrate_batched_3d`.  Each call maps its 53 MB run buffer
   fresh from the C allocator and faults in its 13,000 pages, which costs 10-20 % here.
 
 The same pings through the NumPy reference
@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion import _sonar3d as S
-from jaxfusion._raster import beam_limits
+from jaxfusion.underwater import sonar3d as S
+from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
 
 from _common import last_line, machine, peak_rss_mib, table, timed

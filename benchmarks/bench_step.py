@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion import _camera as cam
+from jaxfusion.indoor import camera as cam
 
 from _common import last_line, machine, peak_rss_mib, table, timed
 

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 import jaxfusion as jf
+from jaxfusion.core import update as core_update
 from jaxfusion.reference.update_numpy import integrate_numpy, nav2_prob_np
 
 from _common import last_line, machine, peak_rss_mib, table, timed
@@ -48,7 +49,7 @@ def main(argv=None):
         x, y, yaw, r = beams(rng, B)
         b = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=MAX_RANGE, fov=FOV)
         if cone_cells is None or B == 1024:
-            upd = jax.jit(lambda bb: jf.beam_updates(cfg, grid, model, bb))(b)
+            upd = jax.jit(lambda bb: core_update.beam_updates(cfg, grid, model, bb))(b)
             cone_cells = float(np.mean(np.sum(np.asarray(upd.flat) < SIZE * SIZE, axis=(1, 2))))
         fn = lambda bb, L: jf.integrate_batched(cfg, grid, model, bb, L)[0]  # noqa: E731
         comp, med, _ = timed(fn, b, L0, repeats=3 if args.quick else 9, min_time=0.2 if args.quick else 1.0)

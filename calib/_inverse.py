@@ -46,10 +46,10 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from jaxfusion._beams import HIT, Beams, classify_readings
-from jaxfusion._grid import Grid
-from jaxfusion._models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
-from jaxfusion._raster import cone_window, rasterise
+from jaxfusion.core.beams import HIT, Beams, classify_readings
+from jaxfusion.core.grid import Grid
+from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
+from jaxfusion.core.raster2d import cone_window, rasterise
 
 from ._result import FitResult, delta_stderr, result_code, safe_inverse
 
@@ -99,7 +99,7 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
     Args:
         grid: the 2D grid of ``occupied``.
         occupied: ``(H, W)`` bool ground-truth occupancy (e.g.
-            ``jaxfusion._metrics.ground_truth(world, grid).any``).
+            ``jaxfusion.eval.metrics.ground_truth(world, grid).any``).
         beams: readings with known (true) sensor poses; all must share one opening angle.
             Only echoes (``HIT``) count.
         d_min, d_max: range of ``r - R`` binned (m), in cells of the grid's resolution.

@@ -26,7 +26,7 @@ import os
 import pathlib
 import tempfile
 
-from jaxfusion._models import ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel, check_model
+from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel, check_model
 
 FORMAT = "jaxfusion.calibration"
 VERSION = 1

@@ -17,7 +17,7 @@ Per the folder's README (Udacity RoboND occupancy-grid quiz data):
 
 Ranges become metres with 5110 mm as ``+inf`` (no echo: the cone is cleared out to
 ``Zmax``); readings above ``Zmax`` otherwise, or below ``Zmin``, are ignored by the reading
-rules of :mod:`jaxfusion._beams`.
+rules of :mod:`jaxfusion.core.beams`.
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ import pathlib
 
 import numpy as np
 
-from jaxfusion._beams import Beams, make_beams
-from jaxfusion._grid import Grid, make_grid
+from jaxfusion.core.beams import Beams, make_beams
+from jaxfusion.core.grid import Grid, make_grid
 
 BEARINGS_DEG = (-90.0, -37.5, -22.5, -7.5, 7.5, 22.5, 37.5, 90.0)
 NO_ECHO_MM = 5110

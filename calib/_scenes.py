@@ -13,7 +13,7 @@
   other way round), whose run scores a fitted model on readings it was not fitted to.
 * :func:`echo_intensity_log`: peak echo intensity against range of an 881L-like pencil-beam
   sonar over bottoms of Table 2 materials (two-way absorption, reflection, log-normal speckle,
-  a noise floor), built from :mod:`jaxfusion._acoustics`.
+  a noise floor), built from :mod:`jaxfusion.underwater.acoustics`.
 
 Host NumPy; equal seeds give equal logs.
 """
@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from jaxfusion import _acoustics as A
+from jaxfusion.underwater import acoustics as A
 from jaxfusion.sim import indoor as I
 
 #: an 8-sensor ring (robot frame x, y, yaw), like a Pioneer's front array
@@ -174,8 +174,8 @@ def echo_intensity_log(*, n: int = 2000, absorption_db_per_m: float = 0.2,
                        seed: int = 0) -> EchoLog:
     """Simulate ``n`` pings: ``I = |C| p 10^(-2 a r / 10) * 10^(speckle / 10) + |N(0, floor)|``.
 
-    ``C`` comes from Table 2 (:func:`jaxfusion._acoustics.material`), the two-way factor from
-    :class:`jaxfusion._acoustics.ConstantAbsorption`; the speckle is log-normal with a
+    ``C`` comes from Table 2 (:func:`jaxfusion.underwater.acoustics.material`), the two-way factor from
+    :class:`jaxfusion.underwater.acoustics.ConstantAbsorption`; the speckle is log-normal with a
     standard deviation of ``speckle_db`` dB (median 1).
     """
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 881]))

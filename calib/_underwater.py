@@ -1,7 +1,7 @@
 """Underwater: absorption coefficient (dB/m) and reflection coefficients from echo intensity.
 
 Seed 001 predicts the echo intensity of a bottom at range ``r`` as
-``I = |C| p 10^(-2 a r / 10)`` (:func:`jaxfusion._acoustics.acoustic_intensity`): ``a`` the
+``I = |C| p 10^(-2 a r / 10)`` (:func:`jaxfusion.underwater.acoustics.acoustic_intensity`): ``a`` the
 one-way absorption (dB/m, the paper's 0.2 at 675 kHz), ``C`` the bottom's reflection
 coefficient (Table 2) and ``p`` the source-level calibration constant.  In the log domain
 
@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from jaxfusion._acoustics import PAPER_ABSORPTION_DB_PER_M, REFLECTION_TABLE
+from jaxfusion.underwater.acoustics import PAPER_ABSORPTION_DB_PER_M, REFLECTION_TABLE
 
 from ._result import FitResult, result_code, safe_inverse
 

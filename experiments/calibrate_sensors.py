@@ -91,7 +91,7 @@ def calibrate_inverse(fov: float, quick: bool, seed: int = 11):
     the range fit found.  Returns ``(InverseFit, fov)``."""
     import jaxfusion as jf
     import calib
-    from jaxfusion._metrics import ground_truth
+    from jaxfusion.eval.metrics import ground_truth
     fov = float(fov)
     log = calib.office_calibration_log(duration=None if quick else 2 * calib.office_route().duration, seed=seed)
     p, us = log.us_pose_true, log.ultrasound
@@ -235,8 +235,8 @@ def office_holdout(model_cal, seed: int = 23):
     import jaxfusion as jf
     import calib
     from experiments import glass_panes as G
-    from jaxfusion import _metrics as M
-    from jaxfusion._timeline import observations_from_simlog
+    from jaxfusion.eval import metrics as M
+    from jaxfusion.replay.timeline import observations_from_simlog
     log = calib.office_calibration_log(seed=seed, route=calib.office_holdout_route())
     obs, _ = observations_from_simlog(log, dt=G.SETTINGS["dt"])
     grid = office_grid()

@@ -8,7 +8,7 @@ Fig. 9; ``scenario3``: scenario 2 with the cameras blinded, Fig. 10; ``rotated_p
 to the wall, a failure case of the gate found here) is simulated with ``--seed`` and mapped three ways on a fixed
 0.03 m grid covering the room: **camera** only, **ultrasound** only, and **fused** (the A/B/C
 gate, the 4-neighbour filter, the merge).  Each map is scored against the rasterised ground
-truth (:mod:`jaxfusion._metrics`): per-object detection, false-positive cells, and the pane's
+truth (:mod:`jaxfusion.eval.metrics`): per-object detection, false-positive cells, and the pane's
 apparent width against its real width.
 
 Prints the table scenario x {camera, ultrasound, fused} x metrics and writes, under ``--out``
@@ -44,11 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion._atomic import atomic_bytes
-from jaxfusion import _camera
-from jaxfusion import _metrics as M
-from jaxfusion._timeline import observations_from_simlog
-from jaxfusion._viz import cone_polygon, write_map_png
+from jaxfusion.io.atomic import atomic_bytes
+from jaxfusion.indoor import camera as _camera
+from jaxfusion.eval import metrics as M
+from jaxfusion.replay.timeline import observations_from_simlog
+from jaxfusion.viz.png import cone_polygon, write_map_png
 from jaxfusion.sim.scenarios import SCENARIO_NAMES, get_scenario, run_scenario
 
 KINDS = ("camera", "ultrasound", "fused")
@@ -181,7 +181,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         "maps": {kind: {"occupied", "known", "costmap", "camera_layer", "us_prob"}} (NumPy),
         "grid", "truth", "log", "files": [paths], "seconds"}``.
     """
-    from jaxfusion._record import MapRecorder
+    from jaxfusion.viz.record import MapRecorder
 
     t0 = time.perf_counter()
     kinds = tuple(kinds)

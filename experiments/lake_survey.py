@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from jaxfusion._atomic import atomic_write
+from jaxfusion.io.atomic import atomic_write
 
 
 def _colour(depth, lo, hi):
@@ -102,7 +102,7 @@ def main(argv=None) -> dict:
 
     import rerun as rr
 
-    from jaxfusion._sonar3d import MechanicalScan, occupied_points
+    from jaxfusion.underwater.sonar3d import MechanicalScan, occupied_points
     from jaxfusion.sim.lake import lawnmower, make_lake, map_survey, simulate_pings
 
     t0 = time.perf_counter()

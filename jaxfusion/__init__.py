@@ -1,26 +1,68 @@
 """jaxfusion: occupancy-grid mapping from ultrasound and sonar, fused with depth cameras, in JAX.
 
-The public API is re-exported here name by name; the modules behind it are private and follow
-the pipeline: ``_grid`` (storage and coordinates), ``_beams`` (readings and their rules),
-``_raster`` (which cells a beam touches), ``_models`` (inverse sensor models), ``_update``
-(log-odds updates).
+The public API is re-exported here name by name (``__all__``). The subpackages follow the
+pipeline, and each has a public face of its own:
+
+* :mod:`jaxfusion.core`: grids, beams, sensor models, cone rasterisation, the log-odds update;
+* :mod:`jaxfusion.indoor`: the glass-pane fusion of Forouher et al. (camera layer, A/B/C gate,
+  4-neighbour filter, merge) and Nav2's RangeSensorLayer;
+* :mod:`jaxfusion.underwater`: the pencil-beam sonar of Lee et al., the 3D grid and terrain;
+* :mod:`jaxfusion.replay`: logged runs into maps, many at once;
+* :mod:`jaxfusion.eval`: maps against ground truth;
+* :mod:`jaxfusion.io`: every reader and writer; :mod:`jaxfusion.viz`: figures and rerun
+  recordings; :mod:`jaxfusion.sim`: the simulators;
+* :mod:`jaxfusion.codes`: every integer code (reading kinds, gate cases, costmap codes).
+
+Kernels are pure functions of arrays and parameter pytrees; ``step_jit``, ``merged_jit`` and
+the ``integrate_*`` functions are the jitted entry points.
 """
 
-from . import _xla_flags  # first: XLA flags must be set before JAX starts its CPU backend
-from ._beams import (HIT, IGNORED, KIND_NAMES, NO_ECHO, TOO_CLOSE, Beams, ReadingCounts,
-                     classify_readings, count_kinds, make_beams)
-from ._fusion import (FREE_COST, LETHAL, NO_INFORMATION, FusionParams, FusionState, MergedMap, Observation, StepInfo, beams_from_mounts,
-                      fusion_params, init_state, make_observation, merge, merged, merged_jit,
-                      neighbour_filter, run, step, step_jit, step_many)
-from ._grid import (Grid, cell_centres, flat_index, grid_2d, make_grid, recentre, recentre_on,
-                    shift_cells, world_to_cell)
-from ._models import (ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel,
-                      check_model)
-from ._raster import (CLEARING, IRRELEVANT, MARKING, BeamPrep, ConeWindow, Raster, bearing, cells, cone_window,
-                      cone_windows, gather_runs, prepare, rasterise, run_buffer, scatter_runs)
-from ._nav2 import Nav2RangeParams, nav2_range_costmap
-from ._update import (GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE, BeamUpdates, fused_update, gate_cases, UpdateConfig, apply_batched, apply_sequential, beam_updates,
-                      empty_logodds, expit, gated_delta, integrate_batched, integrate_sequential,
-                      logit, make_config)
+from jaxfusion import _xla_flags  # noqa: F401  first: XLA flags must be set before JAX starts its CPU backend
+from jaxfusion.codes import (FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE, HIT, IGNORED, KIND_NAMES,
+                             LETHAL, NO_ECHO, NO_INFORMATION, TOO_CLOSE, Cost, GateCase, ReadingKind)
+from jaxfusion.core import (Beams, ForouherGaussian, Grid, LeeSonarModel, Nav2RangeModel, Raster, ReadingCounts,
+                            SensorModel, TextbookModel, UpdateConfig, cell_centres, check_model, classify_readings,
+                            count_kinds, empty_logodds, expit, integrate_batched, integrate_sequential, logit,
+                            make_beams, make_config, make_grid, rasterise, world_to_cell)
+from jaxfusion.eval import GroundTruth, ground_truth, map_metrics
+from jaxfusion.indoor import (FusionParams, FusionState, MergedMap, Nav2RangeParams, Observation, StepInfo,
+                              VoxelLayerParams, beams_from_mounts, fused_update, fusion_params, gate_cases, init_state,
+                              make_observation, merge, merged, merged_jit, nav2_range_costmap, neighbour_filter, run,
+                              step, step_jit, step_many, voxel_layer_params)
+from jaxfusion.io import LogWriter, export_costmap, export_geotiff, export_occupancy_grid, load_map, open_log, save_map
+from jaxfusion.replay import (FileLogSource, ObservationSource, ReplayResult, build_timeline,
+                              observations_from_simlog, replay, simlog_source, sweep_params)
+from jaxfusion.underwater import (MechanicalScan, Sonar3DConfig, TerrainResult, default_lee_model,
+                                  humminbird_terrain, integrate_batched_3d, integrate_batches_3d,
+                                  integrate_sequential_3d, make_sonar_config, nmea_terrain, occupied_points,
+                                  ping_confidence, soundings_terrain, terrain_from_grid, track_crossings)
 
 __version__ = "0.1.0"
+
+__all__ = [
+    # codes
+    "FREE_COST", "GATE_A", "GATE_B", "GATE_C", "GATE_NAMES", "GATE_NONE", "HIT", "IGNORED", "KIND_NAMES", "LETHAL",
+    "NO_ECHO", "NO_INFORMATION", "TOO_CLOSE", "Cost", "GateCase", "ReadingKind",
+    # core
+    "Beams", "ForouherGaussian", "Grid", "LeeSonarModel", "Nav2RangeModel", "Raster", "ReadingCounts", "SensorModel",
+    "TextbookModel", "UpdateConfig", "cell_centres", "check_model", "classify_readings", "count_kinds",
+    "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_beams", "make_config",
+    "make_grid", "rasterise", "world_to_cell",
+    # eval
+    "GroundTruth", "ground_truth", "map_metrics",
+    # indoor
+    "FusionParams", "FusionState", "MergedMap", "Nav2RangeParams", "Observation", "StepInfo", "VoxelLayerParams",
+    "beams_from_mounts", "fused_update", "fusion_params", "gate_cases", "init_state", "make_observation", "merge",
+    "merged", "merged_jit", "nav2_range_costmap", "neighbour_filter", "run", "step", "step_jit", "step_many",
+    "voxel_layer_params",
+    # io
+    "LogWriter", "export_costmap", "export_geotiff", "export_occupancy_grid", "load_map", "open_log", "save_map",
+    # replay
+    "FileLogSource", "ObservationSource", "ReplayResult", "build_timeline", "observations_from_simlog", "replay",
+    "simlog_source", "sweep_params",
+    # underwater
+    "MechanicalScan", "Sonar3DConfig", "TerrainResult", "default_lee_model", "humminbird_terrain",
+    "integrate_batched_3d", "integrate_batches_3d", "integrate_sequential_3d", "make_sonar_config", "nmea_terrain",
+    "occupied_points", "ping_confidence", "soundings_terrain", "terrain_from_grid", "track_crossings",
+    "__version__",
+]

@@ -1,5 +1,5 @@
 """``python -m jaxfusion``: the command-line interface (see :mod:`jaxfusion.cli`)."""
 
-from .cli import main
+from jaxfusion.cli import main
 
 raise SystemExit(main())

@@ -27,6 +27,8 @@ import pathlib
 import sys
 import time
 
+from jaxfusion.codes import FREE_COST, LETHAL
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INPUT = 0, 1, 2, 3
 
 
@@ -51,7 +53,7 @@ def _progress(label: str):
 
 
 def _write_json(path: pathlib.Path, obj) -> None:
-    from ._export import _atomic_bytes
+    from jaxfusion.io.atomic import atomic_bytes as _atomic_bytes
 
     _atomic_bytes(path, json.dumps(obj, indent=2, default=float).encode())
 
@@ -125,8 +127,8 @@ def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[di
     import numpy as np
 
     import jaxfusion as jf
-    from . import _replay as R
-    from ._export import save_map
+    from jaxfusion.replay import driver as R
+    from jaxfusion.io.maps import save_map
 
     try:
         src = R.FileLogSource(path, dt=args.dt, chunk_s=args.chunk_s)
@@ -140,7 +142,7 @@ def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[di
         p = dataclasses.replace(params, rolling=False)
     recorder = None
     if args.record_every > 0 and grid is not None:
-        from ._record import MapRecorder
+        from jaxfusion.viz.record import MapRecorder
 
         recorder = MapRecorder(out / f"{src.name}.rrd", grid)
 
@@ -151,7 +153,7 @@ def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[di
 
         st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
         mm = jf.merged(p, st)
-        layer = np.where(np.asarray(mm.camera_occupied), 254, 0).astype(np.uint8)
+        layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
         recorder.set_time(ci, (ci + 1) * args.chunk_s)
         recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
         recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
@@ -185,7 +187,7 @@ def cmd_replay(args) -> int:
     each log's map is the same as when it is mapped alone)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from . import _replay as R
+    from jaxfusion.replay import driver as R
 
     params = _params_from(args)
     paths = _sources(args.logs)
@@ -232,7 +234,7 @@ def cmd_sweep(args) -> int:
 
     import numpy as np
 
-    from . import _replay as R
+    from jaxfusion.replay import driver as R
 
     params = _params_from(args)
     combos = list(itertools.product(args.threshold, args.sigma_r))
@@ -297,7 +299,7 @@ def cmd_experiment(args) -> int:
 
 
 def cmd_convert(args) -> int:
-    from .io.rosbag import BagError, convert
+    from jaxfusion.io.rosbag import BagError, convert
 
     try:
         rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame)
@@ -308,8 +310,8 @@ def cmd_convert(args) -> int:
 
 
 def cmd_terrain(args) -> int:
-    from . import _terrain_io as T
-    from ._export import save_terrain
+    from jaxfusion.underwater import pipeline as T
+    from jaxfusion.io.maps import save_terrain
 
     src = pathlib.Path(args.source)
     if not src.exists():
@@ -381,7 +383,7 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from . import _export as E
+    from jaxfusion.io import maps as E
 
     try:
         m = E.load_map(args.map)

@@ -19,9 +19,18 @@ DATA = pathlib.Path(os.environ.get("JAXFUSION_DATA",
                                    pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def shared_data():
     """Path to ``../shared/data``; skips the test with a reason where that folder is absent."""
     if not DATA.is_dir():
         pytest.skip(f"real recordings not available: {DATA} is absent")
     return DATA.resolve()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Everything under ``tests/integration`` is an end-to-end run: it carries the ``slow``
+    marker, so ``pytest -m "not slow"`` (``make test-fast``) leaves it out."""
+    root = pathlib.Path(__file__).resolve().parent / "integration"
+    for item in items:
+        if root in pathlib.Path(str(item.fspath)).resolve().parents:
+            item.add_marker(pytest.mark.slow)

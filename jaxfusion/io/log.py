@@ -33,7 +33,7 @@ Tables and columns (Arrow types; ``t`` is seconds, float64, usually Unix time):
                    axis is its ``x`` axis; a camera's frame is x forward, y left, z up.
 ``ranges``         ``t``, ``sensor_id``, ``range, min_range, max_range`` float32 (m), ``fov``
                    float32 (rad, full opening angle).  ``range`` may be NaN or +/-inf with the
-                   REP-117 meaning of :mod:`jaxfusion._beams`.
+                   REP-117 meaning of :mod:`jaxfusion.core.beams`.
 ``poses``          robot pose in the map/odom frame: ``t``, ``x, y, z`` float64 (m), ``yaw``
                    float64 (rad).
 ``clouds``         depth point clouds: ``t``, ``sensor_id``, ``points`` list<float32>, the
@@ -42,7 +42,7 @@ Tables and columns (Arrow types; ``t`` is seconds, float64, usually Unix time):
 ``depth_images``   ``t``, ``sensor_id``, ``width, height`` int32 (pixels), ``fx, fy, cx, cy``
                    float64 (pixels), ``depth`` list<float32> of ``height * width`` depths (m,
                    along the optical axis, row-major, optical convention as
-                   :func:`jaxfusion._camera.depth_to_points`; 0 = no return).
+                   :func:`jaxfusion.indoor.camera.depth_to_points`; 0 = no return).
 ``echoes``         sonar echo profiles: ``t``, ``sensor_id``, ``spacing`` float64 (m between
                    samples, sample ``k`` at range ``k * spacing``), ``samples`` list<float32>
                    (echo strength, sensor units).
@@ -87,7 +87,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ._logformat import (FORMAT, MANIFEST, SCHEMAS, SENSOR_TYPES, TABLES, TIMED_TABLES, UNITS,
+from jaxfusion.io._logformat import (FORMAT, MANIFEST, SCHEMAS, SENSOR_TYPES, TABLES, TIMED_TABLES, UNITS,
                          VERSION, Clouds, DepthImages, Echoes, Gps, LogChunk, LogError, Poses,
                          Ranges, Sensors, _check_nulls, _check_scalars, _check_schema,
                          _check_sensor_ids, _concat, _empty, _F64, _from_arrow, _LIST_COLUMNS,

@@ -32,7 +32,7 @@ Sensor ids are topic names.  Frames: a Range sensor's beam axis is the ``x`` axi
 frame.  Images use the optical convention (``z`` forward, ``x`` right, ``y`` down), as
 ``sensor_msgs/Image`` specifies: the mounting pose stored for a depth camera is that of the
 camera body frame (x forward, y left, z up) with the same origin, so
-:func:`jaxfusion._camera.depth_to_points` applies unchanged.  A point cloud whose ``frame_id``
+:func:`jaxfusion.indoor.camera.depth_to_points` applies unchanged.  A point cloud whose ``frame_id``
 contains ``"optical"`` (REP 103) is rotated into the body convention the same way; any roll of
 a cloud's frame is then applied to its points, so a cloud's mounting pose has ``roll = 0``.
 
@@ -58,7 +58,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .log import SENSOR_TYPES, LogError, LogWriter
+from jaxfusion.io.log import SENSOR_TYPES, LogError, LogWriter
 
 #: message types :func:`convert` reads, and what it makes of them
 SUPPORTED_TYPES = {

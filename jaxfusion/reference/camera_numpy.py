@@ -1,4 +1,4 @@
-"""Slow NumPy reference of the depth-camera layer (:mod:`jaxfusion._camera`), for tests.
+"""Slow NumPy reference of the depth-camera layer (:mod:`jaxfusion.indoor.camera`), for tests.
 
 Written as the C++ it mirrors: PCL ``VoxelGrid`` (sort points by linear voxel index, average
 each run), PCL ``StatisticalOutlierRemoval`` (brute-force k nearest neighbours), and the

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .update_numpy import HIT, IGNORED, NO_ECHO, TOO_CLOSE, classes_np, classify_readings_np, logit_np
+from jaxfusion.reference.update_numpy import HIT, IGNORED, NO_ECHO, TOO_CLOSE, classes_np, classify_readings_np, logit_np
 
 
 def beam_frame_np(yaw, pitch):
-    """Axis, across and vertical-ish unit vectors (as documented in ``jaxfusion._raster3d``)."""
+    """Axis, across and vertical-ish unit vectors (as documented in ``jaxfusion.core.raster3d``)."""
     cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
     return (np.array([cp * cy, cp * sy, sp]), np.array([-sy, cy, 0.0]),
             np.array([-sp * cy, -sp * sy, cp]))

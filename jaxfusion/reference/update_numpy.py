@@ -14,7 +14,7 @@ HIT, NO_ECHO, TOO_CLOSE, IGNORED = 0, 1, 2, 3
 
 
 def classify_readings_np(r, rmin, rmax):
-    """Reading kind and effective range, as documented in ``jaxfusion._beams``."""
+    """Reading kind and effective range, as documented in ``jaxfusion.core.beams``."""
     r = np.asarray(r, np.float64)
     kind = np.full(r.shape, IGNORED, np.int32)
     eff = np.zeros(r.shape)
@@ -43,7 +43,7 @@ def cell_geometry_np(cx, cy, x, y, yaw):
 
 def classes_np(inside, r, R, band, kind, max_range):
     """Class of cells inside (or not) a beam: 2 marking, 1 clearing, 0 irrelevant, and the
-    range the beam clears to (m), by the reading rules of ``jaxfusion._beams``."""
+    range the beam clears to (m), by the reading rules of ``jaxfusion.core.beams``."""
     marks = kind in (HIT, TOO_CLOSE)
     clears = kind in (HIT, NO_ECHO)
     clear_limit = R - band if kind == HIT else (max_range if kind == NO_ECHO else 0.0)

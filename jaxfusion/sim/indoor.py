@@ -29,7 +29,7 @@ Ultrasound (Devantech SRF08)
     threshold is *lost* (``specular="lost"``) or, with ``specular="multipath"``, mirrored once
     at the surface and traced on; an echo from the second surface comes back along the same
     path with the *longer* range ``t1 + t2`` (one bounce only).  Readings follow the reading
-    rules of :mod:`jaxfusion._beams`: ``+inf`` no echo (nothing within ``max_range``),
+    rules of :mod:`jaxfusion.core.beams`: ``+inf`` no echo (nothing within ``max_range``),
     ``-inf`` an echo closer than ``min_range``.  The sensors fire one at a time, round robin
     in mounting order, each at ``rate`` (about 8 Hz), so firings are ``1 / (rate * n)`` apart.
 
@@ -52,7 +52,7 @@ Robot
     constant ``pose_noise_tau``); the sensors always sense from the true poses.
 
 Frames and units: map frame x, y (m), yaw counter-clockwise from +x (rad); robot frame x
-forward, y left; camera frame x forward, y left, z up (as :mod:`jaxfusion._camera`), camera
+forward, y left; camera frame x forward, y left, z up (as :mod:`jaxfusion.indoor.camera`), camera
 poses ``(x, y, z, yaw, pitch)`` with ``R = Rz(yaw) @ Ry(pitch)`` (positive pitch looks down);
 times in seconds from the start of the run.
 """
@@ -64,7 +64,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._beams import Beams, make_beams
+from jaxfusion.core.beams import Beams, make_beams
 
 OPAQUE = 0
 TRANSPARENT = 1
@@ -640,7 +640,7 @@ def depth_camera(mounts=None, *, hfov: float = math.radians(58.0), vfov: float =
 
 
 def _rotation(yaw, pitch):
-    """``Rz(yaw) @ Ry(pitch)`` as :func:`jaxfusion._camera.pose_matrix` with roll 0."""
+    """``Rz(yaw) @ Ry(pitch)`` as :func:`jaxfusion.indoor.camera.pose_matrix` with roll 0."""
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     return np.array([[cy * cp, -sy, cy * sp], [sy * cp, cy, sy * sp], [-sp, 0.0, cp]])
 
@@ -815,7 +815,7 @@ class SimLog:
             z up), zero where ``cam_mask`` is False.
         cam_mask: ``(F, N)`` bool, True for a return.
         cam_pose, cam_pose_true: ``(F, 5)`` float32 camera ``(x, y, z, yaw, pitch)``
-            (m, m, m, rad, rad), as :func:`jaxfusion._camera.as_pose_matrix` takes them.
+            (m, m, m, rad, rad), as :func:`jaxfusion.indoor.camera.as_pose_matrix` takes them.
     """
 
     name: str

@@ -27,8 +27,8 @@ import math
 
 import numpy as np
 
-from .._acoustics import material
-from .._sonar3d import MechanicalScan, beam_axis, scan_angles, scan_beam_poses
+from jaxfusion.underwater.acoustics import material
+from jaxfusion.underwater.sonar3d import MechanicalScan, beam_axis, scan_angles, scan_beam_poses
 
 #: Region materials (Table 2 names): basin, slopes, boulders.
 MATERIALS = ("Clay", "Sandstone", "Granite")
@@ -223,7 +223,7 @@ class Pings:
         spacing_m: sample spacing (m).
         reflection_c: ``(P,)`` ``|C|`` of the bottom at the footprint (the survey's material map).
         spurious: ``(P,)`` bool, the reported range is a spurious return below the bottom.
-        source_level: the calibration constant ``p`` for :func:`jaxfusion._sonar3d.ping_confidence`.
+        source_level: the calibration constant ``p`` for :func:`jaxfusion.underwater.sonar3d.ping_confidence`.
     """
 
     bx: np.ndarray
@@ -334,7 +334,7 @@ class SurveyMap:
         raw: ``(K, 3)`` raw sonar points of the kept pings.
         grid_points: ``(M, 3)`` centres of the occupied cells.
         terrain: ``(H, W)`` elevation of the occupied surface (NaN where unobserved).
-        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion._sonar3d.DepthStats`).
+        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion.underwater.sonar3d.DepthStats`).
         counts: reading kinds integrated.
     """
 
@@ -362,10 +362,10 @@ def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, 
     """
     import jax.numpy as jnp
 
-    from .._beams import make_beams
-    from .._grid import make_grid
-    from .._models import LeeSonarModel
-    from .._sonar3d import (depth_std_and_coverage, integrate_batched_3d, integrate_batches_3d,
+    from jaxfusion.core.beams import make_beams
+    from jaxfusion.core.grid import make_grid
+    from jaxfusion.core.models import LeeSonarModel
+    from jaxfusion.underwater.sonar3d import (depth_std_and_coverage, integrate_batched_3d, integrate_batches_3d,
                             make_sonar_config, occupied_points, ping_confidence, raw_points,
                             terrain_from_grid)
 

@@ -55,8 +55,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .._grid import Grid, make_grid
-from . import indoor as I
+from jaxfusion.core.grid import Grid, make_grid
+from jaxfusion.sim import indoor as I
 
 SCENARIO_NAMES = ("scenario1", "scenario2", "scenario3", "rotated_pane", "side_approach",
                   "wall_protrusions")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..io.log import LogWriter
+from jaxfusion.io.log import LogWriter
 
 
 def write_simlog(log, path, *, true_poses: bool = False) -> None:

@@ -1,0 +1,417 @@
+"""Log-odds updates of a grid from batches of beams (add, then clamp; OctoMap's rule).
+
+* :func:`beam_updates` turns beams into per-cell log-odds increments in their windows
+  (rasterise, then ask the sensor model); each cell is touched at most once per beam because
+  the window holds each grid cell at most once.
+* :func:`integrate_batched` adds the increments of all ``B`` beams at once (one scatter-add),
+  then clamps: the order of beams within the batch does not matter.
+* :func:`integrate_sequential` applies beams one by one through ``lax.scan``, clamping after
+  each, as a ROS layer would.  The two agree whenever no clamp bound is reached.
+
+``delta = logit(p) - logit(prior)``.  Log-odds are float32; clamping bounds default to
+OctoMap's ``[-2.0, 3.5]``.  Conversions clip probabilities to ``[1e-6, 1 - 1e-6]`` and log-odds
+to ``[-30, 30]``, so they never give NaN or inf.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxfusion import _validate as V
+from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds
+from jaxfusion.core.grid import Grid
+from jaxfusion.core.models import SensorModel, check_model
+from jaxfusion.core.raster2d import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, columns, cone_windows, crop_runs,
+                      gather_runs, prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
+
+P_EPS = 1e-6
+
+
+def logit(p):
+    """Log-odds of probability ``p`` (clipped to ``[1e-6, 1 - 1e-6]``; never inf or NaN)."""
+    p = jnp.clip(jnp.nan_to_num(jnp.asarray(p, jnp.float32), nan=0.5), P_EPS, 1.0 - P_EPS)
+    return jnp.log(p) - jnp.log1p(-p)
+
+
+def expit(l):
+    """Probability from log-odds ``l`` (NaN maps to 0.5)."""
+    l = jnp.clip(jnp.nan_to_num(jnp.asarray(l, jnp.float32), nan=0.0), -30.0, 30.0)
+    return jax.nn.sigmoid(l)
+
+
+def _logit_fast(p):
+    """Log-odds of a probability already inside (0, 1) (models clip their output)."""
+    return jnp.log(p / (1.0 - p))
+
+
+class UpdateConfig(eqx.Module):
+    """Static settings of a log-odds update.
+
+    Attributes:
+        windows: the static per-beam windows, of growing reach (:func:`cone_windows`); the
+            last one holds any beam.
+        max_range: the largest sensor range the windows were sized for (m).
+        prior: prior occupancy probability (the map's "unknown").
+        clamp_min, clamp_max: log-odds clamping bounds.
+    """
+
+    windows: tuple[ConeWindow, ...]
+    max_range: float = eqx.field(static=True, default=0.0)
+    prior: float = eqx.field(static=True, default=0.5)
+    clamp_min: float = eqx.field(static=True, default=-2.0)
+    clamp_max: float = eqx.field(static=True, default=3.5)
+
+    @property
+    def window(self) -> ConeWindow:
+        """The largest window (the one every beam fits)."""
+        return self.windows[-1]
+
+
+def make_config(resolution: float, max_range: float, max_fov: float, model: SensorModel, *,
+                prior: float = 0.5, clamp_min: float = -2.0, clamp_max: float = 3.5,
+                buckets: int = 4) -> UpdateConfig:
+    """Build an :class:`UpdateConfig` whose window fits beams up to ``max_range`` (m) and
+    ``max_fov`` (rad) with ``model``'s marking band, checking every argument.  ``buckets``
+    windows of growing reach let short readings use small windows (1 = a single window).
+
+    Raises:
+        ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
+            a prior whose log-odds lie outside the clamp, or a bad resolution / range / angle.
+    """
+    p = V.probability("prior", prior)
+    lo, hi = float(clamp_min), float(clamp_max)
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo >= hi:
+        raise ValueError(f"clamp_min must be < clamp_max, got clamp_min={clamp_min} >= clamp_max={clamp_max}")
+    l0 = float(np.log(p) - np.log1p(-p))
+    if not lo <= l0 <= hi:
+        raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
+    check_model(model)
+    res = V.positive("resolution", resolution)
+    band = model.max_band(V.positive("max_range", max_range), res)
+    windows = cone_windows(res, max_range, max_fov, band, buckets)
+    return UpdateConfig(windows=windows, max_range=float(max_range), prior=p, clamp_min=lo, clamp_max=hi)
+
+
+class BeamUpdates(eqx.Module):
+    """Per-cell log-odds increments of a batch of beams.
+
+    Attributes:
+        row, start: ``(B, n_u)`` int32 run addresses (see :class:`jaxfusion.Raster`).
+        flip: ``(B,)`` bool, the beam's runs hold its cells in reverse order.
+        flat: ``(B, n_u, n_v)`` int32 flat cell index (``H * W`` where the cell is not touched).
+        delta: ``(B, n_u, n_v)`` float32 log-odds increment (0 where not touched).
+        marking: ``(B, n_u, n_v)`` bool, the cell is in the beam's marking area.
+        clearing: ``(B, n_u, n_v)`` bool, the cell is in the beam's clearing area.
+        kind: ``(B,)`` int32 reading kind.
+    """
+
+    row: Int[Array, "B U"]
+    start: Int[Array, "B U"]
+    flip: Bool[Array, " B"]
+    flat: Int[Array, "B U V"]
+    delta: Float[Array, "B U V"]
+    marking: Bool[Array, "B U V"]
+    clearing: Bool[Array, "B U V"]
+    kind: Int[Array, " B"]
+
+
+def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams) -> BeamUpdates:
+    """Rasterise ``beams`` and evaluate ``model`` on their cells (pure kernel, not jitted)."""
+    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+    res = grid.resolution
+    band = model.band(R, res)
+    l_prior = logit(config.prior)
+
+    def one(x, y, yaw, fov, R, band, kind, rmax, conf):
+        ras = rasterise(config.window, grid, x, y, yaw, fov / 2, R, band, kind, rmax)
+        marking = ras.cone == MARKING
+        p = model.prob(ras.r, ras.a2, ras.theta, R, conf, marking, res)
+        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        return ras.row, ras.start, ras.flip, ras.flat, delta, marking, ras.cone == CLEARING
+
+    row, start, flip, flat, delta, marking, clearing = jax.vmap(one)(
+        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range, beams.confidence)
+    return BeamUpdates(row=row, start=start, flip=flip, flat=flat, delta=delta, marking=marking,
+                       clearing=clearing, kind=kind)
+
+
+def gated_delta(upd: BeamUpdates, mark_ok: Bool[Array, " B"] | None) -> Float[Array, "B U V"]:
+    """Increments with the marking cells of beams whose ``mark_ok`` is False zeroed."""
+    if mark_ok is None:
+        return upd.delta
+    return jnp.where(upd.marking & ~mark_ok[:, None, None], 0.0, upd.delta)
+
+
+def apply_batched(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
+                  mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
+    """Add all increments at once, then clamp.  ``mark_ok`` (per beam) suppresses marking cells."""
+    acc = scatter_runs(grid, config.window, upd.row, upd.start, gated_delta(upd, mark_ok))
+    return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+
+
+def apply_sequential(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
+                     mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
+    """Apply beams one at a time with ``lax.scan``, clamping after each."""
+    H, W = logodds.shape
+
+    def body(flat_map, xs):
+        f, d = xs
+        # the window holds each grid cell at most once, so this touches each cell once
+        flat_map = flat_map.at[f.reshape(-1)].add(d.reshape(-1), mode="drop", unique_indices=True)
+        return jnp.clip(flat_map, config.clamp_min, config.clamp_max), None
+
+    out, _ = jax.lax.scan(body, logodds.reshape(-1), (upd.flat, gated_delta(upd, mark_ok)))
+    return out.reshape(H, W)
+
+
+def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams, logodds):
+    if grid.ndim != 2:
+        raise ValueError(f"grid must be 2D, got shape {grid.shape}")
+    if abs(grid.resolution - config.window.resolution) > 1e-12:
+        raise ValueError(f"grid.resolution {grid.resolution} differs from the config's {config.window.resolution}")
+    if not isinstance(model, SensorModel):
+        raise ValueError(f"model must be a SensorModel, got {type(model).__name__}")
+    lo = V.array("logodds", logodds, shape=grid.shape)
+    if V.is_concrete(logodds) and np.asarray(lo).dtype != np.float32:
+        raise ValueError(f"logodds must be float32, got {np.asarray(lo).dtype}")
+    if V.is_concrete(beams.max_range) and beams.n:
+        rmax = float(np.max(np.asarray(beams.max_range)))
+        reach = rmax + model.max_band(rmax, grid.resolution)
+        if reach > config.window.reach + 1e-6:
+            raise ValueError(f"beams.max_range {rmax} plus the model's band exceeds the window's reach "
+                             f"{config.window.reach}; build the config with a larger max_range")
+        fmax = float(np.max(np.asarray(beams.fov)))
+        if fmax / 2 > config.window.max_half_angle + 1e-6:
+            raise ValueError(f"beams.fov {fmax} exceeds the window's max_fov {2 * config.window.max_half_angle}")
+
+
+from jaxfusion.codes import GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE  # noqa: E402
+
+
+def gate_cases(marking, clearing, camera_occupied, marks) -> Int[Array, " B"]:
+    """Seed 000's plausibility gate (Fig. 4), per beam, from its cells.
+
+    * A: a camera-occupied cell inside the marking area (both sensors saw the object);
+    * B: otherwise, a camera-occupied cell inside the clearing area (the ultrasound echo should
+      have come from the object in front of it, so it is implausible);
+    * C: neither: the echo comes from something the camera missed; only then does the beam mark.
+
+    Beams that do not mark (no echo, ignored) get ``GATE_NONE``.  Arrays are ``(B, ...)``.
+    """
+    ax = tuple(range(1, marking.ndim))
+    a = jnp.any(marking & camera_occupied, axis=ax)
+    b = jnp.any(clearing & camera_occupied, axis=ax)
+    case = jnp.where(a, GATE_A, jnp.where(b, GATE_B, GATE_C))
+    return jnp.where(marks, case, GATE_NONE).astype(jnp.int32)
+
+
+def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                 logodds: Float[Array, "H W"], camera_occupied: Bool[Array, "H W"] | None = None,
+                 chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
+    """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
+
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and sorted by
+    how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in the smallest
+    static window of ``config.windows`` that holds its farthest beam (one loop per window over
+    its chunks, which are contiguous once sorted), evaluates the cells and adds them into a run
+    buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo is not
+    evaluated over a long window.  The sum does not depend on the order, so sorting changes
+    nothing but speed.
+    With ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
+    (case C only); clearing cells always count.
+
+    Returns:
+        ``(new_logodds, kind, gate)``: the clamped map, each beam's reading kind and its gate
+        case (``GATE_C`` for every marking beam when there is no camera layer), both in the
+        beams' original order.
+    """
+    one = lambda a: a[None]  # noqa: E731
+    grids = Grid(origin=grid.origin[None], resolution=grid.resolution, shape=grid.shape)
+    L, kind, gate = fused_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
+                                      None if camera_occupied is None else camera_occupied[None], chunk=chunk)
+    return L[0], kind[0], gate[0]
+
+
+def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
+                      logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
+                      chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
+    """:func:`fused_update` of ``N`` maps at once, one batch of ``B`` beams each.
+
+    Args:
+        grids: the maps' grids: one static shape and resolution, ``(N, 2)`` origins (m).
+        beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
+        logodds: ``(N, H, W)`` maps; camera_occupied: ``(N, H, W)`` camera layers or None.
+
+    All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop of
+    its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is
+    rasterised in its own map's frame and added into its map's rows of one stacked run buffer.
+    A map's beams keep their relative order (a stable sort) and a cell's geometry is
+    bit-identical in every window of a set, so every map gets the sums it would get alone, the
+    gate cases and reading kinds exactly and the log-odds to float rounding (XLA may contract a
+    window's per-cell arithmetic into fused multiply-adds differently from another's: 1 ulp in a
+    few cells, measured).
+
+    Returns:
+        ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
+    """
+    windows = config.windows
+    big = windows[-1]
+    N, B = beams.range.shape
+    H, W = grid_shape = grids.shape
+    res = grids.resolution
+    flat = jax.tree_util.tree_map(lambda a: a.reshape((N * B,) + a.shape[2:]), beams)
+    map_of = jnp.repeat(jnp.arange(N, dtype=jnp.int32), B)
+    kind, R = classify_readings(flat.range, flat.min_range, flat.max_range)
+    band = model.band(R, res)
+    origin = grids.origin[map_of]
+
+    def prep_one(org, x, y, yaw, fov, R, band, kind, rmax):
+        g = Grid(origin=org, resolution=res, shape=grid_shape)
+        return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
+
+    grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
+    n = N * B
+    C = max(1, min(chunk, n))
+    n_chunks = -(-n // C)
+    pad = n_chunks * C - n
+    # sort the beams' scalars by reach and prepare them in that order (gathering the prepared
+    # per-column arrays instead cost 4.6 ms a step at 64 maps); the chunks' padding repeats the
+    # farthest beam with ``real`` False, which zeroes its increments and its gate case
+    marks, clears, clear_limit = beam_limits(kind, R, flat.max_range, band)
+    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+    order = jnp.argsort(reach, stable=True) if len(windows) > 1 else jnp.arange(n)
+    take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
+    prep = jax.vmap(prep_one)(origin[take], flat.x[take], flat.y[take], flat.yaw[take], flat.fov[take], R[take],
+                              band[take], kind[take], flat.max_range[take])
+    # each smaller window's run offsets, per beam here (inside a loop XLA would recompute them
+    # in the per-cell loop): one (n, n_u) array per window that starts at its own reach
+    own = [w for w in windows if w.own_start]
+    offs = tuple(jax.vmap(lambda p, w=w: run_offset(w, columns(p, w.n_u)))(prep) for w in own)
+
+    def chunked(a):
+        return a.reshape((n_chunks, C) + a.shape[1:])
+
+    rows_n, width = run_buffer_shape(grid, big)
+    xs = ((jax.tree_util.tree_map(chunked, prep), tuple(map(chunked, offs))), chunked(flat.confidence[take]),
+          chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
+    reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
+    l_prior = logit(config.prior)
+    cam_buf = None
+    if camera_occupied is not None:
+        cam_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(camera_occupied).reshape(N * rows_n, width)
+
+    def cells_of(window, k, ppo, conf, real, row0):
+        pp, off = ppo
+        ras = jax.vmap(lambda p, o: cells(window, grid, p, o))(pp, None if k is None else off[k])
+        row = ras.row + row0[:, None]
+        marking = ras.cone == MARKING
+        clearing = ras.cone == CLEARING
+        p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
+        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        marks = pp.marks & real
+        if cam_buf is None:
+            case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
+        else:
+            cam = gather_runs(cam_buf, window, row, ras.start)
+            case = gate_cases(marking, clearing, cam, marks)
+            delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
+        delta = jnp.where(real[:, None, None], delta, 0.0)
+        return row, ras.start, delta, case
+
+    # Chunks of beams sorted by reach need windows that never shrink, so the chunks of each
+    # window are one contiguous range: one loop per window (its static shape), no switch.
+    # Inside a loop the chunk's cells are computed under a conditional whose two branches are
+    # the same: its boundary keeps the chunk's inputs materialised (inlined, XLA fuses their
+    # dynamic-slices into the per-cell loop, 7x slower) and the run buffer stays outside it
+    # (XLA copies a conditional's large operands: 1.65 ms a chunk at 64 maps, measured).  A
+    # switch between windows instead had to pad every branch's cells to the largest window,
+    # and a pad fused into the per-cell loop ran at 15 ns a cell against 1.7 (measured).
+    chunk_reach = jnp.max(xs[0][0].reach, axis=1)
+    which = jnp.minimum(jnp.searchsorted(reaches, chunk_reach, side="left"), len(windows) - 1)
+    ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(windows) - 1)] + [jnp.int32(n_chunks)]
+
+    def window_loop(k, window, lo, hi, carry):
+        kk = own.index(window) if window.own_start else None
+        f = lambda ppo, conf, real, row0: cells_of(window, kk, ppo, conf, real, row0)  # noqa: E731
+
+        def body(ci, carry):
+            buf, cases = carry
+            x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
+            ppo, conf, real, row0, cidx = x
+            row, start, delta, case = jax.lax.cond(cidx < 0, f, f, ppo, conf, real, row0)
+            return add_runs(buf, window, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
+
+        return jax.lax.fori_loop(lo, hi, body, carry)
+
+    carry = (jnp.zeros((N * rows_n, width), jnp.float32), jnp.zeros((n_chunks, C), jnp.int32))
+    lo = jnp.int32(0)
+    for k, (window, hi) in enumerate(zip(windows, ends)):
+        carry = window_loop(k, window, lo, hi, carry)
+        lo = hi
+    buf, cases = carry
+    # the fold under a conditional (whose two branches are the same): its output is then
+    # materialised once; fused into each consumer instead (the caller's ``new != old`` as well
+    # as the new map), XLA re-read the run buffer and its transposed half for each, 2.2 ms a
+    # step apiece at 64 maps (profile)
+    def fold(buf, logodds):
+        acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
+        return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+
+    out = jax.lax.cond(ends[0] < 0, fold, fold, buf, logodds)
+    cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])
+    return out, kind.reshape(N, B), cases.reshape(N, B)
+
+
+@eqx.filter_jit
+def _integrate(config, grid, model, beams, logodds, sequential: bool):
+    if sequential:
+        upd = beam_updates(config, grid, model, beams)
+        return apply_sequential(config, grid, logodds, upd), count_kinds(upd.kind)
+    out, kind, _ = fused_update(config, grid, model, beams, logodds)
+    return out, count_kinds(kind)
+
+
+def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                      logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+    """Integrate ``B`` beams at once: sum their log-odds increments, then clamp.
+
+    Args:
+        config: window and clamping settings (:func:`make_config`).
+        grid: the 2D grid the map lives on.
+        model: the inverse sensor model.
+        beams: ``B`` readings (:func:`make_beams`).
+        logodds: ``(H, W)`` float32 map.
+
+    Returns:
+        ``(new_logodds, counts)``: the clamped map and how many readings of each kind the batch
+        held (NaN / out-of-range readings are counted as ignored and never touch the map).
+
+    Raises:
+        ValueError: for a map of the wrong shape or dtype, a grid whose resolution differs from
+            the config's, or beams that reach past the config's window.
+    """
+    _check_inputs(config, grid, model, beams, logodds)
+    return _integrate(config, grid, model, beams, logodds, False)
+
+
+def integrate_sequential(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                         logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+    """Integrate beams one by one (``lax.scan``), clamping after each.  Same arguments and
+    returns as :func:`integrate_batched`."""
+    _check_inputs(config, grid, model, beams, logodds)
+    return _integrate(config, grid, model, beams, logodds, True)
+
+
+def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
+    """A map at the prior, float32 of ``grid.shape``."""
+    return jnp.full(grid.shape, logit(V.probability("prior", prior)), jnp.float32)
+
+
+__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
+           "gated_delta", "gate_cases", "fused_update", "fused_update_many", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
+           "GATE_NAMES", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
+           "empty_logodds"]

@@ -1,0 +1,355 @@
+"""Seed 000's fusion: ultrasound Bayes layer + binary camera layer, gate, filter, merge, step.
+
+One time step (:func:`step`) is a chain of small pure stages, as Fig. 1 of the paper:
+
+1. the rolling window follows the robot (both layers recentre together, costmap semantics);
+2. a camera frame, if any, updates the voxel layer; its occupied columns form the binary
+   camera layer;
+3. each ultrasound beam is rasterised; its clearing cells always update the ultrasound
+   layer; its marking cells update it only in gate case C (no camera obstacle in the marking
+   area - case A - nor in front of it - case B);
+4. the 4-neighbour filter turns the ultrasound probabilities into a binary layer;
+5. the merge: fused = camera OR filtered ultrasound, unknown where neither layer knows.
+
+:func:`run` drives :func:`step` over a whole log with ``lax.scan``.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, UInt8
+
+from jaxfusion.indoor import camera as cam
+from jaxfusion import _validate as V
+from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds
+from jaxfusion.core.grid import Grid, grid_2d, recentre_on
+from jaxfusion.core.models import ForouherGaussian, SensorModel
+from jaxfusion.core.update import (GATE_A, GATE_B, GATE_C, GATE_NONE, UpdateConfig, expit, fused_update, fused_update_many,
+                      logit, make_config)
+
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
+
+
+def neighbour_filter(prob: Float[Array, "H W"], threshold) -> Bool[Array, "H W"]:
+    """Seed 000's 4-neighbour filter: a cell is occupied if its probability exceeds
+    ``threshold`` and so does at least one of its 4-connected neighbours (binary output).
+    Cells past the grid's edge count as not exceeding."""
+    above = prob > threshold
+    pad = jnp.pad(above, 1, constant_values=False)
+    nb = pad[:-2, 1:-1] | pad[2:, 1:-1] | pad[1:-1, :-2] | pad[1:-1, 2:]
+    return above & nb
+
+
+class MergedMap(eqx.Module):
+    """The fused map in the conventions navigation stacks read.
+
+    Attributes:
+        costmap: ``(H, W)`` uint8, costmap_2d convention: 0 free, 254 lethal, 255 unknown.
+        occupancy: ``(H, W)`` int8, nav_msgs/OccupancyGrid convention: 0 free, 100 occupied,
+            -1 unknown.
+        occupied: ``(H, W)`` bool, camera OR filtered ultrasound.
+        known: ``(H, W)`` bool, either layer has information.
+        us_prob: ``(H, W)`` float32 ultrasound occupancy probability (0.5 = prior).
+        us_occupied: ``(H, W)`` bool, the filtered ultrasound layer.
+        camera_occupied: ``(H, W)`` bool.
+    """
+
+    costmap: UInt8[Array, "H W"]
+    occupancy: Array
+    occupied: Bool[Array, "H W"]
+    known: Bool[Array, "H W"]
+    us_prob: Float[Array, "H W"]
+    us_occupied: Bool[Array, "H W"]
+    camera_occupied: Bool[Array, "H W"]
+
+
+def merge(camera_layer: UInt8[Array, "H W"], us_logodds: Float[Array, "H W"],
+          us_observed: Bool[Array, "H W"], threshold) -> MergedMap:
+    """Merge the binary camera layer (0 / 254 / 255) with the ultrasound layer."""
+    p = expit(us_logodds)
+    us_occ = neighbour_filter(p, threshold) & us_observed
+    cam_occ = camera_layer == cam.OCCUPIED
+    cam_known = camera_layer != cam.UNKNOWN
+    occ = cam_occ | us_occ
+    known = cam_known | us_observed
+    costmap = jnp.where(occ, LETHAL, jnp.where(known, FREE_COST, NO_INFORMATION)).astype(jnp.uint8)
+    occupancy = jnp.where(occ, 100, jnp.where(known, 0, -1)).astype(jnp.int8)
+    return MergedMap(costmap=costmap, occupancy=occupancy, occupied=occ, known=known, us_prob=p,
+                     us_occupied=us_occ, camera_occupied=cam_occ)
+
+
+class FusionParams(eqx.Module):
+    """Settings and models of the fusion pipeline (static where they set shapes).
+
+    Attributes:
+        update: ultrasound update config (window, prior, clamp), see :func:`make_config`.
+        model: the ultrasound inverse sensor model.
+        voxels: the camera's voxel-layer parameters.
+        threshold: occupancy probability above which the neighbour filter marks a cell.
+        gate: apply seed 000's A/B/C gate (False: ultrasound always marks, for comparison).
+        use_camera: False drops camera frames (camera-blind / ultrasound-only maps).
+        use_ultrasound: False drops ultrasound beams (camera-only maps).
+        rolling: the window follows the robot (False: a fixed map).
+        chunk: beams per scan step inside the ultrasound update.
+    """
+
+    update: UpdateConfig
+    model: SensorModel
+    voxels: cam.VoxelLayerParams
+    threshold: Float[Array, ""]
+    gate: bool = eqx.field(static=True, default=True)
+    use_camera: bool = eqx.field(static=True, default=True)
+    use_ultrasound: bool = eqx.field(static=True, default=True)
+    rolling: bool = eqx.field(static=True, default=True)
+    chunk: int = eqx.field(static=True, default=64)
+
+
+def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: float = np.radians(40),
+                  model: SensorModel | None = None, voxels: cam.VoxelLayerParams | None = None,
+                  threshold: float = 0.6, gate: bool = True, use_camera: bool = True,
+                  use_ultrasound: bool = True, rolling: bool = True, prior: float = 0.5,
+                  clamp_min: float = -2.0, clamp_max: float = 3.5, chunk: int = 64,
+                  buckets: int = 4) -> FusionParams:
+    """Build :class:`FusionParams` with the paper's defaults (SRF08, 0.03 m, OctoMap clamps).
+
+    ``buckets`` windows of growing reach let short echoes use small windows (see
+    :func:`jaxfusion.cone_windows`).  Replay steps many logs with :func:`step_many`, whose one
+    batch of beams keeps the window choice a real conditional; under a ``vmap`` over logs
+    every window's branch would run for every chunk.
+
+    Raises:
+        ValueError: naming the argument for a threshold outside (0, 1) or bad update settings.
+    """
+    model = ForouherGaussian() if model is None else model
+    V.probability("threshold", threshold)
+    upd = make_config(resolution, max_range, max_fov, model, prior=prior, clamp_min=clamp_min,
+                      clamp_max=clamp_max, buckets=buckets)
+    vox = cam.voxel_layer_params() if voxels is None else voxels
+    return FusionParams(update=upd, model=model, voxels=vox, threshold=jnp.float32(threshold), gate=gate,
+                        use_camera=use_camera, use_ultrasound=use_ultrasound, rolling=rolling,
+                        chunk=int(chunk))
+
+
+class FusionState(eqx.Module):
+    """State of the pipeline between steps.
+
+    Attributes:
+        grid: the (rolling) 2D grid, 6 m x 6 m at 0.03 m by default.
+        us_logodds: ``(H, W)`` float32 ultrasound layer.
+        us_observed: ``(H, W)`` bool, cells the ultrasound layer has changed.
+        voxels: ``(z_voxels, H, W)`` uint8 voxel layer (see :mod:`jaxfusion.indoor.camera`).
+    """
+
+    grid: Grid
+    us_logodds: Float[Array, "H W"]
+    us_observed: Bool[Array, "H W"]
+    voxels: UInt8[Array, "D H W"]
+
+
+def init_state(params: FusionParams, *, size_m: float = 6.0, centre=(0.0, 0.0)) -> FusionState:
+    """An empty state: a ``size_m`` square window centred on ``centre`` (m)."""
+    res = params.update.window.resolution
+    c = np.asarray(centre, np.float64)
+    g = grid_2d(size_m, size_m, res, origin=tuple(c - size_m / 2))
+    l0 = jnp.full(g.shape, logit(params.update.prior), jnp.float32)
+    return FusionState(grid=g, us_logodds=l0, us_observed=jnp.zeros(g.shape, bool),
+                       voxels=cam.init_voxels(g, params.voxels))
+
+
+class Observation(eqx.Module):
+    """What arrives in one time step (padded to static sizes; a batch over time for :func:`run`).
+
+    Attributes:
+        robot: ``(3,)`` robot pose ``(x, y, yaw)`` in the map frame (m, m, rad).
+        beams: ultrasound :class:`Beams` with sensor poses in the map frame; padding beams carry
+            a NaN range (ignored, counted as such).
+        cloud: ``(N, 3)`` float32 camera points in the camera frame (m).
+        cloud_mask: ``(N,)`` bool, valid points.
+        camera_pose: ``(4, 4)`` float32 camera-to-map transform.
+        has_frame: ``()`` bool, a camera frame arrived this step.
+    """
+
+    robot: Float[Array, " 3"]
+    beams: Beams
+    cloud: Float[Array, "N 3"]
+    cloud_mask: Bool[Array, " N"]
+    camera_pose: Float[Array, "4 4"]
+    has_frame: Bool[Array, ""]
+
+
+def make_observation(robot, beams: Beams, cloud=None, cloud_mask=None, camera_pose=None, *,
+                     max_points: int = 0) -> Observation:
+    """Build an :class:`Observation`, checking it at the boundary.
+
+    Args:
+        robot: ``(3,)`` robot pose (m, m, rad).
+        beams: ultrasound beams (pad with NaN ranges to a fixed count across steps).
+        cloud: optional ``(N, 3)`` camera points (camera frame, m); NaN/inf points are dropped
+            and counted by the camera update.
+        cloud_mask: optional ``(N,)`` bool; defaults to all points valid.
+        camera_pose: ``(4, 4)`` transform or ``(x, y, z, yaw, pitch)``; required with a cloud.
+        max_points: pad or truncate the cloud to this many points (static size); 0 keeps N.
+
+    Raises:
+        ValueError: naming the argument, for a cloud that is not ``(N, 3)``, a mask of the wrong
+            length, a pose containing NaN, or a cloud without a camera pose.
+    """
+    r = V.array("robot", robot, shape=(3,))
+    if not np.all(np.isfinite(np.asarray(r, np.float64))):
+        raise ValueError(f"robot pose must be finite, got {np.asarray(r).tolist()}")
+    if cloud is None:
+        n = max(int(max_points), 1)
+        pts = np.zeros((n, 3), np.float32)
+        msk = np.zeros(n, bool)
+        pose = np.eye(4, dtype=np.float32)
+        has = False
+    else:
+        pts = np.asarray(V.array("cloud", cloud, ndim=2), np.float32)
+        if pts.shape[1] != 3:
+            raise ValueError(f"cloud must have shape (N, 3), got {pts.shape}")
+        msk = np.ones(len(pts), bool) if cloud_mask is None else np.asarray(cloud_mask)
+        if msk.shape != (len(pts),) or msk.dtype != bool:
+            raise ValueError(f"cloud_mask must be a bool array of shape ({len(pts)},), got {msk.dtype} {msk.shape}")
+        if camera_pose is None:
+            raise ValueError("camera_pose is required with a cloud")
+        cp = np.asarray(camera_pose, np.float64)
+        if not np.all(np.isfinite(cp)):
+            raise ValueError(f"camera_pose must be finite, got {cp.tolist()}")
+        pose = np.asarray(cam.as_pose_matrix(cp), np.float32)
+        if max_points:
+            n = int(max_points)
+            if len(pts) >= n:
+                pts, msk = pts[:n], msk[:n]
+            else:
+                pts = np.concatenate([pts, np.zeros((n - len(pts), 3), np.float32)])
+                msk = np.concatenate([msk, np.zeros(n - len(msk), bool)])
+        has = True
+    return Observation(robot=jnp.asarray(r, jnp.float32), beams=beams, cloud=jnp.asarray(pts),
+                       cloud_mask=jnp.asarray(msk), camera_pose=jnp.asarray(pose), has_frame=jnp.asarray(has))
+
+
+def beams_from_mounts(robot, mounts, ranges, *, min_range, max_range, fov, confidence=None) -> Beams:
+    """Ultrasound beams in the map frame from the robot pose and each sensor's mounting pose.
+
+    Args:
+        robot: ``(3,)`` robot pose ``(x, y, yaw)`` (m, m, rad).
+        mounts: ``(S, 3)`` sensor poses ``(x, y, yaw)`` on the robot (m, m, rad).
+        ranges: ``(S,)`` readings (m), NaN for sensors that did not fire this step.
+    """
+    r = np.asarray(robot, np.float64)
+    m = np.asarray(V.array("mounts", mounts, ndim=2), np.float64)
+    if m.shape[1] != 3:
+        raise ValueError(f"mounts must have shape (S, 3), got {m.shape}")
+    c, s = np.cos(r[2]), np.sin(r[2])
+    x = r[0] + c * m[:, 0] - s * m[:, 1]
+    y = r[1] + s * m[:, 0] + c * m[:, 1]
+    from jaxfusion.core.beams import make_beams
+    return make_beams(x, y, r[2] + m[:, 2], ranges, min_range=min_range, max_range=max_range, fov=fov,
+                      confidence=confidence)
+
+
+class StepInfo(eqx.Module):
+    """Per-step diagnostics.
+
+    Attributes:
+        counts: ultrasound reading counts by kind.
+        gate: ``(B,)`` int32 gate case of each beam (0 none, 1 A, 2 B, 3 C).
+        camera: the camera update's point counts.
+    """
+
+    counts: ReadingCounts
+    gate: Int[Array, " B"]
+    camera: cam.CameraCounts
+
+
+def _move(params: FusionParams, state: FusionState, robot) -> FusionState:
+    """Stage 1 of :func:`step`: the rolling window follows the robot (``robot``: ``(3,)``)."""
+    if not params.rolling:
+        return state
+    grid = state.grid
+    l0 = logit(params.update.prior)
+    new_grid, L = recentre_on(grid, state.us_logodds, robot[:2], l0)
+    _, seen = recentre_on(grid, state.us_observed, robot[:2], False)
+    vox = state.voxels
+    if params.use_camera:  # without a camera the voxel layer stays empty: no need to move it
+        _, vox = recentre_on(grid, vox, robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
+    return FusionState(grid=new_grid, us_logodds=L, us_observed=seen, voxels=vox)
+
+
+def _see(params: FusionParams, state: FusionState, obs: Observation):
+    """Stage 2 of :func:`step`: integrate the camera frame.  Returns the voxels, the camera
+    counts, the camera-occupied mask the gate uses (or None) and the beams to integrate."""
+    vox = state.voxels
+    zero_counts = cam.CameraCounts(*(jnp.zeros((), jnp.int32),) * 4)
+    if params.use_camera:
+        def with_frame(v):
+            return cam.update_kernel(v, state.grid, obs.cloud, obs.cloud_mask, obs.camera_pose, params.voxels)
+
+        vox, ccounts = jax.lax.cond(obs.has_frame, with_frame, lambda v: (v, zero_counts), vox)
+        layer = cam.camera_layer_kernel(vox, params.voxels)
+    else:
+        ccounts = zero_counts
+        layer = None
+
+    beams = obs.beams
+    if not params.use_ultrasound:
+        beams = eqx.tree_at(lambda b: b.range, beams, jnp.full_like(beams.range, jnp.nan))
+    cam_occ = (layer == cam.OCCUPIED) if (params.gate and layer is not None) else None
+    return vox, ccounts, cam_occ, beams
+
+
+def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
+    """One pure time step of the fusion pipeline (see the module docs for the stages)."""
+    state = _move(params, state, obs.robot)
+    vox, ccounts, cam_occ, beams = _see(params, state, obs)
+    L = state.us_logodds
+    L_new, kind, gate = fused_update(params.update, state.grid, params.model, beams, L, cam_occ,
+                                     chunk=params.chunk)
+    seen = state.us_observed | (L_new != L)
+    info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts)
+    return FusionState(grid=state.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
+
+
+def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
+    """:func:`step` of ``N`` runs at once (leaves of ``states`` and ``obs`` with a leading
+    ``N`` axis): the per-run stages under ``vmap``, the ultrasound update of all runs' beams as
+    one batch (:func:`jaxfusion.core.update.fused_update_many`).  Each run's result equals
+    :func:`step` on it alone (gate cases exactly, log-odds to float rounding); this is what
+    :func:`jaxfusion.replay` scans over time."""
+    states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
+    vox, ccounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
+    L = states.us_logodds
+    L_new, kind, gate = fused_update_many(params.update, states.grid, params.model, beams, L, cam_occ,
+                                          chunk=params.chunk)
+    seen = states.us_observed | (L_new != L)
+    info = StepInfo(counts=jax.vmap(count_kinds)(kind), gate=gate, camera=ccounts)
+    return FusionState(grid=states.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
+
+
+def merged(params: FusionParams, state: FusionState) -> MergedMap:
+    """The fused map of a state."""
+    layer = cam.camera_layer_kernel(state.voxels, params.voxels)
+    if not params.use_camera:
+        layer = jnp.full_like(layer, cam.UNKNOWN)
+    L = state.us_logodds
+    seen = state.us_observed
+    if not params.use_ultrasound:
+        seen = jnp.zeros_like(seen)
+    return merge(layer, L, seen, params.threshold)
+
+
+@eqx.filter_jit
+def run(params: FusionParams, state: FusionState, observations: Observation) -> tuple[FusionState, StepInfo]:
+    """Drive :func:`step` over a log (``observations`` stacked along a leading time axis)."""
+    return jax.lax.scan(lambda s, o: step(params, s, o), state, observations)
+
+
+step_jit = eqx.filter_jit(step)
+merged_jit = eqx.filter_jit(merged)
+
+__all__ = ["neighbour_filter", "MergedMap", "merge", "FusionParams", "fusion_params", "FusionState",
+           "init_state", "Observation", "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit", "merged_jit",
+           "LETHAL", "FREE_COST", "NO_INFORMATION", "GATE_A", "GATE_B", "GATE_C", "GATE_NONE"]

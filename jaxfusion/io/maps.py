@@ -1,0 +1,142 @@
+"""Map files: the ``.npz`` map a replay writes, and exports navigation stacks and GIS read.
+
+* :func:`save_map` / :func:`load_map`: a fused map as ``.npz`` (no pickle): ``costmap`` uint8
+  (0 free, 254 lethal, 255 unknown), ``us_prob`` float32, ``origin`` (m, corner of cell 0),
+  ``resolution`` (m); rows along y (``[iy, ix]``).  Optionally ``elevation`` (m) for terrain.
+* :func:`export_costmap`: the costmap as a binary ``.npy`` plus JSON metadata.
+* :func:`export_occupancy_grid`: PGM + YAML exactly as ROS ``map_server`` reads them: the image
+  is written top row first (largest y), ``negate: 0``, ``occupied_thresh`` / ``free_thresh``,
+  ``origin: [x, y, yaw]`` of the lower-left pixel; pixel values 0 (occupied), 254 (free),
+  205 (unknown), which ``map_server`` turns back into 100 / 0 / -1.
+* :func:`export_geotiff`: terrain elevation as GeoTIFF (via :mod:`jaxfusion.underwater.pipeline`).
+
+Every file is written to a temporary name and moved into place.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
+from jaxfusion.io.atomic import atomic_bytes as _atomic_bytes
+
+
+def save_map(path, *, costmap, origin, resolution, us_prob=None, elevation=None, crs=None) -> pathlib.Path:
+    """Write a map ``.npz`` (see the module docs); returns the path."""
+    path = pathlib.Path(path)
+    arrays = dict(costmap=np.asarray(costmap, np.uint8), origin=np.asarray(origin, np.float64),
+                  resolution=np.asarray(float(resolution)))
+    if us_prob is not None:
+        arrays["us_prob"] = np.asarray(us_prob, np.float32)
+    if elevation is not None:
+        arrays["elevation"] = np.asarray(elevation, np.float32)
+    if crs is not None:
+        arrays["crs"] = np.asarray(str(crs))
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _atomic_bytes(path, buf.getvalue())
+    return path
+
+
+def load_map(path) -> dict:
+    """Read a map ``.npz``.
+
+    Raises:
+        ValueError: naming the file, when it is not a readable map (missing ``costmap``,
+            ``origin`` or ``resolution``, or not an ``.npz`` at all).
+    """
+    path = pathlib.Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such map file") from None
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: not a readable map .npz ({e})") from None
+    for k in ("costmap", "origin", "resolution"):
+        if k not in d:
+            raise ValueError(f"{path}: map file has no '{k}' array")
+    if d["costmap"].ndim != 2:
+        raise ValueError(f"{path}: costmap must be 2D, got shape {d['costmap'].shape}")
+    return d
+
+
+def export_costmap(m: dict, out) -> list[pathlib.Path]:
+    """The costmap as ``<out>.npy`` (uint8, rows along y) plus ``<out>.json`` metadata."""
+    out = pathlib.Path(out)
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(m["costmap"], np.uint8))
+    npy = out.with_suffix(".npy")
+    _atomic_bytes(npy, buf.getvalue())
+    meta = dict(resolution=float(m["resolution"]), origin=[float(v) for v in np.asarray(m["origin"])[:2]],
+                convention="costmap_2d: 0 free, 254 lethal, 255 unknown; rows along y from the origin",
+                shape=list(np.asarray(m["costmap"]).shape))
+    js = out.with_suffix(".json")
+    _atomic_bytes(js, json.dumps(meta, indent=2).encode())
+    return [npy, js]
+
+
+def export_occupancy_grid(m: dict, out, *, occupied_thresh: float = 0.65, free_thresh: float = 0.196) -> list[pathlib.Path]:
+    """PGM + YAML for ROS ``map_server`` (see the module docs)."""
+    out = pathlib.Path(out)
+    cm = np.asarray(m["costmap"], np.uint8)
+    img = np.full(cm.shape, 205, np.uint8)  # unknown
+    img[cm == LETHAL] = 0  # occupied: black
+    img[cm == FREE_COST] = 254  # free: white (map_server reads 254 as free)
+    img = img[::-1]  # PGM row 0 is the top of the map (largest y)
+    H, W = img.shape
+    pgm = out.with_suffix(".pgm")
+    _atomic_bytes(pgm, f"P5\n# jaxfusion map\n{W} {H}\n255\n".encode() + img.tobytes())
+    o = np.asarray(m["origin"], np.float64)
+    yaml = (f"image: {pgm.name}\nmode: trinary\nresolution: {float(m['resolution']):.6g}\n"
+            f"origin: [{o[0]:.6g}, {o[1]:.6g}, 0.0]\nnegate: 0\noccupied_thresh: {occupied_thresh}\n"
+            f"free_thresh: {free_thresh}\n")
+    ym = out.with_suffix(".yaml")
+    _atomic_bytes(ym, yaml.encode())
+    return [pgm, ym]
+
+
+def save_terrain(path, result) -> pathlib.Path:
+    """Write a :class:`jaxfusion.underwater.pipeline.TerrainResult` as a terrain map ``.npz``: ``depth``
+    (m, positive down, NaN unobserved), ``origin`` in projected metres (the UTM corner of
+    cell 0), ``resolution``, ``epsg`` and ``crs_wkt``; ``costmap`` marks observed columns
+    (0) and unobserved ones (255)."""
+    g = result.grid
+    depth = np.asarray(result.depth, np.float32)
+    origin = np.asarray(result.offset, np.float64) + np.asarray(g.origin, np.float64)[:2]
+    path = pathlib.Path(path)
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, costmap=np.where(np.isfinite(depth), FREE_COST, NO_INFORMATION).astype(np.uint8), depth=depth,
+                        origin=origin, resolution=np.asarray(float(g.resolution)), epsg=np.asarray(int(result.epsg)),
+                        crs_wkt=np.asarray(str(result.crs_wkt)))
+    _atomic_bytes(path, buf.getvalue())
+    return path
+
+
+def export_geotiff(m: dict, out) -> list[pathlib.Path]:
+    """Terrain depth as GeoTIFF (+ ``.tfw``, ``.prj``); needs a terrain map (:func:`save_terrain`)."""
+    if "depth" not in m or "epsg" not in m:
+        raise ValueError("geotiff export needs a terrain map (with 'depth' and 'epsg'), e.g. from "
+                         "`jaxfusion terrain`; this map has none")
+    import types
+
+    from jaxfusion.underwater import pipeline as T
+
+    res = float(m["resolution"])
+    result = types.SimpleNamespace(grid=types.SimpleNamespace(origin=np.zeros(3), resolution=res),
+                                   depth=np.asarray(m["depth"]), offset=np.asarray(m["origin"], np.float64),
+                                   epsg=int(m["epsg"]), crs_wkt=str(m["crs_wkt"]))
+    out = pathlib.Path(out).with_suffix(".tif")
+    return [T.write_geotiff(out, result)]
+
+
+__all__ = ["save_map", "save_terrain", "load_map", "export_costmap", "export_occupancy_grid", "export_geotiff"]

@@ -1,0 +1,541 @@
+"""Batched replay of logged runs: many logs, many configurations, streamed in time chunks.
+
+:func:`replay` runs the fusion pipeline (:func:`jaxfusion.step`) over ``N`` logs at once:
+``lax.scan`` over the steps of a time chunk, ``vmap`` over logs (shorter logs are padded with
+steps that carry no readings and keep the last pose, so they change nothing) and, for
+parameter sweeps, ``vmap`` over ``C`` configurations.  Time is streamed: only one chunk of
+observations (``chunk_s`` seconds) is on the device at a time, so an hour-long log never
+has to fit in device memory.
+
+On the CPU the logs are split into ``workers`` contiguous groups (default: one per usable
+core), each stepped by its own host thread; a step's per-cell loops run on one XLA thread, so
+this is what uses the other cores.  Steps a log spends past its end (padding) report no
+readings, whichever logs share them.
+
+With several devices (GPUs, or CPU devices forced with
+``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the log axis is sharded over a
+one-axis ``jax.sharding.Mesh`` with an ``Auto`` axis; the results equal the unsharded run.
+
+With ``out_dir`` the state after each chunk is saved atomically (``replay_state.npz``, no
+pickle) with a JSON note of the chunk reached; ``resume=True`` continues from there, so an
+interrupted replay loses nothing it had finished.
+
+A source that cannot be opened or read (a corrupt or truncated log, timestamps going
+backwards, a sensor without a mounting pose) does not stop the batch: it is listed in
+:attr:`ReplayResult.failed` with the error, which names the file and the row, and the other
+logs go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import pathlib
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfusion.indoor import camera as cam
+from jaxfusion.core.beams import Beams
+from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
+from jaxfusion.core.grid import Grid
+from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
+
+
+# ---- sources ---------------------------------------------------------------------------------
+
+class ObservationSource:
+    """A log already turned into stacked :class:`Observation` steps (in host memory)."""
+
+    def __init__(self, name: str, obs: Observation):
+        self.name = name
+        self._obs = jax.tree_util.tree_map(np.asarray, obs)
+        self.n_steps = int(self._obs.robot.shape[0])
+        self.max_beams = int(self._obs.beams.range.shape[1])
+        self.max_points = int(self._obs.cloud.shape[1])
+        self.first_pose = self._obs.robot[0]
+
+    def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
+        """Steps ``[i * steps, (i + 1) * steps)``, padded with no-op steps past the end."""
+        lo, hi = i * steps, min((i + 1) * steps, self.n_steps)
+        o = jax.tree_util.tree_map(lambda a: a[lo:hi], self._obs)
+        return pad_observation(o, steps, max_beams, max_points, last_pose=self._obs.robot[max(hi - 1, 0)])
+
+
+def simlog_source(log, *, dt: float = 0.1, **kw) -> ObservationSource:
+    """A :class:`ObservationSource` for a simulated :class:`jaxfusion.sim.indoor.SimLog`."""
+    obs, _ = observations_from_simlog(log, dt=dt, **kw)
+    return ObservationSource(f"{log.name}-seed{log.seed}", obs)
+
+
+def _interp_pose(t_query, t, x, y, yaw):
+    yaw_u = np.unwrap(yaw)
+    if len(t) == 1:
+        return np.full_like(t_query, x[0]), np.full_like(t_query, y[0]), np.full_like(t_query, yaw[0])
+    return np.interp(t_query, t, x), np.interp(t_query, t, y), np.interp(t_query, t, yaw_u)
+
+
+class FileLogSource:
+    """A jaxfusion log on disk (:mod:`jaxfusion.io.log`), read one time chunk at a time.
+
+    Range readings and clouds are put in the map frame by composing the robot pose (linearly
+    interpolated at each reading's time) with the sensor's mounting pose.  Frames with more
+    points than ``max_points`` are voxel down-sampled (:func:`jaxfusion.indoor.camera.voxel_downsample`)
+    at ``leaf`` metres, then cut (counted in :attr:`points_cut`).
+    """
+
+    def __init__(self, path, *, dt: float, chunk_s: float, leaf: float = 0.03, max_points: int = 20_000):
+        from jaxfusion.io.log import open_log
+
+        self.path = pathlib.Path(path)
+        self.name = self.path.name
+        self.log = open_log(self.path)
+        self.dt, self.chunk_s, self.leaf = float(dt), float(chunk_s), float(leaf)
+        poses = self.log.read("poses")
+        if len(poses) == 0:
+            raise ValueError(f"{self.path}: the log has no robot poses")
+        self._poses = poses
+        self.t0, self.t1 = self.log.time_range()
+        self.first_pose = np.array([poses.x[0], poses.y[0], poses.yaw[0]], np.float32)
+        s = self.log.sensors
+        self._mount = {sid: s.pose(sid) for sid in s.sensor_id}
+        self._types = dict(zip(s.sensor_id, s.type))
+        n_cams = sum(1 for t in s.type if t == "camera")
+        self.steps_per_chunk = int(math.ceil(self.chunk_s / self.dt)) * max(1, n_cams)
+        self.n_chunks = max(1, int(math.ceil((self.t1 - self.t0 + 1e-9) / self.chunk_s)))
+        self.n_steps = self.n_chunks * self.steps_per_chunk
+        rng = self.log.read("ranges", self.t0, self.t0 + min(self.chunk_s, 60.0))
+        per_bin = np.bincount(np.floor((rng.t - self.t0) / self.dt).astype(np.int64)) if len(rng) else np.zeros(1)
+        self.max_beams = int(max(1, per_bin.max()) * 2)
+        first = self.log.read("clouds", self.t0, self.t0 + min(self.chunk_s, 60.0))
+        biggest = int(np.max(np.diff(first.offsets))) if len(first) else 1
+        self.max_points = max(1, min(int(max_points), biggest))
+        self.points_cut = 0
+
+    def _sensor_poses(self, t, sensor_id):
+        p = self._poses
+        x, y, yaw = _interp_pose(t, p.t, p.x, p.y, p.yaw)
+        m = np.array([self._mount[s][:4] for s in sensor_id]).reshape(-1, 4) if len(sensor_id) else np.zeros((0, 4))
+        c, s_ = np.cos(yaw), np.sin(yaw)
+        return (np.stack([x + c * m[:, 0] - s_ * m[:, 1], y + s_ * m[:, 0] + c * m[:, 1], yaw + m[:, 3]], 1), m)
+
+    def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
+        a = self.t0 + i * self.chunk_s
+        b = a + self.chunk_s
+        w = self.log.read_window(a, b, tables=("ranges", "poses", "clouds"))
+        rng = w.ranges
+        us_pose, _ = self._sensor_poses(rng.t, rng.sensor_id)
+        pt = np.concatenate([[a], self._poses.t[(self._poses.t >= a) & (self._poses.t < b)]])
+        px, py, pyaw = _interp_pose(pt, self._poses.t, self._poses.x, self._poses.y, self._poses.yaw)
+        kw = {}
+        if len(w.clouds):
+            clouds = w.clouds
+            pts = np.zeros((len(clouds), max_points, 3), np.float32)
+            msk = np.zeros((len(clouds), max_points), bool)
+            for f in range(len(clouds)):
+                c = clouds.cloud(f)
+                if len(c) > max_points:
+                    # pad to a power of two so that frames of any size share a few compilations
+                    n = 1 << int(math.ceil(math.log2(len(c))))
+                    cp = np.zeros((n, 3), np.float32)
+                    cp[:len(c)] = c
+                    ds, dm, n_vox, _ = cam.voxel_downsample(cp, np.arange(n) < len(c), self.leaf, max_points)
+                    self.points_cut += max(0, int(n_vox) - max_points)
+                    c = np.asarray(ds)[np.asarray(dm)]
+                pts[f, :len(c)], msk[f, :len(c)] = c, True
+            cx, cy, cyaw = _interp_pose(clouds.t, self._poses.t, self._poses.x, self._poses.y, self._poses.yaw)
+            mats = []
+            for f, sid in enumerate(clouds.sensor_id):
+                mx, my, mz, myaw, mpitch, mroll = self._mount[sid]
+                robot = np.asarray(cam.pose_matrix(cx[f], cy[f], 0.0, cyaw[f], 0.0))
+                mount = np.asarray(cam.pose_matrix(mx, my, mz, myaw, mpitch, mroll))
+                mats.append(robot @ mount)
+            kw = dict(cam_time=clouds.t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
+        obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=rng.t,
+                                   us_pose=us_pose, us_range=rng.range, us_min_range=rng.min_range,
+                                   us_max_range=rng.max_range, us_fov=rng.fov, t0=a, t1=b - 1e-9,
+                                   max_beams=max_beams, max_points=max_points, **kw)
+        if info.n_steps > steps:
+            raise ValueError(f"{self.path}: chunk {i} needs {info.n_steps} steps, more than {steps}: "
+                             f"more camera frames per {self.dt} s step than cameras; use a smaller dt")
+        last = np.asarray(obs.robot)[-1]
+        return pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points, last_pose=last)
+
+
+def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int, *, last_pose) -> Observation:
+    """Pad stacked observations to ``steps`` steps, ``max_beams`` beams and ``max_points``
+    points with entries that change nothing (NaN ranges, no frame, the last pose)."""
+    T = o.robot.shape[0]
+    nb, npnt = o.beams.range.shape[1], o.cloud.shape[1]
+    if nb > max_beams or npnt > max_points:
+        raise ValueError(f"observations hold {nb} beams / {npnt} points, more than {max_beams} / {max_points}")
+
+    def padb(a, fill):
+        a = np.asarray(a)
+        out = np.full((steps, max_beams), fill, a.dtype)
+        out[:T, :nb] = a
+        return out
+
+    b = o.beams
+    rmax_fill = float(np.nanmax(np.asarray(b.max_range))) if b.range.size else 1.0
+    fov_fill = float(np.nanmax(np.asarray(b.fov))) if b.range.size else 0.5
+    beams = Beams(x=padb(b.x, 0.0), y=padb(b.y, 0.0), yaw=padb(b.yaw, 0.0), range=padb(b.range, np.nan),
+                  min_range=padb(b.min_range, 0.0), max_range=padb(b.max_range, rmax_fill),
+                  fov=padb(b.fov, fov_fill), confidence=padb(b.confidence, 1.0), z=padb(b.z, 0.0),
+                  pitch=padb(b.pitch, 0.0), fov_v=padb(b.fov_v, 0.0))
+    robot = np.tile(np.asarray(last_pose, np.float32), (steps, 1))
+    robot[:T] = np.asarray(o.robot)
+    cloud = np.zeros((steps, max_points, 3), np.float32)
+    cloud[:T, :npnt] = np.asarray(o.cloud)
+    cmask = np.zeros((steps, max_points), bool)
+    cmask[:T, :npnt] = np.asarray(o.cloud_mask)
+    cpose = np.tile(np.eye(4, dtype=np.float32), (steps, 1, 1))
+    cpose[:T] = np.asarray(o.camera_pose)
+    has = np.zeros(steps, bool)
+    has[:T] = np.asarray(o.has_frame)
+    return Observation(robot=robot, beams=beams, cloud=cloud, cloud_mask=cmask, camera_pose=cpose, has_frame=has)
+
+
+# ---- configurations --------------------------------------------------------------------------
+
+def sweep_params(base: FusionParams, **values) -> FusionParams:
+    """``C`` configurations differing in array parameters, stacked along a leading axis.
+
+    Keywords name fields of ``base`` by path with ``__`` for ``.``: ``threshold=[...]``,
+    ``model__sigma_r=[...]``, ``model__band_sigmas=[...]``; all lists have length ``C``.
+    The window is sized for the widest marking band of the sweep.
+
+    Raises:
+        ValueError: for lists of different lengths or an unknown field.
+    """
+    if not values:
+        raise ValueError("sweep_params needs at least one field to sweep")
+    lens = {k: len(np.atleast_1d(v)) for k, v in values.items()}
+    if len(set(lens.values())) != 1:
+        raise ValueError(f"swept values must all have the same length, got {lens}")
+    C = next(iter(lens.values()))
+    configs = []
+    for c in range(C):
+        p = base
+        for key, v in values.items():
+            path = key.split("__")
+
+            def get(obj, path=path):
+                for name in path:
+                    if not hasattr(obj, name):
+                        raise ValueError(f"unknown parameter {key!r}: {type(obj).__name__} has no field {name!r}")
+                    obj = getattr(obj, name)
+                return obj
+
+            get(p)
+            p = eqx.tree_at(get, p, jnp.asarray(np.atleast_1d(v)[c], jnp.float32))
+        configs.append(p)
+    # one window for all: the one sized for the widest band of the sweep
+    from jaxfusion.core.update import make_config
+
+    bands = [float(cfg.model.max_band(base.update.max_range, base.update.window.resolution)) for cfg in configs]
+    widest = configs[int(np.argmax(bands))]
+    upd = make_config(base.update.window.resolution, base.update.max_range, 2 * base.update.window.max_half_angle,
+                      widest.model,
+                      prior=base.update.prior, clamp_min=base.update.clamp_min, clamp_max=base.update.clamp_max,
+                      buckets=len(base.update.windows))
+    configs = [eqx.tree_at(lambda q: q.update, cfg, upd) for cfg in configs]
+    arrays = [eqx.filter(cfg, eqx.is_array) for cfg in configs]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *arrays)
+    return eqx.combine(stacked, eqx.filter(configs[0], eqx.is_array, inverse=True))
+
+
+# ---- the replay ------------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class ReplayResult:
+    """What :func:`replay` returns.
+
+    Attributes:
+        names: the ``N`` sources that ran (failed ones excluded), in order.
+        states: final :class:`FusionState`, leaves with leading axes ``(N, C)``.
+        step_metrics: dict of ``(N, C, T)`` arrays per step: ``hit, no_echo, too_close,
+            ignored`` (readings), ``gate_A, gate_B, gate_C`` (beams per gate case),
+            ``camera_points`` (valid points integrated), ``observed_cells`` (ultrasound layer).
+        failed: ``[(source, error message)]`` for sources that could not be replayed.
+        chunks_done: number of time chunks run (including those restored by ``resume``).
+        n_configs: ``C``.
+        sharded: the log axis was sharded over several devices.
+    """
+
+    names: list
+    states: FusionState
+    step_metrics: dict
+    failed: list
+    chunks_done: int
+    n_configs: int
+    sharded: bool
+
+    def merged(self, params: FusionParams, log: int = 0, config: int = 0):
+        """The merged map of one log under one configuration."""
+        st = jax.tree_util.tree_map(lambda a: a[log, config], self.states)
+        p = params if self.n_configs == 1 and not _is_stacked(params) else \
+            jax.tree_util.tree_map(lambda a: a[config], params) if _is_stacked(params) else params
+        return merged(p, st)
+
+
+def _is_stacked(params: FusionParams) -> bool:
+    return jnp.ndim(params.threshold) == 1
+
+
+def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid):
+    """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``,
+    ``n_valid`` ``(N,)`` int32 steps of each log in this chunk (the rest is padding); returns
+    the states and ``(N, T, metrics)`` int32.  A step that is padding for every log (the tail
+    of the last chunk) is skipped (a real ``lax.cond``): padding changes nothing, and would
+    otherwise cost as much as a full step."""
+    obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
+    T = obs.robot.shape[1]
+
+    def idle(s, o, t):
+        seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
+        zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
+        return s, jnp.concatenate([zeros, seen[..., None]], axis=-1)
+
+    def live(s, o, t):
+        s2, info = step_many(params, s, o)
+        g = info.gate
+        c = info.counts
+        m = jnp.stack([c.hit, c.no_echo, c.too_close, c.ignored, jnp.sum(g == 1, axis=-1),
+                       jnp.sum(g == 2, axis=-1), jnp.sum(g == 3, axis=-1), info.camera.n_valid,
+                       jnp.sum(s2.us_observed, axis=(-2, -1))], axis=-1).astype(jnp.int32)
+        # a log past its end steps on padding, which changes nothing: report it as idle (its
+        # padded readings are not readings), whichever logs it shares the step with
+        live_log = (t < n_valid).reshape((-1,) + (1,) * (m.ndim - 1))
+        observed = (jnp.arange(m.shape[-1]) == len(METRIC_NAMES) - 1).reshape((1,) * (m.ndim - 1) + (-1,))
+        return s2, jnp.where(live_log | observed, m, 0)
+
+    def body(s, x):
+        o, t = x
+        return jax.lax.cond(jnp.any(t < n_valid), live, idle, s, o, t)
+
+    states, m = jax.lax.scan(body, states, (obs_t, jnp.arange(T, dtype=jnp.int32)))
+    return states, jnp.swapaxes(m, 0, 1)
+
+
+METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "gate_C", "camera_points",
+                "observed_cells")
+
+
+# states (N, C, ...), observations (N, T, ...): ``vmap`` over configurations (axis 1), the
+# logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
+# window choice stays a real conditional); built once at import so that every replay reuses
+# the compilations of earlier ones with the same shapes
+def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid):
+    # one configuration: drop the C axis rather than vmap over it (a size-1 vmap still turns
+    # every dynamic slice into a gather)
+    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid)
+    return jax.tree_util.tree_map(lambda a: a[:, None], s), m[:, None]
+
+
+_RUN_SINGLE = eqx.filter_jit(_scan_single)
+_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None, None), out_axes=(1, 1)))
+
+
+def _runner(params: FusionParams, stacked: bool):
+    return _RUN_SWEEP if stacked else _RUN_SINGLE
+
+
+def _default_workers() -> int:
+    """Host threads for :func:`replay`: the usable cores on the CPU backend, else 1."""
+    if jax.default_backend() != "cpu":
+        return 1
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _save_state(path: pathlib.Path, states, chunk: int, key: str) -> None:
+    leaves = jax.tree_util.tree_leaves(states)
+    tmp = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".replay_state.", suffix=".npz", delete=False)
+    try:
+        with tmp:
+            np.savez(tmp, **{f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)},
+                     meta=np.asarray(json.dumps({"chunk": chunk, "key": key})))
+        os.replace(tmp.name, path)
+    except BaseException:
+        pathlib.Path(tmp.name).unlink(missing_ok=True)
+        raise
+
+
+def _load_state(path: pathlib.Path, like, key: str):
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(str(z["meta"]))
+        if meta.get("key") != key:
+            raise ValueError(f"{path}: the saved replay state belongs to another run (different logs, "
+                             f"parameters or chunking); remove it or use another --out")
+        leaves = [z[f"leaf{i}"] for i in range(len(jax.tree_util.tree_leaves(like)))]
+    treedef = jax.tree_util.tree_structure(like)
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in leaves]), int(meta["chunk"])
+
+
+def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s: float = 30.0,
+           grid: Grid | None = None, out_dir=None, resume: bool = False, shard: bool | None = None,
+           on_chunk: Callable | None = None, progress: Callable | None = None,
+           workers: int | None = None) -> ReplayResult:
+    """Replay ``N`` logs through the fusion pipeline at once (see the module docs).
+
+    Args:
+        sources: paths of jaxfusion logs, :class:`jaxfusion.sim.indoor.SimLog` objects or
+            :class:`ObservationSource` objects.
+        params: a :class:`FusionParams`, or ``C`` of them stacked by :func:`sweep_params`.
+        dt: step length (s) for logs read from disk.
+        chunk_s: seconds of log per streamed chunk (the device holds one chunk at a time).
+        grid: a fixed map grid for every log (``params.rolling`` must then be False); default a
+            rolling window centred on each log's first pose.
+        out_dir: folder for the resumable per-chunk state (``replay_state.npz``).
+        resume: continue from the state saved in ``out_dir``.
+        shard: shard the log axis over the devices (default: when there are several and they
+            divide ``N``).
+        on_chunk: ``callback(chunk_index, states, metrics)`` after each chunk (host side, e.g.
+            for rerun recordings).
+        progress: ``callback(done, total)`` for progress bars.
+        workers: host threads that each step a contiguous group of the logs (a positive int;
+            default: on the CPU backend, the cores this process may use, at most ``N``; else
+            1).  XLA runs most of a step's per-cell loops on one thread, so on a 2-core CPU
+            two groups of 32 logs replay 1.3 times faster than one of 64.  A log's result
+            does not depend on its group beyond float rounding (its beams are summed in
+            another order).  Ignored (1) when the log axis is sharded.
+
+    Returns:
+        A :class:`ReplayResult`.
+
+    Raises:
+        ValueError: for ``workers`` that is not a positive int.
+    """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    failed, srcs = [], []
+    for s in sources:
+        try:
+            if isinstance(s, (str, os.PathLike)):
+                srcs.append(FileLogSource(s, dt=dt, chunk_s=chunk_s))
+            elif hasattr(s, "chunk"):
+                srcs.append(s)
+            else:
+                srcs.append(simlog_source(s, dt=dt))
+        except (ValueError, KeyError, OSError) as e:
+            failed.append((str(s) if not hasattr(s, "name") else s.name, str(e)))
+    if not srcs:
+        return ReplayResult(names=[], states=None, step_metrics={}, failed=failed, chunks_done=0, n_configs=0,
+                            sharded=False)
+    stacked = _is_stacked(params)
+    C = int(params.threshold.shape[0]) if stacked else 1
+    steps = next((s.steps_per_chunk for s in srcs if isinstance(s, FileLogSource)),
+                 int(math.ceil(chunk_s / dt)))
+    n_chunks = max(-(-s.n_steps // steps) if not isinstance(s, FileLogSource) else s.n_chunks for s in srcs)
+    max_beams = max(s.max_beams for s in srcs)
+    max_points = max(max(s.max_points for s in srcs), 1)
+    p0 = jax.tree_util.tree_map(lambda a: a[0], params) if stacked else params
+
+    def init_one(src):
+        if grid is not None:
+            l0 = jnp.zeros(grid.shape, jnp.float32)
+            return FusionState(grid=grid, us_logodds=l0, us_observed=jnp.zeros(grid.shape, bool),
+                               voxels=cam.init_voxels(grid, p0.voxels))
+        return init_state(p0, centre=tuple(np.asarray(src.first_pose)[:2]))
+
+    one = [init_one(s) for s in srcs]
+    states = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.stack([x] * C) for x in xs]), *one)
+    N = len(srcs)
+    devices = jax.devices()
+    sharded = bool(shard) if shard is not None else (len(devices) > 1 and N % len(devices) == 0)
+    sharding = None
+    if sharded:
+        from jax.sharding import AxisType, NamedSharding, PartitionSpec
+
+        mesh = jax.make_mesh((len(devices),), ("logs",), axis_types=(AxisType.Auto,))
+        sharding = NamedSharding(mesh, PartitionSpec("logs"))
+        states = jax.device_put(states, sharding)
+    key = hashlib.sha256(json.dumps([[s.name for s in srcs], C, steps, n_chunks, max_beams, max_points,
+                                     str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(),
+                                                                eqx.filter(params, eqx.is_array)))]).encode()).hexdigest()
+    state_file = pathlib.Path(out_dir) / "replay_state.npz" if out_dir is not None else None
+    start = 0
+    if state_file is not None:
+        state_file.parent.mkdir(parents=True, exist_ok=True)
+        if resume and state_file.exists():
+            states, start = _load_state(state_file, states, key)
+            if sharding is not None:
+                states = jax.device_put(states, sharding)
+    run = _runner(params, stacked)
+    if sharded:
+        workers = 1
+    elif workers is None:
+        workers = _default_workers()
+    G = max(1, min(int(workers), N))
+    cuts = [round(g * N / G) for g in range(G + 1)]
+    groups = [(cuts[g], cuts[g + 1]) for g in range(G)]
+    gstates = [jax.tree_util.tree_map(lambda a, a0=a0, a1=a1: a[a0:a1], states) for a0, a1 in groups] if G > 1 \
+        else [states]
+    pool = ThreadPoolExecutor(max_workers=G, thread_name_prefix="jaxfusion-replay") if G > 1 else None
+
+    def run_group(g, obs, n_valid):
+        st, m = run(params, gstates[g], obs, n_valid)
+        return st, np.asarray(m)  # waits for the group's computation in its own thread
+
+    def joined():
+        return gstates[0] if G == 1 else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *gstates)
+
+    metrics = []
+    if start:
+        prev = pathlib.Path(out_dir) / "replay_metrics.npz"
+        if prev.exists():
+            with np.load(prev, allow_pickle=False) as z:
+                metrics = [z["m"]]
+    try:
+        for ci in range(start, n_chunks):
+            chunk = [s.chunk(ci, steps, max_beams, max_points) for s in srcs]
+            nv = [min(steps, max(0, s.n_steps - ci * steps)) for s in srcs]
+            args = []
+            for a0, a1 in groups:
+                obs = jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.stack(xs)), *chunk[a0:a1])
+                n_valid = jnp.asarray(nv[a0:a1], jnp.int32)
+                if sharding is not None:
+                    obs, n_valid = jax.device_put(obs, sharding), jax.device_put(n_valid, sharding)
+                args.append((obs, n_valid))
+            if pool is None:
+                done = [run_group(0, *args[0])]
+            else:
+                done = [f.result() for f in [pool.submit(run_group, g, *a) for g, a in enumerate(args)]]
+            gstates = [d[0] for d in done]
+            m = np.concatenate([d[1] for d in done])  # (N, C, steps, metrics)
+            metrics.append(m)
+            if state_file is not None or on_chunk is not None:
+                states = joined()
+            if state_file is not None:
+                _save_state(state_file, states, ci + 1, key)
+                tmp = state_file.parent / ".replay_metrics.tmp.npz"
+                np.savez(tmp, m=np.concatenate(metrics, axis=2))
+                os.replace(tmp, state_file.parent / "replay_metrics.npz")
+            if on_chunk is not None:
+                on_chunk(ci, states, m)
+            if progress is not None:
+                progress(ci + 1, n_chunks)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True)
+    states = joined()
+    allm = np.concatenate(metrics, axis=2) if metrics else np.zeros((N, C, 0, len(METRIC_NAMES)), np.int32)
+    step_metrics = {name: allm[..., i] for i, name in enumerate(METRIC_NAMES)}
+    return ReplayResult(names=[s.name for s in srcs], states=states, step_metrics=step_metrics, failed=failed,
+                        chunks_done=n_chunks, n_configs=C, sharded=sharded)
+
+
+__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "pad_observation", "sweep_params",
+           "ReplayResult", "replay", "METRIC_NAMES"]

@@ -1,0 +1,426 @@
+"""Terrain grids from real echo-sounder recordings, and their export for GIS.
+
+* :func:`soundings_terrain`: a 3D occupancy grid from down-looking soundings (position, depth,
+  optional heading and ``p_confidence``) with seed 001's model, then the grid terrain
+  (:func:`jaxfusion.underwater.sonar3d.terrain_from_grid`).  Coordinates are UTM metres minus a round
+  offset (so that float32 keeps centimetres); the offset and the EPSG code travel with the
+  result for export.
+* :func:`humminbird_terrain`: the Lake Powell Humminbird recording; each ping's echo profile
+  gives ``p_confidence`` (:func:`jaxfusion.underwater.acoustics.sonar_confidence`: sandstone bottom,
+  Francois-Garrison fresh-water absorption at the beam's frequency, source level calibrated as
+  the 95th percentile of the absorption- and reflection-corrected evidence, so that a typical
+  strong echo scores 1).
+* :func:`nmea_terrain`: an NMEA-0183 depth log (no echo profile: ``p_confidence = 1``), in a
+  window of the track (a 26 km passage does not fit a fine 3D grid): by default the square
+  around the place where the track comes back to itself most often.
+* :func:`track_crossings`: pairs of soundings close in space and far apart in time, and the
+  raw and grid depth differences there (the self-consistency check the data's README asks for).
+* :func:`write_geotiff` / :func:`read_geotiff`: a float32 GeoTIFF (tifffile) with
+  ``ModelPixelScale``, ``ModelTiepoint`` and a ``GeoKeyDirectory`` naming the projected CRS by
+  EPSG code, plus ``.tfw`` and ``.prj`` sidecars; :func:`write_xyz`: ``x y depth`` text in the
+  projected coordinates.  All files are written atomically (temporary file, then ``os.replace``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import pathlib
+
+import numpy as np
+
+from jaxfusion.io.atomic import atomic_write
+from jaxfusion import _validate as V
+from jaxfusion.io.geo import to_local_metres
+
+#: Nodata value of exported rasters.
+NODATA = -9999.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TerrainResult:
+    """A terrain grid built from soundings.
+
+    Attributes:
+        grid: the 3D :class:`jaxfusion.Grid` (local metres: UTM minus ``offset``).
+        logodds: ``(D, H, W)`` float32 map.
+        depth: ``(H, W)`` float32 grid terrain depth (m, positive down), NaN where unobserved.
+        x, y: ``(K,)`` local positions (m) of the soundings used; raw_depth: ``(K,)`` (m).
+        t: ``(K,)`` time (s); confidence: ``(K,)`` ``p_confidence`` used.
+        offset: ``(2,)`` UTM easting / northing (m) of local ``(0, 0)``.
+        epsg: EPSG code of the UTM zone.
+        crs_wkt: WKT of the projected CRS.
+        coverage_m2: observed grid columns times the cell area; raw_coverage_m2: columns holding
+            at least one sounding.
+    """
+
+    grid: object
+    logodds: np.ndarray
+    depth: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    raw_depth: np.ndarray
+    t: np.ndarray
+    confidence: np.ndarray
+    offset: np.ndarray
+    epsg: int
+    crs_wkt: str
+    coverage_m2: float
+    raw_coverage_m2: float
+
+    def depth_at(self, x, y) -> np.ndarray:
+        """Grid terrain depth (m) at local ``(x, y)`` (nearest column; NaN outside / unobserved)."""
+        g = self.grid
+        o = np.asarray(g.origin, np.float64)
+        ix = np.floor((np.asarray(x) - o[0]) / g.resolution).astype(int)
+        iy = np.floor((np.asarray(y) - o[1]) / g.resolution).astype(int)
+        H, W = self.depth.shape
+        ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+        out = np.full(np.shape(ix), np.nan)
+        out[ok] = self.depth[iy[ok], ix[ok]]
+        return out
+
+
+def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, resolution: float = 0.5,
+                      fov_deg: float = 20.0, transducer_depth_m: float = 0.0, margin_m: float = 3.0,
+                      threshold: float = 0.6, max_cells: int = 40_000_000, offset=(0.0, 0.0), epsg: int = 0,
+                      crs_wkt: str = "", batch: int = 2048) -> TerrainResult:
+    """Grid terrain from down-looking soundings (a circular cone of ``fov_deg``) in local metres.
+
+    Args:
+        x, y: ``(K,)`` positions (m); depth: ``(K,)`` depth below the transducer (m).
+        t: optional ``(K,)`` times (s); heading: optional ``(K,)`` (rad, only orients the cone).
+        confidence: optional ``(K,)`` ``p_confidence`` in [0, 1] (default 1).
+        resolution: cell size (m); threshold: occupancy probability of a terrain cell.
+        max_cells: refuse grids larger than this (memory).
+
+    Raises:
+        ValueError: for mismatched shapes, no finite sounding, or a grid over ``max_cells``.
+    """
+    import jax.numpy as jnp
+
+    from jaxfusion.core.beams import make_beams
+    from jaxfusion.core.grid import make_grid
+    from jaxfusion.core.models import LeeSonarModel
+    from jaxfusion.underwater.sonar3d import integrate_batches_3d, make_sonar_config, terrain_from_grid
+
+    x, y, d = (np.asarray(V.array(n, v, ndim=1), np.float64) for n, v in (("x", x), ("y", y), ("depth", depth)))
+    if not (x.shape == y.shape == d.shape):
+        raise ValueError(f"x, y and depth must have the same shape, got {x.shape}, {y.shape}, {d.shape}")
+    tt = np.arange(len(x), dtype=np.float64) if t is None else np.asarray(t, np.float64)
+    hd = np.zeros_like(x) if heading is None else np.asarray(heading, np.float64)
+    conf = np.ones_like(x) if confidence is None else np.clip(np.asarray(confidence, np.float64), 0, 1)
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(d) & (d > 0) & np.isfinite(hd) & np.isfinite(conf)
+    if not ok.any():
+        raise ValueError("depth must hold at least one finite, positive sounding with a finite position")
+    x, y, d, tt, hd, conf = x[ok], y[ok], d[ok], tt[ok], hd[ok], conf[ok]
+    res = V.positive("resolution", resolution)
+    max_d = float(np.max(d)) + transducer_depth_m
+    max_range = float(np.max(d)) * 1.1 + 0.5
+    half = math.radians(fov_deg) / 2
+    pad = margin_m + max_range * math.tan(half)
+    x0, y0 = np.min(x) - pad, np.min(y) - pad
+    W = int(math.ceil((np.max(x) + pad - x0) / res))
+    H = int(math.ceil((np.max(y) + pad - y0) / res))
+    D = int(math.ceil((max_d * 1.15 + 1.0) / res))
+    if D * H * W > max_cells:
+        raise ValueError(f"the grid would hold {D * H * W} cells (> max_cells={max_cells}); raise the "
+                         f"resolution or pass a window of the track")
+    grid = make_grid((x0, y0, -D * res), res, (D, H, W))
+    model = LeeSonarModel(eps=max(0.15, 0.6 * res))
+    fov = math.radians(fov_deg)
+    cfg = make_sonar_config(res, max_range, fov, fov, model, max_tilt=math.radians(1.0))
+    L = jnp.zeros(grid.shape, jnp.float32)
+    n = len(x)
+    beams = make_beams(x, y, hd, d, z=np.full(n, -transducer_depth_m), pitch=np.full(n, -math.pi / 2),
+                       min_range=0.1, max_range=max_range, fov=fov, fov_v=fov, confidence=conf)
+    L, _ = integrate_batches_3d(cfg, grid, model, beams, L, batch=batch)
+    Ln = np.asarray(L)
+    elev, obs = terrain_from_grid(grid, Ln, threshold=threshold)
+    depth_map = (-elev).astype(np.float32)
+    ix = np.floor((x - x0) / res).astype(int)
+    iy = np.floor((y - y0) / res).astype(int)
+    raw_cov = len(np.unique(iy * W + ix)) * res * res
+    return TerrainResult(grid=grid, logodds=Ln, depth=depth_map, x=x, y=y, raw_depth=d + transducer_depth_m, t=tt,
+                         confidence=conf, offset=np.asarray(offset, np.float64), epsg=int(epsg), crs_wkt=crs_wkt,
+                         coverage_m2=float(obs.sum() * res * res), raw_coverage_m2=float(raw_cov))
+
+
+def _utm_local(lat, lon):
+    """UTM coordinates minus a round (100 m) offset, the offset, EPSG and WKT."""
+    xu, yu, proj = to_local_metres(lat, lon, kind="utm")
+    off = np.array([np.floor(np.nanmin(xu) / 100.0) * 100.0, np.floor(np.nanmin(yu) / 100.0) * 100.0])
+    return xu - off[0], yu - off[1], off, int(proj.crs.to_epsg() or 0), proj.crs.to_wkt()
+
+
+def humminbird_confidence(beam, *, bottom: str = "Sandstone", temperature_c: float = 15.0,
+                          alpha_m: float = 0.1, beta_m: float = 0.3, percentile: float = 95.0) -> np.ndarray:
+    """``p_confidence`` of every ping of a :class:`jaxfusion.io.humminbird.HumminbirdBeam`.
+
+    The echo profile is the uint8 amplitude (taken as linear echo strength), the range the
+    unit's depth; absorption is Francois-Garrison in fresh water at the beam's frequency; the
+    source level ``p`` is calibrated on the recording as the ``percentile`` of
+    ``I_evidence / (|C| two_way(R))`` (documented assumption: the recording holds mostly good
+    echoes).
+    """
+    import jax.numpy as jnp
+
+    from jaxfusion.underwater.acoustics import FrancoisGarrison, echo_evidence, material, sonar_confidence
+
+    prof = np.where(beam.mask, beam.amplitude, 0).astype(np.float32)
+    r = np.asarray(beam.depth_m, np.float64)
+    freq = float(np.median(beam.frequency_hz))
+    absorb = FrancoisGarrison(freq, temperature_c=temperature_c, salinity_ppt=0.5, depth_m=float(np.nanmedian(r)))
+    c = abs(material(bottom).c)
+    ev, valid = echo_evidence(jnp.asarray(prof), jnp.asarray(r, jnp.float32), spacing_m=beam.sample_spacing_m,
+                              alpha_m=alpha_m, beta_m=beta_m)
+    ev, valid = np.asarray(ev, np.float64), np.asarray(valid)
+    corr = ev / (c * np.asarray(absorb.two_way_factor(jnp.asarray(r, jnp.float32)), np.float64))
+    p = float(np.percentile(corr[valid], percentile)) if valid.any() else 1.0
+    conf, _ = sonar_confidence(jnp.asarray(prof), jnp.asarray(r, jnp.float32), spacing_m=beam.sample_spacing_m,
+                               reflection_c=c, absorption=absorb, source_level=max(p, 1e-6), alpha_m=alpha_m,
+                               beta_m=beta_m)
+    return np.asarray(conf, np.float64)
+
+
+def humminbird_terrain(path, *, beam: str = "B001", fov_deg: float = 20.0, resolution: float = 0.25,
+                       **kw) -> TerrainResult:
+    """Terrain of a Humminbird recording (``.DAT`` or folder) from one down beam.
+
+    ``B001`` is the 200 kHz beam (about 20 deg), ``B000`` the 83 kHz one (about 60 deg).  The
+    heading (clockwise from north) is turned into the map's counter-clockwise-from-east yaw.
+
+    Raises:
+        ValueError: naming ``beam`` when the recording has no such beam (and as
+            :func:`jaxfusion.io.humminbird.read_recording`).
+    """
+    from jaxfusion.io.humminbird import read_recording
+
+    rec = read_recording(path)
+    if beam not in rec.beams:
+        raise ValueError(f"beam must be one of {sorted(rec.beams)}, got {beam!r}")
+    b = rec.beams[beam]
+    x, y, off, epsg, wkt = _utm_local(b.latitude_deg, b.longitude_deg)
+    conf = humminbird_confidence(b)
+    yaw = np.pi / 2 - np.asarray(b.heading_rad, np.float64)
+    return soundings_terrain(x, y, b.depth_m, t=b.time_s, heading=yaw, confidence=conf, resolution=resolution,
+                             fov_deg=fov_deg, offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+
+
+def _busiest_window(x, y, t, size_m, min_dt_s):
+    """Centre of the ``size_m`` square where most sounding pairs come back to the same spot
+    (within ``size_m / 50``) after ``min_dt_s``; the track's median point if none does."""
+    pairs = _close_pairs(x, y, t, size_m / 50.0, min_dt_s)
+    if len(pairs) == 0:
+        return float(np.median(x)), float(np.median(y))
+    px = x[pairs[:, 0]]
+    py = y[pairs[:, 0]]
+    key = np.floor(px / size_m) * 1e6 + np.floor(py / size_m)
+    vals, cnt = np.unique(key, return_counts=True)
+    best = vals[np.argmax(cnt)]
+    m = key == best
+    return float(np.median(px[m])), float(np.median(py[m]))
+
+
+def _close_pairs(x, y, t, radius, min_dt):
+    """Index pairs ``(i, j)``, ``i < j``, within ``radius`` (m) and at least ``min_dt`` (s) apart."""
+    cell = max(radius, 1e-6)
+    kx = np.floor(x / cell).astype(np.int64)
+    ky = np.floor(y / cell).astype(np.int64)
+    order = np.lexsort((ky, kx))
+    buckets: dict = {}
+    for i in order:
+        buckets.setdefault((int(kx[i]), int(ky[i])), []).append(int(i))
+    out = []
+    for (cx, cy), members in buckets.items():
+        cand = []
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                cand.extend(buckets.get((cx + dx, cy + dy), []))
+        cand = np.asarray(cand)
+        for i in members:
+            j = cand[cand > i]
+            if len(j) == 0:
+                continue
+            near = (np.hypot(x[j] - x[i], y[j] - y[i]) <= radius) & (np.abs(t[j] - t[i]) >= min_dt)
+            out.extend((i, int(k)) for k in j[near])
+    return np.asarray(out, np.int64).reshape(-1, 2)
+
+
+def nmea_terrain(path, *, window_m: float = 300.0, centre=None, resolution: float = 0.5, fov_deg: float = 20.0,
+                 min_revisit_s: float = 300.0, **kw) -> TerrainResult:
+    """Terrain of an NMEA-0183 depth log in a ``window_m`` square of the track.
+
+    Args:
+        centre: optional ``(x, y)`` local UTM-minus-offset centre (m) of the window; by default
+            the place the track revisits most often (after at least ``min_revisit_s``).
+
+    Raises:
+        ValueError: as :func:`jaxfusion.io.nmea.read_nmea_depths`, and when no sounding with a
+            position falls in the window.
+    """
+    from jaxfusion.io.nmea import read_nmea_depths
+
+    fixes = read_nmea_depths(path).with_position()
+    if len(fixes) == 0:
+        raise ValueError(f"path {path} holds no depth with a position")
+    x, y, off, epsg, wkt = _utm_local(fixes.latitude_deg, fixes.longitude_deg)
+    t = np.asarray(fixes.time_s, np.float64)
+    t = np.where(np.isfinite(t), t, np.arange(len(t)) * 2.0)
+    cx, cy = centre if centre is not None else _busiest_window(x, y, t, window_m, min_revisit_s)
+    m = (np.abs(x - cx) <= window_m / 2) & (np.abs(y - cy) <= window_m / 2)
+    if not m.any():
+        raise ValueError(f"no sounding falls in the {window_m} m window around ({cx:.1f}, {cy:.1f})")
+    return soundings_terrain(x[m], y[m], fixes.depth_m[m], t=t[m], resolution=resolution, fov_deg=fov_deg,
+                             offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+
+
+@dataclasses.dataclass(frozen=True)
+class Crossings:
+    """Depth differences where a track comes back to itself.
+
+    Attributes:
+        n_pairs: pairs of soundings within ``radius_m`` and at least ``min_dt_s`` apart.
+        raw_median_abs_m, raw_rms_m: of the raw depth differences of those pairs.
+        grid_median_abs_m, grid_rms_m: of the differences between each raw sounding and the grid
+            terrain at its position (the grid is the one consistent surface the passes vote for).
+        grid_split_median_abs_m: of the differences between two grids built from the first and
+            the second half of the recording, at the pairs' midpoints (NaN if not computed).
+    """
+
+    n_pairs: int
+    raw_median_abs_m: float
+    raw_rms_m: float
+    grid_median_abs_m: float
+    grid_rms_m: float
+    grid_split_median_abs_m: float = float("nan")
+
+
+def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: float = 30.0,
+                    split=None) -> Crossings:
+    """Raw against grid depth differences where the track crosses or repeats itself.
+
+    Args:
+        result: a :class:`TerrainResult`.
+        split: optional ``(first, second)`` :class:`TerrainResult` built from two halves of the
+            recording, for the grid-against-grid difference at the crossings.
+    """
+    pairs = _close_pairs(result.x, result.y, result.t, radius_m, min_dt_s)
+    if len(pairs) == 0:
+        nan = float("nan")
+        return Crossings(0, nan, nan, nan, nan, nan)
+    i, j = pairs[:, 0], pairs[:, 1]
+    raw = result.raw_depth[i] - result.raw_depth[j]
+    gi = result.depth_at(result.x[i], result.y[i]) - result.raw_depth[i]
+    gj = result.depth_at(result.x[j], result.y[j]) - result.raw_depth[j]
+    g = np.concatenate([gi, gj])
+    g = g[np.isfinite(g)]
+    split_med = float("nan")
+    if split is not None:
+        a, b = split
+        mx, my = (result.x[i] + result.x[j]) / 2, (result.y[i] + result.y[j]) / 2
+        dd = a.depth_at(mx - (a.offset[0] - result.offset[0]), my - (a.offset[1] - result.offset[1])) - \
+            b.depth_at(mx - (b.offset[0] - result.offset[0]), my - (b.offset[1] - result.offset[1]))
+        dd = dd[np.isfinite(dd)]
+        split_med = float(np.median(np.abs(dd))) if len(dd) else float("nan")
+    return Crossings(n_pairs=int(len(pairs)), raw_median_abs_m=float(np.median(np.abs(raw))),
+                     raw_rms_m=float(np.sqrt(np.mean(raw * raw))),
+                     grid_median_abs_m=float(np.median(np.abs(g))) if len(g) else float("nan"),
+                     grid_rms_m=float(np.sqrt(np.mean(g * g))) if len(g) else float("nan"),
+                     grid_split_median_abs_m=split_med)
+
+
+# ---------------------------------------------------------------------------------------------
+# Export
+# ---------------------------------------------------------------------------------------------
+
+
+def _raster_of(result: TerrainResult):
+    """North-up float32 raster (rows from north to south), its west / north edge and cell size."""
+    g = result.grid
+    o = np.asarray(g.origin, np.float64)
+    H, W = result.depth.shape
+    img = np.where(np.isfinite(result.depth), result.depth, NODATA).astype(np.float32)[::-1]
+    west = result.offset[0] + o[0]
+    north = result.offset[1] + o[1] + H * g.resolution
+    return img, west, north, g.resolution
+
+
+def write_geotiff(path, result: TerrainResult) -> pathlib.Path:
+    """Write the terrain depth (m, positive down; nodata -9999) as a GeoTIFF with GeoKeys.
+
+    Tags: ``ModelPixelScaleTag`` (33550), ``ModelTiepointTag`` (33922), ``GeoKeyDirectoryTag``
+    (34735: GTModelType projected, RasterType PixelIsArea, ProjectedCSType = the EPSG code,
+    linear unit metre) and ``GDAL_NODATA`` (42113); beside it a ``.tfw`` world file and a
+    ``.prj`` holding the CRS's WKT.  Returns the path.
+
+    Raises:
+        ValueError: when the result carries no EPSG code.
+    """
+    import tifffile
+
+    if not result.epsg:
+        raise ValueError("result.epsg must name the projected CRS (an EPSG code) to write a GeoTIFF")
+    p = pathlib.Path(path)
+    img, west, north, res = _raster_of(result)
+    geokeys = [1, 1, 0, 4,
+               1024, 0, 1, 1,            # GTModelTypeGeoKey = projected
+               1025, 0, 1, 1,            # GTRasterTypeGeoKey = PixelIsArea
+               3072, 0, 1, result.epsg,  # ProjectedCSTypeGeoKey
+               3076, 0, 1, 9001]         # ProjLinearUnitsGeoKey = metre
+    extratags = [(33550, "d", 3, (res, res, 0.0), True),
+                 (33922, "d", 6, (0.0, 0.0, 0.0, west, north, 0.0), True),
+                 (34735, "H", len(geokeys), tuple(geokeys), True),
+                 (42113, "s", 0, f"{NODATA:g}", True)]
+
+    def w(tmp):
+        tifffile.imwrite(tmp, img, photometric="minisblack", extratags=extratags)
+
+    atomic_write(p, w)
+    tfw = f"{res:.6f}\n0.0\n0.0\n{-res:.6f}\n{west + res / 2:.4f}\n{north - res / 2:.4f}\n"
+    atomic_write(p.with_suffix(".tfw"), lambda tmp: pathlib.Path(tmp).write_text(tfw))
+    if result.crs_wkt:
+        atomic_write(p.with_suffix(".prj"), lambda tmp: pathlib.Path(tmp).write_text(result.crs_wkt))
+    return p
+
+
+def read_geotiff(path) -> dict:
+    """Read back a GeoTIFF written by :func:`write_geotiff`: ``{"depth", "scale", "tiepoint",
+    "epsg", "nodata"}`` (depth as stored: north-up rows, nodata replaced by NaN)."""
+    import tifffile
+
+    with tifffile.TiffFile(str(path)) as tf:
+        page = tf.pages[0]
+        img = page.asarray().astype(np.float64)
+        tags = page.tags
+        scale = tuple(tags["ModelPixelScaleTag"].value)
+        tie = tuple(tags["ModelTiepointTag"].value)
+        keys = list(tags["GeoKeyDirectoryTag"].value)
+        nod = float(tags[42113].value) if 42113 in tags else NODATA
+    epsg = 0
+    for k in range(4, len(keys), 4):
+        if keys[k] == 3072:
+            epsg = int(keys[k + 3])
+    img = np.where(img == nod, np.nan, img)
+    return {"depth": img, "scale": scale, "tiepoint": tie, "epsg": epsg, "nodata": nod}
+
+
+def write_xyz(path, result: TerrainResult) -> pathlib.Path:
+    """Write ``easting northing depth`` (m, projected CRS, one observed cell centre a line)."""
+    p = pathlib.Path(path)
+    g = result.grid
+    o = np.asarray(g.origin, np.float64)
+    iy, ix = np.nonzero(np.isfinite(result.depth))
+    e = result.offset[0] + o[0] + (ix + 0.5) * g.resolution
+    n = result.offset[1] + o[1] + (iy + 0.5) * g.resolution
+    arr = np.stack([e, n, result.depth[iy, ix].astype(np.float64)], -1)
+
+    def w(tmp):
+        np.savetxt(tmp, arr, fmt="%.3f", header=f"easting northing depth_m  EPSG:{result.epsg}")
+
+    atomic_write(p, w)
+    return p
+
+
+__all__ = ["TerrainResult", "soundings_terrain", "humminbird_confidence", "humminbird_terrain", "nmea_terrain",
+           "Crossings", "track_crossings", "write_geotiff", "read_geotiff", "write_xyz", "NODATA"]

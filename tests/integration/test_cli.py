@@ -1,0 +1,184 @@
+"""The ``jaxfusion`` command: every subcommand's help, outputs, and exit codes."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jaxfusion import cli
+from jaxfusion.io.maps import load_map, save_map
+from jaxfusion.sim.scenarios import run_scenario
+from jaxfusion.sim.to_log import write_simlog
+
+SUBCOMMANDS = ["demo", "replay", "sweep", "calibrate", "experiment", "convert", "terrain", "inspect", "export"]
+
+
+@pytest.mark.parametrize("sub", SUBCOMMANDS)
+def test_every_subcommand_has_help(sub, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main([sub, "--help"])
+    assert e.value.code == 0
+    assert "usage: jaxfusion " + sub in capsys.readouterr().out
+
+
+def test_unknown_subcommand_is_a_usage_error():
+    with pytest.raises(SystemExit) as e:
+        cli.main(["frobnicate"])
+    assert e.value.code == cli.EXIT_USAGE
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    log = d / "s2.jflog"
+    write_simlog(run_scenario("scenario2", 0, duration=3.0), log)
+    out = d / "out"
+    rc = cli.main(["replay", str(log), "--out", str(out), "--chunk-s", "1.5"])
+    return d, log, out, rc
+
+
+def test_replay_writes_a_map_a_summary_and_a_recording(replayed):
+    d, log, out, rc = replayed
+    assert rc == cli.EXIT_OK
+    summary = json.loads((out / "replay_summary.json").read_text())
+    entry = summary["logs"][str(log)]
+    assert entry["occupied_cells"] > 20 and entry["readings"]["hit"] > 0
+    m = load_map(entry["map"])
+    assert set(np.unique(m["costmap"])) <= {0, 254, 255}
+    info = cli.inspect_recording(entry["recording"])
+    assert "/map/fused" in info["entities"] and info["frames"] >= 2
+
+
+def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
+    d, log, out, rc = replayed
+    rc = cli.main(["replay", str(log), str(tmp_path / "missing.jflog"), "--out", str(tmp_path / "o"),
+                   "--chunk-s", "1.5", "--record-every", "0"])
+    assert rc == cli.EXIT_FAILED
+    assert "missing.jflog" in capsys.readouterr().err
+    summary = json.loads((tmp_path / "o" / "replay_summary.json").read_text())
+    assert str(log) in summary["logs"] and len(summary["failed"]) == 1
+
+
+def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path, monkeypatch):
+    import threading
+    d, log, out, rc = replayed
+    other = tmp_path / "s1.jflog"
+    write_simlog(run_scenario("scenario1", 1, duration=2.0), other)
+    one_log, threads = cli._replay_log, {}
+
+    def recording_thread(path, *a):
+        threads.setdefault(workers, set()).add(threading.current_thread().name)
+        return one_log(path, *a)
+
+    monkeypatch.setattr(cli, "_replay_log", recording_thread)
+    runs = {}
+    for workers in ("1", "2"):
+        o = tmp_path / f"w{workers}"
+        assert cli.main(["replay", str(log), str(other), "--out", str(o), "--chunk-s", "1.5", "--record-every", "0",
+                         "--workers", workers]) == cli.EXIT_OK
+        runs[workers] = json.loads((o / "replay_summary.json").read_text())["logs"]
+    assert threads["1"] == {threading.main_thread().name}
+    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-cli-replay") for t in threads["2"])
+    assert list(runs["2"]) == [str(log), str(other)]  # the order given, whichever log finished first
+    for path in (log, other):
+        one, two = runs["1"][str(path)], runs["2"][str(path)]
+        assert {k: v for k, v in one.items() if k != "map"} == {k: v for k, v in two.items() if k != "map"}
+        a, b = load_map(one["map"]), load_map(two["map"])
+        np.testing.assert_array_equal(a["costmap"], b["costmap"])
+        np.testing.assert_array_equal(a["us_prob"], b["us_prob"])
+
+
+@pytest.mark.parametrize("bad", ["0", "-1", "two"])
+def test_replay_workers_must_be_a_positive_integer(bad, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.main(["replay", "some.jflog", "--workers", bad])
+    assert e.value.code == cli.EXIT_USAGE
+    assert f"expected a positive integer, got '{bad}'" in capsys.readouterr().err
+
+
+def test_replay_of_only_missing_logs_is_an_input_error(tmp_path, capsys):
+    assert cli.main(["replay", str(tmp_path / "nope.jflog")]) == cli.EXIT_INPUT
+    assert "nope.jflog: no such log" in capsys.readouterr().err
+
+
+def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):
+    d, log, out, rc = replayed
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text('{"threshold": 0.7,\n "gate": tru}')
+    assert cli.main(["replay", str(log), "--config", str(cfg)]) == cli.EXIT_INPUT
+    assert f"{cfg}: line 2 column" in capsys.readouterr().err
+    cfg.write_text('{"thresh": 0.7}')
+    assert cli.main(["replay", str(log), "--config", str(cfg)]) == cli.EXIT_INPUT
+    assert "unknown setting(s) ['thresh']" in capsys.readouterr().err
+
+
+def test_calibrate_ultrasound_writes_params_that_replay_maps_with(replayed, tmp_path):
+    import calib
+    import jaxfusion as jf
+    d, log, out, rc = replayed
+    params = tmp_path / "params.json"
+    assert cli.main(["calibrate", "ultrasound", "--quick", "--out", str(params)]) == cli.EXIT_OK
+    doc = calib.load_params(params)
+    assert isinstance(calib.model_from_params(doc), jf.ForouherGaussian)
+    assert abs(doc["fov"] - np.radians(35.0)) < 0.05 * np.radians(35.0)
+    assert doc["fits"]["inverse_model"]["message"] == ["successful"]
+    rc = cli.main(["replay", str(log), "--params", str(params), "--out", str(tmp_path / "o"), "--chunk-s", "1.5",
+                   "--record-every", "0"])
+    assert rc == cli.EXIT_OK
+    entry = json.loads((tmp_path / "o" / "replay_summary.json").read_text())["logs"][str(log)]
+    assert entry["occupied_cells"] > 20
+
+
+def test_export_occupancy_grid_is_what_map_server_reads(tmp_path):
+    cm = np.full((4, 5), 255, np.uint8)
+    cm[0, :] = 0
+    cm[3, 4] = 254
+    src = save_map(tmp_path / "m.map.npz", costmap=cm, origin=(1.5, -2.0), resolution=0.05)
+    assert cli.main(["export", str(src), "--format", "occupancy-grid", "-o", str(tmp_path / "m")]) == 0
+    y = (tmp_path / "m.yaml").read_text().splitlines()
+    assert "image: m.pgm" in y and "resolution: 0.05" in y and "origin: [1.5, -2, 0.0]" in y
+    assert "negate: 0" in y and "occupied_thresh: 0.65" in y and "free_thresh: 0.196" in y
+    raw = (tmp_path / "m.pgm").read_bytes()
+    assert raw.startswith(b"P5\n")
+    img = np.frombuffer(raw[-20:], np.uint8).reshape(4, 5)
+    assert img[3].tolist() == [254] * 5  # map row 0 (lowest y) is the image's bottom row, free = 254
+    assert img[0, 4] == 0 and img[1, 1] == 205  # occupied black, unknown 205
+
+
+def test_export_costmap_and_geotiff_refusal(tmp_path, capsys):
+    src = save_map(tmp_path / "m.map.npz", costmap=np.zeros((3, 3), np.uint8), origin=(0, 0), resolution=0.1)
+    assert cli.main(["export", str(src), "--format", "costmap", "-o", str(tmp_path / "c")]) == 0
+    assert np.load(tmp_path / "c.npy").shape == (3, 3)
+    assert json.loads((tmp_path / "c.json").read_text())["resolution"] == 0.1
+    assert cli.main(["export", str(src), "--format", "geotiff"]) == cli.EXIT_FAILED
+    assert "geotiff export needs a terrain map" in capsys.readouterr().err
+
+
+def test_export_of_a_missing_or_broken_map_is_an_input_error(tmp_path, capsys):
+    assert cli.main(["export", str(tmp_path / "x.npz"), "--format", "costmap"]) == cli.EXIT_INPUT
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    assert cli.main(["export", str(bad), "--format", "costmap"]) == cli.EXIT_INPUT
+    assert "bad.npz: not a readable map" in capsys.readouterr().err
+
+
+def test_inspect_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
+    bad = tmp_path / "x.rrd"
+    bad.write_bytes(b"garbage" * 10)
+    assert cli.main(["inspect", str(bad)]) == cli.EXIT_INPUT
+    assert "x.rrd: does not load" in capsys.readouterr().err
+    assert cli.main(["inspect", str(tmp_path / "none.rrd")]) == cli.EXIT_INPUT
+
+
+def test_terrain_then_geotiff_export(shared_data, tmp_path):
+    src = shared_data / "nmea-depth-signalk" / "plaka.log"
+    assert cli.main(["terrain", str(src), "-o", str(tmp_path / "t.map.npz")]) == 0
+    assert cli.main(["export", str(tmp_path / "t.map.npz"), "--format", "geotiff", "-o", str(tmp_path / "t")]) == 0
+    assert (tmp_path / "t.tif").stat().st_size > 1000 and (tmp_path / "t.prj").exists()
+
+
+def test_python_dash_m_runs_the_cli():
+    out = subprocess.run([sys.executable, "-m", "jaxfusion", "--help"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "replay" in out.stdout

@@ -1,0 +1,209 @@
+"""Cone rasterisation against a brute-force NumPy classification of the whole grid."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfusion as jf
+from jaxfusion.core import raster2d
+from jaxfusion.reference.update_numpy import classify_cells_np, classify_readings_np
+
+TOL = 1e-4  # m: cells closer than this to a class boundary may fall either way in float32
+
+
+def _grid_centres(g):
+    H, W = g.shape
+    o = np.asarray(g.origin, np.float64)
+    cx = o[0] + (np.arange(W)[None, :] + 0.5) * g.resolution
+    cy = o[1] + (np.arange(H)[:, None] + 0.5) * g.resolution
+    return np.broadcast_arrays(cx, cy)
+
+
+def _random_beams(rng, n, g, *, spread=1.0, max_range=1.2, fov_max=math.radians(40)):
+    W_m, H_m = g.extent
+    o = np.asarray(g.origin)
+    x = o[0] + rng.uniform(-spread, W_m + spread, n)
+    y = o[1] + rng.uniform(-spread, H_m + spread, n)
+    yaw = rng.uniform(-2 * np.pi, 2 * np.pi, n)
+    rng_ = rng.uniform(0.05, max_range, n)
+    special = rng.integers(0, 8, n)
+    rng_ = np.where(special == 0, np.inf, rng_)
+    rng_ = np.where(special == 1, -np.inf, rng_)
+    rng_ = np.where(special == 2, max_range, rng_)
+    fov = rng.uniform(0.05, fov_max, n)
+    return x, y, yaw, rng_, fov
+
+
+def _check_against_brute_force(g, window, x, y, yaw, rng_, fov, band, min_range, max_range):
+    kind, R = jf.classify_readings(jnp.asarray(rng_, jnp.float32), min_range, max_range)
+    ras = jax.jit(jax.vmap(lambda *a: jf.rasterise(window, g, *a), in_axes=(0,) * 7 + (None,)))(
+        jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
+        jnp.asarray(fov / 2, jnp.float32), R, jnp.full(len(x), band, jnp.float32), kind, jnp.float32(max_range))
+    cx, cy = _grid_centres(g)
+    H, W = g.shape
+    kind_np, R_np = classify_readings_np(rng_, min_range, max_range)
+    np.testing.assert_array_equal(np.asarray(kind), kind_np)
+    for b in range(len(x)):
+        flat = np.asarray(ras.flat[b]).ravel()
+        cls = np.asarray(ras.klass[b]).ravel()
+        touched = flat < H * W
+        # each grid cell at most once per beam
+        assert len(np.unique(flat[touched])) == touched.sum()
+        got = np.zeros(H * W, np.int32)
+        got[flat[touched]] = cls[touched]
+        want, r_np, th_np, margin = classify_cells_np(cx, cy, x[b], y[b], yaw[b], fov[b] / 2, R_np[b], band,
+                                                      int(kind_np[b]), max_range)
+        bad = (got.reshape(H, W) != want) & (margin > TOL)
+        assert not bad.any(), f"beam {b}: {bad.sum()} cells differ"
+        # r and theta of touched cells agree with float64
+        r_got = np.asarray(ras.r[b]).ravel()[touched]
+        np.testing.assert_allclose(r_got, r_np.ravel()[flat[touched]], atol=2e-5)
+        th = np.asarray(ras.theta[b]).ravel()[touched]
+        np.testing.assert_allclose(th, th_np.ravel()[flat[touched]], atol=2e-4)
+        # the run layout addresses the same cells: slice-scatter of the class mask
+        ones = (np.asarray(ras.cone[b]) > 0).astype(np.float32)
+        via_runs = np.asarray(raster2d.scatter_runs(g, window, ras.row[b], ras.start[b],
+                                              jnp.asarray(ones)))
+        np.testing.assert_array_equal(via_runs.ravel() > 0, got > 0)
+        assert via_runs.max() <= 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rasterise_equals_brute_force_classification_in_every_orientation(seed):
+    rng = np.random.default_rng(seed)
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    window = raster2d.cone_window(0.05, 1.2, math.radians(40), 0.1)
+    x, y, yaw, r, fov = _random_beams(rng, 24, g)
+    _check_against_brute_force(g, window, x, y, yaw, r, fov, 0.08, 0.02, 1.2)
+
+
+def test_rasterise_handles_wide_cones_past_ninety_degrees():
+    rng = np.random.default_rng(7)
+    g = jf.make_grid((0.0, 0.0), 0.05, (30, 30))
+    window = raster2d.cone_window(0.05, 1.0, math.radians(170), 0.05)
+    x, y, yaw, r, fov = _random_beams(rng, 12, g, max_range=1.0, fov_max=math.radians(170))
+    _check_against_brute_force(g, window, x, y, yaw, r, fov, 0.05, 0.0, 1.0)
+
+
+def test_rasterise_at_exact_axis_and_diagonal_headings_and_outside_the_grid():
+    g = jf.make_grid((0.0, 0.0), 0.03, (40, 40))
+    window = raster2d.cone_window(0.03, 1.5, math.radians(35), 0.05)
+    yaws = np.array([0, np.pi / 4, np.pi / 2, 3 * np.pi / 4, np.pi, -np.pi / 4, -np.pi / 2, -3 * np.pi / 4])
+    x = np.array([0.6, 0.6, 0.0, 1.2, 1.3, -0.2, 0.6, 1.5])  # some sensors on or past the edge
+    y = np.array([0.6, -0.3, 0.6, 0.0, 0.6, 1.4, 1.5, 1.5])
+    r = np.array([0.9, 1.2, 0.5, 1.4, 1.0, 1.1, 0.7, 1.3])
+    fov = np.full(8, math.radians(35))
+    _check_against_brute_force(g, window, x, y, yaw=yaws, rng_=r, fov=fov, band=0.045, min_range=0.02, max_range=1.5)
+
+
+def test_cone_window_hugs_the_cone():
+    w = raster2d.cone_window(0.03, 3.0, math.radians(35), 0.1)
+    square = (2 * math.ceil(3.1 / 0.03) + 1) ** 2
+    assert w.size < square / 5
+    cone_cells = math.pi * (3.1 / 0.03) ** 2 * 35 / 360
+    # runs are whole blocks of 16 cells (the vector loop's width): 107 x 80, of which 70 needed
+    assert w.n_v % 16 == 0 and w.n_u * (w.n_v - 16) < 2.3 * cone_cells and w.size < 2.7 * cone_cells
+
+
+def _bearing_inputs(seed):
+    """Random (across, along) pairs with some zeros in each."""
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=100_000).astype(np.float32)
+    b = rng.normal(size=100_000).astype(np.float32)
+    b[:10] = 0.0
+    a[10:20] = 0.0
+    return a, b
+
+
+def test_bearing_matches_arctan2():
+    a, b = _bearing_inputs(0)
+    got = np.asarray(jax.jit(raster2d.bearing)(jnp.asarray(a), jnp.asarray(b)))
+    np.testing.assert_allclose(got, np.arctan2(np.abs(a.astype(np.float64)), b), atol=3e-7)
+
+
+def test_narrow_bearing_equals_the_folded_one_within_pi_over_8_and_stays_finite():
+    from jaxfusion.core.raster2d import bearing_narrow
+    a, b = _bearing_inputs(1)
+    got = np.asarray(jax.jit(bearing_narrow)(jnp.asarray(a), jnp.asarray(b)))
+    folded = np.asarray(jax.jit(raster2d.bearing)(jnp.asarray(a), jnp.asarray(b)))
+    near = np.abs(a) <= np.float32(np.tan(np.pi / 8)) * b
+    assert near.sum() > 10_000 and np.isfinite(got).all()
+    np.testing.assert_array_equal(got[near], folded[near])
+    np.testing.assert_allclose(got[near], np.arctan2(np.abs(a[near].astype(np.float64)), b[near]), atol=3e-7)
+
+
+def test_gather_runs_reads_the_cells_the_raster_names():
+    g = jf.make_grid((0.0, 0.0), 0.05, (30, 41))
+    window = raster2d.cone_window(0.05, 1.0, math.radians(30), 0.05)
+    field = jnp.asarray(np.random.default_rng(1).normal(size=g.shape).astype(np.float32))
+    buf = raster2d.run_buffer(g, window, field, 0.0)
+    for yaw in np.linspace(-3, 3, 9):
+        ras = jf.rasterise(window, g, 1.0, 0.7, float(yaw), 0.26, 0.8, 0.05, jnp.int32(jf.HIT), 1.0)
+        got = np.asarray(raster2d.gather_runs(buf, window, ras.row, ras.start))
+        flat = np.asarray(ras.flat)
+        m = flat < g.shape[0] * g.shape[1]
+        np.testing.assert_array_equal(got[m], np.asarray(field).ravel()[flat[m]])
+
+
+@pytest.mark.parametrize("args, match", [
+    ((0.0, 1.0, 0.5), "resolution must be > 0"),
+    ((0.03, -1.0, 0.5), "max_range must be > 0"),
+    ((0.03, 1.0, 0.0), r"max_fov must lie in \(0, pi\)"),
+    ((0.03, 1.0, 3.2), r"max_fov must lie in \(0, pi\)"),
+])
+def test_cone_window_rejects_bad_arguments(args, match):
+    with pytest.raises(ValueError, match=match):
+        raster2d.cone_window(*args)
+
+
+def test_cone_window_rejects_negative_band():
+    with pytest.raises(ValueError, match="max_band must be >= 0"):
+        raster2d.cone_window(0.03, 1.0, 0.5, -0.1)
+
+
+@pytest.mark.parametrize("quadrant", [0, 1, 2, 3])
+def test_rasterise_covers_the_widest_column_span_at_diagonal_headings(quadrant):
+    # the window's run length is tight: at 45 degrees with the widest cone and the full reach
+    # a run one cell shorter per side loses cells, so this case guards the sizing
+    rng = np.random.default_rng(quadrant)
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    window = raster2d.cone_window(0.05, 1.2, math.radians(40), 0.1)
+    n = 16
+    yaw = quadrant * np.pi / 2 + np.pi / 4 + rng.uniform(-0.01, 0.01, n)
+    x = rng.uniform(-0.4, 1.8, n)
+    y = rng.uniform(0.7, 2.55, n)
+    _check_against_brute_force(g, window, x, y, yaw, np.full(n, 1.199), np.full(n, math.radians(40)),
+                               0.1, 0.02, 1.2)
+
+
+def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    windows = raster2d.cone_windows(0.05, 1.2, math.radians(40), 0.1, buckets=4)
+    assert [w.n_u for w in windows] == sorted(w.n_u for w in windows) and len(windows) == 4
+    assert windows[-1].size == raster2d.cone_window(0.05, 1.2, math.radians(40), 0.1).size
+    assert windows[0].size < windows[-1].size / 4
+    big = windows[-1]
+    cx, cy = _grid_centres(g)
+    H, W = g.shape
+    rng = np.random.default_rng(5)
+    for w in windows:
+        n = 36  # a third at the diagonals (the widest column spans), the rest at any heading
+        yaw = np.concatenate([rng.integers(0, 4, 12) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 12),
+                              rng.uniform(-np.pi, np.pi, n - 12)])
+        x, y = rng.uniform(-0.4, 1.8, n), rng.uniform(0.7, 2.55, n)
+        R = np.concatenate([np.full(24, w.reach - 0.1 - 1e-3), rng.uniform(0.05, w.reach - 0.1 - 1e-3, n - 24)])
+        for b in range(n):
+            pp = raster2d.prepare(big, g, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jnp.int32(jf.HIT), 1.2)
+            assert float(pp.reach) <= w.reach
+            ras = raster2d.cells(w, g, pp)
+            flat, cls = np.asarray(ras.flat).ravel(), np.asarray(ras.klass).ravel()
+            got = np.zeros(H * W, np.int32)
+            got[flat[flat < H * W]] = cls[flat < H * W]
+            want, *_, margin = classify_cells_np(cx, cy, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jf.HIT, 1.2)
+            assert not ((got.reshape(H, W) != want) & (margin > TOL)).any()
+            ones = (np.asarray(ras.cone) > 0).astype(np.float32)
+            via = np.asarray(raster2d.scatter_runs(g, w, ras.row, ras.start, jnp.asarray(ones)))
+            np.testing.assert_array_equal(via.ravel() > 0, got > 0)

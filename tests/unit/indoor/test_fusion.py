@@ -1,0 +1,257 @@
+"""Seed 000's gate, filter, merge, rolling window and step, on hand-made geometries."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxfusion as jf
+from jaxfusion.core import update as core_update
+from jaxfusion.indoor import camera as cam
+
+FOV = np.radians(35)
+
+
+def _params(**kw):
+    kw.setdefault("rolling", False)
+    return jf.fusion_params(**kw)
+
+
+def _state_with_camera(params, obstacles_xy=(), free=True):
+    """A 6 m window on [0, 6]^2 whose camera layer holds the given obstacle points."""
+    st = jf.init_state(params, centre=(3.0, 3.0))
+    vox = np.asarray(st.voxels).copy()
+    if free:
+        vox[:] = cam.VOXEL_FREE
+    for x, y in obstacles_xy:
+        vox[0, int(y / 0.03), int(x / 0.03)] = cam.VOXEL_MARKED
+    return jf.FusionState(grid=st.grid, us_logodds=st.us_logodds, us_observed=st.us_observed,
+                          voxels=jnp.asarray(vox))
+
+
+def _obs(x, y, yaw, r, robot=None):
+    b = jf.make_beams(np.atleast_1d(x), np.atleast_1d(y), np.atleast_1d(yaw), np.atleast_1d(r),
+                      min_range=0.02, max_range=3.0, fov=FOV)
+    return jf.make_observation(robot if robot is not None else (3.0, 3.0, 0.0), b)
+
+
+def _areas(params, st, x, y, yaw, r):
+    upd = core_update.beam_updates(params.update, st.grid, params.model,
+                          jf.make_beams([x], [y], [yaw], [r], min_range=0.02, max_range=3.0, fov=FOV))
+    H, W = st.grid.shape
+    flat, mark, clear = (np.asarray(a[0]).ravel() for a in (upd.flat, upd.marking, upd.clearing))
+    ok = flat < H * W
+    return flat[ok & mark], flat[ok & clear]
+
+
+def test_gate_case_c_applies_marking_when_the_camera_saw_nothing():
+    p = _params()
+    st = _state_with_camera(p)
+    st2, info = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    assert int(info.gate[0]) == jf.GATE_C
+    mark, clear = _areas(p, st, 1.0, 3.0, 0.0, 1.5)
+    L = np.asarray(st2.us_logodds).ravel()
+    assert L[mark].max() > 0.3 and L[clear].max() < 0
+
+
+def test_gate_case_a_skips_marking_when_the_camera_sees_the_echo():
+    p = _params()
+    st = _state_with_camera(p, [(2.505, 3.005)])
+    st2, info = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    assert int(info.gate[0]) == jf.GATE_A
+    mark, clear = _areas(p, st, 1.0, 3.0, 0.0, 1.5)
+    L = np.asarray(st2.us_logodds).ravel()
+    assert np.all(L[mark] <= 0) and L[clear].max() < 0  # clearing still applied
+
+
+def test_gate_case_b_suppresses_marking():
+    p = _params()
+    st = _state_with_camera(p, [(1.8, 3.005)])
+    st2, info = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    assert int(info.gate[0]) == jf.GATE_B
+    mark, clear = _areas(p, st, 1.0, 3.0, 0.0, 1.5)
+    L = np.asarray(st2.us_logodds).ravel()
+    assert np.all(L[mark] <= 0) and L[clear].max() < 0
+
+
+def test_gate_off_marks_regardless_of_the_camera():
+    p = _params(gate=False)
+    st = _state_with_camera(p, [(1.8, 3.005)])
+    st2, _ = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    mark, _ = _areas(p, st, 1.0, 3.0, 0.0, 1.5)
+    assert np.asarray(st2.us_logodds).ravel()[mark].max() > 0.3
+
+
+def _drive_at_pane(p, st, pane_x=2.5, n=6):
+    for i in range(n):
+        y = 2.8 + 0.08 * i
+        st, _ = jf.step_jit(p, st, _obs([1.0, 1.0], [y, y + 0.04], [0.0, 0.05], [pane_x - 1.0, pane_x - 1.0 + 0.002]))
+    return st
+
+
+def test_glass_pane_seen_only_by_ultrasound_ends_up_in_the_fused_map():
+    p = _params()
+    st = _drive_at_pane(p, _state_with_camera(p))  # the camera sees free space through the glass
+    m = jf.merged_jit(p, st)
+    pane_cells = np.asarray(m.occupied)[95:105, 82:85]  # y 2.85..3.15, x ~2.46..2.55
+    assert pane_cells.any(axis=1).mean() >= 0.9
+    assert not np.asarray(m.camera_occupied).any()
+
+
+def test_box_seen_by_both_is_not_doubled_or_widened():
+    p = _params()
+    box = [(2.5, 2.85 + 0.03 * i) for i in range(11)]
+    st = _drive_at_pane(p, _state_with_camera(p, box))
+    m = jf.merged_jit(p, st)
+    np.testing.assert_array_equal(np.asarray(m.occupied), np.asarray(m.camera_occupied))
+
+
+def test_ultrasound_clearing_never_removes_a_camera_obstacle_from_the_merge():
+    p = _params()
+    st = _state_with_camera(p, [(1.8, 3.005)])
+    for _ in range(5):
+        st, _ = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    iy, ix = int(3.005 / 0.03), int(1.8 / 0.03)
+    assert float(st.us_logodds[iy, ix]) < 0  # ultrasound says free there ...
+    m = jf.merged_jit(p, st)
+    assert bool(m.occupied[iy, ix]) and int(m.costmap[iy, ix]) == jf.LETHAL  # ... the camera wins
+
+
+def test_merge_conventions_free_lethal_unknown():
+    p = _params()
+    st = _state_with_camera(p, [(1.8, 3.005)], free=False)
+    st, _ = jf.step_jit(p, st, _obs(1.0, 3.0, 0.0, 1.5))
+    m = jf.merged_jit(p, st)
+    cm, og = np.asarray(m.costmap), np.asarray(m.occupancy)
+    assert set(np.unique(cm)) <= {0, 254, 255} and set(np.unique(og)) <= {-1, 0, 100}
+    np.testing.assert_array_equal(cm == 255, og == -1)
+    np.testing.assert_array_equal(cm == 254, og == 100)
+    assert cm[0, 0] == 255 and cm[100, 40] == 0  # never seen; cleared by the beam
+
+
+def test_neighbour_filter_matches_a_loop_reference():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(size=(30, 40)).astype(np.float32)
+    got = np.asarray(jax.jit(jf.neighbour_filter)(jnp.asarray(p), 0.7))
+    want = np.zeros_like(got)
+    for i in range(30):
+        for j in range(40):
+            if p[i, j] > 0.7:
+                nb = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)]
+                want[i, j] = any(0 <= a < 30 and 0 <= b < 40 and p[a, b] > 0.7 for a, b in nb)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_neighbour_filter_removes_solitary_cells():
+    p = np.zeros((5, 5), np.float32)
+    p[2, 2] = 0.9
+    p[0, 0] = p[0, 1] = 0.9
+    got = np.asarray(jf.neighbour_filter(jnp.asarray(p), 0.5))
+    assert not got[2, 2] and got[0, 0] and got[0, 1]
+
+
+@pytest.mark.parametrize("move", [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5), (0.37, -0.41), (-0.9, 0.8)])
+def test_rolling_window_keeps_world_fixed_obstacles_in_place(move):
+    p = _params(rolling=True)
+    obst = [(3.31, 3.31), (2.0, 4.4), (4.1, 1.9)]
+    st = _state_with_camera(p, obst)
+    st = jf.FusionState(grid=st.grid, us_logodds=st.us_logodds.at[110, 60].set(2.0),
+                        us_observed=st.us_observed.at[110, 60].set(True), voxels=st.voxels)
+    robot = (3.0 + move[0], 3.0 + move[1], 0.0)
+    st2, _ = jf.step_jit(p, st, jf.make_observation(robot, jf.make_beams([0.0], [0.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)))
+    m = jf.merged_jit(p, st2)
+    idx, ok = jf.world_to_cell(st2.grid, jnp.asarray(obst, jnp.float32))
+    for (ix, iy), inside in zip(np.asarray(idx), np.asarray(ok)):
+        if inside:
+            assert bool(m.camera_occupied[iy, ix])
+    assert int(np.asarray(m.camera_occupied).sum()) == int(np.asarray(ok).sum())
+    # the ultrasound layer moved with it
+    (ix, iy), inside = jf.world_to_cell(st2.grid, jnp.asarray([60.5 * 0.03, 110.5 * 0.03], jnp.float32))
+    if bool(inside):
+        assert float(st2.us_logodds[int(iy), int(ix)]) == 2.0
+    # the window is centred on the robot, snapped to whole cells
+    np.testing.assert_allclose(np.asarray(st2.grid.origin) + 3.0, robot[:2], atol=0.031)
+
+
+def test_run_over_a_log_equals_stepping():
+    p = _params(rolling=True)
+    st = _state_with_camera(p, [(3.3, 3.3)])
+    obs = [_obs([2.0 + 0.1 * t], [3.0], [0.3 * t], [1.0 + 0.1 * t], robot=(2.9 + 0.05 * t, 3.0, 0.0)) for t in range(5)]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *obs)
+    final, infos = jf.run(p, st, stacked)
+    s = st
+    for o in obs:
+        s, _ = jf.step_jit(p, s, o)
+    np.testing.assert_allclose(np.asarray(final.us_logodds), np.asarray(s.us_logodds), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(final.voxels), np.asarray(s.voxels))
+    assert infos.gate.shape == (5, 1)
+
+
+def test_blind_frame_leaves_the_camera_layer_as_it_was():
+    p = _params()
+    st = _state_with_camera(p, [(3.3, 3.3)])
+    b = jf.make_beams([1.0], [3.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)
+    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=np.zeros((16, 3)), cloud_mask=np.zeros(16, bool),
+                            camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    st2, info = jf.step_jit(p, st, o)
+    np.testing.assert_array_equal(np.asarray(st2.voxels), np.asarray(st.voxels))
+    assert int(info.counts.ignored) == 1
+
+
+def test_nan_points_are_dropped_and_counted():
+    p = _params()
+    st = _state_with_camera(p)
+    pts = np.array([[1.0, 0.0, 0.5], [np.nan, 0.0, 0.5], [np.inf, 1.0, 0.2]], np.float32)
+    b = jf.make_beams([1.0], [3.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)
+    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    _, info = jf.step_jit(p, st, o)
+    assert int(info.camera.n_nonfinite) == 2 and int(info.camera.n_valid) == 1
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(cloud=np.zeros((4, 2))), r"cloud must have shape \(N, 3\)"),
+    (dict(cloud=np.zeros((4, 3))), "camera_pose is required"),
+    (dict(cloud=np.zeros((4, 3)), camera_pose=(0, 0, np.nan, 0, 0)), "camera_pose must be finite"),
+    (dict(cloud=np.zeros((4, 3)), cloud_mask=np.ones(3, bool), camera_pose=(0, 0, 0, 0, 0)), "cloud_mask must be a bool"),
+    (dict(robot=(0.0, np.nan, 0.0)), "robot pose must be finite"),
+    (dict(robot=(0.0, 0.0)), r"robot must have shape \(3,\)"),
+])
+def test_make_observation_rejects_bad_input(kwargs, match):
+    b = jf.make_beams([1.0], [3.0], [0.0], [1.0], min_range=0.02, max_range=3.0, fov=FOV)
+    args = dict(robot=(0.0, 0.0, 0.0), beams=b)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        jf.make_observation(**args)
+
+
+def test_fusion_params_rejects_bad_threshold():
+    with pytest.raises(ValueError, match=r"threshold must be a probability in \(0, 1\)"):
+        jf.fusion_params(threshold=1.5)
+
+
+def test_step_many_equals_stepping_each_run_alone():
+    """Two runs stepped together (their beams as one batch) end where each ends alone: the
+    camera layers exactly, the ultrasound log-odds to float rounding (a beam may be evaluated
+    in another window of the set, compiled separately, as :func:`jaxfusion.step_many` says)."""
+    from jaxfusion.sim.scenarios import run_scenario
+    from jaxfusion.replay.timeline import observations_from_simlog
+
+    params = jf.fusion_params()
+    runs = []
+    for seed in (0, 1):
+        obs, _ = observations_from_simlog(run_scenario("scenario2", seed, duration=1.0), dt=0.1)
+        runs.append(obs)
+    T = min(int(o.robot.shape[0]) for o in runs)
+    runs = [jax.tree_util.tree_map(lambda a: a[:T], o) for o in runs]
+    states = [jf.init_state(params, centre=tuple(np.asarray(o.robot[0, :2]))) for o in runs]
+    alone = [jf.run(params, s, o)[0] for s, o in zip(states, runs)]
+    stack = lambda xs: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    step_many = jax.jit(lambda s, o: jf.step_many(params, s, o))
+    st = stack(states)
+    obs = stack(runs)
+    for t in range(T):
+        st, info = step_many(st, jax.tree_util.tree_map(lambda a: a[:, t], obs))
+    for n in range(2):
+        np.testing.assert_allclose(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds), rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(st.voxels[n]), np.asarray(alone[n].voxels))
+        np.testing.assert_array_equal(np.asarray(st.grid.origin[n]), np.asarray(alone[n].grid.origin))

@@ -1,0 +1,162 @@
+"""NMEA-0183 / NMEA-2000 depth readers and the local projection, on the Signal K sample logs."""
+
+import functools
+
+import numpy as np
+import pytest
+
+from jaxfusion.io import geo as G
+from jaxfusion.io import nmea as N
+
+SK = "nmea-depth-signalk"
+
+
+def _nmea(body: str) -> str:
+    """``$body*hh`` with the XOR checksum of ``body``."""
+    c = 0
+    for ch in body:
+        c ^= ord(ch)
+    return f"${body}*{c:02X}"
+
+
+@functools.lru_cache(maxsize=1)
+def _plaka(path):
+    return N.read_nmea_depths(path)
+
+
+@pytest.fixture
+def plaka(shared_data):
+    return _plaka(shared_data / SK / "plaka.log")
+
+
+def test_plaka_has_7250_dbt_depths_in_documented_range(plaka):
+    assert len(plaka) == 7250 and plaka.n_lines == 116000
+    assert set(plaka.kind) == {"DBT"}
+    assert plaka.depth_m.min() == pytest.approx(1.43) and plaka.depth_m.max() == pytest.approx(38.05)
+    assert plaka.n_bad_checksum == 0 and plaka.skipped == []
+
+
+def test_each_depth_takes_the_latest_earlier_position(plaka):
+    # the first DBT (line 10) precedes the first GLL (line 11): no position yet
+    assert plaka.line[0] == 10 and not plaka.has_position[0]
+    assert plaka.has_position[1:].all()
+    # the second DBT (line 26) is paired with the GLL on line 11: 6005.071 N, 02332.346 E
+    assert plaka.latitude_deg[1] == pytest.approx(60 + 5.071 / 60)
+    assert plaka.longitude_deg[1] == pytest.approx(23 + 32.346 / 60)
+    assert plaka.time_s[0] == 9 * 3600 + 55 * 60 + 59  # from the ZDA on line 9
+    lat, lon = plaka.latitude_deg[1:], plaka.longitude_deg[1:]
+    assert 59.85 < lat.min() < lat.max() < 60.09 and 23.32 < lon.min() < lon.max() < 23.54
+    assert len(plaka.with_position()) == 7249
+
+
+def test_bad_checksums_are_skipped_and_counted_with_line_numbers():
+    lines = ["$GPGLL,6005.071,N,02332.346,E,095559,A,D*43",
+             "$IIDBT,034.25,f,010.44,M,005.64,F*28",  # wrong checksum (27)
+             "$IIDBT,034.25,f,010.44,M,005.64,F",  # no checksum
+             "$IIDBT,034.25,f,010.44,M,005.64,F*27",
+             "garbage",
+             "$GPGGA,xx*00"]
+    f = N.parse_nmea_lines(lines)
+    assert len(f) == 1 and f.line.tolist() == [4] and f.depth_m[0] == pytest.approx(10.44)
+    assert f.has_position.all() and f.latitude_deg[0] == pytest.approx(60.084516666)
+    assert f.n_bad_checksum == 3
+    assert [ln for ln, _ in f.skipped] == [2, 3, 6]
+    assert all(reason.startswith("checksum") for _, reason in f.skipped)
+
+
+def test_bad_checksum_in_a_copy_of_plaka_is_reported(shared_data, tmp_path):
+    src = (shared_data / SK / "plaka.log").read_text().splitlines()[:64]
+    src[9] = src[9].replace("*27", "*00")  # line 10, a DBT
+    src[41] = src[41][:-4] + "X" + src[41][-3:]  # line 42, a DBT with a corrupted field
+    p = tmp_path / "damaged.log"
+    p.write_text("\n".join(src) + "\n")
+    f = N.read_nmea_depths(p)
+    assert f.n_bad_checksum == 2 and [ln for ln, _ in f.skipped] == [10, 42]
+    assert len(f) == 2
+
+
+def test_dbt_falls_back_to_feet_and_dpt_keeps_offset():
+    f = N.parse_nmea_lines([_nmea("SDDBT,10.0,f,,M,,F"), _nmea("SDDPT,0.5,0.3,")])
+    np.testing.assert_allclose(f.depth_m, [3.048, 0.5])
+    assert np.isnan(f.offset_m[0]) and f.offset_m[1] == pytest.approx(0.3)
+    assert f.kind.tolist() == ["DBT", "DPT"] and not f.has_position.any()
+
+
+def test_gofree_log_pairs_dbt_and_dpt_with_gga_rmc(shared_data):
+    f = N.read_nmea_depths(shared_data / SK / "gofree-merrimac.log")
+    kinds, counts = np.unique(f.kind, return_counts=True)
+    assert dict(zip(kinds.tolist(), counts.tolist())) == {"DBT": 142, "DPT": 142}
+    assert f.has_position.all()
+    assert 53.17 < f.latitude_deg.min() and f.latitude_deg.max() < 53.19
+    assert 0.4 < f.depth_m.min() and f.depth_m.max() < 0.7
+
+
+def test_n2k_water_depth_and_rapid_position(shared_data):
+    f = N.read_n2k_depths(shared_data / SK / "aava-n2k.data")
+    assert len(f) == 599 and f.skipped == [] and set(f.kind) == {"128267"}
+    assert f.depth_m.min() == pytest.approx(10.61) and f.depth_m.max() == pytest.approx(71.04)
+    assert f.has_position.all()
+    assert 59.70 < f.latitude_deg.min() < f.latitude_deg.max() < 59.73
+    assert 24.72 < f.longitude_deg.min() < f.longitude_deg.max() < 24.74
+    assert np.all(np.diff(f.time_s) > 0) and f.time_s[0] == pytest.approx(1408129200.591)
+
+
+def test_n2k_malformed_lines_are_skipped_with_line_numbers(tmp_path):
+    p = tmp_path / "x.data"
+    p.write_text("2014-08-15T19:00:00.540Z,2,129025,160,255,8,0f,4f,99,23,a3,83,be,0e\n"
+                 "2014-08-15T19:00:00.591Z,3,128267,115,255,8,00,c0,1b\n"
+                 "2014-08-15T19:00:00.591Z,3,128267,115,255,8,00,c0,1b,00,00,ff,ff,ff\n"
+                 "2014-08-15T19:00:00.600Z,3,128267,115,255,8,00,ff,ff,ff,ff,ff,ff,ff\n"
+                 "nonsense\n")
+    f = N.read_n2k_depths(p)
+    assert len(f) == 1 and f.depth_m[0] == pytest.approx(71.04) and f.line.tolist() == [3]
+    assert [ln for ln, _ in f.skipped] == [2, 5]
+
+
+def test_local_projection_round_trips_and_is_metric(plaka):
+    pos = plaka.with_position()
+    x, y, proj = G.to_local_metres(pos.latitude_deg, pos.longitude_deg)
+    assert abs(np.mean(x)) < 1000 and abs(np.mean(y)) < 1000
+    lat, lon = proj.to_latlon(x, y)
+    np.testing.assert_allclose(lat, pos.latitude_deg, atol=1e-9)
+    np.testing.assert_allclose(lon, pos.longitude_deg, atol=1e-9)
+    # one arc-minute of latitude is about 1855 m at 60 N
+    x1, y1 = proj.to_xy(np.array([60.0, 60.0 + 1 / 60]), np.array([23.5, 23.5]))
+    assert np.diff(y1)[0] == pytest.approx(1855.0, rel=2e-3)
+    assert "Transverse Mercator" in proj.crs.to_wkt() or "tmerc" in proj.crs.to_wkt().lower()
+    xu, yu, utm = G.to_local_metres(pos.latitude_deg, pos.longitude_deg, kind="utm")
+    assert utm.crs.to_epsg() == 32634 and 500_000 < np.nanmin(xu) < 700_000  # zone 34, CM 21 E
+
+
+def test_geo_nan_positions_stay_nan():
+    x, y, _ = G.to_local_metres(np.array([60.0, np.nan]), np.array([23.5, np.nan]))
+    assert np.isfinite(x[0]) and np.isnan(x[1]) and np.isnan(y[1])
+
+
+def test_error_paths_name_the_argument(tmp_path):
+    with pytest.raises(ValueError, match="lat and lon must have the same shape"):
+        G.to_local_metres(np.zeros(2), np.zeros(3))
+    with pytest.raises(ValueError, match="at least one finite position"):
+        G.to_local_metres(np.array([np.nan]), np.array([np.nan]))
+    with pytest.raises(ValueError, match=r"lat must lie in \[-90, 90\]"):
+        G.to_local_metres(np.array([91.0]), np.array([0.0]))
+    with pytest.raises(ValueError, match=r"lon must lie in \[-180, 180\]"):
+        G.to_local_metres(np.array([0.0]), np.array([181.0]))
+    with pytest.raises(ValueError, match="kind must be 'tm' or 'utm'"):
+        G.to_local_metres(np.array([0.0]), np.array([0.0]), kind="lcc")
+    with pytest.raises(ValueError, match="origin must be"):
+        G.to_local_metres(np.array([0.0]), np.array([0.0]), origin="here")
+    with pytest.raises(ValueError, match="lat0_deg must be a finite number"):
+        G.local_tm(95.0, 0.0)
+    with pytest.raises(ValueError, match="lon0_deg must be a finite number"):
+        G.local_tm(0.0, float("nan"))
+    with pytest.raises(ValueError, match="is not a file"):
+        N.read_nmea_depths(tmp_path / "missing.log")
+    with pytest.raises(ValueError, match="is not a file"):
+        N.read_n2k_depths(tmp_path / "missing.data")
+    txt = tmp_path / "plain.txt"
+    txt.write_text("no sentences here\n")
+    with pytest.raises(ValueError, match=r"plain\.txt: no NMEA-0183 sentence found"):
+        N.read_nmea_depths(txt)
+    with pytest.raises(ValueError, match=r"plain\.txt: no canboat CSV line"):
+        N.read_n2k_depths(txt)

@@ -1,0 +1,145 @@
+"""Batched replay: logs x configurations, chunked streaming, resume, failures, sharding."""
+
+import os
+import pathlib
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import jaxfusion as jf
+from jaxfusion.replay.driver import replay, simlog_source, sweep_params
+from jaxfusion.sim.scenarios import run_scenario
+from jaxfusion.sim.to_log import write_simlog
+
+
+@pytest.fixture(scope="module")
+def logs():
+    return [run_scenario("scenario2", 0, duration=3.0), run_scenario("scenario2", 1, duration=2.0)]
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jf.fusion_params()
+
+
+def test_batched_replay_equals_each_log_alone(logs, params):
+    both = replay(logs, params, chunk_s=1.0, workers=1)  # one group: both logs stepped together
+    for i, log in enumerate(logs):
+        alone = replay([log], params, chunk_s=1.0)
+        np.testing.assert_array_equal(np.asarray(both.merged(params, i).costmap), np.asarray(alone.merged(params).costmap))
+        n = alone.step_metrics["hit"].shape[2]
+        np.testing.assert_array_equal(both.step_metrics["gate_C"][i, 0, :n], alone.step_metrics["gate_C"][0, 0])
+    # the shorter log was padded with steps that change nothing
+    n1 = simlog_source(logs[1]).n_steps
+    assert both.step_metrics["hit"].shape[2] > n1 and both.step_metrics["hit"][1, 0, n1:].sum() == 0
+    assert both.step_metrics["ignored"][1, 0, n1:].sum() == 0  # padded readings are not counted
+
+
+def test_worker_threads_give_the_result_of_one_group(logs, params):
+    one = replay(logs, params, chunk_s=1.0, workers=1)
+    two = replay(logs, params, chunk_s=1.0, workers=2)  # one log per thread
+    assert two.states.us_logodds.shape == one.states.us_logodds.shape
+    for i in range(len(logs)):
+        np.testing.assert_array_equal(np.asarray(two.merged(params, i).costmap), np.asarray(one.merged(params, i).costmap))
+    for k, v in one.step_metrics.items():
+        np.testing.assert_array_equal(two.step_metrics[k], v, err_msg=k)
+    np.testing.assert_allclose(np.asarray(two.states.us_logodds), np.asarray(one.states.us_logodds), atol=1e-5)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be a positive int"):
+            replay(logs, params, chunk_s=1.0, workers=bad)
+
+
+def test_chunking_does_not_change_the_result(logs, params):
+    a = replay(logs[:1], params, chunk_s=1.0)
+    b = replay(logs[:1], params, chunk_s=3.0)
+    np.testing.assert_allclose(np.asarray(a.states.us_logodds), np.asarray(b.states.us_logodds), atol=1e-6)
+    assert a.chunks_done > b.chunks_done
+
+
+def test_sweep_over_configurations_equals_separate_runs(logs, params):
+    ps = sweep_params(params, threshold=[0.55, 0.7], model__sigma_r=[0.03, 0.05])
+    r = replay(logs[:1], ps, chunk_s=1.0)
+    assert r.n_configs == 2
+    for c, (thr, sig) in enumerate([(0.55, 0.03), (0.7, 0.05)]):
+        single = jf.fusion_params(threshold=thr, model=jf.ForouherGaussian(sigma_r=sig))
+        one = replay(logs[:1], single, chunk_s=1.0)
+        np.testing.assert_array_equal(np.asarray(r.merged(ps, 0, c).costmap), np.asarray(one.merged(single).costmap))
+
+
+def test_sweep_params_rejects_unknown_fields_and_ragged_lists(params):
+    with pytest.raises(ValueError, match="unknown parameter 'model__nope'"):
+        sweep_params(params, model__nope=[1.0])
+    with pytest.raises(ValueError, match="same length"):
+        sweep_params(params, threshold=[0.5, 0.6], model__sigma_r=[0.03])
+
+
+def test_interrupted_replay_resumes_from_its_last_chunk(logs, params, tmp_path):
+    full = replay(logs[:1], params, chunk_s=1.0)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(ci, states, m):
+        if ci == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        replay(logs[:1], params, chunk_s=1.0, out_dir=tmp_path, on_chunk=stop_after_two)
+    assert (tmp_path / "replay_state.npz").exists()
+    seen = []
+    resumed = replay(logs[:1], params, chunk_s=1.0, out_dir=tmp_path, resume=True, on_chunk=lambda ci, s, m: seen.append(ci))
+    assert seen[0] == 2  # chunks 0 and 1 were not run again
+    np.testing.assert_array_equal(np.asarray(resumed.states.us_logodds), np.asarray(full.states.us_logodds))
+    np.testing.assert_array_equal(resumed.step_metrics["hit"], full.step_metrics["hit"])
+
+
+def test_resume_refuses_a_state_from_another_run(logs, params, tmp_path):
+    replay(logs[:1], params, chunk_s=1.0, out_dir=tmp_path)
+    with pytest.raises(ValueError, match="belongs to another run"):
+        replay(logs[1:], params, chunk_s=1.0, out_dir=tmp_path, resume=True)
+
+
+def test_a_corrupt_log_fails_alone_and_is_named(logs, params, tmp_path):
+    good = tmp_path / "good.jflog"
+    write_simlog(logs[0], good)
+    bad = tmp_path / "bad.jflog"
+    write_simlog(logs[1], bad)
+    part = next(bad.glob("ranges-*.parquet"))
+    part.write_bytes(part.read_bytes()[:100])  # truncated
+    r = replay([good, bad], params, chunk_s=1.0)
+    assert r.names == ["good.jflog"]
+    assert len(r.failed) == 1 and "bad.jflog" in r.failed[0][0] and "ranges" in r.failed[0][1]
+
+
+def test_replay_from_disk_matches_replay_in_memory(logs, params, tmp_path):
+    path = tmp_path / "run.jflog"
+    write_simlog(logs[0], path)
+    disk = replay([path], params, chunk_s=1.0)
+    mem = replay([logs[0]], params, chunk_s=1.0)
+    a, b = np.asarray(disk.merged(params).occupied), np.asarray(mem.merged(params).occupied)
+    assert a.sum() > 50 and (a ^ b).sum() <= 0.02 * b.sum()  # pose interpolation may move a cell or two
+
+
+SHARD_SCRIPT = r"""
+import numpy as np, jax, jaxfusion as jf
+from jaxfusion.replay.driver import replay
+from jaxfusion.sim.scenarios import run_scenario
+assert len(jax.devices()) == 2, jax.devices()
+logs = [run_scenario("scenario2", s, duration=1.0) for s in (0, 1)]
+p = jf.fusion_params()
+a = replay(logs, p, chunk_s=1.0, shard=True)
+b = replay(logs, p, chunk_s=1.0, shard=False)
+assert a.sharded and not b.sharded
+np.testing.assert_array_equal(np.asarray(a.states.us_logodds), np.asarray(b.states.us_logodds))
+np.testing.assert_array_equal(np.asarray(a.states.voxels), np.asarray(b.states.voxels))
+print("SHARDED-OK")
+"""
+
+
+def test_sharded_replay_over_two_devices_equals_unsharded():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
+                         cwd=pathlib.Path(__file__).resolve().parents[3])
+    assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]

@@ -1,0 +1,205 @@
+"""3D log-odds update with seed 001's model, the scan helper, terrain and the Table 4 metrics."""
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import jaxfusion as jf
+from jaxfusion.underwater import sonar3d as S
+from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
+
+RES = 0.1
+GRID = jf.make_grid((0.0, 0.0, -1.6), RES, (16, 16, 20))
+MODEL = jf.LeeSonarModel()
+FOV, FOV_V, RMAX = math.radians(20), math.radians(6), 1.5
+CFG = S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, chunk=4, group=8)
+
+
+def _beams(rng, n, *, conf=True):
+    x, y = rng.uniform(-0.2, 2.2, n), rng.uniform(-0.2, 1.8, n)
+    z = rng.uniform(-1.2, 0.0, n)
+    yaw, pitch = rng.uniform(-4, 4, n), rng.uniform(-np.pi / 2, np.pi / 2, n)
+    r = rng.uniform(0.2, RMAX, n)
+    sp = rng.integers(0, 6, n)
+    r = np.where(sp == 0, np.inf, np.where(sp == 1, -np.inf, np.where(sp == 2, np.nan, r)))
+    c = rng.uniform(0.2, 1.0, n) if conf else np.ones(n)
+    b = jf.make_beams(x, y, yaw, r, z=z, pitch=pitch, min_range=0.05, max_range=RMAX, fov=FOV, fov_v=FOV_V,
+                      confidence=c)
+    dicts = [dict(x=x[i], y=y[i], z=z[i], yaw=yaw[i], pitch=pitch[i], range=r[i], min_range=0.05, max_range=RMAX,
+                  fov=FOV, fov_v=FOV_V, confidence=c[i]) for i in range(n)]
+    return b, dicts
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_update_matches_numpy_reference(sequential):
+    b, dicts = _beams(np.random.default_rng(0), 24)
+    L0 = jnp.zeros(GRID.shape, jnp.float32)
+    fn = S.integrate_sequential_3d if sequential else S.integrate_batched_3d
+    got, counts = fn(CFG, GRID, MODEL, b, L0)
+    want = integrate_3d_numpy(np.zeros(GRID.shape), np.asarray(GRID.origin, np.float64), RES, dicts,
+                              sequential=sequential)
+    # float32 cells on a class boundary may fall either way: compare all but a handful
+    diff = np.abs(np.asarray(got) - want)
+    assert np.mean(diff > 1e-3) < 2e-3
+    assert np.abs(want).sum() > 10.0
+    assert sum(counts.as_dict().values()) == 24
+
+
+CFG_WIDE = S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, clamp_min=-1e4, clamp_max=1e4, chunk=4, group=8)
+
+
+@settings(max_examples=8, deadline=None)
+@given(st.integers(0, 10_000), st.integers(1, 12))
+def test_batched_equals_sequential_without_clamping(seed, n):
+    b, _ = _beams(np.random.default_rng(seed), 12)
+    b = jf.Beams(**{**{k: getattr(b, k) for k in b.__dataclass_fields__},
+                    "range": jnp.where(jnp.arange(12) < n, b.range, jnp.nan)})  # n live beams, one shape
+    cfg = CFG_WIDE
+    L0 = jnp.zeros(GRID.shape, jnp.float32)
+    a, _ = S.integrate_batched_3d(cfg, GRID, MODEL, b, L0)
+    s, _ = S.integrate_sequential_3d(cfg, GRID, MODEL, b, L0)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(s), atol=1e-4)
+
+
+@pytest.mark.parametrize("batch", [7, 10, 40])
+def test_batches_in_one_call_equal_batched_calls_one_after_another(batch):
+    # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch
+    b, _ = _beams(np.random.default_rng(4), 23)
+    L0 = jnp.asarray(np.random.default_rng(5).uniform(-3.0, 4.0, GRID.shape), jnp.float32)  # clamps on the way
+    want, total = L0, jf.ReadingCounts.zeros()
+    for s in range(0, 23, batch):
+        part = jf.Beams(**{k: getattr(b, k)[s:s + batch] for k in b.__dataclass_fields__})
+        want, c = S.integrate_batched_3d(CFG, GRID, MODEL, part, want)
+        total = total + c
+    got, counts = S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=batch)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert counts.as_dict() == total.as_dict() and sum(counts.as_dict().values()) == 23
+
+
+def test_nan_and_inf_readings_never_reach_the_map():
+    b, _ = _beams(np.random.default_rng(1), 24)
+    r = np.full(24, np.nan)
+    r[1], r[2] = 5.0, 0.01
+    bad = jf.make_beams(np.full(24, 1.0), np.full(24, 0.8), np.zeros(24), r, z=np.full(24, -0.2),
+                        pitch=np.full(24, -1.5), min_range=0.05, max_range=RMAX, fov=FOV, fov_v=FOV_V)
+    L0 = jnp.zeros(GRID.shape, jnp.float32)
+    out, counts = S.integrate_batched_3d(CFG, GRID, MODEL, bad, L0)
+    assert counts.ignored == 24 and float(jnp.abs(out).max()) == 0.0
+    # a traced NaN pose (make_beams refuses it on the host) is ignored, never indexes the map
+    nan_pose = jf.Beams(**{**{k: getattr(b, k) for k in b.__dataclass_fields__}, "x": b.x.at[0].set(jnp.nan),
+                           "pitch": b.pitch.at[1].set(jnp.inf)})
+    for fn in (S.integrate_batched_3d, S.integrate_sequential_3d):
+        out, counts = fn(CFG, GRID, MODEL, nan_pose, L0)
+        assert bool(jnp.all(jnp.isfinite(out)))
+        assert float(out.min()) >= CFG.clamp_min and float(out.max()) <= CFG.clamp_max
+        assert counts.ignored >= 2
+
+
+def test_scan_helper_steps_and_points_the_beam_across_track():
+    scan = S.MechanicalScan()
+    ang, t = S.scan_angles(scan, 60)
+    np.testing.assert_allclose(np.diff(t), 2.4 * 0.013)
+    steps = np.abs(np.degrees(np.diff(ang)))
+    np.testing.assert_allclose(steps, 2.4, atol=1e-9)
+    assert math.isclose(np.degrees(ang.min()), -30.0) and np.degrees(ang.max()) <= 30.0
+    bx, by, bz, yaw, pitch = S.scan_beam_poses([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, math.radians(30)])
+    ax = S.beam_axis(yaw, pitch)
+    np.testing.assert_allclose(ax[0], [0, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(ax[1], [0, -0.5, -math.sqrt(3) / 2], atol=1e-12)  # heading +x: starboard is -y
+    assert np.all(bz == -0.2)
+
+
+def test_terrain_and_metrics_on_a_hand_made_grid():
+    g = jf.make_grid((0.0, 0.0, -1.0), 0.5, (4, 2, 2))  # z centres -0.75, -0.25, 0.25, 0.75
+    L = np.full(g.shape, -1.0, np.float32)
+    L[1, 0, 0] = 2.0
+    L[0, 0, 0] = 3.0   # two occupied cells in column (0, 0)
+    L[0, 1, 1] = 0.5   # weak
+    top, obs = S.terrain_from_grid(g, L, threshold=0.5)
+    assert top[0, 0] == pytest.approx(-0.25) and top[1, 1] == pytest.approx(-0.75)
+    assert np.isnan(top[0, 1]) and obs.sum() == 2
+    hi, _ = S.terrain_from_grid(g, L, threshold=0.7)
+    assert np.isnan(hi[1, 1])
+    w, _ = S.terrain_from_grid(g, L, method="weighted")
+    assert -0.75 < w[0, 0] < -0.25
+    pts = S.occupied_points(g, L, threshold=0.5)
+    assert len(pts) == 3
+    st_ = S.depth_std_and_coverage(pts, column_m=0.5)
+    assert st_.n_columns == 2 and st_.n_std_columns == 1
+    assert st_.std_mean_m == pytest.approx(0.25) and st_.coverage_m2 == pytest.approx(0.5)
+    raw = S.raw_points([0.0], [0.0], [0.0], [0.0], [-math.pi / 2], [2.0])
+    np.testing.assert_allclose(raw, [[0.0, 0.0, -2.0]], atol=1e-12)
+
+
+def test_ping_confidence_is_low_for_a_weak_echo():
+    rs = np.arange(200) * 0.05
+    prof = np.stack([np.exp(-0.5 * ((rs - 5.0) / 0.06) ** 2), 0.1 * np.exp(-0.5 * ((rs - 5.0) / 0.06) ** 2)])
+    p = math.sqrt(2 * math.pi) * 0.06 / 0.05
+    c = np.asarray(S.ping_confidence(prof, [5.0, 5.0], spacing_m=0.05, bottom=1.0, source_level=p))
+    assert c[0] > 0.9 and c[1] < 0.2
+
+
+def test_errors_name_the_argument():
+    b, _ = _beams(np.random.default_rng(2), 3)
+    L0 = jnp.zeros(GRID.shape, jnp.float32)
+    with pytest.raises(ValueError, match="logodds must have shape"):
+        S.integrate_batched_3d(CFG, GRID, MODEL, b, jnp.zeros((2, 2, 2), jnp.float32))
+    with pytest.raises(ValueError, match="logodds must be float32"):
+        S.integrate_batched_3d(CFG, GRID, MODEL, b, np.zeros(GRID.shape))
+    with pytest.raises(ValueError, match="grid must be a 3D Grid"):
+        S.integrate_batched_3d(CFG, jf.make_grid((0.0, 0.0), RES, (4, 4)), MODEL, b, L0)
+    with pytest.raises(ValueError, match="differs from the config"):
+        S.integrate_batched_3d(CFG, jf.make_grid((0.0, 0.0, 0.0), 0.2, GRID.shape), MODEL, b, L0)
+    with pytest.raises(ValueError, match="model must be a SensorModel"):
+        S.integrate_batched_3d(CFG, GRID, object(), b, L0)
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="batch must be a positive int"):
+            S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=bad)
+    with pytest.raises(ValueError, match="logodds must have shape"):
+        S.integrate_batches_3d(CFG, GRID, MODEL, b, jnp.zeros((2, 2, 2), jnp.float32))
+    far = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[0.0], min_range=0.0, max_range=5.0, fov=FOV,
+                        fov_v=FOV_V)
+    with pytest.raises(ValueError, match="exceeds the window's reach"):
+        S.integrate_batched_3d(CFG, GRID, MODEL, far, L0)
+    wide = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[0.0], min_range=0.0, max_range=1.0, fov=0.9,
+                         fov_v=FOV_V)
+    with pytest.raises(ValueError, match="beams.fov "):
+        S.integrate_batched_3d(CFG, GRID, MODEL, wide, L0)
+    tall = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[0.0], min_range=0.0, max_range=1.0, fov=FOV,
+                         fov_v=0.5)
+    with pytest.raises(ValueError, match="beams.fov_v"):
+        S.integrate_batched_3d(CFG, GRID, MODEL, tall, L0)
+    cfg_t = S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, max_tilt=math.radians(10))
+    tilted = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[-1.0], min_range=0.0, max_range=1.0, fov=FOV,
+                           fov_v=FOV_V)
+    with pytest.raises(ValueError, match="exceed the window's max_tilt"):
+        S.integrate_batched_3d(cfg_t, GRID, MODEL, tilted, L0)
+    for kw, match in ((dict(prior=1.5), "prior"), (dict(clamp_min=1.0, clamp_max=0.0), "clamp_min"),
+                      (dict(prior=0.99), "outside the clamp"), (dict(chunk=0), "chunk"), (dict(group=6), "group")):
+        with pytest.raises(ValueError, match=match):
+            S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, **{"chunk": 4, **kw})
+    g = jf.make_grid((0.0, 0.0, 0.0), 0.5, (2, 2, 2))
+    with pytest.raises(ValueError, match="grid must be 3D"):
+        S.terrain_from_grid(jf.make_grid((0.0, 0.0), 0.5, (2, 2)), np.zeros((2, 2)))
+    with pytest.raises(ValueError, match="method"):
+        S.terrain_from_grid(g, np.zeros((2, 2, 2)), method="mean")
+    with pytest.raises(ValueError, match="threshold"):
+        S.terrain_from_grid(g, np.zeros((2, 2, 2)), threshold=1.0)
+    with pytest.raises(ValueError, match="points must have shape"):
+        S.depth_std_and_coverage(np.zeros((3, 2)), column_m=1.0)
+    with pytest.raises(ValueError, match="column_m"):
+        S.depth_std_and_coverage(np.zeros((3, 3)), column_m=0.0)
+    with pytest.raises(ValueError, match="n_pings"):
+        S.scan_angles(S.MechanicalScan(), -1)
+    with pytest.raises(ValueError, match="half_sector_deg"):
+        S.MechanicalScan(half_sector_deg=90.0)
+    with pytest.raises(ValueError, match="min_range_m"):
+        S.MechanicalScan(min_range_m=20.0)
+    with pytest.raises(ValueError, match="step_deg"):
+        S.MechanicalScan(step_deg=0.0)
+    with pytest.raises(ValueError, match="mount_depth_m"):
+        S.MechanicalScan(mount_depth_m=-1.0)

@@ -358,77 +358,62 @@ def test_wall_protrusions_echo_in_the_forward_cones():
 # ------------------------------------------------------------------------------ errors
 
 
-def test_bad_arguments_raise_value_errors_naming_them():
-    with pytest.raises(ValueError, match="name must be one of"):
-        S.run_scenario("scenario9")
-    with pytest.raises(ValueError, match="name must be one of"):
-        S.get_scenario("")
-    with pytest.raises(ValueError, match="specular must be one of"):
-        S.get_scenario("scenario1", specular="diffuse")
-    with pytest.raises(ValueError, match="specular must be one of"):
-        I.ultrasound_array(specular="mirror")
-    with pytest.raises(ValueError, match="seed must be a non-negative int"):
-        S.run_scenario("scenario1", -1)
-    with pytest.raises(ValueError, match="duration must be > 0"):
-        S.run_scenario("scenario1", 0, duration=0.0)
-    with pytest.raises(ValueError, match="pose_noise must be >= 0"):
-        S.run_scenario("scenario1", 0, pose_noise=(-0.1, 0.0))
-    with pytest.raises(ValueError, match=r"fov must lie in \(0"):
-        I.ultrasound_array(fov=0.0)
-    with pytest.raises(ValueError, match=r"hfov must lie in \(0"):
-        I.depth_camera(hfov=4.0)
-    with pytest.raises(ValueError, match=r"vfov must lie in \(0"):
-        I.depth_camera(vfov=-1.0)
-    with pytest.raises(ValueError, match="max_range must be > min_range"):
-        I.ultrasound_array(min_range=1.0, max_range=0.5)
-    with pytest.raises(ValueError, match="max_range must be > min_range"):
-        I.depth_camera(min_range=3.0, max_range=2.0)
-    with pytest.raises(ValueError, match="stride must be a positive int"):
-        I.depth_camera(stride=0)
-    with pytest.raises(ValueError, match="frame_every must be a positive int"):
-        I.depth_camera(frame_every=1.5)
-    with pytest.raises(ValueError, match="rate must be > 0"):
-        I.ultrasound_array(rate=0.0)
-    with pytest.raises(ValueError, match="n_rays must be a positive int"):
-        I.ultrasound_array(n_rays=0)
-    with pytest.raises(ValueError, match="range_noise must be >= 0"):
-        I.ultrasound_array(range_noise=-1.0)
-    with pytest.raises(ValueError, match=r"mounts must have shape \(\*, 3\)"):
-        I.ultrasound_array(np.zeros((2, 2)))
-    with pytest.raises(ValueError, match=r"mounts must have shape \(\*, 5\)"):
-        I.depth_camera(np.zeros((1, 3)))
-    with pytest.raises(ValueError, match="mounts must hold at least one"):
-        I.ultrasound_array(np.zeros((0, 3)))
-    with pytest.raises(ValueError, match="waypoints must hold at least 2"):
-        I.make_route([(0.0, 0.0)])
-    with pytest.raises(ValueError, match="waypoints must not repeat"):
-        I.make_route([(0.0, 0.0), (0.0, 0.0)])
-    with pytest.raises(ValueError, match="speed must be > 0"):
-        I.make_route([(0.0, 0.0), (1.0, 0.0)], speed=0.0)
-    with pytest.raises(ValueError, match="dwell must be >= 0"):
-        I.make_route([(0.0, 0.0), (1.0, 0.0)], dwell=-1.0)
-    with pytest.raises(ValueError, match="z_min must be < z_max"):
-        I.pane("p", (0, 0), (1, 0), z_min=1.0, z_max=1.0)
-    with pytest.raises(ValueError, match="material must be OPAQUE"):
-        I.make_object("x", [(0, 0), (1, 0)], material=2)
-    with pytest.raises(ValueError, match=r"max_incidence must lie in \(0"):
-        I.pane("p", (0, 0), (1, 0), max_incidence=2.0)
-    with pytest.raises(ValueError, match="vertices must hold at least 3"):
-        I.make_object("x", [(0, 0), (1, 0)], closed=True)
-    with pytest.raises(ValueError, match="filled requires closed"):
-        I.make_object("x", [(0, 0), (1, 0), (1, 1)], filled=True)
-    with pytest.raises(ValueError, match="name must be a non-empty string"):
-        I.wall("", [(0, 0), (1, 0)])
-    with pytest.raises(ValueError, match="size must be > 0"):
-        I.box("b", (0, 0), (0.0, 1.0))
-    with pytest.raises(ValueError, match="object names must be unique"):
-        I.make_world([I.wall("w", [(0, 0), (1, 0)]), I.wall("w", [(0, 1), (1, 1)])])
-    with pytest.raises(ValueError, match="objects must hold at least one"):
-        I.make_world([])
-    with pytest.raises(ValueError, match="no object named 'glass'"):
-        S.get_scenario("scenario1").world.index("glass")
-    sc = S.get_scenario("scenario1")
-    with pytest.raises(ValueError, match="world must be a World"):
-        I.simulate(None, sc.route, sc.ultrasound, sc.camera)
-    with pytest.raises(ValueError, match="camera must be a DepthCamera or None"):
-        I.simulate(sc.world, sc.route, sc.ultrasound, "xtion")
+def _scenario1():
+    return S.get_scenario("scenario1")
+
+
+# (id, call, match): one bad input each; every error is a ValueError that names the argument
+BAD_ARGUMENTS = [
+    ("run_scenario-name", lambda: S.run_scenario("scenario9"), "name must be one of"),
+    ("get_scenario-name", lambda: S.get_scenario(""), "name must be one of"),
+    ("get_scenario-specular", lambda: S.get_scenario("scenario1", specular="diffuse"), "specular must be one of"),
+    ("ultrasound_array-specular", lambda: I.ultrasound_array(specular="mirror"), "specular must be one of"),
+    ("run_scenario-seed", lambda: S.run_scenario("scenario1", -1), "seed must be a non-negative int"),
+    ("run_scenario-duration", lambda: S.run_scenario("scenario1", 0, duration=0.0), "duration must be > 0"),
+    ("run_scenario-pose_noise", lambda: S.run_scenario("scenario1", 0, pose_noise=(-0.1, 0.0)),
+     "pose_noise must be >= 0"),
+    ("ultrasound_array-fov", lambda: I.ultrasound_array(fov=0.0), r"fov must lie in \(0"),
+    ("depth_camera-hfov", lambda: I.depth_camera(hfov=4.0), r"hfov must lie in \(0"),
+    ("depth_camera-vfov", lambda: I.depth_camera(vfov=-1.0), r"vfov must lie in \(0"),
+    ("ultrasound_array-range", lambda: I.ultrasound_array(min_range=1.0, max_range=0.5),
+     "max_range must be > min_range"),
+    ("depth_camera-range", lambda: I.depth_camera(min_range=3.0, max_range=2.0), "max_range must be > min_range"),
+    ("depth_camera-stride", lambda: I.depth_camera(stride=0), "stride must be a positive int"),
+    ("depth_camera-frame_every", lambda: I.depth_camera(frame_every=1.5), "frame_every must be a positive int"),
+    ("ultrasound_array-rate", lambda: I.ultrasound_array(rate=0.0), "rate must be > 0"),
+    ("ultrasound_array-n_rays", lambda: I.ultrasound_array(n_rays=0), "n_rays must be a positive int"),
+    ("ultrasound_array-range_noise", lambda: I.ultrasound_array(range_noise=-1.0), "range_noise must be >= 0"),
+    ("ultrasound_array-mounts-shape", lambda: I.ultrasound_array(np.zeros((2, 2))),
+     r"mounts must have shape \(\*, 3\)"),
+    ("depth_camera-mounts-shape", lambda: I.depth_camera(np.zeros((1, 3))), r"mounts must have shape \(\*, 5\)"),
+    ("ultrasound_array-mounts-empty", lambda: I.ultrasound_array(np.zeros((0, 3))), "mounts must hold at least one"),
+    ("make_route-one-waypoint", lambda: I.make_route([(0.0, 0.0)]), "waypoints must hold at least 2"),
+    ("make_route-repeated-waypoint", lambda: I.make_route([(0.0, 0.0), (0.0, 0.0)]), "waypoints must not repeat"),
+    ("make_route-speed", lambda: I.make_route([(0.0, 0.0), (1.0, 0.0)], speed=0.0), "speed must be > 0"),
+    ("make_route-dwell", lambda: I.make_route([(0.0, 0.0), (1.0, 0.0)], dwell=-1.0), "dwell must be >= 0"),
+    ("pane-z", lambda: I.pane("p", (0, 0), (1, 0), z_min=1.0, z_max=1.0), "z_min must be < z_max"),
+    ("make_object-material", lambda: I.make_object("x", [(0, 0), (1, 0)], material=2), "material must be OPAQUE"),
+    ("pane-max_incidence", lambda: I.pane("p", (0, 0), (1, 0), max_incidence=2.0), r"max_incidence must lie in \(0"),
+    ("make_object-closed-vertices", lambda: I.make_object("x", [(0, 0), (1, 0)], closed=True),
+     "vertices must hold at least 3"),
+    ("make_object-filled-open", lambda: I.make_object("x", [(0, 0), (1, 0), (1, 1)], filled=True),
+     "filled requires closed"),
+    ("wall-name", lambda: I.wall("", [(0, 0), (1, 0)]), "name must be a non-empty string"),
+    ("box-size", lambda: I.box("b", (0, 0), (0.0, 1.0)), "size must be > 0"),
+    ("make_world-duplicate-names",
+     lambda: I.make_world([I.wall("w", [(0, 0), (1, 0)]), I.wall("w", [(0, 1), (1, 1)])]),
+     "object names must be unique"),
+    ("make_world-empty", lambda: I.make_world([]), "objects must hold at least one"),
+    ("world-index", lambda: _scenario1().world.index("glass"), "no object named 'glass'"),
+    ("simulate-world", lambda: I.simulate(None, _scenario1().route, _scenario1().ultrasound, _scenario1().camera),
+     "world must be a World"),
+    ("simulate-camera",
+     lambda: I.simulate(_scenario1().world, _scenario1().route, _scenario1().ultrasound, "xtion"),
+     "camera must be a DepthCamera or None"),
+]
+
+
+@pytest.mark.parametrize("call, match", [pytest.param(c, m, id=i) for i, c, m in BAD_ARGUMENTS])
+def test_bad_arguments_raise_value_errors_naming_them(call, match):
+    with pytest.raises(ValueError, match=match):
+        call()

@@ -29,3 +29,132 @@ def test_recorder_round_trip_small(tmp_path):
         with viz.MapRecorder(tmp_path / "x.rrd", grid) as bad:
             bad.log_maps(cost.astype(np.int32), cost, prob)
     assert not (tmp_path / "x.rrd").exists() and not list(tmp_path.glob(".tmp-*"))
+
+
+GRID = jf.make_grid((1.0, -2.0), 0.5, (3, 4))
+COST = np.array([[0, 254, 255, 0], [0, 0, 254, 255], [255, 255, 0, 254]], np.uint8)  # no row equals another
+
+
+def _files(folder):
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_recording_keeps_the_maps_in_grid_order_and_the_truth_static(tmp_path):
+    truth = np.zeros((3, 4), bool)
+    truth[0, 1] = truth[2, 3] = True
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID, truth=truth) as rec:
+        rec.set_time(5, 2.5)
+        rec.log_maps(COST, COST[::-1].copy(), np.zeros((3, 4), np.float32))
+    got = viz.read_recording(tmp_path / "r.rrd")
+    np.testing.assert_array_equal(got["map/fused"].last, COST)  # read back [iy, ix], as logged
+    np.testing.assert_array_equal(got["map/camera"].last, COST[::-1])
+    assert got["map/fused"].last.dtype == np.uint8 and got["map/ultrasound"].last.dtype == np.float32
+    np.testing.assert_array_equal(got["map/fused"].steps, [5])
+    np.testing.assert_array_equal(got["map/fused"].times, [2.5])
+    np.testing.assert_array_equal(got["map/truth"].last, truth.astype(np.uint8))
+    np.testing.assert_array_equal(got["map/truth"].steps, [-1])  # static: on no timeline
+    assert np.isnan(got["map/truth"].times[0])
+
+
+def test_to_pixels_puts_the_top_left_corner_at_pixel_zero(tmp_path):
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        px = rec.to_pixels([[1.0, -0.5], [1.0, -2.0], [3.0, -2.0], [1.25, -1.75]])
+    assert px.dtype == np.float32
+    np.testing.assert_allclose(px, [[0.0, 0.0], [0.0, 3.0], [4.0, 3.0], [0.5, 2.5]])  # (u, v) = (ix, H - iy)
+
+
+def test_log_beams_counts_each_gate_case(tmp_path):
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        for step, gate in enumerate(([0, 1, 1, 3, 2, 1], [3, 3])):
+            rec.set_time(step, 0.2 * step)
+            n = len(gate)
+            radius = np.full(n, 0.5)
+            radius[0] = np.inf  # not drawn, still counted
+            rec.log_beams(np.full(n, 2.0), np.full(n, -1.0), np.zeros(n), np.full(n, 0.6), radius, gate)
+    got = viz.read_recording(tmp_path / "r.rrd")
+    assert got["gate/none"].values == (1.0, 0.0)
+    assert got["gate/A"].values == (3.0, 0.0)
+    assert got["gate/B"].values == (1.0, 0.0)
+    assert got["gate/C"].values == (1.0, 2.0)
+    np.testing.assert_array_equal(got["gate/C"].steps, [0, 1])
+    np.testing.assert_allclose(got["gate/C"].times, [0.0, 0.2])
+
+
+def test_log_metrics_logs_every_finite_number_under_its_nested_name(tmp_path):
+    metrics = {"fused": {"pane": {"detection": 0.75}, "cells": 12, "fraction": np.float32(0.5)},
+               "flag": True, "label": "x", "bad": float("inf"), "none": float("nan")}
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        rec.set_time(0, 0.0)
+        rec.log_metrics(metrics)
+        rec.log_metrics({"a": 1.0}, prefix="other")
+    got = viz.read_recording(tmp_path / "r.rrd")
+    scalars = {k: v.values for k, v in got.items() if k.startswith(("metrics", "other"))}
+    assert scalars == {"metrics/fused/pane/detection": (0.75,), "metrics/fused/cells": (12.0,),
+                       "metrics/fused/fraction": (0.5,), "other/a": (1.0,)}
+
+
+def test_series_at_returns_the_last_value_logged_at_a_step(tmp_path):
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        for step, v in ((0, 1.0), (1, 2.0), (1, 3.0)):
+            rec.set_time(step, float(step))
+            rec.log_metrics({"v": v})
+    s = viz.read_recording(tmp_path / "r.rrd")["metrics/v"]
+    assert s.at(0) == 1.0 and s.at(1) == 3.0 and s.last == 3.0
+    with pytest.raises(KeyError, match="nothing logged at step 7"):
+        s.at(7)
+
+
+def test_close_moves_the_file_into_place_once(tmp_path):
+    rec = viz.MapRecorder(tmp_path / "sub" / "r.rrd", GRID)
+    assert not (tmp_path / "sub" / "r.rrd").exists()  # only a temporary while recording
+    path = rec.close()
+    assert path == str(tmp_path / "sub" / "r.rrd") and rec.close() == path
+    assert _files(tmp_path / "sub") == ["r.rrd"]
+    assert (tmp_path / "sub" / "r.rrd").stat().st_mode & 0o777 == 0o644
+    assert viz.read_recording(path) == {}  # nothing but the annotation context and the blueprint
+
+
+def test_an_error_inside_the_recorder_leaves_no_file(tmp_path):
+    with pytest.raises(RuntimeError, match="boom"):
+        with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+            rec.set_time(0, 0.0)
+            raise RuntimeError("boom")
+    assert _files(tmp_path) == []
+
+
+def test_default_blueprint_is_a_rerun_blueprint():
+    import rerun.blueprint as rrb
+
+    assert isinstance(viz.default_blueprint(), rrb.Blueprint)
+    assert isinstance(viz.default_blueprint("metrics/fused"), rrb.Blueprint)
+
+
+@pytest.mark.parametrize("grid", [jf.make_grid((0.0, 0.0, 0.0), 0.1, (2, 3, 4)), (3, 4)])
+def test_recorder_rejects_a_grid_that_is_not_2d(tmp_path, grid):
+    with pytest.raises(ValueError, match="grid must be a 2D Grid"):
+        viz.MapRecorder(tmp_path / "r.rrd", grid)
+    assert _files(tmp_path) == []
+
+
+@pytest.mark.parametrize("truth, error, match", [
+    (np.zeros((3, 4), np.uint8), TypeError, "truth must have dtype bool, got uint8"),
+    (np.zeros((4, 3), bool), ValueError, r"truth must have shape \(3, 4\), got \(4, 3\)"),
+])
+def test_recorder_rejects_a_bad_truth_mask(tmp_path, truth, error, match):
+    with pytest.raises(error, match=match):
+        viz.MapRecorder(tmp_path / "r.rrd", GRID, truth=truth)
+
+
+@pytest.mark.parametrize("which, value, error, match", [
+    (0, COST[:2], ValueError, r"costmap must have shape \(3, 4\), got \(2, 4\)"),
+    (1, COST.astype(np.int16), TypeError, "camera_layer must have dtype uint8, got int16"),
+    (1, COST.T.copy(), ValueError, r"camera_layer must have shape \(3, 4\), got \(4, 3\)"),
+    (2, np.zeros((3, 4)), TypeError, "us_prob must have dtype float32, got float64"),
+    (2, np.zeros((3, 3), np.float32), ValueError, r"us_prob must have shape \(3, 4\), got \(3, 3\)"),
+])
+def test_log_maps_rejects_bad_layers_naming_them(tmp_path, which, value, error, match):
+    layers = [COST, COST, np.zeros((3, 4), np.float32)]
+    layers[which] = value
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        with pytest.raises(error, match=match):
+            rec.log_maps(*layers)

@@ -19,9 +19,9 @@ an int), ``units`` (a copy of :data:`UNITS`), ``metadata`` (free JSON written by
 e.g. robot name, site, origin of the local frame) and ``tables``: for each table, the ordered
 list of its part files with their row counts and time range.  **The manifest is the commit
 point**: a part file that it does not list (a leftover of a crashed writer) is ignored.  Every
-file is written to a temporary name and moved into place with :func:`os.replace`, part files
-first and the manifest last, so a reader never sees a half-written file or a manifest pointing
-at one.  No pickle is used anywhere: Parquet for tables, JSON for the manifest.
+file is written to a temporary name, flushed to disk and moved into place
+(:mod:`jaxfusion.io.atomic`), part files first and the manifest last, so a reader never sees
+a half-written file or a manifest pointing at one.  No pickle is used anywhere: Parquet for tables, JSON for the manifest.
 
 Tables and columns (Arrow types; ``t`` is seconds, float64, usually Unix time):
 
@@ -79,7 +79,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import pathlib
 from collections.abc import Iterator, Mapping, Sequence
 
@@ -87,6 +86,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from jaxfusion.io.atomic import PendingFile, atomic_bytes
 from jaxfusion.io._logformat import (FORMAT, MANIFEST, SCHEMAS, SENSOR_TYPES, TABLES, TIMED_TABLES, UNITS,
                          VERSION, Clouds, DepthImages, Echoes, Gps, LogChunk, LogError, Poses,
                          Ranges, Sensors, _check_nulls, _check_scalars, _check_schema,
@@ -94,20 +94,9 @@ from jaxfusion.io._logformat import (FORMAT, MANIFEST, SCHEMAS, SENSOR_TYPES, TA
                          _scalar_numpy, _STR)
 
 
-def _fsync_replace(tmp: pathlib.Path, final: pathlib.Path) -> None:
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
-
-
 def _write_json_atomic(path: pathlib.Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True, allow_nan=False)
-        fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    text = json.dumps(obj, indent=1, sort_keys=True, allow_nan=False) + "\n"
+    atomic_bytes(path, text.encode("utf-8"), fsync=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -498,7 +487,7 @@ class LogWriter:
         self._buf_rows = dict.fromkeys(TIMED_TABLES, 0)
         self._buf_values = dict.fromkeys(TIMED_TABLES, 0)
         self._writers: dict[str, pq.ParquetWriter] = {}
-        self._tmp: dict[str, pathlib.Path] = {}
+        self._tmp: dict[str, PendingFile] = {}
         self._final: dict[str, pathlib.Path] = {}
         self._rows_written = dict.fromkeys(TIMED_TABLES, 0)
         self._stats: dict[str, list[float]] = {}
@@ -565,10 +554,8 @@ class LogWriter:
                 arrays.append(pa.array(v.tolist() if v.dtype == object else v, type=f.type))
         tab = pa.Table.from_arrays(arrays, schema=schema)
         if table not in self._writers:
-            final = self._part_name(table)
-            tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-            self._tmp[table] = tmp
-            self._writers[table] = pq.ParquetWriter(tmp, schema)
+            self._tmp[table] = pending = PendingFile(self._part_name(table), fsync=True)
+            self._writers[table] = pq.ParquetWriter(pending.tmp, schema)
         self._writers[table].write_table(tab, row_group_size=self._rg_rows)
         t = tab.column("t").to_numpy()
         st = self._stats.setdefault(table, [math.inf, -math.inf])
@@ -715,18 +702,16 @@ class LogWriter:
                                    f"add_sensor)", file=file, field="sensor_id", row=row)
             tables = self._manifest["tables"]
             if self._sensors_changed:
-                final = self._part_name("sensors")
-                tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
-                self._tmp["sensors"] = tmp
+                self._tmp["sensors"] = pending = PendingFile(self._part_name("sensors"), fsync=True)
                 ids = list(self._sensors)
                 arrays = [pa.array(ids, _STR), pa.array([self._sensors[s][0] for s in ids], _STR)]
                 arrays += [pa.array([self._sensors[s][k] for s in ids], _F64) for k in range(1, 7)]
-                pq.write_table(pa.Table.from_arrays(arrays, schema=SCHEMAS["sensors"]), tmp)
+                pq.write_table(pa.Table.from_arrays(arrays, schema=SCHEMAS["sensors"]), pending.tmp)
             for w in self._writers.values():
                 w.close()
             self._writers = {}
-            for table, tmp in self._tmp.items():
-                _fsync_replace(tmp, self._final[table])
+            for pending in self._tmp.values():
+                pending.commit()
             old_sensor_files = []
             if self._sensors_changed:
                 old_sensor_files = [p["file"] for p in tables.get("sensors", {}).get("parts", [])]
@@ -753,8 +738,8 @@ class LogWriter:
             except Exception:  # the file is deleted below anyway
                 pass
         self._writers = {}
-        for tmp in self._tmp.values():
-            tmp.unlink(missing_ok=True)
+        for pending in self._tmp.values():
+            pending.discard()
         self._tmp = {}
         # part files already moved into place but not listed by the committed manifest
         committed = set()

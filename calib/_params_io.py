@@ -11,11 +11,12 @@ Layout (``format = "jaxfusion.calibration"``, ``version = 1``)::
       "fits": {...}                                  # optional: FitResult.to_json() records
     }
 
-:func:`save_params` writes atomically (a temporary file in the same folder, then
-``os.replace``); :func:`load_params` checks the layout and raises ``ValueError`` naming the
-file and the place (line and column of a syntax error, or the key path of a bad value).
-:func:`model_from_params` and :func:`fusion_kwargs` turn a loaded file into a
-:class:`jaxfusion.SensorModel` and keyword arguments of :func:`jaxfusion.fusion_params`.
+:func:`save_params` writes atomically (:func:`jaxfusion.io.atomic.atomic_bytes`: a temporary
+file in the same folder, then ``os.replace``); :func:`load_params` checks the layout and
+raises ``ValueError`` naming the file and the place (line and column of a syntax error, or
+the key path of a bad value).  :func:`model_from_params` and :func:`fusion_kwargs` turn a
+loaded file into a :class:`jaxfusion.SensorModel` and keyword arguments of
+:func:`jaxfusion.fusion_params`.
 """
 
 from __future__ import annotations
@@ -24,9 +25,9 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 
 from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel, check_model
+from jaxfusion.io.atomic import atomic_bytes
 
 FORMAT = "jaxfusion.calibration"
 VERSION = 1
@@ -54,19 +55,7 @@ def save_params(path, params: dict) -> pathlib.Path:
     doc = {"format": FORMAT, "version": VERSION, **{k: v for k, v in params.items() if k not in ("format", "version")}}
     doc = _clean(doc)
     validate_params(doc, str(p))
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    atomic_bytes(p, (json.dumps(doc, indent=2, allow_nan=False) + "\n").encode())
     return p
 
 

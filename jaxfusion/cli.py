@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import pathlib
 import sys
 import time
@@ -332,45 +331,13 @@ def cmd_terrain(args) -> int:
     return EXIT_OK
 
 
-def inspect_recording(path) -> dict:
-    """Entities, time range and frame count of a ``.rrd``, read with ``rerun.chunk.RrdReader``.
-
-    Raises:
-        InputError: naming the file when it is missing or does not load.
-    """
-    from rerun.chunk import RrdReader
-
-    p = pathlib.Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such recording")
-    entities: dict[str, set] = {}
-    steps, times = set(), []
-    try:
-        for chunk in RrdReader(os.fspath(p)).stream():
-            rb = chunk.to_record_batch()
-            ent = str(chunk.entity_path)
-            comps = entities.setdefault(ent, set())
-            for name in rb.schema.names:
-                if ":" in name:
-                    comps.add(name.split(":")[0])
-            if "step" in rb.schema.names:
-                steps.update(v for v in rb.column("step").to_pylist() if v is not None)
-            if "time" in rb.schema.names:
-                col = rb.column("time")
-                vals = col.cast("int64").to_pylist() if str(col.type).startswith("duration") else col.to_pylist()
-                times.extend(v for v in vals if v is not None)
-    except Exception as e:  # the reader raises its own error types
-        raise InputError(f"{p}: does not load as a rerun recording ({type(e).__name__}: {e})") from None
-    span = None
-    if times:
-        scale = 1e-9 if max(abs(t) for t in times) > 1e6 else 1.0
-        span = (min(times) * scale, max(times) * scale)
-    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
-            "frames": len(steps), "time_range_s": span}
-
-
 def cmd_inspect(args) -> int:
-    info = inspect_recording(args.recording)
+    from jaxfusion.viz.record import RecordingError, inspect_recording
+
+    try:
+        info = inspect_recording(args.recording)
+    except RecordingError as e:
+        raise InputError(str(e)) from None
     if args.json:
         print(json.dumps(info, indent=2))
         return EXIT_OK

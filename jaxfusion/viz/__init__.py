@@ -1,9 +1,10 @@
 """What a person looks at: PNG figures (:mod:`~jaxfusion.viz.png`) and rerun recordings of how
 the map evolves (:mod:`~jaxfusion.viz.record`: :class:`MapRecorder` writes them,
-:func:`read_recording` reads their series back)."""
+:func:`read_recording` reads their series back, :func:`inspect_recording` summarises them)."""
 
 from jaxfusion.viz.png import cone_polygon, render_map, save_png, write_map_png
-from jaxfusion.viz.record import MapRecorder, Series, default_blueprint, read_recording
+from jaxfusion.viz.record import (MapRecorder, RecordingError, Series, default_blueprint, inspect_recording,
+                                  read_recording)
 
 __all__ = ["cone_polygon", "render_map", "save_png", "write_map_png", "MapRecorder", "Series", "default_blueprint",
-           "read_recording"]
+           "RecordingError", "inspect_recording", "read_recording"]

@@ -3,7 +3,14 @@
 :class:`MapRecorder` writes one ``.rrd`` file (opened with ``rerun file.rrd``) through an
 explicit ``rr.RecordingStream`` saved to disk before anything is logged (headless; no viewer
 is spawned).  The file is written under a temporary name and moved into place by
-:meth:`MapRecorder.close` (``os.replace``), so a reader never sees half a recording.
+:meth:`MapRecorder.close` (a :class:`jaxfusion.io.atomic.PendingFile`), so a reader never sees
+half a recording.
+
+Reading back: :func:`read_recording` returns the logged images and scalars,
+:func:`inspect_recording` a summary (entities and their components, frames, time range).  Both
+read the file with ``rerun.chunk.RrdReader`` through one chunk loop and raise
+:class:`RecordingError` (a ``ValueError`` naming the file) for a file that is missing or does
+not load.
 
 Timelines: ``step`` (sequence, the scan step) and ``time`` (duration, seconds of the log).
 
@@ -34,16 +41,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
+import pathlib
+from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
-from jaxfusion.codes import GATE_NAMES
 
+from jaxfusion.codes import GATE_NAMES
 from jaxfusion.core.grid import Grid
+from jaxfusion.io.atomic import PendingFile
 from jaxfusion.viz.png import cone_polygon
 
 #: colour of each gate case (none, A, B, C) for the cones
@@ -98,12 +107,13 @@ class MapRecorder:
         self.shape = tuple(grid.shape)
         self._origin = np.asarray(grid.origin, np.float64)
         self._res = float(grid.resolution)
-        folder = os.path.dirname(os.path.abspath(self.path))
-        os.makedirs(folder, exist_ok=True)
-        fd, self._tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".rrd", dir=folder)
-        os.close(fd)
-        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
-        self.rec.save(self._tmp)
+        self._file = PendingFile(self.path)
+        try:
+            self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+            self.rec.save(os.fspath(self._file.tmp))
+        except BaseException:
+            self._file.discard()
+            raise
         self._closed = False
         self._path_xy: list[tuple[float, float]] = []
         self.rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
@@ -186,8 +196,7 @@ class MapRecorder:
             self._closed = True
             self.rec.flush()
             self.rec.disconnect()
-            os.chmod(self._tmp, 0o644)
-            os.replace(self._tmp, self.path)
+            self._file.commit()
         return self.path
 
     def __enter__(self):
@@ -199,8 +208,7 @@ class MapRecorder:
         else:
             self._closed = True
             self.rec.disconnect()
-            if os.path.exists(self._tmp):
-                os.unlink(self._tmp)
+            self._file.discard()
         return False
 
 
@@ -247,6 +255,32 @@ def _index(rb: pa.RecordBatch, name: str, n: int, cast) -> np.ndarray:
     return col.astype(np.int64) if cast is np.int64 else col.astype(np.float64) / 1e9
 
 
+class RecordingError(ValueError):
+    """A ``.rrd`` file that is missing or does not load as a rerun recording; the message
+    names the file."""
+
+
+def _not_loading(path: pathlib.Path, e: Exception) -> RecordingError:
+    return RecordingError(f"{path}: does not load as a rerun recording ({type(e).__name__}: {e})")
+
+
+def _chunks(path) -> Iterator[tuple[str, pa.RecordBatch]]:
+    """``(entity path as stored, with its leading "/"; record batch)`` of every chunk of a
+    ``.rrd`` file, in file order: the one loop over ``rerun.chunk.RrdReader``.
+
+    Raises:
+        RecordingError: when the file is missing or the reader fails on it.
+    """
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise RecordingError(f"{p}: no such recording")
+    try:
+        for chunk in RrdReader(os.fspath(p)).stream():
+            yield str(chunk.entity_path), chunk.to_record_batch()
+    except Exception as e:  # the reader raises its own error types
+        raise _not_loading(p, e) from None
+
+
 def read_recording(path) -> dict[str, Series]:
     """Read back the images and scalars of a ``.rrd`` file (the first recording store).
 
@@ -255,12 +289,14 @@ def read_recording(path) -> dict[str, Series]:
         entity that logged an ``Image`` or ``SegmentationImage`` (values: NumPy arrays of the
         logged dtype, flipped back to the grid's ``[iy, ix]`` order) or ``Scalars`` (values:
         floats).  Other archetypes are skipped.
+
+    Raises:
+        RecordingError: naming the file when it is missing or does not load.
     """
     rows: dict[str, list] = {}
-    for chunk in RrdReader(os.fspath(path)).stream():
-        rb = chunk.to_record_batch()
+    for stored, rb in _chunks(path):
         names = rb.schema.names
-        entity = str(chunk.entity_path).lstrip("/")
+        entity = stored.lstrip("/")
         n = rb.num_rows
         steps = _index(rb, "step", n, np.int64)
         times = _index(rb, "time", n, np.float64)
@@ -290,4 +326,44 @@ def read_recording(path) -> dict[str, Series]:
     return out
 
 
-__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "Series", "read_recording"]
+def inspect_recording(path) -> dict:
+    """What a ``.rrd`` file holds, read with ``rerun.chunk.RrdReader`` (``jaxfusion inspect``).
+
+    Returns:
+        ``{"file": str, "entities": {entity path (with its leading "/"): sorted component
+        archetype names}, "frames": number of distinct ``step`` values, "time_range_s":
+        (first, last) ``time`` in seconds, or None when nothing was logged on it}``, entities
+        sorted by path.
+
+    Raises:
+        RecordingError: naming the file when it is missing or does not load.
+    """
+    p = pathlib.Path(path)
+    entities: dict[str, set] = {}
+    steps, times = set(), []
+    try:
+        for ent, rb in _chunks(p):
+            comps = entities.setdefault(ent, set())
+            for name in rb.schema.names:
+                if ":" in name:
+                    comps.add(name.split(":")[0])
+            if "step" in rb.schema.names:
+                steps.update(v for v in rb.column("step").to_pylist() if v is not None)
+            if "time" in rb.schema.names:
+                col = rb.column("time")
+                vals = col.cast("int64").to_pylist() if str(col.type).startswith("duration") else col.to_pylist()
+                times.extend(v for v in vals if v is not None)
+    except RecordingError:
+        raise
+    except Exception as e:  # a chunk the reader returned but that does not read as a recording
+        raise _not_loading(p, e) from None
+    span = None
+    if times:
+        scale = 1e-9 if max(abs(t) for t in times) > 1e6 else 1.0
+        span = (min(times) * scale, max(times) * scale)
+    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
+            "frames": len(steps), "time_range_s": span}
+
+
+__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "Series", "RecordingError",
+           "read_recording", "inspect_recording"]

@@ -11,6 +11,7 @@ from jaxfusion import cli
 from jaxfusion.io.maps import load_map, save_map
 from jaxfusion.sim.scenarios import run_scenario
 from jaxfusion.sim.to_log import write_simlog
+from jaxfusion.viz.record import RecordingError, inspect_recording, read_recording
 
 SUBCOMMANDS = ["demo", "replay", "sweep", "calibrate", "experiment", "convert", "terrain", "inspect", "export"]
 
@@ -47,8 +48,20 @@ def test_replay_writes_a_map_a_summary_and_a_recording(replayed):
     assert entry["occupied_cells"] > 20 and entry["readings"]["hit"] > 0
     m = load_map(entry["map"])
     assert set(np.unique(m["costmap"])) <= {0, 254, 255}
-    info = cli.inspect_recording(entry["recording"])
+    info = inspect_recording(entry["recording"])
     assert "/map/fused" in info["entities"] and info["frames"] >= 2
+
+
+def test_inspect_prints_what_the_library_reads(replayed, capsys):
+    d, log, out, rc = replayed
+    rrd = out / f"{log.name}.rrd"
+    info = inspect_recording(rrd)
+    assert cli.main(["inspect", str(rrd), "--json"]) == cli.EXIT_OK
+    assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(info))
+    assert cli.main(["inspect", str(rrd)]) == cli.EXIT_OK
+    text = capsys.readouterr().out
+    assert f"{rrd}: loads; {len(info['entities'])} entities, {info['frames']} frames (step timeline)" in text
+    assert "  /map/fused: SegmentationImage" in text
 
 
 def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
@@ -170,6 +183,12 @@ def test_inspect_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
     assert cli.main(["inspect", str(bad)]) == cli.EXIT_INPUT
     assert "x.rrd: does not load" in capsys.readouterr().err
     assert cli.main(["inspect", str(tmp_path / "none.rrd")]) == cli.EXIT_INPUT
+    assert "none.rrd: no such recording" in capsys.readouterr().err
+    for read in (inspect_recording, read_recording):  # one reader, one error, for both
+        with pytest.raises(RecordingError, match=r"x\.rrd: does not load as a rerun recording"):
+            read(bad)
+        with pytest.raises(RecordingError, match=r"none\.rrd: no such recording"):
+            read(tmp_path / "none.rrd")
 
 
 def test_terrain_then_geotiff_export(shared_data, tmp_path):

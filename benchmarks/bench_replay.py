@@ -26,7 +26,7 @@ import time
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion.replay.driver import ObservationSource, _default_workers, replay
+from jaxfusion.replay.driver import ObservationSource, default_workers, replay
 from jaxfusion.replay.timeline import build_timeline
 
 from _common import last_line, machine, peak_rss_mib, table
@@ -121,7 +121,7 @@ def main(argv=None):
         args.logs, args.minutes = 8, 1.0
     log_s = args.minutes * 60.0 * args.logs
     rows, rtf = [], {}
-    workers = args.workers if args.workers is not None else _default_workers()
+    workers = args.workers if args.workers is not None else default_workers()
     for camera in ((False,) if args.sonar_only else (True, False)):
         dt = args.dt if camera else args.sonar_dt
         t = time.perf_counter()
@@ -157,7 +157,7 @@ def main(argv=None):
 def _head(src: ObservationSource, steps: int):
     import jax
 
-    return jax.tree_util.tree_map(lambda a: a[:steps], src._obs)
+    return jax.tree_util.tree_map(lambda a: a[:steps], src.observations)
 
 
 if __name__ == "__main__":

@@ -20,13 +20,10 @@ the message names the file and the place).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import pathlib
 import sys
 import time
-
-from jaxfusion.codes import FREE_COST, LETHAL
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INPUT = 0, 1, 2, 3
 
@@ -49,12 +46,6 @@ def _progress(label: str):
             sys.stderr.flush()
 
     return cb
-
-
-def _write_json(path: pathlib.Path, obj) -> None:
-    from jaxfusion.io.atomic import atomic_bytes as _atomic_bytes
-
-    _atomic_bytes(path, json.dumps(obj, indent=2, default=float).encode())
 
 
 def _params_from(args):
@@ -102,112 +93,29 @@ def cmd_demo(args) -> int:
     return EXIT_OK
 
 
-def _fixed_grid_for(src, params, margin: float):
-    """A fixed grid covering a source's poses plus ``margin`` metres."""
-    import numpy as np
-
-    import jaxfusion as jf
-
-    if hasattr(src, "_poses"):
-        xs, ys = src._poses.x, src._poses.y
-    else:
-        r = np.asarray(src._obs.robot)
-        xs, ys = r[:, 0], r[:, 1]
-    res = params.update.window.resolution
-    x0, y0 = float(np.min(xs)) - margin, float(np.min(ys)) - margin
-    w, h = float(np.max(xs)) - x0 + margin, float(np.max(ys)) - y0 + margin
-    return jf.grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
-
-
-def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[dict | None, str | None]:
-    """Map one log as ``jaxfusion replay`` does: its own fixed grid (unless ``--rolling``),
-    recording, map file and state folder.  Returns ``(summary entry, None)`` or
-    ``(None, error message)``; prints its result line."""
-    import numpy as np
-
-    import jaxfusion as jf
-    from jaxfusion.replay import driver as R
-    from jaxfusion.io.maps import save_map
-
-    try:
-        src = R.FileLogSource(path, dt=args.dt, chunk_s=args.chunk_s)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"FAILED {path}: {e}", file=sys.stderr)
-        return None, str(e)
-    p = params
-    grid = None
-    if not args.rolling:
-        grid = _fixed_grid_for(src, params, params.update.max_range + 0.5)
-        p = dataclasses.replace(params, rolling=False)
-    recorder = None
-    if args.record_every > 0 and grid is not None:
-        from jaxfusion.viz.record import MapRecorder
-
-        recorder = MapRecorder(out / f"{src.name}.rrd", grid)
-
-    def on_chunk(ci, states, m):
-        if recorder is None or ci % args.record_every:
-            return
-        import jax
-
-        st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
-        mm = jf.merged(p, st)
-        layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
-        recorder.set_time(ci, (ci + 1) * args.chunk_s)
-        recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
-        recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
-                              "gate_C": float(m[0, 0, :, 6].sum()), "gate_A": float(m[0, 0, :, 4].sum()),
-                              "gate_B": float(m[0, 0, :, 5].sum())})
-
-    try:
-        res = R.replay([src], p, dt=args.dt, chunk_s=args.chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
-                       resume=args.resume, on_chunk=on_chunk, progress=_progress(src.name), workers=1)
-    except (ValueError, KeyError, OSError) as e:
-        print(f"FAILED {path}: {e}", file=sys.stderr)
-        return None, str(e)
-    finally:
-        if recorder is not None:
-            recorder.close()
-    m = res.merged(p)
-    origin = np.asarray(res.states.grid.origin)[0, 0]
-    map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
-                        resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
-    sm = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
-    print(f"{src.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
-          f"{sm['gate_C']}; map {map_path}")
-    return dict(map=str(map_path), occupied_cells=int(np.asarray(m.occupied).sum()),
-                known_cells=int(np.asarray(m.known).sum()), readings=sm, points_cut=src.points_cut,
-                recording=str(out / f"{src.name}.rrd") if recorder is not None else None), None
+def _print_log_result(run) -> None:
+    """The line ``jaxfusion replay`` prints as each log finishes (from the thread that mapped it)."""
+    if not run.ok:
+        print(f"FAILED {run.path}: {run.error}", file=sys.stderr)
+        return
+    sm = run.readings
+    print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
+          f"{sm['gate_C']}; map {run.map}")
 
 
 def cmd_replay(args) -> int:
-    """Map every log on its own grid, ``--workers`` logs at a time in host threads (XLA runs
-    most of a step's per-cell loops on one thread, so a second log keeps a second core busy;
-    each log's map is the same as when it is mapped alone)."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from jaxfusion.replay import driver as R
+    """Map every log on its own grid, ``--workers`` logs at a time in host threads
+    (:func:`jaxfusion.replay.replay_logs_to_folder`)."""
+    from jaxfusion.replay.jobs import replay_logs_to_folder
 
     params = _params_from(args)
     paths = _sources(args.logs)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    workers = min(args.workers if args.workers is not None else R._default_workers(), len(paths))
-    if workers > 1:
-        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxfusion-cli-replay") as pool:
-            results = list(pool.map(lambda path: _replay_log(path, args, params, out), paths))
-    else:
-        results = [_replay_log(path, args, params, out) for path in paths]
-    summary = {"logs": {}, "failed": {}}
-    for path, (entry, error) in zip(paths, results):  # the summary lists the logs in the order given
-        if error is None:
-            summary["logs"][str(path)] = entry
-        else:
-            summary["failed"][str(path)] = error
-    _write_json(out / "replay_summary.json", summary)
-    n_failed = len(summary["failed"])
+    res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
+                                dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling,
+                                record_every=args.record_every, resume=args.resume, progress=_progress)
+    n_failed = len(res.failed)
     if n_failed:
-        print(f"{n_failed} of {len(paths)} logs failed; see {out / 'replay_summary.json'}", file=sys.stderr)
+        print(f"{n_failed} of {len(paths)} logs failed; see {res.summary_path}", file=sys.stderr)
     return EXIT_FAILED if n_failed else EXIT_OK
 
 
@@ -229,30 +137,21 @@ def _floats(s: str):
 
 
 def cmd_sweep(args) -> int:
-    import itertools
-
-    import numpy as np
-
-    from jaxfusion.replay import driver as R
+    from jaxfusion.replay.jobs import sweep_table
 
     params = _params_from(args)
-    combos = list(itertools.product(args.threshold, args.sigma_r))
-    ps = R.sweep_params(params, threshold=[c[0] for c in combos], model__sigma_r=[c[1] for c in combos])
-    res = R.replay(_sources(args.logs), ps, dt=args.dt, chunk_s=args.chunk_s, progress=_progress("sweep"))
-    for name, err in res.failed:
+    table = sweep_table(_sources(args.logs), params, dt=args.dt, chunk_s=args.chunk_s, progress=_progress("sweep"),
+                        threshold=args.threshold, model__sigma_r=args.sigma_r)
+    for name, err in table.failed:
         print(f"FAILED {name}: {err}", file=sys.stderr)
-    if not res.names:
+    if not table.names:
         return EXIT_FAILED
-    rows = []
-    for c, (thr, sig) in enumerate(combos):
-        occ = [int(np.asarray(res.merged(ps, i, c).occupied).sum()) for i in range(len(res.names))]
-        gate_c = int(res.step_metrics["gate_C"][:, c].sum())
-        rows.append(dict(threshold=thr, sigma_r=sig, occupied_cells=occ, gate_C=gate_c))
-        print(f"threshold {thr:5.2f}  sigma_r {sig:6.3f}  occupied {occ}  gate C {gate_c}")
+    for row in table.rows:
+        print(f"threshold {row['threshold']:5.2f}  sigma_r {row['sigma_r']:6.3f}  occupied {row['occupied_cells']}  "
+              f"gate C {row['gate_C']}")
     if args.out:
-        _write_json(pathlib.Path(args.out) / "sweep.json", {"logs": res.names, "rows": rows,
-                                                             "failed": dict(res.failed)})
-    return EXIT_FAILED if res.failed else EXIT_OK
+        table.save(args.out)
+    return EXIT_FAILED if table.failed else EXIT_OK
 
 
 def cmd_calibrate(args) -> int:
@@ -350,16 +249,14 @@ def cmd_inspect(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from jaxfusion.io import maps as E
+    from jaxfusion.io.maps import default_export_path, export_map, load_map
 
     try:
-        m = E.load_map(args.map)
+        m = load_map(args.map)
     except ValueError as e:
         raise InputError(str(e)) from None
-    out = args.output or str(pathlib.Path(args.map).with_suffix("")).removesuffix(".map")
-    fn = {"costmap": E.export_costmap, "occupancy-grid": E.export_occupancy_grid, "geotiff": E.export_geotiff}[args.format]
     try:
-        files = fn(m, out)
+        files = export_map(m, args.format, args.output or default_export_path(args.map))
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED

@@ -9,6 +9,8 @@
   ``origin: [x, y, yaw]`` of the lower-left pixel; pixel values 0 (occupied), 254 (free),
   205 (unknown), which ``map_server`` turns back into 100 / 0 / -1.
 * :func:`export_geotiff`: terrain elevation as GeoTIFF (via :mod:`jaxfusion.underwater.pipeline`).
+* :func:`export_map`: any of them by name (:data:`EXPORT_FORMATS`, as ``jaxfusion export
+  --format`` names them).
 
 Every file is written to a temporary name and moved into place.
 """
@@ -139,4 +141,28 @@ def export_geotiff(m: dict, out) -> list[pathlib.Path]:
     return [T.write_geotiff(out, result)]
 
 
-__all__ = ["save_map", "save_terrain", "load_map", "export_costmap", "export_occupancy_grid", "export_geotiff"]
+#: the exporters by the name ``jaxfusion export --format`` gives them
+EXPORT_FORMATS = {"costmap": export_costmap, "occupancy-grid": export_occupancy_grid, "geotiff": export_geotiff}
+
+
+def export_map(m: dict, format: str, out) -> list[pathlib.Path]:
+    """Export a map (as :func:`load_map` reads it) in one of :data:`EXPORT_FORMATS` to ``out``
+    (a path without extension); returns the files written.
+
+    Raises:
+        ValueError: for an unknown ``format``, or a map the format cannot hold (a geotiff of a
+            map without terrain).
+    """
+    if format not in EXPORT_FORMATS:
+        raise ValueError(f"format must be one of {list(EXPORT_FORMATS)}, got {format!r}")
+    return EXPORT_FORMATS[format](m, out)
+
+
+def default_export_path(map_path) -> str:
+    """Where ``jaxfusion export`` writes by default: beside the map, its name without
+    ``.npz`` and a ``.map`` before it (``run.map.npz`` -> ``run``)."""
+    return str(pathlib.Path(map_path).with_suffix("")).removesuffix(".map")
+
+
+__all__ = ["save_map", "save_terrain", "load_map", "export_costmap", "export_occupancy_grid", "export_geotiff",
+           "EXPORT_FORMATS", "export_map", "default_export_path"]

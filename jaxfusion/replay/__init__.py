@@ -4,11 +4,18 @@ settings mapped at once, in chunks that can resume.
 * :mod:`~jaxfusion.replay.timeline`: a log's readings and frames into fixed ``dt`` steps.
 * :mod:`~jaxfusion.replay.driver`: observation sources (a log directory, a simulated log),
   :func:`replay` and :func:`sweep_params`.
+* :mod:`~jaxfusion.replay.jobs`: what ``jaxfusion replay`` and ``jaxfusion sweep`` do: logs
+  mapped into an output folder (:func:`replay_logs_to_folder`), a sweep table
+  (:func:`sweep_table`).
 """
 
-from jaxfusion.replay.driver import (METRIC_NAMES, FileLogSource, ObservationSource, ReplayResult, replay,
-                                     simlog_source, sweep_params)
+from jaxfusion.replay.driver import (METRIC_NAMES, FileLogSource, ObservationSource, ReplayResult, default_workers,
+                                     grid_around, metrics_by_name, replay, simlog_source, sweep_params)
+from jaxfusion.replay.jobs import (FolderReplay, LogReplay, SweepTable, replay_logs_to_folder, replay_to_folder,
+                                   sweep_table)
 from jaxfusion.replay.timeline import TimelineInfo, build_timeline, observations_from_simlog
 
-__all__ = ["METRIC_NAMES", "FileLogSource", "ObservationSource", "ReplayResult", "replay", "simlog_source",
-           "sweep_params", "TimelineInfo", "build_timeline", "observations_from_simlog"]
+__all__ = ["METRIC_NAMES", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",
+           "metrics_by_name", "replay", "simlog_source", "sweep_params", "FolderReplay", "LogReplay", "SweepTable",
+           "replay_logs_to_folder", "replay_to_folder", "sweep_table", "TimelineInfo", "build_timeline",
+           "observations_from_simlog"]

@@ -34,7 +34,6 @@ import json
 import math
 import os
 import pathlib
-import tempfile
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Sequence
 
@@ -46,7 +45,8 @@ import numpy as np
 from jaxfusion.indoor import camera as cam
 from jaxfusion.core.beams import Beams
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
-from jaxfusion.core.grid import Grid
+from jaxfusion.core.grid import Grid, grid_2d
+from jaxfusion.io.atomic import atomic_path
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
 
@@ -63,6 +63,17 @@ class ObservationSource:
         self.max_points = int(self._obs.cloud.shape[1])
         self.first_pose = self._obs.robot[0]
 
+    @property
+    def observations(self) -> Observation:
+        """Every step of the log (host NumPy arrays, leading axis ``n_steps``); read-only."""
+        return self._obs
+
+    def fixed_grid(self, resolution: float, margin: float) -> Grid:
+        """The fixed 2D grid of a replay of this log: its robot positions plus ``margin``
+        metres on each side, at ``resolution`` metres (see :func:`grid_around`)."""
+        r = np.asarray(self._obs.robot)
+        return grid_around(r[:, 0], r[:, 1], resolution, margin)
+
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         """Steps ``[i * steps, (i + 1) * steps)``, padded with no-op steps past the end."""
         lo, hi = i * steps, min((i + 1) * steps, self.n_steps)
@@ -74,6 +85,28 @@ def simlog_source(log, *, dt: float = 0.1, **kw) -> ObservationSource:
     """A :class:`ObservationSource` for a simulated :class:`jaxfusion.sim.indoor.SimLog`."""
     obs, _ = observations_from_simlog(log, dt=dt, **kw)
     return ObservationSource(f"{log.name}-seed{log.seed}", obs)
+
+
+def grid_around(x, y, resolution: float, margin: float) -> Grid:
+    """A fixed 2D grid covering the points ``(x, y)`` (m) plus ``margin`` metres on every side,
+    at least 8 cells wide and high; its origin is the lower-left corner of that box.
+
+    Args:
+        x, y: ``(K,)`` positions (m), e.g. a log's robot poses.
+        resolution: cell size (m).
+        margin: metres added on each side (for the sensors' reach, e.g. ``max_range + 0.5``).
+
+    Raises:
+        ValueError: for no points, or a resolution that is not positive (from
+            :func:`jaxfusion.core.grid.grid_2d`).
+    """
+    x, y = np.asarray(x), np.asarray(y)
+    if x.size == 0 or y.size == 0:
+        raise ValueError(f"x and y must hold at least one point, got shapes {x.shape} and {y.shape}")
+    res = resolution
+    x0, y0 = float(np.min(x)) - margin, float(np.min(y)) - margin
+    w, h = float(np.max(x)) - x0 + margin, float(np.max(y)) - y0 + margin
+    return grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
 
 
 def _interp_pose(t_query, t, x, y, yaw):
@@ -119,6 +152,17 @@ class FileLogSource:
         biggest = int(np.max(np.diff(first.offsets))) if len(first) else 1
         self.max_points = max(1, min(int(max_points), biggest))
         self.points_cut = 0
+
+    @property
+    def poses(self):
+        """The log's robot poses (:class:`jaxfusion.io.log.Poses`: ``t, x, y, z, yaw``), as
+        read when the source was opened; read-only."""
+        return self._poses
+
+    def fixed_grid(self, resolution: float, margin: float) -> Grid:
+        """The fixed 2D grid of a replay of this log: its robot poses plus ``margin`` metres on
+        each side, at ``resolution`` metres (see :func:`grid_around`)."""
+        return grid_around(self._poses.x, self._poses.y, resolution, margin)
 
     def _sensor_poses(self, t, sensor_id):
         p = self._poses
@@ -330,6 +374,16 @@ METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "g
                 "observed_cells")
 
 
+def metrics_by_name(m) -> dict[str, np.ndarray]:
+    """``{name: m[..., i]}`` for an array of per-step metrics whose last axis follows
+    :data:`METRIC_NAMES` (what an ``on_chunk`` callback of :func:`replay` receives, ``(N, C,
+    steps, len(METRIC_NAMES))`` int32); the same dict as :attr:`ReplayResult.step_metrics`."""
+    m = np.asarray(m)
+    if m.ndim == 0 or m.shape[-1] != len(METRIC_NAMES):
+        raise ValueError(f"m must have a last axis of {len(METRIC_NAMES)} metrics {METRIC_NAMES}, got shape {m.shape}")
+    return {name: m[..., i] for i, name in enumerate(METRIC_NAMES)}
+
+
 # states (N, C, ...), observations (N, T, ...): ``vmap`` over configurations (axis 1), the
 # logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
 # window choice stays a real conditional); built once at import so that every replay reuses
@@ -349,8 +403,10 @@ def _runner(params: FusionParams, stacked: bool):
     return _RUN_SWEEP if stacked else _RUN_SINGLE
 
 
-def _default_workers() -> int:
-    """Host threads for :func:`replay`: the usable cores on the CPU backend, else 1."""
+def default_workers() -> int:
+    """Host threads for :func:`replay` (and logs mapped at once by
+    :func:`jaxfusion.replay.jobs.replay_logs_to_folder`): the cores this process may use on
+    the CPU backend, else 1."""
     if jax.default_backend() != "cpu":
         return 1
     try:
@@ -359,17 +415,16 @@ def _default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _save_npz(path: pathlib.Path, **arrays) -> None:
+    """``np.savez`` to ``path`` atomically (:mod:`jaxfusion.io.atomic`)."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
 def _save_state(path: pathlib.Path, states, chunk: int, key: str) -> None:
     leaves = jax.tree_util.tree_leaves(states)
-    tmp = tempfile.NamedTemporaryFile(dir=path.parent, prefix=".replay_state.", suffix=".npz", delete=False)
-    try:
-        with tmp:
-            np.savez(tmp, **{f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)},
-                     meta=np.asarray(json.dumps({"chunk": chunk, "key": key})))
-        os.replace(tmp.name, path)
-    except BaseException:
-        pathlib.Path(tmp.name).unlink(missing_ok=True)
-        raise
+    _save_npz(path, **{f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)},
+              meta=np.asarray(json.dumps({"chunk": chunk, "key": key})))
 
 
 def _load_state(path: pathlib.Path, like, key: str):
@@ -402,7 +457,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         shard: shard the log axis over the devices (default: when there are several and they
             divide ``N``).
         on_chunk: ``callback(chunk_index, states, metrics)`` after each chunk (host side, e.g.
-            for rerun recordings).
+            for rerun recordings); ``metrics`` is the chunk's ``(N, C, steps,
+            len(METRIC_NAMES))`` int32 array, :func:`metrics_by_name` names its columns.
         progress: ``callback(done, total)`` for progress bars.
         workers: host threads that each step a contiguous group of the logs (a positive int;
             default: on the CPU backend, the cores this process may use, at most ``N``; else
@@ -477,7 +533,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     if sharded:
         workers = 1
     elif workers is None:
-        workers = _default_workers()
+        workers = default_workers()
     G = max(1, min(int(workers), N))
     cuts = [round(g * N / G) for g in range(G + 1)]
     groups = [(cuts[g], cuts[g + 1]) for g in range(G)]
@@ -520,9 +576,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                 states = joined()
             if state_file is not None:
                 _save_state(state_file, states, ci + 1, key)
-                tmp = state_file.parent / ".replay_metrics.tmp.npz"
-                np.savez(tmp, m=np.concatenate(metrics, axis=2))
-                os.replace(tmp, state_file.parent / "replay_metrics.npz")
+                _save_npz(state_file.parent / "replay_metrics.npz", m=np.concatenate(metrics, axis=2))
             if on_chunk is not None:
                 on_chunk(ci, states, m)
             if progress is not None:
@@ -532,10 +586,10 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             pool.shutdown(wait=True)
     states = joined()
     allm = np.concatenate(metrics, axis=2) if metrics else np.zeros((N, C, 0, len(METRIC_NAMES)), np.int32)
-    step_metrics = {name: allm[..., i] for i, name in enumerate(METRIC_NAMES)}
+    step_metrics = metrics_by_name(allm)
     return ReplayResult(names=[s.name for s in srcs], states=states, step_metrics=step_metrics, failed=failed,
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "pad_observation", "sweep_params",
-           "ReplayResult", "replay", "METRIC_NAMES"]
+__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "sweep_params",
+           "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]

@@ -76,16 +76,18 @@ def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed
 
 def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path, monkeypatch):
     import threading
+
+    from jaxfusion.replay import jobs
     d, log, out, rc = replayed
     other = tmp_path / "s1.jflog"
     write_simlog(run_scenario("scenario1", 1, duration=2.0), other)
-    one_log, threads = cli._replay_log, {}
+    one_log, threads = jobs.replay_to_folder, {}
 
-    def recording_thread(path, *a):
+    def recording_thread(path, *a, **kw):
         threads.setdefault(workers, set()).add(threading.current_thread().name)
-        return one_log(path, *a)
+        return one_log(path, *a, **kw)
 
-    monkeypatch.setattr(cli, "_replay_log", recording_thread)
+    monkeypatch.setattr(jobs, "replay_to_folder", recording_thread)
     runs = {}
     for workers in ("1", "2"):
         o = tmp_path / f"w{workers}"
@@ -93,7 +95,7 @@ def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp
                          "--workers", workers]) == cli.EXIT_OK
         runs[workers] = json.loads((o / "replay_summary.json").read_text())["logs"]
     assert threads["1"] == {threading.main_thread().name}
-    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-cli-replay") for t in threads["2"])
+    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-replay-log") for t in threads["2"])
     assert list(runs["2"]) == [str(log), str(other)]  # the order given, whichever log finished first
     for path in (log, other):
         one, two = runs["1"][str(path)], runs["2"][str(path)]

@@ -10,6 +10,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from jaxfusion.io import log as L
+from jaxfusion.io.atomic import TMP_PREFIX
 
 
 def _write_demo(path, *, row_group_rows=4, **kw):
@@ -393,6 +394,7 @@ def test_writer_that_raises_midway_leaves_no_partial_file(tmp_path):
             w.add_sensor("s", "sonar", x=0.0, y=0.0)
             w.write_ranges(np.arange(10.0), "s", 1.0, min_range=0.1, max_range=2.0, fov=0.3)
             assert any(path.iterdir())  # row groups are already on disk, under temporary names
+            assert all(f.name.startswith(TMP_PREFIX) for f in path.iterdir())  # io/atomic's, beside the log's
             raise RuntimeError("boom")
     assert not path.exists()
 

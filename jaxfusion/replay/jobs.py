@@ -1,0 +1,298 @@
+"""Replay jobs as ``jaxfusion replay`` and ``jaxfusion sweep`` run them, as library calls.
+
+* :func:`replay_to_folder`: one log on its own fixed grid (its robot poses plus the sensors'
+  reach; or a rolling window), written to an output folder: the map ``<name>.map.npz``
+  (:func:`jaxfusion.io.maps.save_map`), a rerun recording ``<name>.rrd`` of the map every few
+  chunks (:class:`jaxfusion.viz.record.MapRecorder`) and the resumable state ``<name>.state/``.
+* :func:`replay_logs_to_folder`: several logs, each as :func:`replay_to_folder` maps it,
+  ``workers`` of them at once in host threads, and ``replay_summary.json``.  Each log keeps its
+  own grid, so logs are not batched together (:func:`jaxfusion.replay.replay` batches logs
+  that share one grid); a log's map is the same whichever thread maps it and whatever else
+  runs beside it.
+* :func:`sweep_table`: logs replayed under every combination of swept parameter values (one
+  vmapped :func:`jaxfusion.replay.replay`), one row per combination.
+
+A log that cannot be opened or replayed does not stop the others: its :class:`LogReplay`
+holds the error (which names the file) and the summary lists it under ``failed``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import pathlib
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from jaxfusion.codes import FREE_COST, LETHAL
+from jaxfusion.indoor.fusion import FusionParams, merged
+from jaxfusion.io.atomic import atomic_bytes
+from jaxfusion.replay.driver import FileLogSource, default_workers, metrics_by_name, replay, sweep_params
+
+#: the summary :func:`replay_logs_to_folder` writes in its output folder
+SUMMARY_FILE = "replay_summary.json"
+#: the table :meth:`SweepTable.save` writes in its folder
+SWEEP_FILE = "sweep.json"
+
+Progress = Callable[[str], Callable[[int, int], None]]
+
+
+def _write_json(path: pathlib.Path, obj) -> pathlib.Path:
+    return atomic_bytes(path, json.dumps(obj, indent=2, default=float).encode())
+
+
+@dataclasses.dataclass(frozen=True)
+class LogReplay:
+    """What :func:`replay_to_folder` did with one log.
+
+    Attributes:
+        path: the log directory as given.
+        name: the log's name (its directory name); the output files are named after it.
+        error: why the log could not be mapped (names the file), or None.
+        map: the map file written (None when failed).
+        recording: the rerun recording written, or None (no recording asked for, a rolling
+            map, or failed).
+        occupied_cells, known_cells: cells of the merged map that are occupied / observed.
+        readings: the summed per-step metrics of the run (:data:`jaxfusion.replay.METRIC_NAMES`
+            but ``observed_cells``), ints.
+        points_cut: camera points cut after down-sampling (:attr:`FileLogSource.points_cut`).
+    """
+
+    path: pathlib.Path
+    name: str
+    error: str | None = None
+    map: pathlib.Path | None = None
+    recording: pathlib.Path | None = None
+    occupied_cells: int = 0
+    known_cells: int = 0
+    readings: dict = dataclasses.field(default_factory=dict)
+    points_cut: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def summary_entry(self) -> dict:
+        """The log's entry under ``logs`` in ``replay_summary.json``."""
+        return dict(map=str(self.map), occupied_cells=self.occupied_cells, known_cells=self.known_cells,
+                    readings=dict(self.readings), points_cut=self.points_cut,
+                    recording=str(self.recording) if self.recording is not None else None)
+
+
+def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s: float = 30.0,
+                     rolling: bool = False, record_every: int = 1, resume: bool = False,
+                     progress: Progress | None = None) -> LogReplay:
+    """Map one jaxfusion log into the folder ``out`` (see the module docs).
+
+    Args:
+        log: a jaxfusion log directory.
+        params: the fusion settings (one configuration).
+        out: the output folder (exists already, as :func:`replay_logs_to_folder` makes it).
+        dt, chunk_s: step length and seconds of log per chunk (s), as :func:`replay`.
+        rolling: map in ``params``' rolling window instead of a fixed grid around the poses
+            (``params.update.max_range + 0.5`` m of margin); no recording then.
+        record_every: log the merged map to ``<name>.rrd`` every this many chunks (0: none).
+        resume: continue from the state saved in ``<name>.state/`` by an interrupted run.
+        progress: ``progress(name)`` returns the ``callback(done, total)`` of this log's
+            chunks, called once the log is open.
+
+    Returns:
+        A :class:`LogReplay`; a log that cannot be opened or replayed gives one with
+        ``error`` set (``ValueError``, ``KeyError`` and ``OSError`` are caught).
+    """
+    path, out = pathlib.Path(log), pathlib.Path(out)
+    try:
+        src = FileLogSource(path, dt=dt, chunk_s=chunk_s)
+    except (ValueError, KeyError, OSError) as e:
+        return LogReplay(path=path, name=path.name, error=str(e))
+    p = params
+    grid = None
+    if not rolling:
+        grid = src.fixed_grid(params.update.window.resolution, params.update.max_range + 0.5)
+        p = dataclasses.replace(params, rolling=False)
+    recorder = None
+    if record_every > 0 and grid is not None:
+        from jaxfusion.viz.record import MapRecorder
+
+        recorder = MapRecorder(out / f"{src.name}.rrd", grid)
+
+    def on_chunk(ci, states, m):
+        if recorder is None or ci % record_every:
+            return
+        import jax
+
+        st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
+        mm = merged(p, st)
+        layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
+        recorder.set_time(ci, (ci + 1) * chunk_s)
+        recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
+        gate = {k: v[0, 0] for k, v in metrics_by_name(m).items()}
+        recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
+                              "gate_C": float(gate["gate_C"].sum()), "gate_A": float(gate["gate_A"].sum()),
+                              "gate_B": float(gate["gate_B"].sum())})
+
+    try:
+        res = replay([src], p, dt=dt, chunk_s=chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
+                     resume=resume, on_chunk=on_chunk, progress=None if progress is None else progress(src.name),
+                     workers=1)
+    except (ValueError, KeyError, OSError) as e:
+        return LogReplay(path=path, name=src.name, error=str(e))
+    finally:
+        if recorder is not None:
+            recorder.close()
+    from jaxfusion.io.maps import save_map
+
+    m = res.merged(p)
+    origin = np.asarray(res.states.grid.origin)[0, 0]
+    map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
+                        resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
+    readings = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
+    return LogReplay(path=path, name=src.name, map=map_path,
+                     recording=out / f"{src.name}.rrd" if recorder is not None else None,
+                     occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
+                     readings=readings, points_cut=src.points_cut)
+
+
+@dataclasses.dataclass(frozen=True)
+class FolderReplay:
+    """What :func:`replay_logs_to_folder` returns.
+
+    Attributes:
+        runs: one :class:`LogReplay` per log, in the order given.
+        summary: the contents of ``replay_summary.json``: ``{"logs": {path: entry},
+            "failed": {path: error}}``, logs in the order given.
+        summary_path: where the summary was written.
+    """
+
+    runs: list
+    summary: dict
+    summary_path: pathlib.Path
+
+    @property
+    def failed(self) -> list:
+        """The runs that failed."""
+        return [r for r in self.runs if not r.ok]
+
+
+def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers: int | None = None,
+                          on_done: Callable[[LogReplay], None] | None = None, dt: float = 0.1,
+                          chunk_s: float = 30.0, rolling: bool = False, record_every: int = 1,
+                          resume: bool = False, progress: Progress | None = None) -> FolderReplay:
+    """Map every log into ``out`` as :func:`replay_to_folder` does, ``workers`` logs at once,
+    each in its own host thread, then write ``out/replay_summary.json``.
+
+    XLA runs most of a step's per-cell loops on one thread, so a second log keeps a second
+    core busy; each log's map is the same as when it is mapped alone.
+
+    Args:
+        logs: jaxfusion log directories.
+        params, dt, chunk_s, rolling, record_every, resume, progress: as
+            :func:`replay_to_folder`.
+        out: the output folder (created).
+        workers: logs mapped at once (a positive int; default :func:`default_workers`, at most
+            the number of logs); with 1 every log is mapped in the calling thread.
+        on_done: ``callback(LogReplay)`` as each log finishes, in the thread that mapped it
+            (e.g. to print a line per log).
+
+    Returns:
+        A :class:`FolderReplay`.
+
+    Raises:
+        ValueError: for ``workers`` that is not a positive int.
+    """
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    paths = [pathlib.Path(p) for p in logs]
+    out = pathlib.Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n = min(workers if workers is not None else default_workers(), len(paths))
+
+    def one(path):
+        run = replay_to_folder(path, params, out, dt=dt, chunk_s=chunk_s, rolling=rolling,
+                               record_every=record_every, resume=resume, progress=progress)
+        if on_done is not None:
+            on_done(run)
+        return run
+
+    if n > 1:
+        with ThreadPoolExecutor(max_workers=n, thread_name_prefix="jaxfusion-replay-log") as pool:
+            runs = list(pool.map(one, paths))
+    else:
+        runs = [one(path) for path in paths]
+    summary = {"logs": {}, "failed": {}}
+    for path, run in zip(paths, runs):  # the summary lists the logs in the order given
+        if run.ok:
+            summary["logs"][str(path)] = run.summary_entry()
+        else:
+            summary["failed"][str(path)] = run.error
+    summary_path = _write_json(out / SUMMARY_FILE, summary)
+    return FolderReplay(runs=runs, summary=summary, summary_path=summary_path)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepTable:
+    """What :func:`sweep_table` returns.
+
+    Attributes:
+        names: the logs that ran, in order.
+        rows: one dict per combination, in :func:`itertools.product` order of the swept
+            values: each swept value under its field name (the last part of its path, e.g.
+            ``sigma_r`` for ``model__sigma_r``), ``occupied_cells`` (a list, one count per
+            log) and ``gate_C`` (beams of gate case C, all logs together).  Empty when no log
+            ran.
+        failed: ``[(source, error message)]`` as :attr:`ReplayResult.failed`.
+    """
+
+    names: list
+    rows: list
+    failed: list
+
+    def to_json(self) -> dict:
+        """``{"logs": names, "rows": rows, "failed": {source: error}}``."""
+        return {"logs": self.names, "rows": self.rows, "failed": dict(self.failed)}
+
+    def save(self, folder) -> pathlib.Path:
+        """Write :meth:`to_json` to ``folder/sweep.json`` atomically; returns the path."""
+        return _write_json(pathlib.Path(folder) / SWEEP_FILE, self.to_json())
+
+
+def sweep_table(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s: float = 30.0,
+                progress: Callable[[int, int], None] | None = None, **values) -> SweepTable:
+    """Replay ``sources`` under every combination of the swept values at once (one vmapped
+    :func:`replay` over the :func:`sweep_params` configurations) and tabulate the maps.
+
+    Args:
+        sources, dt, chunk_s, progress: as :func:`replay`.
+        params: the base configuration.
+        **values: lists of values by field path, as :func:`sweep_params` takes them
+            (``threshold=[0.6, 0.7]``, ``model__sigma_r=[0.03, 0.04]``); every combination is
+            run, the first keyword varying slowest.
+
+    Returns:
+        A :class:`SweepTable`.
+
+    Raises:
+        ValueError: for two swept paths ending in the same field name, or what
+            :func:`sweep_params` refuses.
+    """
+    labels = [key.split("__")[-1] for key in values]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"swept fields must end in different names, got {list(values)}")
+    combos = list(itertools.product(*values.values()))
+    ps = sweep_params(params, **{key: [c[k] for c in combos] for k, key in enumerate(values)})
+    res = replay(sources, ps, dt=dt, chunk_s=chunk_s, progress=progress)
+    rows = []
+    if res.names:
+        for c, combo in enumerate(combos):
+            occ = [int(np.asarray(res.merged(ps, i, c).occupied).sum()) for i in range(len(res.names))]
+            gate_c = int(res.step_metrics["gate_C"][:, c].sum())
+            rows.append({**dict(zip(labels, combo)), "occupied_cells": occ, "gate_C": gate_c})
+    return SweepTable(names=list(res.names), rows=rows, failed=list(res.failed))
+
+
+__all__ = ["SUMMARY_FILE", "SWEEP_FILE", "LogReplay", "replay_to_folder", "FolderReplay", "replay_logs_to_folder",
+           "SweepTable", "sweep_table"]

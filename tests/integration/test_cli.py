@@ -171,6 +171,17 @@ def test_export_costmap_and_geotiff_refusal(tmp_path, capsys):
     assert "geotiff export needs a terrain map" in capsys.readouterr().err
 
 
+def test_export_is_the_librarys_export_map(tmp_path):
+    from jaxfusion.io.maps import EXPORT_FORMATS, default_export_path, export_map
+
+    assert default_export_path(tmp_path / "run.jflog.map.npz") == str(tmp_path / "run.jflog")
+    assert list(EXPORT_FORMATS) == ["costmap", "occupancy-grid", "geotiff"]  # as --format lists them
+    m = load_map(save_map(tmp_path / "m.map.npz", costmap=np.zeros((2, 2), np.uint8), origin=(0, 0), resolution=0.1))
+    assert export_map(m, "costmap", tmp_path / "c") == [tmp_path / "c.npy", tmp_path / "c.json"]
+    with pytest.raises(ValueError, match=r"format must be one of \['costmap', 'occupancy-grid', 'geotiff'\]"):
+        export_map(m, "png", tmp_path / "c")
+
+
 def test_export_of_a_missing_or_broken_map_is_an_input_error(tmp_path, capsys):
     assert cli.main(["export", str(tmp_path / "x.npz"), "--format", "costmap"]) == cli.EXIT_INPUT
     bad = tmp_path / "bad.npz"

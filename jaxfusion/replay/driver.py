@@ -415,6 +415,14 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def _check_workers(workers) -> None:
+    """``ValueError`` unless ``workers`` is None or a positive int (the ``workers=`` of
+    :func:`replay` and of :func:`jaxfusion.replay.jobs.replay_logs_to_folder`)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
+                                or workers < 1):
+        raise ValueError(f"workers must be a positive int, got {workers!r}")
+
+
 def _save_npz(path: pathlib.Path, **arrays) -> None:
     """``np.savez`` to ``path`` atomically (:mod:`jaxfusion.io.atomic`)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -473,9 +481,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     Raises:
         ValueError: for ``workers`` that is not a positive int.
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
-                                or workers < 1):
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    _check_workers(workers)
     failed, srcs = [], []
     for s in sources:
         try:

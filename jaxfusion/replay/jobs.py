@@ -30,7 +30,8 @@ import numpy as np
 from jaxfusion.codes import FREE_COST, LETHAL
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes
-from jaxfusion.replay.driver import FileLogSource, default_workers, metrics_by_name, replay, sweep_params
+from jaxfusion.replay.driver import (FileLogSource, _check_workers, default_workers, metrics_by_name, replay,
+                                     sweep_params)
 
 #: the summary :func:`replay_logs_to_folder` writes in its output folder
 SUMMARY_FILE = "replay_summary.json"
@@ -203,9 +204,7 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
     Raises:
         ValueError: for ``workers`` that is not a positive int.
     """
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, (int, np.integer))
-                                or workers < 1):
-        raise ValueError(f"workers must be a positive int, got {workers!r}")
+    _check_workers(workers)
     paths = [pathlib.Path(p) for p in logs]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -11,6 +11,7 @@ from jaxfusion import cli
 from jaxfusion.io.maps import load_map, save_map
 from jaxfusion.sim.scenarios import run_scenario
 from jaxfusion.sim.to_log import write_simlog
+from jaxfusion.viz.record import RecordingError, inspect_recording, read_recording
 
 SUBCOMMANDS = ["demo", "replay", "sweep", "calibrate", "experiment", "convert", "terrain", "inspect", "export"]
 
@@ -47,8 +48,20 @@ def test_replay_writes_a_map_a_summary_and_a_recording(replayed):
     assert entry["occupied_cells"] > 20 and entry["readings"]["hit"] > 0
     m = load_map(entry["map"])
     assert set(np.unique(m["costmap"])) <= {0, 254, 255}
-    info = cli.inspect_recording(entry["recording"])
+    info = inspect_recording(entry["recording"])
     assert "/map/fused" in info["entities"] and info["frames"] >= 2
+
+
+def test_inspect_prints_what_the_library_reads(replayed, capsys):
+    d, log, out, rc = replayed
+    rrd = out / f"{log.name}.rrd"
+    info = inspect_recording(rrd)
+    assert cli.main(["inspect", str(rrd), "--json"]) == cli.EXIT_OK
+    assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(info))
+    assert cli.main(["inspect", str(rrd)]) == cli.EXIT_OK
+    text = capsys.readouterr().out
+    assert f"{rrd}: loads; {len(info['entities'])} entities, {info['frames']} frames (step timeline)" in text
+    assert "  /map/fused: SegmentationImage" in text
 
 
 def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
@@ -63,16 +76,18 @@ def test_replay_with_a_missing_log_among_good_ones_exits_1_and_names_it(replayed
 
 def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp_path, monkeypatch):
     import threading
+
+    from jaxfusion.replay import jobs
     d, log, out, rc = replayed
     other = tmp_path / "s1.jflog"
     write_simlog(run_scenario("scenario1", 1, duration=2.0), other)
-    one_log, threads = cli._replay_log, {}
+    one_log, threads = jobs.replay_to_folder, {}
 
-    def recording_thread(path, *a):
+    def recording_thread(path, *a, **kw):
         threads.setdefault(workers, set()).add(threading.current_thread().name)
-        return one_log(path, *a)
+        return one_log(path, *a, **kw)
 
-    monkeypatch.setattr(cli, "_replay_log", recording_thread)
+    monkeypatch.setattr(jobs, "replay_to_folder", recording_thread)
     runs = {}
     for workers in ("1", "2"):
         o = tmp_path / f"w{workers}"
@@ -80,7 +95,7 @@ def test_replay_maps_logs_in_threads_as_it_maps_them_one_at_a_time(replayed, tmp
                          "--workers", workers]) == cli.EXIT_OK
         runs[workers] = json.loads((o / "replay_summary.json").read_text())["logs"]
     assert threads["1"] == {threading.main_thread().name}
-    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-cli-replay") for t in threads["2"])
+    assert len(threads["2"]) == 2 and all(t.startswith("jaxfusion-replay-log") for t in threads["2"])
     assert list(runs["2"]) == [str(log), str(other)]  # the order given, whichever log finished first
     for path in (log, other):
         one, two = runs["1"][str(path)], runs["2"][str(path)]
@@ -156,6 +171,17 @@ def test_export_costmap_and_geotiff_refusal(tmp_path, capsys):
     assert "geotiff export needs a terrain map" in capsys.readouterr().err
 
 
+def test_export_is_the_librarys_export_map(tmp_path):
+    from jaxfusion.io.maps import EXPORT_FORMATS, default_export_path, export_map
+
+    assert default_export_path(tmp_path / "run.jflog.map.npz") == str(tmp_path / "run.jflog")
+    assert list(EXPORT_FORMATS) == ["costmap", "occupancy-grid", "geotiff"]  # as --format lists them
+    m = load_map(save_map(tmp_path / "m.map.npz", costmap=np.zeros((2, 2), np.uint8), origin=(0, 0), resolution=0.1))
+    assert export_map(m, "costmap", tmp_path / "c") == [tmp_path / "c.npy", tmp_path / "c.json"]
+    with pytest.raises(ValueError, match=r"format must be one of \['costmap', 'occupancy-grid', 'geotiff'\]"):
+        export_map(m, "png", tmp_path / "c")
+
+
 def test_export_of_a_missing_or_broken_map_is_an_input_error(tmp_path, capsys):
     assert cli.main(["export", str(tmp_path / "x.npz"), "--format", "costmap"]) == cli.EXIT_INPUT
     bad = tmp_path / "bad.npz"
@@ -170,6 +196,12 @@ def test_inspect_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
     assert cli.main(["inspect", str(bad)]) == cli.EXIT_INPUT
     assert "x.rrd: does not load" in capsys.readouterr().err
     assert cli.main(["inspect", str(tmp_path / "none.rrd")]) == cli.EXIT_INPUT
+    assert "none.rrd: no such recording" in capsys.readouterr().err
+    for read in (inspect_recording, read_recording):  # one reader, one error, for both
+        with pytest.raises(RecordingError, match=r"x\.rrd: does not load as a rerun recording"):
+            read(bad)
+        with pytest.raises(RecordingError, match=r"none\.rrd: no such recording"):
+            read(tmp_path / "none.rrd")
 
 
 def test_terrain_then_geotiff_export(shared_data, tmp_path):

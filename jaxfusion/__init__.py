@@ -30,8 +30,9 @@ from jaxfusion.indoor import (FusionParams, FusionState, MergedMap, Nav2RangePar
                               make_observation, merge, merged, merged_jit, nav2_range_costmap, neighbour_filter, run,
                               step, step_jit, step_many, voxel_layer_params)
 from jaxfusion.io import LogWriter, export_costmap, export_geotiff, export_occupancy_grid, load_map, open_log, save_map
+# ``replay`` itself stays in jaxfusion.replay: bound here, the function would shadow the subpackage
 from jaxfusion.replay import (FileLogSource, ObservationSource, ReplayResult, build_timeline,
-                              observations_from_simlog, replay, simlog_source, sweep_params)
+                              observations_from_simlog, simlog_source, sweep_params)
 from jaxfusion.underwater import (MechanicalScan, Sonar3DConfig, TerrainResult, default_lee_model,
                                   humminbird_terrain, integrate_batched_3d, integrate_batches_3d,
                                   integrate_sequential_3d, make_sonar_config, nmea_terrain, occupied_points,
@@ -58,7 +59,7 @@ __all__ = [
     # io
     "LogWriter", "export_costmap", "export_geotiff", "export_occupancy_grid", "load_map", "open_log", "save_map",
     # replay
-    "FileLogSource", "ObservationSource", "ReplayResult", "build_timeline", "observations_from_simlog", "replay",
+    "FileLogSource", "ObservationSource", "ReplayResult", "build_timeline", "observations_from_simlog",
     "simlog_source", "sweep_params",
     # underwater
     "MechanicalScan", "Sonar3DConfig", "TerrainResult", "default_lee_model", "humminbird_terrain",

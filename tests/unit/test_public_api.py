@@ -103,3 +103,13 @@ def test_every_dotted_name_in_the_readme_resolves_to_a_public_path():
             bad.append(f"{name}: {e}")
     private = [n for n in names if any(p.startswith("_") for p in n.split(".")[1:])]
     assert bad == [] and private == [], (bad, private)
+
+
+@pytest.mark.parametrize("name", ["core", "indoor", "underwater", "replay", "eval", "io", "viz", "sim", "codes"])
+def test_no_top_level_name_shadows_a_subpackage(name):
+    import importlib
+
+    import jaxfusion
+
+    mod = importlib.import_module(f"jaxfusion.{name}")
+    assert getattr(jaxfusion, name) is mod, f"jaxfusion.{name} is {getattr(jaxfusion, name)!r}, not the subpackage"

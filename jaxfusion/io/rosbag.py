@@ -32,7 +32,7 @@ Sensor ids are topic names.  Frames: a Range sensor's beam axis is the ``x`` axi
 frame.  Images use the optical convention (``z`` forward, ``x`` right, ``y`` down), as
 ``sensor_msgs/Image`` specifies: the mounting pose stored for a depth camera is that of the
 camera body frame (x forward, y left, z up) with the same origin, so
-:func:`jaxfusion.indoor.camera.depth_to_points` applies unchanged.  A point cloud whose ``frame_id``
+:func:`jaxfusion.indoor.preprocess.depth_to_points` applies unchanged.  A point cloud whose ``frame_id``
 contains ``"optical"`` (REP 103) is rotated into the body convention the same way; any roll of
 a cloud's frame is then applied to its points, so a cloud's mounting pose has ``roll = 0``.
 
@@ -58,6 +58,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxfusion.frames import OPTICAL_FROM_BODY, invert_transform, quat_to_matrix, rotation_x, yaw_pitch_roll
 from jaxfusion.io.log import SENSOR_TYPES, LogError, LogWriter
 
 #: message types :func:`convert` reads, and what it makes of them
@@ -73,10 +74,6 @@ SUPPORTED_TYPES = {
 }
 _TABLE_OF = {"range": "ranges", "cloud": "clouds", "image": "depth_images",
              "odometry": "poses", "gps": "gps"}
-
-# optical (z forward, x right, y down) from body (x forward, y left, z up): p_opt = _M @ p_body
-_M = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-
 
 class BagError(ValueError):
     """A bag that cannot be opened or read.  ``file`` is its path; ``topic`` and
@@ -155,37 +152,7 @@ class ConversionReport:
 
 
 # ----------------------------------------------------------------------------------------------
-# geometry helpers (NumPy, float64)
-
-
-def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """``(3, 3)`` rotation matrix of a quaternion (normalised first; ValueError if zero)."""
-    q = np.array([x, y, z, w], np.float64)
-    n = float(np.linalg.norm(q))
-    if not (math.isfinite(n) and n > 1e-12):
-        raise ValueError(f"invalid quaternion {tuple(q)}")
-    x, y, z, w = q / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def yaw_pitch_roll(r: np.ndarray) -> tuple[float, float, float]:
-    """``(yaw, pitch, roll)`` (rad) with ``r = Rz(yaw) @ Ry(pitch) @ Rx(roll)``."""
-    pitch = -math.asin(max(-1.0, min(1.0, float(r[2, 0]))))
-    yaw = math.atan2(float(r[1, 0]), float(r[0, 0]))
-    roll = math.atan2(float(r[2, 1]), float(r[2, 2]))
-    if abs(abs(r[2, 0]) - 1.0) < 1e-9:  # gimbal lock: put everything into yaw
-        roll = 0.0
-        yaw = math.atan2(-float(r[0, 1]), float(r[1, 1]))
-    return yaw, pitch, roll
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+# transforms (the rotation maths is :mod:`jaxfusion.frames`)
 
 
 def _transform(msg_tf) -> np.ndarray:
@@ -196,13 +163,6 @@ def _transform(msg_tf) -> np.ndarray:
     if not np.all(np.isfinite(t)):
         raise ValueError("non-finite translation")
     return t
-
-
-def _inv(t: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = t[:3, :3].T
-    out[:3, 3] = -t[:3, :3].T @ t[:3, 3]
-    return out
 
 
 def _frame(name: str) -> str:
@@ -237,7 +197,7 @@ class _TfTree:
         common = next((f for f in cb if f in ca), None)
         if common is None:
             return None
-        return _inv(ma[ca.index(common)]) @ mb[cb.index(common)]
+        return invert_transform(ma[ca.index(common)]) @ mb[cb.index(common)]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -655,12 +615,12 @@ class _Converter:
                 raise ValueError(msg)
             rot = tmat[:3, :3]
             optical = kind == "image" or (kind == "cloud" and "optical" in frame)
-            fix = _M.T if optical else np.eye(3)  # points: frame -> body convention
+            fix = OPTICAL_FROM_BODY.T if optical else np.eye(3)  # points: frame -> body convention
             if optical:
-                rot = rot @ _M
+                rot = rot @ OPTICAL_FROM_BODY
             yaw, pitch, roll = yaw_pitch_roll(rot)
             if kind == "cloud":  # bake the roll into the points
-                fix = _rx(roll) @ fix
+                fix = rotation_x(roll) @ fix
                 roll = 0.0
             x, y, z = (float(v) for v in tmat[:3, 3])
         self.w.add_sensor(topic, sensor_type, x=x, y=y, z=z, yaw=yaw, pitch=pitch, roll=roll)
@@ -730,4 +690,4 @@ class _Converter:
 
 
 __all__ = ["SUPPORTED_TYPES", "BagError", "FailedMessage", "ConversionReport", "convert",
-           "pointcloud2_xyz", "depth_image_metres", "quat_to_matrix", "yaw_pitch_roll"]
+           "pointcloud2_xyz", "depth_image_metres"]

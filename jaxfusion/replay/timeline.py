@@ -21,7 +21,7 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfusion.indoor import camera as cam
+from jaxfusion.frames import as_pose_matrix
 from jaxfusion.core.beams import Beams
 from jaxfusion.indoor.fusion import Observation
 
@@ -169,7 +169,7 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
         if P.shape[1] > N:
             points_cut = int(M[cidx, N:].sum())
         poses = np.asarray(cam_pose, np.float64)
-        mats = np.stack([np.asarray(cam.as_pose_matrix(p)) for p in poses]) if poses.shape[1:] != (4, 4) else poses
+        mats = np.stack([np.asarray(as_pose_matrix(p)) for p in poses]) if poses.shape[1:] != (4, 4) else poses
         cpose = np.tile(np.eye(4, dtype=np.float32), (T, 1, 1))
         cpose[cstep] = mats[cidx]
         has = np.zeros(T, bool)

@@ -52,7 +52,7 @@ Robot
     constant ``pose_noise_tau``); the sensors always sense from the true poses.
 
 Frames and units: map frame x, y (m), yaw counter-clockwise from +x (rad); robot frame x
-forward, y left; camera frame x forward, y left, z up (as :mod:`jaxfusion.indoor.camera`), camera
+forward, y left; camera frame x forward, y left, z up (as :mod:`jaxfusion.frames`), camera
 poses ``(x, y, z, yaw, pitch)`` with ``R = Rz(yaw) @ Ry(pitch)`` (positive pitch looks down);
 times in seconds from the start of the run.
 """
@@ -64,7 +64,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from jaxfusion import _validate as V
 from jaxfusion.core.beams import Beams, make_beams
+from jaxfusion.frames import compose_mount, rotation_matrix
 
 OPAQUE = 0
 TRANSPARENT = 1
@@ -88,16 +90,6 @@ def _finite_array(name, value, shape):
     if not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite")
     return a
-
-
-def _positive(name, value):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number, got {value!r}") from None
-    if not math.isfinite(v) or v <= 0:
-        raise ValueError(f"{name} must be > 0, got {value!r}")
-    return v
 
 
 def _non_negative(name, value):
@@ -209,7 +201,7 @@ def wall(name: str, vertices, *, height: float = 2.0, closed: bool = False,
          max_incidence: float | None = None) -> WorldObject:
     """An opaque wall (a polyline of zero thickness) from the floor to ``height`` (m)."""
     return make_object(name, vertices, closed=closed, material=OPAQUE, z_min=0.0,
-                       z_max=_positive("height", height), max_incidence=max_incidence)
+                       z_max=V.positive("height", height), max_incidence=max_incidence)
 
 
 def pane(name: str, a, b, *, z_min: float = 0.0, z_max: float = 1.0,
@@ -452,7 +444,7 @@ def ultrasound_array(mounts=None, *, z: float = 0.3, fov: float = math.radians(3
         raise ValueError("mounts must hold at least one sensor")
     f = _angle("fov", fov, 0.0, math.pi)
     lo = _non_negative("min_range", min_range)
-    hi = _positive("max_range", max_range)
+    hi = V.positive("max_range", max_range)
     if hi <= lo:
         raise ValueError(f"max_range must be > min_range, got {max_range!r} <= {min_range!r}")
     if specular not in SPECULAR_MODES:
@@ -464,7 +456,7 @@ def ultrasound_array(mounts=None, *, z: float = 0.3, fov: float = math.radians(3
     if not math.isfinite(zz):
         raise ValueError(f"z must be finite, got {z!r}")
     return UltrasoundArray(mounts=m, z=zz, fov=f, min_range=lo, max_range=hi,
-                           rate=_positive("rate", rate),
+                           rate=V.positive("rate", rate),
                            range_noise=_non_negative("range_noise", range_noise),
                            n_rays=_positive_int("n_rays", n_rays), specular=specular)
 
@@ -481,10 +473,9 @@ def sensor_poses(robot_poses, mounts):
     """
     p = np.asarray(robot_poses, np.float64)
     m = np.broadcast_to(np.asarray(mounts, np.float64), p.shape)
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-    x = p[:, 0] + c * m[:, 0] - s * m[:, 1]
-    y = p[:, 1] + s * m[:, 0] + c * m[:, 1]
-    return np.stack([x, y, _wrap(p[:, 2] + m[:, 2])], axis=-1)
+    out = compose_mount(p, m)
+    out[:, 2] = _wrap(out[:, 2])
+    return out
 
 
 def ultrasound_ranges(world: World, us: UltrasoundArray, poses, rng=None):
@@ -627,22 +618,16 @@ def depth_camera(mounts=None, *, hfov: float = math.radians(58.0), vfov: float =
     if m.shape[0] == 0:
         raise ValueError("mounts must hold at least one camera")
     lo = _non_negative("min_range", min_range)
-    hi = _positive("max_range", max_range)
+    hi = V.positive("max_range", max_range)
     if hi <= lo:
         raise ValueError(f"max_range must be > min_range, got {max_range!r} <= {min_range!r}")
     return DepthCamera(mounts=m, hfov=_angle("hfov", hfov, 0.0, math.pi),
                        vfov=_angle("vfov", vfov, 0.0, math.pi),
                        width=_positive_int("width", width), height=_positive_int("height", height),
                        stride=_positive_int("stride", stride), min_range=lo, max_range=hi,
-                       noise=_non_negative("noise", noise), rate=_positive("rate", rate),
+                       noise=_non_negative("noise", noise), rate=V.positive("rate", rate),
                        frame_every=_positive_int("frame_every", frame_every),
                        blinded=bool(blinded), see_floor=bool(see_floor))
-
-
-def _rotation(yaw, pitch):
-    """``Rz(yaw) @ Ry(pitch)`` as :func:`jaxfusion.indoor.camera.pose_matrix` with roll 0."""
-    cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
-    return np.array([[cy * cp, -sy, cy * sp], [sy * cp, cy, sy * sp], [-sp, 0.0, cp]])
 
 
 def camera_poses(robot_poses, mount):
@@ -674,7 +659,7 @@ def render_frame(world: World, cam: DepthCamera, pose, rng=None):
     if cam.blinded:
         return np.zeros((n, 3), np.float32), np.zeros(n, bool)
     x, y, z, yaw, pitch = (float(v) for v in pose)
-    dm = rays @ _rotation(yaw, pitch).T  # map-frame directions per unit depth
+    dm = rays @ rotation_matrix(yaw, pitch).T  # map-frame directions per unit depth
     o = np.broadcast_to(np.array([x, y]), (n, 2))
     t, _ = cast_rays(world, o, dm[:, :2], z0=np.full(n, z), dz=dm[:, 2], include_transparent=False)
     if cam.see_floor:
@@ -764,8 +749,8 @@ def make_route(waypoints, *, speed: float = 0.3, turn_rate: float = 0.6, dwell: 
     if np.any(np.hypot(*np.diff(w, axis=0).T) <= 0):
         raise ValueError("waypoints must not repeat consecutively")
     sy = None if start_yaw is None else float(start_yaw)
-    return Route(waypoints=w, speed=_positive("speed", speed),
-                 turn_rate=_positive("turn_rate", turn_rate), dwell=_non_negative("dwell", dwell),
+    return Route(waypoints=w, speed=V.positive("speed", speed),
+                 turn_rate=V.positive("turn_rate", turn_rate), dwell=_non_negative("dwell", dwell),
                  start_yaw=sy)
 
 
@@ -815,7 +800,7 @@ class SimLog:
             z up), zero where ``cam_mask`` is False.
         cam_mask: ``(F, N)`` bool, True for a return.
         cam_pose, cam_pose_true: ``(F, 5)`` float32 camera ``(x, y, z, yaw, pitch)``
-            (m, m, m, rad, rad), as :func:`jaxfusion.indoor.camera.as_pose_matrix` takes them.
+            (m, m, m, rad, rad), as :func:`jaxfusion.frames.as_pose_matrix` takes them.
     """
 
     name: str
@@ -892,12 +877,12 @@ def simulate(world: World, route: Route, ultrasound: UltrasoundArray, camera: De
         raise ValueError(f"camera must be a DepthCamera or None, got {type(camera).__name__}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    dur = route.duration if duration is None else _positive("duration", duration)
+    dur = route.duration if duration is None else V.positive("duration", duration)
     pn = _finite_array("pose_noise", pose_noise, (2,))
     if np.any(pn < 0):
         raise ValueError(f"pose_noise must be >= 0, got {tuple(pn)}")
-    tau = _positive("pose_noise_tau", pose_noise_tau)
-    prate = _positive("pose_rate", pose_rate)
+    tau = V.positive("pose_noise_tau", pose_noise_tau)
+    prate = V.positive("pose_rate", pose_rate)
     r_pose, r_us, r_cam = (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
 
     noisy = bool(np.any(pn > 0))

@@ -10,6 +10,7 @@ from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from jaxfusion import frames as F
 from jaxfusion.io import log as L
 from jaxfusion.io import rosbag as RB
 
@@ -350,8 +351,8 @@ def test_decoders():
     img.encoding = "rgb8"
     with pytest.raises(ValueError, match=r"unsupported depth encoding 'rgb8'"):
         RB.depth_image_metres(img)
-    r = RB.quat_to_matrix(*OPTICAL_Q)
-    np.testing.assert_allclose(RB.yaw_pitch_roll(r @ RB._M), (0.0, 0.0, 0.0), atol=1e-12)
+    r = F.quat_to_matrix(*OPTICAL_Q)
+    np.testing.assert_allclose(F.yaw_pitch_roll(r @ F.OPTICAL_FROM_BODY), (0.0, 0.0, 0.0), atol=1e-12)
 
 
 def test_out_of_order_stamps_are_sorted_and_invalid_readings_are_named(tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxfusion import Beams
-from jaxfusion.indoor.camera import pose_matrix
+from jaxfusion.frames import pose_matrix
 from jaxfusion.sim import indoor as I
 from jaxfusion.sim import scenarios as S
 

@@ -189,75 +189,65 @@ def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: B
             raise ValueError(f"beams.fov {fmax} exceeds the window's max_fov {2 * config.window.max_half_angle}")
 
 
-from jaxfusion.codes import GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE  # noqa: E402
+def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                   logodds: Float[Array, "H W"], layer: Bool[Array, "H W"] | None = None, gate=None,
+                   chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
+    """The batched update as one pass: rasterise, evaluate the model, (gate,) slice-scatter.
 
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.core.raster2d.prepare`)
+    and sorted by how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in
+    the smallest static window of ``config.windows`` that holds its farthest beam (one loop per
+    window over its chunks, which are contiguous once sorted), evaluates the cells and adds them
+    into a run buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo
+    is not evaluated over a long window.  The sum does not depend on the order, so sorting
+    changes nothing but speed.
 
-def gate_cases(marking, clearing, camera_occupied, marks) -> Int[Array, " B"]:
-    """Seed 000's plausibility gate (Fig. 4), per beam, from its cells.
-
-    * A: a camera-occupied cell inside the marking area (both sensors saw the object);
-    * B: otherwise, a camera-occupied cell inside the clearing area (the ultrasound echo should
-      have come from the object in front of it, so it is implausible);
-    * C: neither: the echo comes from something the camera missed; only then does the beam mark.
-
-    Beams that do not mark (no echo, ignored) get ``GATE_NONE``.  Arrays are ``(B, ...)``.
-    """
-    ax = tuple(range(1, marking.ndim))
-    a = jnp.any(marking & camera_occupied, axis=ax)
-    b = jnp.any(clearing & camera_occupied, axis=ax)
-    case = jnp.where(a, GATE_A, jnp.where(b, GATE_B, GATE_C))
-    return jnp.where(marks, case, GATE_NONE).astype(jnp.int32)
-
-
-def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
-                 logodds: Float[Array, "H W"], camera_occupied: Bool[Array, "H W"] | None = None,
-                 chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
-    """The batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
-
-    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.prepare`) and sorted by
-    how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in the smallest
-    static window of ``config.windows`` that holds its farthest beam (one loop per window over
-    its chunks, which are contiguous once sorted), evaluates the cells and adds them into a run
-    buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo is not
-    evaluated over a long window.  The sum does not depend on the order, so sorting changes
-    nothing but speed.
-    With ``camera_occupied`` the fusion gate decides per beam whether its marking cells count
-    (case C only); clearing cells always count.
+    Args:
+        layer: optional ``(H, W)`` bool layer that ``gate`` reads on each beam's cells.
+        gate: optional per-beam rule ``gate(marking, clearing, layer_cells, marks) -> (tag,
+            veto)`` over a chunk of ``C`` beams: ``marking``, ``clearing`` and ``layer_cells``
+            are ``(C, n_u, n_v)`` bool (``layer_cells`` None without a layer), ``marks`` is
+            ``(C,)`` bool (the beam has an echo to mark); it returns a ``(C,)`` int32 tag and a
+            ``(C,)`` bool ``veto`` (those beams' marking cells do not count) or None.  The
+            fusion gate of Forouher et al. is :func:`jaxfusion.indoor.gate.fused_update`.
 
     Returns:
-        ``(new_logodds, kind, gate)``: the clamped map, each beam's reading kind and its gate
-        case (``GATE_C`` for every marking beam when there is no camera layer), both in the
+        ``(new_logodds, kind, tag)``: the clamped map, each beam's reading kind and its tag
+        from ``gate`` (without a gate, 1 for a beam that marks and 0 otherwise), both in the
         beams' original order.
     """
     one = lambda a: a[None]  # noqa: E731
     grids = Grid(origin=grid.origin[None], resolution=grid.resolution, shape=grid.shape)
-    L, kind, gate = fused_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
-                                      None if camera_occupied is None else camera_occupied[None], chunk=chunk)
-    return L[0], kind[0], gate[0]
+    L, kind, tag = batched_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
+                                       None if layer is None else layer[None], gate, chunk=chunk)
+    return L[0], kind[0], tag[0]
 
 
-def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
-                      logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
-                      chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
-    """:func:`fused_update` of ``N`` maps at once, one batch of ``B`` beams each.
+def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
+                        logodds: Float[Array, "N H W"], layer: Bool[Array, "N H W"] | None = None, gate=None,
+                        chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
+    """:func:`batched_update` of ``N`` maps at once, one batch of ``B`` beams each.
 
     Args:
         grids: the maps' grids: one static shape and resolution, ``(N, 2)`` origins (m).
         beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
-        logodds: ``(N, H, W)`` maps; camera_occupied: ``(N, H, W)`` camera layers or None.
+        logodds: ``(N, H, W)`` maps; layer: ``(N, H, W)`` layers for ``gate``, or None.
+        gate: the per-beam rule of :func:`batched_update`, or None.
 
     All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop of
     its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is
     rasterised in its own map's frame and added into its map's rows of one stacked run buffer.
     A map's beams keep their relative order (a stable sort) and a cell's geometry is
     bit-identical in every window of a set, so every map gets the sums it would get alone, the
-    gate cases and reading kinds exactly and the log-odds to float rounding (XLA may contract a
+    tags and reading kinds exactly and the log-odds to float rounding (XLA may contract a
     window's per-cell arithmetic into fused multiply-adds differently from another's: 1 ulp in a
     few cells, measured).
 
     Returns:
-        ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
+        ``(new_logodds, kind, tag)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
     """
+    if layer is not None and gate is None:
+        raise ValueError("a layer needs a gate that reads it: pass gate=")
     windows = config.windows
     big = windows[-1]
     N, B = beams.range.shape
@@ -279,8 +269,8 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
     # sort the beams' scalars by reach and prepare them in that order (gathering the prepared
-    # per-column arrays instead cost 4.6 ms a step at 64 maps); the chunks' padding repeats the
-    # farthest beam with ``real`` False, which zeroes its increments and its gate case
+    # per-column arrays instead was slower); the chunks' padding repeats the farthest beam with
+    # ``real`` False, which zeroes its increments and its tag
     marks, clears, clear_limit = beam_limits(kind, R, flat.max_range, band)
     reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
     order = jnp.argsort(reach, stable=True) if len(windows) > 1 else jnp.arange(n)
@@ -300,9 +290,9 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
           chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
     reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
     l_prior = logit(config.prior)
-    cam_buf = None
-    if camera_occupied is not None:
-        cam_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(camera_occupied).reshape(N * rows_n, width)
+    layer_buf = None
+    if layer is not None:
+        layer_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(layer).reshape(N * rows_n, width)
 
     def cells_of(window, k, ppo, conf, real, row0):
         pp, off = ppo
@@ -313,12 +303,13 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
         p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
         delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
         marks = pp.marks & real
-        if cam_buf is None:
-            case = jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32)
+        if gate is None:
+            case = marks.astype(jnp.int32)
         else:
-            cam = gather_runs(cam_buf, window, row, ras.start)
-            case = gate_cases(marking, clearing, cam, marks)
-            delta = jnp.where(marking & (case != GATE_C)[:, None, None], 0.0, delta)
+            cells_on = None if layer_buf is None else gather_runs(layer_buf, window, row, ras.start)
+            case, veto = gate(marking, clearing, cells_on, marks)
+            if veto is not None:
+                delta = jnp.where(marking & veto[:, None, None], 0.0, delta)
         delta = jnp.where(real[:, None, None], delta, 0.0)
         return row, ras.start, delta, case
 
@@ -326,10 +317,10 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     # window are one contiguous range: one loop per window (its static shape), no switch.
     # Inside a loop the chunk's cells are computed under a conditional whose two branches are
     # the same: its boundary keeps the chunk's inputs materialised (inlined, XLA fuses their
-    # dynamic-slices into the per-cell loop, 7x slower) and the run buffer stays outside it
-    # (XLA copies a conditional's large operands: 1.65 ms a chunk at 64 maps, measured).  A
-    # switch between windows instead had to pad every branch's cells to the largest window,
-    # and a pad fused into the per-cell loop ran at 15 ns a cell against 1.7 (measured).
+    # dynamic-slices into the per-cell loop, several times slower) and the run buffer stays
+    # outside it (XLA copies a conditional's large operands).  A switch between windows
+    # instead had to pad every branch's cells to the largest window, and a pad fused into the
+    # per-cell loop made it several times slower per cell.
     chunk_reach = jnp.max(xs[0][0].reach, axis=1)
     which = jnp.minimum(jnp.searchsorted(reaches, chunk_reach, side="left"), len(windows) - 1)
     ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(windows) - 1)] + [jnp.int32(n_chunks)]
@@ -355,8 +346,7 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     buf, cases = carry
     # the fold under a conditional (whose two branches are the same): its output is then
     # materialised once; fused into each consumer instead (the caller's ``new != old`` as well
-    # as the new map), XLA re-read the run buffer and its transposed half for each, 2.2 ms a
-    # step apiece at 64 maps (profile)
+    # as the new map), XLA re-read the run buffer and its transposed half for each (profile)
     def fold(buf, logodds):
         acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
         return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
@@ -371,7 +361,7 @@ def _integrate(config, grid, model, beams, logodds, sequential: bool):
     if sequential:
         upd = beam_updates(config, grid, model, beams)
         return apply_sequential(config, grid, logodds, upd), count_kinds(upd.kind)
-    out, kind, _ = fused_update(config, grid, model, beams, logodds)
+    out, kind, _ = batched_update(config, grid, model, beams, logodds)
     return out, count_kinds(kind)
 
 
@@ -411,7 +401,6 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
     return jnp.full(grid.shape, logit(V.probability("prior", prior)), jnp.float32)
 
 
-__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
-           "gated_delta", "gate_cases", "fused_update", "fused_update_many", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
-           "GATE_NAMES", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
-           "empty_logodds"]
+__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates", "gated_delta",
+           "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
+           "integrate_sequential", "empty_logodds"]

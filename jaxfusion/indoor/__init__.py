@@ -3,20 +3,19 @@ Obstacle Detection and Robot Navigation".
 
 * :mod:`~jaxfusion.indoor.camera`: the depth camera's Fig. 6 pre-processing (temporal
   down-sampling, voxel grid, statistical outlier removal) and its voxel layer.
+* :mod:`~jaxfusion.indoor.gate`: the A/B/C plausibility gate inside the one-pass ultrasound
+  update, and the 4-neighbour filter.
 * :mod:`~jaxfusion.indoor.fusion`: one fusion step (move the rolling window, the camera layer,
-  the gated ultrasound update), the 4-neighbour filter and the merge, and ``run`` over time.
+  the gated ultrasound update), the merge, and ``run`` over time.
 * :mod:`~jaxfusion.indoor.nav2`: Nav2's RangeSensorLayer, reproduced cell for cell.
-
-The A/B/C gate itself (:func:`gate_cases`, :func:`fused_update`) is a core update rule and
-lives in :mod:`jaxfusion.core.update`; it is re-exported here.
 """
 
-from jaxfusion.core.update import fused_update, gate_cases
 from jaxfusion.indoor.camera import (VoxelLayerParams, camera_layer, depth_to_points, init_voxels, keep_frame,
                                      statistical_outlier_removal, voxel_downsample, voxel_layer_params)
 from jaxfusion.indoor.fusion import (FusionParams, FusionState, MergedMap, Observation, StepInfo, beams_from_mounts,
-                                     fusion_params, init_state, make_observation, merge, merged, merged_jit,
-                                     neighbour_filter, run, step, step_jit, step_many)
+                                     fusion_params, init_state, make_observation, merge, merged, merged_jit, run, step,
+                                     step_jit, step_many)
+from jaxfusion.indoor.gate import fused_update, gate_cases, neighbour_filter
 from jaxfusion.indoor.nav2 import Nav2RangeParams, nav2_range_costmap
 
 __all__ = ["fused_update", "gate_cases", "VoxelLayerParams", "camera_layer", "depth_to_points", "init_voxels",

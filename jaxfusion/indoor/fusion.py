@@ -27,20 +27,10 @@ from jaxfusion import _validate as V
 from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds
 from jaxfusion.core.grid import Grid, grid_2d, recentre_on
 from jaxfusion.core.models import ForouherGaussian, SensorModel
-from jaxfusion.core.update import (GATE_A, GATE_B, GATE_C, GATE_NONE, UpdateConfig, expit, fused_update, fused_update_many,
-                      logit, make_config)
+from jaxfusion.core.update import UpdateConfig, expit, logit, make_config
+from jaxfusion.indoor.gate import fused_update, fused_update_many, neighbour_filter
 
-from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
-
-
-def neighbour_filter(prob: Float[Array, "H W"], threshold) -> Bool[Array, "H W"]:
-    """Seed 000's 4-neighbour filter: a cell is occupied if its probability exceeds
-    ``threshold`` and so does at least one of its 4-connected neighbours (binary output).
-    Cells past the grid's edge count as not exceeding."""
-    above = prob > threshold
-    pad = jnp.pad(above, 1, constant_values=False)
-    nb = pad[:-2, 1:-1] | pad[2:, 1:-1] | pad[1:-1, :-2] | pad[1:-1, 2:]
-    return above & nb
+from jaxfusion.codes import FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NONE, LETHAL, NO_INFORMATION
 
 
 class MergedMap(eqx.Module):
@@ -316,7 +306,7 @@ def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[Fu
 def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
     """:func:`step` of ``N`` runs at once (leaves of ``states`` and ``obs`` with a leading
     ``N`` axis): the per-run stages under ``vmap``, the ultrasound update of all runs' beams as
-    one batch (:func:`jaxfusion.core.update.fused_update_many`).  Each run's result equals
+    one batch (:func:`jaxfusion.indoor.gate.fused_update_many`).  Each run's result equals
     :func:`step` on it alone (gate cases exactly, log-odds to float rounding); this is what
     :func:`jaxfusion.replay` scans over time."""
     states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
@@ -350,6 +340,6 @@ def run(params: FusionParams, state: FusionState, observations: Observation) -> 
 step_jit = eqx.filter_jit(step)
 merged_jit = eqx.filter_jit(merged)
 
-__all__ = ["neighbour_filter", "MergedMap", "merge", "FusionParams", "fusion_params", "FusionState",
+__all__ = ["MergedMap", "merge", "FusionParams", "fusion_params", "FusionState",
            "init_state", "Observation", "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit", "merged_jit",
            "LETHAL", "FREE_COST", "NO_INFORMATION", "GATE_A", "GATE_B", "GATE_C", "GATE_NONE"]

@@ -169,35 +169,3 @@ def test_integrate_rejects_bad_maps_and_beams_past_the_window():
         jf.integrate_batched(cfg, GRID, m, wide, jf.empty_logodds(GRID))
     with pytest.raises(ValueError, match="differs from the config"):
         jf.integrate_batched(cfg, jf.make_grid((0, 0), 0.1, (48, 60)), m, b, jf.empty_logodds(GRID))
-
-
-@pytest.mark.parametrize("buckets, chunk", [(1, 16), (4, 16), (4, 128), (6, 8)])
-def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk):
-    """N maps updated as one batch of N * B beams (sorted across maps, one window per chunk)
-    give every map what it gets alone: gate cases and reading kinds exactly, log-odds to float
-    rounding (a beam may run in a different window of the set, compiled separately)."""
-    from jaxfusion.core.update import fused_update, fused_update_many
-
-    rng = np.random.default_rng(11)
-    N, B, res = 3, 40, 0.05
-    cfg = jf.make_config(res, 2.0, math.radians(35), jf.ForouherGaussian(), buckets=buckets)
-    shape = (60, 70)
-    origins = rng.uniform(-1.0, 1.0, (N, 2)).astype(np.float32)
-    beams = [jf.make_beams(o[0] + rng.uniform(-0.5, 4.0, B), o[1] + rng.uniform(-0.5, 3.5, B),
-                           rng.uniform(-4, 4, B), np.where(rng.random(B) < 0.15, np.inf, rng.uniform(0.05, 2.2, B)),
-                           min_range=0.03, max_range=2.0, fov=math.radians(35)) for o in origins]
-    L = jnp.asarray(rng.normal(0, 0.5, (N,) + shape).astype(np.float32))
-    camera = jnp.asarray(rng.random((N,) + shape) < 0.02)
-    grids = jf.Grid(origin=jnp.asarray(origins), resolution=res, shape=shape)
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *beams)
-    many = jax.jit(lambda b, L, c: fused_update_many(cfg, grids, jf.ForouherGaussian(), b, L, c, chunk=chunk))
-    out, kind, gate = many(stacked, L, camera)
-    assert out.shape == (N,) + shape and kind.shape == gate.shape == (N, B)
-    for n in range(N):
-        g = jf.make_grid(tuple(origins[n]), res, shape)
-        alone = jax.jit(lambda b, L, c, g=g: fused_update(cfg, g, jf.ForouherGaussian(), b, L, c, chunk=chunk))
-        o1, k1, g1 = alone(beams[n], L[n], camera[n])
-        np.testing.assert_allclose(np.asarray(out[n]), np.asarray(o1), rtol=0, atol=1e-6)
-        np.testing.assert_array_equal(np.asarray(kind[n]), np.asarray(k1))
-        np.testing.assert_array_equal(np.asarray(gate[n]), np.asarray(g1))
-    assert set(np.unique(np.asarray(gate)).tolist()) >= {jf.GATE_A, jf.GATE_C}

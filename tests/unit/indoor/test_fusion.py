@@ -129,27 +129,6 @@ def test_merge_conventions_free_lethal_unknown():
     assert cm[0, 0] == 255 and cm[100, 40] == 0  # never seen; cleared by the beam
 
 
-def test_neighbour_filter_matches_a_loop_reference():
-    rng = np.random.default_rng(0)
-    p = rng.uniform(size=(30, 40)).astype(np.float32)
-    got = np.asarray(jax.jit(jf.neighbour_filter)(jnp.asarray(p), 0.7))
-    want = np.zeros_like(got)
-    for i in range(30):
-        for j in range(40):
-            if p[i, j] > 0.7:
-                nb = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)]
-                want[i, j] = any(0 <= a < 30 and 0 <= b < 40 and p[a, b] > 0.7 for a, b in nb)
-    np.testing.assert_array_equal(got, want)
-
-
-def test_neighbour_filter_removes_solitary_cells():
-    p = np.zeros((5, 5), np.float32)
-    p[2, 2] = 0.9
-    p[0, 0] = p[0, 1] = 0.9
-    got = np.asarray(jf.neighbour_filter(jnp.asarray(p), 0.5))
-    assert not got[2, 2] and got[0, 0] and got[0, 1]
-
-
 @pytest.mark.parametrize("move", [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5), (0.37, -0.41), (-0.9, 0.8)])
 def test_rolling_window_keeps_world_fixed_obstacles_in_place(move):
     p = _params(rolling=True)

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion.indoor import camera as cam
+from jaxfusion.indoor import preprocess as cam
 
 from _common import last_line, machine, peak_rss_mib, table, timed
 
@@ -51,7 +51,7 @@ def main(argv=None):
 
     @jax.jit
     def preprocess(depth):
-        pts, mask = cam._depth_to_points_kernel(depth, FX, FY, CX, CY, 1)
+        pts, mask = cam.depth_to_points_kernel(depth, FX, FY, CX, CY, 1)
         return cam.voxel_downsample_kernel(pts, mask, jnp.full(3, 1 / 0.03, jnp.float32), MAX_POINTS)
 
     comp_pre, pre_s, _ = timed(preprocess, jnp.asarray(depth), repeats=3 if args.quick else 7)

@@ -45,7 +45,7 @@ import numpy as np
 
 import jaxfusion as jf
 from jaxfusion.io.atomic import atomic_bytes
-from jaxfusion.indoor import camera as _camera
+from jaxfusion.indoor import voxel_layer as _camera
 from jaxfusion.eval import metrics as M
 from jaxfusion.replay.timeline import observations_from_simlog
 from jaxfusion.viz.png import cone_polygon, write_map_png

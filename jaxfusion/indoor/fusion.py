@@ -22,15 +22,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
-from jaxfusion.indoor import camera as cam
+from jaxfusion.indoor import voxel_layer as cam
 from jaxfusion import _validate as V
 from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds
 from jaxfusion.core.grid import Grid, grid_2d, recentre_on
 from jaxfusion.core.models import ForouherGaussian, SensorModel
 from jaxfusion.core.update import UpdateConfig, expit, logit, make_config
+from jaxfusion.frames import as_pose_matrix, compose_mount
 from jaxfusion.indoor.gate import fused_update, fused_update_many, neighbour_filter
 
-from jaxfusion.codes import FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NONE, LETHAL, NO_INFORMATION
+from jaxfusion.codes import FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NONE, LETHAL, NO_INFORMATION, VOXEL_UNKNOWN
 
 
 class MergedMap(eqx.Module):
@@ -61,8 +62,8 @@ def merge(camera_layer: UInt8[Array, "H W"], us_logodds: Float[Array, "H W"],
     """Merge the binary camera layer (0 / 254 / 255) with the ultrasound layer."""
     p = expit(us_logodds)
     us_occ = neighbour_filter(p, threshold) & us_observed
-    cam_occ = camera_layer == cam.OCCUPIED
-    cam_known = camera_layer != cam.UNKNOWN
+    cam_occ = camera_layer == LETHAL
+    cam_known = camera_layer != NO_INFORMATION
     occ = cam_occ | us_occ
     known = cam_known | us_observed
     costmap = jnp.where(occ, LETHAL, jnp.where(known, FREE_COST, NO_INFORMATION)).astype(jnp.uint8)
@@ -130,7 +131,7 @@ class FusionState(eqx.Module):
         grid: the (rolling) 2D grid, 6 m x 6 m at 0.03 m by default.
         us_logodds: ``(H, W)`` float32 ultrasound layer.
         us_observed: ``(H, W)`` bool, cells the ultrasound layer has changed.
-        voxels: ``(z_voxels, H, W)`` uint8 voxel layer (see :mod:`jaxfusion.indoor.camera`).
+        voxels: ``(z_voxels, H, W)`` uint8 voxel layer (see :mod:`jaxfusion.indoor.voxel_layer`).
     """
 
     grid: Grid
@@ -208,7 +209,7 @@ def make_observation(robot, beams: Beams, cloud=None, cloud_mask=None, camera_po
         cp = np.asarray(camera_pose, np.float64)
         if not np.all(np.isfinite(cp)):
             raise ValueError(f"camera_pose must be finite, got {cp.tolist()}")
-        pose = np.asarray(cam.as_pose_matrix(cp), np.float32)
+        pose = np.asarray(as_pose_matrix(cp), np.float32)
         if max_points:
             n = int(max_points)
             if len(pts) >= n:
@@ -233,11 +234,9 @@ def beams_from_mounts(robot, mounts, ranges, *, min_range, max_range, fov, confi
     m = np.asarray(V.array("mounts", mounts, ndim=2), np.float64)
     if m.shape[1] != 3:
         raise ValueError(f"mounts must have shape (S, 3), got {m.shape}")
-    c, s = np.cos(r[2]), np.sin(r[2])
-    x = r[0] + c * m[:, 0] - s * m[:, 1]
-    y = r[1] + s * m[:, 0] + c * m[:, 1]
+    p = compose_mount(r, m)
     from jaxfusion.core.beams import make_beams
-    return make_beams(x, y, r[2] + m[:, 2], ranges, min_range=min_range, max_range=max_range, fov=fov,
+    return make_beams(p[:, 0], p[:, 1], p[:, 2], ranges, min_range=min_range, max_range=max_range, fov=fov,
                       confidence=confidence)
 
 
@@ -265,7 +264,7 @@ def _move(params: FusionParams, state: FusionState, robot) -> FusionState:
     _, seen = recentre_on(grid, state.us_observed, robot[:2], False)
     vox = state.voxels
     if params.use_camera:  # without a camera the voxel layer stays empty: no need to move it
-        _, vox = recentre_on(grid, vox, robot[:2], jnp.uint8(cam.VOXEL_UNKNOWN))
+        _, vox = recentre_on(grid, vox, robot[:2], jnp.uint8(VOXEL_UNKNOWN))
     return FusionState(grid=new_grid, us_logodds=L, us_observed=seen, voxels=vox)
 
 
@@ -287,7 +286,7 @@ def _see(params: FusionParams, state: FusionState, obs: Observation):
     beams = obs.beams
     if not params.use_ultrasound:
         beams = eqx.tree_at(lambda b: b.range, beams, jnp.full_like(beams.range, jnp.nan))
-    cam_occ = (layer == cam.OCCUPIED) if (params.gate and layer is not None) else None
+    cam_occ = (layer == LETHAL) if (params.gate and layer is not None) else None
     return vox, ccounts, cam_occ, beams
 
 
@@ -323,7 +322,7 @@ def merged(params: FusionParams, state: FusionState) -> MergedMap:
     """The fused map of a state."""
     layer = cam.camera_layer_kernel(state.voxels, params.voxels)
     if not params.use_camera:
-        layer = jnp.full_like(layer, cam.UNKNOWN)
+        layer = jnp.full_like(layer, NO_INFORMATION)
     L = state.us_logodds
     seen = state.us_observed
     if not params.use_ultrasound:

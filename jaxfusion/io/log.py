@@ -42,7 +42,7 @@ Tables and columns (Arrow types; ``t`` is seconds, float64, usually Unix time):
 ``depth_images``   ``t``, ``sensor_id``, ``width, height`` int32 (pixels), ``fx, fy, cx, cy``
                    float64 (pixels), ``depth`` list<float32> of ``height * width`` depths (m,
                    along the optical axis, row-major, optical convention as
-                   :func:`jaxfusion.indoor.camera.depth_to_points`; 0 = no return).
+                   :func:`jaxfusion.indoor.preprocess.depth_to_points`; 0 = no return).
 ``echoes``         sonar echo profiles: ``t``, ``sensor_id``, ``spacing`` float64 (m between
                    samples, sample ``k`` at range ``k * spacing``), ``samples`` list<float32>
                    (echo strength, sensor units).

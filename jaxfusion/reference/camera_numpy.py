@@ -1,4 +1,5 @@
-"""Slow NumPy reference of the depth-camera layer (:mod:`jaxfusion.indoor.camera`), for tests.
+"""Slow NumPy reference of the depth camera's pre-processing and voxel layer, for tests
+(:mod:`jaxfusion.indoor.preprocess`, :mod:`jaxfusion.indoor.voxel_layer`).
 
 Written as the C++ it mirrors: PCL ``VoxelGrid`` (sort points by linear voxel index, average
 each run), PCL ``StatisticalOutlierRemoval`` (brute-force k nearest neighbours), and the
@@ -13,8 +14,23 @@ import math
 
 import numpy as np
 
-VOXEL_FREE, VOXEL_UNKNOWN, VOXEL_MARKED = 0, 1, 2
-FREE, OCCUPIED, UNKNOWN = 0, 254, 255
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION, VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
+
+
+def random_cloud(seed, n=300, nan_frac=0.0):
+    """Test input: ``n`` float32 camera-frame points 0.1-1.8 m ahead within +-0.6 rad of azimuth,
+    ``nan_frac`` of them with a NaN / inf coordinate, and a mask with about 10% False."""
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.1, 1.8, n)
+    az = rng.uniform(-0.6, 0.6, n)
+    el = rng.uniform(-0.5, 0.4, n)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], -1)
+    pts = pts.astype(np.float32)
+    if nan_frac:
+        bad = rng.random(n) < nan_frac
+        pts[bad, rng.integers(0, 3, bad.sum())] = rng.choice([np.nan, np.inf, -np.inf], bad.sum())
+    mask = rng.random(n) < 0.9
+    return pts, mask
 
 
 def voxel_downsample_ref(points, mask, leaf_size):
@@ -214,9 +230,9 @@ def camera_layer_ref(voxels, mark_threshold=0, unknown_threshold=15):
             col = v[:, y, x]
             nm, nu = int(np.sum(col == VOXEL_MARKED)), int(np.sum(col == VOXEL_UNKNOWN))
             if nm > mark_threshold:
-                out[y, x] = OCCUPIED
+                out[y, x] = LETHAL
             elif nu > unknown_threshold or nu == zd:
-                out[y, x] = UNKNOWN
+                out[y, x] = NO_INFORMATION
             else:
-                out[y, x] = FREE
+                out[y, x] = FREE_COST
     return out

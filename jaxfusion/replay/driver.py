@@ -43,10 +43,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfusion.indoor import camera as cam
 from jaxfusion.core.beams import Beams
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
 from jaxfusion.core.grid import Grid
+from jaxfusion.frames import compose_mount, pose_matrix
+from jaxfusion.indoor.preprocess import voxel_downsample
+from jaxfusion.indoor.voxel_layer import init_voxels
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
 
@@ -88,7 +90,7 @@ class FileLogSource:
 
     Range readings and clouds are put in the map frame by composing the robot pose (linearly
     interpolated at each reading's time) with the sensor's mounting pose.  Frames with more
-    points than ``max_points`` are voxel down-sampled (:func:`jaxfusion.indoor.camera.voxel_downsample`)
+    points than ``max_points`` are voxel down-sampled (:func:`jaxfusion.indoor.preprocess.voxel_downsample`)
     at ``leaf`` metres, then cut (counted in :attr:`points_cut`).
     """
 
@@ -124,8 +126,7 @@ class FileLogSource:
         p = self._poses
         x, y, yaw = _interp_pose(t, p.t, p.x, p.y, p.yaw)
         m = np.array([self._mount[s][:4] for s in sensor_id]).reshape(-1, 4) if len(sensor_id) else np.zeros((0, 4))
-        c, s_ = np.cos(yaw), np.sin(yaw)
-        return (np.stack([x + c * m[:, 0] - s_ * m[:, 1], y + s_ * m[:, 0] + c * m[:, 1], yaw + m[:, 3]], 1), m)
+        return compose_mount(np.stack([x, y, yaw], 1), m[:, [0, 1, 3]]), m
 
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         a = self.t0 + i * self.chunk_s
@@ -147,7 +148,7 @@ class FileLogSource:
                     n = 1 << int(math.ceil(math.log2(len(c))))
                     cp = np.zeros((n, 3), np.float32)
                     cp[:len(c)] = c
-                    ds, dm, n_vox, _ = cam.voxel_downsample(cp, np.arange(n) < len(c), self.leaf, max_points)
+                    ds, dm, n_vox, _ = voxel_downsample(cp, np.arange(n) < len(c), self.leaf, max_points)
                     self.points_cut += max(0, int(n_vox) - max_points)
                     c = np.asarray(ds)[np.asarray(dm)]
                 pts[f, :len(c)], msk[f, :len(c)] = c, True
@@ -155,8 +156,8 @@ class FileLogSource:
             mats = []
             for f, sid in enumerate(clouds.sensor_id):
                 mx, my, mz, myaw, mpitch, mroll = self._mount[sid]
-                robot = np.asarray(cam.pose_matrix(cx[f], cy[f], 0.0, cyaw[f], 0.0))
-                mount = np.asarray(cam.pose_matrix(mx, my, mz, myaw, mpitch, mroll))
+                robot = np.asarray(pose_matrix(cx[f], cy[f], 0.0, cyaw[f], 0.0))
+                mount = np.asarray(pose_matrix(mx, my, mz, myaw, mpitch, mroll))
                 mats.append(robot @ mount)
             kw = dict(cam_time=clouds.t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
         obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=rng.t,
@@ -447,7 +448,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         if grid is not None:
             l0 = jnp.zeros(grid.shape, jnp.float32)
             return FusionState(grid=grid, us_logodds=l0, us_observed=jnp.zeros(grid.shape, bool),
-                               voxels=cam.init_voxels(grid, p0.voxels))
+                               voxels=init_voxels(grid, p0.voxels))
         return init_state(p0, centre=tuple(np.asarray(src.first_pose)[:2]))
 
     one = [init_one(s) for s in srcs]

@@ -1,4 +1,4 @@
-"""Seed 000's gate, filter, merge, rolling window and step, on hand-made geometries."""
+"""The fusion step of Forouher et al. (gate in the step, merge, rolling window), on hand-made geometries."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
-from jaxfusion.indoor import camera as cam
+from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED
 
 FOV = np.radians(35)
 
@@ -22,9 +22,9 @@ def _state_with_camera(params, obstacles_xy=(), free=True):
     st = jf.init_state(params, centre=(3.0, 3.0))
     vox = np.asarray(st.voxels).copy()
     if free:
-        vox[:] = cam.VOXEL_FREE
+        vox[:] = VOXEL_FREE
     for x, y in obstacles_xy:
-        vox[0, int(y / 0.03), int(x / 0.03)] = cam.VOXEL_MARKED
+        vox[0, int(y / 0.03), int(x / 0.03)] = VOXEL_MARKED
     return jf.FusionState(grid=st.grid, us_logodds=st.us_logodds, us_observed=st.us_observed,
                           voxels=jnp.asarray(vox))
 

@@ -1,4 +1,4 @@
-"""Tests of the depth-camera layer (jaxfusion.indoor.camera) against the NumPy reference."""
+"""Tests of the voxel layer and the camera layer (jaxfusion.indoor.voxel_layer) against the NumPy reference."""
 
 import math
 
@@ -7,27 +7,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxfusion.indoor import camera as C
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION, VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
 from jaxfusion.core.grid import make_grid
+from jaxfusion.frames import as_pose_matrix
+from jaxfusion.indoor import voxel_layer as C
 from jaxfusion.reference import camera_numpy as R
+from jaxfusion.reference.camera_numpy import random_cloud as _cloud
 
 GRID = make_grid((-0.6, -0.6), 0.05, (24, 28))  # H=24, W=28
 PARAMS = C.voxel_layer_params(z_voxels=6, z_resolution=0.1, origin_z=0.0, min_obstacle_height=0.05,
                               max_obstacle_height=0.5, obstacle_range=1.2, raytrace_range=1.5)
-
-
-def _cloud(seed, n=300, nan_frac=0.0):
-    rng = np.random.default_rng(seed)
-    r = rng.uniform(0.1, 1.8, n)
-    az = rng.uniform(-0.6, 0.6, n)
-    el = rng.uniform(-0.5, 0.4, n)
-    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], -1)
-    pts = pts.astype(np.float32)
-    if nan_frac:
-        bad = rng.random(n) < nan_frac
-        pts[bad, rng.integers(0, 3, bad.sum())] = rng.choice([np.nan, np.inf, -np.inf], bad.sum())
-    mask = rng.random(n) < 0.9
-    return pts, mask
 
 
 def _pose(seed):
@@ -39,115 +28,6 @@ def _pose(seed):
 def _random_voxels(seed, params=PARAMS, grid=GRID):
     rng = np.random.default_rng(seed)
     return rng.integers(0, 3, (params.z_voxels,) + grid.shape).astype(np.uint8)
-
-
-# ------------------------------------------------------------------------------ frames
-
-
-def test_keep_frame_keeps_every_kth_frame():
-    got = np.asarray(C.keep_frame(jnp.arange(10), 3))
-    assert got.tolist() == [i % 3 == 0 for i in range(10)]
-    assert bool(jax.jit(C.keep_frame, static_argnums=1)(jnp.int32(6), 3))
-
-
-def test_depth_to_points_maps_optical_to_forward_left_up():
-    depth = np.zeros((4, 6), np.float32)
-    depth[2, 3] = 2.0  # at the principal point
-    depth[2, 5] = 1.0  # right of it -> negative y (left is +y)
-    depth[3, 3] = 1.0  # below it -> negative z
-    depth[0, 0] = np.nan
-    pts, mask = C.depth_to_points(depth, fx=2.0, fy=4.0, cx=3.0, cy=2.0)
-    pts, mask = np.asarray(pts).reshape(4, 6, 3), np.asarray(mask).reshape(4, 6)
-    np.testing.assert_allclose(pts[2, 3], [2.0, 0.0, 0.0])
-    np.testing.assert_allclose(pts[2, 5], [1.0, -1.0, 0.0])
-    np.testing.assert_allclose(pts[3, 3], [1.0, 0.0, -0.25])
-    assert mask[2, 3] and not mask[1, 1] and mask[0, 0]  # zero depth masked, NaN kept to be counted
-    p2, m2 = C.depth_to_points(depth, 2.0, 4.0, 3.0, 2.0, stride=2)
-    assert p2.shape == (6, 3) and m2.shape == (6,)
-
-
-def test_pose_vector_equals_matrix_with_yaw_then_pitch():
-    m = np.asarray(C.as_pose_matrix([1.0, 2.0, 0.5, np.pi / 2, 0.0]))
-    np.testing.assert_allclose(m[:3, :3] @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], atol=1e-6)
-    m = np.asarray(C.as_pose_matrix([0.0, 0.0, 0.0, 0.0, 0.3]))  # positive pitch looks down
-    fwd = m[:3, :3] @ [1.0, 0.0, 0.0]
-    assert fwd[2] < 0 and abs(fwd[1]) < 1e-6
-    np.testing.assert_allclose(np.asarray(C.as_pose_matrix(m)), m)
-
-
-# ------------------------------------------------------------------------------ down-sampling
-
-
-def test_voxel_downsample_matches_pcl_reference():
-    pts, mask = _cloud(1, n=500, nan_frac=0.05)
-    cent, out_mask, n_vox, n_over = C.voxel_downsample(pts, mask, 0.1, 400)
-    ref = R.voxel_downsample_ref(pts, mask, 0.1)
-    assert int(n_vox) == len(ref) and int(n_over) == 0
-    assert int(out_mask.sum()) == len(ref) and bool(np.all(np.asarray(out_mask)[:len(ref)]))
-    np.testing.assert_allclose(np.asarray(cent)[:len(ref)], ref, rtol=1e-5, atol=1e-6)
-
-
-def test_voxel_downsample_reports_overflow_and_keeps_first_voxels():
-    pts, mask = _cloud(2, n=400)
-    ref = R.voxel_downsample_ref(pts, mask, (0.05, 0.05, 0.1))
-    cent, out_mask, n_vox, n_over = C.voxel_downsample(pts, mask, (0.05, 0.05, 0.1), 20)
-    assert int(n_vox) == len(ref) and int(n_over) == len(ref) - 20 and bool(out_mask.all())
-    np.testing.assert_allclose(np.asarray(cent), ref[:20], rtol=1e-5, atol=1e-6)
-
-
-def test_voxel_downsample_under_vmap_matches_reference():
-    clouds = [_cloud(s, n=200, nan_frac=0.02) for s in (3, 4, 5)]
-    pts = jnp.stack([c[0] for c in clouds])
-    mask = jnp.stack([c[1] for c in clouds])
-    inv = jnp.full((3,), 1.0 / 0.1, jnp.float32)
-    f = jax.jit(jax.vmap(C.voxel_downsample_kernel, in_axes=(0, 0, None, None)), static_argnums=3)
-    cent, om, nv, _ = f(pts, mask, inv, 300)
-    for b, (p, m) in enumerate(clouds):
-        ref = R.voxel_downsample_ref(p, m, np.float32(1.0) / np.float32(10.0))
-        assert int(nv[b]) == len(ref)
-        np.testing.assert_allclose(np.asarray(cent[b])[:len(ref)], ref, rtol=1e-5, atol=1e-6)
-
-
-# ------------------------------------------------------------------------------ outlier removal
-
-
-def test_sor_matches_bruteforce_reference():
-    pts, mask = _cloud(6, n=600, nan_frac=0.02)
-    pts[:10] += np.float32(3.0)  # a few far outliers
-    keep, md, thr = C.statistical_outlier_removal(pts, mask, mean_k=8, std_mul=1.0)
-    rkeep, rmd, rthr = R.sor_ref(pts, mask, 8, 1.0)
-    np.testing.assert_allclose(np.asarray(md), rmd, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(float(thr), rthr, rtol=1e-4)
-    np.testing.assert_array_equal(np.asarray(keep), rkeep)
-    assert not np.asarray(keep)[:10][mask[:10]].any()
-
-
-def test_sor_excludes_self_and_uses_sample_std():
-    pts = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]], np.float32)
-    keep, md, thr = C.statistical_outlier_removal(pts, np.ones(5, bool), mean_k=1, std_mul=0.5)
-    np.testing.assert_allclose(np.asarray(md), [1, 1, 1, 1, 7])  # nearest other point
-    d = np.array([1, 1, 1, 1, 7.0])
-    np.testing.assert_allclose(float(thr), d.mean() + 0.5 * d.std(ddof=1), rtol=1e-6)
-    assert np.asarray(keep).tolist() == [True, True, True, True, False]
-
-
-def test_sor_with_fewer_points_than_k_averages_all_others():
-    pts = np.array([[0, 0, 0], [1, 0, 0], [3, 0, 0], [9, 9, 9]], np.float32)
-    keep, md, _ = C.statistical_outlier_removal(pts, np.array([True, True, True, False]), mean_k=10)
-    np.testing.assert_allclose(np.asarray(md), [2.0, 1.5, 2.5, 0.0])
-    assert not bool(keep[3])
-
-
-def test_sor_under_jit_and_vmap_matches_reference():
-    clouds = [_cloud(s, n=300) for s in (7, 8)]
-    pts = jnp.stack([c[0] for c in clouds])
-    mask = jnp.stack([c[1] for c in clouds])
-    f = jax.jit(jax.vmap(C.sor_kernel, in_axes=(0, 0, None, None, None)), static_argnums=(2, 4))
-    keep, md, _ = f(pts, mask, 5, jnp.float32(1.5), 128)
-    for b, (p, m) in enumerate(clouds):
-        rk, rmd, _ = R.sor_ref(p, m, 5, 1.5)
-        np.testing.assert_allclose(np.asarray(md[b]), rmd, rtol=1e-4, atol=1e-6)
-        np.testing.assert_array_equal(np.asarray(keep[b]), rk)
 
 
 # ------------------------------------------------------------------------------ ray tracing
@@ -185,7 +65,7 @@ def _assert_update_matches(seed, params=PARAMS, nan_frac=0.0):
     vox = _random_voxels(seed, params)
     new, counts = C.update(jnp.asarray(vox), GRID, pts, mask, pose, params)
     ref, rc = R.update_ref(vox, np.asarray(GRID.origin), GRID.resolution, pts, mask,
-                           np.asarray(C.as_pose_matrix(pose)), params)
+                           np.asarray(as_pose_matrix(pose)), params)
     np.testing.assert_array_equal(np.asarray(new), ref)
     assert {k: int(getattr(counts, k)) for k in rc} == rc
     return counts
@@ -208,7 +88,7 @@ def test_update_under_jit_and_vmap_matches_reference():
     seeds = (15, 16, 17)
     clouds = [_cloud(s) for s in seeds]
     vox = jnp.stack([_random_voxels(s) for s in seeds])
-    poses = jnp.stack([C.as_pose_matrix(_pose(s)) for s in seeds])
+    poses = jnp.stack([as_pose_matrix(_pose(s)) for s in seeds])
     f = jax.jit(jax.vmap(C.update_kernel, in_axes=(0, None, 0, 0, 0, None)), static_argnums=5)
     new, counts = f(vox, GRID, jnp.stack([c[0] for c in clouds]), jnp.stack([c[1] for c in clouds]),
                     poses, PARAMS)
@@ -228,12 +108,12 @@ def test_marking_wins_over_clearing_within_one_frame():
     new = np.asarray(new)
     ix = int(math.floor((-0.1 + 0.6) / 0.05))
     iy = int(math.floor((0.025 + 0.6) / 0.05))
-    assert new[2, iy, ix] == C.VOXEL_MARKED
-    assert new[2, iy, ix - 2] == C.VOXEL_FREE and new[2, iy, ix + 2] == C.VOXEL_FREE
+    assert new[2, iy, ix] == VOXEL_MARKED
+    assert new[2, iy, ix - 2] == VOXEL_FREE and new[2, iy, ix + 2] == VOXEL_FREE
     assert int(counts.n_clearing) == 2
     # a clearing ray alone would have freed that voxel
     new2, _ = C.update(vox, GRID, cloud[1:], np.ones(1, bool), pose, PARAMS)
-    assert np.asarray(new2)[2, iy, ix] == C.VOXEL_FREE
+    assert np.asarray(new2)[2, iy, ix] == VOXEL_FREE
 
 
 def test_blind_frame_leaves_layer_exactly_unchanged():
@@ -271,26 +151,26 @@ def test_marking_respects_heights_and_obstacle_range_and_raytrace_range():
     new, counts = C.update(vox, GRID, cloud, np.ones(3, bool), pose, PARAMS)
     assert int(counts.n_marking) == 1 and int(counts.n_clearing) == 2
     new = np.asarray(new)
-    assert (new == C.VOXEL_MARKED).sum() == 1
+    assert (new == VOXEL_MARKED).sum() == 1
     # raytrace_range 1.5 m -> 30 cells: nothing beyond 31 visited cells from the sensor column
-    free_x = np.nonzero((new == C.VOXEL_FREE).any(axis=(0, 1)))[0]
+    free_x = np.nonzero((new == VOXEL_FREE).any(axis=(0, 1)))[0]
     assert free_x.max() - 1 <= 31
 
 
 def test_camera_layer_is_binary_with_costmap_codes():
     vox = _random_voxels(20)
-    vox[:, 0, 0] = C.VOXEL_UNKNOWN  # never observed
-    vox[:, 0, 1] = C.VOXEL_FREE
-    vox[:, 0, 2] = C.VOXEL_FREE
-    vox[3, 0, 2] = C.VOXEL_MARKED
+    vox[:, 0, 0] = VOXEL_UNKNOWN  # never observed
+    vox[:, 0, 1] = VOXEL_FREE
+    vox[:, 0, 2] = VOXEL_FREE
+    vox[3, 0, 2] = VOXEL_MARKED
     layer = np.asarray(C.camera_layer(jnp.asarray(vox), PARAMS))
-    assert layer.dtype == np.uint8 and layer[0, 0] == C.UNKNOWN and layer[0, 1] == C.FREE
-    assert layer[0, 2] == C.OCCUPIED
+    assert layer.dtype == np.uint8 and layer[0, 0] == NO_INFORMATION and layer[0, 1] == FREE_COST
+    assert layer[0, 2] == LETHAL
     np.testing.assert_array_equal(layer, R.camera_layer_ref(vox))
     p2 = C.voxel_layer_params(z_voxels=6, mark_threshold=1, unknown_threshold=2)
     np.testing.assert_array_equal(np.asarray(C.camera_layer(jnp.asarray(vox), p2)),
                                   R.camera_layer_ref(vox, 1, 2))
-    assert set(np.unique(layer)) <= {C.FREE, C.OCCUPIED, C.UNKNOWN}
+    assert set(np.unique(layer)) <= {FREE_COST, LETHAL, NO_INFORMATION}
 
 
 # ------------------------------------------------------------------------------ errors
@@ -343,33 +223,3 @@ def test_update_rejects_bad_arguments_naming_them():
 def test_voxel_layer_params_reject_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         C.voxel_layer_params(**kwargs)
-
-
-def test_preprocessing_rejects_bad_arguments_naming_them():
-    pts, mask = _cloud(22, n=10)
-    with pytest.raises(ValueError, match="points must have shape"):
-        C.voxel_downsample(pts[None], mask, 0.1, 10)
-    with pytest.raises(ValueError, match="leaf_size must be > 0"):
-        C.voxel_downsample(pts, mask, 0.0, 10)
-    with pytest.raises(ValueError, match="leaf_size must be a number or 3 numbers"):
-        C.voxel_downsample(pts, mask, (0.1, 0.1), 10)
-    with pytest.raises(ValueError, match="max_voxels must be an int >= 1"):
-        C.voxel_downsample(pts, mask, 0.1, 0)
-    with pytest.raises(ValueError, match="mean_k must be an int >= 1"):
-        C.statistical_outlier_removal(pts, mask, mean_k=0)
-    with pytest.raises(ValueError, match="std_mul must be finite"):
-        C.statistical_outlier_removal(pts, mask, std_mul=float("inf"))
-    with pytest.raises(ValueError, match="std_mul must be a finite number"):
-        C.statistical_outlier_removal(pts, mask, std_mul="x")
-    with pytest.raises(ValueError, match="points must hold at least 2 points"):
-        C.statistical_outlier_removal(pts[:1], mask[:1])
-    with pytest.raises(ValueError, match="every_k must be an int >= 1"):
-        C.keep_frame(3, 0)
-    with pytest.raises(ValueError, match="depth must have 2 dimensions"):
-        C.depth_to_points(np.zeros((2, 2, 2)), 1.0, 1.0, 0.0, 0.0)
-    with pytest.raises(ValueError, match="fx must be > 0"):
-        C.depth_to_points(np.zeros((2, 2)), 0.0, 1.0, 0.0, 0.0)
-    with pytest.raises(ValueError, match="cy must be a finite number"):
-        C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, float("nan"))
-    with pytest.raises(ValueError, match="stride must be an int >= 1"):
-        C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, 0.0, stride=0)

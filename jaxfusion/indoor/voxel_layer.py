@@ -1,38 +1,37 @@
-"""The depth-camera layer: point-cloud pre-processing and a 3D voxel layer (paper Fig. 6).
+"""The depth camera's 3D voxel layer and its binary 2D camera layer (Forouher et al., Fig. 6, step 4).
 
-The pipeline of Fig. 6 of the paper, as pure JAX stages with static maximum point counts:
-
-1. temporal down-sampling, keep every ``k``-th frame (:func:`keep_frame`);
-2. spatial down-sampling with a voxel grid, one centroid per occupied voxel, as PCL
-   ``VoxelGrid`` (:func:`voxel_downsample`);
-3. statistical outlier removal exactly as PCL ``StatisticalOutlierRemoval``
-   (:func:`statistical_outlier_removal`);
-4. a 3D voxel layer as ROS costmap_2d ``VoxelLayer``: ray-trace clearing with the integer 3D
-   Bresenham of ``voxel_grid::VoxelGrid::raytraceLine``, marking of end points, and the
-   projection of the voxel columns into the binary 2D *Camera Layer* (:func:`update`,
-   :func:`camera_layer`).
+Step 4 of Fig. 6 of Forouher et al., "Sensor Fusion of Depth Camera and Ultrasound Data for
+Obstacle Detection and Robot Navigation": a 3D voxel layer as ROS costmap_2d ``VoxelLayer``,
+with ray-trace clearing by the integer 3D Bresenham of ``voxel_grid::VoxelGrid::raytraceLine``,
+marking of end points, and the projection of the voxel columns into the binary 2D *camera
+layer* (:func:`update`, :func:`camera_layer`).  Steps 1-3 (down-sampling, outlier removal) are
+:mod:`jaxfusion.indoor.preprocess`.
 
 Frames and units:
 
 * **Camera frame** (the frame of ``cloud``): metres, ``x`` forward (along the optical axis),
-  ``y`` left, ``z`` up, as ROS body frames (REP 103).  :func:`depth_to_points` converts an
-  *optical*-frame depth image (``z`` forward, ``x`` right, ``y`` down) into this frame.
+  ``y`` left, ``z`` up, as ROS body frames (REP 103).
 * **Pose**: the camera pose in the map frame, a ``(4, 4)`` homogeneous transform taking
   camera-frame points to map-frame points, or ``(x, y, z, yaw, pitch[, roll])`` in metres and
-  radians with ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (positive pitch tilts ``x`` down, toward
-  ``-z``, as in ROS).
+  radians (:func:`jaxfusion.frames.as_pose_matrix`).
 * **Voxel state**: ``uint8`` array of shape ``(z_voxels, H, W)`` over the 2D grid, indexed
   ``[iz, iy, ix]``; voxel ``iz`` covers heights ``[origin_z + iz * z_resolution,
-  origin_z + (iz + 1) * z_resolution)``.  Codes as ``voxel_grid::VoxelStatus``:
-  :data:`VOXEL_FREE` = 0, :data:`VOXEL_UNKNOWN` = 1, :data:`VOXEL_MARKED` = 2.
-* **Camera Layer** (2D, binary, not probabilistic): ``uint8`` ``(H, W)`` with costmap_2d codes
-  :data:`FREE` = 0, :data:`OCCUPIED` = 254 (``LETHAL_OBSTACLE``), :data:`UNKNOWN` = 255
-  (``NO_INFORMATION``).
+  origin_z + (iz + 1) * z_resolution)``.  Codes :class:`jaxfusion.codes.Voxel`, as
+  ``voxel_grid::VoxelStatus``: ``VOXEL_FREE`` = 0, ``VOXEL_UNKNOWN`` = 1, ``VOXEL_MARKED`` = 2.
+* **Camera layer** (2D, binary, not probabilistic): ``uint8`` ``(H, W)`` with the costmap_2d
+  codes of :class:`jaxfusion.codes.Cost`: ``FREE_COST`` = 0, ``LETHAL`` = 254,
+  ``NO_INFORMATION`` = 255.
 
 Deliberate deviations from costmap_2d, each small and documented where it happens: a clearing
 ray whose end point lies beyond the far edge of the window (or above the voxel grid) is clipped
 to just inside it and still clears, where costmap_2d drops the whole ray; the ObservationBuffer
 height filter can optionally be skipped for clearing (``clear_all_heights``).
+
+Jit convention: :func:`update` and :func:`camera_layer` check their arguments on the host (a
+``ValueError`` naming the argument) and then call a module-level ``eqx.filter_jit`` of their
+pure, un-jitted kernels :func:`update_kernel` and :func:`camera_layer_kernel`, which callers use
+inside their own ``jit`` (the fusion step).  The geometry stages (:func:`ray_endpoints`, the
+Bresenham functions) are pure and un-jitted.
 """
 
 from __future__ import annotations
@@ -40,21 +39,18 @@ from __future__ import annotations
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float, Int, UInt8
+from jaxtyping import Array, Int, UInt8
 
 from jaxfusion import _validate as V
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION, VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
 from jaxfusion.core.grid import Grid
+from jaxfusion.frames import as_pose_matrix, transform_points
+from jaxfusion.indoor.preprocess import check_cloud
 
-#: voxel codes, as ``voxel_grid::VoxelStatus``
-from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
-#: Camera Layer codes, as costmap_2d ``FREE_SPACE`` / ``LETHAL_OBSTACLE`` / ``NO_INFORMATION``
-from jaxfusion.codes import FREE_COST as FREE, LETHAL as OCCUPIED, NO_INFORMATION as UNKNOWN
-
-_BIG = 2.0**30
+_BIG = 2.0**30  # coordinates are clipped to +-2**30 before flooring to int32
 
 
 # ----------------------------------------------------------------------------------------------
@@ -164,284 +160,6 @@ def max_ray_visits(grid: Grid, params: VoxelLayerParams) -> int:
     cells = int(max(0.0, math.ceil(params.raytrace_range / grid.resolution)))
     h, w = grid.shape
     return min(cells + 1, max(w, h, params.z_voxels) - 1) + 1
-
-
-# ----------------------------------------------------------------------------------------------
-# frames
-
-
-def pose_matrix(x, y, z, yaw, pitch, roll=0.0) -> Float[Array, "4 4"]:
-    """Homogeneous ``(4, 4)`` float32 transform from camera to map frame.
-
-    Args:
-        x, y, z: camera position in the map frame (m).
-        yaw, pitch, roll: radians; ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
-    """
-    f = jnp.float32
-    cy, sy = jnp.cos(f(yaw)), jnp.sin(f(yaw))
-    cp, sp = jnp.cos(f(pitch)), jnp.sin(f(pitch))
-    cr, sr = jnp.cos(f(roll)), jnp.sin(f(roll))
-    one, zero = jnp.ones((), jnp.float32), jnp.zeros((), jnp.float32)
-    rows = [
-        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr, f(x)],
-        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr, f(y)],
-        [-sp, cp * sr, cp * cr, f(z)],
-        [zero, zero, zero, one],
-    ]
-    return jnp.stack([jnp.stack([jnp.asarray(v, jnp.float32) for v in r]) for r in rows])
-
-
-def transform_points(pose: Float[Array, "4 4"], points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:
-    """Apply a ``(4, 4)`` transform to ``(N, 3)`` points (m), elementwise (no dot), so that a
-    NumPy reference doing the same float32 operations gets identical bits."""
-    r = pose[:3, :3]
-    px, py, pz = points[:, 0], points[:, 1], points[:, 2]
-    out = [r[i, 0] * px + r[i, 1] * py + r[i, 2] * pz + pose[i, 3] for i in range(3)]
-    return jnp.stack(out, axis=-1)
-
-
-def _depth_to_points_kernel(depth, fx, fy, cx, cy, stride):
-    d = depth[::stride, ::stride].astype(jnp.float32)
-    h, w = d.shape
-    v = (jnp.arange(h, dtype=jnp.float32) * stride)[:, None]
-    u = (jnp.arange(w, dtype=jnp.float32) * stride)[None, :]
-    x_opt = (jnp.broadcast_to(u, (h, w)) - cx) * d / fx
-    y_opt = (jnp.broadcast_to(v, (h, w)) - cy) * d / fy
-    pts = jnp.stack([d, -x_opt, -y_opt], axis=-1).reshape(h * w, 3)  # camera: x fwd, y left, z up
-    mask = ~(d <= 0.0)  # 0 (or negative) means "no return"; NaN/inf pass and are counted later
-    return pts, mask.reshape(h * w)
-
-
-_depth_to_points_jit = jax.jit(_depth_to_points_kernel, static_argnums=(5,))
-
-
-def depth_to_points(depth, fx, fy, cx, cy, stride: int = 1) -> tuple[Float[Array, "N 3"], Bool[Array, " N"]]:
-    """Convert an optical-frame depth image to camera-frame points (x forward, y left, z up).
-
-    A pixel ``(u, v)`` (column, row) with depth ``d`` (m, along the optical ``z`` axis) is the
-    optical point ``((u - cx) d / fx, (v - cy) d / fy, d)``, i.e. camera point
-    ``(d, -(u - cx) d / fx, -(v - cy) d / fy)``.
-
-    Args:
-        depth: ``(rows, cols)`` depth in metres; 0 or negative means no return.
-        fx, fy: focal lengths in pixels (> 0).
-        cx, cy: principal point in pixels.
-        stride: static pixel step (1 keeps every pixel; 2 every other row and column).
-
-    Returns:
-        ``(points, mask)``: ``(N, 3)`` float32 with ``N = ceil(rows / stride) * ceil(cols /
-        stride)`` in row-major pixel order, and ``(N,)`` bool, False where the depth is
-        <= 0.  NaN or inf depths keep ``mask`` True and become non-finite points, which
-        :func:`update` drops and counts.
-
-    Raises:
-        ValueError: naming the argument, for a depth that is not 2D, a non-positive focal
-            length, a non-finite principal point or a stride < 1.
-    """
-    V.array("depth", depth, ndim=2)
-    fxv, fyv = V.positive("fx", fx), V.positive("fy", fy)
-    for name, v in (("cx", cx), ("cy", cy)):
-        try:
-            ok = math.isfinite(float(v))
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ValueError(f"{name} must be a finite number, got {v!r}")
-    if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
-        raise ValueError(f"stride must be an int >= 1, got {stride!r}")
-    return _depth_to_points_jit(jnp.asarray(depth), jnp.float32(fxv), jnp.float32(fyv),
-                                jnp.float32(float(cx)), jnp.float32(float(cy)), int(stride))
-
-
-# ----------------------------------------------------------------------------------------------
-# temporal and spatial down-sampling
-
-
-def keep_frame(frame_index, every_k: int) -> Bool[Array, "..."]:
-    """Temporal down-sampling: True for frames ``0, k, 2k, ...`` (pure, works on arrays).
-
-    Args:
-        frame_index: int frame counter(s), any shape.
-        every_k: keep every ``every_k``-th frame (static, >= 1).
-
-    Raises:
-        ValueError: for ``every_k < 1``.
-    """
-    if isinstance(every_k, bool) or int(every_k) != every_k or int(every_k) < 1:
-        raise ValueError(f"every_k must be an int >= 1, got {every_k!r}")
-    return jnp.asarray(frame_index, jnp.int32) % jnp.int32(every_k) == 0
-
-
-def _valid_points(points, mask):
-    finite = jnp.all(jnp.isfinite(points), axis=-1)
-    valid = mask & finite
-    return valid, jnp.where(valid[:, None], points, jnp.zeros((), points.dtype))
-
-
-def voxel_downsample_kernel(points, mask, inv_leaf, max_voxels: int):
-    """Pure kernel of :func:`voxel_downsample` (``inv_leaf``: ``(3,)`` float32, 1 / leaf)."""
-    points = points.astype(jnp.float32)
-    valid, p = _valid_points(points, mask)
-    g = jnp.clip(p * inv_leaf[None, :], -_BIG, _BIG)
-    ijk = jnp.floor(g).astype(jnp.int32)
-    sentinel = jnp.int32(np.iinfo(np.int32).max)
-    ijk = jnp.where(valid[:, None], ijk, sentinel)
-    n = points.shape[0]
-    # order as PCL: by linear voxel index with x fastest, i.e. lexicographic (iz, iy, ix)
-    kz, ky, kx, order = lax.sort((ijk[:, 2], ijk[:, 1], ijk[:, 0], jnp.arange(n, dtype=jnp.int32)),
-                                 num_keys=3)
-    vs = valid[order]
-    ps = p[order]
-    diff = (kz[1:] != kz[:-1]) | (ky[1:] != ky[:-1]) | (kx[1:] != kx[:-1])
-    new = jnp.concatenate([jnp.ones((1,), bool), diff]) & vs
-    seg = jnp.cumsum(new.astype(jnp.int32)) - 1
-    n_vox = jnp.sum(new.astype(jnp.int32))
-    seg = jnp.where(vs & (seg < max_voxels), seg, max_voxels)
-    sums = jnp.zeros((max_voxels, 3), jnp.float32).at[seg].add(ps, mode="drop")
-    cnt = jnp.zeros((max_voxels,), jnp.int32).at[seg].add(1, mode="drop")
-    out_mask = cnt > 0
-    cent = sums / jnp.maximum(cnt, 1).astype(jnp.float32)[:, None]
-    return cent, out_mask, n_vox, jnp.maximum(n_vox - max_voxels, 0)
-
-
-_voxel_downsample_jit = jax.jit(voxel_downsample_kernel, static_argnums=(3,))
-
-
-def _check_cloud(points, mask, pname="points", mname="mask"):
-    shp = np.shape(points)
-    if len(shp) != 2 or shp[1] != 3:
-        raise ValueError(f"{pname} must have shape (N, 3), got {shp}")
-    dt = np.dtype(getattr(points, "dtype", np.asarray(points).dtype if V.is_concrete(points) else "f4"))
-    if dt.kind not in ("f", "i", "u"):
-        raise ValueError(f"{pname} must be a floating-point array, got dtype {dt}")
-    mshp = np.shape(mask)
-    if mshp != (shp[0],):
-        raise ValueError(f"{mname} must have shape ({shp[0]},) to match {pname}, got {mshp}")
-    mdt = np.dtype(getattr(mask, "dtype", np.asarray(mask).dtype if V.is_concrete(mask) else bool))
-    if mdt != np.bool_:
-        raise ValueError(f"{mname} must be a boolean array, got dtype {mdt}")
-
-
-def _leaf3(leaf_size) -> tuple[float, float, float]:
-    if np.ndim(leaf_size) == 0:
-        leaf = (leaf_size,) * 3
-    else:
-        leaf = tuple(np.asarray(leaf_size).ravel().tolist())
-        if len(leaf) != 3:
-            raise ValueError(f"leaf_size must be a number or 3 numbers, got {leaf_size!r}")
-    return tuple(V.positive("leaf_size", v) for v in leaf)
-
-
-def voxel_downsample(points, mask, leaf_size, max_voxels: int):
-    """Spatial down-sampling: one point per occupied voxel, the centroid of its points, as PCL
-    ``VoxelGrid`` (``min_points_per_voxel`` = 0).
-
-    Voxel ``(i, j, k) = floor(p * (1 / leaf))`` (in the frame of ``points``); outputs come in
-    PCL's order, by linear voxel index with ``x`` fastest.  NaN / inf or masked points are
-    ignored.  Voxels beyond ``max_voxels`` (in that order) are dropped and reported.
-
-    Args:
-        points: ``(N, 3)`` points in metres.
-        mask: ``(N,)`` bool, True for points to use.
-        leaf_size: voxel edge (m), a number or ``(lx, ly, lz)``.
-        max_voxels: static number of output slots.
-
-    Returns:
-        ``(centroids, out_mask, n_voxels, n_overflow)``: ``(max_voxels, 3)`` float32 centroids
-        (0 in empty slots), ``(max_voxels,)`` bool, the number of occupied voxels and how many
-        of them did not fit (int32 scalars).
-
-    Raises:
-        ValueError: naming the argument, for a cloud not ``(N, 3)``, a mask not ``(N,)`` bool,
-            a non-positive leaf size or ``max_voxels < 1``.
-    """
-    _check_cloud(points, mask)
-    leaf = _leaf3(leaf_size)
-    if isinstance(max_voxels, bool) or int(max_voxels) != max_voxels or int(max_voxels) < 1:
-        raise ValueError(f"max_voxels must be an int >= 1, got {max_voxels!r}")
-    inv = jnp.asarray([np.float32(1.0) / np.float32(v) for v in leaf], jnp.float32)
-    return _voxel_downsample_jit(jnp.asarray(points, jnp.float32), jnp.asarray(mask), inv,
-                                 int(max_voxels))
-
-
-# ----------------------------------------------------------------------------------------------
-# statistical outlier removal
-
-
-def sor_kernel(points, mask, mean_k: int, std_mul, block: int = 256):
-    """Pure kernel of :func:`statistical_outlier_removal`; returns ``(keep, mean_dist, threshold)``."""
-    points = points.astype(jnp.float32)
-    n = points.shape[0]
-    valid, p = _valid_points(points, mask)
-    k = min(mean_k + 1, n)  # the query point itself comes first
-    nb = -(-n // block)
-    pad = nb * block - n
-    q = jnp.concatenate([p, jnp.zeros((pad, 3), jnp.float32)]).reshape(nb, block, 3)
-    inf = jnp.float32(jnp.inf)
-
-    def one_block(qb):
-        d2 = jnp.sum((qb[:, None, :] - p[None, :, :]) ** 2, axis=-1)  # (block, n)
-        d2 = jnp.where(valid[None, :], d2, inf)
-        neg, _ = lax.top_k(-d2, k)
-        return jnp.sqrt(jnp.maximum(-neg[:, 1:], 0.0))  # drop the query point (distance 0)
-
-    nd = lax.map(one_block, q).reshape(nb * block, k - 1)[:n]
-    n_valid = jnp.sum(valid.astype(jnp.int32))
-    n_nb = jnp.minimum(n_valid - 1, mean_k)  # fewer neighbours when the cloud is small
-    use = jnp.arange(k - 1, dtype=jnp.int32)[None, :] < n_nb
-    s = jnp.sum(jnp.where(use, nd, 0.0), axis=1)
-    mean_dist = jnp.where(valid & (n_nb > 0), s / jnp.maximum(n_nb, 1).astype(jnp.float32), 0.0)
-    nv = jnp.maximum(n_valid, 1).astype(jnp.float32)
-    mu = jnp.sum(jnp.where(valid, mean_dist, 0.0)) / nv
-    var = jnp.sum(jnp.where(valid, (mean_dist - mu) ** 2, 0.0)) / jnp.maximum(nv - 1.0, 1.0)
-    std = jnp.where(n_valid > 1, jnp.sqrt(var), 0.0)  # sample std (N - 1), as PCL
-    thr = mu + std_mul * std
-    keep = valid & (mean_dist <= thr)
-    return keep, mean_dist, thr
-
-
-_sor_jit = jax.jit(sor_kernel, static_argnums=(2, 4))
-
-
-def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float = 1.0):
-    """Statistical outlier removal exactly as PCL ``StatisticalOutlierRemoval`` (PCL >= 1.10).
-
-    For each valid point, the mean Euclidean distance to its ``mean_k`` nearest valid
-    neighbours, itself excluded; over the valid points, the mean ``mu`` and the sample
-    standard deviation ``sigma`` (divisor ``N - 1``) of those distances; points with mean
-    distance ``<= mu + std_mul * sigma`` are kept.  Brute-force k-NN in blocks of 256 query
-    points (``lax.top_k``): meant for the few thousand points left after voxel down-sampling.
-    With fewer than ``mean_k + 1`` valid points each point averages over all the others
-    (PCL's behaviour there is undefined); with one valid point it is kept.
-
-    Args:
-        points: ``(N, 3)`` points in metres, ``N >= 2``.
-        mask: ``(N,)`` bool, True for points to use; NaN / inf points are treated as masked.
-        mean_k: number of neighbours (static, >= 1; PCL's ``setMeanK``).
-        std_mul: multiplier of the standard deviation (PCL's ``setStddevMulThresh``).
-
-    Returns:
-        ``(keep, mean_dist, threshold)``: ``(N,)`` bool (a subset of the valid points),
-        ``(N,)`` float32 mean neighbour distance in metres (0 for invalid points), and the
-        float32 scalar threshold (m).
-
-    Raises:
-        ValueError: naming the argument, for a cloud not ``(N, 3)`` with ``N >= 2``, a mask
-            not ``(N,)`` bool, ``mean_k < 1`` or a non-finite ``std_mul``.
-    """
-    _check_cloud(points, mask)
-    if np.shape(points)[0] < 2:
-        raise ValueError(f"points must hold at least 2 points, got shape {np.shape(points)}")
-    if isinstance(mean_k, bool) or int(mean_k) != mean_k or int(mean_k) < 1:
-        raise ValueError(f"mean_k must be an int >= 1, got {mean_k!r}")
-    try:
-        sm = float(std_mul)
-    except (TypeError, ValueError):
-        raise ValueError(f"std_mul must be a finite number, got {std_mul!r}") from None
-    if not math.isfinite(sm):
-        raise ValueError(f"std_mul must be finite, got {std_mul!r}")
-    return _sor_jit(jnp.asarray(points, jnp.float32), jnp.asarray(mask), int(mean_k),
-                    jnp.float32(sm), 256)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -702,8 +420,8 @@ def camera_layer_kernel(voxels, params: VoxelLayerParams):
     n_marked = jnp.sum((voxels == VOXEL_MARKED).astype(jnp.int32), axis=0)
     n_unknown = jnp.sum((voxels == VOXEL_UNKNOWN).astype(jnp.int32), axis=0)
     unknown = (n_unknown > params.unknown_threshold) | (n_unknown == voxels.shape[0])
-    return jnp.where(n_marked > params.mark_threshold, jnp.uint8(OCCUPIED),
-                     jnp.where(unknown, jnp.uint8(UNKNOWN), jnp.uint8(FREE)))
+    return jnp.where(n_marked > params.mark_threshold, jnp.uint8(LETHAL),
+                     jnp.where(unknown, jnp.uint8(NO_INFORMATION), jnp.uint8(FREE_COST)))
 
 
 _update_jit = eqx.filter_jit(update_kernel)
@@ -721,24 +439,6 @@ def _check_voxels(voxels, grid: Grid, params: VoxelLayerParams):
         raise ValueError(f"voxels must be uint8, got dtype {dt}")
 
 
-def as_pose_matrix(pose) -> Float[Array, "4 4"]:
-    """Return ``pose`` as a ``(4, 4)`` float32 transform, checking it.
-
-    Args:
-        pose: ``(4, 4)`` camera-to-map transform, or ``(5,)`` ``(x, y, z, yaw, pitch)`` or
-            ``(6,)`` ``(x, y, z, yaw, pitch, roll)`` in metres and radians.
-
-    Raises:
-        ValueError: naming ``pose``, for another shape or a NaN / inf entry.
-    """
-    shp = tuple(np.shape(pose))
-    if shp not in ((4, 4), (5,), (6,)):
-        raise ValueError(f"pose must have shape (4, 4), (5,) or (6,), got {shp}")
-    V.array("pose", pose, shape=shp, finite=True)
-    p = jnp.asarray(pose, jnp.float32)
-    if shp == (4, 4):
-        return p
-    return pose_matrix(*[p[i] for i in range(shp[0])])
 
 
 def update(voxels, grid: Grid, cloud, mask, pose, params: VoxelLayerParams):
@@ -756,12 +456,12 @@ def update(voxels, grid: Grid, cloud, mask, pose, params: VoxelLayerParams):
     counted.  Jitted; shapes are static (``N``, the grid, ``z_voxels``, ``raytrace_range``).
 
     Args:
-        voxels: ``(z_voxels, H, W)`` uint8 voxel codes (:data:`VOXEL_FREE`,
-            :data:`VOXEL_UNKNOWN`, :data:`VOXEL_MARKED`), from :func:`init_voxels`.
+        voxels: ``(z_voxels, H, W)`` uint8 voxel codes (``VOXEL_FREE``, ``VOXEL_UNKNOWN``,
+            ``VOXEL_MARKED``), from :func:`init_voxels`.
         grid: the 2D grid (``H, W``, resolution in m, traceable origin).
         cloud: ``(N, 3)`` points in the camera frame (m; x forward, y left, z up), padded.
         mask: ``(N,)`` bool, True for real points.
-        pose: camera pose in the map frame, see :func:`as_pose_matrix`.
+        pose: camera pose in the map frame, see :func:`jaxfusion.frames.as_pose_matrix`.
         params: :class:`VoxelLayerParams`.
 
     Returns:
@@ -776,7 +476,7 @@ def update(voxels, grid: Grid, cloud, mask, pose, params: VoxelLayerParams):
     if not isinstance(params, VoxelLayerParams):
         raise ValueError(f"params must be VoxelLayerParams, got {type(params).__name__}")
     _check_voxels(voxels, grid, params)
-    _check_cloud(cloud, mask, "cloud", "mask")
+    check_cloud(cloud, mask, "cloud", "mask")
     T = as_pose_matrix(pose)
     return _update_jit(voxels, grid, jnp.asarray(cloud, jnp.float32), jnp.asarray(mask), T, params)
 
@@ -784,9 +484,10 @@ def update(voxels, grid: Grid, cloud, mask, pose, params: VoxelLayerParams):
 def camera_layer(voxels, params: VoxelLayerParams) -> UInt8[Array, "H W"]:
     """Project voxel columns into the binary 2D Camera Layer, as ``VoxelGrid::getVoxelColumn``.
 
-    A column is :data:`OCCUPIED` when more than ``mark_threshold`` of its voxels are marked;
-    otherwise :data:`UNKNOWN` when more than ``unknown_threshold`` are unknown or when it was
-    never observed (all unknown: costmap_2d never touches such a cell); otherwise :data:`FREE`.
+    A column is ``LETHAL`` when more than ``mark_threshold`` of its voxels are marked;
+    otherwise ``NO_INFORMATION`` when more than ``unknown_threshold`` are unknown or when it
+    was never observed (all unknown: costmap_2d never touches such a cell); otherwise
+    ``FREE_COST``.
 
     Args:
         voxels: ``(z_voxels, H, W)`` uint8 voxel codes.
@@ -807,10 +508,6 @@ def camera_layer(voxels, params: VoxelLayerParams) -> UInt8[Array, "H W"]:
     return _camera_layer_jit(voxels, params)
 
 
-__all__ = ["VOXEL_FREE", "VOXEL_UNKNOWN", "VOXEL_MARKED", "FREE", "OCCUPIED", "UNKNOWN",
-           "VoxelLayerParams", "voxel_layer_params", "CameraCounts", "max_ray_visits",
-           "pose_matrix", "transform_points", "as_pose_matrix", "depth_to_points", "keep_frame",
-           "voxel_downsample", "voxel_downsample_kernel", "statistical_outlier_removal",
-           "sor_kernel", "init_voxels", "ray_endpoints", "bresenham_setup",
-           "bresenham_visits", "bresenham_cells", "update_kernel",
-           "update", "camera_layer_kernel", "camera_layer"]
+__all__ = ["VoxelLayerParams", "voxel_layer_params", "CameraCounts", "max_ray_visits", "init_voxels", "ray_endpoints",
+           "bresenham_setup", "bresenham_visits", "bresenham_cells", "update_kernel", "update", "camera_layer_kernel",
+           "camera_layer"]

@@ -1,0 +1,143 @@
+"""Tests of the depth camera's pre-processing (jaxfusion.indoor.preprocess) against the NumPy reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfusion.indoor import preprocess as C
+from jaxfusion.reference import camera_numpy as R
+from jaxfusion.reference.camera_numpy import random_cloud as _cloud
+
+
+# ------------------------------------------------------------------------------ depth images, temporal down-sampling
+
+
+def test_keep_frame_keeps_every_kth_frame():
+    got = np.asarray(C.keep_frame(jnp.arange(10), 3))
+    assert got.tolist() == [i % 3 == 0 for i in range(10)]
+    assert bool(jax.jit(C.keep_frame, static_argnums=1)(jnp.int32(6), 3))
+
+
+def test_depth_to_points_maps_optical_to_forward_left_up():
+    depth = np.zeros((4, 6), np.float32)
+    depth[2, 3] = 2.0  # at the principal point
+    depth[2, 5] = 1.0  # right of it -> negative y (left is +y)
+    depth[3, 3] = 1.0  # below it -> negative z
+    depth[0, 0] = np.nan
+    pts, mask = C.depth_to_points(depth, fx=2.0, fy=4.0, cx=3.0, cy=2.0)
+    pts, mask = np.asarray(pts).reshape(4, 6, 3), np.asarray(mask).reshape(4, 6)
+    np.testing.assert_allclose(pts[2, 3], [2.0, 0.0, 0.0])
+    np.testing.assert_allclose(pts[2, 5], [1.0, -1.0, 0.0])
+    np.testing.assert_allclose(pts[3, 3], [1.0, 0.0, -0.25])
+    assert mask[2, 3] and not mask[1, 1] and mask[0, 0]  # zero depth masked, NaN kept to be counted
+    p2, m2 = C.depth_to_points(depth, 2.0, 4.0, 3.0, 2.0, stride=2)
+    assert p2.shape == (6, 3) and m2.shape == (6,)
+
+
+# ------------------------------------------------------------------------------ down-sampling
+
+
+def test_voxel_downsample_matches_pcl_reference():
+    pts, mask = _cloud(1, n=500, nan_frac=0.05)
+    cent, out_mask, n_vox, n_over = C.voxel_downsample(pts, mask, 0.1, 400)
+    ref = R.voxel_downsample_ref(pts, mask, 0.1)
+    assert int(n_vox) == len(ref) and int(n_over) == 0
+    assert int(out_mask.sum()) == len(ref) and bool(np.all(np.asarray(out_mask)[:len(ref)]))
+    np.testing.assert_allclose(np.asarray(cent)[:len(ref)], ref, rtol=1e-5, atol=1e-6)
+
+
+def test_voxel_downsample_reports_overflow_and_keeps_first_voxels():
+    pts, mask = _cloud(2, n=400)
+    ref = R.voxel_downsample_ref(pts, mask, (0.05, 0.05, 0.1))
+    cent, out_mask, n_vox, n_over = C.voxel_downsample(pts, mask, (0.05, 0.05, 0.1), 20)
+    assert int(n_vox) == len(ref) and int(n_over) == len(ref) - 20 and bool(out_mask.all())
+    np.testing.assert_allclose(np.asarray(cent), ref[:20], rtol=1e-5, atol=1e-6)
+
+
+def test_voxel_downsample_under_vmap_matches_reference():
+    clouds = [_cloud(s, n=200, nan_frac=0.02) for s in (3, 4, 5)]
+    pts = jnp.stack([c[0] for c in clouds])
+    mask = jnp.stack([c[1] for c in clouds])
+    inv = jnp.full((3,), 1.0 / 0.1, jnp.float32)
+    f = jax.jit(jax.vmap(C.voxel_downsample_kernel, in_axes=(0, 0, None, None)), static_argnums=3)
+    cent, om, nv, _ = f(pts, mask, inv, 300)
+    for b, (p, m) in enumerate(clouds):
+        ref = R.voxel_downsample_ref(p, m, np.float32(1.0) / np.float32(10.0))
+        assert int(nv[b]) == len(ref)
+        np.testing.assert_allclose(np.asarray(cent[b])[:len(ref)], ref, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------------------ outlier removal
+
+
+def test_sor_matches_bruteforce_reference():
+    pts, mask = _cloud(6, n=600, nan_frac=0.02)
+    pts[:10] += np.float32(3.0)  # a few far outliers
+    keep, md, thr = C.statistical_outlier_removal(pts, mask, mean_k=8, std_mul=1.0)
+    rkeep, rmd, rthr = R.sor_ref(pts, mask, 8, 1.0)
+    np.testing.assert_allclose(np.asarray(md), rmd, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(float(thr), rthr, rtol=1e-4)
+    np.testing.assert_array_equal(np.asarray(keep), rkeep)
+    assert not np.asarray(keep)[:10][mask[:10]].any()
+
+
+def test_sor_excludes_self_and_uses_sample_std():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [10, 0, 0]], np.float32)
+    keep, md, thr = C.statistical_outlier_removal(pts, np.ones(5, bool), mean_k=1, std_mul=0.5)
+    np.testing.assert_allclose(np.asarray(md), [1, 1, 1, 1, 7])  # nearest other point
+    d = np.array([1, 1, 1, 1, 7.0])
+    np.testing.assert_allclose(float(thr), d.mean() + 0.5 * d.std(ddof=1), rtol=1e-6)
+    assert np.asarray(keep).tolist() == [True, True, True, True, False]
+
+
+def test_sor_with_fewer_points_than_k_averages_all_others():
+    pts = np.array([[0, 0, 0], [1, 0, 0], [3, 0, 0], [9, 9, 9]], np.float32)
+    keep, md, _ = C.statistical_outlier_removal(pts, np.array([True, True, True, False]), mean_k=10)
+    np.testing.assert_allclose(np.asarray(md), [2.0, 1.5, 2.5, 0.0])
+    assert not bool(keep[3])
+
+
+def test_sor_under_jit_and_vmap_matches_reference():
+    clouds = [_cloud(s, n=300) for s in (7, 8)]
+    pts = jnp.stack([c[0] for c in clouds])
+    mask = jnp.stack([c[1] for c in clouds])
+    f = jax.jit(jax.vmap(C.statistical_outlier_removal_kernel, in_axes=(0, 0, None, None, None)), static_argnums=(2, 4))
+    keep, md, _ = f(pts, mask, 5, jnp.float32(1.5), 128)
+    for b, (p, m) in enumerate(clouds):
+        rk, rmd, _ = R.sor_ref(p, m, 5, 1.5)
+        np.testing.assert_allclose(np.asarray(md[b]), rmd, rtol=1e-4, atol=1e-6)
+        np.testing.assert_array_equal(np.asarray(keep[b]), rk)
+
+
+# ------------------------------------------------------------------------------ errors
+
+
+def test_preprocessing_rejects_bad_arguments_naming_them():
+    pts, mask = _cloud(22, n=10)
+    with pytest.raises(ValueError, match="points must have shape"):
+        C.voxel_downsample(pts[None], mask, 0.1, 10)
+    with pytest.raises(ValueError, match="leaf_size must be > 0"):
+        C.voxel_downsample(pts, mask, 0.0, 10)
+    with pytest.raises(ValueError, match="leaf_size must be a number or 3 numbers"):
+        C.voxel_downsample(pts, mask, (0.1, 0.1), 10)
+    with pytest.raises(ValueError, match="max_voxels must be an int >= 1"):
+        C.voxel_downsample(pts, mask, 0.1, 0)
+    with pytest.raises(ValueError, match="mean_k must be an int >= 1"):
+        C.statistical_outlier_removal(pts, mask, mean_k=0)
+    with pytest.raises(ValueError, match="std_mul must be finite"):
+        C.statistical_outlier_removal(pts, mask, std_mul=float("inf"))
+    with pytest.raises(ValueError, match="std_mul must be a finite number"):
+        C.statistical_outlier_removal(pts, mask, std_mul="x")
+    with pytest.raises(ValueError, match="points must hold at least 2 points"):
+        C.statistical_outlier_removal(pts[:1], mask[:1])
+    with pytest.raises(ValueError, match="every_k must be an int >= 1"):
+        C.keep_frame(3, 0)
+    with pytest.raises(ValueError, match="depth must have 2 dimensions"):
+        C.depth_to_points(np.zeros((2, 2, 2)), 1.0, 1.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="fx must be > 0"):
+        C.depth_to_points(np.zeros((2, 2)), 0.0, 1.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="cy must be a finite number"):
+        C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, float("nan"))
+    with pytest.raises(ValueError, match="stride must be an int >= 1"):
+        C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, 0.0, stride=0)

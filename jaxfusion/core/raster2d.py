@@ -82,8 +82,8 @@ class ConeWindow(eqx.Module):
 
 
 #: runs are a multiple of this many cells: XLA's CPU loops over a run's cells in blocks of 16
-#: float32 lanes and finishes the remainder one cell at a time, so a 70-cell run cost more
-#: than an 80-cell one (1.34 against 0.92 ms for 64 beams of 106 runs, measured)
+#: float32 lanes and finishes the remainder one cell at a time, so a 70-cell run costs more
+#: than an 80-cell one
 RUN_LANES = 16
 
 
@@ -206,7 +206,7 @@ _TAN_PI_8 = 0.41421356237309503
 def bearing(across, along):
     """Angle (rad, in [0, pi]) between the beam axis and a cell: ``atan2(|across|, along)``.
 
-    XLA's CPU ``atan2`` is scalar code (~18 ns an element here, 40x a ``log``), so this is a
+    XLA's CPU ``atan2`` is scalar code (many times slower than a ``log``), so this is a
     vectorisable minimax evaluation instead: reduce to ``t = min / max`` in [0, 1], fold
     ``t > tan(pi / 8)`` onto ``(t - 1) / (t + 1) = (min - max) / (min + max)`` (one division
     either way), a degree-9 odd polynomial (the classic Cephes ``atanf`` coefficients), then

@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from jaxfusion import _validate as V
 
-
 # ------------------------------------------------------------------------------ is_concrete
 
 

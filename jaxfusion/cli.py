@@ -107,7 +107,7 @@ def _fixed_grid_for(src, params, margin: float):
     """A fixed grid covering a source's poses plus ``margin`` metres."""
     import numpy as np
 
-    import jaxfusion as jf
+    from jaxfusion.core.grid import grid_2d
 
     if hasattr(src, "_poses"):
         xs, ys = src._poses.x, src._poses.y
@@ -117,7 +117,7 @@ def _fixed_grid_for(src, params, margin: float):
     res = params.update.window.resolution
     x0, y0 = float(np.min(xs)) - margin, float(np.min(ys)) - margin
     w, h = float(np.max(xs)) - x0 + margin, float(np.max(ys)) - y0 + margin
-    return jf.grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
+    return grid_2d(max(w, res * 8), max(h, res * 8), res, origin=(x0, y0))
 
 
 def _replay_log(path: pathlib.Path, args, params, out: pathlib.Path) -> tuple[dict | None, str | None]:

@@ -1,4 +1,4 @@
-"""Seed 000's fusion: ultrasound Bayes layer + binary camera layer, gate, filter, merge, step.
+"""The fusion of Forouher et al.: ultrasound Bayes layer + binary camera layer, gate, filter, merge, step.
 
 One time step (:func:`step`) is a chain of small pure stages, as Fig. 1 of the paper:
 
@@ -34,7 +34,7 @@ from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
 
 
 def neighbour_filter(prob: Float[Array, "H W"], threshold) -> Bool[Array, "H W"]:
-    """Seed 000's 4-neighbour filter: a cell is occupied if its probability exceeds
+    """The 4-neighbour filter of Forouher et al.: a cell is occupied if its probability exceeds
     ``threshold`` and so does at least one of its 4-connected neighbours (binary output).
     Cells past the grid's edge count as not exceeding."""
     above = prob > threshold
@@ -89,7 +89,7 @@ class FusionParams(eqx.Module):
         model: the ultrasound inverse sensor model.
         voxels: the camera's voxel-layer parameters.
         threshold: occupancy probability above which the neighbour filter marks a cell.
-        gate: apply seed 000's A/B/C gate (False: ultrasound always marks, for comparison).
+        gate: apply Forouher et al.'s A/B/C gate (False: ultrasound always marks, for comparison).
         use_camera: False drops camera frames (camera-blind / ultrasound-only maps).
         use_ultrasound: False drops ultrasound beams (camera-only maps).
         rolling: the window follows the robot (False: a fixed map).
@@ -149,11 +149,35 @@ class FusionState(eqx.Module):
     voxels: UInt8[Array, "D H W"]
 
 
-def init_state(params: FusionParams, *, size_m: float = 6.0, centre=(0.0, 0.0)) -> FusionState:
-    """An empty state: a ``size_m`` square window centred on ``centre`` (m)."""
+def init_state(params: FusionParams, *, grid: Grid | None = None, size_m: float = 6.0,
+               centre=(0.0, 0.0)) -> FusionState:
+    """An empty state: every cell of the ultrasound layer at the prior's log-odds
+    (``logit(params.update.prior)``, 0 at the default prior 0.5), nothing observed, the voxel
+    layer unknown.
+
+    The one place a :class:`FusionState` starts from, for a rolling window and a fixed map alike.
+
+    Args:
+        params: the pipeline's settings (the prior, the resolution, the voxel layer).
+        grid: a 2D grid to map on, at ``params``' resolution; with ``params.rolling`` False it
+            is the fixed map (a room, a log's extent).  None: a ``size_m`` square window
+            centred on ``centre``.
+        size_m: the window's edge (m), without ``grid``.
+        centre: ``(x, y)`` of the window's centre (m), without ``grid``.
+
+    Raises:
+        ValueError: for a grid that is not 2D or not at ``params``' resolution.
+    """
     res = params.update.window.resolution
-    c = np.asarray(centre, np.float64)
-    g = grid_2d(size_m, size_m, res, origin=tuple(c - size_m / 2))
+    if grid is None:
+        c = np.asarray(centre, np.float64)
+        g = grid_2d(size_m, size_m, res, origin=tuple(c - size_m / 2))
+    else:
+        if not isinstance(grid, Grid) or grid.ndim != 2:
+            raise ValueError(f"grid must be a 2D Grid, got {getattr(grid, 'shape', type(grid).__name__)}")
+        if not np.isclose(grid.resolution, res, rtol=1e-9, atol=0.0):
+            raise ValueError(f"grid must have the params' resolution {res} m, got {grid.resolution} m")
+        g = grid
     l0 = jnp.full(g.shape, logit(params.update.prior), jnp.float32)
     return FusionState(grid=g, us_logodds=l0, us_observed=jnp.zeros(g.shape, bool),
                        voxels=cam.init_voxels(g, params.voxels))

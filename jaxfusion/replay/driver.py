@@ -396,7 +396,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         dt: step length (s) for logs read from disk.
         chunk_s: seconds of log per streamed chunk (the device holds one chunk at a time).
         grid: a fixed map grid for every log (``params.rolling`` must then be False); default a
-            rolling window centred on each log's first pose.
+            rolling window centred on each log's first pose.  Either starts from the prior
+            (:func:`jaxfusion.init_state`).
         out_dir: folder for the resumable per-chunk state (``replay_state.npz``).
         resume: continue from the state saved in ``out_dir``.
         shard: shard the log axis over the devices (default: when there are several and they
@@ -445,9 +446,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
 
     def init_one(src):
         if grid is not None:
-            l0 = jnp.zeros(grid.shape, jnp.float32)
-            return FusionState(grid=grid, us_logodds=l0, us_observed=jnp.zeros(grid.shape, bool),
-                               voxels=cam.init_voxels(grid, p0.voxels))
+            return init_state(p0, grid=grid)
         return init_state(p0, centre=tuple(np.asarray(src.first_pose)[:2]))
 
     one = [init_one(s) for s in srcs]

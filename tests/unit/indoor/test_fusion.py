@@ -1,4 +1,5 @@
-"""Seed 000's gate, filter, merge, rolling window and step, on hand-made geometries."""
+"""The fusion of Forouher et al.: gate, filter, merge, initial state, rolling window and step, on
+hand-made geometries."""
 
 import jax
 import jax.numpy as jnp
@@ -171,6 +172,48 @@ def test_rolling_window_keeps_world_fixed_obstacles_in_place(move):
         assert float(st2.us_logodds[int(iy), int(ix)]) == 2.0
     # the window is centred on the robot, snapped to whole cells
     np.testing.assert_allclose(np.asarray(st2.grid.origin) + 3.0, robot[:2], atol=0.031)
+
+
+L_PRIOR_03 = -0.84729785  # logit(0.3) in float32
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_init_state_starts_every_cell_at_the_prior_on_a_rolling_window_and_a_fixed_grid(fixed):
+    grid = jf.make_grid((-1.0, 2.0), 0.03, (50, 70)) if fixed else None
+    st = jf.init_state(_params(prior=0.3, rolling=not fixed), grid=grid)
+    assert st.grid.shape == ((50, 70) if fixed else (200, 200))
+    if fixed:
+        np.testing.assert_array_equal(np.asarray(st.grid.origin), np.asarray(grid.origin))
+    L = np.asarray(st.us_logodds)
+    assert L.dtype == np.float32
+    np.testing.assert_allclose(L, L_PRIOR_03, rtol=1e-6)
+    assert not np.asarray(st.us_observed).any()
+    assert (np.asarray(st.voxels) == cam.VOXEL_UNKNOWN).all()
+    # the default prior 0.5 is log-odds +0.0 exactly, as every map before the prior reached fixed grids
+    L0 = np.asarray(jf.init_state(_params(rolling=not fixed), grid=grid).us_logodds)
+    assert np.all(L0 == 0.0) and not np.signbit(L0).any()
+
+
+@pytest.mark.parametrize("rolling", [False, True])
+def test_the_prior_stays_in_the_cells_a_step_does_not_observe(rolling):
+    p = _params(prior=0.3, rolling=rolling)
+    grid = None if rolling else jf.make_grid((0.0, 0.0), 0.03, (200, 200))
+    st = jf.init_state(p, grid=grid, centre=(3.0, 3.0))
+    st2, _ = jf.step_jit(p, st, _obs(2.0, 3.0, 0.0, 1.0))
+    seen = np.asarray(st2.us_observed)
+    assert 0 < seen.sum() < seen.size
+    np.testing.assert_allclose(np.asarray(st2.us_logodds)[~seen], L_PRIOR_03, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jf.merged_jit(p, st2).us_prob)[~seen], 0.3, rtol=1e-5)
+
+
+def test_init_state_rejects_a_grid_it_cannot_map_on():
+    p = _params()
+    with pytest.raises(ValueError, match=r"grid must be a 2D Grid, got \(2, 3, 4\)"):
+        jf.init_state(p, grid=jf.make_grid((0.0, 0.0, 0.0), 0.03, (2, 3, 4)))
+    with pytest.raises(ValueError, match="grid must be a 2D Grid, got tuple"):
+        jf.init_state(p, grid=(10, 10))
+    with pytest.raises(ValueError, match=r"grid must have the params' resolution 0.03 m, got 0.05 m"):
+        jf.init_state(p, grid=jf.make_grid((0.0, 0.0), 0.05, (10, 10)))
 
 
 def test_run_over_a_log_equals_stepping():

@@ -5,12 +5,13 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.replay.driver import replay, simlog_source, sweep_params
-from jaxfusion.sim.scenarios import run_scenario
+from jaxfusion.replay.driver import FileLogSource, replay, simlog_source, sweep_params
+from jaxfusion.sim.scenarios import get_scenario, run_scenario
 from jaxfusion.sim.to_log import write_simlog
 
 
@@ -143,3 +144,23 @@ def test_sharded_replay_over_two_devices_equals_unsharded():
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
                          cwd=pathlib.Path(__file__).resolve().parents[3])
     assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
+
+
+@pytest.mark.parametrize("fixed", [True, False])
+def test_the_prior_reaches_the_map_of_a_log_replayed_from_disk(logs, tmp_path, fixed):
+    # every path that builds a state starts from logit(prior) (jaxfusion.init_state): a fixed
+    # grid once started from log-odds 0 whatever the prior
+    path = tmp_path / "run.jflog"
+    write_simlog(logs[1], path)
+    src = FileLogSource(path, dt=0.1, chunk_s=1.0)
+    p = jf.fusion_params(prior=0.3, rolling=not fixed)
+    grid = get_scenario("scenario2").grid(0.03) if fixed else None
+    r = replay([src], p, chunk_s=1.0, grid=grid)
+    st = jax.tree_util.tree_map(lambda a: a[0, 0], r.states)
+    if fixed:
+        assert st.grid.shape == grid.shape
+    seen = np.asarray(st.us_observed)
+    assert 100 < seen.sum() < seen.size
+    np.testing.assert_allclose(np.asarray(st.us_logodds)[~seen], -0.84729785, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.merged(p).us_prob)[~seen], 0.3, rtol=1e-5)
+

@@ -407,10 +407,10 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         progress: ``callback(done, total)`` for progress bars.
         workers: host threads that each step a contiguous group of the logs (a positive int;
             default: on the CPU backend, the cores this process may use, at most ``N``; else
-            1).  XLA runs most of a step's per-cell loops on one thread, so on a 2-core CPU
-            two groups of 32 logs replay 1.3 times faster than one of 64.  A log's result
-            does not depend on its group beyond float rounding (its beams are summed in
-            another order).  Ignored (1) when the log axis is sharded.
+            1).  XLA runs most of a step's per-cell loops on one thread, so each group keeps
+            a core of its own busy (the README's benchmark table says how much that gains).
+            A log's result does not depend on its group beyond float rounding (its beams are
+            summed in another order).  Ignored (1) when the log axis is sharded.
 
     Returns:
         A :class:`ReplayResult`.

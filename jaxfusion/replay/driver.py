@@ -46,6 +46,7 @@ import numpy as np
 from jaxfusion.indoor import camera as cam
 from jaxfusion.core.beams import Beams
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
+from jaxfusion.indoor.fusion import run as _run_log
 from jaxfusion.core.grid import Grid
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
@@ -203,6 +204,38 @@ def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int,
     has[:T] = np.asarray(o.has_frame)
     return Observation(robot=robot, beams=beams, cloud=cloud, cloud_mask=cmask, camera_pose=cpose, has_frame=has)
 
+
+
+def run_chunked(params: FusionParams, state: FusionState, obs: Observation, every: int):
+    """Drive :func:`jaxfusion.run` over one log's stacked ``obs`` in chunks of ``every``
+    steps, carrying the state: what a recording needs to look at the map as it grows.
+
+    Each chunk is cut and padded as :class:`ObservationSource` does (:func:`pad_observation`:
+    the last chunk gets steps with no frame, NaN ranges and the last pose, which change
+    nothing), so one compiled scan serves every chunk and the final state equals one scan over
+    the whole log.
+
+    Args:
+        params: a (single) :class:`FusionParams`.
+        state: the state to start from (:func:`jaxfusion.init_state`).
+        obs: :class:`Observation` steps stacked along a leading time axis ``(T, ...)``.
+        every: steps per chunk, a positive int.
+
+    Yields:
+        ``(end, state, infos)``: the number of real steps done, the state after them, and the
+        chunk's :class:`StepInfo` (its real rows only).
+
+    Raises:
+        ValueError: for ``every`` that is not a positive int.
+    """
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise ValueError(f"every must be a positive int, got {every!r}")
+    every = int(every)
+    src = ObservationSource("run_chunked", obs)
+    for i, a in enumerate(range(0, src.n_steps, every)):
+        b = min(a + every, src.n_steps)
+        state, infos = _run_log(params, state, src.chunk(i, every, src.max_beams, src.max_points))
+        yield b, state, jax.tree_util.tree_map(lambda x, n=b - a: x[:n], infos)
 
 # ---- configurations --------------------------------------------------------------------------
 
@@ -536,5 +569,5 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "pad_observation", "sweep_params",
+__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "pad_observation", "run_chunked", "sweep_params",
            "ReplayResult", "replay", "METRIC_NAMES"]

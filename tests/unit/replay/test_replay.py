@@ -164,3 +164,24 @@ def test_the_prior_reaches_the_map_of_a_log_replayed_from_disk(logs, tmp_path, f
     np.testing.assert_allclose(np.asarray(st.us_logodds)[~seen], -0.84729785, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(r.merged(p).us_prob)[~seen], 0.3, rtol=1e-5)
 
+
+def test_run_chunked_carries_the_state_to_the_result_of_one_scan(logs):
+    from jaxfusion.replay import run_chunked
+    from jaxfusion.replay.timeline import observations_from_simlog
+
+    obs, _ = observations_from_simlog(logs[1], dt=0.1)
+    T = int(obs.robot.shape[0])
+    p = jf.fusion_params(rolling=False)
+    grid = get_scenario("scenario2").grid(0.03)
+    whole, whole_info = jf.run(p, jf.init_state(p, grid=grid), obs)
+    chunks = list(run_chunked(p, jf.init_state(p, grid=grid), obs, 7))  # T is not a multiple of 7: the last is padded
+    assert T % 7 and [c[0] for c in chunks] == list(range(7, T, 7)) + [T]
+    assert sum(int(c[2].gate.shape[0]) for c in chunks) == T  # the real rows only
+    np.testing.assert_array_equal(np.concatenate([np.asarray(c[2].gate) for c in chunks]), np.asarray(whole_info.gate))
+    final = chunks[-1][1]
+    np.testing.assert_allclose(np.asarray(final.us_logodds), np.asarray(whole.us_logodds), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(final.us_observed), np.asarray(whole.us_observed))
+    np.testing.assert_array_equal(np.asarray(final.voxels), np.asarray(whole.voxels))
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="every must be a positive int"):
+            next(run_chunked(p, final, obs, bad))

@@ -97,7 +97,7 @@ def _sources(paths):
 # ---- subcommands ------------------------------------------------------------------------------
 
 def cmd_demo(args) -> int:
-    from experiments import glass_panes
+    from jaxfusion.eval import glass_panes
 
     glass_panes.demo(args.out)
     return EXIT_OK

@@ -1,5 +1,5 @@
-"""The glass-pane experiment (seed 000, section IV): the issue's expected results on the seeded
-scenarios 1-3, the figures, the JSON, and the rerun recording read back against the maps."""
+"""The glass-pane experiment (Forouher et al., section IV): the issue's expected results on the
+seeded scenarios 1-3, the figures, the JSON, and the rerun recording read back against the maps."""
 
 import json
 
@@ -8,7 +8,7 @@ import pytest
 from PIL import Image
 
 import jaxfusion as jf
-from experiments import glass_panes as G
+from jaxfusion.eval import glass_panes as G
 from jaxfusion.eval import metrics as M
 from jaxfusion.viz import record as _record
 from jaxfusion.viz import png as _viz
@@ -161,6 +161,18 @@ def test_unknown_scenario_and_kind_rejected(tmp_path):
         G.run_experiment(tmp_path, scenarios=("nope",))
     with pytest.raises(ValueError, match="kind must be one of"):
         G.kind_params("lidar")
+
+
+def test_the_prior_reaches_the_glass_pane_maps():
+    # the harness starts its fixed grid from the prior as every path does (jaxfusion.init_state):
+    # cells the ultrasound layer never observed read the prior, not 0.5
+    assert G.SETTINGS["prior"] == 0.5 and float(G.kind_params("fused").update.prior) == 0.5
+    res = G.run_scenario_maps("scenario2", 0, settings={"prior": 0.3}, kinds=("ultrasound",))
+    m = res["maps"]["ultrasound"]
+    unobserved = ~m["known"]  # ultrasound only: known = observed by the ultrasound layer
+    assert 0 < unobserved.sum() < unobserved.size
+    np.testing.assert_allclose(m["us_prob"][unobserved], 0.3, rtol=1e-5)
+    assert np.all(m["costmap"][unobserved] == jf.NO_INFORMATION)
 
 
 def test_render_map_rejects_bad_masks():

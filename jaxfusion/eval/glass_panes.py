@@ -1,0 +1,291 @@
+"""The glass-pane experiment of Forouher et al., sections IV (scenarios 1-3, Figs. 8-10) and V
+(failure cases), on the seeded indoor simulator: the library side of ``experiments/glass_panes.py``,
+``jaxfusion demo`` and ``jaxfusion experiment glass_panes``.
+
+Every scenario of :data:`jaxfusion.sim.scenarios.SCENARIO_NAMES` is simulated and mapped three
+ways (:data:`KINDS`) on a fixed grid covering the room (:func:`run_scenario_maps`): **camera**
+only, **ultrasound** only, and **fused** (the A/B/C gate, the 4-neighbour filter, the merge).
+Each map is scored against the rasterised ground truth (:mod:`jaxfusion.eval.metrics`):
+per-object detection, false-positive cells, and the pane's apparent width against its real
+width (:func:`map_summary`).  :func:`run_experiment` runs the scenarios and writes, under its
+``out_dir``:
+
+* ``glass_panes_<scenario>_<kind>.png``: the map like Figs. 8-10 (ground truth grey, occupied
+  yellow, unknown dark, the path, the last step's ultrasound cones, a 1 m grid);
+* ``glass_panes.json``: every metric by scenario, map kind and object, with the settings;
+* ``glass_panes_<scenario>.rrd``: a rerun recording: the fused costmap, camera layer and
+  ultrasound layer every ``every`` steps, the robot pose, each step's cones coloured by gate
+  case, the gate counts and the metrics of all three kinds as time series.
+
+Settings (:data:`SETTINGS`): 0.1 s steps, a 0.03 m grid, the paper's SRF08 model
+(:class:`jaxfusion.ForouherGaussian`) and a filter threshold of 0.9 instead of 0.6 (see
+:func:`kind_params`).  :func:`format_table` is the printed table, :func:`demo` what
+``make demo`` shows (scenario 1 end to end).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import numpy as np
+
+from jaxfusion.core.models import ForouherGaussian, SensorModel
+from jaxfusion.eval import metrics as M
+from jaxfusion.indoor import camera_layer, voxel_layer_params
+from jaxfusion.indoor.fusion import FusionParams, fusion_params, init_state, merged_jit
+from jaxfusion.io.atomic import atomic_bytes
+from jaxfusion.replay.driver import run_chunked
+from jaxfusion.replay.timeline import observations_from_simlog
+from jaxfusion.sim.scenarios import SCENARIO_NAMES, get_scenario, run_scenario
+
+#: the map kinds: the camera layer alone, the ultrasound layer alone, and the gated fusion of both
+KINDS = ("camera", "ultrasound", "fused")
+
+#: the settings every map of the experiment uses (recorded in the JSON); ``prior`` is the
+#: occupancy probability every cell starts from (:func:`jaxfusion.init_state`)
+SETTINGS = {
+    "resolution": 0.03,
+    "dt": 0.1,
+    "threshold": 0.9,
+    "sigma_r": 0.04,
+    "band_sigmas": 2.0,
+    "min_obstacle_height": 0.05,
+    "prior": 0.5,
+    "every": 10,
+}
+
+
+def kind_params(kind: str, settings: dict | None = None, model: SensorModel | None = None) -> FusionParams:
+    """The :class:`FusionParams` of one map kind on a fixed (non-rolling) grid.
+
+    One departure from :func:`jaxfusion.fusion_params`' defaults, measured on the seeded
+    scenarios (the paper gives no number): the 4-neighbour filter's threshold is 0.9 rather
+    than 0.6.  Case C beams (echoes the camera cannot explain) paint the whole 35 deg arc;
+    away from the cone's axis the arc's cells reach only 0.6-0.9, and off a flat wall the arc
+    bends away from it by ``R (1 - cos 17.5 deg)`` (5 cm at 1.1 m), so at 0.6 the arcs'
+    ends are false positives: in scenario 2 they are 612 cells (3.3 % of the observed cells)
+    at 0.6, 366 at 0.7, 212 at 0.8 and 106 (0.6 %) at 0.9.  Cells that repeated echoes
+    saturate (0.97 under the 3.5 log-odds clamp) pass any of these thresholds, so the panes
+    keep their detection (scenario 1: 0.985 at 0.6, 0.955 at 0.9).  A narrower angular
+    model or a thinner marking band cut the false positives too, but cost more of the panes.
+
+    Args:
+        kind: one of :data:`KINDS`.
+        settings: overrides of :data:`SETTINGS` (``resolution``, ``threshold``, ``prior``,
+            ``sigma_r``, ``band_sigmas``, ``min_obstacle_height`` are used here).
+        model: the ultrasound inverse model; None builds :class:`ForouherGaussian` from the
+            settings' ``sigma_r`` and ``band_sigmas`` (a calibrated model, from
+            :func:`calib.fit_inverse_model` or :func:`calib.model_from_params`, replaces it).
+
+    Raises:
+        ValueError: for an unknown kind or a model that is not a :class:`SensorModel`.
+    """
+    s = dict(SETTINGS, **(settings or {}))
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if model is not None and not isinstance(model, SensorModel):
+        raise ValueError(f"model must be a SensorModel or None, got {type(model).__name__}")
+    kw = {"camera": dict(use_ultrasound=False), "ultrasound": dict(use_camera=False), "fused": {}}[kind]
+    if model is None:
+        model = ForouherGaussian(sigma_r=s["sigma_r"], band_sigmas=s["band_sigmas"])
+    vox = voxel_layer_params(min_obstacle_height=s["min_obstacle_height"])
+    return fusion_params(resolution=s["resolution"], rolling=False, model=model, voxels=vox,
+                         threshold=s["threshold"], prior=s["prior"], **kw)
+
+
+def _cone_radius(beams):
+    r = np.asarray(beams.range, np.float64)
+    return np.where(np.isposinf(r), np.asarray(beams.max_range), np.where(np.isneginf(r), np.asarray(beams.min_range), r))
+
+
+def map_summary(m: dict, pane: str | None) -> dict:
+    """The headline numbers of one map's metrics (:func:`jaxfusion.eval.map_metrics`): the
+    pane's detection, the mean detection of the other objects, the false-positive cells and
+    fraction and, with a pane, its apparent and real width (m)."""
+    det = m["detection"]
+    others = [v for k, v in det.items() if k != pane and np.isfinite(v)]
+    out = {"pane_detection": det.get(pane, float("nan")) if pane else float("nan"),
+           "other_detection": float(np.mean(others)) if others else float("nan"),
+           "false_positive_cells": m["false_positive_cells"],
+           "false_positive_fraction": m["false_positive_fraction"]}
+    if pane:
+        out.update(pane_width=m["pane_width"], pane_real_width=m["pane_real_width"])
+    return out
+
+
+def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
+                      figures_dir=None, verbose: bool = False, model: SensorModel | None = None,
+                      kinds: tuple[str, ...] = KINDS) -> dict:
+    """Map one scenario three ways; optionally record it and draw the figures.
+
+    Args:
+        name: a scenario of :data:`SCENARIO_NAMES`.
+        seed: the simulator's seed.
+        settings: overrides of :data:`SETTINGS`.
+        model: the ultrasound inverse model of every kind (see :func:`kind_params`).
+        kinds: the map kinds to build, a subset of :data:`KINDS` (figures are drawn for the
+            kinds built; a recording's gate cases and cones come with ``"fused"``).
+        recording: a ``.rrd`` path to write (None: no recording).
+        figures_dir: a folder for the PNG figures (None: none).
+
+    Returns:
+        ``{"metrics": {kind: map_metrics}, "summary": {kind: headline numbers},
+        "maps": {kind: {"occupied", "known", "costmap", "camera_layer", "us_prob"}} (NumPy),
+        "grid", "truth", "log", "files": [paths], "seconds"}``.
+    """
+    t0 = time.perf_counter()
+    kinds = tuple(kinds)
+    if not kinds or any(k not in KINDS for k in kinds):
+        raise ValueError(f"kinds must be a non-empty subset of {KINDS}, got {kinds!r}")
+    s = dict(SETTINGS, **(settings or {}))
+    sc = get_scenario(name)
+    log = run_scenario(name, seed)
+    obs, info = observations_from_simlog(log, dt=s["dt"])
+    grid = sc.grid(s["resolution"])
+    truth = M.ground_truth(log.world, grid)
+    truth_any = truth.any
+    every = int(s["every"])
+    rec = None
+    if recording:
+        from jaxfusion.viz.record import MapRecorder  # rerun and the figures: imported when asked for
+
+        rec = MapRecorder(recording, grid, truth=truth_any, recording_id=f"glass_panes_{name}_{seed}")
+    beams = obs.beams
+    robot = np.asarray(obs.robot)
+    step_time = np.asarray(info.step_time)
+    out = {"metrics": {}, "summary": {}, "maps": {}, "grid": grid, "truth": truth, "log": log, "files": []}
+    try:
+        for kind in kinds:
+            params = kind_params(kind, s, model)
+            state = init_state(params, grid=grid)
+            for end, state, infos in run_chunked(params, state, obs, every):
+                mm = merged_jit(params, state)
+                occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
+                metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
+                if rec is not None:
+                    rec.set_time(end - 1, step_time[end - 1])
+                    rec.log_metrics(map_summary(metrics, sc.pane), f"metrics/{kind}")
+                    if kind == "fused":
+                        gate = np.asarray(infos.gate)
+                        for k in range(end - gate.shape[0], end):
+                            rec.set_time(k, step_time[k])
+                            rec.log_pose(robot[k])
+                            b = jax.tree_util.tree_map(lambda x: np.asarray(x[k]), beams)
+                            rec.log_beams(b.x, b.y, b.yaw, b.fov, _cone_radius(b), gate[k - (end - gate.shape[0])])
+                        rec.set_time(end - 1, step_time[end - 1])
+                        rec.log_maps(np.asarray(mm.costmap), np.asarray(camera_layer(state.voxels, params.voxels)),
+                                     np.asarray(mm.us_prob))
+            out["metrics"][kind] = metrics
+            out["summary"][kind] = map_summary(metrics, sc.pane)
+            out["maps"][kind] = {"occupied": occ, "known": known, "costmap": np.asarray(mm.costmap),
+                                 "camera_layer": np.asarray(camera_layer(state.voxels, params.voxels)),
+                                 "us_prob": np.asarray(mm.us_prob)}
+            if verbose:
+                print(f"  {name} {kind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+    except BaseException:
+        if rec is not None:
+            rec.__exit__(*sys.exc_info())
+        raise
+    if rec is not None:
+        out["files"].append(rec.close())
+    if figures_dir is not None:
+        from jaxfusion.viz.png import cone_polygon, write_map_png
+
+        last = jax.tree_util.tree_map(lambda x: np.asarray(x[-1]), beams)
+        r = _cone_radius(last)
+        cones = [cone_polygon(*v) for v in zip(last.x, last.y, last.yaw, last.fov, r) if np.isfinite(v[-1])]
+        for kind in kinds:
+            m = out["maps"][kind]
+            sm = out["summary"][kind]
+            title = (f"{name} (seed {seed}), {kind}: pane detection {sm['pane_detection']:.2f}, "
+                     f"false positives {sm['false_positive_cells']}")
+            path = pathlib.Path(figures_dir) / f"glass_panes_{name}_{kind}.png"
+            out["files"].append(write_map_png(path, grid, m["occupied"], known=m["known"], truth=truth_any,
+                                              trajectory=robot, cones=cones, title=title))
+    out["seconds"] = time.perf_counter() - t0
+    return out
+
+
+def format_table(results: dict) -> str:
+    """The printed table: one row per scenario and map kind."""
+    head = (f"{'scenario':<17}{'kind':<11}{'pane det':>9}{'other det':>10}{'FP cells':>9}{'FP frac':>9}"
+            f"{'pane width':>11}{'real':>6}")
+    lines = [head, "-" * len(head)]
+    for name, res in results.items():
+        for kind in KINDS:
+            s = res["summary"][kind]
+            w = f"{s['pane_width']:>11.2f}{s['pane_real_width']:>6.2f}" if "pane_width" in s else f"{'-':>11}{'-':>6}"
+            lines.append(f"{name:<17}{kind:<11}{s['pane_detection']:>9.3f}{s['other_detection']:>10.3f}"
+                         f"{s['false_positive_cells']:>9d}{s['false_positive_fraction']:>9.4f}{w}")
+    return "\n".join(lines)
+
+
+def _json_safe(v):
+    if isinstance(v, dict):
+        return {k: _json_safe(x) for k, x in v.items()}
+    if isinstance(v, (float, np.floating)):
+        return float(v) if np.isfinite(v) else None
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    return v
+
+
+def _write_json(path: pathlib.Path, data) -> str:
+    """Write ``data`` as JSON atomically; returns the path."""
+    return str(atomic_bytes(path, json.dumps(data, indent=1, sort_keys=True).encode()))
+
+
+def run_experiment(out_dir="out", scenarios=None, seed: int = 0, record: bool = True, figures: bool = True,
+                   settings: dict | None = None, verbose: bool = False) -> dict:
+    """Run the experiment (see the module docs) and write its files under ``out_dir``.
+
+    Returns:
+        ``{"results": {scenario: run_scenario_maps output}, "json": path, "files": [paths],
+        "table": str, "seconds": float}``.
+
+    Raises:
+        ValueError: for an unknown scenario.
+    """
+    t0 = time.perf_counter()
+    names = tuple(SCENARIO_NAMES if scenarios is None else scenarios)
+    for n in names:
+        if n not in SCENARIO_NAMES:
+            raise ValueError(f"scenarios must be among {SCENARIO_NAMES}, got {n!r}")
+    out = pathlib.Path(out_dir)
+    s = dict(SETTINGS, **(settings or {}))
+    results, files = {}, []
+    for n in names:
+        res = run_scenario_maps(n, seed, settings=s, recording=out / f"glass_panes_{n}.rrd" if record else None,
+                                figures_dir=out if figures else None, verbose=verbose)
+        results[n] = res
+        files += res["files"]
+    data = {"seed": seed, "settings": s, "kinds": list(KINDS),
+            "scenarios": {n: {"description": get_scenario(n).description, "pane": get_scenario(n).pane,
+                              "seconds": r["seconds"],
+                              "metrics": {k: _json_safe(r["metrics"][k]) for k in KINDS},
+                              "summary": {k: _json_safe(r["summary"][k]) for k in KINDS}}
+                          for n, r in results.items()}}
+    jpath = _write_json(out / "glass_panes.json", data)
+    return {"results": results, "json": jpath, "files": files + [jpath], "table": format_table(results),
+            "seconds": time.perf_counter() - t0}
+
+
+def demo(out_dir="out") -> dict:
+    """Scenario 1 end to end: prints the table, writes the PNGs, the JSON and the ``.rrd``,
+    and says where they are and how to open them."""
+    res = run_experiment(out_dir, scenarios=("scenario1",), seed=0)
+    print(res["table"])
+    print(f"\nscenario 1 in {res['seconds']:.1f} s; wrote:")
+    for f in res["files"]:
+        print(f"  {f}")
+    rrd = pathlib.Path(out_dir) / "glass_panes_scenario1.rrd"
+    print(f"open the recording with:  rerun {rrd}")
+    return res
+
+
+__all__ = ["KINDS", "SETTINGS", "kind_params", "map_summary", "run_scenario_maps", "format_table", "run_experiment",
+           "demo"]

@@ -6,13 +6,15 @@ The public API is re-exported here name by name; the modules behind it are priva
   around the ray-cast expected range inside the cone, short exponential, max spike, uniform
   floor, range scale and bias, opening angle), maximum likelihood by BFGS, all sensors at once;
 * ``_inverse``: inverse-model parameters by Levenberg-Marquardt against empirical occupancy
-  frequencies of the cells around each beam (seed 000's Fig. 3);
+  frequencies of the cells around each beam (Forouher et al.'s Fig. 3);
 * ``_underwater``: absorption (dB/m) and reflection coefficients from echo intensity against
   range (Levenberg-Marquardt in the log domain);
 * ``_result``: :class:`FitResult` (parameters, standard errors, result code, steps);
 * ``_params_io``: the JSON file the mapping pipeline reads;
 * ``_scenes``: seeded simulated calibration runs with known truth;
-* ``_pioneer``: the real 8-sonar Pioneer log and its reference map.
+* ``_pioneer``: the real 8-sonar Pioneer log and its reference map;
+* ``_pipelines``: the calibration pipelines (fit on a seeded run, print the fit, check that the
+  calibrated model maps no worse than the default) and the calibration JSON they write.
 
 Fits never raise for a solver failure (``throw=False``): the result code says so.
 """
@@ -26,9 +28,12 @@ from ._params_io import (FORMAT, MODEL_TYPES, VERSION, beam_fov, fusion_kwargs, 
                          model_to_params, save_params, validate_params)
 from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, class_agreement, occupied_iou,
                        pioneer_grid, read_pioneer, reference_map, udacity_reference_map)
+from ._pipelines import (CLAIM_KIND, DETECTION_TOLERANCE, WIDTH_TOLERANCE_M, calibrate_inverse, calibrate_srf08,
+                         calibrate_underwater, glass_pane, no_worse, office_holdout, pioneer, run_calibration)
 from ._result import FitResult, result_message, result_name
 from ._scenes import (SRF08_RING, EchoLog, calibration_route, calibration_world, echo_intensity_log,
-                      office_calibration_log, office_holdout_route, office_route, office_world, srf08_calibration_log)
+                      office_calibration_log, office_grid, office_holdout_route, office_route, office_world,
+                      srf08_calibration_log)
 from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
 
 __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",
@@ -40,4 +45,7 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
            "pioneer_grid", "read_pioneer", "reference_map", "udacity_reference_map", "class_agreement", "FitResult", "result_message", "result_name",
            "SRF08_RING", "EchoLog", "calibration_route", "calibration_world", "echo_intensity_log",
-           "srf08_calibration_log", "office_world", "office_route", "office_holdout_route", "office_calibration_log", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials"]
+           "srf08_calibration_log", "office_world", "office_route", "office_holdout_route", "office_calibration_log",
+           "office_grid", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials",
+           "CLAIM_KIND", "DETECTION_TOLERANCE", "WIDTH_TOLERANCE_M", "calibrate_inverse", "calibrate_srf08",
+           "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration"]

@@ -4,13 +4,14 @@
   every sensor sees surfaces obliquely (the opening angle shows in the readings).
 * :func:`srf08_calibration_log`: a run of an 8-sensor SRF08 array through that room with a
   chosen opening angle, range noise, range scale and bias, and optional random outliers.
-* :func:`office_world` and :func:`office_calibration_log`: the glass-pane robot of seed 000
+* :func:`office_world` and :func:`office_calibration_log`: the glass-pane robot of Forouher et al.
   (the Fig. 5 array of :func:`jaxfusion.sim.indoor.ultrasound_array`) on a loop through an
   office with the glass-pane scenarios' surfaces (painted walls specular past 60 deg, a glass
   pane past 50 deg, boxes) in another layout: the logged run with a known map that the
   inverse model of that robot is fitted to before it maps the scenarios;
   :func:`office_holdout_route` is another loop through the same office (other waypoints, the
-  other way round), whose run scores a fitted model on readings it was not fitted to.
+  other way round), whose run scores a fitted model on readings it was not fitted to;
+  :func:`office_grid` is the map grid over that office.
 * :func:`echo_intensity_log`: peak echo intensity against range of an 881L-like pencil-beam
   sonar over bottoms of Table 2 materials (two-way absorption, reflection, log-normal speckle,
   a noise floor), built from :mod:`jaxfusion.underwater.acoustics`.
@@ -25,6 +26,7 @@ import math
 
 import numpy as np
 
+from jaxfusion.core.grid import Grid, make_grid
 from jaxfusion.underwater import acoustics as A
 from jaxfusion.sim import indoor as I
 
@@ -103,6 +105,12 @@ def office_world() -> I.World:
         I.box("box_a", (4.3, 1.0), (0.6, 0.4), yaw=0.3, z_max=1.0),
         I.box("box_b", (1.5, 1.2), (0.5, 0.5), yaw=-0.4, z_max=1.0),
     ])
+
+
+def office_grid() -> Grid:
+    """The 0.03 m grid over :func:`office_world` that the inverse model is fitted on and the
+    held-out run is mapped on (``(148, 214)`` cells from ``(-0.2, -0.2)``)."""
+    return make_grid((-0.2, -0.2), 0.03, (148, 214))
 
 
 def office_route() -> I.Route:

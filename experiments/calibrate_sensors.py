@@ -1,11 +1,14 @@
-"""Calibrate the sensor models from logged runs (issue 5; seed 000 section V's open question).
+"""Calibrate the sensor models from logged runs (Forouher et al., section V's open question).
+
+The ultrasound models of Forouher et al. and the absorption and reflection coefficients of
+Lee et al. (Table 2), fitted on seeded simulated runs with known truth, and on a real log.
 
 What it does and prints:
 
 1. Simulates an 8-sensor SRF08 array (:func:`calib.srf08_calibration_log`) with a known
    opening angle, range noise, range scale and bias, fits the beam-mixture range model of
    every sensor at once (BFGS) and prints true against fitted values with standard errors.
-2. Fits seed 000's inverse model (:class:`jaxfusion.ForouherGaussian`) for the glass-pane
+2. Fits the inverse model of Forouher et al. (:class:`jaxfusion.ForouherGaussian`) for the glass-pane
    robot to the empirical occupancy frequencies of its own calibration run
    (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with painted
    walls, a glass pane and boxes, a layout unlike the scenarios'; Levenberg-Marquardt, widths
@@ -17,15 +20,15 @@ What it does and prints:
    which the clearing amplitude and its angular width are fitted to.
 3. Simulates 881L-like echo intensities over Table 2 bottoms and fits the absorption (dB/m)
    and reflection coefficients, printed beside the paper's 0.2 dB/m and Table 2.
-4. Maps seed 000's glass-pane scenarios 1 and 2 the way ``experiments.glass_panes`` does
+4. Maps the glass-pane scenarios 1 and 2 of Forouher et al. the way ``experiments.glass_panes`` does
    (ultrasound only and fused) with the default and the calibrated inverse model, prints the
-   metrics and PASS or FAIL under the stated rule :func:`no_worse` for every map (a FAIL
+   metrics and PASS or FAIL under the stated rule :func:`calib.no_worse` for every map (a FAIL
    names the broken conditions; it does not change the exit status, which is about fits).
    The claim "calibrated no worse" is made for the fused maps, the system's output and the
    maps the glass-pane expectations are about; the ultrasound-only maps are printed under
-   the same rule as a measured trade-off (see :func:`glass_pane`).  Then maps a held-out run
+   the same rule as a measured trade-off (see :func:`calib.glass_pane`).  Then maps a held-out run
    in the calibration office (:func:`calib.office_holdout_route`, another loop and seed, so
-   readings the fit never saw) ultrasound only, under the same rule (:func:`office_holdout`).
+   readings the fit never saw) ultrasound only, under the same rule (:func:`calib.office_holdout`).
 5. The real 8-sonar Pioneer log (``../shared/data/pioneer-8-sonar``; skipped when absent):
    first Udacity's own rules re-implemented (:func:`calib.udacity_reference_map`) against
    ``Map_reference_output.png`` (IoU of occupied, free and unknown cells: checks the reader
@@ -37,7 +40,8 @@ What it does and prints:
 
 Writes ``<out>/calibration.json`` (the file the mapping pipeline loads with
 :func:`calib.load_params` / :func:`calib.fusion_kwargs`).  Exits non-zero with the solver's
-message when a fit fails.
+message when a fit fails.  The work is :func:`calib.run_calibration` (``calib/_pipelines.py``);
+this script parses the arguments, runs it and reports failed fits.
 
     python -m experiments.calibrate_sensors [--out out] [--quick]
 """
@@ -45,308 +49,11 @@ message when a fit fails.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import pathlib
 import sys
 
-import numpy as np
-
-
-def _fmt(v, e, scale=1.0, digits=4):
-    e_s = "nan" if e is None or not np.isfinite(e) else f"{e * scale:.{digits}f}"
-    return f"{v * scale:.{digits}f} +/- {e_s}"
-
-
-def calibrate_srf08(quick: bool, seed: int = 1):
-    import calib
-    truth = dict(fov=math.radians(35.0), sigma=0.02, scale=1.02, bias=0.03)
-    log = calib.srf08_calibration_log(fov=truth["fov"], range_noise=truth["sigma"], scale=truth["scale"],
-                                      bias=truth["bias"], duration=60.0 if quick else 120.0, seed=seed)
-    data = calib.range_data_from_simlog(log)
-    fit = calib.fit_range_model(data, calib.segments_from_world(log.world))
-    print(f"\n== SRF08 range model: {log.us_range.size} readings, {data.n_sensors} sensors (BFGS, vmap) ==")
-    print(f"{'parameter':<10} {'true':>10} | " + " | ".join(f"sensor {i}".ljust(22) for i in range(data.n_sensors)))
-    scale = {"fov": 180 / math.pi}
-    for name in ("fov", "sigma", "scale", "bias"):
-        s = scale.get(name, 1.0)
-        vals = " | ".join(_fmt(v, e, s).ljust(22) for v, e in zip(fit.value(name), fit.error(name)))
-        print(f"{name + (' deg' if name == 'fov' else ''):<10} {truth[name] * s:>10.4f} | {vals}")
-    print("weights (hit/short/max/rand), sensor 0:",
-          " ".join(f"{fit.value(n)[0]:.4f}" for n in ("w_hit", "w_short", "w_max", "w_rand")))
-    print("solver:", ", ".join(f"{m} ({s} steps)" for m, s in zip(fit.messages(), np.asarray(fit.steps))))
-    return log, fit, truth
-
-
-def office_grid():
-    """The 0.03 m grid over :func:`calib.office_world` that the inverse model is fitted on."""
-    import jaxfusion as jf
-    return jf.make_grid((-0.2, -0.2), 0.03, (148, 214))
-
-
-def calibrate_inverse(fov: float, quick: bool, seed: int = 11):
-    """Seed 000's inverse model for the glass-pane robot, fitted on its own calibration run
-    (:func:`calib.office_calibration_log`: the Fig. 5 array through an office with the
-    scenarios' kinds of surface in another layout), with the opening angle ``fov`` (rad) that
-    the range fit found.  Returns ``(InverseFit, fov)``."""
-    import jaxfusion as jf
-    import calib
-    from jaxfusion.eval.metrics import ground_truth
-    fov = float(fov)
-    log = calib.office_calibration_log(duration=None if quick else 2 * calib.office_route().duration, seed=seed)
-    p, us = log.us_pose_true, log.ultrasound
-    beams = jf.make_beams(p[:, 0], p[:, 1], p[:, 2], log.us_range, min_range=us.min_range,
-                          max_range=us.max_range, fov=fov)
-    grid = office_grid()
-    table = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.9, d_max=0.12)
-    inv = calib.fit_inverse_model(table, jf.ForouherGaussian())
-    print(f"\n== ForouherGaussian inverse model from empirical occupancy (LM): the glass-pane robot's "
-          f"{log.us_range.size} readings in the office run ==")
-    default = jf.ForouherGaussian()
-    for n, (lo, hi), v, e in zip(inv.fit.names, inv.fit.bounds, np.asarray(inv.fit.params), np.asarray(inv.fit.stderr)):
-        side = {1: "upper", -1: "lower"}.get(int(inv.fit.pinned(n)))
-        shown = f"{float(v):.4f} at its {side} bound (not identified)" if side else _fmt(float(v), float(e))
-        print(f"{n:<17} default {float(getattr(default, n)):8.4f}   bounds ({lo:g}, {hi:.4g})   fitted {shown}")
-    print("solver:", inv.fit.messages()[0], f"({int(inv.fit.steps)} steps)")
-    if inv.fit.notes()[0]:
-        print("at a bound:", inv.fit.notes()[0])
-    return inv, fov
-
-
-def calibrate_underwater(quick: bool):
-    import calib
-    log = calib.echo_intensity_log(n=2000 if quick else 4000, absorption_db_per_m=0.2, seed=3)
-    fit = calib.fit_absorption(log.range, log.intensity, log.material, materials=log.materials,
-                               source_level=log.source_level)
-    print(f"\n== 881L underwater: {log.range.size} pings, absorption and reflection (LM, log domain) ==")
-    print(f"absorption dB/m  true {log.absorption_db_per_m:.4f}  fitted {_fmt(fit.value('absorption_db_per_m'), fit.error('absorption_db_per_m'))}"
-          f"  (paper: 0.2 dB/m at 675 kHz, 0.6 at 1000 kHz)")
-    for name, c in zip(log.materials, log.reflection):
-        v, e = fit.value(f"C_{name}"), fit.error(f"C_{name}")
-        near = ", ".join(f"{n} {cc:+.2f}" for n, cc in calib.nearest_materials(float(v)))
-        print(f"C {name:<10} true {c:.4f}  fitted {_fmt(v, e)}  (Table 2 nearest: {near})")
-    print("solver:", fit.messages()[0], f"({int(fit.steps)} steps)")
-    return fit
-
-
-#: one grid cell of the glass-pane maps (m): a width error may grow by this much and still count as no worse
-WIDTH_TOLERANCE_M = 0.03
-#: detection fractions may drop by this much and still count as no worse (rounding only)
-DETECTION_TOLERANCE = 0.005
-
-
-def no_worse(default: dict, calibrated: dict) -> list[str]:
-    """The rule for "calibrated no worse" on one map kind of one scenario, as printed.
-
-    Calibrated is no worse when (1) the pane's detection and (2) the mean detection of the other
-    objects are not lower by more than :data:`DETECTION_TOLERANCE`, (3) the false-positive
-    cells are not more, and (4) the pane's width error ``|apparent - real|`` is not larger by
-    more than one cell (:data:`WIDTH_TOLERANCE_M`).
-
-    Args:
-        default, calibrated: :func:`experiments.glass_panes._summary` dicts of the two maps.
-
-    Returns:
-        One line per broken condition (empty: no worse).
-    """
-    bad = []
-    for key, what in (("pane_detection", "pane detection"), ("other_detection", "other-object detection")):
-        d, c = default[key], calibrated[key]
-        if np.isfinite(d) and (not np.isfinite(c) or c < d - DETECTION_TOLERANCE):
-            bad.append(f"{what} {c:.3f} < {d:.3f}")
-    if calibrated["false_positive_cells"] > default["false_positive_cells"]:
-        bad.append(f"false positives {calibrated['false_positive_cells']} > {default['false_positive_cells']}")
-    ed = abs(default["pane_width"] - default["pane_real_width"])
-    ec = abs(calibrated["pane_width"] - calibrated["pane_real_width"])
-    if not ec <= ed + WIDTH_TOLERANCE_M:
-        bad.append(f"pane width error {ec:.2f} m > {ed:.2f} m + {WIDTH_TOLERANCE_M:.2f}")
-    return bad
-
-
-#: the map kind the claim "calibrated no worse" is made for (the system's output)
-CLAIM_KIND = "fused"
-
-
-def _row(label: str, kind: str, tag: str, sm: dict) -> str:
-    return (f"{label:<10} {kind:<11} {tag:<11} {sm['pane_detection']:>8.3f} {sm['other_detection']:>9.3f} "
-            f"{sm['false_positive_cells']:>8d} {sm['false_positive_fraction']:>8.4f} "
-            f"{sm['pane_width']:>10.2f} {sm['pane_real_width']:>5.2f}")
-
-
-_HEADER = (f"{'map':<10} {'kind':<11} {'model':<11} {'pane det':>8} {'other det':>9} {'FP cells':>8} "
-           f"{'FP frac':>8} {'pane width':>10} {'real':>5}")
-
-
-def glass_pane(model_cal, quick: bool):
-    """Seed 000's scenarios 1 and 2 mapped as users run them (:func:`experiments.glass_panes.run_scenario_maps`:
-    0.1 s steps, 0.03 m fixed grid, filter threshold 0.9), ultrasound only and fused, with the
-    default :class:`ForouherGaussian` of :data:`experiments.glass_panes.SETTINGS` and with the
-    calibrated model; prints the metrics and, for every map, PASS or FAIL under :func:`no_worse`.
-
-    The claim is made for the :data:`CLAIM_KIND` maps.  The ultrasound-only maps are shown
-    under the same rule, and where they fail it is a trade-off, not noise: the fitted model
-    marks the whole arc (the simulated cone is uniform, so an echo comes from anywhere in it)
-    and clears almost to certainty (under 1 % of the cells short of an echo are occupied in
-    the office run), which halves their false positives but widens a pane's ends and loses a
-    few cells of small objects.  The default's widths and the filter threshold were chosen on
-    these scenarios (:func:`experiments.glass_panes.kind_params`).  In the fused map the gate
-    keeps what the camera sees and decides where the pane ends, and there the calibrated
-    model is no worse (seed 0, which this maps; over seeds 1-3 in 5 of 6 runs, the sixth
-    reading scenario 2's pane 6 cm wider).
-
-    Returns:
-        ``(rows, verdict)``: the summaries by ``"<scenario>/<kind>/<model>"``, and per scenario
-        ``{"pass_by_kind": {kind: bool}, "broken_by_kind": {kind: [lines]}}``.
-    """
-    from experiments import glass_panes as G
-    kinds = ("ultrasound", "fused")
-    rows, verdict = {}, {}
-    print("\n== glass-pane metrics, experiments.glass_panes pipeline, seed 0 (default vs calibrated) ==")
-    print(f"rule 'no worse': pane and other-object detection not lower by more than {DETECTION_TOLERANCE}, "
-          f"false-positive cells not more, |pane width - real| not larger by more than one cell "
-          f"({WIDTH_TOLERANCE_M:.2f} m); shown for every map, claimed for the {CLAIM_KIND} maps")
-    print(_HEADER)
-    for name in ("scenario1", "scenario2"):
-        res = {tag: G.run_scenario_maps(name, 0, model=m, kinds=kinds)["summary"]
-               for tag, m in (("default", None), ("calibrated", model_cal))}
-        by_kind = {}
-        for kind in kinds:
-            for tag in ("default", "calibrated"):
-                rows[f"{name}/{kind}/{tag}"] = res[tag][kind]
-                print(_row(name, kind, tag, res[tag][kind]))
-            by_kind[kind] = no_worse(res["default"][kind], res["calibrated"][kind])
-        verdict[name] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
-        for kind in kinds:
-            print(f"{name} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
-                  + (" (the claim)" if kind == CLAIM_KIND else " (shown)")
-                  + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
-    return rows, verdict
-
-
-def office_holdout(model_cal, seed: int = 23):
-    """The calibration office on a held-out run (:func:`calib.office_holdout_route`, another
-    loop, the other way round, seed ``seed``), mapped ultrasound only with the glass-pane
-    pipeline's settings, default against calibrated model, under :func:`no_worse` (the pane
-    is the office's ``glass``).
-
-    Returns:
-        ``(rows, verdict)`` as :func:`glass_pane`'s, for the one map kind ``"ultrasound"``.
-    """
-    import jaxfusion as jf
-    import calib
-    from experiments import glass_panes as G
-    from jaxfusion.eval import metrics as M
-    from jaxfusion.replay.timeline import observations_from_simlog
-    log = calib.office_calibration_log(seed=seed, route=calib.office_holdout_route())
-    obs, _ = observations_from_simlog(log, dt=G.SETTINGS["dt"])
-    grid = office_grid()
-    truth = M.ground_truth(log.world, grid)
-    res = {}
-    for tag, m in (("default", None), ("calibrated", model_cal)):
-        params = G.kind_params("ultrasound", model=m)
-        state, _ = jf.run(params, G.initial_state(params, grid), obs)
-        mm = jf.merged_jit(params, state)
-        met = M.map_metrics(np.asarray(mm.occupied), np.asarray(mm.known), truth, pane="glass")
-        res[tag] = dict(G._summary(met, "glass"), detection=met["detection"])
-    print(f"\n== held-out run in the calibration office (another route, seed {seed}, {log.us_range.size} readings),"
-          " ultrasound only ==")
-    print(_HEADER)
-    rows = {}
-    for tag in ("default", "calibrated"):
-        rows[f"office_holdout/ultrasound/{tag}"] = res[tag]
-        print(_row("office", "ultrasound", tag, res[tag]), " per object:",
-              ", ".join(f"{k} {v:.3f}" for k, v in res[tag]["detection"].items()))
-    broken = no_worse(res["default"], res["calibrated"])
-    print(f"office ultrasound: {'PASS' if not broken else 'FAIL'} calibrated no worse than default (shown)"
-          + ("" if not broken else " -- " + "; ".join(broken)))
-    return rows, {"pass_by_kind": {"ultrasound": not broken}, "broken_by_kind": {"ultrasound": broken}}
-
-
-def pioneer(data_dir: pathlib.Path):
-    """Section 5: the real Pioneer log against Udacity's reference map (see the module docs)."""
-    import jaxfusion as jf
-    import calib
-    folder = data_dir / "pioneer-8-sonar"
-    if not folder.is_dir():
-        print(f"\n== Pioneer 8-sonar log: skipped ({folder} is absent) ==")
-        return None
-    log = calib.read_pioneer(folder)
-    ref = calib.reference_map(folder / "Map_reference_output.png")
-    grid = calib.pioneer_grid()
-    print(f"\n== Pioneer 8-sonar log: {log.counts()} ==")
-    r3 = lambda d: {k: round(v, 3) for k, v in d.items()}  # noqa: E731
-    out = {"reference_occupied": int(ref.occupied.sum())}
-
-    udacity, _ = calib.udacity_reference_map(log)
-    out["reimplementation"] = calib.class_agreement(udacity, ref)
-    print("Udacity's rules re-implemented (NumPy) vs the PNG, IoU per class:", r3(out["reimplementation"]))
-    out["reference_rules_variants"] = {}
-    for tag, kw in (("with 20 deg cones", dict(half_angle=calib.BEAM_WIDTH_RAD / 2)),
-                    ("with no-echo clearing", dict(no_echo="clear"))):
-        m, _ = calib.udacity_reference_map(log, **kw)
-        out["reference_rules_variants"][tag] = calib.class_agreement(m, ref)
-        print(f"  the same rules {tag:<22} vs the PNG:", r3(out["reference_rules_variants"][tag]))
-
-    def build(model, fov, no_echo="clear"):
-        fov = min(fov, math.radians(170))
-        cfg = jf.make_config(grid.resolution, calib._pioneer.MAX_RANGE_M, fov, model)
-        lo, _ = jf.integrate_sequential(cfg, grid, model, log.beams(fov, no_echo=no_echo), jf.empty_logodds(grid))
-        lo = np.asarray(lo)
-        return calib.ReferenceMap(occupied=lo > 1e-6, free=lo < -1e-6, unknown=np.abs(lo) <= 1e-6)
-
-    def fit(mask=None):
-        table = calib.occupancy_table(grid, ref.occupied, log.beams(calib.BEAM_WIDTH_RAD), d_min=-1.5, d_max=0.3,
-                                      n_theta=4, mask=mask)
-        return calib.fit_inverse_model(table, jf.TextbookModel(alpha=0.2))
-
-    def iou(m, half=None):
-        if half is None:
-            return calib.occupied_iou(m.occupied, ref.occupied)[0]
-        return calib.occupied_iou(m.occupied & half, ref.occupied & half)[0]
-
-    print("our library (jaxfusion.integrate_sequential, 20 deg cones, TextbookModel, occupied = log-odds > 0):")
-    default = jf.TextbookModel()
-    maps = {"default": build(default, calib.BEAM_WIDTH_RAD),
-            "default, no-echo ignored (5110 -> NaN)": build(default, calib.BEAM_WIDTH_RAD, "ignore")}
-    inv = fit()
-    maps["calibrated in-sample"] = build(inv.model, float(2 * inv.width))
-    out["library"] = {}
-    for tag, m in maps.items():
-        out["library"][tag] = dict(calib.class_agreement(m, ref), occupied_cells=int(m.occupied.sum()))
-        print(f"  {tag:<40} IoU occupied {out['library'][tag]['occupied']:.3f}  free {out['library'][tag]['free']:.3f}"
-              f"  unknown {out['library'][tag]['unknown']:.3f}  occupied cells {int(m.occupied.sum())}")
-    print("  calibrated textbook model (in-sample):", ", ".join(
-        f"{n} {_fmt(float(v), float(e), digits=3)}" for n, v, e in zip(inv.fit.names, np.asarray(inv.fit.params),
-                                                                        np.asarray(inv.fit.stderr))),
-          f"[{inv.fit.messages()[0]}{'; ' + inv.fit.notes()[0] if inv.fit.notes()[0] else ''}]")
-
-    # out of sample: fit on the cells west of the median x of the reference's occupied cells, score east
-    xc = grid.origin[0] + (np.arange(grid.shape[1]) + 0.5) * grid.resolution
-    x_med = float(np.median(np.broadcast_to(xc, grid.shape)[ref.occupied]))
-    west = np.broadcast_to(xc < x_med, grid.shape)
-    east = ~west
-    inv_w = fit(west)
-    cal_w = build(inv_w.model, float(2 * inv_w.width))
-    held = {"split_x_m": x_med, "default_east": iou(maps["default"], east),
-            "calibrated_west_scored_east": iou(cal_w, east),
-            "calibrated_in_sample_east": iou(maps["calibrated in-sample"], east),
-            "fit_west": inv_w.fit.to_json()}
-    out["held_out"] = held
-    print(f"  held out: fitted on x < {x_med:.2f} m, occupied IoU on x >= {x_med:.2f} m: default "
-          f"{held['default_east']:.3f}, calibrated (west) {held['calibrated_west_scored_east']:.3f}, "
-          f"calibrated in-sample {held['calibrated_in_sample_east']:.3f}")
-    print(f"summary, occupied IoU vs the PNG: default {out['library']['default']['occupied']:.3f}, calibrated in-sample "
-          f"{out['library']['calibrated in-sample']['occupied']:.3f}, calibrated held-out (east half) "
-          f"{held['calibrated_west_scored_east']:.3f} (default there {held['default_east']:.3f}), "
-          f"re-implemented reference {out['reimplementation']['occupied']:.3f}")
-    print("why our maps differ: the reference gives every cell to its nearest bearing with no angular limit "
-          "(the side sensors' sectors reach behind the robot); adding a 20 deg limit to its own rules drops "
-          f"its occupied IoU to {out['reference_rules_variants']['with 20 deg cones']['occupied']:.3f}. "
-          "It also ignores no-echo readings, where REP-117 +inf clears the cone (its own rules with clearing: "
-          f"{out['reference_rules_variants']['with no-echo clearing']['occupied']:.3f}); and it sums +-0.4 without clamping, "
-          "while we clamp to [-2, 3.5].")
-    out["fit"] = inv.fit.to_json()
-    return out
+import calib
 
 
 def main(argv=None) -> int:
@@ -356,35 +63,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=os.environ.get("JAXFUSION_DATA", str(pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data")),
                     help="folder holding pioneer-8-sonar/")
     args = ap.parse_args(argv)
-    import jaxfusion as jf
-    import calib
-
-    _, rfit, truth = calibrate_srf08(args.quick)
-    inv, fov = calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
-    ufit = calibrate_underwater(args.quick)
-    failed = [(what, m) for what, f in (("range model", rfit), ("inverse model", inv.fit), ("underwater", ufit))
-              for m in f.messages() if m != "successful"]
-    pane, pane_verdict = glass_pane(inv.model, args.quick)
-    office_rows, office_verdict = office_holdout(inv.model)
-    claim = all(v["pass_by_kind"][CLAIM_KIND] for v in pane_verdict.values())
-    print(f"\ncalibrated no worse on the {CLAIM_KIND} glass-pane maps (scenarios 1 and 2): {'PASS' if claim else 'FAIL'}")
-    pio = pioneer(pathlib.Path(args.data))
-
-    doc = {"inverse_model": calib.model_to_params(inv.model), "fov": fov,
-           "range_model": {"sensors": [{n: float(v) for n, v in zip(rfit.names, row)} for row in np.asarray(rfit.params)],
-                           "truth": truth},
-           "underwater": {"absorption_db_per_m": float(ufit.value("absorption_db_per_m")),
-                          "reflection": {n[2:]: float(ufit.value(n)) for n in ufit.names[1:]}},
-           "fits": {"range_model": rfit.to_json(), "inverse_model": inv.fit.to_json(), "underwater": ufit.to_json()},
-           "glass_pane": {"metrics": pane, "no_worse": pane_verdict,
-                          "claim": {"kind": CLAIM_KIND, "pass": claim},
-                          "rule": {"detection_tolerance": DETECTION_TOLERANCE, "width_tolerance_m": WIDTH_TOLERANCE_M}},
-           "office_holdout": {"metrics": office_rows, "no_worse": office_verdict},
-           "pioneer": pio}
-    path = calib.save_params(pathlib.Path(args.out) / "calibration.json", doc)
-    print(f"\nwrote {path}")
-    if failed:
-        for what, m in failed:
+    res = calib.run_calibration(args.out, quick=args.quick, data_dir=pathlib.Path(args.data))
+    if res["failed"]:
+        for what, m in res["failed"]:
             print(f"fit failed ({what}): {m}", file=sys.stderr)
         return 1
     return 0

@@ -264,17 +264,16 @@ def cmd_calibrate(args) -> int:
     import numpy as np
 
     import calib
-    from experiments import calibrate_sensors as C
 
     if args.what == "ultrasound":
-        _, rfit, _ = C.calibrate_srf08(args.quick, seed=args.seed)
-        inv, fov = C.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
+        _, rfit, _ = calib.calibrate_srf08(args.quick, seed=args.seed)
+        inv, fov = calib.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
         fits = {"range_model": rfit, "inverse_model": inv.fit}
         doc = {"inverse_model": calib.model_to_params(inv.model), "fov": fov,
                "range_model": {"sensors": [{n: float(v) for n, v in zip(rfit.names, row)}
                                            for row in np.asarray(rfit.params)]}}
     else:
-        ufit = C.calibrate_underwater(args.quick)
+        ufit = calib.calibrate_underwater(args.quick)
         fits = {"underwater": ufit}
         doc = {"underwater": {"absorption_db_per_m": float(ufit.value("absorption_db_per_m")),
                               "reflection": {n[2:]: float(ufit.value(n)) for n in ufit.names[1:]}}}

@@ -176,18 +176,17 @@ def test_office_holdout_route_is_another_loop_and_bad_arguments_are_named():
 def office_fit():
     """The glass-pane robot's inverse model fitted on one loop of the office run, as the
     experiment fits it (its quick setting)."""
-    from experiments.calibrate_sensors import calibrate_inverse
-    inv, _ = calibrate_inverse(TRUE_FOV, quick=True)  # the opening angle the range fit recovers
+    inv, _ = calib.calibrate_inverse(TRUE_FOV, quick=True)  # the opening angle the range fit recovers
     assert inv.fit.messages() == ["successful"]
     return inv
 
 
 def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(office_fit):
-    # The experiment's claim: fitted on the office run, the model maps seed 000's scenarios 1
-    # and 2 through the fused pipeline no worse than the default (every condition of
-    # no_worse), and it cuts the ultrasound-only maps' false positives by more than 40 %.
-    from experiments import glass_panes as G
-    from experiments.calibrate_sensors import no_worse
+    # The experiment's claim: fitted on the office run, the model maps the glass-pane scenarios 1
+    # and 2 of Forouher et al. through the fused pipeline no worse than the default (every
+    # condition of no_worse), and it cuts the ultrasound-only maps' false positives by more than 40 %.
+    from jaxfusion.eval import glass_panes as G
+    no_worse = calib.no_worse
     for name in ("scenario1", "scenario2"):
         d = G.run_scenario_maps(name, 0, kinds=("ultrasound", "fused"))["summary"]
         c = G.run_scenario_maps(name, 0, model=office_fit.model, kinds=("ultrasound", "fused"))["summary"]
@@ -318,7 +317,7 @@ def test_occupancy_table_counts_only_masked_cells_and_checks_the_mask_shape():
 
 
 def test_no_worse_rule_names_each_broken_condition():
-    from experiments.calibrate_sensors import no_worse
+    no_worse = calib.no_worse
     base = {"pane_detection": 0.95, "other_detection": 0.50, "false_positive_cells": 40,
             "pane_width": 1.20, "pane_real_width": 1.00}
     assert no_worse(base, dict(base, pane_detection=0.946, false_positive_cells=10, pane_width=1.22)) == []

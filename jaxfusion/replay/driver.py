@@ -44,10 +44,10 @@ import numpy as np
 
 from jaxfusion.core.beams import Beams
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
+from jaxfusion.indoor.fusion import run as _run_log
 from jaxfusion.core.grid import Grid, grid_2d
 from jaxfusion.frames import compose_mount, pose_matrix
 from jaxfusion.indoor.preprocess import voxel_downsample
-from jaxfusion.indoor.voxel_layer import init_voxels
 from jaxfusion.io.atomic import atomic_path
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
@@ -248,6 +248,38 @@ def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int,
     has[:T] = np.asarray(o.has_frame)
     return Observation(robot=robot, beams=beams, cloud=cloud, cloud_mask=cmask, camera_pose=cpose, has_frame=has)
 
+
+
+def run_chunked(params: FusionParams, state: FusionState, obs: Observation, every: int):
+    """Drive :func:`jaxfusion.run` over one log's stacked ``obs`` in chunks of ``every``
+    steps, carrying the state: what a recording needs to look at the map as it grows.
+
+    Each chunk is cut and padded as :class:`ObservationSource` does (:func:`pad_observation`:
+    the last chunk gets steps with no frame, NaN ranges and the last pose, which change
+    nothing), so one compiled scan serves every chunk and the final state equals one scan over
+    the whole log.
+
+    Args:
+        params: a (single) :class:`FusionParams`.
+        state: the state to start from (:func:`jaxfusion.init_state`).
+        obs: :class:`Observation` steps stacked along a leading time axis ``(T, ...)``.
+        every: steps per chunk, a positive int.
+
+    Yields:
+        ``(end, state, infos)``: the number of real steps done, the state after them, and the
+        chunk's :class:`StepInfo` (its real rows only).
+
+    Raises:
+        ValueError: for ``every`` that is not a positive int.
+    """
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise ValueError(f"every must be a positive int, got {every!r}")
+    every = int(every)
+    src = ObservationSource("run_chunked", obs)
+    for i, a in enumerate(range(0, src.n_steps, every)):
+        b = min(a + every, src.n_steps)
+        state, infos = _run_log(params, state, src.chunk(i, every, src.max_beams, src.max_points))
+        yield b, state, jax.tree_util.tree_map(lambda x, n=b - a: x[:n], infos)
 
 # ---- configurations --------------------------------------------------------------------------
 
@@ -460,7 +492,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         dt: step length (s) for logs read from disk.
         chunk_s: seconds of log per streamed chunk (the device holds one chunk at a time).
         grid: a fixed map grid for every log (``params.rolling`` must then be False); default a
-            rolling window centred on each log's first pose.
+            rolling window centred on each log's first pose.  Either starts from the prior
+            (:func:`jaxfusion.init_state`).
         out_dir: folder for the resumable per-chunk state (``replay_state.npz``).
         resume: continue from the state saved in ``out_dir``.
         shard: shard the log axis over the devices (default: when there are several and they
@@ -471,10 +504,10 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         progress: ``callback(done, total)`` for progress bars.
         workers: host threads that each step a contiguous group of the logs (a positive int;
             default: on the CPU backend, the cores this process may use, at most ``N``; else
-            1).  XLA runs most of a step's per-cell loops on one thread, so on a 2-core CPU
-            two groups of 32 logs replay 1.3 times faster than one of 64.  A log's result
-            does not depend on its group beyond float rounding (its beams are summed in
-            another order).  Ignored (1) when the log axis is sharded.
+            1).  XLA runs most of a step's per-cell loops on one thread, so each group keeps
+            a core of its own busy (the README's benchmark table says how much that gains).
+            A log's result does not depend on its group beyond float rounding (its beams are
+            summed in another order).  Ignored (1) when the log axis is sharded.
 
     Returns:
         A :class:`ReplayResult`.
@@ -508,9 +541,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
 
     def init_one(src):
         if grid is not None:
-            l0 = jnp.zeros(grid.shape, jnp.float32)
-            return FusionState(grid=grid, us_logodds=l0, us_observed=jnp.zeros(grid.shape, bool),
-                               voxels=init_voxels(grid, p0.voxels))
+            return init_state(p0, grid=grid)
         return init_state(p0, centre=tuple(np.asarray(src.first_pose)[:2]))
 
     one = [init_one(s) for s in srcs]
@@ -598,5 +629,5 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "sweep_params",
-           "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]
+__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "run_chunked",
+           "sweep_params", "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]

@@ -8,7 +8,7 @@ import pytest
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
-from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED
+from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
 
 FOV = np.radians(35)
 
@@ -167,7 +167,7 @@ def test_init_state_starts_every_cell_at_the_prior_on_a_rolling_window_and_a_fix
     assert L.dtype == np.float32
     np.testing.assert_allclose(L, L_PRIOR_03, rtol=1e-6)
     assert not np.asarray(st.us_observed).any()
-    assert (np.asarray(st.voxels) == cam.VOXEL_UNKNOWN).all()
+    assert (np.asarray(st.voxels) == VOXEL_UNKNOWN).all()
     # the default prior 0.5 is log-odds +0.0 exactly, as every map before the prior reached fixed grids
     L0 = np.asarray(jf.init_state(_params(rolling=not fixed), grid=grid).us_logodds)
     assert np.all(L0 == 0.0) and not np.signbit(L0).any()

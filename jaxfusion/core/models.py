@@ -112,13 +112,13 @@ class Nav2RangeModel(SensorModel):
     p_max: Float[Array, ""] = eqx.field(default_factory=lambda: _f32(1 - 1e-4), converter=_f32)
 
     def band(self, R, resolution):
-        return jnp.float32(resolution) * R
+        return jnp.asarray(resolution, jnp.result_type(R)) * R
 
     def prob(self, r, a2, theta, R, confidence, marking, resolution):
         gamma = jnp.where(a2 <= 1.0, 1.0 - a2, 0.0)
         delta = 1.0 - (1.0 + jnp.tanh(2.0 * (r - self.phi_v))) / 2.0
         lam = delta * gamma
-        dr = jnp.maximum(jnp.float32(resolution) * R, 1e-6)
+        dr = jnp.maximum(jnp.asarray(resolution, jnp.result_type(R)) * R, 1e-6)
         J = (R - r) / dr
         p = jnp.where(r < R - 2 * dr, 0.5 * (1 - lam),
                       jnp.where(r < R - dr, 0.5 * lam * jnp.square((r - (R - 2 * dr)) / dr) + 0.5 * (1 - lam),

@@ -98,7 +98,7 @@ def export_occupancy_grid(m: dict, out, *, occupied_thresh: float = 0.65, free_t
     _atomic_bytes(pgm, f"P5\n# jaxfusion map\n{W} {H}\n255\n".encode() + img.tobytes())
     o = np.asarray(m["origin"], np.float64)
     yaml = (f"image: {pgm.name}\nmode: trinary\nresolution: {float(m['resolution']):.6g}\n"
-            f"origin: [{o[0]:.6g}, {o[1]:.6g}, 0.0]\nnegate: 0\noccupied_thresh: {occupied_thresh}\n"
+            f"origin: [{float(o[0])!r}, {float(o[1])!r}, 0.0]\nnegate: 0\noccupied_thresh: {occupied_thresh}\n"
             f"free_thresh: {free_thresh}\n")
     ym = out.with_suffix(".yaml")
     _atomic_bytes(ym, yaml.encode())

@@ -315,10 +315,6 @@ def test_parameter_gradients_match_central_finite_differences_in_float64(cls, da
     _check_gradients_against_finite_differences(cls, params, pts, w, v)
 
 
-@pytest.mark.xfail(strict=True, raises=jax.dtypes.TypePromotionError,
-                   reason="Nav2RangeModel.prob and .band cast the resolution with jnp.float32(resolution), so "
-                          "with float64 inputs and parameters it raises a TypePromotionError under strict "
-                          "promotion; the other models follow their inputs' dtype")
 @pytest.mark.parametrize("params", [dict(phi_v=1.2, p_min=1e-4, p_max=1 - 1e-4),
                                     dict(phi_v=0.4, p_min=0.1, p_max=0.9), dict(phi_v=3.0, p_min=0.3, p_max=0.7)])
 def test_nav2_parameter_gradients_match_central_finite_differences_in_float64(params):
@@ -330,7 +326,7 @@ def test_nav2_parameter_gradients_match_central_finite_differences_in_float64(pa
 @settings(max_examples=15, deadline=None)
 @given(params=PARAMS[jf.Nav2RangeModel], seed=st.integers(0, 2**16))
 def test_nav2_parameter_gradients_match_central_finite_differences_in_float32(params, seed):
-    # until the model runs in float64 (above): float32 with a step of 1e-2 and tolerances to
+    # the model also maps in float32 (as the pipeline runs it): a step of 1e-2 and tolerances to
     # match; its kinks (radial profile, cone edge) do not move with phi_v, only the clip does
     cls = jf.Nav2RangeModel
     pts_np, w_np, v_np, raw = _gradient_points(cls, params, seed, margin=0.05)

@@ -215,8 +215,6 @@ def test_export_occupancy_grid_origin_is_the_lower_left_corner(tmp_path):
     assert meta["origin"] == [-3.0, 1.25, 0.0] and meta["resolution"] == 0.25
 
 
-@pytest.mark.xfail(strict=True, reason="export_occupancy_grid writes origin with '{:.6g}', so a UTM origin "
-                   "(6-7 digit metres, e.g. a terrain map from save_terrain) is rounded to 1-10 m in the YAML")
 def test_export_occupancy_grid_keeps_a_large_origin_to_the_millimetre(tmp_path):
     m = dict(costmap=np.zeros((2, 2), np.uint8), origin=np.array([432101.25, 4123456.75]), resolution=0.5)
     _, ym = jf.export_occupancy_grid(m, tmp_path / "m")

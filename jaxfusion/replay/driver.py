@@ -138,13 +138,17 @@ class FileLogSource:
         if len(poses) == 0:
             raise ValueError(f"{self.path}: the log has no robot poses")
         self._poses = poses
+        # Unix-epoch stamps (~1.7e9 s) are 2.4e-7 s apart as doubles: every time below is taken
+        # relative to the log's first stamp (exact for nearby doubles) before it is binned
         self.t0, self.t1 = self.log.time_range()
+        self._pose_t = poses.t - self.t0
         self.first_pose = np.array([poses.x[0], poses.y[0], poses.yaw[0]], np.float32)
         s = self.log.sensors
         self._mount = {sid: s.pose(sid) for sid in s.sensor_id}
         self._types = dict(zip(s.sensor_id, s.type))
         n_cams = sum(1 for t in s.type if t == "camera")
         self.steps_per_chunk = int(math.ceil(self.chunk_s / self.dt)) * max(1, n_cams)
+        self.bins_per_chunk = int(math.ceil(self.chunk_s / self.dt))
         self.n_chunks = max(1, int(math.ceil((self.t1 - self.t0 + 1e-9) / self.chunk_s)))
         self.n_steps = self.n_chunks * self.steps_per_chunk
         rng = self.log.read("ranges", self.t0, self.t0 + min(self.chunk_s, 60.0))
@@ -167,19 +171,22 @@ class FileLogSource:
         return grid_around(self._poses.x, self._poses.y, resolution, margin)
 
     def _sensor_poses(self, t, sensor_id):
+        """Map-frame sensor poses at times ``t`` (s since the log's start)."""
         p = self._poses
-        x, y, yaw = _interp_pose(t, p.t, p.x, p.y, p.yaw)
+        x, y, yaw = _interp_pose(t, self._pose_t, p.x, p.y, p.yaw)
         m = np.array([self._mount[s][:4] for s in sensor_id]).reshape(-1, 4) if len(sensor_id) else np.zeros((0, 4))
         return compose_mount(np.stack([x, y, yaw], 1), m[:, [0, 1, 3]]), m
 
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
-        a = self.t0 + i * self.chunk_s
-        b = a + self.chunk_s
-        w = self.log.read_window(a, b, tables=("ranges", "poses", "clouds"))
+        # chunk i is [i, i + 1) chunk_s after the log's start; both ends are computed the same
+        # way for every chunk, so consecutive chunks share their boundary exactly
+        a_rel, b_rel = i * self.chunk_s, (i + 1) * self.chunk_s
+        w = self.log.read_window(self.t0 + a_rel, self.t0 + b_rel, tables=("ranges", "poses", "clouds"))
         rng = w.ranges
-        us_pose, _ = self._sensor_poses(rng.t, rng.sensor_id)
-        pt = np.concatenate([[a], self._poses.t[(self._poses.t >= a) & (self._poses.t < b)]])
-        px, py, pyaw = _interp_pose(pt, self._poses.t, self._poses.x, self._poses.y, self._poses.yaw)
+        us_t = rng.t - self.t0
+        us_pose, _ = self._sensor_poses(us_t, rng.sensor_id)
+        pt = np.concatenate([[a_rel], self._pose_t[(self._pose_t >= a_rel) & (self._pose_t < b_rel)]])
+        px, py, pyaw = _interp_pose(pt, self._pose_t, self._poses.x, self._poses.y, self._poses.yaw)
         kw = {}
         if len(w.clouds):
             clouds = w.clouds
@@ -196,21 +203,24 @@ class FileLogSource:
                     self.points_cut += max(0, int(n_vox) - max_points)
                     c = np.asarray(ds)[np.asarray(dm)]
                 pts[f, :len(c)], msk[f, :len(c)] = c, True
-            cx, cy, cyaw = _interp_pose(clouds.t, self._poses.t, self._poses.x, self._poses.y, self._poses.yaw)
+            cam_t = clouds.t - self.t0
+            cx, cy, cyaw = _interp_pose(cam_t, self._pose_t, self._poses.x, self._poses.y, self._poses.yaw)
             mats = []
             for f, sid in enumerate(clouds.sensor_id):
                 mx, my, mz, myaw, mpitch, mroll = self._mount[sid]
                 robot = np.asarray(pose_matrix(cx[f], cy[f], 0.0, cyaw[f], 0.0))
                 mount = np.asarray(pose_matrix(mx, my, mz, myaw, mpitch, mroll))
                 mats.append(robot @ mount)
-            kw = dict(cam_time=clouds.t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
-        obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=rng.t,
+            kw = dict(cam_time=cam_t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
+        obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=us_t,
                                    us_pose=us_pose, us_range=rng.range, us_min_range=rng.min_range,
-                                   us_max_range=rng.max_range, us_fov=rng.fov, t0=a, t1=b - 1e-9,
-                                   max_beams=max_beams, max_points=max_points, **kw)
+                                   us_max_range=rng.max_range, us_fov=rng.fov, t0=a_rel, t1=b_rel,
+                                   n_bins=self.bins_per_chunk, max_beams=max_beams, max_points=max_points, **kw)
         if info.n_steps > steps:
-            raise ValueError(f"{self.path}: chunk {i} needs {info.n_steps} steps, more than {steps}: "
-                             f"more camera frames per {self.dt} s step than cameras; use a smaller dt")
+            n_cams = sum(1 for t in self._types.values() if t == "camera")
+            raise ValueError(f"{self.path}: {a_rel:g}-{b_rel:g} s after the log's start, a {self.dt} s step holds "
+                             f"{info.max_frames_per_bin} camera frames from {n_cams} camera(s) (a step takes one "
+                             f"frame per camera); use a smaller dt")
         last = np.asarray(obs.robot)[-1]
         return pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points, last_pose=last)
 

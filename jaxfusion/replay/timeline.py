@@ -35,6 +35,8 @@ class TimelineInfo:
         n_steps, max_beams, max_points: the static sizes.
         n_readings, n_frames: how many went in.
         points_cut: camera points beyond ``max_points`` (dropped, counted).
+        max_frames_per_bin: the most camera frames that fell into one ``dt`` bin (each becomes
+            a step of its own).
     """
 
     step_time: np.ndarray
@@ -44,6 +46,7 @@ class TimelineInfo:
     n_readings: int
     n_frames: int
     points_cut: int
+    max_frames_per_bin: int = 0
 
 
 def _per(name, v, n, dtype=np.float32):
@@ -57,8 +60,8 @@ def _per(name, v, n, dtype=np.float32):
 
 def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us_min_range, us_max_range,
                    us_fov, us_confidence=None, cam_time=None, cam_points=None, cam_mask=None, cam_pose=None,
-                   t0: float | None = None, t1: float | None = None, max_beams: int | None = None,
-                   max_points: int | None = None) -> tuple[Observation, TimelineInfo]:
+                   t0: float | None = None, t1: float | None = None, n_bins: int | None = None,
+                   max_beams: int | None = None, max_points: int | None = None) -> tuple[Observation, TimelineInfo]:
     """Bin a log into ``T`` steps of ``dt`` seconds (see the module docs).
 
     Args:
@@ -70,7 +73,10 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
         us_confidence: optional ``(K,)`` weights in [0, 1].
         cam_time, cam_points, cam_mask, cam_pose: optional ``(F,)``, ``(F, N, 3)`` camera-frame
             points, ``(F, N)`` bool and ``(F, 5)`` or ``(F, 4, 4)`` camera poses.
-        t0, t1: time span (s); default the span of the data.
+        t0, t1: time span (s); default the span of the data.  Pass times relative to a log's
+            start, not Unix-epoch stamps: doubles near 1.7e9 s are 2.4e-7 s apart.
+        n_bins: the number of ``dt`` bins from ``t0`` (a replay chunk's fixed count); default
+            enough bins to reach ``t1``.  Data past the last bin goes into it.
         max_beams, max_points: static sizes; default the largest bin / frame.
 
     Raises:
@@ -102,7 +108,11 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
     ends = [a[-1] for a in (pt, ut, ct) if len(a)]
     t0 = float(min(starts)) if t0 is None else float(t0)
     t1 = float(max(ends)) if t1 is None else float(t1)
-    n_bins = max(1, int(np.floor((t1 - t0) / dt)) + 1)
+    if n_bins is None:
+        n_bins = max(1, int(np.floor((t1 - t0) / dt)) + 1)
+    elif not (isinstance(n_bins, (int, np.integer)) and n_bins >= 1):
+        raise ValueError(f"n_bins must be an int >= 1, got {n_bins!r}")
+    n_bins = int(n_bins)
 
     ub = np.clip(np.floor((ut - t0) / dt).astype(np.int64), 0, n_bins - 1) if K else np.zeros(0, np.int64)
     keep_us = (ut >= t0) & (ut <= t1 + 1e-9) if K else np.zeros(0, bool)
@@ -190,7 +200,8 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
     obs = Observation(robot=jnp.asarray(robot), beams=beams, cloud=jnp.asarray(cloud), cloud_mask=jnp.asarray(cmask),
                       camera_pose=jnp.asarray(cpose, jnp.float32), has_frame=jnp.asarray(has))
     info = TimelineInfo(step_time=step_time, n_steps=T, max_beams=mb, max_points=N, n_readings=int(keep_us.sum()),
-                        n_frames=int(keep_cam.sum()), points_cut=points_cut)
+                        n_frames=int(keep_cam.sum()), points_cut=points_cut,
+                        max_frames_per_bin=int(frames_per_bin.max()) if has_cam else 0)
     return obs, info
 
 

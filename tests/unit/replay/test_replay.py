@@ -185,3 +185,39 @@ def test_run_chunked_carries_the_state_to_the_result_of_one_scan(logs):
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="every must be a positive int"):
             next(run_chunked(p, final, obs, bad))
+
+
+@pytest.mark.parametrize("use_camera", [False, True])
+def test_a_log_stamped_in_unix_epoch_maps_as_the_same_log_stamped_from_zero(logs, tmp_path, use_camera):
+    # real logs carry stamps near 1.7e9 s, where doubles are 2.4e-7 s apart: `b - 1e-9 == b` there,
+    # and a 1 s chunk at dt 0.1 once needed 11 bins for 10 (a "more camera frames than cameras"
+    # error for a log with no camera). Times since the log's start bin the same at any epoch.
+    import dataclasses
+
+    log = logs[1] if use_camera else dataclasses.replace(logs[1], camera=None, cam_time=logs[1].cam_time[:0])
+    epoch = 1.7e9
+    shifted = dataclasses.replace(log, pose_time=log.pose_time + epoch, us_time=log.us_time + epoch,
+                                  cam_time=log.cam_time + epoch)
+    a, b = tmp_path / "zero.jflog", tmp_path / "epoch.jflog"
+    write_simlog(log, a)
+    write_simlog(shifted, b)
+    p = jf.fusion_params(rolling=False)
+    grid = get_scenario("scenario2").grid(0.03)
+    ra = replay([FileLogSource(a, dt=0.1, chunk_s=1.0)], p, chunk_s=1.0, grid=grid)
+    rb = replay([FileLogSource(b, dt=0.1, chunk_s=1.0)], p, chunk_s=1.0, grid=grid)
+    assert ra.failed == [] and rb.failed == [] and len(ra.names) == len(rb.names) == 1
+    ma, mb = ra.merged(p), rb.merged(p)
+    assert np.asarray(ma.occupied).sum() > 20
+    np.testing.assert_array_equal(np.asarray(ma.occupied), np.asarray(mb.occupied))
+    np.testing.assert_array_equal(np.asarray(ma.known), np.asarray(mb.known))
+    # stamps at 1.7e9 s hold the times to 1.2e-7 s: poses interpolated there move by < 1e-7 m
+    np.testing.assert_allclose(np.asarray(rb.states.us_logodds), np.asarray(ra.states.us_logodds), atol=1e-4)
+    # every reading and frame is counted once at either epoch; a frame stamped exactly on a step
+    # boundary (the simulator's 0.2 s frames) may land a step earlier at 1.7e9 s, where its
+    # stamp is stored 1e-7 s early: that is the stamps' own precision, so compare totals
+    for k, v in ra.step_metrics.items():
+        w = rb.step_metrics[k]
+        if k == "observed_cells":  # a level, not a count: the final maps observe the same cells
+            assert int(np.asarray(v)[..., -1].sum()) == int(np.asarray(w)[..., -1].sum()), k
+        else:
+            assert int(np.sum(v)) == int(np.sum(w)), k

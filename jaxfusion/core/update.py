@@ -150,43 +150,102 @@ def apply_batched(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"]
                   mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
     """Add all increments at once, then clamp.  ``mark_ok`` (per beam) suppresses marking cells."""
     acc = scatter_runs(grid, config.window, upd.row, upd.start, gated_delta(upd, mark_ok))
-    return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
+    return add_then_clamp(logodds, acc, config.clamp_min, config.clamp_max)
 
 
 def apply_sequential(config: UpdateConfig, grid: Grid, logodds: Float[Array, "H W"], upd: BeamUpdates,
                      mark_ok: Bool[Array, " B"] | None = None) -> Float[Array, "H W"]:
-    """Apply beams one at a time with ``lax.scan``, clamping after each."""
-    H, W = logodds.shape
+    """Apply beams one at a time with ``lax.scan``, clamping after each
+    (:func:`add_then_clamp_sequential`)."""
+    return add_then_clamp_sequential(logodds, upd.flat, gated_delta(upd, mark_ok), config.clamp_min,
+                                     config.clamp_max)
 
-    def body(flat_map, xs):
+
+# ---------------------------------------------------------------------------------------------
+# Shared by the 2D update here and the 3D one (jaxfusion.underwater.sonar3d): the rule and the
+# checks at the boundary
+# ---------------------------------------------------------------------------------------------
+
+
+def add_then_clamp(logodds, delta, clamp_min: float, clamp_max: float):
+    """OctoMap's rule for a batch: add the summed increments ``delta`` (the map's shape), then
+    clamp every cell to ``[clamp_min, clamp_max]`` (pure kernel)."""
+    return jnp.clip(logodds + delta, clamp_min, clamp_max)
+
+
+def add_then_clamp_sequential(logodds, flat, delta, clamp_min: float, clamp_max: float):
+    """OctoMap's rule beam by beam (``lax.scan``, pure kernel): the map is clamped, then each
+    beam adds its increments to the cells it touches and clamps them.
+
+    Args:
+        logodds: the map, any shape (2D or 3D).
+        flat: ``(B, ...)`` int32 flat cell index of each beam's window cells; an index past the
+            map's last cell (``logodds.size``) marks a cell the beam does not touch.  A beam
+            touches each cell at most once (its window holds each grid cell once).
+        delta: ``(B, ...)`` float32 increments, the shape of ``flat``.
+
+    Returns:
+        the new map, the shape of ``logodds``.  Whenever the map starts inside the bounds this
+        equals clamping the whole map after every beam, cell for cell.
+    """
+    shape = logodds.shape
+
+    def body(m, xs):
         f, d = xs
-        # the window holds each grid cell at most once, so this touches each cell once
-        flat_map = flat_map.at[f.reshape(-1)].add(d.reshape(-1), mode="drop", unique_indices=True)
-        return jnp.clip(flat_map, config.clamp_min, config.clamp_max), None
+        f, d = f.reshape(-1), d.reshape(-1)
+        cur = m.at[f].get(mode="fill", fill_value=0.0, unique_indices=True)
+        m = m.at[f].set(jnp.clip(cur + d, clamp_min, clamp_max), mode="drop", unique_indices=True)
+        return m, None
 
-    out, _ = jax.lax.scan(body, logodds.reshape(-1), (upd.flat, gated_delta(upd, mark_ok)))
-    return out.reshape(H, W)
+    out, _ = jax.lax.scan(body, jnp.clip(logodds, clamp_min, clamp_max).reshape(-1), (flat, delta))
+    return out.reshape(shape)
 
 
-def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams, logodds):
-    if grid.ndim != 2:
-        raise ValueError(f"grid must be 2D, got shape {grid.shape}")
-    if abs(grid.resolution - config.window.resolution) > 1e-12:
-        raise ValueError(f"grid.resolution {grid.resolution} differs from the config's {config.window.resolution}")
+def check_update_inputs(grid: Grid, model: SensorModel, beams: Beams, logodds, *, ndim: int, resolution: float,
+                        reach: float, half_angles: dict[str, float]) -> bool:
+    """The checks every log-odds update makes at its boundary, in plain Python (before jit).
+
+    Args:
+        grid: must be a :class:`Grid` of ``ndim`` dimensions at ``resolution`` (the config's).
+        model: must be a :class:`SensorModel`.
+        beams: their largest ``max_range`` plus the model's band must lie within ``reach`` (m),
+            and for each ``field, half`` of ``half_angles`` (``{"fov": ...}``) their widest
+            opening ``beams.<field>`` within ``2 * half`` (rad), the window's.
+        logodds: a float32 map of the grid's shape.
+
+    Returns:
+        True when ``beams`` holds at least one beam with values on the host (not traced), so
+        that a caller may check more of them (the 3D update: their tilt).
+
+    Raises:
+        ValueError: naming the argument, for any of the above.
+    """
+    if not isinstance(grid, Grid) or grid.ndim != ndim:
+        raise ValueError(f"grid must be a {ndim}D Grid, got shape {getattr(grid, 'shape', None)}")
+    if abs(grid.resolution - resolution) > 1e-12:
+        raise ValueError(f"grid.resolution {grid.resolution} differs from the config's {resolution}")
     if not isinstance(model, SensorModel):
         raise ValueError(f"model must be a SensorModel, got {type(model).__name__}")
     lo = V.array("logodds", logodds, shape=grid.shape)
     if V.is_concrete(logodds) and np.asarray(lo).dtype != np.float32:
         raise ValueError(f"logodds must be float32, got {np.asarray(lo).dtype}")
-    if V.is_concrete(beams.max_range) and beams.n:
-        rmax = float(np.max(np.asarray(beams.max_range)))
-        reach = rmax + model.max_band(rmax, grid.resolution)
-        if reach > config.window.reach + 1e-6:
-            raise ValueError(f"beams.max_range {rmax} plus the model's band exceeds the window's reach "
-                             f"{config.window.reach}; build the config with a larger max_range")
-        fmax = float(np.max(np.asarray(beams.fov)))
-        if fmax / 2 > config.window.max_half_angle + 1e-6:
-            raise ValueError(f"beams.fov {fmax} exceeds the window's max_fov {2 * config.window.max_half_angle}")
+    if not V.is_concrete(beams.max_range) or not beams.n:
+        return False
+    rmax = float(np.max(np.asarray(beams.max_range)))
+    if rmax + model.max_band(rmax, grid.resolution) > reach + 1e-6:
+        raise ValueError(f"beams.max_range {rmax} plus the model's band exceeds the window's reach "
+                         f"{reach}; build the config with a larger max_range")
+    for field, half in half_angles.items():
+        widest = float(np.max(np.asarray(getattr(beams, field))))
+        if widest / 2 > half + 1e-6:
+            raise ValueError(f"beams.{field} {widest} exceeds the window's max_{field} {2 * half}")
+    return True
+
+
+def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams, logodds):
+    w = config.window
+    check_update_inputs(grid, model, beams, logodds, ndim=2, resolution=w.resolution, reach=w.reach,
+                        half_angles={"fov": w.max_half_angle})
 
 
 from jaxfusion.codes import GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE  # noqa: E402
@@ -414,4 +473,4 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
 __all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates",
            "gated_delta", "gate_cases", "fused_update", "fused_update_many", "GATE_NONE", "GATE_A", "GATE_B", "GATE_C",
            "GATE_NAMES", "apply_batched", "apply_sequential", "integrate_batched", "integrate_sequential",
-           "empty_logodds"]
+           "empty_logodds", "add_then_clamp", "add_then_clamp_sequential", "check_update_inputs"]

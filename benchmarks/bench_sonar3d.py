@@ -1,16 +1,16 @@
-"""Benchmark of the 3D sonar update (issue 6): pings/s into a 200 x 200 x 100 grid at 0.1 m.
+"""Benchmark of the 3D sonar update: pings/s into a 200 x 200 x 100 grid at 0.1 m.
 
-A mechanically scanned 20 x 1.8 deg pencil beam (seed 001's Imagenex 881L at 675 kHz), looking
+A mechanically scanned 20 x 1.8 deg pencil beam (Lee et al.'s Imagenex 881L at 675 kHz), looking
 down and swept +-30 deg across track, from random positions and headings over the 20 x 20 m
-grid (10 m deep), ranges 1-9.5 m to the bed, seed 001's model with per-ping confidence; batches
+grid (10 m deep), ranges 1-9.5 m to the bed, Lee et al.'s model with per-ping confidence; batches
 of 2048 pings, warm (compile time listed apart), median of repeats.  Two ways to call it:
 
 * ``batches_per_call = 8``: 8 batches through
-  :func:`jaxfusion.underwater.sonar3d.integrate_batches_3d` in one call, the path ``jaxfusion terrain``
-  and :func:`jaxfusion.sim.lake.map_survey` without a callback take (the headline);
+  :func:`jaxfusion.underwater.sonar3d.integrate_survey_3d` in one call, the path ``jaxfusion terrain``
+  and :func:`jaxfusion.underwater.pipeline.survey_terrain` without a callback take (the headline);
 * ``batches_per_call = 1``: one batch per call of
-  :func:`jaxfusion.underwater.sonar3d.integrate_batched_3d`.  Each call maps its 53 MB run buffer
-  fresh from the C allocator and faults in its 13,000 pages, which costs 10-20 % here.
+  :func:`jaxfusion.underwater.sonar3d.integrate_batched_3d`.  Each call maps its run buffer
+  fresh from the C allocator and faults in its pages.
 
 The same pings through the NumPy reference
 (:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
@@ -34,8 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
+from jaxfusion.underwater import scan as SC
 from jaxfusion.underwater import sonar3d as S
 from jaxfusion.core.raster2d import beam_limits
+from jaxfusion.core.raster3d import segments_needed_3d
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
 
 from _common import last_line, machine, peak_rss_mib, table, timed
@@ -45,10 +47,10 @@ FOV, FOV_V = math.radians(20), math.radians(1.8)
 
 
 def pings(rng, n, max_range):
-    scan = S.MechanicalScan(max_range_m=max_range)
-    ang, _ = S.scan_angles(scan, n)
+    scan = SC.MechanicalScan(max_range_m=max_range)
+    ang, _ = SC.scan_angles(scan, n)
     x, y = rng.uniform(1, 19, n), rng.uniform(1, 19, n)
-    bx, by, bz, yaw, pitch = S.scan_beam_poses(x, y, rng.uniform(-np.pi, np.pi, n), ang)
+    bx, by, bz, yaw, pitch = SC.scan_beam_poses(x, y, rng.uniform(-np.pi, np.pi, n), ang)
     r = np.minimum(rng.uniform(1.0, 0.95 * max_range, n) / np.cos(ang), max_range * 0.99)
     conf = rng.uniform(0.3, 1.0, n)
     return scan, dict(x=bx, y=by, z=bz, yaw=yaw, pitch=pitch, r=r, conf=conf)
@@ -73,7 +75,7 @@ def main(argv=None):
         if per_call == 1:
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
         else:
-            fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_batches(cfg, grid, model, b, L, B)[0])
+            fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_survey(cfg, grid, model, b, L, B)[0])
         comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
         med = med / per_call
         p = {k: v[:B] for k, v in p.items()}
@@ -91,7 +93,7 @@ def main(argv=None):
         marks, clears, clear_limit = beam_limits(kind, R, beams.max_range, band)
         reach = np.sort(np.asarray(jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))))
         C = min(cfg.chunk, B)
-        need = np.asarray(S.segments_needed_3d(cfg.segments, reach.reshape(-1, C).max(1)))
+        need = np.asarray(segments_needed_3d(cfg.segments, reach.reshape(-1, C).max(1)))
         sizes = np.cumsum([sg.size for sg in cfg.segments])
         cells = float(sizes[need - 1].mean())
         row = {"max_range_m": max_range, "batches_per_call": per_call, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,

@@ -102,7 +102,8 @@ def main(argv=None) -> dict:
 
     import rerun as rr
 
-    from jaxfusion.underwater.sonar3d import MechanicalScan, occupied_points
+    from jaxfusion.underwater.scan import MechanicalScan
+    from jaxfusion.underwater.terrain import occupied_points
     from jaxfusion.sim.lake import lawnmower, make_lake, map_survey, simulate_pings
 
     t0 = time.perf_counter()

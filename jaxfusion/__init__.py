@@ -33,8 +33,8 @@ from jaxfusion.io import LogWriter, export_costmap, export_geotiff, export_occup
 from jaxfusion.replay import (FileLogSource, ObservationSource, ReplayResult, build_timeline,
                               observations_from_simlog, replay, simlog_source, sweep_params)
 from jaxfusion.underwater import (MechanicalScan, Sonar3DConfig, TerrainResult, default_lee_model,
-                                  humminbird_terrain, integrate_batched_3d, integrate_batches_3d,
-                                  integrate_sequential_3d, make_sonar_config, nmea_terrain, occupied_points,
+                                  humminbird_terrain, integrate_batched_3d, integrate_sequential_3d,
+                                  integrate_survey_3d, make_sonar_config, nmea_terrain, occupied_points,
                                   ping_confidence, soundings_terrain, terrain_from_grid, track_crossings)
 
 __version__ = "0.1.0"
@@ -62,7 +62,7 @@ __all__ = [
     "simlog_source", "sweep_params",
     # underwater
     "MechanicalScan", "Sonar3DConfig", "TerrainResult", "default_lee_model", "humminbird_terrain",
-    "integrate_batched_3d", "integrate_batches_3d", "integrate_sequential_3d", "make_sonar_config", "nmea_terrain",
+    "integrate_batched_3d", "integrate_sequential_3d", "integrate_survey_3d", "make_sonar_config", "nmea_terrain",
     "occupied_points", "ping_confidence", "soundings_terrain", "terrain_from_grid", "track_crossings",
     "__version__",
 ]

@@ -490,16 +490,18 @@ _RUN_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_wind
                                           scatter_dims_to_operand_dims=(0,))
 
 
-def scatter_runs_into(buffer, window: ConeWindow3D, start, values):
-    """Add ``(..., n_v)`` run values into a flat run buffer at ``start`` offsets (slice scatter)."""
+def add_runs_3d(buffer, window: ConeWindow3D, start, values):
+    """Slice scatter-add of ``(..., n_v)`` run values into a flat run buffer at ``start`` offsets
+    (:func:`jaxfusion.core.raster2d.add_runs` in 3D)."""
     idx = start.reshape(-1, 1)
     return jax.lax.scatter_add(buffer, idx, values.reshape(-1, window.n_v), _RUN_DN,
                                indices_are_sorted=False, unique_indices=False,
                                mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
-def runs_to_grid(grid: Grid, window: ConeWindow3D, buffer) -> Float[Array, "D H W"]:
-    """Fold a flat run buffer back onto the ``(D, H, W)`` grid (sum of its three layouts)."""
+def crop_runs_3d(grid: Grid, window: ConeWindow3D, buffer) -> Float[Array, "D H W"]:
+    """Fold a flat run buffer back onto the ``(D, H, W)`` grid (sum of its three layouts;
+    :func:`jaxfusion.core.raster2d.crop_runs` in 3D)."""
     D, H, W = grid.shape
     n = window.pad
     base_y, base_z, dump = _run_offsets(grid, window)
@@ -517,9 +519,9 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
         values: ``(..., n_u, n_w, n_v)`` float32 per-cell values (0 where not updated).
     """
     buf = jnp.zeros((run_buffer_size_3d(grid, window),), jnp.float32)
-    return runs_to_grid(grid, window, scatter_runs_into(buf, window, start, values))
+    return crop_runs_3d(grid, window, add_runs_3d(buf, window, start, values))
 
 
-__all__ = ["ConeWindow3D", "cone_window_3d", "cone_segments_3d", "segments_needed_3d", "Raster3D", "Columns3D", "rasterise_3d", "columns_3d",
-           "cells_3d", "beam_frame", "run_buffer_size_3d", "scatter_runs_3d", "scatter_runs_into",
-           "runs_to_grid", "ALL_TILTS"]
+__all__ = ["ConeWindow3D", "cone_window_3d", "cone_segments_3d", "segments_needed_3d", "Raster3D", "Columns3D",
+           "rasterise_3d", "columns_3d", "cells_3d", "beam_frame", "run_buffer_size_3d", "scatter_runs_3d",
+           "add_runs_3d", "crop_runs_3d", "ALL_TILTS"]

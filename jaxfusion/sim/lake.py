@@ -28,7 +28,7 @@ import math
 import numpy as np
 
 from jaxfusion.underwater.acoustics import material
-from jaxfusion.underwater.sonar3d import MechanicalScan, beam_axis, scan_angles, scan_beam_poses
+from jaxfusion.underwater.scan import MechanicalScan, beam_axis, scan_angles, scan_beam_poses
 
 #: Region materials (Table 2 names): basin, slopes, boulders.
 MATERIALS = ("Clay", "Sandstone", "Granite")
@@ -223,7 +223,7 @@ class Pings:
         spacing_m: sample spacing (m).
         reflection_c: ``(P,)`` ``|C|`` of the bottom at the footprint (the survey's material map).
         spurious: ``(P,)`` bool, the reported range is a spurious return below the bottom.
-        source_level: the calibration constant ``p`` for :func:`jaxfusion.underwater.sonar3d.ping_confidence`.
+        source_level: the calibration constant ``p`` for :func:`jaxfusion.underwater.scan.ping_confidence`.
     """
 
     bx: np.ndarray
@@ -334,7 +334,7 @@ class SurveyMap:
         raw: ``(K, 3)`` raw sonar points of the kept pings.
         grid_points: ``(M, 3)`` centres of the occupied cells.
         terrain: ``(H, W)`` elevation of the occupied surface (NaN where unobserved).
-        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion.underwater.sonar3d.DepthStats`).
+        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion.eval.terrain.DepthStats`).
         counts: reading kinds integrated.
     """
 
@@ -365,9 +365,10 @@ def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, 
     from jaxfusion.core.beams import make_beams
     from jaxfusion.core.grid import make_grid
     from jaxfusion.core.models import LeeSonarModel
-    from jaxfusion.underwater.sonar3d import (depth_std_and_coverage, integrate_batched_3d, integrate_batches_3d,
-                            make_sonar_config, occupied_points, ping_confidence, raw_points,
-                            terrain_from_grid)
+    from jaxfusion.eval.terrain import depth_std_and_coverage
+    from jaxfusion.underwater.scan import ping_confidence, raw_points
+    from jaxfusion.underwater.sonar3d import integrate_batched_3d, integrate_survey_3d, make_sonar_config
+    from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
     straight = straight_segments(route.heading_meas, route.t)
     finite = np.isfinite(pings.range_m)
@@ -393,7 +394,7 @@ def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, 
                           fov=fov, fov_v=fov_v, confidence=np.clip(conf[sl], 0, 1))
 
     if on_batch is None:  # one call: the update's scratch memory is allocated once
-        L, counts = integrate_batches_3d(cfg, grid, model, beams_of(idx), L, batch=batch)
+        L, counts = integrate_survey_3d(cfg, grid, model, beams_of(idx), L, batch=batch)
     else:
         counts = None
         for i, s0 in enumerate(range(0, len(idx), batch)):

@@ -1,12 +1,18 @@
 """The underwater pipeline of Lee et al., "Development of Advanced Sonar Sensor Model for
 Underwater Terrain Mapping based on Occupancy Grids".
 
+One module per stage:
+
 * :mod:`~jaxfusion.underwater.acoustics`: absorption, reflection and the echo-evidence
   confidence of a ping.
-* :mod:`~jaxfusion.underwater.sonar3d`: the mechanically scanned pencil beam, the 3D log-odds
-  update of a survey's pings, and terrain extraction from the grid.
+* :mod:`~jaxfusion.underwater.scan`: the mechanically scanned pencil beam: where each ping
+  points, its raw point and its ``p_confidence``.
+* :mod:`~jaxfusion.underwater.sonar3d`: the 3D log-odds update of a survey's pings.
+* :mod:`~jaxfusion.underwater.terrain`: terrain and occupied points from the 3D grid.
 * :mod:`~jaxfusion.underwater.pipeline`: soundings (Humminbird, NMEA depth logs, any x, y,
   depth table) to a terrain grid, and track crossings.
+
+The paper's Table 4 metrics are in :mod:`jaxfusion.eval.terrain`.
 """
 
 from jaxfusion.underwater.acoustics import (AbsorptionModel, ConstantAbsorption, FrancoisGarrison, Material,
@@ -14,15 +20,16 @@ from jaxfusion.underwater.acoustics import (AbsorptionModel, ConstantAbsorption,
                                             sonar_confidence)
 from jaxfusion.underwater.pipeline import (Crossings, TerrainResult, humminbird_terrain, nmea_terrain,
                                            soundings_terrain, track_crossings)
-from jaxfusion.underwater.sonar3d import (DepthStats, MechanicalScan, Sonar3DConfig, default_lee_model,
-                                          depth_std_and_coverage, integrate_batched_3d, integrate_batches_3d,
-                                          integrate_sequential_3d, make_sonar_config, occupied_points,
-                                          ping_confidence, raw_points, scan_angles, scan_beam_poses,
-                                          terrain_from_grid)
+from jaxfusion.underwater.scan import (MechanicalScan, beam_axis, ping_confidence, raw_points, scan_angles,
+                                       scan_beam_poses)
+from jaxfusion.underwater.sonar3d import (Sonar3DConfig, default_lee_model, integrate_batched_3d,
+                                          integrate_sequential_3d, integrate_survey_3d, make_sonar_config)
+from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
 __all__ = ["AbsorptionModel", "ConstantAbsorption", "FrancoisGarrison", "Material", "echo_evidence",
-           "paper_absorption", "reflection_coefficient", "sonar_confidence", "Crossings", "TerrainResult",
-           "humminbird_terrain", "nmea_terrain", "soundings_terrain", "track_crossings", "DepthStats",
-           "MechanicalScan", "Sonar3DConfig", "default_lee_model", "depth_std_and_coverage", "integrate_batched_3d",
-           "integrate_batches_3d", "integrate_sequential_3d", "make_sonar_config", "occupied_points",
-           "ping_confidence", "raw_points", "scan_angles", "scan_beam_poses", "terrain_from_grid"]
+           "paper_absorption", "reflection_coefficient", "sonar_confidence",
+           "Crossings", "TerrainResult", "humminbird_terrain", "nmea_terrain", "soundings_terrain", "track_crossings",
+           "MechanicalScan", "beam_axis", "ping_confidence", "raw_points", "scan_angles", "scan_beam_poses",
+           "Sonar3DConfig", "default_lee_model", "integrate_batched_3d", "integrate_sequential_3d",
+           "integrate_survey_3d", "make_sonar_config",
+           "occupied_points", "terrain_from_grid"]

@@ -1,7 +1,7 @@
 """Sonar confidence physics: absorption, reflection by bottom material, echo evidence.
 
 After Lee, Kim & Tokuta, "Development of Advanced Sonar Sensor Model for Underwater Terrain
-Mapping based on Occupancy Grids" (seed 001), section "Reliability of Sensor Data".  The paper
+Mapping based on Occupancy Grids", section "Reliability of Sensor Data".  The paper
 scores each ping by how much echo energy came back compared with what physics predicts:
 
 .. math::

@@ -2,7 +2,7 @@
 
 * :func:`soundings_terrain`: a 3D occupancy grid from down-looking soundings (position, depth,
   optional heading and ``p_confidence``) with seed 001's model, then the grid terrain
-  (:func:`jaxfusion.underwater.sonar3d.terrain_from_grid`).  Coordinates are UTM metres minus a round
+  (:func:`jaxfusion.underwater.terrain.terrain_from_grid`).  Coordinates are UTM metres minus a round
   offset (so that float32 keeps centimetres); the offset and the EPSG code travel with the
   result for export.
 * :func:`humminbird_terrain`: the Lake Powell Humminbird recording; each ping's echo profile
@@ -102,7 +102,8 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     from jaxfusion.core.beams import make_beams
     from jaxfusion.core.grid import make_grid
     from jaxfusion.core.models import LeeSonarModel
-    from jaxfusion.underwater.sonar3d import integrate_batches_3d, make_sonar_config, terrain_from_grid
+    from jaxfusion.underwater.sonar3d import integrate_survey_3d, make_sonar_config
+    from jaxfusion.underwater.terrain import terrain_from_grid
 
     x, y, d = (np.asarray(V.array(n, v, ndim=1), np.float64) for n, v in (("x", x), ("y", y), ("depth", depth)))
     if not (x.shape == y.shape == d.shape):
@@ -134,7 +135,7 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     n = len(x)
     beams = make_beams(x, y, hd, d, z=np.full(n, -transducer_depth_m), pitch=np.full(n, -math.pi / 2),
                        min_range=0.1, max_range=max_range, fov=fov, fov_v=fov, confidence=conf)
-    L, _ = integrate_batches_3d(cfg, grid, model, beams, L, batch=batch)
+    L, _ = integrate_survey_3d(cfg, grid, model, beams, L, batch=batch)
     Ln = np.asarray(L)
     elev, obs = terrain_from_grid(grid, Ln, threshold=threshold)
     depth_map = (-elev).astype(np.float32)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from jaxfusion.underwater.sonar3d import MechanicalScan
+from jaxfusion.underwater.scan import MechanicalScan
 from jaxfusion.sim import lake as L
 
 

@@ -101,7 +101,7 @@ def test_rasterise_3d_sonar_fan_with_limited_tilt():
     k = 60
     x, y = rng.uniform(0, 1.8, k), rng.uniform(0, 1.6, k)
     s = rng.uniform(-math.radians(30), math.radians(30), k)
-    from jaxfusion.underwater.sonar3d import scan_beam_poses
+    from jaxfusion.underwater.scan import scan_beam_poses
     bx, by, bz, yaw, pitch = scan_beam_poses(x, y, rng.uniform(-4, 4, k), s, mount_depth_m=-1.35)
     r = rng.uniform(0.3, RMAX, k)
     _check(bx, by, bz, yaw, pitch, np.full(k, math.radians(20)), np.full(k, math.radians(1.8)), r, window)
@@ -143,7 +143,7 @@ def test_each_segment_set_covers_the_beams_it_is_chosen_for(tilt):
     assert sum(s.size for s in segs) < window.size
     x, y, z, yaw, pitch, fh, fv, r = _beams(rng, 160, spread=0.6)
     if tilt is not None:  # keep the axes within the window's tilt
-        from jaxfusion.underwater.sonar3d import scan_beam_poses
+        from jaxfusion.underwater.scan import scan_beam_poses
         s = rng.uniform(-tilt, tilt, len(x))
         x, y, _, yaw, pitch = scan_beam_poses(x, y, rng.uniform(-4, 4, len(x)), s)
     kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, RMAX)

@@ -1,4 +1,4 @@
-"""Sonar confidence physics of seed 001 (Lee et al.): absorption, reflection, echo evidence."""
+"""Sonar confidence physics of Lee et al.: absorption, reflection, echo evidence."""
 
 import equinox as eqx
 import jax

@@ -1,4 +1,5 @@
-"""3D log-odds update with seed 001's model, the scan helper, terrain and the Table 4 metrics."""
+"""The 3D log-odds update with Lee et al.'s model: against the NumPy reference, batched, survey
+and sequential paths, NaN handling, and the errors at its boundary."""
 
 import math
 
@@ -66,7 +67,7 @@ def test_batched_equals_sequential_without_clamping(seed, n):
 
 
 @pytest.mark.parametrize("batch", [7, 10, 40])
-def test_batches_in_one_call_equal_batched_calls_one_after_another(batch):
+def test_survey_in_one_call_equals_batched_calls_one_after_another(batch):
     # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch
     b, _ = _beams(np.random.default_rng(4), 23)
     L0 = jnp.asarray(np.random.default_rng(5).uniform(-3.0, 4.0, GRID.shape), jnp.float32)  # clamps on the way
@@ -75,7 +76,7 @@ def test_batches_in_one_call_equal_batched_calls_one_after_another(batch):
         part = jf.Beams(**{k: getattr(b, k)[s:s + batch] for k in b.__dataclass_fields__})
         want, c = S.integrate_batched_3d(CFG, GRID, MODEL, part, want)
         total = total + c
-    got, counts = S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=batch)
+    got, counts = S.integrate_survey_3d(CFG, GRID, MODEL, b, L0, batch=batch)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert counts.as_dict() == total.as_dict() and sum(counts.as_dict().values()) == 23
 
@@ -99,50 +100,6 @@ def test_nan_and_inf_readings_never_reach_the_map():
         assert counts.ignored >= 2
 
 
-def test_scan_helper_steps_and_points_the_beam_across_track():
-    scan = S.MechanicalScan()
-    ang, t = S.scan_angles(scan, 60)
-    np.testing.assert_allclose(np.diff(t), 2.4 * 0.013)
-    steps = np.abs(np.degrees(np.diff(ang)))
-    np.testing.assert_allclose(steps, 2.4, atol=1e-9)
-    assert math.isclose(np.degrees(ang.min()), -30.0) and np.degrees(ang.max()) <= 30.0
-    bx, by, bz, yaw, pitch = S.scan_beam_poses([0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, math.radians(30)])
-    ax = S.beam_axis(yaw, pitch)
-    np.testing.assert_allclose(ax[0], [0, 0, -1], atol=1e-12)
-    np.testing.assert_allclose(ax[1], [0, -0.5, -math.sqrt(3) / 2], atol=1e-12)  # heading +x: starboard is -y
-    assert np.all(bz == -0.2)
-
-
-def test_terrain_and_metrics_on_a_hand_made_grid():
-    g = jf.make_grid((0.0, 0.0, -1.0), 0.5, (4, 2, 2))  # z centres -0.75, -0.25, 0.25, 0.75
-    L = np.full(g.shape, -1.0, np.float32)
-    L[1, 0, 0] = 2.0
-    L[0, 0, 0] = 3.0   # two occupied cells in column (0, 0)
-    L[0, 1, 1] = 0.5   # weak
-    top, obs = S.terrain_from_grid(g, L, threshold=0.5)
-    assert top[0, 0] == pytest.approx(-0.25) and top[1, 1] == pytest.approx(-0.75)
-    assert np.isnan(top[0, 1]) and obs.sum() == 2
-    hi, _ = S.terrain_from_grid(g, L, threshold=0.7)
-    assert np.isnan(hi[1, 1])
-    w, _ = S.terrain_from_grid(g, L, method="weighted")
-    assert -0.75 < w[0, 0] < -0.25
-    pts = S.occupied_points(g, L, threshold=0.5)
-    assert len(pts) == 3
-    st_ = S.depth_std_and_coverage(pts, column_m=0.5)
-    assert st_.n_columns == 2 and st_.n_std_columns == 1
-    assert st_.std_mean_m == pytest.approx(0.25) and st_.coverage_m2 == pytest.approx(0.5)
-    raw = S.raw_points([0.0], [0.0], [0.0], [0.0], [-math.pi / 2], [2.0])
-    np.testing.assert_allclose(raw, [[0.0, 0.0, -2.0]], atol=1e-12)
-
-
-def test_ping_confidence_is_low_for_a_weak_echo():
-    rs = np.arange(200) * 0.05
-    prof = np.stack([np.exp(-0.5 * ((rs - 5.0) / 0.06) ** 2), 0.1 * np.exp(-0.5 * ((rs - 5.0) / 0.06) ** 2)])
-    p = math.sqrt(2 * math.pi) * 0.06 / 0.05
-    c = np.asarray(S.ping_confidence(prof, [5.0, 5.0], spacing_m=0.05, bottom=1.0, source_level=p))
-    assert c[0] > 0.9 and c[1] < 0.2
-
-
 def test_errors_name_the_argument():
     b, _ = _beams(np.random.default_rng(2), 3)
     L0 = jnp.zeros(GRID.shape, jnp.float32)
@@ -158,9 +115,9 @@ def test_errors_name_the_argument():
         S.integrate_batched_3d(CFG, GRID, object(), b, L0)
     for bad in (0, -3, 2.5, True):
         with pytest.raises(ValueError, match="batch must be a positive int"):
-            S.integrate_batches_3d(CFG, GRID, MODEL, b, L0, batch=bad)
+            S.integrate_survey_3d(CFG, GRID, MODEL, b, L0, batch=bad)
     with pytest.raises(ValueError, match="logodds must have shape"):
-        S.integrate_batches_3d(CFG, GRID, MODEL, b, jnp.zeros((2, 2, 2), jnp.float32))
+        S.integrate_survey_3d(CFG, GRID, MODEL, b, jnp.zeros((2, 2, 2), jnp.float32))
     far = jf.make_beams([0.0], [0.0], [0.0], [1.0], z=[0.0], pitch=[0.0], min_range=0.0, max_range=5.0, fov=FOV,
                         fov_v=FOV_V)
     with pytest.raises(ValueError, match="exceeds the window's reach"):
@@ -182,24 +139,3 @@ def test_errors_name_the_argument():
                       (dict(prior=0.99), "outside the clamp"), (dict(chunk=0), "chunk"), (dict(group=6), "group")):
         with pytest.raises(ValueError, match=match):
             S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, **{"chunk": 4, **kw})
-    g = jf.make_grid((0.0, 0.0, 0.0), 0.5, (2, 2, 2))
-    with pytest.raises(ValueError, match="grid must be 3D"):
-        S.terrain_from_grid(jf.make_grid((0.0, 0.0), 0.5, (2, 2)), np.zeros((2, 2)))
-    with pytest.raises(ValueError, match="method"):
-        S.terrain_from_grid(g, np.zeros((2, 2, 2)), method="mean")
-    with pytest.raises(ValueError, match="threshold"):
-        S.terrain_from_grid(g, np.zeros((2, 2, 2)), threshold=1.0)
-    with pytest.raises(ValueError, match="points must have shape"):
-        S.depth_std_and_coverage(np.zeros((3, 2)), column_m=1.0)
-    with pytest.raises(ValueError, match="column_m"):
-        S.depth_std_and_coverage(np.zeros((3, 3)), column_m=0.0)
-    with pytest.raises(ValueError, match="n_pings"):
-        S.scan_angles(S.MechanicalScan(), -1)
-    with pytest.raises(ValueError, match="half_sector_deg"):
-        S.MechanicalScan(half_sector_deg=90.0)
-    with pytest.raises(ValueError, match="min_range_m"):
-        S.MechanicalScan(min_range_m=20.0)
-    with pytest.raises(ValueError, match="step_deg"):
-        S.MechanicalScan(step_deg=0.0)
-    with pytest.raises(ValueError, match="mount_depth_m"):
-        S.MechanicalScan(mount_depth_m=-1.0)

@@ -7,14 +7,16 @@
 * :mod:`~jaxfusion.io.nmea`: NMEA-0183 depth logs and canboat NMEA-2000 CSV.
 * :mod:`~jaxfusion.io.maps`: maps in and out (``.map.npz``, costmap, map_server PGM + YAML,
   GeoTIFF).
+* :mod:`~jaxfusion.io.geotiff`: terrain depth as GeoTIFF (and back) and as ``x y depth`` text.
 * :mod:`~jaxfusion.io.geo`: latitude and longitude to local metres.
 * :mod:`~jaxfusion.io.atomic`: the one way jaxfusion writes a file (a temporary file, then a
   rename), so nothing is ever half-written.
 """
 
 from jaxfusion.io.atomic import atomic_bytes, atomic_write
+from jaxfusion.io.geotiff import read_geotiff, write_geotiff, write_xyz
 from jaxfusion.io.log import Log, LogWriter, open_log
 from jaxfusion.io.maps import export_costmap, export_geotiff, export_occupancy_grid, load_map, save_map, save_terrain
 
 __all__ = ["atomic_bytes", "atomic_write", "Log", "LogWriter", "open_log", "export_costmap", "export_geotiff",
-           "export_occupancy_grid", "load_map", "save_map", "save_terrain"]
+           "export_occupancy_grid", "load_map", "save_map", "save_terrain", "read_geotiff", "write_geotiff", "write_xyz"]

@@ -8,7 +8,7 @@
   is written top row first (largest y), ``negate: 0``, ``occupied_thresh`` / ``free_thresh``,
   ``origin: [x, y, yaw]`` of the lower-left pixel; pixel values 0 (occupied), 254 (free),
   205 (unknown), which ``map_server`` turns back into 100 / 0 / -1.
-* :func:`export_geotiff`: terrain elevation as GeoTIFF (via :mod:`jaxfusion.underwater.pipeline`).
+* :func:`export_geotiff`: a terrain map's depth as GeoTIFF (through :mod:`jaxfusion.io.geotiff`).
 
 Every file is written to a temporary name and moved into place.
 """
@@ -123,20 +123,16 @@ def save_terrain(path, result) -> pathlib.Path:
 
 
 def export_geotiff(m: dict, out) -> list[pathlib.Path]:
-    """Terrain depth as GeoTIFF (+ ``.tfw``, ``.prj``); needs a terrain map (:func:`save_terrain`)."""
+    """Terrain depth as GeoTIFF (+ ``.tfw``, ``.prj``); needs a terrain map (:func:`save_terrain`).
+    Written by :func:`jaxfusion.io.geotiff.write_depth_geotiff`."""
     if "depth" not in m or "epsg" not in m:
         raise ValueError("geotiff export needs a terrain map (with 'depth' and 'epsg'), e.g. from "
                          "`jaxfusion terrain`; this map has none")
-    import types
+    from jaxfusion.io.geotiff import write_depth_geotiff
 
-    from jaxfusion.underwater import pipeline as T
-
-    res = float(m["resolution"])
-    result = types.SimpleNamespace(grid=types.SimpleNamespace(origin=np.zeros(3), resolution=res),
-                                   depth=np.asarray(m["depth"]), offset=np.asarray(m["origin"], np.float64),
-                                   epsg=int(m["epsg"]), crs_wkt=str(m["crs_wkt"]))
     out = pathlib.Path(out).with_suffix(".tif")
-    return [T.write_geotiff(out, result)]
+    return [write_depth_geotiff(out, np.asarray(m["depth"]), origin_xy=np.asarray(m["origin"], np.float64),
+                                resolution=float(m["resolution"]), epsg=int(m["epsg"]), crs_wkt=str(m["crs_wkt"]))]
 
 
 __all__ = ["save_map", "save_terrain", "load_map", "export_costmap", "export_occupancy_grid", "export_geotiff"]

@@ -1,4 +1,4 @@
-"""Terrain grids from real echo-sounder recordings, and their export for GIS.
+"""Terrain grids from real echo-sounder recordings (export for GIS: :mod:`jaxfusion.io.geotiff`).
 
 * :func:`soundings_terrain`: a 3D occupancy grid from down-looking soundings (position, depth,
   optional heading and ``p_confidence``) with seed 001's model, then the grid terrain
@@ -15,27 +15,17 @@
   around the place where the track comes back to itself most often.
 * :func:`track_crossings`: pairs of soundings close in space and far apart in time, and the
   raw and grid depth differences there (the self-consistency check the data's README asks for).
-* :func:`write_geotiff` / :func:`read_geotiff`: a float32 GeoTIFF (tifffile) with
-  ``ModelPixelScale``, ``ModelTiepoint`` and a ``GeoKeyDirectory`` naming the projected CRS by
-  EPSG code, plus ``.tfw`` and ``.prj`` sidecars; :func:`write_xyz`: ``x y depth`` text in the
-  projected coordinates.  All files are written atomically (temporary file, then ``os.replace``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import pathlib
 
 import numpy as np
 
-from jaxfusion.io.atomic import atomic_write
 from jaxfusion import _validate as V
 from jaxfusion.io.geo import to_local_metres
-
-#: Nodata value of exported rasters.
-NODATA = -9999.0
-
 
 @dataclasses.dataclass(frozen=True)
 class TerrainResult:
@@ -331,97 +321,5 @@ def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: f
                      grid_split_median_abs_m=split_med)
 
 
-# ---------------------------------------------------------------------------------------------
-# Export
-# ---------------------------------------------------------------------------------------------
-
-
-def _raster_of(result: TerrainResult):
-    """North-up float32 raster (rows from north to south), its west / north edge and cell size."""
-    g = result.grid
-    o = np.asarray(g.origin, np.float64)
-    H, W = result.depth.shape
-    img = np.where(np.isfinite(result.depth), result.depth, NODATA).astype(np.float32)[::-1]
-    west = result.offset[0] + o[0]
-    north = result.offset[1] + o[1] + H * g.resolution
-    return img, west, north, g.resolution
-
-
-def write_geotiff(path, result: TerrainResult) -> pathlib.Path:
-    """Write the terrain depth (m, positive down; nodata -9999) as a GeoTIFF with GeoKeys.
-
-    Tags: ``ModelPixelScaleTag`` (33550), ``ModelTiepointTag`` (33922), ``GeoKeyDirectoryTag``
-    (34735: GTModelType projected, RasterType PixelIsArea, ProjectedCSType = the EPSG code,
-    linear unit metre) and ``GDAL_NODATA`` (42113); beside it a ``.tfw`` world file and a
-    ``.prj`` holding the CRS's WKT.  Returns the path.
-
-    Raises:
-        ValueError: when the result carries no EPSG code.
-    """
-    import tifffile
-
-    if not result.epsg:
-        raise ValueError("result.epsg must name the projected CRS (an EPSG code) to write a GeoTIFF")
-    p = pathlib.Path(path)
-    img, west, north, res = _raster_of(result)
-    geokeys = [1, 1, 0, 4,
-               1024, 0, 1, 1,            # GTModelTypeGeoKey = projected
-               1025, 0, 1, 1,            # GTRasterTypeGeoKey = PixelIsArea
-               3072, 0, 1, result.epsg,  # ProjectedCSTypeGeoKey
-               3076, 0, 1, 9001]         # ProjLinearUnitsGeoKey = metre
-    extratags = [(33550, "d", 3, (res, res, 0.0), True),
-                 (33922, "d", 6, (0.0, 0.0, 0.0, west, north, 0.0), True),
-                 (34735, "H", len(geokeys), tuple(geokeys), True),
-                 (42113, "s", 0, f"{NODATA:g}", True)]
-
-    def w(tmp):
-        tifffile.imwrite(tmp, img, photometric="minisblack", extratags=extratags)
-
-    atomic_write(p, w)
-    tfw = f"{res:.6f}\n0.0\n0.0\n{-res:.6f}\n{west + res / 2:.4f}\n{north - res / 2:.4f}\n"
-    atomic_write(p.with_suffix(".tfw"), lambda tmp: pathlib.Path(tmp).write_text(tfw))
-    if result.crs_wkt:
-        atomic_write(p.with_suffix(".prj"), lambda tmp: pathlib.Path(tmp).write_text(result.crs_wkt))
-    return p
-
-
-def read_geotiff(path) -> dict:
-    """Read back a GeoTIFF written by :func:`write_geotiff`: ``{"depth", "scale", "tiepoint",
-    "epsg", "nodata"}`` (depth as stored: north-up rows, nodata replaced by NaN)."""
-    import tifffile
-
-    with tifffile.TiffFile(str(path)) as tf:
-        page = tf.pages[0]
-        img = page.asarray().astype(np.float64)
-        tags = page.tags
-        scale = tuple(tags["ModelPixelScaleTag"].value)
-        tie = tuple(tags["ModelTiepointTag"].value)
-        keys = list(tags["GeoKeyDirectoryTag"].value)
-        nod = float(tags[42113].value) if 42113 in tags else NODATA
-    epsg = 0
-    for k in range(4, len(keys), 4):
-        if keys[k] == 3072:
-            epsg = int(keys[k + 3])
-    img = np.where(img == nod, np.nan, img)
-    return {"depth": img, "scale": scale, "tiepoint": tie, "epsg": epsg, "nodata": nod}
-
-
-def write_xyz(path, result: TerrainResult) -> pathlib.Path:
-    """Write ``easting northing depth`` (m, projected CRS, one observed cell centre a line)."""
-    p = pathlib.Path(path)
-    g = result.grid
-    o = np.asarray(g.origin, np.float64)
-    iy, ix = np.nonzero(np.isfinite(result.depth))
-    e = result.offset[0] + o[0] + (ix + 0.5) * g.resolution
-    n = result.offset[1] + o[1] + (iy + 0.5) * g.resolution
-    arr = np.stack([e, n, result.depth[iy, ix].astype(np.float64)], -1)
-
-    def w(tmp):
-        np.savetxt(tmp, arr, fmt="%.3f", header=f"easting northing depth_m  EPSG:{result.epsg}")
-
-    atomic_write(p, w)
-    return p
-
-
 __all__ = ["TerrainResult", "soundings_terrain", "humminbird_confidence", "humminbird_terrain", "nmea_terrain",
-           "Crossings", "track_crossings", "write_geotiff", "read_geotiff", "write_xyz", "NODATA"]
+           "Crossings", "track_crossings"]

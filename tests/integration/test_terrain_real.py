@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from jaxfusion.io import geotiff as G
 from jaxfusion.underwater import pipeline as T
 
 
@@ -23,15 +24,15 @@ def test_humminbird_terrain_has_sane_depths_and_confidence(shared_data, powell):
 
 
 def test_geotiff_round_trip_keeps_depths_and_georeference(shared_data, powell, tmp_path):
-    p = T.write_geotiff(tmp_path / "powell.tif", powell)
-    back = T.read_geotiff(p)
+    p = G.write_geotiff(tmp_path / "powell.tif", powell)
+    back = G.read_geotiff(p)
     assert back["epsg"] == powell.epsg
     np.testing.assert_allclose(back["depth"][::-1], powell.depth, equal_nan=True)
     o = np.asarray(powell.grid.origin, np.float64)
     assert back["tiepoint"][3] == pytest.approx(powell.offset[0] + o[0])
     assert back["scale"][:2] == (powell.grid.resolution, powell.grid.resolution)
     assert p.with_suffix(".tfw").exists() and "UTM" in p.with_suffix(".prj").read_text()
-    xyz = np.loadtxt(T.write_xyz(tmp_path / "powell.xyz", powell))
+    xyz = np.loadtxt(G.write_xyz(tmp_path / "powell.xyz", powell))
     assert len(xyz) == np.isfinite(powell.depth).sum() and xyz[:, 0].min() > 4e5
 
 
@@ -54,6 +55,6 @@ def test_terrain_io_errors_name_the_argument(shared_data, tmp_path):
         T.humminbird_terrain(shared_data / "humminbird-lake-powell" / "test.DAT", beam="B009")
     r = T.soundings_terrain(np.array([0.0, 1.0]), np.zeros(2), np.ones(2), resolution=0.25)
     with pytest.raises(ValueError, match="result.epsg"):
-        T.write_geotiff(tmp_path / "x.tif", r)
+        G.write_geotiff(tmp_path / "x.tif", r)
     with pytest.raises(ValueError, match="no sounding falls"):
         T.nmea_terrain(shared_data / "nmea-depth-signalk" / "plaka.log", centre=(-1e7, -1e7))

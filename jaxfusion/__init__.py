@@ -35,7 +35,8 @@ from jaxfusion.replay import (FileLogSource, ObservationSource, ReplayResult, bu
 from jaxfusion.underwater import (MechanicalScan, Sonar3DConfig, TerrainResult, default_lee_model,
                                   humminbird_terrain, integrate_batched_3d, integrate_sequential_3d,
                                   integrate_survey_3d, make_sonar_config, nmea_terrain, occupied_points,
-                                  ping_confidence, soundings_terrain, terrain_from_grid, track_crossings)
+                                  ping_confidence, soundings_terrain, survey_terrain, terrain_from_grid,
+                                  track_crossings)
 
 __version__ = "0.1.0"
 
@@ -63,6 +64,7 @@ __all__ = [
     # underwater
     "MechanicalScan", "Sonar3DConfig", "TerrainResult", "default_lee_model", "humminbird_terrain",
     "integrate_batched_3d", "integrate_sequential_3d", "integrate_survey_3d", "make_sonar_config", "nmea_terrain",
-    "occupied_points", "ping_confidence", "soundings_terrain", "terrain_from_grid", "track_crossings",
+    "occupied_points", "ping_confidence", "soundings_terrain", "survey_terrain", "terrain_from_grid",
+    "track_crossings",
     "__version__",
 ]

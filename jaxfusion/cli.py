@@ -288,6 +288,8 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_experiment(args) -> int:
+    if args.name == "lake_survey":
+        return _experiment_lake_survey(args)
     import importlib
 
     mod = importlib.import_module(f"experiments.{args.name}")
@@ -296,6 +298,22 @@ def cmd_experiment(args) -> int:
         rest = ["--out", args.out] + rest
     rc = mod.main(rest)
     return rc if isinstance(rc, int) else EXIT_OK
+
+
+def _experiment_lake_survey(args) -> int:
+    """``experiment lake_survey [--quick] [--seed N]``: the library's harness
+    (:func:`jaxfusion.eval.lake_survey.run_experiment`), printed as the experiment prints it."""
+    from jaxfusion.eval import lake_survey as LS
+
+    ap = argparse.ArgumentParser(prog="jaxfusion experiment lake_survey", description=LS.__doc__.splitlines()[0])
+    ap.add_argument("--out", default=args.out or "out", help="output folder (default: out)")
+    ap.add_argument("--quick", action="store_true", help="a 20 x 20 m lake")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(list(args.rest))
+    t0 = time.perf_counter()
+    result = LS.run_experiment(a.out, quick=a.quick, seed=a.seed)
+    print(LS.format_table4(result, time.perf_counter() - t0))
+    return EXIT_OK
 
 
 def cmd_convert(args) -> int:

@@ -1,4 +1,7 @@
-"""A seeded surface-vehicle sonar survey of a lake, after seed 001's ECHO Park experiment.
+"""A seeded surface-vehicle sonar survey of a lake, after the ECHO Park experiment of Lee et al.
+("Development of Advanced Sonar Sensor Model for Underwater Terrain Mapping based on Occupancy
+Grids").  It simulates only: the lake, the route and the pings; mapping them is
+:func:`jaxfusion.underwater.pipeline.survey_terrain`'s job.
 
 * :class:`Lake` (:func:`make_lake`): a bed 1-10 m deep, tilted gently toward the centre (a
   bowl), with features (a mound, a trench, boulders), and a bottom material per region from
@@ -6,16 +9,14 @@
   water surface at ``z = 0``.
 * :func:`lawnmower`: a lawnmower route of straight lines joined by half-turns, sampled at the
   ping rate, with GPS noise (a slow random walk plus white noise) and a noisy heading.
-* :func:`simulate_pings`: for each ping of a :class:`jaxfusion.MechanicalScan` head, an
-  echo-strength profile along range.  The bottom return is the sum over sub-rays across the
-  fan (the 20 deg along-track opening) of a pulse at each sub-ray's range, weighted by the beam
-  pattern ``1 - (theta / W)^2``, the incidence, the material's ``|C|`` and the two-way
+* :func:`simulate_pings`: for each ping of a :class:`jaxfusion.underwater.scan.MechanicalScan`
+  head, an echo-strength profile along range.  The bottom return is the sum over sub-rays across
+  the fan (the 20 deg along-track opening) of a pulse at each sub-ray's range, weighted by the
+  beam pattern ``1 - (theta / W)^2``, the incidence, the material's ``|C|`` and the two-way
   absorption ``10^(-0.04 r)`` (675 kHz); speckle and a noise floor are added.  Spurious
   returns *below* the bottom (multipath / sub-bottom), which the paper's raw data show, are
   added to some pings, and the detector then sometimes reports them.  The detected range is
   the strongest sample after the blanking distance.
-* :func:`straight_segments`: the filter that keeps only pings on straight lines (the paper
-  discards the turns), from the heading rate alone.
 
 Everything is NumPy, vectorised over pings, and deterministic for a given seed.
 """
@@ -187,29 +188,6 @@ def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, spee
                  y_gps=yg, heading_meas=np.mod(hm + np.pi, 2 * np.pi) - np.pi, straight=straight)
 
 
-def straight_segments(heading, t, *, max_rate_rad_s: float = 0.05, window_s: float = 2.0) -> np.ndarray:
-    """Keep pings on straight segments: the heading changes less than ``max_rate_rad_s`` over a
-    centred window of ``window_s`` seconds (unwrapped heading, so a line at +-pi is straight).
-
-    Returns:
-        ``(P,)`` bool mask.
-
-    Raises:
-        ValueError: for mismatched shapes or a non-positive rate or window.
-    """
-    h = np.unwrap(np.asarray(heading, np.float64))
-    tt = np.asarray(t, np.float64)
-    if h.shape != tt.shape or h.ndim != 1:
-        raise ValueError(f"heading and t must be 1D of the same shape, got {h.shape} and {tt.shape}")
-    if not (max_rate_rad_s > 0 and window_s > 0):
-        raise ValueError(f"max_rate_rad_s and window_s must be > 0, got {max_rate_rad_s!r}, {window_s!r}")
-    lo = np.searchsorted(tt, tt - window_s / 2)
-    hi = np.minimum(np.searchsorted(tt, tt + window_s / 2, side="right") - 1, len(tt) - 1)
-    span = np.maximum(tt[hi] - tt[lo], 1e-9)
-    rate = np.abs(h[hi] - h[lo]) / span
-    return rate < max_rate_rad_s
-
-
 @dataclasses.dataclass(frozen=True)
 class Pings:
     """Simulated pings (``P`` of them, ``N`` samples each).
@@ -319,96 +297,4 @@ def simulate_pings(lake: Lake, route: Route, scan: MechanicalScan, *, seed: int 
                  source_level=source_level)
 
 
-__all__ = ["Lake", "make_lake", "Route", "lawnmower", "straight_segments", "Pings", "simulate_pings", "SurveyMap", "map_survey",
-           "MATERIALS"]
-
-
-@dataclasses.dataclass(frozen=True)
-class SurveyMap:
-    """The result of :func:`map_survey`.
-
-    Attributes:
-        grid: the 3D grid; logodds: its ``(D, H, W)`` map (NumPy float32).
-        keep: ``(P,)`` bool, pings kept by the straight-segment filter with a finite range.
-        confidence: ``(P,)`` ``p_confidence`` of every ping.
-        raw: ``(K, 3)`` raw sonar points of the kept pings.
-        grid_points: ``(M, 3)`` centres of the occupied cells.
-        terrain: ``(H, W)`` elevation of the occupied surface (NaN where unobserved).
-        raw_stats, grid_stats: Table 4 metrics (:class:`jaxfusion.eval.terrain.DepthStats`).
-        counts: reading kinds integrated.
-    """
-
-    grid: object
-    logodds: np.ndarray
-    keep: np.ndarray
-    confidence: np.ndarray
-    raw: np.ndarray
-    grid_points: np.ndarray
-    terrain: np.ndarray
-    raw_stats: object
-    grid_stats: object
-    counts: dict
-
-
-def map_survey(lake: Lake, route: Route, pings: Pings, scan: MechanicalScan, *, resolution: float = 0.1,
-               column_m: float = 1.0, threshold: float = 0.7, batch: int = 4096, on_batch=None) -> SurveyMap:
-    """Seed 001's pipeline on a simulated survey: straight-segment filter, ``p_confidence`` from
-    the echo profiles, the 3D log-odds update with :class:`jaxfusion.LeeSonarModel`, the grid
-    terrain and the Table 4 metrics of raw points and grid (``column_m`` columns).
-
-    ``threshold`` is the occupancy probability a cell must exceed to count as terrain: above a
-    single weak (low-confidence) mark, below a single confident one.  ``on_batch(i, grid,
-    logodds, sl)`` is called after every batch of pings (for visualisation).
-    """
-    import jax.numpy as jnp
-
-    from jaxfusion.core.beams import make_beams
-    from jaxfusion.core.grid import make_grid
-    from jaxfusion.core.models import LeeSonarModel
-    from jaxfusion.eval.terrain import depth_std_and_coverage
-    from jaxfusion.underwater.scan import ping_confidence, raw_points
-    from jaxfusion.underwater.sonar3d import integrate_batched_3d, integrate_survey_3d, make_sonar_config
-    from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
-
-    straight = straight_segments(route.heading_meas, route.t)
-    finite = np.isfinite(pings.range_m)
-    keep = straight & finite
-    r_eff = np.where(finite, pings.range_m, 0.0)
-    conf = np.asarray(ping_confidence(pings.profile, r_eff, spacing_m=pings.spacing_m, bottom=pings.reflection_c,
-                                      source_level=pings.source_level))
-    depth = lake.d_max + 1.0
-    D = int(math.ceil(depth / resolution))
-    H = int(math.ceil(lake.height / resolution))
-    W = int(math.ceil(lake.width / resolution))
-    grid = make_grid((0.0, 0.0, -D * resolution), resolution, (D, H, W))
-    model = LeeSonarModel()
-    fov, fov_v = math.radians(scan.fov_deg), math.radians(scan.fov_v_deg)
-    # GPS / compass noise tilts nothing: the head's tilt is the scan angle
-    cfg = make_sonar_config(resolution, scan.max_range_m, fov, fov_v, model, max_tilt=scan.max_tilt + 1e-3)
-    L = jnp.zeros(grid.shape, jnp.float32)
-    idx = np.nonzero(keep)[0]
-
-    def beams_of(sl):
-        return make_beams(pings.bx[sl], pings.by[sl], pings.yaw[sl], pings.range_m[sl], z=pings.bz[sl],
-                          pitch=pings.pitch[sl], min_range=scan.min_range_m, max_range=scan.max_range_m,
-                          fov=fov, fov_v=fov_v, confidence=np.clip(conf[sl], 0, 1))
-
-    if on_batch is None:  # one call: the update's scratch memory is allocated once
-        L, counts = integrate_survey_3d(cfg, grid, model, beams_of(idx), L, batch=batch)
-    else:
-        counts = None
-        for i, s0 in enumerate(range(0, len(idx), batch)):
-            sl = idx[s0:s0 + batch]
-            L, c = integrate_batched_3d(cfg, grid, model, beams_of(sl), L)
-            counts = c if counts is None else counts + c
-            on_batch(i, grid, L, sl)
-    Ln = np.asarray(L)
-    raw = raw_points(pings.bx[keep], pings.by[keep], pings.bz[keep], pings.yaw[keep], pings.pitch[keep],
-                     pings.range_m[keep])
-    gp = occupied_points(grid, Ln, threshold=threshold)
-    terrain, _ = terrain_from_grid(grid, Ln, threshold=threshold)
-    ext = (lake.width, lake.height)
-    return SurveyMap(grid=grid, logodds=Ln, keep=keep, confidence=conf, raw=raw, grid_points=gp, terrain=terrain,
-                     raw_stats=depth_std_and_coverage(raw, column_m=column_m, extent_xy=ext),
-                     grid_stats=depth_std_and_coverage(gp, column_m=column_m, extent_xy=ext),
-                     counts=counts.as_dict() if counts is not None else {})
+__all__ = ["Lake", "make_lake", "Route", "lawnmower", "Pings", "simulate_pings", "MATERIALS"]

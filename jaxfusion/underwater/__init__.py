@@ -9,17 +9,20 @@ One module per stage:
   points, its raw point and its ``p_confidence``.
 * :mod:`~jaxfusion.underwater.sonar3d`: the 3D log-odds update of a survey's pings.
 * :mod:`~jaxfusion.underwater.terrain`: terrain and occupied points from the 3D grid.
-* :mod:`~jaxfusion.underwater.pipeline`: soundings (Humminbird, NMEA depth logs, any x, y,
-  depth table) to a terrain grid, and track crossings.
+* :mod:`~jaxfusion.underwater.pipeline`: the pipelines end to end: a scanned survey
+  (:func:`survey_terrain`), soundings (Humminbird, NMEA depth logs, any x, y, depth table) to a
+  terrain grid, and track crossings.
 
-The paper's Table 4 metrics are in :mod:`jaxfusion.eval.terrain`.
+The paper's Table 4 metrics are in :mod:`jaxfusion.eval.terrain`; GeoTIFF and XYZ export in
+:mod:`jaxfusion.io.geotiff`.
 """
 
 from jaxfusion.underwater.acoustics import (AbsorptionModel, ConstantAbsorption, FrancoisGarrison, Material,
                                             echo_evidence, paper_absorption, reflection_coefficient,
                                             sonar_confidence)
-from jaxfusion.underwater.pipeline import (Crossings, TerrainResult, humminbird_terrain, nmea_terrain,
-                                           soundings_terrain, track_crossings)
+from jaxfusion.underwater.pipeline import (Crossings, SurveyMap, TerrainResult, humminbird_terrain, map_pings,
+                                           nmea_terrain, soundings_terrain, straight_segments, survey_terrain,
+                                           track_crossings)
 from jaxfusion.underwater.scan import (MechanicalScan, beam_axis, ping_confidence, raw_points, scan_angles,
                                        scan_beam_poses)
 from jaxfusion.underwater.sonar3d import (Sonar3DConfig, default_lee_model, integrate_batched_3d,
@@ -28,7 +31,8 @@ from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
 __all__ = ["AbsorptionModel", "ConstantAbsorption", "FrancoisGarrison", "Material", "echo_evidence",
            "paper_absorption", "reflection_coefficient", "sonar_confidence",
-           "Crossings", "TerrainResult", "humminbird_terrain", "nmea_terrain", "soundings_terrain", "track_crossings",
+           "Crossings", "SurveyMap", "TerrainResult", "humminbird_terrain", "map_pings", "nmea_terrain",
+           "soundings_terrain", "straight_segments", "survey_terrain", "track_crossings",
            "MechanicalScan", "beam_axis", "ping_confidence", "raw_points", "scan_angles", "scan_beam_poses",
            "Sonar3DConfig", "default_lee_model", "integrate_batched_3d", "integrate_sequential_3d",
            "integrate_survey_3d", "make_sonar_config",

@@ -1,10 +1,19 @@
-"""Terrain grids from real echo-sounder recordings (export for GIS: :mod:`jaxfusion.io.geotiff`).
+"""Lee et al.'s terrain pipeline ("Development of Advanced Sonar Sensor Model for Underwater
+Terrain Mapping based on Occupancy Grids"): soundings or scanned pings in, a 3D occupancy grid
+and its terrain out.
 
+* :func:`map_pings`: the step every pipeline shares, a survey's pings into a 3D map in
+  consecutive batches (:func:`jaxfusion.underwater.sonar3d.integrate_survey_3d`), optionally
+  calling back after each batch.
+* :func:`survey_terrain`: the paper's pipeline for a mechanically scanned pencil beam (the
+  simulated lake of :mod:`jaxfusion.sim.lake`): the straight-segment filter
+  (:func:`straight_segments`, the paper drops the turns), ``p_confidence`` from each ping's
+  echo profile, the 3D update, the grid terrain, the raw and the grid points.
 * :func:`soundings_terrain`: a 3D occupancy grid from down-looking soundings (position, depth,
-  optional heading and ``p_confidence``) with seed 001's model, then the grid terrain
-  (:func:`jaxfusion.underwater.terrain.terrain_from_grid`).  Coordinates are UTM metres minus a round
-  offset (so that float32 keeps centimetres); the offset and the EPSG code travel with the
-  result for export.
+  optional heading and ``p_confidence``), then the grid terrain
+  (:func:`jaxfusion.underwater.terrain.terrain_from_grid`).  Coordinates are UTM metres minus a
+  round offset (so that float32 keeps centimetres); the offset and the EPSG code travel with the
+  result for export (:mod:`jaxfusion.io.geotiff`, :func:`jaxfusion.io.maps.save_terrain`).
 * :func:`humminbird_terrain`: the Lake Powell Humminbird recording; each ping's echo profile
   gives ``p_confidence`` (:func:`jaxfusion.underwater.acoustics.sonar_confidence`: sandstone bottom,
   Francois-Garrison fresh-water absorption at the beam's frequency, source level calibrated as
@@ -15,6 +24,8 @@
   around the place where the track comes back to itself most often.
 * :func:`track_crossings`: pairs of soundings close in space and far apart in time, and the
   raw and grid depth differences there (the self-consistency check the data's README asks for).
+
+How good a terrain is (the paper's Table 4) is :mod:`jaxfusion.eval.terrain`'s business.
 """
 
 from __future__ import annotations
@@ -25,7 +36,150 @@ import math
 import numpy as np
 
 from jaxfusion import _validate as V
+from jaxfusion.core.beams import Beams, ReadingCounts, make_beams
+from jaxfusion.core.grid import Grid, make_grid
+from jaxfusion.core.models import LeeSonarModel, SensorModel
+from jaxfusion.core.update import empty_logodds
 from jaxfusion.io.geo import to_local_metres
+from jaxfusion.underwater.scan import MechanicalScan, ping_confidence, raw_points
+from jaxfusion.underwater.sonar3d import (Sonar3DConfig, _check_batch, integrate_batched_3d, integrate_survey_3d,
+                                          make_sonar_config)
+from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
+
+
+def map_pings(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams, *, batch: int = 2048,
+              on_batch=None) -> tuple[np.ndarray, ReadingCounts]:
+    """A survey's pings into a 3D map that starts at the prior: consecutive batches of
+    ``batch`` pings, each batch's increments summed, then clamped.
+
+    Args:
+        config, grid, model: as :func:`jaxfusion.underwater.sonar3d.integrate_batched_3d`.
+        beams: the ``B`` pings in time order.
+        batch: pings summed before each clamp (a positive int).
+        on_batch: optional ``on_batch(i, grid, logodds, sl)`` called after batch ``i`` with the
+            map so far (a JAX array) and ``sl``, the ``(b,)`` indices into ``beams`` of the
+            batch's pings (for visualisation).  Without it the batches run in one call
+            (:func:`~jaxfusion.underwater.sonar3d.integrate_survey_3d`); with it one call each
+            (:func:`~jaxfusion.underwater.sonar3d.integrate_batched_3d`), to the same map.
+
+    Returns:
+        ``(logodds, counts)``: the ``(D, H, W)`` float32 map (NumPy) and the reading kinds of
+        all ``B`` pings.
+
+    Raises:
+        ValueError: as :func:`~jaxfusion.underwater.sonar3d.integrate_survey_3d`.
+    """
+    L = empty_logodds(grid, config.prior)
+    if on_batch is None:
+        L, counts = integrate_survey_3d(config, grid, model, beams, L, batch=batch)
+        return np.asarray(L), counts
+    batch = _check_batch(batch)
+    counts = ReadingCounts.zeros()
+    for i, s0 in enumerate(range(0, beams.n, batch)):
+        sl = np.arange(s0, min(s0 + batch, beams.n))
+        part = Beams(**{f: getattr(beams, f)[s0:s0 + batch] for f in beams.__dataclass_fields__})
+        L, c = integrate_batched_3d(config, grid, model, part, L)
+        counts = counts + c
+        on_batch(i, grid, L, sl)
+    return np.asarray(L), counts
+
+
+def straight_segments(heading, t, *, max_rate_rad_s: float = 0.05, window_s: float = 2.0) -> np.ndarray:
+    """Keep pings on straight segments: the heading changes less than ``max_rate_rad_s`` over a
+    centred window of ``window_s`` seconds (unwrapped heading, so a line at +-pi is straight).
+
+    Returns:
+        ``(P,)`` bool mask.
+
+    Raises:
+        ValueError: for mismatched shapes or a non-positive rate or window.
+    """
+    h = np.unwrap(np.asarray(heading, np.float64))
+    tt = np.asarray(t, np.float64)
+    if h.shape != tt.shape or h.ndim != 1:
+        raise ValueError(f"heading and t must be 1D of the same shape, got {h.shape} and {tt.shape}")
+    if not (max_rate_rad_s > 0 and window_s > 0):
+        raise ValueError(f"max_rate_rad_s and window_s must be > 0, got {max_rate_rad_s!r}, {window_s!r}")
+    lo = np.searchsorted(tt, tt - window_s / 2)
+    hi = np.minimum(np.searchsorted(tt, tt + window_s / 2, side="right") - 1, len(tt) - 1)
+    span = np.maximum(tt[hi] - tt[lo], 1e-9)
+    rate = np.abs(h[hi] - h[lo]) / span
+    return rate < max_rate_rad_s
+
+
+@dataclasses.dataclass(frozen=True)
+class SurveyMap:
+    """The result of :func:`survey_terrain`.
+
+    Attributes:
+        grid: the 3D grid; logodds: its ``(D, H, W)`` map (NumPy float32).
+        keep: ``(P,)`` bool, pings kept by the straight-segment filter with a finite range.
+        confidence: ``(P,)`` ``p_confidence`` of every ping.
+        raw: ``(K, 3)`` raw sonar points of the kept pings (m).
+        grid_points: ``(M, 3)`` centres of the occupied cells (m).
+        terrain: ``(H, W)`` elevation of the occupied surface (m, NaN where unobserved).
+        counts: reading kinds integrated (:meth:`jaxfusion.ReadingCounts.as_dict`).
+    """
+
+    grid: Grid
+    logodds: np.ndarray
+    keep: np.ndarray
+    confidence: np.ndarray
+    raw: np.ndarray
+    grid_points: np.ndarray
+    terrain: np.ndarray
+    counts: dict
+
+
+def survey_terrain(pings, scan: MechanicalScan, *, heading, t, extent_xy, max_depth_m: float,
+                   resolution: float = 0.1, threshold: float = 0.7, batch: int = 4096, on_batch=None) -> SurveyMap:
+    """Lee et al.'s pipeline on a mechanically scanned survey: the straight-segment filter,
+    ``p_confidence`` from the echo profiles, the 3D log-odds update with
+    :class:`jaxfusion.LeeSonarModel`, the grid terrain, the raw and the grid points.
+
+    Args:
+        pings: ``P`` pings with the fields of :class:`jaxfusion.sim.lake.Pings`: beam poses
+            ``bx, by, bz, yaw, pitch`` ``(P,)`` (m, rad), ``range_m`` ``(P,)`` (m; not finite:
+            no echo), ``profile`` ``(P, N)`` echo strength every ``spacing_m`` (m),
+            ``reflection_c`` ``(P,)`` the bottom's ``|C|`` and ``source_level``.
+        scan: the sonar head (openings, ranges and largest tilt).
+        heading, t: ``(P,)`` measured vehicle heading (rad) and ping times (s), for the
+            straight-segment filter.
+        extent_xy: ``(width, height)`` (m) of the surveyed area ``[0, width] x [0, height]``;
+            max_depth_m: its deepest point (m); the grid spans both, 1 m deeper.
+        resolution: cell size (m).
+        threshold: the occupancy probability a cell must exceed to count as terrain: above a
+            single weak (low-confidence) mark, below a single confident one.
+        batch, on_batch: as :func:`map_pings` (``sl`` indexes ``pings``).
+
+    Raises:
+        ValueError: as :func:`straight_segments` and :func:`map_pings`.
+    """
+    keep = straight_segments(heading, t) & np.isfinite(pings.range_m)
+    r_eff = np.where(np.isfinite(pings.range_m), pings.range_m, 0.0)
+    conf = np.asarray(ping_confidence(pings.profile, r_eff, spacing_m=pings.spacing_m, bottom=pings.reflection_c,
+                                      source_level=pings.source_level))
+    D = int(math.ceil((max_depth_m + 1.0) / resolution))
+    H = int(math.ceil(extent_xy[1] / resolution))
+    W = int(math.ceil(extent_xy[0] / resolution))
+    grid = make_grid((0.0, 0.0, -D * resolution), resolution, (D, H, W))
+    model = LeeSonarModel()
+    fov, fov_v = math.radians(scan.fov_deg), math.radians(scan.fov_v_deg)
+    # GPS / compass noise tilts nothing: the head's tilt is the scan angle
+    cfg = make_sonar_config(resolution, scan.max_range_m, fov, fov_v, model, max_tilt=scan.max_tilt + 1e-3)
+    idx = np.nonzero(keep)[0]
+    beams = make_beams(pings.bx[idx], pings.by[idx], pings.yaw[idx], pings.range_m[idx], z=pings.bz[idx],
+                       pitch=pings.pitch[idx], min_range=scan.min_range_m, max_range=scan.max_range_m, fov=fov,
+                       fov_v=fov_v, confidence=np.clip(conf[idx], 0, 1))
+    cb = None if on_batch is None else (lambda i, g, L, sl: on_batch(i, g, L, idx[sl]))
+    L, counts = map_pings(cfg, grid, model, beams, batch=batch, on_batch=cb)
+    raw = raw_points(pings.bx[keep], pings.by[keep], pings.bz[keep], pings.yaw[keep], pings.pitch[keep],
+                     pings.range_m[keep])
+    terrain, _ = terrain_from_grid(grid, L, threshold=threshold)
+    return SurveyMap(grid=grid, logodds=L, keep=keep, confidence=conf, raw=raw,
+                     grid_points=occupied_points(grid, L, threshold=threshold), terrain=terrain,
+                     counts=counts.as_dict())
+
 
 @dataclasses.dataclass(frozen=True)
 class TerrainResult:
@@ -44,7 +198,7 @@ class TerrainResult:
             at least one sounding.
     """
 
-    grid: object
+    grid: Grid
     logodds: np.ndarray
     depth: np.ndarray
     x: np.ndarray
@@ -75,7 +229,8 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
                       fov_deg: float = 20.0, transducer_depth_m: float = 0.0, margin_m: float = 3.0,
                       threshold: float = 0.6, max_cells: int = 40_000_000, offset=(0.0, 0.0), epsg: int = 0,
                       crs_wkt: str = "", batch: int = 2048) -> TerrainResult:
-    """Grid terrain from down-looking soundings (a circular cone of ``fov_deg``) in local metres.
+    """Grid terrain from down-looking soundings (a circular cone of ``fov_deg``) in local metres,
+    with Lee et al.'s model (:func:`map_pings` in batches of ``batch``).
 
     Args:
         x, y: ``(K,)`` positions (m); depth: ``(K,)`` depth below the transducer (m).
@@ -87,14 +242,6 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     Raises:
         ValueError: for mismatched shapes, no finite sounding, or a grid over ``max_cells``.
     """
-    import jax.numpy as jnp
-
-    from jaxfusion.core.beams import make_beams
-    from jaxfusion.core.grid import make_grid
-    from jaxfusion.core.models import LeeSonarModel
-    from jaxfusion.underwater.sonar3d import integrate_survey_3d, make_sonar_config
-    from jaxfusion.underwater.terrain import terrain_from_grid
-
     x, y, d = (np.asarray(V.array(n, v, ndim=1), np.float64) for n, v in (("x", x), ("y", y), ("depth", depth)))
     if not (x.shape == y.shape == d.shape):
         raise ValueError(f"x, y and depth must have the same shape, got {x.shape}, {y.shape}, {d.shape}")
@@ -121,12 +268,10 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     model = LeeSonarModel(eps=max(0.15, 0.6 * res))
     fov = math.radians(fov_deg)
     cfg = make_sonar_config(res, max_range, fov, fov, model, max_tilt=math.radians(1.0))
-    L = jnp.zeros(grid.shape, jnp.float32)
     n = len(x)
     beams = make_beams(x, y, hd, d, z=np.full(n, -transducer_depth_m), pitch=np.full(n, -math.pi / 2),
                        min_range=0.1, max_range=max_range, fov=fov, fov_v=fov, confidence=conf)
-    L, _ = integrate_survey_3d(cfg, grid, model, beams, L, batch=batch)
-    Ln = np.asarray(L)
+    Ln, _ = map_pings(cfg, grid, model, beams, batch=batch)
     elev, obs = terrain_from_grid(grid, Ln, threshold=threshold)
     depth_map = (-elev).astype(np.float32)
     ix = np.floor((x - x0) / res).astype(int)
@@ -321,5 +466,5 @@ def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: f
                      grid_split_median_abs_m=split_med)
 
 
-__all__ = ["TerrainResult", "soundings_terrain", "humminbird_confidence", "humminbird_terrain", "nmea_terrain",
-           "Crossings", "track_crossings"]
+__all__ = ["map_pings", "straight_segments", "SurveyMap", "survey_terrain", "TerrainResult", "soundings_terrain",
+           "humminbird_confidence", "humminbird_terrain", "nmea_terrain", "Crossings", "track_crossings"]

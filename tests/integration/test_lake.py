@@ -1,12 +1,16 @@
-"""The simulated lake survey: seeded and deterministic, and seed 001's Table 4 result on it."""
+"""The simulated lake survey: seeded and deterministic, Lee et al.'s Table 4 result on it, and the
+experiment's harness end to end."""
 
+import json
 import math
 
 import numpy as np
 import pytest
 
-from jaxfusion.underwater.scan import MechanicalScan
+from jaxfusion.eval.terrain import depth_std_and_coverage
 from jaxfusion.sim import lake as L
+from jaxfusion.underwater.pipeline import straight_segments, survey_terrain
+from jaxfusion.underwater.scan import MechanicalScan
 
 
 def test_simulator_is_seeded_and_deterministic():
@@ -34,13 +38,13 @@ def test_lake_is_one_to_ten_metres_deep_with_table2_materials():
 def test_straight_segment_filter_drops_the_turns():
     lk = L.make_lake(0, 20, 20)
     rt = L.lawnmower(lk, spacing_m=3.0)
-    keep = L.straight_segments(rt.heading_meas, rt.t)
+    keep = straight_segments(rt.heading_meas, rt.t)
     assert not np.any(keep & ~rt.straight)  # no turn data survives
     assert keep[rt.straight].mean() > 0.85
     with pytest.raises(ValueError, match="heading and t"):
-        L.straight_segments(np.zeros(3), np.zeros(4))
+        straight_segments(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match="max_rate_rad_s"):
-        L.straight_segments(np.zeros(3), np.arange(3.0), max_rate_rad_s=0.0)
+        straight_segments(np.zeros(3), np.arange(3.0), max_rate_rad_s=0.0)
 
 
 def test_spurious_returns_lie_below_the_bed_with_low_confidence():
@@ -55,8 +59,9 @@ def test_grid_terrain_halves_the_depth_spread_and_keeps_the_coverage():
     lk = L.make_lake(0, 16, 16)
     rt = L.lawnmower(lk, spacing_m=3.0)
     scan = MechanicalScan()
-    m = L.map_survey(lk, rt, L.simulate_pings(lk, rt, scan), scan, resolution=0.1)
-    raw, grid = m.raw_stats, m.grid_stats
+    m = survey_terrain(L.simulate_pings(lk, rt, scan), scan, heading=rt.heading_meas, t=rt.t,
+                       extent_xy=(lk.width, lk.height), max_depth_m=lk.d_max, resolution=0.1)
+    raw, grid = (depth_std_and_coverage(p, column_m=1.0, extent_xy=(lk.width, lk.height)) for p in (m.raw, m.grid_points))
     assert grid.std_mean_m <= 0.65 * raw.std_mean_m, (raw, grid)
     assert grid.coverage_m2 >= 0.85 * raw.coverage_m2, (raw, grid)
     assert np.nanmax(-m.terrain) <= lk.d_max + 1.0 and np.nanmin(-m.terrain) >= 0.5
@@ -76,3 +81,39 @@ def test_lawnmower_rejects_bad_settings():
     with pytest.raises(ValueError, match="margin_m"):
         L.lawnmower(lk, margin_m=6.0)
     _ = math
+
+
+def test_survey_with_a_callback_per_batch_maps_what_one_call_maps():
+    lk = L.make_lake(2, 10, 10)
+    rt = L.lawnmower(lk, spacing_m=3.0, seed=2)
+    scan = MechanicalScan()
+    pings = L.simulate_pings(lk, rt, scan, seed=2)
+    kw = dict(heading=rt.heading_meas, t=rt.t, extent_xy=(lk.width, lk.height), max_depth_m=lk.d_max, batch=300)
+    seen = []
+    a = survey_terrain(pings, scan, **kw)
+    b = survey_terrain(pings, scan, on_batch=lambda i, g, Lo, sl: seen.append((i, sl)), **kw)
+    np.testing.assert_array_equal(a.logodds, b.logodds)
+    np.testing.assert_array_equal(a.terrain, b.terrain)
+    assert a.counts == b.counts and sum(a.counts.values()) == int(a.keep.sum())
+    assert [i for i, _ in seen] == list(range(len(seen))) and len(seen) == -(-int(a.keep.sum()) // 300)
+    np.testing.assert_array_equal(np.concatenate([sl for _, sl in seen]), np.nonzero(a.keep)[0])  # sl indexes pings
+
+
+def test_lake_survey_harness_writes_table4_and_its_figures(tmp_path):
+    from jaxfusion.eval.lake_survey import VIEW_ANGLES, format_table4, run_experiment
+
+    r = run_experiment(tmp_path, quick=True, seed=0)
+    # Table 4: the grid terrain is thinner than the raw points and covers nearly as much
+    assert 0.1 < r["raw_std_m"] < 2.0 and 0.0 < r["grid_std_m"] < r["raw_std_m"]
+    assert r["std_reduction"] >= 0.35 and 0.85 <= r["coverage_ratio"] <= 1.5
+    assert 100.0 < r["raw_coverage_m2"] <= 400.0 and 100.0 < r["grid_coverage_m2"] <= 400.0  # a 20 x 20 m lake
+    assert 0 < r["n_pings_kept"] < r["n_pings"] and r["n_raw_points"] > 0 and r["n_grid_points"] > 0
+    assert r["lake_m"] == [20.0, 20.0] and r["quick"] is True and r["seed"] == 0
+    assert json.loads((tmp_path / "lake_survey.json").read_text()) == r
+    for ang in VIEW_ANGLES:
+        for name in ("raw", "grid"):
+            assert (tmp_path / f"lake_{name}_{ang}.png").stat().st_size > 0
+    assert (tmp_path / "lake_survey.rrd").stat().st_size > 0
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
+    text = format_table4(r, 1.0)
+    assert text.startswith("Table 4") and f"{r['grid_std_m']:11.4f}" in text and text.endswith("; 1.0 s")

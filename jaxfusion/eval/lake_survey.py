@@ -1,0 +1,213 @@
+"""Tables 3 and 4 of Lee et al. on a simulated lake: the harness behind
+``python -m experiments.lake_survey`` and ``jaxfusion experiment lake_survey``.
+
+The paper: Lee et al., "Development of Advanced Sonar Sensor Model for Underwater Terrain
+Mapping based on Occupancy Grids".
+
+:func:`run_experiment` drives a surface vehicle along a lawnmower route over a seeded lake
+(:mod:`jaxfusion.sim.lake`: 1-10 m deep, tilted toward the centre, features, clay / sandstone /
+granite bottoms) with a mechanically scanned 1.8 x 20 deg pencil beam (2.4 deg steps, 0.013 s
+per degree), maps the pings (:func:`jaxfusion.underwater.pipeline.survey_terrain`: pings from
+the turns dropped, ``p_confidence`` from each ping's echo profile, the 3D occupancy grid with
+the paper's model, the occupied cells as the grid terrain), judges raw points and grid as
+Table 4 does (:func:`jaxfusion.eval.terrain.depth_std_and_coverage`) and writes, under
+``out_dir``:
+
+* ``lake_survey.json``: ``raw_std_m``, ``grid_std_m``, ``raw_coverage_m2``,
+  ``grid_coverage_m2``, their ratios and the run's settings (the dict it returns);
+* ``lake_raw_<angle>.png`` and ``lake_grid_<angle>.png`` for view angles 0, 30, 50, 70, 90 deg
+  (Table 3; 90 deg looks straight down, 0 deg from the side; points coloured by depth);
+* ``lake_survey.rrd``: a rerun recording (vehicle path, pings, the 3D grid evolving as points,
+  the terrain as a mesh).
+
+:func:`format_table4` renders the returned dict as the table the experiment prints.  Every file
+is written atomically (:mod:`jaxfusion.io.atomic`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import numpy as np
+
+from jaxfusion.io.atomic import atomic_write
+
+#: Lee et al.'s Table 4, for comparison.
+PAPER_TABLE4 = {"raw_std_m": 0.7115, "grid_std_m": 0.464, "raw_coverage_m2": 231, "grid_coverage_m2": 135}
+
+#: View elevations (deg) of the Table 3 figures.
+VIEW_ANGLES = (0, 30, 50, 70, 90)
+
+
+def _colour(depth, lo, hi):
+    """Depth to RGB (shallow yellow -> deep blue)."""
+    t = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)[:, None]
+    a = np.array([250, 220, 60], np.float64)
+    b = np.array([20, 40, 160], np.float64)
+    return (a * (1 - t) + b * t).astype(np.uint8)
+
+
+def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, depth_range=None):
+    """Orthographic view of ``(K, 3)`` points (m) from elevation ``angle_deg`` (90 = top), as a
+    PIL image; farther points are drawn first."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", size, (255, 255, 255))
+    if len(points) == 0:
+        return img
+    p = np.asarray(points, np.float64)
+    c = np.nanmean(p, axis=0) if centre is None else np.asarray(centre)
+    q = p - c
+    el = math.radians(angle_deg)
+    az = math.radians(-30.0)
+    # rotate about z by the azimuth, then tilt the camera down by the elevation
+    x1 = q[:, 0] * math.cos(az) - q[:, 1] * math.sin(az)
+    y1 = q[:, 0] * math.sin(az) + q[:, 1] * math.cos(az)
+    u = x1
+    v = y1 * math.sin(el) + q[:, 2] * math.cos(el) * 1.5  # depth exaggerated 1.5x, as usual for bathymetry
+    depth_key = -y1 * math.cos(el) + q[:, 2] * math.sin(el)
+    s = span or max(np.ptp(u), np.ptp(v), 1e-6)
+    W, H = size
+    px = W / 2 + u / s * (W * 0.8)
+    py = H / 2 - v / s * (W * 0.8)
+    lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
+    col = _colour(-p[:, 2], lo, hi)
+    order = np.argsort(depth_key)
+    d = ImageDraw.Draw(img)
+    for i in order:
+        d.point((float(px[i]), float(py[i])), fill=tuple(int(k) for k in col[i]))
+    d.text((8, 8), f"view {angle_deg} deg", fill=(0, 0, 0))
+    return img
+
+
+def terrain_mesh(grid, elevation):
+    """Vertices ``(N, 3)`` (m) and triangles ``(M, 3)`` of the terrain surface (cells with a value)."""
+    H, W = elevation.shape
+    o = np.asarray(grid.origin, np.float64)
+    r = grid.resolution
+    iy, ix = np.mgrid[0:H, 0:W]
+    verts = np.stack([o[0] + (ix + 0.5) * r, o[1] + (iy + 0.5) * r, np.nan_to_num(elevation)], -1).reshape(-1, 3)
+    ok = np.isfinite(elevation)
+    quad = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    jy, jx = np.nonzero(quad)
+    a = jy * W + jx
+    b, c, d = a + 1, a + W, a + W + 1
+    tris = np.concatenate([np.stack([a, b, d], -1), np.stack([a, d, c], -1)])
+    return verts.astype(np.float32), tris.astype(np.uint32)
+
+
+def _record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
+    """Map the survey while a rerun recording saved to ``tmp`` logs the path, each batch's pings
+    and the occupied cells so far, then the terrain mesh; returns the survey map."""
+    import rerun as rr
+
+    from jaxfusion.underwater.pipeline import survey_terrain
+    from jaxfusion.underwater.scan import raw_points
+    from jaxfusion.underwater.terrain import occupied_points
+
+    rec = rr.RecordingStream("jaxfusion_lake")
+    rec.save(str(tmp))
+    path_xyz = np.stack([route.x_gps, route.y_gps, np.zeros_like(route.x_gps)], -1)
+    rec.log("world/vehicle/path", rr.LineStrips3D([path_xyz.astype(np.float32)], colors=[[200, 60, 60]]), static=True)
+
+    def on_batch(i, grid, L, sl):
+        rec.set_time("batch", sequence=i)
+        r = np.where(np.isfinite(pings.range_m[sl]), pings.range_m[sl], 0.0)
+        pts = raw_points(pings.bx[sl], pings.by[sl], pings.bz[sl], pings.yaw[sl], pings.pitch[sl], r)
+        rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=0.03, colors=[[60, 60, 60]]))
+        occ = occupied_points(grid, np.asarray(L), threshold=threshold)
+        rec.log("world/grid/occupied", rr.Points3D(occ.astype(np.float32), radii=grid.resolution / 2,
+                                                   colors=_colour(-occ[:, 2], lake.d_min, lake.d_max)))
+
+    m = survey_terrain(pings, scan, heading=route.heading_meas, t=route.t, extent_xy=(lake.width, lake.height),
+                       max_depth_m=lake.d_max, resolution=resolution, threshold=threshold, batch=batch,
+                       on_batch=on_batch)
+    verts, tris = terrain_mesh(m.grid, m.terrain)
+    rec.log("world/terrain", rr.Mesh3D(vertex_positions=verts, triangle_indices=tris,
+                                       vertex_colors=_colour(-verts[:, 2], lake.d_min, lake.d_max)), static=True)
+    rec.flush()
+    rec.disconnect()
+    return m
+
+
+def run_experiment(out_dir="out", quick: bool = False, seed: int = 0) -> dict:
+    """Run the lake survey and write its files (see the module docs).
+
+    Args:
+        out_dir: folder to write into (created if needed).
+        quick: a 20 x 20 m lake instead of 30 x 30 m, both at 0.1 m.
+        seed: seeds the lake, the route's noise and the pings.
+
+    Returns:
+        what ``lake_survey.json`` holds: Table 4 (``raw_std_m``, ``grid_std_m``,
+        ``raw_coverage_m2``, ``grid_coverage_m2``), ``std_reduction`` (1 - grid / raw std),
+        ``coverage_ratio`` (grid / raw), ping and point counts, the settings and ``paper``
+        (:data:`PAPER_TABLE4`).
+    """
+    from jaxfusion.eval.terrain import depth_std_and_coverage
+    from jaxfusion.sim.lake import lawnmower, make_lake, simulate_pings
+    from jaxfusion.underwater.scan import MechanicalScan
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    size = 20.0 if quick else 30.0
+    res, column_m, threshold = 0.1, 1.0, 0.7
+    lake = make_lake(seed, size, size)
+    route = lawnmower(lake, spacing_m=3.0, seed=seed)
+    scan = MechanicalScan()
+    pings = simulate_pings(lake, route, scan, seed=seed)
+
+    survey = {}
+
+    def record(tmp):
+        survey["map"] = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold,
+                                       batch=2048)
+
+    atomic_write(out / "lake_survey.rrd", record)
+    m = survey["map"]
+
+    lo_hi = (lake.d_min, lake.d_max)
+    centre = np.array([lake.width / 2, lake.height / 2, -lake.d_max / 2])
+    for ang in VIEW_ANGLES:
+        for name, pts in (("raw", m.raw), ("grid", m.grid_points)):
+            img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi)
+            atomic_write(out / f"lake_{name}_{ang}.png", lambda tmp, img=img: img.save(tmp, format="PNG"))
+
+    ext = (lake.width, lake.height)
+    rs = depth_std_and_coverage(m.raw, column_m=column_m, extent_xy=ext)
+    gs = depth_std_and_coverage(m.grid_points, column_m=column_m, extent_xy=ext)
+    result = {
+        "raw_std_m": rs.std_mean_m, "grid_std_m": gs.std_mean_m,
+        "raw_coverage_m2": rs.coverage_m2, "grid_coverage_m2": gs.coverage_m2,
+        "std_reduction": 1.0 - gs.std_mean_m / rs.std_mean_m,
+        "coverage_ratio": gs.coverage_m2 / rs.coverage_m2,
+        "n_pings": int(len(route.t)), "n_pings_kept": int(m.keep.sum()),
+        "n_raw_points": rs.n_points, "n_grid_points": gs.n_points,
+        "lake_m": [lake.width, lake.height], "resolution_m": res, "column_m": column_m,
+        "threshold": threshold, "seed": seed, "quick": bool(quick),
+        "paper": dict(PAPER_TABLE4),
+    }
+    atomic_write(out / "lake_survey.json", lambda tmp: pathlib.Path(tmp).write_text(json.dumps(result, indent=2)))
+    return result
+
+
+def format_table4(result: dict, elapsed_s: float | None = None) -> str:
+    """The lines the experiment prints for a :func:`run_experiment` result: Table 4 beside the
+    paper's values, and the two bars (grid std at least 35 % below raw, grid coverage at least
+    85 % of raw), with the run time if ``elapsed_s`` is given."""
+    rs_std, gs_std = result["raw_std_m"], result["grid_std_m"]
+    rs_cov, gs_cov = result["raw_coverage_m2"], result["grid_coverage_m2"]
+    took = f"; {elapsed_s:.1f} s" if elapsed_s is not None else ""
+    return "\n".join([
+        "Table 4 (simulated lake; paper's values in brackets)",
+        f"{'':28s} {'raw sonar data':>18s} {'grid map result':>18s}",
+        f"{'depth std average (m)':28s} {rs_std:11.4f} [0.7115] {gs_std:11.4f} [0.464]",
+        f"{'coverage (m^2)':28s} {rs_cov:11.1f} [231]    {gs_cov:11.1f} [135]",
+        f"std reduction {100 * result['std_reduction']:.1f} % (bar: >= 35 %), coverage kept "
+        f"{100 * result['coverage_ratio']:.1f} % of raw (bar: >= 85 %){took}",
+    ])
+
+
+__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "render_view", "terrain_mesh", "run_experiment", "format_table4"]

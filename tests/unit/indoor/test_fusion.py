@@ -1,4 +1,4 @@
-"""Seed 000's gate, filter, merge, rolling window and step, on hand-made geometries."""
+"""The fusion step of Forouher et al. (gate in the step, merge, rolling window), on hand-made geometries."""
 
 import jax
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
-from jaxfusion.indoor import camera as cam
+from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED
 
 FOV = np.radians(35)
 
@@ -22,9 +22,9 @@ def _state_with_camera(params, obstacles_xy=(), free=True):
     st = jf.init_state(params, centre=(3.0, 3.0))
     vox = np.asarray(st.voxels).copy()
     if free:
-        vox[:] = cam.VOXEL_FREE
+        vox[:] = VOXEL_FREE
     for x, y in obstacles_xy:
-        vox[0, int(y / 0.03), int(x / 0.03)] = cam.VOXEL_MARKED
+        vox[0, int(y / 0.03), int(x / 0.03)] = VOXEL_MARKED
     return jf.FusionState(grid=st.grid, us_logodds=st.us_logodds, us_observed=st.us_observed,
                           voxels=jnp.asarray(vox))
 
@@ -127,27 +127,6 @@ def test_merge_conventions_free_lethal_unknown():
     np.testing.assert_array_equal(cm == 255, og == -1)
     np.testing.assert_array_equal(cm == 254, og == 100)
     assert cm[0, 0] == 255 and cm[100, 40] == 0  # never seen; cleared by the beam
-
-
-def test_neighbour_filter_matches_a_loop_reference():
-    rng = np.random.default_rng(0)
-    p = rng.uniform(size=(30, 40)).astype(np.float32)
-    got = np.asarray(jax.jit(jf.neighbour_filter)(jnp.asarray(p), 0.7))
-    want = np.zeros_like(got)
-    for i in range(30):
-        for j in range(40):
-            if p[i, j] > 0.7:
-                nb = [(i - 1, j), (i + 1, j), (i, j - 1), (i, j + 1)]
-                want[i, j] = any(0 <= a < 30 and 0 <= b < 40 and p[a, b] > 0.7 for a, b in nb)
-    np.testing.assert_array_equal(got, want)
-
-
-def test_neighbour_filter_removes_solitary_cells():
-    p = np.zeros((5, 5), np.float32)
-    p[2, 2] = 0.9
-    p[0, 0] = p[0, 1] = 0.9
-    got = np.asarray(jf.neighbour_filter(jnp.asarray(p), 0.5))
-    assert not got[2, 2] and got[0, 0] and got[0, 1]
 
 
 @pytest.mark.parametrize("move", [(0.5, 0.0), (-0.5, 0.0), (0.0, 0.5), (0.0, -0.5), (0.37, -0.41), (-0.9, 0.8)])

@@ -5,12 +5,13 @@ import pathlib
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.replay.driver import replay, simlog_source, sweep_params
-from jaxfusion.sim.scenarios import run_scenario
+from jaxfusion.replay.driver import FileLogSource, replay, simlog_source, sweep_params
+from jaxfusion.sim.scenarios import get_scenario, run_scenario
 from jaxfusion.sim.to_log import write_simlog
 
 
@@ -143,3 +144,44 @@ def test_sharded_replay_over_two_devices_equals_unsharded():
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
                          cwd=pathlib.Path(__file__).resolve().parents[3])
     assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
+
+
+@pytest.mark.parametrize("fixed", [True, False])
+def test_the_prior_reaches_the_map_of_a_log_replayed_from_disk(logs, tmp_path, fixed):
+    # every path that builds a state starts from logit(prior) (jaxfusion.init_state): a fixed
+    # grid once started from log-odds 0 whatever the prior
+    path = tmp_path / "run.jflog"
+    write_simlog(logs[1], path)
+    src = FileLogSource(path, dt=0.1, chunk_s=1.0)
+    p = jf.fusion_params(prior=0.3, rolling=not fixed)
+    grid = get_scenario("scenario2").grid(0.03) if fixed else None
+    r = replay([src], p, chunk_s=1.0, grid=grid)
+    st = jax.tree_util.tree_map(lambda a: a[0, 0], r.states)
+    if fixed:
+        assert st.grid.shape == grid.shape
+    seen = np.asarray(st.us_observed)
+    assert 100 < seen.sum() < seen.size
+    np.testing.assert_allclose(np.asarray(st.us_logodds)[~seen], -0.84729785, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.merged(p).us_prob)[~seen], 0.3, rtol=1e-5)
+
+
+def test_run_chunked_carries_the_state_to_the_result_of_one_scan(logs):
+    from jaxfusion.replay import run_chunked
+    from jaxfusion.replay.timeline import observations_from_simlog
+
+    obs, _ = observations_from_simlog(logs[1], dt=0.1)
+    T = int(obs.robot.shape[0])
+    p = jf.fusion_params(rolling=False)
+    grid = get_scenario("scenario2").grid(0.03)
+    whole, whole_info = jf.run(p, jf.init_state(p, grid=grid), obs)
+    chunks = list(run_chunked(p, jf.init_state(p, grid=grid), obs, 7))  # T is not a multiple of 7: the last is padded
+    assert T % 7 and [c[0] for c in chunks] == list(range(7, T, 7)) + [T]
+    assert sum(int(c[2].gate.shape[0]) for c in chunks) == T  # the real rows only
+    np.testing.assert_array_equal(np.concatenate([np.asarray(c[2].gate) for c in chunks]), np.asarray(whole_info.gate))
+    final = chunks[-1][1]
+    np.testing.assert_allclose(np.asarray(final.us_logodds), np.asarray(whole.us_logodds), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(final.us_observed), np.asarray(whole.us_observed))
+    np.testing.assert_array_equal(np.asarray(final.voxels), np.asarray(whole.voxels))
+    for bad in (0, -3, 2.5, True):
+        with pytest.raises(ValueError, match="every must be a positive int"):
+            next(run_chunked(p, final, obs, bad))

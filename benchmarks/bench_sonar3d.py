@@ -16,8 +16,8 @@ The same pings through the NumPy reference
 (:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
 bounding box) on a sample in the same run, and the ratio.  Rows for the sonar set to 10 m (the
 headline: the grid's depth) and to 5 m; ``mean_cells_evaluated`` counts the cells of the window
-segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints a table, peak memory and the machine; the last
-line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...,
+segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints a table, peak
+memory and the machine; the last line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...,
 "pings_per_s_one_batch_per_call": ...}`` (the 10 m rows).
 
     python benchmarks/bench_sonar3d.py [--quick]
@@ -34,11 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxfusion as jf
-from jaxfusion.underwater import scan as SC
-from jaxfusion.underwater import sonar3d as S
 from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.core.raster3d import segments_needed_3d
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
+from jaxfusion.underwater import scan as SC
+from jaxfusion.underwater import sonar3d as S
 
 from _common import last_line, machine, peak_rss_mib, table, timed
 

@@ -462,4 +462,5 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
 
 __all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates", "gated_delta",
            "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
-           "integrate_sequential", "empty_logodds", "add_then_clamp", "add_then_clamp_sequential", "check_update_inputs"]
+           "integrate_sequential", "empty_logodds", "add_then_clamp", "add_then_clamp_sequential",
+           "check_update_inputs"]

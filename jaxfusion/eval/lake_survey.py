@@ -32,7 +32,7 @@ import pathlib
 
 import numpy as np
 
-from jaxfusion.io.atomic import atomic_write
+from jaxfusion.io.atomic import atomic_path, atomic_write
 
 #: Lee et al.'s Table 4, for comparison.
 PAPER_TABLE4 = {"raw_std_m": 0.7115, "grid_std_m": 0.464, "raw_coverage_m2": 231, "grid_coverage_m2": 135}
@@ -159,14 +159,8 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0) -> dict:
     scan = MechanicalScan()
     pings = simulate_pings(lake, route, scan, seed=seed)
 
-    survey = {}
-
-    def record(tmp):
-        survey["map"] = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold,
-                                       batch=2048)
-
-    atomic_write(out / "lake_survey.rrd", record)
-    m = survey["map"]
+    with atomic_path(out / "lake_survey.rrd") as tmp:  # the recording streams to disk as the survey is mapped
+        m = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
 
     lo_hi = (lake.d_min, lake.d_max)
     centre = np.array([lake.width / 2, lake.height / 2, -lake.d_max / 2])

@@ -61,7 +61,8 @@ def test_grid_terrain_halves_the_depth_spread_and_keeps_the_coverage():
     scan = MechanicalScan()
     m = survey_terrain(L.simulate_pings(lk, rt, scan), scan, heading=rt.heading_meas, t=rt.t,
                        extent_xy=(lk.width, lk.height), max_depth_m=lk.d_max, resolution=0.1)
-    raw, grid = (depth_std_and_coverage(p, column_m=1.0, extent_xy=(lk.width, lk.height)) for p in (m.raw, m.grid_points))
+    ext = (lk.width, lk.height)
+    raw, grid = (depth_std_and_coverage(p, column_m=1.0, extent_xy=ext) for p in (m.raw, m.grid_points))
     assert grid.std_mean_m <= 0.65 * raw.std_mean_m, (raw, grid)
     assert grid.coverage_m2 >= 0.85 * raw.coverage_m2, (raw, grid)
     assert np.nanmax(-m.terrain) <= lk.d_max + 1.0 and np.nanmin(-m.terrain) >= 0.5

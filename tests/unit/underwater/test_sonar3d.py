@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxfusion as jf
-from jaxfusion.underwater import sonar3d as S
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
+from jaxfusion.underwater import sonar3d as S
 
 RES = 0.1
 GRID = jf.make_grid((0.0, 0.0, -1.6), RES, (16, 16, 20))

@@ -1,12 +1,16 @@
 """Maps judged against ground truth: per-object detection, false positives, a pane's apparent
 width (:mod:`~jaxfusion.eval.metrics`); the glass-pane experiment of Forouher et al., every
 scenario mapped camera only, ultrasound only and fused, and scored
-(:mod:`~jaxfusion.eval.glass_panes`)."""
+(:mod:`~jaxfusion.eval.glass_panes`); terrain as Lee et al.'s Table 4 judges it, depth spread
+and coverage (:mod:`~jaxfusion.eval.terrain`), and their lake survey, Tables 3 and 4 on a
+simulated lake (:mod:`~jaxfusion.eval.lake_survey`)."""
 
-from jaxfusion.eval import glass_panes
+from jaxfusion.eval import glass_panes, lake_survey
 from jaxfusion.eval.glass_panes import kind_params, map_summary, run_scenario_maps
 from jaxfusion.eval.metrics import (GroundTruth, apparent_width, detection, dilate, false_positives, ground_truth,
                                     map_metrics, rasterise_outline)
+from jaxfusion.eval.terrain import DepthStats, depth_std_and_coverage
 
 __all__ = ["GroundTruth", "apparent_width", "detection", "dilate", "false_positives", "ground_truth", "map_metrics",
-           "rasterise_outline", "glass_panes", "kind_params", "map_summary", "run_scenario_maps"]
+           "rasterise_outline", "glass_panes", "kind_params", "map_summary", "run_scenario_maps", "DepthStats",
+           "depth_std_and_coverage", "lake_survey"]

@@ -24,12 +24,11 @@ import argparse
 import time
 
 import numpy as np
+from _common import last_line, machine, peak_rss_mib, table
 
 import jaxfusion as jf
 from jaxfusion.replay.driver import ObservationSource, default_workers, replay
 from jaxfusion.replay.timeline import build_timeline
-
-from _common import last_line, machine, peak_rss_mib, table
 
 ROOM = np.array([[0.0, 0.0], [6.0, 0.0], [6.0, 5.0], [0.0, 5.0]])
 BOX = np.array([[3.5, 2.0], [4.1, 2.0], [4.1, 2.6], [3.5, 2.6]])

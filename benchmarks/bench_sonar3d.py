@@ -32,6 +32,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
 from jaxfusion.core.raster2d import beam_limits
@@ -39,8 +40,6 @@ from jaxfusion.core.raster3d import segments_needed_3d
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
 from jaxfusion.underwater import scan as SC
 from jaxfusion.underwater import sonar3d as S
-
-from _common import last_line, machine, peak_rss_mib, table, timed
 
 RES, SHAPE = 0.1, (100, 200, 200)
 FOV, FOV_V = math.radians(20), math.radians(1.8)

@@ -17,11 +17,10 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
 from jaxfusion.indoor import preprocess as cam
-
-from _common import last_line, machine, peak_rss_mib, table, timed
 
 FX = FY = 570.0
 CX, CY = 319.5, 239.5

@@ -16,12 +16,11 @@ import time
 
 import jax
 import numpy as np
+from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
 from jaxfusion.reference.update_numpy import integrate_numpy, nav2_prob_np
-
-from _common import last_line, machine, peak_rss_mib, table, timed
 
 RES, SIZE, MAX_RANGE, FOV = 0.03, 200, 3.0, math.radians(35)
 

@@ -19,21 +19,84 @@ The public API is re-exported here name by name; the modules behind it are priva
 Fits never raise for a solver failure (``throw=False``): the result code says so.
 """
 
-from ._beam_mixture import (PARAM_NAMES, BeamMixture, RangeData, Segments, beam_mixture, expected_range,
-                            fit_range_model, log_likelihood, pack, range_data, range_data_from_simlog,
-                            segments_from_occupancy, segments_from_world, unpack)
-from ._inverse import (ANGLE_BOUND, FREE_SCALE_BOUND, PIN_FRACTION, InverseFit, OccupancyTable, fit_inverse_model,
-                       occupancy_table, predicted, target)
-from ._params_io import (FORMAT, MODEL_TYPES, VERSION, beam_fov, fusion_kwargs, load_params, model_from_params,
-                         model_to_params, save_params, validate_params)
-from ._pioneer import (BEAM_WIDTH_RAD, BEARINGS_DEG, PioneerLog, ReferenceMap, class_agreement, occupied_iou,
-                       pioneer_grid, read_pioneer, reference_map, udacity_reference_map)
-from ._pipelines import (CLAIM_KIND, DETECTION_TOLERANCE, WIDTH_TOLERANCE_M, calibrate_inverse, calibrate_srf08,
-                         calibrate_underwater, glass_pane, no_worse, office_holdout, pioneer, run_calibration)
+from ._beam_mixture import (
+    PARAM_NAMES,
+    BeamMixture,
+    RangeData,
+    Segments,
+    beam_mixture,
+    expected_range,
+    fit_range_model,
+    log_likelihood,
+    pack,
+    range_data,
+    range_data_from_simlog,
+    segments_from_occupancy,
+    segments_from_world,
+    unpack,
+)
+from ._inverse import (
+    ANGLE_BOUND,
+    FREE_SCALE_BOUND,
+    PIN_FRACTION,
+    InverseFit,
+    OccupancyTable,
+    fit_inverse_model,
+    occupancy_table,
+    predicted,
+    target,
+)
+from ._params_io import (
+    FORMAT,
+    MODEL_TYPES,
+    VERSION,
+    beam_fov,
+    fusion_kwargs,
+    load_params,
+    model_from_params,
+    model_to_params,
+    save_params,
+    validate_params,
+)
+from ._pioneer import (
+    BEAM_WIDTH_RAD,
+    BEARINGS_DEG,
+    PioneerLog,
+    ReferenceMap,
+    class_agreement,
+    occupied_iou,
+    pioneer_grid,
+    read_pioneer,
+    reference_map,
+    udacity_reference_map,
+)
+from ._pipelines import (
+    CLAIM_KIND,
+    DETECTION_TOLERANCE,
+    WIDTH_TOLERANCE_M,
+    calibrate_inverse,
+    calibrate_srf08,
+    calibrate_underwater,
+    glass_pane,
+    no_worse,
+    office_holdout,
+    pioneer,
+    run_calibration,
+)
 from ._result import FitResult, result_message, result_name
-from ._scenes import (SRF08_RING, EchoLog, calibration_route, calibration_world, echo_intensity_log,
-                      office_calibration_log, office_grid, office_holdout_route, office_route, office_world,
-                      srf08_calibration_log)
+from ._scenes import (
+    SRF08_RING,
+    EchoLog,
+    calibration_route,
+    calibration_world,
+    echo_intensity_log,
+    office_calibration_log,
+    office_grid,
+    office_holdout_route,
+    office_route,
+    office_world,
+    srf08_calibration_log,
+)
 from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
 
 __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",

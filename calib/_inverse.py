@@ -37,7 +37,8 @@ standard error is NaN, since a symmetric error bar means nothing at a bound.
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -46,7 +47,8 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from jaxfusion.core.beams import HIT, Beams, classify_readings
+from jaxfusion.codes import HIT
+from jaxfusion.core.beams import Beams, classify_readings
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
 from jaxfusion.core.raster2d import cone_window, rasterise

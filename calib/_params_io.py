@@ -26,7 +26,14 @@ import math
 import os
 import pathlib
 
-from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel, check_model
+from jaxfusion.core.models import (
+    ForouherGaussian,
+    LeeSonarModel,
+    Nav2RangeModel,
+    SensorModel,
+    TextbookModel,
+    check_model,
+)
 from jaxfusion.io.atomic import atomic_bytes
 
 FORMAT = "jaxfusion.calibration"

@@ -34,11 +34,25 @@ from jaxfusion.replay.timeline import observations_from_simlog
 from ._beam_mixture import fit_range_model, range_data_from_simlog, segments_from_world
 from ._inverse import fit_inverse_model, occupancy_table
 from ._params_io import model_to_params, save_params
-from ._pioneer import BEAM_WIDTH_RAD, ReferenceMap, class_agreement, occupied_iou, pioneer_grid, read_pioneer
+from ._pioneer import (
+    BEAM_WIDTH_RAD,
+    ReferenceMap,
+    class_agreement,
+    occupied_iou,
+    pioneer_grid,
+    read_pioneer,
+    reference_map,
+    udacity_reference_map,
+)
 from ._pioneer import MAX_RANGE_M as PIONEER_MAX_RANGE_M
-from ._pioneer import reference_map, udacity_reference_map
-from ._scenes import (echo_intensity_log, office_calibration_log, office_grid, office_holdout_route, office_route,
-                      srf08_calibration_log)
+from ._scenes import (
+    echo_intensity_log,
+    office_calibration_log,
+    office_grid,
+    office_holdout_route,
+    office_route,
+    srf08_calibration_log,
+)
 from ._underwater import fit_absorption, nearest_materials
 
 

@@ -27,8 +27,8 @@ import math
 import numpy as np
 
 from jaxfusion.core.grid import Grid, make_grid
-from jaxfusion.underwater import acoustics as A
 from jaxfusion.sim import indoor as I
+from jaxfusion.underwater import acoustics as A
 
 #: an 8-sensor ring (robot frame x, y, yaw), like a Pioneer's front array
 SRF08_RING_YAWS = np.radians([-90.0, -50.0, -30.0, -10.0, 10.0, 30.0, 50.0, 90.0])

@@ -18,26 +18,106 @@ the ``integrate_*`` functions are the jitted entry points.
 """
 
 from jaxfusion import _xla_flags  # noqa: F401  first: XLA flags must be set before JAX starts its CPU backend
-from jaxfusion.codes import (FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NAMES, GATE_NONE, HIT, IGNORED, KIND_NAMES,
-                             LETHAL, NO_ECHO, NO_INFORMATION, TOO_CLOSE, Cost, GateCase, ReadingKind)
-from jaxfusion.core import (Beams, ForouherGaussian, Grid, LeeSonarModel, Nav2RangeModel, Raster, ReadingCounts,
-                            SensorModel, TextbookModel, UpdateConfig, cell_centres, check_model, classify_readings,
-                            count_kinds, empty_logodds, expit, integrate_batched, integrate_sequential, logit,
-                            make_beams, make_config, make_grid, rasterise, world_to_cell)
+from jaxfusion.codes import (
+    FREE_COST,
+    GATE_A,
+    GATE_B,
+    GATE_C,
+    GATE_NAMES,
+    GATE_NONE,
+    HIT,
+    IGNORED,
+    KIND_NAMES,
+    LETHAL,
+    NO_ECHO,
+    NO_INFORMATION,
+    TOO_CLOSE,
+    Cost,
+    GateCase,
+    ReadingKind,
+)
+from jaxfusion.core import (
+    Beams,
+    ForouherGaussian,
+    Grid,
+    LeeSonarModel,
+    Nav2RangeModel,
+    Raster,
+    ReadingCounts,
+    SensorModel,
+    TextbookModel,
+    UpdateConfig,
+    cell_centres,
+    check_model,
+    classify_readings,
+    count_kinds,
+    empty_logodds,
+    expit,
+    integrate_batched,
+    integrate_sequential,
+    logit,
+    make_beams,
+    make_config,
+    make_grid,
+    rasterise,
+    world_to_cell,
+)
 from jaxfusion.eval import GroundTruth, ground_truth, map_metrics
-from jaxfusion.indoor import (FusionParams, FusionState, MergedMap, Nav2RangeParams, Observation, StepInfo,
-                              VoxelLayerParams, beams_from_mounts, fused_update, fusion_params, gate_cases, init_state,
-                              make_observation, merge, merged, merged_jit, nav2_range_costmap, neighbour_filter, run,
-                              step, step_jit, step_many, voxel_layer_params)
+from jaxfusion.indoor import (
+    FusionParams,
+    FusionState,
+    MergedMap,
+    Nav2RangeParams,
+    Observation,
+    StepInfo,
+    VoxelLayerParams,
+    beams_from_mounts,
+    fused_update,
+    fusion_params,
+    gate_cases,
+    init_state,
+    make_observation,
+    merge,
+    merged,
+    merged_jit,
+    nav2_range_costmap,
+    neighbour_filter,
+    run,
+    step,
+    step_jit,
+    step_many,
+    voxel_layer_params,
+)
 from jaxfusion.io import LogWriter, export_costmap, export_geotiff, export_occupancy_grid, load_map, open_log, save_map
+
 # ``replay`` itself stays in jaxfusion.replay: bound here, the function would shadow the subpackage
-from jaxfusion.replay import (FileLogSource, ObservationSource, ReplayResult, build_timeline,
-                              observations_from_simlog, simlog_source, sweep_params)
-from jaxfusion.underwater import (MechanicalScan, Sonar3DConfig, TerrainResult, default_lee_model,
-                                  humminbird_terrain, integrate_batched_3d, integrate_sequential_3d,
-                                  integrate_survey_3d, make_sonar_config, nmea_terrain, occupied_points,
-                                  ping_confidence, soundings_terrain, survey_terrain, terrain_from_grid,
-                                  track_crossings)
+from jaxfusion.replay import (
+    FileLogSource,
+    ObservationSource,
+    ReplayResult,
+    build_timeline,
+    observations_from_simlog,
+    simlog_source,
+    sweep_params,
+)
+from jaxfusion.underwater import (
+    MechanicalScan,
+    Sonar3DConfig,
+    TerrainResult,
+    default_lee_model,
+    humminbird_terrain,
+    integrate_batched_3d,
+    integrate_sequential_3d,
+    integrate_survey_3d,
+    make_sonar_config,
+    nmea_terrain,
+    occupied_points,
+    ping_confidence,
+    soundings_terrain,
+    survey_terrain,
+    terrain_from_grid,
+    track_crossings,
+)
 
 __version__ = "0.1.0"
 

@@ -225,8 +225,8 @@ def cmd_convert(args) -> int:
 
 
 def cmd_terrain(args) -> int:
-    from jaxfusion.underwater import pipeline as T
     from jaxfusion.io.maps import save_terrain
+    from jaxfusion.underwater import pipeline as T
 
     src = pathlib.Path(args.source)
     if not src.exists():

@@ -17,12 +17,25 @@ modules for tests and for new pipelines, and not part of the stable API.
 
 from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds, make_beams
 from jaxfusion.core.grid import Grid, cell_centres, make_grid, world_to_cell
-from jaxfusion.core.models import (ForouherGaussian, LeeSonarModel, Nav2RangeModel, SensorModel, TextbookModel,
-                                   check_model)
+from jaxfusion.core.models import (
+    ForouherGaussian,
+    LeeSonarModel,
+    Nav2RangeModel,
+    SensorModel,
+    TextbookModel,
+    check_model,
+)
 from jaxfusion.core.raster2d import Raster, rasterise
 from jaxfusion.core.raster3d import Raster3D, rasterise_3d
-from jaxfusion.core.update import (UpdateConfig, empty_logodds, expit, integrate_batched, integrate_sequential, logit,
-                                   make_config)
+from jaxfusion.core.update import (
+    UpdateConfig,
+    empty_logodds,
+    expit,
+    integrate_batched,
+    integrate_sequential,
+    logit,
+    make_config,
+)
 
 __all__ = ["Beams", "ReadingCounts", "classify_readings", "count_kinds", "make_beams", "Grid", "cell_centres",
            "make_grid", "world_to_cell", "ForouherGaussian", "LeeSonarModel", "Nav2RangeModel", "SensorModel",

@@ -26,7 +26,6 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from jaxfusion import _validate as V
-
 from jaxfusion.codes import HIT, IGNORED, KIND_NAMES, NO_ECHO, TOO_CLOSE
 
 
@@ -171,5 +170,4 @@ def count_kinds(kind: Int[Array, "... B"]) -> ReadingCounts:
     return ReadingCounts(*c)
 
 
-__all__ = ["Beams", "make_beams", "ReadingCounts", "classify_readings", "count_kinds",
-           "HIT", "NO_ECHO", "TOO_CLOSE", "IGNORED", "KIND_NAMES"]
+__all__ = ["Beams", "make_beams", "ReadingCounts", "classify_readings", "count_kinds"]

@@ -36,10 +36,8 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from jaxfusion import _validate as V
-from jaxfusion.core.beams import HIT, NO_ECHO, TOO_CLOSE
+from jaxfusion.codes import CLEARING, HIT, IRRELEVANT, MARKING, NO_ECHO, TOO_CLOSE
 from jaxfusion.core.grid import Grid
-
-from jaxfusion.codes import CLEARING, IRRELEVANT, MARKING
 
 
 class ConeWindow(eqx.Module):
@@ -527,5 +525,4 @@ def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
            "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
-           "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs",
-           "IRRELEVANT", "CLEARING", "MARKING"]
+           "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs"]

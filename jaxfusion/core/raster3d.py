@@ -51,8 +51,9 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from jaxfusion import _validate as V
+from jaxfusion.codes import CLEARING, IRRELEVANT, MARKING
 from jaxfusion.core.grid import Grid
-from jaxfusion.core.raster2d import CLEARING, IRRELEVANT, MARKING, beam_limits, bearing, bearing_narrow
+from jaxfusion.core.raster2d import beam_limits, bearing, bearing_narrow
 
 _SLACK, _MARGIN = 1.03, 2
 

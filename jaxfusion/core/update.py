@@ -25,8 +25,24 @@ from jaxfusion import _validate as V
 from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import SensorModel, check_model
-from jaxfusion.core.raster2d import (CLEARING, MARKING, ConeWindow, add_runs, beam_limits, cells, columns, cone_windows, crop_runs,
-                      gather_runs, prepare, rasterise, run_buffer, run_buffer_shape, run_offset, scatter_runs)
+from jaxfusion.core.raster2d import (
+    CLEARING,
+    MARKING,
+    ConeWindow,
+    add_runs,
+    beam_limits,
+    cells,
+    columns,
+    cone_windows,
+    crop_runs,
+    gather_runs,
+    prepare,
+    rasterise,
+    run_buffer,
+    run_buffer_shape,
+    run_offset,
+    scatter_runs,
+)
 
 P_EPS = 1e-6
 

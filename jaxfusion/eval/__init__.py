@@ -7,8 +7,16 @@ simulated lake (:mod:`~jaxfusion.eval.lake_survey`)."""
 
 from jaxfusion.eval import glass_panes, lake_survey
 from jaxfusion.eval.glass_panes import kind_params, map_summary, run_scenario_maps
-from jaxfusion.eval.metrics import (GroundTruth, apparent_width, detection, dilate, false_positives, ground_truth,
-                                    map_metrics, rasterise_outline)
+from jaxfusion.eval.metrics import (
+    GroundTruth,
+    apparent_width,
+    detection,
+    dilate,
+    false_positives,
+    ground_truth,
+    map_metrics,
+    rasterise_outline,
+)
 from jaxfusion.eval.terrain import DepthStats, depth_std_and_coverage
 
 __all__ = ["GroundTruth", "apparent_width", "detection", "dilate", "false_positives", "ground_truth", "map_metrics",

@@ -161,8 +161,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     try:
         for kind in kinds:
             params = kind_params(kind, s, model)
-            state = init_state(params, grid=grid)
-            for end, state, infos in run_chunked(params, state, obs, every):
+            start = init_state(params, grid=grid)
+            for end, state, infos in run_chunked(params, start, obs, every):
                 mm = merged_jit(params, state)
                 occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
                 metrics = M.map_metrics(occ, known, truth, pane=sc.pane)

@@ -15,9 +15,24 @@ One module per stage, in pipeline order:
 Poses and frames (camera poses, sensor mounts) are :mod:`jaxfusion.frames`.
 """
 
-from jaxfusion.indoor.fusion import (FusionParams, FusionState, MergedMap, Observation, StepInfo, beams_from_mounts,
-                                     fusion_params, init_state, make_observation, merge, merged, merged_jit, run, step,
-                                     step_jit, step_many)
+from jaxfusion.indoor.fusion import (
+    FusionParams,
+    FusionState,
+    MergedMap,
+    Observation,
+    StepInfo,
+    beams_from_mounts,
+    fusion_params,
+    init_state,
+    make_observation,
+    merge,
+    merged,
+    merged_jit,
+    run,
+    step,
+    step_jit,
+    step_many,
+)
 from jaxfusion.indoor.gate import fused_update, gate_cases, neighbour_filter
 from jaxfusion.indoor.nav2 import Nav2RangeParams, nav2_range_costmap
 from jaxfusion.indoor.preprocess import depth_to_points, keep_frame, statistical_outlier_removal, voxel_downsample

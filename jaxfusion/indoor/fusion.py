@@ -22,16 +22,15 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
-from jaxfusion.indoor import voxel_layer as cam
 from jaxfusion import _validate as V
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION, VOXEL_UNKNOWN
 from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds
 from jaxfusion.core.grid import Grid, grid_2d, recentre_on
 from jaxfusion.core.models import ForouherGaussian, SensorModel
 from jaxfusion.core.update import UpdateConfig, expit, logit, make_config
 from jaxfusion.frames import as_pose_matrix, compose_mount
+from jaxfusion.indoor import voxel_layer as cam
 from jaxfusion.indoor.gate import fused_update, fused_update_many, neighbour_filter
-
-from jaxfusion.codes import FREE_COST, GATE_A, GATE_B, GATE_C, GATE_NONE, LETHAL, NO_INFORMATION, VOXEL_UNKNOWN
 
 
 class MergedMap(eqx.Module):
@@ -363,6 +362,6 @@ def run(params: FusionParams, state: FusionState, observations: Observation) -> 
 step_jit = eqx.filter_jit(step)
 merged_jit = eqx.filter_jit(merged)
 
-__all__ = ["MergedMap", "merge", "FusionParams", "fusion_params", "FusionState",
-           "init_state", "Observation", "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit", "merged_jit",
-           "LETHAL", "FREE_COST", "NO_INFORMATION", "GATE_A", "GATE_B", "GATE_C", "GATE_NONE"]
+__all__ = ["MergedMap", "merge", "FusionParams", "fusion_params", "FusionState", "init_state", "Observation",
+           "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit",
+           "merged_jit"]

@@ -49,9 +49,10 @@ from jax import lax
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
 from jaxfusion import _validate as V
+from jaxfusion.codes import FREE_COST as FREE
+from jaxfusion.codes import LETHAL, NO_INFORMATION
 from jaxfusion.core.grid import Grid
 
-from jaxfusion.codes import FREE_COST as FREE, LETHAL, NO_INFORMATION
 _SENSOR_TYPES = ("ALL", "VARIABLE", "FIXED")
 _DBL_MAX = float(np.finfo(np.float64).max)
 

@@ -16,8 +16,15 @@
 from jaxfusion.io.atomic import PendingFile, atomic_bytes, atomic_path, atomic_write
 from jaxfusion.io.geotiff import read_geotiff, write_geotiff, write_xyz
 from jaxfusion.io.log import Log, LogWriter, open_log
-from jaxfusion.io.maps import (export_costmap, export_geotiff, export_map, export_occupancy_grid, load_map, save_map,
-                               save_terrain)
+from jaxfusion.io.maps import (
+    export_costmap,
+    export_geotiff,
+    export_map,
+    export_occupancy_grid,
+    load_map,
+    save_map,
+    save_terrain,
+)
 
 __all__ = ["PendingFile", "atomic_bytes", "atomic_path", "atomic_write", "Log", "LogWriter", "open_log",
            "export_costmap", "export_geotiff", "export_map", "export_occupancy_grid", "load_map", "save_map",

@@ -86,12 +86,37 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from jaxfusion.io._logformat import (
+    _F64,
+    _LIST_COLUMNS,
+    _STR,
+    FORMAT,
+    MANIFEST,
+    SCHEMAS,
+    SENSOR_TYPES,
+    TABLES,
+    TIMED_TABLES,
+    UNITS,
+    VERSION,
+    Clouds,
+    DepthImages,
+    Echoes,
+    Gps,
+    LogChunk,
+    LogError,
+    Poses,
+    Ranges,
+    Sensors,
+    _check_nulls,
+    _check_scalars,
+    _check_schema,
+    _check_sensor_ids,
+    _concat,
+    _empty,
+    _from_arrow,
+    _scalar_numpy,
+)
 from jaxfusion.io.atomic import PendingFile, atomic_bytes
-from jaxfusion.io._logformat import (FORMAT, MANIFEST, SCHEMAS, SENSOR_TYPES, TABLES, TIMED_TABLES, UNITS,
-                         VERSION, Clouds, DepthImages, Echoes, Gps, LogChunk, LogError, Poses,
-                         Ranges, Sensors, _check_nulls, _check_scalars, _check_schema,
-                         _check_sensor_ids, _concat, _empty, _F64, _from_arrow, _LIST_COLUMNS,
-                         _scalar_numpy, _STR)
 
 
 def _write_json_atomic(path: pathlib.Path, obj) -> None:

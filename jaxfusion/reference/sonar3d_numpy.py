@@ -10,7 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxfusion.reference.update_numpy import HIT, IGNORED, NO_ECHO, TOO_CLOSE, classes_np, classify_readings_np, logit_np
+from jaxfusion.reference.update_numpy import (
+    HIT,
+    IGNORED,
+    NO_ECHO,
+    TOO_CLOSE,
+    classes_np,
+    classify_readings_np,
+    logit_np,
+)
 
 
 def beam_frame_np(yaw, pitch):

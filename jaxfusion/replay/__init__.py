@@ -9,10 +9,27 @@ settings mapped at once, in chunks that can resume.
   (:func:`sweep_table`).
 """
 
-from jaxfusion.replay.driver import (METRIC_NAMES, FileLogSource, ObservationSource, ReplayResult, default_workers,
-                                     grid_around, metrics_by_name, replay, run_chunked, simlog_source, sweep_params)
-from jaxfusion.replay.jobs import (FolderReplay, LogReplay, SweepTable, replay_logs_to_folder, replay_to_folder,
-                                   sweep_table)
+from jaxfusion.replay.driver import (
+    METRIC_NAMES,
+    FileLogSource,
+    ObservationSource,
+    ReplayResult,
+    default_workers,
+    grid_around,
+    metrics_by_name,
+    replay,
+    run_chunked,
+    simlog_source,
+    sweep_params,
+)
+from jaxfusion.replay.jobs import (
+    FolderReplay,
+    LogReplay,
+    SweepTable,
+    replay_logs_to_folder,
+    replay_to_folder,
+    sweep_table,
+)
 from jaxfusion.replay.timeline import TimelineInfo, build_timeline, observations_from_simlog
 
 __all__ = ["METRIC_NAMES", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",

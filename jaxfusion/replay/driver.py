@@ -34,8 +34,8 @@ import json
 import math
 import os
 import pathlib
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -43,14 +43,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxfusion.core.beams import Beams
-from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
-from jaxfusion.indoor.fusion import run as _run_log
 from jaxfusion.core.grid import Grid, grid_2d
 from jaxfusion.frames import compose_mount, pose_matrix
+from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
+from jaxfusion.indoor.fusion import run as _run_log
 from jaxfusion.indoor.preprocess import voxel_downsample
 from jaxfusion.io.atomic import atomic_path
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
-
 
 # ---- sources ---------------------------------------------------------------------------------
 

@@ -30,8 +30,14 @@ import numpy as np
 from jaxfusion.codes import FREE_COST, LETHAL
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes
-from jaxfusion.replay.driver import (FileLogSource, _check_workers, default_workers, metrics_by_name, replay,
-                                     sweep_params)
+from jaxfusion.replay.driver import (
+    FileLogSource,
+    _check_workers,
+    default_workers,
+    metrics_by_name,
+    replay,
+    sweep_params,
+)
 
 #: the summary :func:`replay_logs_to_folder` writes in its output folder
 SUMMARY_FILE = "replay_summary.json"

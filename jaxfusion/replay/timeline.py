@@ -21,8 +21,8 @@ import dataclasses
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfusion.frames import as_pose_matrix
 from jaxfusion.core.beams import Beams
+from jaxfusion.frames import as_pose_matrix
 from jaxfusion.indoor.fusion import Observation
 
 

@@ -17,16 +17,44 @@ The paper's Table 4 metrics are in :mod:`jaxfusion.eval.terrain`; GeoTIFF and XY
 :mod:`jaxfusion.io.geotiff`.
 """
 
-from jaxfusion.underwater.acoustics import (AbsorptionModel, ConstantAbsorption, FrancoisGarrison, Material,
-                                            echo_evidence, paper_absorption, reflection_coefficient,
-                                            sonar_confidence)
-from jaxfusion.underwater.pipeline import (Crossings, SurveyMap, TerrainResult, humminbird_terrain, map_pings,
-                                           nmea_terrain, soundings_terrain, straight_segments, survey_terrain,
-                                           track_crossings)
-from jaxfusion.underwater.scan import (MechanicalScan, beam_axis, ping_confidence, raw_points, scan_angles,
-                                       scan_beam_poses)
-from jaxfusion.underwater.sonar3d import (Sonar3DConfig, default_lee_model, integrate_batched_3d,
-                                          integrate_sequential_3d, integrate_survey_3d, make_sonar_config)
+from jaxfusion.underwater.acoustics import (
+    AbsorptionModel,
+    ConstantAbsorption,
+    FrancoisGarrison,
+    Material,
+    echo_evidence,
+    paper_absorption,
+    reflection_coefficient,
+    sonar_confidence,
+)
+from jaxfusion.underwater.pipeline import (
+    Crossings,
+    SurveyMap,
+    TerrainResult,
+    humminbird_terrain,
+    map_pings,
+    nmea_terrain,
+    soundings_terrain,
+    straight_segments,
+    survey_terrain,
+    track_crossings,
+)
+from jaxfusion.underwater.scan import (
+    MechanicalScan,
+    beam_axis,
+    ping_confidence,
+    raw_points,
+    scan_angles,
+    scan_beam_poses,
+)
+from jaxfusion.underwater.sonar3d import (
+    Sonar3DConfig,
+    default_lee_model,
+    integrate_batched_3d,
+    integrate_sequential_3d,
+    integrate_survey_3d,
+    make_sonar_config,
+)
 from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
 __all__ = ["AbsorptionModel", "ConstantAbsorption", "FrancoisGarrison", "Material", "echo_evidence",

@@ -42,8 +42,13 @@ from jaxfusion.core.models import LeeSonarModel, SensorModel
 from jaxfusion.core.update import empty_logodds
 from jaxfusion.io.geo import to_local_metres
 from jaxfusion.underwater.scan import MechanicalScan, ping_confidence, raw_points
-from jaxfusion.underwater.sonar3d import (Sonar3DConfig, _check_batch, integrate_batched_3d, integrate_survey_3d,
-                                          make_sonar_config)
+from jaxfusion.underwater.sonar3d import (
+    Sonar3DConfig,
+    _check_batch,
+    integrate_batched_3d,
+    integrate_survey_3d,
+    make_sonar_config,
+)
 from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
 

@@ -26,13 +26,24 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
-from jaxfusion.core.beams import IGNORED, Beams, ReadingCounts, classify_readings, count_kinds
+from jaxfusion.codes import CLEARING, IGNORED, MARKING
+from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import LeeSonarModel, SensorModel, check_model
-from jaxfusion.core.raster2d import CLEARING, MARKING, beam_limits
-from jaxfusion.core.raster3d import (ALL_TILTS, ConeWindow3D, add_runs_3d, cells_3d, columns_3d, cone_segments_3d,
-                                     cone_window_3d, crop_runs_3d, rasterise_3d, run_buffer_size_3d,
-                                     segments_needed_3d)
+from jaxfusion.core.raster2d import beam_limits
+from jaxfusion.core.raster3d import (
+    ALL_TILTS,
+    ConeWindow3D,
+    add_runs_3d,
+    cells_3d,
+    columns_3d,
+    cone_segments_3d,
+    cone_window_3d,
+    crop_runs_3d,
+    rasterise_3d,
+    run_buffer_size_3d,
+    segments_needed_3d,
+)
 from jaxfusion.core.update import add_then_clamp, add_then_clamp_sequential, check_update_inputs, logit
 from jaxfusion.underwater.scan import beam_axis
 

@@ -3,8 +3,14 @@ the map evolves (:mod:`~jaxfusion.viz.record`: :class:`MapRecorder` writes them,
 :func:`read_recording` reads their series back, :func:`inspect_recording` summarises them)."""
 
 from jaxfusion.viz.png import cone_polygon, render_map, save_png, write_map_png
-from jaxfusion.viz.record import (MapRecorder, RecordingError, Series, default_blueprint, inspect_recording,
-                                  read_recording)
+from jaxfusion.viz.record import (
+    MapRecorder,
+    RecordingError,
+    Series,
+    default_blueprint,
+    inspect_recording,
+    read_recording,
+)
 
 __all__ = ["cone_polygon", "render_map", "save_png", "write_map_png", "MapRecorder", "Series", "default_blueprint",
            "RecordingError", "inspect_recording", "read_recording"]

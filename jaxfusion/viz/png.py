@@ -22,8 +22,8 @@ import math
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from jaxfusion.io.atomic import atomic_write
 from jaxfusion.core.grid import Grid
+from jaxfusion.io.atomic import atomic_write
 
 #: height (px) of the text header above the map
 HEADER_PX = 34

@@ -10,8 +10,8 @@ from PIL import Image
 import jaxfusion as jf
 from jaxfusion.eval import glass_panes as G
 from jaxfusion.eval import metrics as M
-from jaxfusion.viz import record as _record
 from jaxfusion.viz import png as _viz
+from jaxfusion.viz import record as _record
 
 SCENARIOS = ("scenario1", "scenario2", "scenario3", "side_approach")
 

@@ -91,7 +91,6 @@ def test_readme_dotted_name_resolver_finds_names_and_rejects_unknown_ones():
     assert "jf.step" in _dotted_names() and "calib.udacity_reference_map" in _dotted_names()
 
 
-@pytest.mark.xfail(strict=True, reason="README still names private modules; the lead rewrites it")
 def test_every_dotted_name_in_the_readme_resolves_to_a_public_path():
     names = _dotted_names()
     assert len(names) > 5

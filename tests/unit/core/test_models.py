@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.reference.update_numpy import (forouher_prob_np, lee_prob_np, nav2_prob_np,
-                                              textbook_prob_np)
+from jaxfusion.reference.update_numpy import forouher_prob_np, lee_prob_np, nav2_prob_np, textbook_prob_np
 
 HALF = math.radians(17.5)
 RES = 0.03

@@ -9,8 +9,14 @@ import pytest
 
 import jaxfusion as jf
 from jaxfusion.core.raster2d import beam_limits
-from jaxfusion.core.raster3d import (ALL_TILTS, cone_segments_3d, cone_window_3d, rasterise_3d, scatter_runs_3d,
-                                     segments_needed_3d)
+from jaxfusion.core.raster3d import (
+    ALL_TILTS,
+    cone_segments_3d,
+    cone_window_3d,
+    rasterise_3d,
+    scatter_runs_3d,
+    segments_needed_3d,
+)
 from jaxfusion.reference.sonar3d_numpy import classify_cells_3d_np
 from jaxfusion.reference.update_numpy import classify_readings_np
 

@@ -11,8 +11,13 @@ from hypothesis import strategies as st
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
-from jaxfusion.reference.update_numpy import (forouher_prob_np, integrate_numpy, lee_prob_np,
-                                              nav2_prob_np, textbook_prob_np)
+from jaxfusion.reference.update_numpy import (
+    forouher_prob_np,
+    integrate_numpy,
+    lee_prob_np,
+    nav2_prob_np,
+    textbook_prob_np,
+)
 
 RES = 0.05
 FOV = math.radians(35)

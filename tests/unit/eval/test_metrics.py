@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from jaxfusion.eval import metrics as M
 from jaxfusion.core.grid import make_grid
+from jaxfusion.eval import metrics as M
 from jaxfusion.sim import indoor as I
 
 RES = 0.1

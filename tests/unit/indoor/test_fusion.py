@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.core import update as core_update
 from jaxfusion.codes import VOXEL_FREE, VOXEL_MARKED, VOXEL_UNKNOWN
+from jaxfusion.core import update as core_update
 
 FOV = np.radians(35)
 
@@ -255,8 +255,8 @@ def test_step_many_equals_stepping_each_run_alone():
     """Two runs stepped together (their beams as one batch) end where each ends alone: the
     camera layers exactly, the ultrasound log-odds to float rounding (a beam may be evaluated
     in another window of the set, compiled separately, as :func:`jaxfusion.step_many` says)."""
-    from jaxfusion.sim.scenarios import run_scenario
     from jaxfusion.replay.timeline import observations_from_simlog
+    from jaxfusion.sim.scenarios import run_scenario
 
     params = jf.fusion_params()
     runs = []

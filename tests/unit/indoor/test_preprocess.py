@@ -9,7 +9,6 @@ from jaxfusion.indoor import preprocess as C
 from jaxfusion.reference import camera_numpy as R
 from jaxfusion.reference.camera_numpy import random_cloud as _cloud
 
-
 # ------------------------------------------------------------------------------ depth images, temporal down-sampling
 
 

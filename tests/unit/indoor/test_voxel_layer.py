@@ -92,7 +92,7 @@ def test_update_under_jit_and_vmap_matches_reference():
     f = jax.jit(jax.vmap(C.update_kernel, in_axes=(0, None, 0, 0, 0, None)), static_argnums=5)
     new, counts = f(vox, GRID, jnp.stack([c[0] for c in clouds]), jnp.stack([c[1] for c in clouds]),
                     poses, PARAMS)
-    for b, s in enumerate(seeds):
+    for b in range(len(seeds)):
         ref, rc = R.update_ref(np.asarray(vox[b]), np.asarray(GRID.origin), GRID.resolution,
                                clouds[b][0], clouds[b][1], np.asarray(poses[b]), PARAMS)
         np.testing.assert_array_equal(np.asarray(new[b]), ref)

@@ -12,8 +12,14 @@ import jaxfusion as jf
 from jaxfusion.core.grid import grid_2d
 from jaxfusion.io.log import LogWriter
 from jaxfusion.replay import jobs
-from jaxfusion.replay.driver import (METRIC_NAMES, FileLogSource, ObservationSource, default_workers, grid_around,
-                                     metrics_by_name)
+from jaxfusion.replay.driver import (
+    METRIC_NAMES,
+    FileLogSource,
+    ObservationSource,
+    default_workers,
+    grid_around,
+    metrics_by_name,
+)
 from jaxfusion.replay.timeline import build_timeline
 
 

@@ -1,9 +1,9 @@
-"""Inverse-model parameters from empirical occupancy frequencies (seed 000's Fig. 3, fitted).
+"""Inverse-model parameters from empirical occupancy frequencies (Forouher et al.'s Fig. 3, fitted).
 
 :func:`occupancy_table` rasterises every echo (``HIT``) of a log with a known map, bins the
 cells of each cone by ``(d = r - R, theta)`` (distance past the reading, bearing from the
 axis) and counts how many of them are occupied in the ground truth: the empirical
-``p(occupied | d, theta)``, the picture seed 000 drew by hand.  :func:`fit_inverse_model` then
+``p(occupied | d, theta)``, the picture Forouher et al. drew by hand.  :func:`fit_inverse_model` then
 fits a model's parameters to those frequencies, taken as odds against the base rate
 (:func:`target`: the probability a log-odds mapper with prior 0.5 must add), by weighted least squares
 (``optimistix.least_squares``, Levenberg-Marquardt), each bin weighted by the square root of

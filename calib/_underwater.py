@@ -1,6 +1,6 @@
 """Underwater: absorption coefficient (dB/m) and reflection coefficients from echo intensity.
 
-Seed 001 predicts the echo intensity of a bottom at range ``r`` as
+Lee et al. predicts the echo intensity of a bottom at range ``r`` as
 ``I = |C| p 10^(-2 a r / 10)`` (:func:`jaxfusion.underwater.acoustics.acoustic_intensity`): ``a`` the
 one-way absorption (dB/m, the paper's 0.2 at 675 kHz), ``C`` the bottom's reflection
 coefficient (Table 2) and ``p`` the source-level calibration constant.  In the log domain

@@ -86,3 +86,23 @@ def probabilities(name: str, value) -> None:
     bad = ~((a > 0.0) & (a < 1.0))
     if np.any(bad):
         raise ValueError(f"{name} must lie in (0, 1), got {a[bad].ravel()[0]!r}")
+
+
+def prior_in_clamp(prior, clamp_min, clamp_max) -> tuple[float, float, float]:
+    """A map's prior probability and its log-odds clamp, checked together.
+
+    Returns:
+        ``(prior, clamp_min, clamp_max)`` as floats.
+
+    Raises:
+        ValueError: for a prior outside (0, 1), ``clamp_min >= clamp_max`` (or either not
+            finite), or a prior whose log-odds lie outside the clamp.
+    """
+    p = probability("prior", prior)
+    lo, hi = float(clamp_min), float(clamp_max)
+    if not (np.isfinite(lo) and np.isfinite(hi)) or lo >= hi:
+        raise ValueError(f"clamp_min must be < clamp_max, got clamp_min={clamp_min} >= clamp_max={clamp_max}")
+    l0 = float(np.log(p) - np.log1p(-p))
+    if not lo <= l0 <= hi:
+        raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
+    return p, lo, hi

@@ -41,7 +41,7 @@ class SensorModel(eqx.Module):
 
 
 class ForouherGaussian(SensorModel):
-    """Seed 000's model (Fig. 3): one Gaussian over the marking area, one over the clearing area.
+    """Forouher et al.'s model (Fig. 3): one Gaussian over the marking area, one over the clearing area.
 
     The paper shows the SRF08 model as two 2D Gaussian bumps in the cone's (range, bearing)
     plane and gives no numbers; we write it as
@@ -128,7 +128,7 @@ class Nav2RangeModel(SensorModel):
 
 
 class LeeSonarModel(SensorModel):
-    """Seed 001's underwater pencil-beam model, equations (9)-(10).
+    """Lee et al.'s underwater pencil-beam model, equations (9)-(10).
 
     * ``p_occ(r) = 1 - ((r - R) / (sqrt(2) eps))^2`` on ``R - eps <= r <= R + eps`` (from 1 on
       the echo down to 0.5 at the band's edges);

@@ -98,13 +98,7 @@ def make_config(resolution: float, max_range: float, max_fov: float, model: Sens
         ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
             a prior whose log-odds lie outside the clamp, or a bad resolution / range / angle.
     """
-    p = V.probability("prior", prior)
-    lo, hi = float(clamp_min), float(clamp_max)
-    if not (np.isfinite(lo) and np.isfinite(hi)) or lo >= hi:
-        raise ValueError(f"clamp_min must be < clamp_max, got clamp_min={clamp_min} >= clamp_max={clamp_max}")
-    l0 = float(np.log(p) - np.log1p(-p))
-    if not lo <= l0 <= hi:
-        raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
+    p, lo, hi = V.prior_in_clamp(prior, clamp_min, clamp_max)
     check_model(model)
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)

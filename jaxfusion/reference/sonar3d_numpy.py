@@ -61,7 +61,7 @@ def classify_cells_3d_np(cx, cy, cz, x, y, z, yaw, pitch, half_h, half_v, R, ban
 
 
 def lee_prob_3d_np(r, a2, R, marking, confidence=1.0, eps=0.15, p_min=0.05, p_max=0.95):
-    """Seed 001's model (``LeeSonarModel``) written out again from its docstring, with ``a2``."""
+    """Lee et al.'s model (``LeeSonarModel``) written out again from its docstring, with ``a2``."""
     p_occ = np.clip(1 - ((r - R) / (np.sqrt(2) * eps)) ** 2, 0.5, 1.0)
     rmin = max(R - eps, 1e-3)
     p_emp = np.minimum(r**2 / (2 * rmin**2), 0.5)
@@ -98,7 +98,7 @@ def _dir(a, h, b, th, tv):
 def integrate_3d_numpy(logodds, origin, resolution, beams, *, eps=0.15, prior=0.5,
                        clamp=(-2.0, 3.5), sequential=False, p_min=0.05, p_max=0.95):
     """Integrate a list of beams (dicts: x, y, z, yaw, pitch, range, min_range, max_range, fov,
-    fov_v, confidence) into ``logodds`` ``(D, H, W)`` with seed 001's model, beam by beam.
+    fov_v, confidence) into ``logodds`` ``(D, H, W)`` with Lee et al.'s model, beam by beam.
 
     Each beam is evaluated over the cells of the axis-aligned bounding box of its sphere of
     radius ``max_range + eps`` (clipped to the grid).  ``sequential`` clamps after every beam;

@@ -90,13 +90,7 @@ def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: fl
             a prior whose log-odds lie outside the clamp, a non-positive ``chunk`` / ``group``
             or one that does not divide the other, or bad window settings.
     """
-    p = V.probability("prior", prior)
-    lo, hi = float(clamp_min), float(clamp_max)
-    if not (np.isfinite(lo) and np.isfinite(hi)) or lo >= hi:
-        raise ValueError(f"clamp_min must be < clamp_max, got clamp_min={clamp_min} >= clamp_max={clamp_max}")
-    l0 = float(np.log(p) - np.log1p(-p))
-    if not lo <= l0 <= hi:
-        raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
+    p, lo, hi = V.prior_in_clamp(prior, clamp_min, clamp_max)
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive int, got {chunk!r}")
     if int(group) != group or group < chunk or group % chunk:

@@ -157,3 +157,19 @@ def test_array_passes_traced_values_through_unchecked():
 def test_array_rejects_bad_arrays_naming_the_argument(value, kw, match):
     with pytest.raises(ValueError, match=match):
         V.array("x", value, **kw)
+
+
+def test_prior_in_clamp_returns_the_checked_floats():
+    assert V.prior_in_clamp(0.5, -2, 3.5) == (0.5, -2.0, 3.5)
+
+
+@pytest.mark.parametrize(("prior", "lo", "hi", "match"), [
+    (0.0, -2.0, 2.0, "prior must be a probability"),
+    (1.5, -2.0, 2.0, "prior must be a probability"),
+    (0.5, 2.0, 2.0, "clamp_min must be < clamp_max"),
+    (0.5, -np.inf, 2.0, "clamp_min must be < clamp_max"),
+    (0.99, -2.0, 2.0, r"prior 0.99 has log-odds 4.595 outside the clamp \[-2.0, 2.0\]"),
+])
+def test_prior_in_clamp_names_what_is_wrong(prior, lo, hi, match):
+    with pytest.raises(ValueError, match=match):
+        V.prior_in_clamp(prior, lo, hi)

@@ -361,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from jaxfusion.cache import enable_compilation_cache
+
+    enable_compilation_cache()  # JAXFUSION_CACHE_DIR moves it or switches it off
     try:
         return int(args.fn(args) or 0)
     except InputError as e:

@@ -12,6 +12,11 @@ from hypothesis import settings
 settings.register_profile("jaxfusion", derandomize=True, print_blob=True)
 settings.load_profile("jaxfusion")
 
+# the CLI turns on JAX's persistent compilation cache (jaxfusion.cache); in-process CLI tests
+# must not point this test process's JAX at ~/.cache, so the suite runs without it unless a
+# test sets the variable itself
+os.environ.setdefault("JAXFUSION_CACHE_DIR", "off")
+
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
 

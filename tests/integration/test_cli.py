@@ -153,7 +153,7 @@ def test_export_occupancy_grid_is_what_map_server_reads(tmp_path):
     src = save_map(tmp_path / "m.map.npz", costmap=cm, origin=(1.5, -2.0), resolution=0.05)
     assert cli.main(["export", str(src), "--format", "occupancy-grid", "-o", str(tmp_path / "m")]) == 0
     y = (tmp_path / "m.yaml").read_text().splitlines()
-    assert "image: m.pgm" in y and "resolution: 0.05" in y and "origin: [1.5, -2, 0.0]" in y
+    assert "image: m.pgm" in y and "resolution: 0.05" in y and "origin: [1.5, -2.0, 0.0]" in y
     assert "negate: 0" in y and "occupied_thresh: 0.65" in y and "free_thresh: 0.196" in y
     raw = (tmp_path / "m.pgm").read_bytes()
     assert raw.startswith(b"P5\n")

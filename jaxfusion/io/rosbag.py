@@ -28,7 +28,11 @@ from the ROS 1 Noetic / ROS 2 Humble typestores when the bag has none).  :func:`
 ``sensor_msgs/NavSatFix``       ``gps`` rows (messages with status ``NO_FIX`` are not used).
 ==============================  =============================================================
 
-Sensor ids are topic names.  Frames: a Range sensor's beam axis is the ``x`` axis of its
+A sensor is a ``(topic, header.frame_id)`` pair.  Its id in the log is the topic name when the
+topic carries one ``frame_id`` (the usual case), else ``topic:frame_id`` for each of its frames
+(drivers that publish every sonar of a ring on one topic).  Mounting poses given to
+:func:`convert` (``mounts=``, from Python or a file read by :func:`load_mounts`) take precedence
+over /tf_static for their sensor.  Frames: a Range sensor's beam axis is the ``x`` axis of its
 frame.  Images use the optical convention (``z`` forward, ``x`` right, ``y`` down), as
 ``sensor_msgs/Image`` specifies: the mounting pose stored for a depth camera is that of the
 camera body frame (x forward, y left, z up) with the same origin, so
@@ -51,7 +55,9 @@ written (the log writer commits only at the end).
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
 import pathlib
 from collections.abc import Mapping, Sequence
 from typing import NamedTuple
@@ -89,11 +95,159 @@ class BagError(ValueError):
 
 
 class FailedMessage(NamedTuple):
-    """A message that was not converted: its topic, bag timestamp (ns) and why."""
+    """A message that was not converted: its topic, bag timestamp (ns) and why.  ``frame`` is
+    the ``frame_id`` that has no mounting pose, when that is why (else None)."""
 
     topic: str
     timestamp: int
     reason: str
+    frame: str | None = None
+
+
+class Cause(NamedTuple):
+    """Messages of one topic that failed for one reason (:meth:`ConversionReport.causes`)."""
+
+    topic: str
+    reason: str
+    count: int
+    frame: str | None = None
+
+
+class MountsError(ValueError):
+    """A mounting pose that is not usable: ``file`` (None for a Python mapping), ``frame`` (the
+    key of the entry) and ``field`` (None when the whole entry or file is at fault) say where."""
+
+    def __init__(self, message: str, *, file=None, frame: str | None = None,
+                 field: str | None = None):
+        self.file = None if file is None else str(file)
+        self.frame, self.field = frame, field
+        where = [self.file] if self.file is not None else ["mounts"]
+        if frame is not None:
+            where.append(f"frame {frame!r}")
+        if field is not None:
+            where.append(f"field {field!r}")
+        super().__init__(f"{': '.join(where)}: {message}")
+
+
+class Mount(NamedTuple):
+    """A sensor's mounting pose on the robot (``base_frame``): metres and radians,
+    ``R = Rz(yaw) Ry(pitch) Rx(roll)``.  ``fov`` (rad, full opening angle), ``min_range`` and
+    ``max_range`` (m), when not None, replace the values of the sensor's Range messages."""
+
+    x: float
+    y: float
+    z: float
+    yaw: float
+    pitch: float = 0.0
+    roll: float = 0.0
+    fov: float | None = None
+    min_range: float | None = None
+    max_range: float | None = None
+
+
+_MOUNT_REQUIRED = ("x", "y", "z", "yaw")
+_MOUNT_FIELDS = _MOUNT_REQUIRED + ("pitch", "roll", "fov", "min_range", "max_range")
+
+
+def _mount_from(key, value, file=None) -> Mount:
+    """The one check of a mounting pose: a mapping of :data:`_MOUNT_FIELDS` (from a file or
+    Python), a :class:`Mount`, or a sequence ``(x, y, z, yaw[, pitch[, roll]])``."""
+    if isinstance(value, Mount):
+        value = value._asdict()
+    if isinstance(value, Mapping):
+        bad = [k for k in value if k not in _MOUNT_FIELDS]
+        if bad:
+            raise MountsError(f"unknown field (allowed: {', '.join(_MOUNT_FIELDS)})",
+                              file=file, frame=key, field=str(bad[0]))
+        for k in _MOUNT_REQUIRED:
+            if k not in value:
+                raise MountsError("missing (every entry needs x, y, z in metres and yaw in "
+                                  "radians; roll and pitch default to 0)",
+                                  file=file, frame=key, field=k)
+        got = {}
+        for k, v in value.items():
+            if v is None and k in ("fov", "min_range", "max_range"):
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise MountsError(f"must be a number, got {v!r}", file=file, frame=key, field=k)
+            if not math.isfinite(float(v)):
+                raise MountsError(f"must be finite, got {v!r}", file=file, frame=key, field=k)
+            got[k] = float(v)
+        m = Mount(**got)
+    elif isinstance(value, Sequence) and not isinstance(value, str):
+        try:
+            vals = tuple(float(x) for x in value)
+        except (TypeError, ValueError):
+            vals = ()
+        if not 4 <= len(vals) <= 6 or not all(math.isfinite(x) for x in vals):
+            raise MountsError(f"must be 4 to 6 finite numbers (x, y, z, yaw[, pitch[, roll]]), "
+                              f"got {value!r}", file=file, frame=key)
+        m = Mount(*vals)
+    else:
+        raise MountsError(f"must be a mapping of {', '.join(_MOUNT_FIELDS)}, got {value!r}",
+                          file=file, frame=key)
+    if m.fov is not None and not 0.0 < m.fov < 2 * math.pi:
+        raise MountsError(f"must be in (0, 2 pi) radians, got {m.fov!r}", file=file, frame=key,
+                          field="fov")
+    if m.min_range is not None and m.min_range < 0:
+        raise MountsError(f"must be >= 0 m, got {m.min_range!r}", file=file, frame=key,
+                          field="min_range")
+    lo = 0.0 if m.min_range is None else m.min_range
+    if m.max_range is not None and not m.max_range > lo:
+        raise MountsError(f"must be > min_range ({lo} m), got {m.max_range!r}", file=file,
+                          frame=key, field="max_range")
+    return m
+
+
+def load_mounts(path) -> dict[str, Mount]:
+    """Read mounting poses from a JSON (``.json``) or YAML (any other suffix) file.
+
+    The file maps each ``frame_id`` (or topic, or ``topic:frame_id`` sensor id) to ``x, y, z``
+    (m), ``yaw`` (rad) and optionally ``pitch, roll`` (rad, default 0) and ``fov`` (rad),
+    ``min_range``, ``max_range`` (m) overrides::
+
+        sonar_front: {x: 0.2, y: 0.1, z: 0.05, roll: 0, pitch: 0, yaw: 0.3}
+        sonar_rear:  {x: -0.2, y: 0.0, z: 0.05, yaw: 3.14159, fov: 0.5, max_range: 3.0}
+
+    Raises:
+        MountsError: a missing or unparsable file, or an entry with a missing, unknown or
+            non-numeric field; the message names the file, the frame and the field.
+    """
+    path = pathlib.Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MountsError("no such mounts file", file=path) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise MountsError(f"cannot read: {e}", file=path) from None
+    if path.suffix.lower() == ".json":
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise MountsError(f"line {e.lineno} column {e.colno}: {e.msg}", file=path) from None
+    else:
+        from ruamel.yaml import YAML
+        from ruamel.yaml.error import YAMLError
+
+        try:
+            doc = YAML(typ="safe", pure=True).load(text)
+        except YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            at = f"line {mark.line + 1} column {mark.column + 1}: " if mark is not None else ""
+            problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+            raise MountsError(f"{at}{problem}", file=path) from None
+    if not isinstance(doc, Mapping) or not doc:
+        raise MountsError(f"expected a mapping of frame_id -> {{x, y, z, roll, pitch, yaw}}, "
+                          f"got {type(doc).__name__}", file=path)
+    out = {}
+    for k, v in doc.items():
+        if not isinstance(k, str):
+            raise MountsError(f"frame_id must be a string, got {k!r}", file=path)
+        if not isinstance(v, Mapping):
+            raise MountsError(f"expected a mapping of {', '.join(_MOUNT_FIELDS)}, got {v!r}",
+                              file=path, frame=k)
+        out[k] = _mount_from(k, v, path)
+    return out
 
 
 @dataclasses.dataclass
@@ -109,8 +263,10 @@ class ConversionReport:
         failed: every message not converted, as :class:`FailedMessage`.
         ignored_topics: ``{topic: message type}`` present in the bag but not read.
         sensors: ``{sensor id: frame_id}``.
-        pose_source: the Odometry topic, ``"tf"``, or None when the log has no robot pose.
+        pose_source: the Odometry topic, ``"tf"``, ``"static"`` (``static_pose``), or None
+            when the log has no robot pose.
         notes: anything else worth knowing (e.g. several Odometry topics).
+        written: False when no log was written (nothing converted and ``keep_empty=False``).
     """
 
     bag: pathlib.Path
@@ -123,6 +279,7 @@ class ConversionReport:
     sensors: dict = dataclasses.field(default_factory=dict)
     pose_source: str | None = None
     notes: list = dataclasses.field(default_factory=list)
+    written: bool = True
 
     @property
     def n_failed(self) -> int:
@@ -136,8 +293,24 @@ class ConversionReport:
             out[f.topic] = out.get(f.topic, 0) + 1
         return out
 
+    @property
+    def n_sensor_rows(self) -> int:
+        """Rows written to the sensor tables (ranges, clouds, depth images)."""
+        return sum(n for t, n in self.converted.items()
+                   if _TABLE_OF.get(SUPPORTED_TYPES.get(self.topics.get(t, ""), ""))
+                   in ("ranges", "clouds", "depth_images"))
+
+    def causes(self) -> list[Cause]:
+        """The failed messages grouped by topic and reason, most frequent first."""
+        counts: dict[tuple, int] = {}
+        for f in self.failed:
+            key = (f.topic, f.reason, f.frame)
+            counts[key] = counts.get(key, 0) + 1
+        return [Cause(t, r, n, fr) for (t, r, fr), n in
+                sorted(counts.items(), key=lambda kv: (-kv[1], kv[0][0], kv[0][1]))]
+
     def summary(self) -> str:
-        """A few human-readable lines."""
+        """A few human-readable lines (the failed messages as one line per cause)."""
         lines = [f"{self.bag} -> {self.log}"]
         for t, n in sorted(self.messages.items()):
             lines.append(f"  {t} ({self.topics.get(t, '?')}): {n} read, "
@@ -145,9 +318,12 @@ class ConversionReport:
                          f"{self.failed_by_topic().get(t, 0)} failed")
         lines.append(f"  robot pose from: {self.pose_source}")
         lines += [f"  note: {n}" for n in self.notes]
-        lines += [f"  failed: {f.topic} t={f.timestamp} ns: {f.reason}" for f in self.failed[:20]]
-        if len(self.failed) > 20:
-            lines.append(f"  ... and {len(self.failed) - 20} more failed messages")
+        causes = self.causes()
+        lines += [f"  failed: {c.count} message{'s' if c.count != 1 else ''} on {c.topic}: "
+                  f"{c.reason}" for c in causes[:20]]
+        if len(causes) > 20:
+            lines.append(f"  ... and {sum(c.count for c in causes[20:])} more failed messages "
+                         f"for {len(causes) - 20} other reasons")
         return "\n".join(lines)
 
 
@@ -370,6 +546,7 @@ class _Pending:
         self.last: dict[str, float] = {}
         self.values: dict[str, int] = {}
         self.seq = 0
+        self.span: tuple[float, float] | None = None  # first and last sensor row written
 
     def add(self, table, t, topic, bag_ns, fn, args, kwargs, values=1):
         self.rows.setdefault(table, []).append((t, self.seq, topic, bag_ns, fn, args, kwargs))
@@ -397,6 +574,9 @@ class _Pending:
                 self.report.failed.append(FailedMessage(topic, bag_ns, f"refused: {e.reason}"))
                 continue
             self.last[table] = t
+            if table in ("ranges", "clouds", "depth_images"):
+                self.span = (t, t) if self.span is None else (min(self.span[0], t),
+                                                              max(self.span[1], t))
             self.report.converted[topic] = self.report.converted.get(topic, 0) + 1
         self.rows[table] = rows[k:]
         self.values[table] = 0 if k == len(rows) else self.values[table]
@@ -409,8 +589,9 @@ class _Pending:
 def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
             base_frame: str = "base_link", stamp: str = "header",
             sensor_types: Mapping[str, str] | None = None,
-            mounts: Mapping[str, Sequence[float]] | None = None,
-            reorder_s: float = 2.0, metadata: Mapping | None = None) -> ConversionReport:
+            mounts=None, static_pose: Sequence[float] | None = None,
+            reorder_s: float = 2.0, metadata: Mapping | None = None,
+            keep_empty: bool = True) -> ConversionReport:
     """Convert a ROS 1 or ROS 2 bag into a new jaxfusion log directory.
 
     Args:
@@ -425,16 +606,25 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
         stamp: ``"header"`` (message header stamps) or ``"bag"`` (receive times).
         sensor_types: ``{topic: type}`` overriding the sensor type of a topic (one of
             :data:`jaxfusion.io.log.SENSOR_TYPES`).
-        mounts: ``{topic or frame_id: (x, y, z, yaw[, pitch[, roll]])}`` mounting poses for
-            sensors whose frame has no transform to ``base_frame`` in the bag.
+        mounts: mounting poses that replace /tf_static for their sensors: a path to a JSON or
+            YAML file (:func:`load_mounts`), or ``{frame_id, topic or sensor id: pose}`` where
+            a pose is a :class:`Mount`, a mapping of its fields, or ``(x, y, z, yaw[, pitch[,
+            roll]])``.  A key is looked up as the sensor id, then the topic, then the frame;
+            a key that names no converted sensor is refused.
+        static_pose: ``(x, y, yaw)`` (m, rad): the robot stood still there for the whole
+            recording; written as the robot pose in place of Odometry or /tf.
         reorder_s: rows whose stamps are out of order by up to this many seconds are sorted.
         metadata: extra manifest metadata (the bag path and ``base_frame`` are added).
+        keep_empty: when False and no sensor row was converted, no log is written
+            (:attr:`ConversionReport.written` is False), so the same command can be run
+            again once the cause is fixed.
 
     Returns:
         a :class:`ConversionReport`.
 
     Raises:
         BagError: the bag cannot be opened or read (naming the file and the last message).
+        MountsError: a bad mounting pose, or one whose key names no converted sensor.
         ValueError: a ``topics`` entry that matches nothing, or a bad argument.
     """
     bag = pathlib.Path(bag_path)
@@ -445,11 +635,21 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
     for k, v in sensor_types.items():
         if v not in SENSOR_TYPES:
             raise ValueError(f"sensor_types[{k!r}] must be one of {SENSOR_TYPES}, got {v!r}")
-    mounts = {k: tuple(float(x) for x in v) for k, v in (mounts or {}).items()}
-    for k, v in mounts.items():
-        if not 4 <= len(v) <= 6 or not all(math.isfinite(x) for x in v):
-            raise ValueError(f"mounts[{k!r}] must be 4 to 6 finite numbers (x, y, z, yaw[, "
-                             f"pitch[, roll]]), got {v!r}")
+    mounts_file = None
+    if isinstance(mounts, (str, os.PathLike)):
+        mounts_file = pathlib.Path(mounts)
+        mounts = load_mounts(mounts_file)
+    if mounts is not None and not isinstance(mounts, Mapping):
+        raise ValueError(f"mounts must be a file path or a mapping, got {type(mounts).__name__}")
+    mounts = {k: _mount_from(k, v) for k, v in (mounts or {}).items()}
+    if static_pose is not None:
+        try:
+            static_pose = tuple(float(v) for v in static_pose)
+        except (TypeError, ValueError):
+            static_pose = ()
+        if len(static_pose) != 3 or not all(math.isfinite(v) for v in static_pose):
+            raise ValueError("static_pose must be 3 finite numbers (x, y, yaw), got "
+                             f"{static_pose!r}")
     base_frame = _frame(base_frame)
 
     reader, bag_dir = _open_reader(bag)
@@ -471,6 +671,14 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
                     report.messages.pop(t)
                     report.ignored_topics[t] = types[t]
             odom_topics = [keep]
+
+        # pass 0: the frames of every sensor topic, so that a topic carrying several frames
+        # gets one sensor id per frame from its first message on
+        sensor_topics = sorted(t for t in chosen if kind_of[t] in ("range", "cloud", "image"))
+        frames_of = _scan_frames(reader, [c for t in sensor_topics for c in by_topic[t]], bag)
+        sensor_ids = {(t, f): (t if len(frames_of[t]) == 1 else f"{t}:{f}")
+                      for t in sensor_topics for f in frames_of.get(t, [])}
+        sensor_mounts = _match_mounts(mounts, sensor_ids, mounts_file)
 
         # pass 1: transform tree, robot pose from tf, camera intrinsics
         tree = _TfTree()
@@ -509,7 +717,19 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
         meta.update(dict(metadata or {}))
         with LogWriter(out, mode="x", metadata=meta) as writer:
             pending = _Pending(writer, report, float(reorder_s))
-            if odom_topics:
+            if static_pose is not None:
+                report.pose_source = "static"
+                report.notes.append(f"robot poses: standing at x={static_pose[0]} m, "
+                                    f"y={static_pose[1]} m, yaw={static_pose[2]} rad")
+                unused = odom_topics + (["/tf"] if tf_poses else [])
+                if unused:
+                    report.notes.append(f"static_pose given: robot poses of {unused} not used")
+                for t in odom_topics:
+                    chosen.discard(t)
+                    report.topics.pop(t)
+                    report.messages.pop(t)
+                    report.ignored_topics[t] = types[t]
+            elif odom_topics:
                 report.pose_source = odom_topics[0]
             elif tf_poses:
                 report.pose_source = "tf"
@@ -524,15 +744,67 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
                                     f"transform to {base_frame!r}")
 
             conv = _Converter(writer, pending, report, tree, infos, kind_of, base_frame,
-                              stamp, sensor_types, mounts)
+                              stamp, sensor_types, sensor_ids, sensor_mounts)
             data = [c for t in sorted(chosen) if kind_of[t] not in ("tf", "camera_info")
                     for c in by_topic[t]]
             for conn, bag_ns, msg in _messages(reader, data, report, bag):
                 conv.handle(conn.topic, bag_ns, msg)
             pending.flush_all()
+            if static_pose is not None and pending.span is not None:
+                for t in sorted(set(pending.span)):
+                    writer.write_poses(t, static_pose[0], static_pose[1], static_pose[2])
+            if not keep_empty and report.n_sensor_rows == 0:
+                raise _NothingConverted
+    except _NothingConverted:
+        report.written = False
     finally:
         reader.close()
     return report
+
+
+class _NothingConverted(Exception):
+    """Raised inside the log writer's block to discard an empty log (``keep_empty=False``)."""
+
+
+def _scan_frames(reader, conns, bag) -> dict[str, list[str]]:
+    """``{topic: [frame_id, ...]}`` in order of first appearance; undecodable messages are
+    skipped here (the conversion pass reports them)."""
+    out: dict[str, list[str]] = {}
+    if not conns:
+        return out
+    it = reader.messages(connections=conns)
+    while True:
+        try:
+            conn, _, raw = next(it)
+        except StopIteration:
+            return out
+        except Exception as e:  # a corrupt chunk or index: the bag itself is unreadable
+            raise BagError(f"cannot read bag: {type(e).__name__}: {e}", file=bag) from None
+        try:
+            frame = _frame(reader.deserialize(raw, conn.msgtype).header.frame_id)
+        except Exception:  # noqa: BLE001 -- counted when the message is converted
+            continue
+        frames = out.setdefault(conn.topic, [])
+        if frame not in frames:
+            frames.append(frame)
+
+
+def _match_mounts(mounts, sensor_ids, file) -> dict[str, Mount]:
+    """``{sensor id: Mount}``: each key of ``mounts`` as a sensor id, a topic or a frame."""
+    out: dict[str, Mount] = {}
+    used = set()
+    for (topic, frame), sid in sensor_ids.items():
+        for key in (sid, topic, frame, "/" + frame):
+            if key in mounts:
+                out[sid] = mounts[key]
+                used.add(key)
+                break
+    for key in mounts:
+        if key not in used:
+            frames = sorted({f for _, f in sensor_ids})
+            raise MountsError(f"no converted sensor has this frame_id, topic or id (the "
+                              f"sensors' frames are {frames})", file=file, frame=key)
+    return out
 
 
 def _messages(reader, conns, report, bag):
@@ -561,19 +833,26 @@ def _messages(reader, conns, report, bag):
         yield conn, bag_ns, msg
 
 
+class _NoMount(ValueError):
+    """A sensor frame with no transform to the base frame and no mounting pose given."""
+
+    def __init__(self, message, frame):
+        super().__init__(message)
+        self.frame = frame
+
+
 class _Converter:
     def __init__(self, writer, pending, report, tree, infos, kind_of, base_frame, stamp,
-                 sensor_types, mounts):
+                 sensor_types, sensor_ids, mounts):
         self.w, self.p, self.r, self.tree, self.infos = writer, pending, report, tree, infos
         self.kind_of, self.base, self.stamp = kind_of, base_frame, stamp
-        self.sensor_types, self.mounts = sensor_types, mounts
-        self.frames: dict[str, str] = {}            # topic -> frame_id of its first message
-        self.mount_cache: dict[tuple, object] = {}  # (topic, kind) -> (R, t) or error string
+        self.sensor_types, self.sensor_ids, self.mounts = sensor_types, sensor_ids, mounts
+        self.mount_cache: dict[str, object] = {}  # sensor id -> points rotation or FailedMessage
         self.info_for: dict[str, str | None] = {}
         self.noted: set[str] = set()
 
-    def fail(self, topic, bag_ns, reason):
-        self.r.failed.append(FailedMessage(topic, bag_ns, reason))
+    def fail(self, topic, bag_ns, reason, frame=None):
+        self.r.failed.append(FailedMessage(topic, bag_ns, reason, frame))
 
     def handle(self, topic, bag_ns, msg):
         kind = self.kind_of[topic]
@@ -585,34 +864,36 @@ class _Converter:
                 self._gps(topic, bag_ns, t, msg)
             else:
                 frame = _frame(msg.header.frame_id)
-                first = self.frames.setdefault(topic, frame)
-                if frame != first:
-                    raise ValueError(f"frame_id changed from {first!r} to {frame!r}")
-                getattr(self, "_" + kind)(topic, bag_ns, t, msg, frame)
+                sid = self.sensor_ids.get((topic, frame))
+                if sid is None:  # not seen when the frames were scanned: cannot happen
+                    raise ValueError(f"frame_id {frame!r} was not seen when the bag was scanned")
+                getattr(self, "_" + kind)(topic, bag_ns, t, msg, frame, sid)
+        except _NoMount as e:
+            self.fail(topic, bag_ns, str(e), e.frame)
         except (ValueError, AttributeError, TypeError, IndexError) as e:
             self.fail(topic, bag_ns, str(e) or type(e).__name__)
 
     # -- sensors ------------------------------------------------------------------------------
 
-    def _mount(self, topic, frame, kind, sensor_type):
-        """Declare the sensor of ``topic`` (once); return the rotation to apply to its points."""
-        key = topic
+    def _mount(self, sid, frame, kind, sensor_type):
+        """Declare sensor ``sid`` (once); return the rotation to apply to its points."""
+        key = sid
         if key in self.mount_cache:
             got = self.mount_cache[key]
-            if isinstance(got, str):
-                raise ValueError(got)
+            if isinstance(got, _NoMount):
+                raise got
             return got
-        manual = self.mounts.get(topic, self.mounts.get(frame))
+        manual = self.mounts.get(sid)
         if manual is not None:
-            x, y, z, yaw, pitch, roll = (tuple(manual) + (0.0, 0.0))[:6]
+            x, y, z, yaw, pitch, roll = manual[:6]
             fix = np.eye(3)
         else:
             tmat = self.tree.lookup(self.base, frame)
             if tmat is None:
-                msg = (f"no transform from {self.base!r} to frame {frame!r} in /tf or "
-                       f"/tf_static (pass mounts={{{topic!r}: (x, y, z, yaw, pitch)}})")
-                self.mount_cache[key] = msg
-                raise ValueError(msg)
+                err = _NoMount(f"no transform from {self.base!r} to frame {frame!r} in /tf or "
+                               f"/tf_static, and no mounting pose given for it", frame)
+                self.mount_cache[key] = err
+                raise err
             rot = tmat[:3, :3]
             optical = kind == "image" or (kind == "cloud" and "optical" in frame)
             fix = OPTICAL_FROM_BODY.T if optical else np.eye(3)  # points: frame -> body convention
@@ -623,32 +904,39 @@ class _Converter:
                 fix = rotation_x(roll) @ fix
                 roll = 0.0
             x, y, z = (float(v) for v in tmat[:3, 3])
-        self.w.add_sensor(topic, sensor_type, x=x, y=y, z=z, yaw=yaw, pitch=pitch, roll=roll)
-        self.r.sensors[topic] = frame
+        self.w.add_sensor(sid, sensor_type, x=x, y=y, z=z, yaw=yaw, pitch=pitch, roll=roll)
+        self.r.sensors[sid] = frame
         self.mount_cache[key] = fix
         return fix
 
-    def _range(self, topic, bag_ns, t, msg, frame):
-        default = "infrared" if int(msg.radiation_type) == 1 else "ultrasound"
-        self._mount(topic, frame, "range", self.sensor_types.get(topic, default))
-        self.p.add("ranges", t, topic, bag_ns, self.w.write_ranges,
-                   (t, topic, float(msg.range)),
-                   {"min_range": float(msg.min_range), "max_range": float(msg.max_range),
-                    "fov": float(msg.field_of_view)})
+    def _sensor_type(self, topic, sid, default):
+        return self.sensor_types.get(sid, self.sensor_types.get(topic, default))
 
-    def _cloud(self, topic, bag_ns, t, msg, frame):
-        fix = self._mount(topic, frame, "cloud", self.sensor_types.get(topic, "camera"))
+    def _range(self, topic, bag_ns, t, msg, frame, sid):
+        default = "infrared" if int(msg.radiation_type) == 1 else "ultrasound"
+        self._mount(sid, frame, "range", self._sensor_type(topic, sid, default))
+        m = self.mounts.get(sid)
+        over = {} if m is None else {k: getattr(m, k) for k in ("fov", "min_range", "max_range")
+                                     if getattr(m, k) is not None}
+        self.p.add("ranges", t, topic, bag_ns, self.w.write_ranges,
+                   (t, sid, float(msg.range)),
+                   {"min_range": over.get("min_range", float(msg.min_range)),
+                    "max_range": over.get("max_range", float(msg.max_range)),
+                    "fov": over.get("fov", float(msg.field_of_view))})
+
+    def _cloud(self, topic, bag_ns, t, msg, frame, sid):
+        fix = self._mount(sid, frame, "cloud", self._sensor_type(topic, sid, "camera"))
         pts = pointcloud2_xyz(msg)
         if not np.array_equal(fix, np.eye(3)):
             pts = (pts.astype(np.float64) @ fix.T).astype(np.float32)
-        self.p.add("clouds", t, topic, bag_ns, self.w.write_cloud, (t, topic, pts), {},
+        self.p.add("clouds", t, topic, bag_ns, self.w.write_cloud, (t, sid, pts), {},
                    values=pts.size)
 
-    def _image(self, topic, bag_ns, t, msg, frame):
+    def _image(self, topic, bag_ns, t, msg, frame, sid):
         depth = depth_image_metres(msg)
         fx, fy, cx, cy = self._camera_info(topic, bag_ns, frame, depth.shape)
-        self._mount(topic, frame, "image", self.sensor_types.get(topic, "camera"))
-        self.p.add("depth_images", t, topic, bag_ns, self.w.write_depth_image, (t, topic, depth),
+        self._mount(sid, frame, "image", self._sensor_type(topic, sid, "camera"))
+        self.p.add("depth_images", t, topic, bag_ns, self.w.write_depth_image, (t, sid, depth),
                    {"fx": fx, "fy": fy, "cx": cx, "cy": cy}, values=depth.size)
 
     def _camera_info(self, topic, bag_ns, frame, shape):
@@ -689,5 +977,5 @@ class _Converter:
                    (t, float(msg.latitude), float(msg.longitude)), {})
 
 
-__all__ = ["SUPPORTED_TYPES", "BagError", "FailedMessage", "ConversionReport", "convert",
-           "pointcloud2_xyz", "depth_image_metres"]
+__all__ = ["SUPPORTED_TYPES", "BagError", "FailedMessage", "Cause", "ConversionReport", "Mount",
+           "MountsError", "convert", "load_mounts", "pointcloud2_xyz", "depth_image_metres"]

@@ -374,3 +374,114 @@ def test_out_of_order_stamps_are_sorted_and_invalid_readings_are_named(tmp_path)
     r = L.open_log(tmp_path / "b").read("ranges")
     np.testing.assert_allclose(r.t[-2:], [T0 + 0.95, T0 + 0.96], atol=1e-6)
     np.testing.assert_allclose(r.range[-2:], [0.5, 0.6], rtol=1e-6)
+
+
+def _ring_bag(tmp_path, *, tf=True, frames=("sonar_0", "sonar_1", "sonar_2"), n=4, name="ring"):
+    """A ROS 1 bag whose sonars all publish on ``/sonars``, each message with its own frame."""
+    if (tmp_path / name).with_suffix(".bag").exists():
+        return (tmp_path / name).with_suffix(".bag")
+    m = _Msgs(_typestore("ros1"))
+    out = []
+    if tf:
+        out.append(("/tf_static", T0, m.tf(T0, [("base_link", f, (0.1 * i, 0.0, 0.2), m.yaw_q(0.5 * i))
+                                               for i, f in enumerate(frames)])))
+    for k in range(n):
+        for i, f in enumerate(frames):
+            t = T0 + 0.1 * k + 0.01 * i + 0.01
+            out.append(("/sonars", t, m.range(t, f, 1.0 + i)))
+    return _write_bag(tmp_path / name, "ros1", out, {"/tf_static": TYPES["/tf_static"],
+                                                       "/sonars": "sensor_msgs/msg/Range"})
+
+
+def test_several_frames_on_one_topic_are_one_sensor_each(tmp_path):
+    rep = RB.convert(_ring_bag(tmp_path), tmp_path / "log")
+    assert rep.n_failed == 0
+    log = L.open_log(tmp_path / "log")
+    ids = ["/sonars:sonar_0", "/sonars:sonar_1", "/sonars:sonar_2"]
+    assert sorted(log.sensors.sensor_id) == ids
+    assert rep.sensors == {sid: sid.split(":")[1] for sid in ids}
+    np.testing.assert_allclose(log.sensors.pose("/sonars:sonar_2")[:4], (0.2, 0.0, 0.2, 1.0), atol=1e-9)
+    r = log.read("ranges")
+    for i, sid in enumerate(ids):
+        np.testing.assert_allclose(r.range[r.sensor_id == sid], 1.0 + i)
+
+
+def test_mounts_override_tf_static_and_the_range_fields(tmp_path):
+    mounts = {"sonar_1": {"x": 1.0, "y": 2.0, "z": 0.3, "yaw": 0.25, "roll": 0, "pitch": 0.1,
+                          "fov": 0.5, "max_range": 3.0}}
+    RB.convert(_ring_bag(tmp_path), tmp_path / "log", mounts=mounts)
+    log = L.open_log(tmp_path / "log")
+    assert log.sensors.pose("/sonars:sonar_1") == (1.0, 2.0, 0.3, 0.25, 0.1, 0.0)
+    np.testing.assert_allclose(log.sensors.pose("/sonars:sonar_0")[:4], (0.0, 0.0, 0.2, 0.0), atol=1e-9)
+    r = log.read("ranges")
+    one = r.sensor_id == "/sonars:sonar_1"
+    assert np.all(r.fov[one] == np.float32(0.5)) and np.all(r.max_range[one] == np.float32(3.0))
+    assert np.all(r.min_range[one] == np.float32(0.05)) and np.all(r.fov[~one] == np.float32(0.4))
+
+
+def test_no_transform_is_one_cause_with_a_count_and_an_empty_log_can_be_discarded(tmp_path):
+    bag = _ring_bag(tmp_path, tf=False)
+    rep = RB.convert(bag, tmp_path / "log", keep_empty=False)
+    assert not rep.written and not (tmp_path / "log").exists()
+    causes = rep.causes()
+    assert [(c.topic, c.count, c.frame) for c in causes] == [("/sonars", 4, f"sonar_{i}") for i in range(3)]
+    assert "no transform from 'base_link' to frame 'sonar_0'" in causes[0].reason
+    assert "mounts=" not in causes[0].reason
+    assert rep.summary().count("failed:") == 3 and "4 messages on /sonars" in rep.summary()
+    rep = RB.convert(bag, tmp_path / "kept")
+    assert rep.written and rep.n_sensor_rows == 0 and len(L.open_log(tmp_path / "kept").read("ranges")) == 0
+
+
+def test_static_pose_gives_the_robot_pose_over_the_recording(tmp_path):
+    rep = RB.convert(_ring_bag(tmp_path), tmp_path / "log", static_pose=(1.5, -2.0, 0.5))
+    assert rep.pose_source == "static"
+    p = L.open_log(tmp_path / "log").read("poses")
+    np.testing.assert_allclose(p.t, [T0 + 0.01, T0 + 0.33], atol=1e-6)
+    assert np.all(p.x == 1.5) and np.all(p.y == -2.0) and np.all(p.yaw == 0.5)
+    with pytest.raises(ValueError, match=r"static_pose must be 3 finite numbers \(x, y, yaw\), got \(1.0, 2.0\)"):
+        RB.convert(_ring_bag(tmp_path), tmp_path / "b", static_pose=(1, 2))
+
+
+def test_mounts_file_json_and_yaml_read_the_same(tmp_path):
+    (tmp_path / "m.json").write_text('{"sonar_0": {"x": 0.1, "y": 0, "z": 0.2, "roll": 0, "pitch": 0, "yaw": 1.5,'
+                                     ' "min_range": 0.1}}')
+    (tmp_path / "m.yaml").write_text("# metres and radians\nsonar_0: {x: 0.1, y: 0, z: 0.2, roll: 0, pitch: 0, "
+                                     "yaw: 1.5, min_range: 0.1}\n")
+    want = {"sonar_0": RB.Mount(0.1, 0.0, 0.2, 1.5, 0.0, 0.0, None, 0.1, None)}
+    assert RB.load_mounts(tmp_path / "m.json") == RB.load_mounts(tmp_path / "m.yaml") == want
+    rep = RB.convert(_ring_bag(tmp_path, frames=("sonar_0",), name="one"), tmp_path / "log", mounts=tmp_path / "m.yaml")
+    assert rep.sensors == {"/sonars": "sonar_0"}  # one frame on the topic: the id is the topic
+    assert L.open_log(tmp_path / "log").sensors.pose("/sonars")[:4] == (0.1, 0.0, 0.2, 1.5)
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("sonar_0: {x: 0, y: 0, z: 0}\n", r"m\.yaml: frame 'sonar_0': field 'yaw': missing"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: fast}\n", r"m\.yaml: frame 'sonar_0': field 'yaw': must be a number, got 'fast'"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: true}\n", r"field 'yaw': must be a number, got True"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: 0, heading: 1}\n", r"field 'heading': unknown field \(allowed: x, y, z"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: 0, fov: 7}\n", r"field 'fov': must be in \(0, 2 pi\) radians"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: 0, min_range: 2, max_range: 1}\n", r"field 'max_range': must be > min_range"),
+    ("sonar_0: {x: 0, y: 0, z: 0, yaw: .nan}\n", r"field 'yaw': must be finite"),
+    ("sonar_0: [0, 0, 0, 0]\n", r"m\.yaml: frame 'sonar_0': expected a mapping of x, y, z"),
+    ("sonar_0: {x: 0, y: 0\n", r"m\.yaml: line \d+ column \d+: "),
+    ("- sonar_0\n", r"m\.yaml: expected a mapping of frame_id -> \{x, y, z, roll, pitch, yaw\}, got list"),
+])
+def test_bad_mounts_file_names_the_file_frame_and_field(tmp_path, text, match):
+    (tmp_path / "m.yaml").write_text(text)
+    with pytest.raises(RB.MountsError, match=match):
+        RB.load_mounts(tmp_path / "m.yaml")
+
+
+def test_bad_mounts_json_and_missing_file_and_unknown_frame(tmp_path):
+    (tmp_path / "m.json").write_text('{"sonar_0": {"x": 0,}}')
+    with pytest.raises(RB.MountsError, match=r"m\.json: line 1 column 21: Expecting property name"):
+        RB.load_mounts(tmp_path / "m.json")
+    with pytest.raises(RB.MountsError, match=r"nope\.yaml: no such mounts file"):
+        RB.load_mounts(tmp_path / "nope.yaml")
+    (tmp_path / "m.yaml").write_text("sonar_9: {x: 0, y: 0, z: 0, yaw: 0}\n")
+    with pytest.raises(RB.MountsError, match=r"m\.yaml: frame 'sonar_9': no converted sensor has this frame_id, "
+                                             r"topic or id \(the sensors' frames are \['sonar_0', 'sonar_1'"):
+        RB.convert(_ring_bag(tmp_path), tmp_path / "log", mounts=tmp_path / "m.yaml")
+    assert not (tmp_path / "log").exists()
+    with pytest.raises(RB.MountsError, match=r"mounts: frame 'sonar_0': must be 4 to 6 finite numbers"):
+        RB.convert(_ring_bag(tmp_path), tmp_path / "log", mounts={"sonar_0": (1, 2)})

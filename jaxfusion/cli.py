@@ -213,14 +213,46 @@ def _experiment_lake_survey(args) -> int:
     return EXIT_OK
 
 
+def _static_pose(s: str):
+    v = _floats(s)
+    if len(v) != 3:
+        raise argparse.ArgumentTypeError(f"expected X,Y,YAW (metres, metres, radians), got {s!r}")
+    return v
+
+
 def cmd_convert(args) -> int:
-    from jaxfusion.io.rosbag import BagError, convert
+    """Convert a bag (:func:`jaxfusion.io.rosbag.convert`); exit 1 and write no log when no
+    sensor reading converted, with one line per cause and the flag that fixes it."""
+    from jaxfusion.io.rosbag import SUPPORTED_TYPES, BagError, convert
 
     try:
-        rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame)
-    except BagError as e:
+        rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame,
+                      mounts=args.mounts, static_pose=args.static_pose, keep_empty=False)
+    except (BagError, ValueError) as e:  # a bag, mounts file, topic or output that is not usable
         raise InputError(str(e)) from None
-    print(rep.summary())
+
+    def hint(cause):
+        if cause.frame is None:
+            return None
+        if args.mounts:
+            return f"add an entry for frame {cause.frame!r} to {args.mounts}"
+        return f"pass --mounts FILE with an entry for frame {cause.frame!r}"
+
+    if not rep.written:
+        print(rep.summary(hint), file=sys.stderr)
+        sensors = [t for t, ty in rep.topics.items() if SUPPORTED_TYPES.get(ty) in ("range", "cloud", "image")]
+        if not sensors:
+            print(f"error: {args.bag} has no Range, PointCloud2 or depth Image topic to convert"
+                  f"{' among --topics' if args.topics else ''}; no log written", file=sys.stderr)
+        else:
+            print(f"error: no sensor reading of {args.bag} converted ({rep.n_failed} messages failed, "
+                  f"causes above); no log written", file=sys.stderr)
+        return EXIT_FAILED
+    print(rep.summary(hint))
+    if rep.pose_source is None:
+        print(f"warning: the log has no robot poses (no Odometry topic and no dynamic /tf to "
+              f"{args.base_frame!r}), so replay refuses it; pass --static-pose X,Y,YAW if the robot "
+              f"stood still", file=sys.stderr)
     return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
 
 
@@ -332,11 +364,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the experiment")
     p.set_defaults(fn=cmd_experiment)
 
-    p = sub.add_parser("convert", help="convert a ROS 1 (.bag) or ROS 2 (.db3/.mcap) bag to a jaxfusion log")
+    p = sub.add_parser("convert", help="convert a ROS 1 (.bag) or ROS 2 (.db3/.mcap) bag to a jaxfusion log",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Convert a ROS bag to a jaxfusion log. A sensor is a (topic, frame_id) pair: "
+                                   "a topic that carries several frames\ngives one sensor per frame, "
+                                   "with the id TOPIC:FRAME_ID.",
+                       epilog="mounts file (JSON, or YAML for any other suffix), metres and radians:\n"
+                              "  sonar_front: {x: 0.2, y: 0.1, z: 0.05, roll: 0, pitch: 0, yaw: 0.3}\n"
+                              "  sonar_rear:  {x: -0.2, y: 0.0, z: 0.05, yaw: 3.1416, fov: 0.5, max_range: 3.0}\n"
+                              "roll and pitch default to 0; fov (rad), min_range and max_range (m) replace the\n"
+                              "values in that sensor's Range messages.\n\n"
+                              "exit codes: 0 converted; 1 nothing converted (no log written; one line per cause);\n"
+                              "2 bad usage; 3 a bag, mounts file or output that is not usable")
     p.add_argument("bag")
     p.add_argument("-o", "--output", required=True, help="log directory to write")
     p.add_argument("--topics", nargs="*", help="topic names or message types to convert (default: all supported)")
-    p.add_argument("--base-frame", default="base_link")
+    p.add_argument("--base-frame", default="base_link", help="robot frame the mounting poses are relative to")
+    p.add_argument("--mounts", metavar="FILE",
+                   help="JSON or YAML file: frame_id -> {x, y, z (m), roll, pitch, yaw (rad)} and optional fov "
+                        "(rad), min_range, max_range (m); overrides /tf_static for those frames")
+    p.add_argument("--static-pose", type=_static_pose, metavar="X,Y,YAW",
+                   help="the robot stood still at X, Y (m) with heading YAW (rad) for the whole bag (for a bag "
+                        "without odometry or dynamic /tf); write a negative X as --static-pose=-1,2,0")
     p.add_argument("--strict", action="store_true", help="exit 1 if any message could not be converted")
     p.set_defaults(fn=cmd_convert)
 

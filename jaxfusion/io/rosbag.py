@@ -309,18 +309,28 @@ class ConversionReport:
         return [Cause(t, r, n, fr) for (t, r, fr), n in
                 sorted(counts.items(), key=lambda kv: (-kv[1], kv[0][0], kv[0][1]))]
 
-    def summary(self) -> str:
-        """A few human-readable lines (the failed messages as one line per cause)."""
+    def summary(self, hint=None) -> str:
+        """A few human-readable lines (the failed messages as one line per cause).
+
+        Args:
+            hint: optional ``hint(cause) -> str | None``, appended to that cause's line
+                (the command line uses it to name the flag that fixes the cause).
+        """
         lines = [f"{self.bag} -> {self.log}"]
         for t, n in sorted(self.messages.items()):
             lines.append(f"  {t} ({self.topics.get(t, '?')}): {n} read, "
                          f"{self.converted.get(t, 0)} rows, "
                          f"{self.failed_by_topic().get(t, 0)} failed")
+        if self.sensors:
+            lines.append("  sensors: " + ", ".join(f"{sid} (frame {fr!r})"
+                                                   for sid, fr in sorted(self.sensors.items())))
         lines.append(f"  robot pose from: {self.pose_source}")
         lines += [f"  note: {n}" for n in self.notes]
         causes = self.causes()
-        lines += [f"  failed: {c.count} message{'s' if c.count != 1 else ''} on {c.topic}: "
-                  f"{c.reason}" for c in causes[:20]]
+        for c in causes[:20]:
+            extra = hint(c) if hint is not None else None
+            lines.append(f"  failed: {c.count} message{'s' if c.count != 1 else ''} on {c.topic}: "
+                         f"{c.reason}" + (f"; {extra}" if extra else ""))
         if len(causes) > 20:
             lines.append(f"  ... and {sum(c.count for c in causes[20:])} more failed messages "
                          f"for {len(causes) - 20} other reasons")

@@ -614,8 +614,8 @@ def convert(bag_path, out_log, *, topics: Sequence[str] | None = None,
             read, for mounting poses and intrinsics.
         base_frame: the robot frame that mounting poses are relative to.
         stamp: ``"header"`` (message header stamps) or ``"bag"`` (receive times).
-        sensor_types: ``{topic: type}`` overriding the sensor type of a topic (one of
-            :data:`jaxfusion.io.log.SENSOR_TYPES`).
+        sensor_types: ``{topic or sensor id: type}`` overriding the sensor type of a topic
+            or of one sensor (one of :data:`jaxfusion.io.log.SENSOR_TYPES`).
         mounts: mounting poses that replace /tf_static for their sensors: a path to a JSON or
             YAML file (:func:`load_mounts`), or ``{frame_id, topic or sensor id: pose}`` where
             a pose is a :class:`Mount`, a mapping of its fields, or ``(x, y, z, yaw[, pitch[,

@@ -115,6 +115,14 @@ def test_bag_without_tf_or_mounts_exits_1_with_one_line_per_cause(tmp_path, caps
     assert sorted(open_log(log).sensors.sensor_id) == ["/sonars:sonar_0", "/sonars:sonar_1"]
 
 
+def test_bag_without_sensor_topics_exits_1_saying_so(tmp_path, capsys):
+    bag = RB._ring_bag(tmp_path, tf=True, n=0, name="empty")  # /tf_static only
+    rc, _, err = _convert(capsys, bag, "-o", tmp_path / "log")
+    assert rc == cli.EXIT_FAILED and not (tmp_path / "log").exists()
+    assert err.splitlines()[-1] == (f"error: {bag} has no Range, PointCloud2 or depth Image topic to convert; "
+                                    f"no log written")
+
+
 @pytest.mark.parametrize(("fmt", "mounts", "match"), [
     ("yaml", {"sonar_0": {"x": 0, "y": 0, "z": 0}}, r"mounts\.yaml: frame 'sonar_0': field 'yaw': missing"),
     ("json", {"sonar_0": {"x": 0, "y": "left", "z": 0, "yaw": 0}},

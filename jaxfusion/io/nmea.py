@@ -3,8 +3,12 @@
 NMEA-0183 (:func:`read_nmea_depths`): ``DBT`` (depth below transducer) and ``DPT`` (depth +
 transducer offset) give depths; ``GGA``, ``GLL`` and ``RMC`` give positions (only those flagged
 valid: GGA quality > 0, GLL / RMC status ``A``); ``GGA``, ``GLL``, ``RMC`` and ``ZDA`` give the
-UTC time of day.  Every checksum is verified: a line whose checksum does not match, or that has
-none, is skipped and listed with its 1-based line number.  Each depth is paired with the
+UTC time of day.  Every checksum present is verified: a line whose checksum does not match is
+skipped and listed with its 1-based line number.  Many loggers write no checksum at all: such a
+line is read and counted (``n_no_checksum``).  A ``DBT`` / ``DPT`` whose depth fields are empty is
+the sounder's "no bottom": it is kept as a sounding with ``valid`` False and a NaN depth, never
+read as a depth.  Proprietary sentences (``$P...``) are skipped and counted per sentence type
+(``proprietary``: ``{"PGRME": 12, ...}``).  Each depth is paired with the
 *latest* position and time seen *before* it in the file (a log rarely interleaves them exactly);
 a depth with no earlier position has NaN coordinates and ``has_position`` False.
 
@@ -19,11 +23,13 @@ from __future__ import annotations
 import dataclasses
 import datetime as _dt
 import pathlib
+import re
 
 import numpy as np
 import pynmea2
 
 _FT = 0.3048
+_HAS_CHECKSUM = re.compile(r"\*[0-9A-Fa-f]{2}$")
 _FATHOM = 1.8288
 
 
@@ -43,10 +49,13 @@ class DepthFixes:
         line: ``(K,)`` int, 1-based line number of each sounding.
         kind: ``(K,)`` str, ``"DBT"``, ``"DPT"`` or ``"128267"``.
         n_lines: number of lines read.
-        n_bad_checksum: number of lines skipped for a missing or wrong checksum.
+        n_bad_checksum: number of lines skipped for a wrong checksum.
         skipped: ``[(line_number, reason), ...]`` for every line that was not used because it
-            was malformed (bad checksum, unparsable, empty depth); unrelated sentence types
-            are ignored silently.
+            was malformed (bad checksum, unparsable); unrelated sentence types are ignored
+            silently.
+        valid: ``(K,)`` bool, False where the sounder reported no bottom (empty depth).
+        n_no_checksum: lines read that carry no checksum.
+        proprietary: ``{sentence type: count}`` of the proprietary sentences skipped.
     """
 
     depth_m: np.ndarray
@@ -60,6 +69,13 @@ class DepthFixes:
     n_lines: int
     n_bad_checksum: int
     skipped: list
+    valid: np.ndarray | None = None
+    n_no_checksum: int = 0
+    proprietary: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.valid is None:
+            object.__setattr__(self, "valid", np.ones(self.depth_m.shape, bool))
 
     def __len__(self) -> int:
         return int(self.depth_m.shape[0])
@@ -71,7 +87,7 @@ class DepthFixes:
             self, depth_m=self.depth_m[k], offset_m=self.offset_m[k],
             latitude_deg=self.latitude_deg[k], longitude_deg=self.longitude_deg[k],
             has_position=self.has_position[k], time_s=self.time_s[k], line=self.line[k],
-            kind=self.kind[k])
+            kind=self.kind[k], valid=self.valid[k])
 
 
 def _seconds(t) -> float:
@@ -97,7 +113,7 @@ def _dbt_metres(msg) -> float:
     return _num(msg.depth_fathoms) * _FATHOM
 
 
-def _build(rows, n_lines, n_bad, skipped) -> DepthFixes:
+def _build(rows, n_lines, n_bad, skipped, **extra) -> DepthFixes:
     if rows:
         depth, off, lat, lon, t, line, kind = (list(c) for c in zip(*rows))
     else:
@@ -109,7 +125,7 @@ def _build(rows, n_lines, n_bad, skipped) -> DepthFixes:
                       has_position=np.isfinite(lat_a) & np.isfinite(lon_a),
                       time_s=np.asarray(t, np.float64), line=np.asarray(line, np.int64),
                       kind=np.asarray(kind, dtype="<U6"), n_lines=n_lines, n_bad_checksum=n_bad,
-                      skipped=skipped)
+                      skipped=skipped, valid=np.isfinite(np.asarray(depth, np.float64)), **extra)
 
 
 def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
@@ -120,14 +136,21 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
     lat = lon = float("nan")
     tod = float("nan")
     n = 0
+    n_no_cs = 0
+    proprietary: dict[str, int] = {}
     for n, raw in enumerate(lines, start=1):
         text = raw.strip()
         if not text or text[0] not in "$!":
             continue
         if text[0] == "!":  # AIS encapsulation: not ours
             continue
+        if text[1:2] == "P":  # proprietary: skipped, counted per sentence type
+            kind = text[1:].split(",", 1)[0].split("*", 1)[0]
+            proprietary[kind] = proprietary.get(kind, 0) + 1
+            continue
+        no_cs = not _HAS_CHECKSUM.search(text)
         try:
-            msg = pynmea2.parse(text, check=True)
+            msg = pynmea2.parse(text, check=False)
         except pynmea2.ChecksumError as exc:
             n_bad += 1
             skipped.append((n, f"checksum: {exc.args[0]}"))
@@ -135,6 +158,7 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
         except (pynmea2.ParseError, ValueError, TypeError, AttributeError) as exc:
             skipped.append((n, f"unparsable: {type(exc).__name__}"))
             continue
+        n_no_cs += no_cs
         st = getattr(msg, "sentence_type", "")
         try:
             if st in ("GGA", "GLL", "RMC", "ZDA"):
@@ -149,20 +173,14 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
                     lat, lon = float(msg.latitude), float(msg.longitude)
             elif st == "DBT":
                 d = _dbt_metres(msg)
-                if not np.isfinite(d):
-                    skipped.append((n, "DBT without a depth"))
-                    continue
                 rows.append((d, float("nan"), lat, lon, tod, n, "DBT"))
             elif st == "DPT":
                 d = _num(msg.depth)
-                if not np.isfinite(d):
-                    skipped.append((n, "DPT without a depth"))
-                    continue
                 rows.append((d, _num(msg.offset), lat, lon, tod, n, "DPT"))
         except (ValueError, TypeError, AttributeError, IndexError) as exc:
             skipped.append((n, f"bad field in {st}: {type(exc).__name__}"))
     _ = source
-    return _build(rows, n, n_bad, skipped)
+    return _build(rows, n, n_bad, skipped, n_no_checksum=n_no_cs, proprietary=proprietary)
 
 
 def read_nmea_depths(path) -> DepthFixes:

@@ -49,19 +49,34 @@ def test_each_depth_takes_the_latest_earlier_position(plaka):
     assert len(plaka.with_position()) == 7249
 
 
-def test_bad_checksums_are_skipped_and_counted_with_line_numbers():
+def test_bad_checksums_are_skipped_and_missing_ones_read_and_counted():
     lines = ["$GPGLL,6005.071,N,02332.346,E,095559,A,D*43",
              "$IIDBT,034.25,f,010.44,M,005.64,F*28",  # wrong checksum (27)
-             "$IIDBT,034.25,f,010.44,M,005.64,F",  # no checksum
+             "$IIDBT,034.25,f,010.44,M,005.64,F",  # no checksum: many loggers write none
              "$IIDBT,034.25,f,010.44,M,005.64,F*27",
              "garbage",
              "$GPGGA,xx*00"]
     f = N.parse_nmea_lines(lines)
-    assert len(f) == 1 and f.line.tolist() == [4] and f.depth_m[0] == pytest.approx(10.44)
+    assert len(f) == 2 and f.line.tolist() == [3, 4] and f.depth_m[0] == pytest.approx(10.44)
     assert f.has_position.all() and f.latitude_deg[0] == pytest.approx(60.084516666)
-    assert f.n_bad_checksum == 3
-    assert [ln for ln, _ in f.skipped] == [2, 3, 6]
+    assert f.n_bad_checksum == 2 and f.n_no_checksum == 1
+    assert [ln for ln, _ in f.skipped] == [2, 6]
     assert all(reason.startswith("checksum") for _, reason in f.skipped)
+
+
+def test_proprietary_sentences_are_skipped_with_a_count_per_type():
+    lines = ["$PGRME,15.0,M,45.0,M,25.0,M*1C", "$PGRME,15.0,M,45.0,M,25.0,M*1C", "$PSMDST,1,2",
+             _nmea("SDDBT,10.0,f,3.05,M,,F"), "$PTNTHPR,85.9,N,-0.9,N,0.8,N"]
+    f = N.parse_nmea_lines(lines)
+    assert len(f) == 1 and f.proprietary == {"PGRME": 2, "PSMDST": 1, "PTNTHPR": 1}
+    assert f.skipped == [] and f.n_no_checksum == 0
+
+
+def test_an_empty_depth_is_no_bottom_never_a_depth():
+    f = N.parse_nmea_lines([_nmea("SDDBT,,f,,M,,F"), _nmea("SDDPT,,0.3,"), _nmea("SDDBT,10.0,f,3.05,M,,F")])
+    assert f.valid.tolist() == [False, False, True] and f.skipped == []
+    assert np.isnan(f.depth_m[:2]).all() and f.depth_m[2] == pytest.approx(3.05)
+    assert f.with_position().valid.shape == (0,)
 
 
 def test_bad_checksum_in_a_copy_of_plaka_is_reported(shared_data, tmp_path):

@@ -224,7 +224,32 @@ def cmd_convert(args) -> int:
     return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
 
 
+def _terrain_summary(sm: dict) -> list:
+    """The lines ``jaxfusion terrain`` prints about an echo-sounder file's soundings."""
+    if not sm:
+        return []
+    gate = f"> {sm['max_depth_m']:g} m" if sm.get("max_depth_m") else "gate off"
+    spike = f"median/MAD over {sm['despike_window']}" if sm.get("despike_window") else "despiker off"
+    out = [f"format: {sm['format']}",
+           f"soundings: {sm['read']} read, {sm['no_bottom']} flagged no-bottom, {sm['zero']} zero (no reading), "
+           f"{sm['gated']} gated ({gate}), {sm['despiked']} despiked ({spike}), {sm['no_position']} without "
+           f"position, {sm['outside_window']} outside the window, {sm['used']} used",
+           f"time: {sm['time']}"]
+    damage = [f"{sm['skipped_lines']} lines skipped"]
+    for key, label in (("bad_checksum", "with a wrong checksum"), ("no_checksum", "read without a checksum"),
+                       ("repeated_positions", "rows at the previous row's position")):
+        if key in sm:
+            damage.append(f"{sm[key]} {label}")
+    if sm.get("proprietary"):
+        damage.append("proprietary skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(sm["proprietary"].items())))
+    out.append("lines: " + "; ".join(damage))
+    out += [f"  skipped line {ln}: {why}" for ln, why in sm.get("skipped", [])]
+    return out
+
+
 def cmd_terrain(args) -> int:
+    import numpy as np
+
     from jaxfusion.io.maps import save_terrain
     from jaxfusion.underwater import pipeline as T
 
@@ -232,19 +257,37 @@ def cmd_terrain(args) -> int:
     if not src.exists():
         raise InputError(f"{src}: no such recording")
     try:
-        if src.suffix.lower() in (".log", ".nmea", ".txt"):
-            res = T.nmea_terrain(src, resolution=args.resolution)
-        else:
-            res = T.humminbird_terrain(src, resolution=args.resolution)
+        res = T.file_terrain(src, columns=args.columns, resolution=args.resolution,
+                             max_depth_m=args.max_depth or None, despike_window=args.despike)
     except ValueError as e:
         raise InputError(str(e)) from None
+    for line in _terrain_summary(res.summary):
+        print(line)
     path = save_terrain(args.output, res)
-    import numpy as np
-
     d = res.depth[np.isfinite(res.depth)]
     print(f"terrain {path}: coverage {res.coverage_m2:.1f} m^2 (raw {res.raw_coverage_m2:.1f} m^2), "
           f"depth {d.min():.2f}-{d.max():.2f} m, EPSG:{res.epsg}")
     return EXIT_OK
+
+
+def _despike_window(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        v = -1
+    if v != 0 and (v < 3 or v % 2 == 0):
+        raise argparse.ArgumentTypeError(f"expected 0 (off) or an odd number of soundings >= 3, got {s!r}")
+    return v
+
+
+def _non_negative(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {s!r}")
+    return v
 
 
 def cmd_inspect(args) -> int:
@@ -340,10 +383,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strict", action="store_true", help="exit 1 if any message could not be converted")
     p.set_defaults(fn=cmd_convert)
 
-    p = sub.add_parser("terrain", help="terrain grid from a Humminbird recording (.DAT/folder) or NMEA log")
+    p = sub.add_parser("terrain", help="terrain grid from a Humminbird recording, an NMEA log or a CSV of soundings",
+                       description="The format is told from the file's content: a Humminbird recording (.DAT, "
+                       ".SON or their folder), an NMEA-0183 log, a canboat NMEA-2000 CSV, or a table of soundings "
+                       "with a header (or --columns). Echo-sounder soundings pass a quality step first: no-bottom "
+                       "flags and zero depths dropped, a depth gate, a running median/MAD despiker.")
     p.add_argument("source")
     p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
     p.add_argument("--resolution", type=float, default=0.5, help="cell size in metres")
+    p.add_argument("--columns", metavar="MAP",
+                   help="0-based columns of a table without a usable header, e.g. time=0,lat=1,lon=2,depth=3,quality=4 "
+                        "(fields: time, lat, lon, x, y, depth, quality)")
+    p.add_argument("--max-depth", type=_non_negative, default=200.0, metavar="M",
+                   help="drop echo-sounder depths beyond M metres (default 200; 0: off)")
+    p.add_argument("--despike", type=_despike_window, default=11, metavar="N",
+                   help="running median/MAD despiker window in soundings (odd, default 11; 0: off)")
     p.set_defaults(fn=cmd_terrain)
 
     p = sub.add_parser("inspect", help="entities, time range and frames of a rerun recording")

@@ -201,6 +201,9 @@ class TerrainResult:
         crs_wkt: WKT of the projected CRS.
         coverage_m2: observed grid columns times the cell area; raw_coverage_m2: columns holding
             at least one sounding.
+        summary: what the reader and the quality step did (echo-sounder paths: ``format``,
+            the counts of :func:`jaxfusion.underwater.quality.clean_soundings`, ``no_position``,
+            ``outside_window``, ``time``, and the reader's damage counts); empty otherwise.
     """
 
     grid: Grid
@@ -216,6 +219,7 @@ class TerrainResult:
     crs_wkt: str
     coverage_m2: float
     raw_coverage_m2: float
+    summary: dict = dataclasses.field(default_factory=dict)
 
     def depth_at(self, x, y) -> np.ndarray:
         """Grid terrain depth (m) at local ``(x, y)`` (nearest column; NaN outside / unobserved)."""
@@ -388,13 +392,57 @@ def _close_pairs(x, y, t, radius, min_dt):
     return np.asarray(out, np.int64).reshape(-1, 2)
 
 
-def nmea_terrain(path, *, window_m: float = 300.0, centre=None, resolution: float = 0.5, fov_deg: float = 20.0,
-                 min_revisit_s: float = 300.0, **kw) -> TerrainResult:
+def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, min_revisit_s, max_depth_m,
+                          despike_window, **kw) -> TerrainResult:
+    """The quality step (:func:`jaxfusion.underwater.quality.clean_soundings`, in file order, over
+    the whole log), then the window, then :func:`soundings_terrain`; ``summary`` gains the counts."""
+    from jaxfusion.underwater.quality import clean_soundings
+
+    q = clean_soundings(depth, valid=valid, max_depth_m=max_depth_m, despike_window=despike_window)
+    has_pos = np.isfinite(x) & np.isfinite(y)
+    keep = q.keep & has_pos
+    summary = {**summary, **q.counts, "no_position": int(np.sum(q.keep & ~has_pos)), **q.settings}
+    if not keep.any():
+        raise ValueError(f"path {summary['path']} holds no usable sounding with a position "
+                         f"({', '.join(f'{k} {v}' for k, v in q.counts.items())})")
+    t = np.where(np.isfinite(t), t, np.arange(len(t)) * 2.0)
+    if window_m is not None:
+        xi, yi, ti = x[keep], y[keep], t[keep]
+        cx, cy = centre if centre is not None else _busiest_window(xi, yi, ti, window_m, min_revisit_s)
+        inside = (np.abs(x - cx) <= window_m / 2) & (np.abs(y - cy) <= window_m / 2)
+        if not (keep & inside).any():
+            raise ValueError(f"no sounding falls in the {window_m} m window around ({cx:.1f}, {cy:.1f})")
+        summary["outside_window"] = int(np.sum(keep & ~inside))
+        keep &= inside
+    else:
+        summary["outside_window"] = 0
+    summary["used"] = int(keep.sum())
+    res = soundings_terrain(x[keep], y[keep], depth[keep], t=t[keep], **kw)
+    return dataclasses.replace(res, summary=summary)
+
+
+def _fixes_summary(path, fixes, fmt):
+    return {"path": str(path), "format": fmt, "lines": fixes.n_lines, "skipped_lines": len(fixes.skipped),
+            "bad_checksum": fixes.n_bad_checksum, "no_checksum": fixes.n_no_checksum,
+            "proprietary": dict(fixes.proprietary),
+            "time": "column" if np.all(np.isfinite(fixes.time_s)) else "row order (soundings before any time)"}
+
+
+def nmea_terrain(path, *, window_m: float | None = 300.0, centre=None, resolution: float = 0.5,
+                 fov_deg: float = 20.0, min_revisit_s: float = 300.0, max_depth_m: float | None = 200.0,
+                 despike_window: int = 11, **kw) -> TerrainResult:
     """Terrain of an NMEA-0183 depth log in a ``window_m`` square of the track.
 
+    The quality step (:func:`jaxfusion.underwater.quality.clean_soundings`) runs first over the
+    whole log in file order: no-bottom (empty depth) and zero soundings are dropped, then depths
+    beyond ``max_depth_m`` (None: off), then the spikes of the running median / MAD despiker over
+    ``despike_window`` soundings (0: off).  ``result.summary`` counts each.
+
     Args:
+        window_m: side (m) of the square mapped; None maps the whole track.
         centre: optional ``(x, y)`` local UTM-minus-offset centre (m) of the window; by default
             the place the track revisits most often (after at least ``min_revisit_s``).
+        kw: as :func:`soundings_terrain`.
 
     Raises:
         ValueError: as :func:`jaxfusion.io.nmea.read_nmea_depths`, and when no sounding with a
@@ -402,18 +450,94 @@ def nmea_terrain(path, *, window_m: float = 300.0, centre=None, resolution: floa
     """
     from jaxfusion.io.nmea import read_nmea_depths
 
-    fixes = read_nmea_depths(path).with_position()
-    if len(fixes) == 0:
+    return _fixes_terrain(path, read_nmea_depths(path), "NMEA-0183", window_m=window_m, centre=centre,
+                          resolution=resolution, fov_deg=fov_deg, min_revisit_s=min_revisit_s,
+                          max_depth_m=max_depth_m, despike_window=despike_window, **kw)
+
+
+def n2k_terrain(path, **kw) -> TerrainResult:
+    """Terrain of a canboat NMEA-2000 CSV depth log; arguments as :func:`nmea_terrain`.
+
+    Raises:
+        ValueError: as :func:`jaxfusion.io.nmea.read_n2k_depths` and :func:`nmea_terrain`.
+    """
+    from jaxfusion.io.nmea import read_n2k_depths
+
+    kw = {"window_m": 300.0, "min_revisit_s": 300.0, "max_depth_m": 200.0, "despike_window": 11, **kw}
+    return _fixes_terrain(path, read_n2k_depths(path), "NMEA-2000 (canboat CSV)", centre=kw.pop("centre", None),
+                          **kw)
+
+
+def _fixes_terrain(path, fixes, fmt, **kw) -> TerrainResult:
+    pos = fixes.has_position
+    if not pos.any():
         raise ValueError(f"path {path} holds no depth with a position")
-    x, y, off, epsg, wkt = _utm_local(fixes.latitude_deg, fixes.longitude_deg)
-    t = np.asarray(fixes.time_s, np.float64)
-    t = np.where(np.isfinite(t), t, np.arange(len(t)) * 2.0)
-    cx, cy = centre if centre is not None else _busiest_window(x, y, t, window_m, min_revisit_s)
-    m = (np.abs(x - cx) <= window_m / 2) & (np.abs(y - cy) <= window_m / 2)
-    if not m.any():
-        raise ValueError(f"no sounding falls in the {window_m} m window around ({cx:.1f}, {cy:.1f})")
-    return soundings_terrain(x[m], y[m], fixes.depth_m[m], t=t[m], resolution=resolution, fov_deg=fov_deg,
-                             offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+    x = np.full(len(fixes), np.nan)
+    y = np.full(len(fixes), np.nan)
+    x[pos], y[pos], off, epsg, wkt = _utm_local(fixes.latitude_deg[pos], fixes.longitude_deg[pos])
+    return _echo_sounder_terrain(x, y, fixes.depth_m, fixes.valid, np.asarray(fixes.time_s, np.float64),
+                                 _fixes_summary(path, fixes, fmt), offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+
+
+def table_terrain(path, *, columns=None, window_m: float | None = None, centre=None, resolution: float = 0.5,
+                  fov_deg: float = 20.0, min_revisit_s: float = 300.0, max_depth_m: float | None = 200.0,
+                  despike_window: int = 11, **kw) -> TerrainResult:
+    """Terrain of a CSV / text table of soundings (:func:`jaxfusion.io.soundings.read_soundings_table`),
+    through the same quality step as :func:`nmea_terrain` (in row order).  Latitude / longitude
+    go to UTM (its EPSG code travels with the result); easting / northing are used as they are
+    (EPSG 0: unknown).  The whole table is mapped unless ``window_m`` is given.
+
+    Raises:
+        ValueError: as :func:`jaxfusion.io.soundings.read_soundings_table` and :func:`nmea_terrain`.
+    """
+    from jaxfusion.io.soundings import read_soundings_table
+
+    tab = read_soundings_table(path, columns=columns)
+    if tab.geographic:
+        pos = np.isfinite(tab.latitude_deg) & np.isfinite(tab.longitude_deg)
+        if not pos.any():
+            raise ValueError(f"path {path} holds no row with a position")
+        x = np.full(len(tab), np.nan)
+        y = np.full(len(tab), np.nan)
+        x[pos], y[pos], off, epsg, wkt = _utm_local(tab.latitude_deg[pos], tab.longitude_deg[pos])
+    else:
+        off = np.array([np.floor(np.nanmin(tab.x_m) / 100.0) * 100.0, np.floor(np.nanmin(tab.y_m) / 100.0) * 100.0])
+        x, y, epsg, wkt = tab.x_m - off[0], tab.y_m - off[1], 0, ""
+    summary = {"path": str(path), "format": f"table ({tab.delimiter}-separated, {tab.encoding})",
+               "lines": tab.n_lines, "skipped_lines": len(tab.skipped), "skipped": tab.skipped[:5],
+               "repeated_positions": tab.n_repeated_positions, "time": tab.time_source,
+               "columns": dict(tab.columns)}
+    return _echo_sounder_terrain(x, y, tab.depth_m, tab.valid, tab.time_s, summary, window_m=window_m,
+                                 centre=centre, min_revisit_s=min_revisit_s, max_depth_m=max_depth_m,
+                                 despike_window=despike_window, resolution=resolution, fov_deg=fov_deg,
+                                 offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+
+
+def file_terrain(path, *, columns=None, resolution: float = 0.5, max_depth_m: float | None = 200.0,
+                 despike_window: int = 11, **kw) -> TerrainResult:
+    """Terrain of any recording jaxfusion reads, told apart by content
+    (:func:`jaxfusion.io.soundings.sniff_format`, never by suffix): a Humminbird recording
+    (:func:`humminbird_terrain`), an NMEA-0183 log (:func:`nmea_terrain`), a canboat NMEA-2000
+    CSV (:func:`n2k_terrain`) or a table of soundings (:func:`table_terrain`, or any file when
+    ``columns`` is given).  ``max_depth_m`` and ``despike_window`` (the quality step) apply to
+    the echo-sounder formats, not to the Humminbird's echo profiles; ``kw`` goes to the
+    reader's function.
+
+    Raises:
+        ValueError: as :func:`~jaxfusion.io.soundings.sniff_format` (listing the formats) and
+            as the reader's function.
+    """
+    from jaxfusion.io.soundings import sniff_format
+
+    fmt = sniff_format(path, columns=columns)
+    if fmt == "humminbird":
+        return humminbird_terrain(path, resolution=resolution, **kw)
+    kw.update(resolution=resolution, max_depth_m=max_depth_m, despike_window=despike_window)
+    if fmt == "nmea0183":
+        return nmea_terrain(path, **kw)
+    if fmt == "n2k":
+        return n2k_terrain(path, **kw)
+    return table_terrain(path, columns=columns, **kw)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -472,4 +596,5 @@ def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: f
 
 
 __all__ = ["map_pings", "straight_segments", "SurveyMap", "survey_terrain", "TerrainResult", "soundings_terrain",
-           "humminbird_confidence", "humminbird_terrain", "nmea_terrain", "Crossings", "track_crossings"]
+           "humminbird_confidence", "humminbird_terrain", "nmea_terrain", "n2k_terrain", "table_terrain",
+           "file_terrain", "Crossings", "track_crossings"]

@@ -31,6 +31,7 @@ def test_an_unwritable_folder_warns_and_leaves_the_cache_off(tmp_path, capsys):
     assert capsys.readouterr().err == ""
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_the_cache_keeps_a_compiled_kernel_for_the_next_process(tmp_path):
     # a fresh process with the cache on writes the executables it compiled; a second one finds
     # them (it writes nothing new) and computes the same result

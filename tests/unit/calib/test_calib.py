@@ -32,6 +32,7 @@ def clean():
     return log, data, seg, calib.fit_range_model(data, seg)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_expected_range_matches_the_simulator_at_the_true_angle(clean):
     log, data, seg, _ = clean
     f = jax.jit(lambda h, x, y, yaw: calib.expected_range(h, x, y, yaw, seg, tau=0.0))
@@ -59,6 +60,7 @@ def test_range_fit_recovers_opening_angle_and_noise_within_5_percent(clean):
     assert fit.params.shape == (data.n_sensors, len(calib.PARAM_NAMES))
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_fit_from_a_bad_start_converges_or_reports_failure(clean):
     _, data, seg, _ = clean
     bad = calib.beam_mixture(fov=math.radians(120.0), sigma=0.5, bias=0.4, scale=0.8)
@@ -127,6 +129,7 @@ def _calibration_run(duration: float):
     return (log, *_grid_and_beams(log))
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_inverse_fit_of_forouher_model_succeeds_on_a_simulated_log():
     log, grid, beams = _calibration_run(15.0)
     table = calib.occupancy_table(grid, ground_truth(log.world, grid).any, beams, d_min=-0.6, d_max=0.12)
@@ -181,6 +184,7 @@ def office_fit():
     return inv
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(office_fit):
     # The experiment's claim: fitted on the office run, the model maps the glass-pane scenarios 1
     # and 2 of Forouher et al. through the fused pipeline no worse than the default (every

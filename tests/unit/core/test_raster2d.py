@@ -179,6 +179,7 @@ def test_rasterise_covers_the_widest_column_span_at_diagonal_headings(quadrant):
                                0.1, 0.02, 1.2)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
     g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
     windows = raster2d.cone_windows(0.05, 1.2, math.radians(40), 0.1, buckets=4)

@@ -114,6 +114,7 @@ def test_rasterise_3d_sonar_fan_with_limited_tilt():
     assert window.size < cone_window_3d(RES, RMAX, math.radians(20), math.radians(1.8), BAND).size
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_scatter_runs_3d_puts_each_value_in_its_cell():
     rng = np.random.default_rng(4)
     window = cone_window_3d(RES, RMAX, math.radians(40), math.radians(20), BAND)
@@ -137,6 +138,7 @@ def _cells(window, args):
     return np.asarray(ras.flat), np.asarray(ras.klass)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("tilt", [None, math.radians(30)])
 def test_each_segment_set_covers_the_beams_it_is_chosen_for(tilt):
     """The segments a beam's reach selects hold exactly the cells the whole window classifies

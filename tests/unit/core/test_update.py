@@ -65,6 +65,7 @@ def test_integrate_matches_numpy_reference(name, sequential):
     assert counts.hit + counts.no_echo + counts.ignored + counts.too_close == 40
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_batched_update_is_vmappable_over_maps():
     model = jf.Nav2RangeModel()
     cfg = jf.make_config(RES, 2.0, FOV, model)

@@ -45,6 +45,7 @@ def _areas(params, st, x, y, yaw, r):
     return flat[ok & mark], flat[ok & clear]
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_gate_case_c_applies_marking_when_the_camera_saw_nothing():
     p = _params()
     st = _state_with_camera(p)
@@ -251,6 +252,7 @@ def test_fusion_params_rejects_bad_threshold():
         jf.fusion_params(threshold=1.5)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_step_many_equals_stepping_each_run_alone():
     """Two runs stepped together (their beams as one batch) end where each ends alone: the
     camera layers exactly, the ultrasound log-odds to float rounding (a beam may be evaluated

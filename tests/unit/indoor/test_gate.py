@@ -52,6 +52,7 @@ def test_batched_update_with_a_layer_needs_a_gate():
         batched_update(cfg, grid, jf.ForouherGaussian(), b, jf.empty_logodds(grid), jnp.zeros(grid.shape, bool))
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("buckets, chunk", [(1, 16), (4, 16), (4, 128), (6, 8)])
 def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk):
     """N maps updated as one batch of N * B beams (sorted across maps, one window per chunk)

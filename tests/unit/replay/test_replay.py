@@ -25,6 +25,7 @@ def params():
     return jf.fusion_params()
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_batched_replay_equals_each_log_alone(logs, params):
     both = replay(logs, params, chunk_s=1.0, workers=1)  # one group: both logs stepped together
     for i, log in enumerate(logs):
@@ -52,6 +53,7 @@ def test_worker_threads_give_the_result_of_one_group(logs, params):
             replay(logs, params, chunk_s=1.0, workers=bad)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_chunking_does_not_change_the_result(logs, params):
     a = replay(logs[:1], params, chunk_s=1.0)
     b = replay(logs[:1], params, chunk_s=3.0)
@@ -59,6 +61,7 @@ def test_chunking_does_not_change_the_result(logs, params):
     assert a.chunks_done > b.chunks_done
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_sweep_over_configurations_equals_separate_runs(logs, params):
     ps = sweep_params(params, threshold=[0.55, 0.7], model__sigma_r=[0.03, 0.05])
     r = replay(logs[:1], ps, chunk_s=1.0)
@@ -102,6 +105,7 @@ def test_resume_refuses_a_state_from_another_run(logs, params, tmp_path):
         replay(logs[1:], params, chunk_s=1.0, out_dir=tmp_path, resume=True)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_a_corrupt_log_fails_alone_and_is_named(logs, params, tmp_path):
     good = tmp_path / "good.jflog"
     write_simlog(logs[0], good)
@@ -139,6 +143,7 @@ print("SHARDED-OK")
 """
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_sharded_replay_over_two_devices_equals_unsharded():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SHARD_SCRIPT], env=env, capture_output=True, text=True, timeout=600,
@@ -146,6 +151,7 @@ def test_sharded_replay_over_two_devices_equals_unsharded():
     assert "SHARDED-OK" in out.stdout, out.stderr[-3000:]
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("fixed", [True, False])
 def test_the_prior_reaches_the_map_of_a_log_replayed_from_disk(logs, tmp_path, fixed):
     # every path that builds a state starts from logit(prior) (jaxfusion.init_state): a fixed
@@ -165,6 +171,7 @@ def test_the_prior_reaches_the_map_of_a_log_replayed_from_disk(logs, tmp_path, f
     np.testing.assert_allclose(np.asarray(r.merged(p).us_prob)[~seen], 0.3, rtol=1e-5)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_run_chunked_carries_the_state_to_the_result_of_one_scan(logs):
     from jaxfusion.replay import run_chunked
     from jaxfusion.replay.timeline import observations_from_simlog
@@ -187,6 +194,7 @@ def test_run_chunked_carries_the_state_to_the_result_of_one_scan(logs):
             next(run_chunked(p, final, obs, bad))
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("use_camera", [False, True])
 def test_a_log_stamped_in_unix_epoch_maps_as_the_same_log_stamped_from_zero(logs, tmp_path, use_camera):
     # real logs carry stamps near 1.7e9 s, where doubles are 2.4e-7 s apart: `b - 1e-9 == b` there,

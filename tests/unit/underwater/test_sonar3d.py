@@ -53,6 +53,7 @@ def test_update_matches_numpy_reference(sequential):
 CFG_WIDE = S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, clamp_min=-1e4, clamp_max=1e4, chunk=4, group=8)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @settings(max_examples=8, deadline=None)
 @given(st.integers(0, 10_000), st.integers(1, 12))
 def test_batched_equals_sequential_without_clamping(seed, n):
@@ -66,6 +67,7 @@ def test_batched_equals_sequential_without_clamping(seed, n):
     np.testing.assert_allclose(np.asarray(a), np.asarray(s), atol=1e-4)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("batch", [7, 10, 40])
 def test_survey_in_one_call_equals_batched_calls_one_after_another(batch):
     # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch

@@ -8,7 +8,7 @@ Subcommands (``jaxfusion SUBCOMMAND --help`` for each):
 ``calibrate``    fit sensor-model parameters on a seeded simulated run (optimistix)
 ``experiment``   run a named experiment: glass_panes, lake_survey, calibrate_sensors
 ``convert``      convert a ROS 1 / ROS 2 bag to a jaxfusion log
-``terrain``      build a terrain grid from a Humminbird recording or an NMEA depth log
+``terrain``      build a terrain grid from a Humminbird recording, an NMEA-0183 or NMEA-2000 depth log, or a table of soundings
 ``inspect``      list a rerun recording's entities, time range and frames, and check it loads
 ``export``       export a map as costmap, occupancy-grid (PGM + YAML) or geotiff
 

@@ -39,3 +39,19 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if root in pathlib.Path(str(item.fspath)).resolve().parents:
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.fixture
+def column_grid():
+    """A 3D grid of 2 x 2 columns at 0.5 m (z centres -0.75, -0.25, 0.25, 0.75) and its log-odds:
+    two occupied cells in column (0, 0) and one weak one (0.5) in column (1, 1)."""
+    import numpy as np
+
+    import jaxfusion as jf
+
+    g = jf.make_grid((0.0, 0.0, -1.0), 0.5, (4, 2, 2))
+    L = np.full(g.shape, -1.0, np.float32)
+    L[1, 0, 0] = 2.0
+    L[0, 0, 0] = 3.0
+    L[0, 1, 1] = 0.5
+    return g, L

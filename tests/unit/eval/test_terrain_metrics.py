@@ -3,17 +3,12 @@
 import numpy as np
 import pytest
 
-import jaxfusion as jf
 from jaxfusion.eval import terrain as E
 from jaxfusion.underwater.terrain import occupied_points
 
 
-def test_depth_std_and_coverage_of_a_hand_made_grid():
-    g = jf.make_grid((0.0, 0.0, -1.0), 0.5, (4, 2, 2))  # z centres -0.75, -0.25, 0.25, 0.75
-    L = np.full(g.shape, -1.0, np.float32)
-    L[1, 0, 0] = 2.0
-    L[0, 0, 0] = 3.0   # two occupied cells in column (0, 0)
-    L[0, 1, 1] = 0.5   # weak
+def test_depth_std_and_coverage_of_a_hand_made_grid(column_grid):
+    g, L = column_grid
     pts = occupied_points(g, L, threshold=0.5)
     st_ = E.depth_std_and_coverage(pts, column_m=0.5)
     assert st_.n_columns == 2 and st_.n_std_columns == 1

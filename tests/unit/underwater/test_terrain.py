@@ -7,18 +7,8 @@ import jaxfusion as jf
 from jaxfusion.underwater import terrain as T
 
 
-def hand_made_grid():
-    """A 2 x 2 column grid: two occupied cells in column (0, 0), one weak one in column (1, 1)."""
-    g = jf.make_grid((0.0, 0.0, -1.0), 0.5, (4, 2, 2))  # z centres -0.75, -0.25, 0.25, 0.75
-    L = np.full(g.shape, -1.0, np.float32)
-    L[1, 0, 0] = 2.0
-    L[0, 0, 0] = 3.0   # two occupied cells in column (0, 0)
-    L[0, 1, 1] = 0.5   # weak
-    return g, L
-
-
-def test_terrain_and_occupied_points_on_a_hand_made_grid():
-    g, L = hand_made_grid()
+def test_terrain_and_occupied_points_on_a_hand_made_grid(column_grid):
+    g, L = column_grid
     top, obs = T.terrain_from_grid(g, L, threshold=0.5)
     assert top[0, 0] == pytest.approx(-0.25) and top[1, 1] == pytest.approx(-0.75)
     assert np.isnan(top[0, 1]) and obs.sum() == 2

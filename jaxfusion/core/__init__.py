@@ -15,7 +15,7 @@ kernels' internals (``prepare``, ``run_buffer``, ``scatter_runs``, ...), importa
 modules for tests and for new pipelines, and not part of the stable API.
 """
 
-from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds, make_beams
+from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds, make_beams, sanitise_beams
 from jaxfusion.core.grid import Grid, cell_centres, make_grid, world_to_cell
 from jaxfusion.core.models import (
     ForouherGaussian,
@@ -37,7 +37,7 @@ from jaxfusion.core.update import (
     make_config,
 )
 
-__all__ = ["Beams", "ReadingCounts", "classify_readings", "count_kinds", "make_beams", "Grid", "cell_centres",
+__all__ = ["Beams", "ReadingCounts", "classify_readings", "count_kinds", "make_beams", "sanitise_beams", "Grid", "cell_centres",
            "make_grid", "world_to_cell", "ForouherGaussian", "LeeSonarModel", "Nav2RangeModel", "SensorModel",
            "TextbookModel", "check_model", "Raster", "rasterise", "Raster3D", "rasterise_3d", "UpdateConfig",
            "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_config"]

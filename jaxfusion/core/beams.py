@@ -164,10 +164,43 @@ def classify_readings(range_, min_range, max_range) -> tuple[Int[Array, " B"], F
     return kind, eff.astype(jnp.float32)
 
 
+def sanitise_beams(beams: Beams, *, vertical: bool = False) -> tuple[Int[Array, " B"], Float[Array, " B"], Beams]:
+    """Reading kinds and effective ranges (:func:`classify_readings`) of a raw batch, with every
+    beam whose pose, opening, range limits or confidence is not finite turned ``IGNORED``.
+
+    :func:`make_beams` rejects such beams at the boundary; this is the in-kernel guard for a
+    :class:`Beams` built by hand (or by a traced computation), so that NaN or inf never reaches
+    an index or the map.  An ignored beam gets a harmless pose (0, opening 0.1 rad, confidence
+    0); confidence is clipped to [0, 1].
+
+    Args:
+        vertical: also require a positive ``fov_v`` (3D pencil beams); 2D beams carry 0 there.
+
+    Returns:
+        ``(kind, R, clean)``: each beam's kind, its range for the update (0 when ignored) and
+        the batch with ignored beams' fields replaced.
+    """
+    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+    fields = ("x", "y", "z", "yaw", "pitch", "fov", "fov_v", "confidence", "min_range", "max_range")
+    ok = jnp.ones(kind.shape, bool)
+    for f in fields:
+        ok = ok & jnp.isfinite(getattr(beams, f))
+    ok = ok & (beams.fov > 0)
+    if vertical:
+        ok = ok & (beams.fov_v > 0)
+    kind = jnp.where(ok, kind, IGNORED).astype(jnp.int32)
+    R = jnp.where(ok, R, 0.0)
+    harmless = {"fov": 0.1, "fov_v": 0.1 if vertical else 0.0, "max_range": 1.0, "min_range": 0.0}
+    clean = {f: jnp.where(ok, getattr(beams, f), jnp.asarray(harmless.get(f, 0.0), getattr(beams, f).dtype))
+             for f in fields}
+    clean["confidence"] = jnp.clip(clean["confidence"], 0.0, 1.0)
+    return kind, R, Beams(range=beams.range, **clean)
+
+
 def count_kinds(kind: Int[Array, "... B"]) -> ReadingCounts:
     """Count readings per kind over the last axis."""
     c = [jnp.sum(kind == k, axis=-1).astype(jnp.int32) for k in range(4)]
     return ReadingCounts(*c)
 
 
-__all__ = ["Beams", "make_beams", "ReadingCounts", "classify_readings", "count_kinds"]
+__all__ = ["Beams", "make_beams", "ReadingCounts", "classify_readings", "count_kinds", "sanitise_beams"]

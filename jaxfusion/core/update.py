@@ -22,7 +22,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
-from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds
+from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds, sanitise_beams
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import SensorModel, check_model
 from jaxfusion.core.raster2d import (
@@ -131,7 +131,7 @@ class BeamUpdates(eqx.Module):
 
 def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams) -> BeamUpdates:
     """Rasterise ``beams`` and evaluate ``model`` on their cells (pure kernel, not jitted)."""
-    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+    kind, R, beams = sanitise_beams(beams)
     res = grid.resolution
     band = model.band(R, res)
     l_prior = logit(config.prior)
@@ -320,11 +320,14 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     windows = config.windows
     big = windows[-1]
     N, B = beams.range.shape
+    if N * B == 0:  # an empty batch is a no-op (bar the clamp every update applies)
+        empty = jnp.zeros((N, B), jnp.int32)
+        return add_then_clamp(logodds, jnp.zeros_like(logodds), config.clamp_min, config.clamp_max), empty, empty
     H, W = grid_shape = grids.shape
     res = grids.resolution
     flat = jax.tree_util.tree_map(lambda a: a.reshape((N * B,) + a.shape[2:]), beams)
     map_of = jnp.repeat(jnp.arange(N, dtype=jnp.int32), B)
-    kind, R = classify_readings(flat.range, flat.min_range, flat.max_range)
+    kind, R, flat = sanitise_beams(flat)
     band = model.band(R, res)
     origin = grids.origin[map_of]
 

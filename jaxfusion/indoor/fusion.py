@@ -313,8 +313,42 @@ def _see(params: FusionParams, state: FusionState, obs: Observation):
     return vox, ccounts, cam_occ, beams
 
 
+def check_observation(obs: Observation, lead: tuple = ()) -> None:
+    """Check the shapes of an :class:`Observation` built by hand (static, so this also holds under
+    ``jit``); ``lead`` are leading batch axes (``(N,)`` for :func:`step_many`).
+
+    Raises:
+        ValueError: naming the field and its shape.
+    """
+    if not isinstance(obs, Observation):
+        raise ValueError(f"obs must be an Observation (make_observation), got {type(obs).__name__}")
+    n = len(lead)
+
+    def need(name, a, tail):
+        shp = tuple(np.shape(a))
+        if len(shp) != n + len(tail) or shp[:n] != tuple(lead) or any(
+                t is not None and d != t for d, t in zip(shp[n:], tail)):
+            want = ", ".join(str(d) for d in (*lead, *("*" if t is None else t for t in tail)))
+            raise ValueError(f"obs.{name} must have shape ({want}), got {shp}")
+        return shp
+
+    need("robot", obs.robot, (3,))
+    pts = need("cloud", obs.cloud, (None, 3))
+    need("cloud_mask", obs.cloud_mask, (pts[n],))
+    need("camera_pose", obs.camera_pose, (4, 4))
+    need("has_frame", obs.has_frame, ())
+    b = need("beams.range", obs.beams.range, (None,))
+    for f in ("x", "y", "yaw", "min_range", "max_range", "fov", "confidence", "z", "pitch", "fov_v"):
+        need(f"beams.{f}", getattr(obs.beams, f), (b[n],))
+
+
 def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
-    """One pure time step of the fusion pipeline (see the module docs for the stages)."""
+    """One pure time step of the fusion pipeline (see the module docs for the stages).
+
+    Raises:
+        ValueError: for an observation of the wrong shapes (:func:`check_observation`).
+    """
+    check_observation(obs)
     state = _move(params, state, obs.robot)
     vox, ccounts, cam_occ, beams = _see(params, state, obs)
     L = state.us_logodds
@@ -331,6 +365,7 @@ def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tu
     one batch (:func:`jaxfusion.indoor.gate.fused_update_many`).  Each run's result equals
     :func:`step` on it alone (gate cases exactly, log-odds to float rounding); this is what
     :func:`jaxfusion.replay` scans over time."""
+    check_observation(obs, tuple(np.shape(obs.robot))[:1])
     states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
     vox, ccounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
     L = states.us_logodds
@@ -362,6 +397,6 @@ def run(params: FusionParams, state: FusionState, observations: Observation) -> 
 step_jit = eqx.filter_jit(step)
 merged_jit = eqx.filter_jit(merged)
 
-__all__ = ["MergedMap", "merge", "FusionParams", "fusion_params", "FusionState", "init_state", "Observation",
+__all__ = ["MergedMap", "merge", "FusionParams", "fusion_params", "FusionState", "init_state", "Observation", "check_observation",
            "make_observation", "beams_from_mounts", "StepInfo", "step", "step_many", "merged", "run", "step_jit",
            "merged_jit"]

@@ -27,7 +27,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
 from jaxfusion.codes import CLEARING, IGNORED, MARKING
-from jaxfusion.core.beams import Beams, ReadingCounts, classify_readings, count_kinds
+from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds, sanitise_beams
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import LeeSonarModel, SensorModel, check_model
 from jaxfusion.core.raster2d import beam_limits
@@ -124,20 +124,11 @@ class BeamUpdates3D(eqx.Module):
 
 
 def _sanitise(beams: Beams, model: SensorModel, res: float):
-    """Reading kinds and ranges; beams with a non-finite pose or angle become ``IGNORED`` with a
-    harmless pose, so that NaN or inf never reaches an index or the map."""
-    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
-    pose = (beams.x, beams.y, beams.z, beams.yaw, beams.pitch, beams.fov, beams.fov_v, beams.confidence,
-            beams.max_range)
-    ok = jnp.ones(kind.shape, bool)
-    for v in pose:
-        ok = ok & jnp.isfinite(v)
-    ok = ok & (beams.fov > 0) & (beams.fov_v > 0)
-    kind = jnp.where(ok, kind, IGNORED).astype(jnp.int32)
-    R = jnp.where(ok, R, 0.0)
-    clean = [jnp.where(ok, v, d) for v, d in zip(pose, (0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1, 0.0, 1.0))]
+    """Reading kinds, ranges and bands; beams with a non-finite pose or angle become ``IGNORED``
+    with a harmless pose (:func:`jaxfusion.core.beams.sanitise_beams`)."""
+    kind, R, b = sanitise_beams(beams, vertical=True)
     band = model.band(R, res)
-    return kind, R, band, clean
+    return kind, R, band, [b.x, b.y, b.z, b.yaw, b.pitch, b.fov, b.fov_v, b.confidence, b.max_range]
 
 
 def beam_updates_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams) -> BeamUpdates3D:

@@ -175,3 +175,49 @@ def test_integrate_rejects_bad_maps_and_beams_past_the_window():
         jf.integrate_batched(cfg, GRID, m, wide, jf.empty_logodds(GRID))
     with pytest.raises(ValueError, match="differs from the config"):
         jf.integrate_batched(cfg, jf.make_grid((0, 0), 0.1, (48, 60)), m, b, jf.empty_logodds(GRID))
+
+
+def _hand_built(beams, field, values):
+    """A raw Beams with one field replaced, as a caller that skips make_beams would build it."""
+    import equinox as eqx
+
+    return eqx.tree_at(lambda b: getattr(b, field), beams, jnp.asarray(values, jnp.float32))
+
+
+@pytest.mark.parametrize("field", ["confidence", "x", "y", "yaw", "fov", "max_range", "min_range"])
+@pytest.mark.parametrize("sequential", [False, True])
+def test_a_hand_built_beam_with_a_non_finite_field_is_ignored_and_writes_no_nan(field, sequential):
+    m = jf.ForouherGaussian()
+    cfg = jf.make_config(RES, 2.0, FOV, m)
+    good = jf.make_beams([1.0, 1.0], [1.2, 1.2], [0.0, 0.0], [1.0, 1.0], min_range=0.02, max_range=2.0, fov=FOV)
+    vals = np.asarray(getattr(good, field)).copy()
+    vals[0] = np.nan
+    bad = _hand_built(good, field, vals)
+    only = jax.tree_util.tree_map(lambda a: a[1:], good)
+    f = jf.integrate_sequential if sequential else jf.integrate_batched
+    L, c = f(cfg, GRID, m, bad, jf.empty_logodds(GRID))
+    L1, _ = f(cfg, GRID, m, only, jf.empty_logodds(GRID))
+    assert np.all(np.isfinite(np.asarray(L)))
+    assert c.as_dict() == {"hit": 1, "no_echo": 0, "too_close": 0, "ignored": 1}
+    # the ignored beam adds nothing: the map of the other beam alone (to float rounding, since
+    # XLA compiles the two batch sizes differently)
+    np.testing.assert_allclose(np.asarray(L), np.asarray(L1), atol=1e-6)
+
+
+def test_sanitise_beams_clips_a_hand_built_confidence_into_the_unit_interval():
+    good = jf.make_beams([1.0, 1.0], [1.2, 1.2], [0.0, 0.0], [1.0, 1.0], min_range=0.02, max_range=2.0, fov=FOV)
+    kind, R, clean = jf.core.sanitise_beams(_hand_built(good, "confidence", [1.7, -0.2]))
+    np.testing.assert_array_equal(np.asarray(clean.confidence), [1.0, 0.0])
+    np.testing.assert_array_equal(np.asarray(kind), [0, 0])
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_an_empty_batch_is_a_no_op(sequential):
+    m = jf.Nav2RangeModel()
+    cfg = jf.make_config(RES, 2.0, FOV, m)
+    empty = jf.make_beams([], [], [], [], min_range=0.02, max_range=2.0, fov=FOV)
+    L0 = jf.empty_logodds(GRID)
+    f = jf.integrate_sequential if sequential else jf.integrate_batched
+    L, c = f(cfg, GRID, m, empty, L0)
+    np.testing.assert_array_equal(np.asarray(L), np.asarray(L0))
+    assert c.as_dict() == {"hit": 0, "no_echo": 0, "too_close": 0, "ignored": 0}

@@ -279,3 +279,30 @@ def test_step_many_equals_stepping_each_run_alone():
         np.testing.assert_allclose(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds), rtol=0, atol=1e-6)
         np.testing.assert_array_equal(np.asarray(st.voxels[n]), np.asarray(alone[n].voxels))
         np.testing.assert_array_equal(np.asarray(st.grid.origin[n]), np.asarray(alone[n].grid.origin))
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("robot", np.zeros(2, np.float32), r"obs.robot must have shape \(3\), got \(2,\)"),
+    ("robot", np.zeros(4, np.float32), r"obs.robot must have shape \(3\), got \(4,\)"),
+    ("cloud", np.zeros((8, 2), np.float32), r"obs.cloud must have shape \(\*, 3\), got \(8, 2\)"),
+    ("camera_pose", np.eye(3, dtype=np.float32), r"obs.camera_pose must have shape \(4, 4\), got \(3, 3\)"),
+])
+def test_step_rejects_a_hand_built_observation_of_the_wrong_shape(field, value, match):
+    import equinox as eqx
+
+    p = _params(use_camera=False)
+    st = jf.init_state(p, centre=(3.0, 3.0))
+    obs = eqx.tree_at(lambda o: getattr(o, field), _obs(3.0, 3.0, 0.0, 1.0), jnp.asarray(value))
+    with pytest.raises(ValueError, match=match):
+        jf.step(p, st, obs)
+
+
+def test_step_rejects_beams_whose_fields_differ_in_length():
+    import equinox as eqx
+
+    p = _params(use_camera=False)
+    st = jf.init_state(p, centre=(3.0, 3.0))
+    obs = _obs([3.0, 3.0], [3.0, 3.0], [0.0, 1.0], [1.0, 1.0])
+    obs = eqx.tree_at(lambda o: o.beams.yaw, obs, jnp.zeros(3, jnp.float32))
+    with pytest.raises(ValueError, match=r"obs.beams.yaw must have shape \(2\), got \(3,\)"):
+        jf.step(p, st, obs)

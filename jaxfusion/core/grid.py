@@ -13,12 +13,16 @@ Conventions (as ROS costmap_2d / nav_msgs/OccupancyGrid):
 
 from __future__ import annotations
 
+import math
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
+
+MAX_GRID_CELLS = 2**31 - 1  # cells a grid can hold: its flat cell indices are int32
 
 
 class Grid(eqx.Module):
@@ -60,14 +64,20 @@ def make_grid(origin, resolution: float, shape) -> Grid:
         shape: ``(H, W)`` or ``(D, H, W)`` cell counts.
 
     Raises:
-        ValueError: naming the argument, for a non-positive resolution, a bad shape, or an
-            origin whose length does not match the shape.
+        ValueError: naming the argument, for a non-positive resolution, a bad shape, a shape
+            of more than ``MAX_GRID_CELLS`` (2**31 - 1) cells, or an origin whose length does not
+            match the shape.
     """
     res = V.positive("resolution", resolution)
     ndim = len(tuple(shape)) if hasattr(shape, "__len__") else -1
     if ndim not in (2, 3):
         raise ValueError(f"shape must be (H, W) or (D, H, W), got {shape!r}")
     shp = V.shape_tuple("shape", shape, ndim)
+    n = math.prod(shp)
+    if n > MAX_GRID_CELLS:
+        raise ValueError(f"shape {shp} holds {n:.3g} cells, more than the {MAX_GRID_CELLS:.3g} a grid can index "
+                         f"(int32 flat indices); use coarser cells (a larger resolution than {res:g} m) or a "
+                         f"smaller extent")
     o = V.array("origin", origin, shape=(ndim,), finite=True)
     return Grid(origin=jnp.asarray(o, jnp.float32), resolution=res, shape=shp)
 

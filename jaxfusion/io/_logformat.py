@@ -19,6 +19,12 @@ MANIFEST = "manifest.json"
 #: sensor types a ``sensors`` row may declare
 SENSOR_TYPES = ("ultrasound", "sonar", "camera", "infrared")
 
+# Bounds beyond which a value is damage, not data (checked on load)
+MAX_STAMP_S = 1e10      # s: Unix time before the year 2286, or time since a run's start
+MAX_POSITION_M = 2e7    # m: half the Earth's circumference (UTM northings reach 1e7)
+MAX_MOUNT_M = 100.0     # m: a sensor's mounting offset on its robot
+MAX_ANGLE_RAD = 100.0   # rad: angles are not normalised, but never this far wound
+
 #: units of every column, written to the manifest
 UNITS = {
     "t": "s",
@@ -300,6 +306,8 @@ def _check_scalars(table: str, cols: Mapping[str, np.ndarray], *, file, row0: in
     if "t" in cols:
         t = cols["t"]
         bad("t", ~np.isfinite(t), "timestamp must be finite")
+        bad("t", np.abs(t) > MAX_STAMP_S, f"timestamp must lie within +/-{MAX_STAMP_S:.0e} s (Unix time before "
+            f"the year 2286; a larger stamp is damage)")
         if t.size:
             prev = np.concatenate([[last_t], t[:-1]])
             i = _first_bad(t < prev)
@@ -309,9 +317,14 @@ def _check_scalars(table: str, cols: Mapping[str, np.ndarray], *, file, row0: in
             last_t = float(t[-1])
     if table in ("sensors", "poses"):
         names = ("x", "y", "z", "yaw") + (("pitch", "roll") if table == "sensors" else ())
+        kind = "mounting pose" if table == "sensors" else "robot pose"
         for f in names:
-            kind = "mounting pose" if table == "sensors" else "robot pose"
             bad(f, ~np.isfinite(cols[f]), f"{kind} must be finite")
+        limit = MAX_MOUNT_M if table == "sensors" else MAX_POSITION_M
+        for f in ("x", "y", "z"):
+            bad(f, np.abs(cols[f]) > limit, f"{kind} {f} must lie within +/-{limit:g} m")
+        for f in names[3:]:
+            bad(f, np.abs(cols[f]) > MAX_ANGLE_RAD, f"{kind} {f} must lie within +/-{MAX_ANGLE_RAD:g} rad")
     if table == "sensors":
         bad("type", ~np.isin(cols["type"], np.asarray(SENSOR_TYPES, dtype=object)),
             f"sensor type must be one of {SENSOR_TYPES}")

@@ -101,3 +101,14 @@ def test_shift_cells_2d_matches_a_cell_by_cell_reference(shift):
                                                           jnp.uint8(255))
     np.testing.assert_array_equal(np.asarray(both[0]), want)
     np.testing.assert_array_equal(np.asarray(both[1]), data)
+
+
+def test_a_grid_too_large_to_index_is_refused_naming_the_way_out():
+    # found by fuzzing: resolution 1e-9 was accepted and XLA then aborted the process
+    from jaxfusion.core.grid import grid_2d
+
+    with pytest.raises(ValueError, match=r"holds 3\.6e\+19 cells, more than the 2\.15e\+09 a grid can index.*"
+                                         r"use coarser cells \(a larger resolution than 1e-09 m\)"):
+        grid_2d(6.0, 6.0, 1e-9)
+    with pytest.raises(ValueError, match=r"shape \(2000, 2000, 1000\) holds 4e\+09 cells"):
+        jf.make_grid((0.0, 0.0, 0.0), 0.1, (2000, 2000, 1000))

@@ -415,3 +415,31 @@ def test_open_without_validation_uses_parquet_statistics(demo):
     log = L.open_log(demo, validate=False)
     np.testing.assert_array_equal(log.read("ranges", 101.0, 102.0).t, [101.0, 101.5])
     assert log.time_range() == (100.0, 106.0)
+
+
+@pytest.mark.parametrize("table, field, row, value, match", [
+    ("ranges", "t", 12, 1e30, r"ranges-00000\.parquet, field 't', row 12: timestamp must lie within \+/-1e\+10 s"),
+    ("poses", "y", 3, -1e12, r"poses-00000\.parquet, field 'y', row 3: robot pose y must lie within \+/-2e\+07 m"),
+    ("sensors", "yaw", 0, 3.4e38, r"sensors-00000\.parquet, field 'yaw', row 0: mounting pose yaw must lie within "
+                                  r"\+/-100 rad"),
+    ("sensors", "x", 1, 1e5, r"sensors-00000\.parquet, field 'x', row 1: mounting pose x must lie within \+/-100 m"),
+])
+def test_absurd_stamps_poses_and_mounts_are_refused_as_damage(demo, table, field, row, value, match):
+    # found by fuzzing: a stamp at 1e30 s made replay walk empty chunks forever; a pose at
+    # y = -1e12 m asked for 3e16 bytes of map; a mounting yaw of 3.4e38 rad was accepted
+    def edit(t):
+        v = t.column(field).to_numpy().copy()
+        v[row] = value
+        return _set(t, field, v)
+
+    _tamper(demo, table, edit)
+    with pytest.raises(L.LogError, match=match):
+        L.open_log(demo)
+
+
+def test_the_writer_refuses_an_absurd_stamp_before_writing_it(tmp_path):
+    with pytest.raises(L.LogError, match=r"timestamp must lie within"):
+        with L.LogWriter(tmp_path / "run") as w:
+            w.add_sensor("us", "ultrasound", x=0.0, y=0.0, yaw=0.0)
+            w.write_ranges([1e30], "us", [1.0], min_range=0.1, max_range=3.0, fov=0.5)
+    assert not (tmp_path / "run").exists()

@@ -166,9 +166,13 @@ def _read_manifest(root: pathlib.Path) -> dict:
             if pathlib.PurePath(f).name != f:
                 raise LogError(f"part file {f!r} must be a plain file name", file=mpath,
                                field=f"tables.{name}")
-    meta = m.get("metadata", {})
-    if not isinstance(meta, dict):
-        raise LogError("'metadata' must be an object", file=mpath, field="metadata")
+            rows = p.get("rows")
+            if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows < 0):
+                raise LogError(f"part {f!r}: 'rows' must be an int >= 0, got {rows!r}", file=mpath,
+                               field=f"tables.{name}")
+    for key in ("metadata", "units"):
+        if not isinstance(m.get(key, {}), dict):
+            raise LogError(f"{key!r} must be an object, got {m[key]!r}", file=mpath, field=key)
     return m
 
 
@@ -229,6 +233,9 @@ class Log:
                 pf = _open_parquet(fpath)
                 _check_schema(name, pf.schema_arrow, fpath)
                 md = pf.metadata
+                if p.get("rows") is not None and p["rows"] != md.num_rows:
+                    raise LogError(f"the manifest says {p['rows']} rows, the file holds {md.num_rows} (rows "
+                                   f"added or lost after the log was written)", file=fpath)
                 starts = list(np.cumsum([0] + [md.row_group(i).num_rows
                                                for i in range(md.num_row_groups)])[:-1])
                 plist.append(_Part(fpath, pf, [int(s) for s in starts], [], []))

@@ -443,3 +443,31 @@ def test_the_writer_refuses_an_absurd_stamp_before_writing_it(tmp_path):
             w.add_sensor("us", "ultrasound", x=0.0, y=0.0, yaw=0.0)
             w.write_ranges([1e30], "us", [1.0], min_range=0.1, max_range=3.0, fov=0.5)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("units", 5, r"manifest\.json, field 'units': 'units' must be an object, got 5"),
+    ("metadata", [1], r"manifest\.json, field 'metadata': 'metadata' must be an object, got \[1\]"),
+])
+def test_a_manifest_field_of_the_wrong_type_is_a_log_error(demo, key, value, match):
+    m = json.loads((demo / "manifest.json").read_text())
+    m[key] = value
+    (demo / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(L.LogError, match=match):
+        L.open_log(demo)
+
+
+def test_a_part_holding_more_rows_than_the_manifest_says_is_refused(demo):
+    # found by fuzzing: a duplicated Parquet row was read silently (manifest 13 rows, 14 read)
+    tab = pq.read_table(demo / "ranges-00000.parquet")
+    pq.write_table(pa.concat_tables([tab, tab.slice(0, 1)]), demo / "ranges-00000.parquet")
+    with pytest.raises(L.LogError, match=r"ranges-00000\.parquet: the manifest says 13 rows, the file holds 14"):
+        L.open_log(demo)
+
+
+def test_a_manifest_row_count_that_is_not_an_int_is_refused(demo):
+    m = json.loads((demo / "manifest.json").read_text())
+    m["tables"]["ranges"]["parts"][0]["rows"] = "13"
+    (demo / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(L.LogError, match=r"'rows' must be an int >= 0, got '13'"):
+        L.open_log(demo)

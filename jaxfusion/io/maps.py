@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import pathlib
+import zipfile
 
 import numpy as np
 
@@ -54,17 +55,27 @@ def load_map(path) -> dict:
     """
     path = pathlib.Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
+        # open the file here: np.load leaks its handle when the zip is damaged
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
     except FileNotFoundError:
         raise ValueError(f"{path}: no such map file") from None
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: not a readable map .npz ({e})") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, not a map .npz") from None
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as e:
+        why = "empty file" if isinstance(e, EOFError) else str(e)
+        raise ValueError(f"{path}: not a readable map .npz ({why})") from None
     for k in ("costmap", "origin", "resolution"):
         if k not in d:
             raise ValueError(f"{path}: map file has no '{k}' array")
     if d["costmap"].ndim != 2:
         raise ValueError(f"{path}: costmap must be 2D, got shape {d['costmap'].shape}")
+    res = np.asarray(d["resolution"], np.float64)
+    if res.size != 1 or not (np.isfinite(res).all() and float(res.reshape(-1)[0]) > 0):
+        raise ValueError(f"{path}: resolution must be one finite number > 0, got {res.tolist()}")
+    o = np.asarray(d["origin"], np.float64).reshape(-1)
+    if o.size < 2 or not np.isfinite(o).all():
+        raise ValueError(f"{path}: origin must hold a finite (x, y), got {o.tolist()}")
     return d
 
 

@@ -113,8 +113,39 @@ def test_load_map_rejects_a_file_that_is_not_an_npz(tmp_path):
 
 def test_load_map_rejects_a_folder(tmp_path):
     (tmp_path / "d.npz").mkdir()
-    with pytest.raises(ValueError, match=r"d\.npz: not a readable map \.npz"):
+    with pytest.raises(ValueError, match=r"d\.npz: is a directory, not a map \.npz"):
         jf.load_map(tmp_path / "d.npz")
+
+
+def test_load_map_rejects_an_empty_file(tmp_path):
+    # found by fuzzing: numpy's EOFError reached the user as a traceback
+    (tmp_path / "m.npz").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"m\.npz: not a readable map \.npz \(empty file\)"):
+        jf.load_map(tmp_path / "m.npz")
+
+
+def test_load_map_rejects_a_truncated_npz(tmp_path):
+    np.savez_compressed(tmp_path / "m.npz", costmap=np.zeros((20, 20), np.uint8), origin=np.zeros(2),
+                        resolution=np.asarray(0.1))
+    data = (tmp_path / "m.npz").read_bytes()
+    (tmp_path / "m.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match=r"m\.npz: not a readable map \.npz"):
+        jf.load_map(tmp_path / "m.npz")
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("resolution", np.asarray(np.nan), r"resolution must be one finite number > 0, got nan"),
+    ("resolution", np.asarray([0.1, 0.2]), r"resolution must be one finite number > 0"),
+    ("resolution", np.asarray(-1.0), r"resolution must be one finite number > 0, got -1.0"),
+    ("origin", np.asarray([np.inf, 0.0]), r"origin must hold a finite \(x, y\)"),
+    ("origin", np.asarray([1.0]), r"origin must hold a finite \(x, y\), got \[1.0\]"),
+])
+def test_load_map_rejects_a_bad_resolution_or_origin(tmp_path, key, value, match):
+    arrays = dict(costmap=np.zeros((2, 2), np.uint8), origin=np.zeros(2), resolution=np.asarray(0.1))
+    arrays[key] = value
+    np.savez(tmp_path / "m.npz", **arrays)
+    with pytest.raises(ValueError, match=match):
+        jf.load_map(tmp_path / "m.npz")
 
 
 def test_load_map_refuses_pickled_arrays(tmp_path):

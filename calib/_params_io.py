@@ -86,10 +86,16 @@ def load_params(path) -> dict:
     Raises:
         ValueError: naming the file and the place: ``"<file>: line 3 column 5: ..."`` for
             malformed JSON, ``"<file>: at inverse_model.params.sigma_r: ..."`` for a bad value.
+            A file that is not UTF-8 names the line and the byte.
         FileNotFoundError: when the file does not exist.
     """
     p = pathlib.Path(path)
-    text = p.read_text()
+    raw = p.read_bytes()
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ValueError(f"{p}: line {line}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:
@@ -159,8 +165,16 @@ def validate_params(doc, name: str = "<params>") -> dict:
             a = _num(name, "underwater.absorption_db_per_m", uw["absorption_db_per_m"])
             if a < 0:
                 raise ValueError(f"{name}: at underwater.absorption_db_per_m: must be >= 0, got {a!r}")
-        for k, v in (uw.get("reflection") or {}).items():
-            _num(name, f"underwater.reflection.{k}", v)
+        refl = uw.get("reflection")
+        if refl is not None:
+            if not isinstance(refl, dict):
+                raise ValueError(f"{name}: at underwater.reflection: must be an object of bottom material -> "
+                                 f"reflection coefficient, got {refl!r}")
+            for k, v in refl.items():
+                c = _num(name, f"underwater.reflection.{k}", v)
+                if not -1.0 <= c <= 1.0:
+                    raise ValueError(f"{name}: at underwater.reflection.{k}: a reflection coefficient lies in "
+                                     f"[-1, 1], got {v!r}")
     return doc
 
 

@@ -298,6 +298,26 @@ def test_bad_value_names_the_file_and_the_key(tmp_path):
         calib.load_params(p)
 
 
+@pytest.mark.parametrize("underwater, match", [
+    ({"reflection": 1.5}, r"at underwater\.reflection: must be an object of bottom material"),
+    ({"reflection": {"Clay": 1.5}}, r"at underwater\.reflection\.Clay: a reflection coefficient lies in \[-1, 1\]"),
+    ({"reflection": {"Clay": "hard"}}, r"at underwater\.reflection\.Clay: must be a finite number"),
+])
+def test_a_bad_underwater_reflection_names_the_file_and_the_key(tmp_path, underwater, match):
+    # found by fuzzing: "reflection": 1.5 raised AttributeError
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"format": "jaxfusion.calibration", "version": 1, "underwater": underwater}))
+    with pytest.raises(ValueError, match=r"bad\.json: " + match):
+        calib.load_params(p)
+
+
+def test_a_params_file_that_is_not_utf8_names_the_file_line_and_byte(tmp_path):
+    p = tmp_path / "latin.json"
+    p.write_bytes(b'{"format": "jaxfusion.calibration",\n "version": 1, "note": "20\xb0C"}\n')
+    with pytest.raises(ValueError, match=r"latin\.json: line 2: not UTF-8 text \(byte 0xb0 at offset 62\)"):
+        calib.load_params(p)
+
+
 def test_save_refuses_invalid_params_and_keeps_the_old_file(tmp_path):
     p = tmp_path / "cal.json"
     calib.save_params(p, {"fov": 0.5})

@@ -29,7 +29,9 @@ of the bottom echo with the depth the unit reports, over all pings); pass ``samp
 to override.  For the Lake Powell recording the estimate is 0.0178 m per sample on both beams
 (about 27 m over 1,495 samples).
 
-Robustness: records are walked in order using their own lengths.  A record whose header cannot
+Robustness: records are walked in order using their own lengths.  Records whose number or time
+does not advance are dropped and listed in ``skipped``; holes in the record numbers are counted
+in ``gaps``; an ``.IDX`` beside a ``.SON`` is checked against it (``index_problems``).  A record whose header cannot
 be decoded, whose length runs past the end of the file, or whose end does not land on the next
 record's magic is skipped and listed in ``skipped`` as ``(byte_offset, reason)``; the walk then
 resumes at the next magic.  Bytes between records are reported the same way.  A file with no
@@ -90,7 +92,16 @@ class HumminbirdBeam:
         n_samples: ``(P,)`` int, samples in each ping.
         sample_spacing_m: range between consecutive samples (m); sample ``i`` is at ``i * spacing``.
         spacing_estimated: True when ``sample_spacing_m`` was estimated from the data.
-        skipped: ``[(byte_offset, reason), ...]`` for records or bytes that were not decoded.
+        skipped: ``[(byte_offset, reason), ...]`` for records or bytes that were not decoded,
+            and for records out of order (a record number or a time not after the previous
+            record's), which are dropped.
+        gaps: ``[(byte_offset, reason), ...]``, one per hole in the record numbers (more than
+            the file's usual step between two records kept: records lost in recording or cut
+            out of the file), with how many records are missing.
+        n_missing_records: the records those gaps miss, summed.
+        index_problems: ``[(byte_offset, reason), ...]`` where the ``.IDX`` beside the file
+            disagrees with the records read (set by :func:`read_recording`; empty without an
+            ``.IDX``).
     """
 
     path: pathlib.Path
@@ -113,6 +124,9 @@ class HumminbirdBeam:
     sample_spacing_m: float
     spacing_estimated: bool
     skipped: list
+    gaps: list = dataclasses.field(default_factory=list)
+    n_missing_records: int = 0
+    index_problems: list = dataclasses.field(default_factory=list)
 
     @property
     def n_pings(self) -> int:
@@ -292,6 +306,9 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
         off, why = first_error if first_error else (0, "no record")
         raise ValueError(f"{p}: no decodable Humminbird record; first failure at offset {off}: {why}")
     a = np.asarray(rows, dtype=np.int64)
+    keep, gaps, n_missing = _check_order(a, skipped)
+    a = a[keep]
+    profiles = [pr for pr, k in zip(profiles, keep) if k]
     width = int(a[:, 10].max())
     amp = np.zeros((len(rows), width), np.uint8)
     mask = np.zeros((len(rows), width), bool)
@@ -314,7 +331,48 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
         northing_m=north, latitude_deg=lat, longitude_deg=lon,
         heading_rad=np.radians(a[:, 5] / 10.0), speed_m_s=a[:, 6] / 10.0, depth_m=depth,
         amplitude=amp, mask=mask, n_samples=a[:, 10], sample_spacing_m=spacing,
-        spacing_estimated=estimated, skipped=skipped)
+        spacing_estimated=estimated, skipped=sorted(skipped), gaps=gaps, n_missing_records=n_missing)
+
+
+def _check_order(a: np.ndarray, skipped: list) -> tuple[np.ndarray, list, int]:
+    """Records (rows of ``a``: record number, offset, time ms, ...) in file order: drop those
+    whose record number or time is not after the last record kept (listed in ``skipped``) and
+    find the holes in the record numbers.  Returns ``(keep, gaps, n_missing)``."""
+    keep = np.ones(len(a), bool)
+    last_n, last_t = None, None
+    for k, (num, off, t) in enumerate(a[:, :3]):
+        if last_n is not None and (num <= last_n or t < last_t):
+            keep[k] = False
+            skipped.append((int(off), f"out of order: record {int(num)} at {int(t)} ms after record {last_n} at "
+                                      f"{last_t} ms (dropped)"))
+            continue
+        last_n, last_t = int(num), int(t)
+    num = a[keep, 0]
+    if len(num) < 3:
+        return keep, [], 0
+    step = np.diff(num)
+    usual = int(np.median(step))
+    gaps, missing = [], 0
+    for i in np.nonzero(step > usual)[0]:
+        m = int(round(step[i] / usual)) - 1 if usual > 0 else int(step[i]) - 1
+        if m <= 0:
+            continue
+        missing += m
+        gaps.append((int(a[keep, 1][i + 1]), f"{m} record(s) missing between record {int(num[i])} and "
+                                             f"{int(num[i + 1])} (usual step {usual})"))
+    return keep, gaps, missing
+
+
+def check_index(beam: HumminbirdBeam, time_ms, offset) -> list:
+    """Where a ``.IDX`` index (:func:`read_idx`) disagrees with the records of ``beam``:
+    ``[(byte_offset, reason), ...]`` for index entries that point at no record read, records
+    the index does not list, and entries whose time differs from the record's."""
+    rec = dict(zip(beam.offset.tolist(), np.round(beam.time_s * 1000).astype(np.int64).tolist()))
+    idx = dict(zip(np.asarray(offset).tolist(), np.asarray(time_ms).tolist()))
+    out = [(o, f"the .IDX lists a record here ({idx[o]} ms) that was not read") for o in idx if o not in rec]
+    out += [(o, "a record the .IDX does not list") for o in rec if o not in idx]
+    out += [(o, f"the .IDX gives {idx[o]} ms, the record {rec[o]} ms") for o in idx if o in rec and idx[o] != rec[o]]
+    return sorted(out)
 
 
 def estimate_sample_spacing(depth_m, amplitude, mask, *, min_m: float = 0.002,
@@ -390,11 +448,25 @@ def read_recording(path, *, sample_spacing_m: float | None = None) -> Humminbird
     sons = sorted(set(folder.glob("*.SON")) | set(folder.glob("*.son")))
     if not sons:
         raise ValueError(f"path {p} has no .SON files (looked in {folder})")
-    header = read_dat(dat) if dat is not None and dat.exists() else None
-    beams = {s.stem: read_son(s, sample_spacing_m=sample_spacing_m) for s in sons}
+    for s in sons:
+        if not s.is_file():
+            raise ValueError(f"{s}: not a file (a .SON beam file must be a file)")
+    header = read_dat(dat) if dat is not None and dat.is_file() else None
+    beams = {}
+    for s in sons:
+        b = read_son(s, sample_spacing_m=sample_spacing_m)
+        idx = next((i for i in (s.with_suffix(".IDX"), s.with_suffix(".idx")) if i.is_file()), None)
+        if idx is not None:
+            try:
+                t, off = read_idx(idx)
+                problems = check_index(b, t, off)
+            except ValueError as e:
+                problems = [(0, str(e))]
+            b = dataclasses.replace(b, index_problems=problems)
+        beams[s.stem] = b
     return HumminbirdRecording(header=header, beams=beams)
 
 
 __all__ = ["HumminbirdBeam", "HumminbirdRecording", "read_recording", "read_son", "read_dat",
-           "read_idx", "humminbird_to_latlon", "estimate_sample_spacing", "HUMMINBIRD_RADIUS_M",
+           "read_idx", "check_index", "humminbird_to_latlon", "estimate_sample_spacing", "HUMMINBIRD_RADIUS_M",
            "BEAM_NAMES", "MAGIC"]

@@ -179,3 +179,78 @@ def test_bad_arguments_raise_naming_the_argument(son_copy):
         H.estimate_sample_spacing(np.array([0.0, np.nan]), np.zeros((2, 10)), np.ones((2, 10), bool))
     with pytest.raises(ValueError, match="depth_m does not fit inside the profiles"):
         H.estimate_sample_spacing(np.array([100.0, 200.0]), np.zeros((2, 10)), np.ones((2, 10), bool))
+
+
+# ---- synthetic recordings with the damage real ones carry (no shared data needed) -------------
+
+def _record(num, t_ms, depth_dm=50, n=64):
+    """One .SON ping record in the 900-series layout (see the reader's module docs)."""
+    tags = [(0x80, struct.pack(">i", num)), (0x81, struct.pack(">i", t_ms)),
+            (0x82, struct.pack(">i", -12_380_000)), (0x83, struct.pack(">i", 4_430_000 + num)),
+            (0x84, struct.pack(">hh", 1, 900)), (0x87, struct.pack(">i", depth_dm)),
+            (0x50, bytes([1])), (0x92, struct.pack(">i", 200_000)), (0xA0, struct.pack(">I", n))]
+    head = H.MAGIC + b"".join(bytes([t]) + v for t, v in tags) + b"\x21"
+    prof = np.zeros(n, np.uint8)
+    prof[40:44] = 200
+    return head + prof.tobytes()
+
+
+def _son(tmp_path, records, name="B001.SON"):
+    data = b"".join(_record(*r) for r in records)
+    p = tmp_path / name
+    p.write_bytes(data)
+    offs, pos = [], 0
+    for r in records:
+        offs.append(pos)
+        pos += len(_record(*r))
+    return p, offs
+
+
+def test_records_out_of_order_are_dropped_and_listed_with_their_offset(tmp_path):
+    # found by fuzzing: record numbers 3666 then 3660 (time going back) were read silently
+    recs = [(3648 + 6 * k, 100 * k) for k in range(6)]
+    recs.insert(4, (3660, 250))  # a copy of an earlier record, out of place
+    p, offs = _son(tmp_path, recs)
+    beam = H.read_son(p, sample_spacing_m=0.02)
+    assert beam.n_pings == 6
+    assert beam.record_number.tolist() == [3648, 3654, 3660, 3666, 3672, 3678]
+    assert beam.skipped == [(offs[4], "out of order: record 3660 at 250 ms after record 3666 at 300 ms (dropped)")]
+    assert beam.gaps == [] and beam.n_missing_records == 0
+
+
+def test_a_hole_in_the_record_numbers_is_counted_as_missing_records(tmp_path):
+    # found by fuzzing: a gap 3654 -> 3666 (one record cut out) gave skipped=[]
+    recs = [(3642, 0), (3648, 100), (3654, 200), (3666, 400), (3672, 500), (3690, 800)]
+    p, offs = _son(tmp_path, recs)
+    beam = H.read_son(p, sample_spacing_m=0.02)
+    assert beam.n_pings == 6 and beam.skipped == []
+    assert beam.gaps == [(offs[3], "1 record(s) missing between record 3654 and 3666 (usual step 6)"),
+                         (offs[5], "2 record(s) missing between record 3672 and 3690 (usual step 6)")]
+    assert beam.n_missing_records == 3
+
+
+def test_the_idx_beside_a_son_is_checked_against_its_records(tmp_path):
+    recs = [(6 * k, 100 * k) for k in range(5)]
+    p, offs = _son(tmp_path, recs)
+    # an index with one time wrong, one entry pointing at no record, one record missing
+    idx = [(0, offs[0]), (100, offs[1]), (999, offs[2]), (300, offs[3]), (400, offs[3] + 7)]
+    (tmp_path / "B001.IDX").write_bytes(b"".join(struct.pack(">II", t, o) for t, o in idx))
+    rec = H.read_recording(tmp_path, sample_spacing_m=0.02)
+    assert rec.beams["B001"].index_problems == sorted([
+        (offs[2], "the .IDX gives 999 ms, the record 200 ms"),
+        (offs[3] + 7, "the .IDX lists a record here (400 ms) that was not read"),
+        (offs[4], "a record the .IDX does not list")])
+
+
+def test_a_matching_idx_gives_no_index_problems(tmp_path):
+    recs = [(6 * k, 100 * k) for k in range(5)]
+    p, offs = _son(tmp_path, recs)
+    (tmp_path / "B001.IDX").write_bytes(b"".join(struct.pack(">II", 100 * k, o) for k, o in enumerate(offs)))
+    assert H.read_recording(tmp_path, sample_spacing_m=0.02).beams["B001"].index_problems == []
+
+
+def test_a_son_that_is_a_directory_is_a_value_error_naming_it(tmp_path):
+    # found by fuzzing: IsADirectoryError reached the user as a traceback
+    (tmp_path / "B001.SON").mkdir()
+    with pytest.raises(ValueError, match=r"B001\.SON: not a file"):
+        H.read_recording(tmp_path)

@@ -32,6 +32,20 @@ class InputError(Exception):
     """A file that is missing or cannot be parsed (exit code 3)."""
 
 
+def _output_file(path, flag: str) -> pathlib.Path:
+    """Check, before any work, that ``path`` can be written as a file (``flag`` names the option
+    in the message): not a directory, and no plain file where its folder should be."""
+    p = pathlib.Path(path)
+    if p.is_dir():
+        raise InputError(f"{p}: is a directory; {flag} takes a file path (for example {p / 'params.json'})")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"{p}: cannot be written, {parent} is a file, not a folder")
+            break
+    return p
+
+
 def _progress(label: str):
     """A small progress bar on stderr (no dependency): ``callback(done, total)``."""
     start = time.perf_counter()
@@ -163,6 +177,7 @@ def cmd_calibrate(args) -> int:
 
     import calib
 
+    _output_file(args.out, "--out")
     if args.what == "ultrasound":
         _, rfit, _ = calib.calibrate_srf08(args.quick, seed=args.seed)
         inv, fov = calib.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
@@ -225,6 +240,11 @@ def cmd_convert(args) -> int:
     sensor reading converted, with one line per cause and the flag that fixes it."""
     from jaxfusion.io.rosbag import SUPPORTED_TYPES, BagError, convert
 
+    out = pathlib.Path(args.output)
+    if out.exists():
+        what = "a log" if (out / "manifest.json").exists() else ("a file" if not out.is_dir() else "a folder")
+        if what != "a folder" or any(out.iterdir()):
+            raise InputError(f"{out}: {what} exists here already; choose another -o or remove it first")
     try:
         rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame,
                       mounts=args.mounts, static_pose=args.static_pose, keep_empty=False)

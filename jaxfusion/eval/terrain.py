@@ -1,8 +1,16 @@
-"""Terrain judged as Lee et al. judge it ("Development of Advanced Sonar Sensor Model for
-Underwater Terrain Mapping based on Occupancy Grids", Table 4): a point set (raw sonar points,
-or a grid map's occupied cells) binned in square ``(x, y)`` columns, the average over columns of
-its depth standard deviation (how thick, how noisy the surface is) and the area of the columns it
-covers (:func:`depth_std_and_coverage`).  NumPy on the host.
+"""Terrain judged two ways, NumPy on the host.
+
+* As Lee et al. judge it ("Development of Advanced Sonar Sensor Model for Underwater Terrain
+  Mapping based on Occupancy Grids", Table 4): a point set (raw sonar points, or a grid map's
+  occupied cells) binned in square ``(x, y)`` columns, the average over columns of its depth
+  standard deviation (how thick, how noisy the surface is) and the area of the columns it
+  covers (:func:`depth_std_and_coverage`).
+* As a hydrographer judges a depth grid against the truth: each column's depth error against the
+  true bed at the column's centre, measured against the total vertical uncertainty that IHO
+  S-44 (6th edition, 2020) allows at that depth, ``TVU(d) = sqrt(a^2 + (b d)^2)`` at 95 %
+  confidence (:data:`IHO_ORDERS`, :func:`tvu`, :func:`judge_depth_grid`).  A column complies
+  with an order when its error is within that order's TVU; the standard asks that 95 % of the
+  depths comply.
 """
 
 from __future__ import annotations
@@ -72,4 +80,86 @@ def depth_std_and_coverage(points, *, column_m: float, origin_xy=(0.0, 0.0), ext
                       n_std_columns=int(many.sum()), n_points=int(len(p)))
 
 
-__all__ = ["DepthStats", "depth_std_and_coverage"]
+#: IHO S-44 (6th edition) total vertical uncertainty at 95 % confidence, ``(a, b)`` of
+#: ``TVU(d) = sqrt(a^2 + (b d)^2)`` (m, and a fraction of the depth), per order of survey.
+IHO_ORDERS = {"exclusive": (0.15, 0.0075), "special": (0.25, 0.0075), "1a": (0.5, 0.013), "1b": (0.5, 0.013),
+              "2": (1.0, 0.023)}
+
+
+def tvu(depth_m, order: str = "1a") -> np.ndarray:
+    """IHO S-44 total vertical uncertainty (m, 95 %) allowed at ``depth_m`` for ``order``.
+
+    Raises:
+        ValueError: for an order not in :data:`IHO_ORDERS`.
+    """
+    if order not in IHO_ORDERS:
+        raise ValueError(f"order must be one of {sorted(IHO_ORDERS)}, got {order!r}")
+    a, b = IHO_ORDERS[order]
+    d = np.asarray(depth_m, np.float64)
+    return np.sqrt(a * a + (b * d) ** 2)
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthGridJudgement:
+    """A depth grid against the true bed (:func:`judge_depth_grid`).  Areas in m^2, errors in m
+    (grid depth minus true depth: positive is too deep).
+
+    Attributes:
+        n_columns: columns the grid holds a depth for (inside the judged area); mapped_m2 their area.
+        bias_m, rms_m, p95_abs_m, max_abs_m: of the errors over those columns.
+        orders: per IHO order: ``compliant_m2`` (columns within the order's TVU), ``fraction``
+            (of the mapped columns), ``non_compliant_m2`` (mapped, outside TVU: the cost of
+            a wide beam or a bad surface) and ``meets_order`` (fraction >= 0.95).
+    """
+
+    n_columns: int
+    mapped_m2: float
+    bias_m: float
+    rms_m: float
+    p95_abs_m: float
+    max_abs_m: float
+    orders: dict
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def judge_depth_grid(depth, true_depth, *, cell_m: float, mask=None,
+                     orders=("special", "1a", "2")) -> DepthGridJudgement:
+    """Judge a depth grid against the true depths at its column centres.
+
+    Args:
+        depth: ``(H, W)`` grid depth (m, positive down), NaN where the grid holds none.
+        true_depth: ``(H, W)`` true depth at each column's centre (m), NaN outside the judged area.
+        cell_m: column edge (m).
+        mask: optional ``(H, W)`` bool, the columns to judge (default all).
+        orders: IHO orders to report (:data:`IHO_ORDERS`).
+
+    Raises:
+        ValueError: for shapes that differ, a non-positive ``cell_m`` or an unknown order.
+    """
+    d = np.asarray(V.array("depth", depth, ndim=2), np.float64)
+    t = np.asarray(V.array("true_depth", true_depth, shape=d.shape), np.float64)
+    area = V.positive("cell_m", cell_m) ** 2
+    m = np.ones(d.shape, bool) if mask is None else np.asarray(V.array("mask", mask, shape=d.shape), bool)
+    for o in orders:
+        tvu(0.0, o)
+    ok = m & np.isfinite(d) & np.isfinite(t)
+    err = d[ok] - t[ok]
+    n = int(ok.sum())
+    nan = float("nan")
+    out = {}
+    for o in orders:
+        within = np.abs(err) <= tvu(t[ok], o)
+        k = int(within.sum())
+        frac = k / n if n else nan
+        out[o] = {"compliant_m2": k * area, "fraction": frac, "non_compliant_m2": (n - k) * area,
+                  "meets_order": bool(n and frac >= 0.95)}
+    a = np.abs(err)
+    return DepthGridJudgement(n_columns=n, mapped_m2=n * area, bias_m=float(err.mean()) if n else nan,
+                              rms_m=float(np.sqrt(np.mean(err * err))) if n else nan,
+                              p95_abs_m=float(np.percentile(a, 95)) if n else nan,
+                              max_abs_m=float(a.max()) if n else nan, orders=out)
+
+
+__all__ = ["DepthStats", "depth_std_and_coverage", "IHO_ORDERS", "tvu", "DepthGridJudgement", "judge_depth_grid"]

@@ -117,6 +117,8 @@ class Route:
         x, y, heading: ``(P,)`` true pose (m, m, rad counter-clockwise from +x).
         x_gps, y_gps, heading_meas: ``(P,)`` measured pose (GPS noise, compass noise).
         straight: ``(P,)`` bool, True on the straight lines (ground truth for the filter).
+        line: ``(P,)`` int, the straight line each sample is on (-1 in turns and transits).
+        heave_m, roll_rad: ``(P,)`` the boat's true heave (m, up) and roll (rad), or None.
     """
 
     t: np.ndarray
@@ -127,24 +129,61 @@ class Route:
     y_gps: np.ndarray
     heading_meas: np.ndarray
     straight: np.ndarray
+    line: np.ndarray | None = None
+    heave_m: np.ndarray | None = None
+    roll_rad: np.ndarray | None = None
 
 
-def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, speed_m_s: float = 1.0,
-              dt_s: float = 0.0312, gps_sigma_m: float = 0.05, gps_walk_m: float = 0.02,
-              heading_sigma_rad: float = 0.01, seed: int = 0) -> Route:
-    """Lines along x, ``spacing_m`` apart, joined by half-turns of diameter ``spacing_m``.
+@dataclasses.dataclass(frozen=True)
+class SurveyErrors:
+    """Error sources of a real small-boat survey, each off (0) by default; none is compensated
+    for by the mapper (it sees the measured pose and the nominal sound speed).
 
-    Raises:
-        ValueError: for non-positive spacing, speed or time step, or a margin that leaves no
-            room for a line.
+    Attributes:
+        heave_m: amplitude (m) of the boat's heave, the transducer moving up and down on the
+            waves; 0.05-0.2 m for a small boat in a lake's chop.
+        roll_deg: amplitude (deg) of roll, which turns the across-track scan; 2-5 deg.
+        wave_period_s: period (s) of heave and roll (each the sum of two waves near it).
+        gnss_m: standard deviation (m) of a slowly wandering horizontal GNSS error (first-order
+            Gauss-Markov, time constant ``gnss_tau_s``), on top of the route's small noise;
+            0.5-2 m for code-phase GNSS without corrections.
+        gnss_tau_s: its correlation time (s).
+        sound_speed: relative error of the sound speed the sounder assumes (every range is
+            scaled by ``1 + sound_speed``); 0.01-0.02 for a profile that was not measured.
     """
-    for n, v in (("spacing_m", spacing_m), ("speed_m_s", speed_m_s), ("dt_s", dt_s)):
-        if not v > 0:
-            raise ValueError(f"{n} must be > 0, got {v!r}")
-    x0, x1 = margin_m, lake.width - margin_m - spacing_m / 2
+
+    heave_m: float = 0.0
+    roll_deg: float = 0.0
+    wave_period_s: float = 4.0
+    gnss_m: float = 0.0
+    gnss_tau_s: float = 60.0
+    sound_speed: float = 0.0
+
+    def __post_init__(self):
+        for f in ("heave_m", "roll_deg", "gnss_m"):
+            v = getattr(self, f)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{f} must be finite and >= 0, got {v!r}")
+        for f in ("wave_period_s", "gnss_tau_s"):
+            if not (math.isfinite(getattr(self, f)) and getattr(self, f) > 0):
+                raise ValueError(f"{f} must be finite and > 0, got {getattr(self, f)!r}")
+        if not (math.isfinite(self.sound_speed) and abs(self.sound_speed) < 0.2):
+            raise ValueError(f"sound_speed must be a fraction within (-0.2, 0.2), got {self.sound_speed!r}")
+
+    @classmethod
+    def realistic(cls) -> SurveyErrors:
+        """The middle of each range above: heave 0.1 m, roll 3 deg, GNSS 1 m, sound speed 1.5 %."""
+        return cls(heave_m=0.1, roll_deg=3.0, gnss_m=1.0, sound_speed=0.015)
+
+
+def _lines(width, height, spacing_m, margin_m, step_m):
+    """Lines along x over ``[0, width] x [0, height]`` joined by half-turns, sampled every
+    ``step_m`` of path: ``(x, y, heading, straight, line)``; ``line`` numbers the straight
+    lines from 0 (-1 in the turns)."""
+    x0, x1 = margin_m, width - margin_m - spacing_m / 2
     if x1 <= x0:
-        raise ValueError(f"margin_m {margin_m!r} leaves no room for a line in a lake {lake.width} m wide")
-    ys = np.arange(margin_m, lake.height - margin_m + 1e-9, spacing_m)
+        raise ValueError(f"margin_m {margin_m!r} leaves no room for a line in a lake {width} m wide")
+    ys = np.arange(margin_m, height - margin_m + 1e-9, spacing_m)
     seg = []  # (kind, params) pieces: ("line", xa, xb, y) or ("turn", cx, cy, direction)
     for i, y in enumerate(ys):
         xa, xb = (x0, x1) if i % 2 == 0 else (x1, x0)
@@ -154,13 +193,14 @@ def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, spee
     r_turn = spacing_m / 2
     lengths = np.array([abs(s[2] - s[1]) if s[0] == "line" else math.pi * r_turn for s in seg])
     total = lengths.sum()
-    s_all = np.arange(0.0, total, speed_m_s * dt_s)
+    s_all = np.arange(0.0, total, step_m)
     which = np.minimum(np.searchsorted(np.cumsum(lengths), s_all, side="right"), len(seg) - 1)
     local = s_all - np.concatenate([[0.0], np.cumsum(lengths)])[which]
     x = np.empty_like(s_all)
     y = np.empty_like(s_all)
     hd = np.empty_like(s_all)
     straight = np.zeros(s_all.shape, bool)
+    line = np.full(s_all.shape, -1, np.int64)
     for k, sg in enumerate(seg):
         m = which == k
         if not m.any():
@@ -170,6 +210,7 @@ def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, spee
             d = 1.0 if xb > xa else -1.0
             x[m], y[m], hd[m] = xa + d * local[m], yy, 0.0 if d > 0 else math.pi
             straight[m] = True
+            line[m] = k // 2
         else:
             _, cx, cy, d = sg
             ang = local[m] / r_turn  # 0..pi
@@ -178,14 +219,76 @@ def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, spee
             phi = -math.pi / 2 + d * ang
             x[m], y[m] = cx + r_turn * np.cos(phi), cy + r_turn * np.sin(phi)
             hd[m] = phi + d * math.pi / 2
+    return x, y, hd, straight, line
+
+
+def _waves(rng, t, amplitude, period):
+    """Two waves near ``period`` with random phases, scaled so the peak is about ``amplitude``."""
+    if amplitude == 0:
+        return np.zeros_like(t)
+    w1, w2 = 2 * math.pi / period, 2 * math.pi / (period * 1.37)
+    p1, p2 = rng.uniform(0, 2 * math.pi, 2)
+    return amplitude * (0.7 * np.sin(w1 * t + p1) + 0.3 * np.sin(w2 * t + p2))
+
+
+def lawnmower(lake: Lake, *, spacing_m: float = 3.0, margin_m: float = 2.0, speed_m_s: float = 1.0,
+              dt_s: float = 0.0312, gps_sigma_m: float = 0.05, gps_walk_m: float = 0.02,
+              heading_sigma_rad: float = 0.01, seed: int = 0, crossing: bool = False,
+              errors: SurveyErrors | None = None) -> Route:
+    """Lines along x, ``spacing_m`` apart, joined by half-turns of diameter ``spacing_m``; with
+    ``crossing``, then a second set of lines along y over the same lake (the crossing lines a
+    surveyor runs to check a survey), reached by a straight transit.  ``errors`` adds a
+    wandering GNSS error to the measured positions and the boat's heave and roll to the route
+    (:class:`SurveyErrors`); ``Route.line`` numbers the straight lines (x lines first).
+
+    Raises:
+        ValueError: for non-positive spacing, speed or time step, or a margin that leaves no
+            room for a line.
+    """
+    for n, v in (("spacing_m", spacing_m), ("speed_m_s", speed_m_s), ("dt_s", dt_s)):
+        if not v > 0:
+            raise ValueError(f"{n} must be > 0, got {v!r}")
+    step = speed_m_s * dt_s
+    x, y, hd, straight, line = _lines(lake.width, lake.height, spacing_m, margin_m, step)
+    if crossing:
+        # the same pattern along y: swap the axes (a reflection, so heading h becomes pi/2 - h)
+        y2, x2, h2, s2, l2 = _lines(lake.height, lake.width, spacing_m, margin_m, step)
+        h2 = math.pi / 2 - h2
+        gap = math.hypot(x2[0] - x[-1], y2[0] - y[-1])
+        n_tr = max(int(gap / step), 1)
+        f = np.arange(1, n_tr + 1) / (n_tr + 1)
+        tx, ty = x[-1] + f * (x2[0] - x[-1]), y[-1] + f * (y2[0] - y[-1])
+        th = np.full(n_tr, math.atan2(y2[0] - y[-1], x2[0] - x[-1]))
+        n1 = int(line.max()) + 1
+        x = np.concatenate([x, tx, x2])
+        y = np.concatenate([y, ty, y2])
+        hd = np.concatenate([hd, th, h2])
+        straight = np.concatenate([straight, np.zeros(n_tr, bool), s2])
+        line = np.concatenate([line, np.full(n_tr, -1), np.where(l2 >= 0, l2 + n1, -1)])
     rng = np.random.default_rng(seed)
-    n = len(s_all)
+    n = len(x)
+    t = (np.arange(n) * step) / speed_m_s  # as the path's sample positions over the speed
     walk = np.cumsum(rng.normal(0, gps_walk_m * math.sqrt(dt_s), (n, 2)), axis=0)
     xg = x + walk[:, 0] + rng.normal(0, gps_sigma_m, n)
     yg = y + walk[:, 1] + rng.normal(0, gps_sigma_m, n)
     hm = hd + rng.normal(0, heading_sigma_rad, n)
-    return Route(t=s_all / speed_m_s, x=x, y=y, heading=np.mod(hd + np.pi, 2 * np.pi) - np.pi, x_gps=xg,
-                 y_gps=yg, heading_meas=np.mod(hm + np.pi, 2 * np.pi) - np.pi, straight=straight)
+    heave = roll = None
+    if errors is not None:
+        erng = np.random.default_rng([seed, 1])
+        if errors.gnss_m > 0:  # first-order Gauss-Markov: stationary std gnss_m, time constant tau
+            phi = math.exp(-dt_s / errors.gnss_tau_s)
+            q = errors.gnss_m * math.sqrt(1 - phi * phi)
+            e = np.empty((n, 2))
+            e[0] = erng.normal(0, errors.gnss_m, 2)
+            drive = erng.normal(0, q, (n, 2))
+            for k in range(1, n):  # a recursion over time samples (host, not a kernel)
+                e[k] = phi * e[k - 1] + drive[k]
+            xg, yg = xg + e[:, 0], yg + e[:, 1]
+        heave = _waves(erng, t, errors.heave_m, errors.wave_period_s)
+        roll = _waves(erng, t, math.radians(errors.roll_deg), errors.wave_period_s * 0.8)
+    return Route(t=t, x=x, y=y, heading=np.mod(hd + np.pi, 2 * np.pi) - np.pi, x_gps=xg,
+                 y_gps=yg, heading_meas=np.mod(hm + np.pi, 2 * np.pi) - np.pi, straight=straight, line=line,
+                 heave_m=heave, roll_rad=roll)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,19 +341,28 @@ def _ray_bed_range(lake: Lake, p0, d, max_range, step=0.05):
 def simulate_pings(lake: Lake, route: Route, scan: MechanicalScan, *, seed: int = 0,
                    spacing_m: float = 0.05, pulse_m: float = 0.06, noise: float = 0.004,
                    p_spurious: float = 0.25, p_report_spurious: float = 0.6, n_subrays: int = 9,
-                   absorption_db_per_m: float = 0.2) -> Pings:
+                   absorption_db_per_m: float = 0.2, sound_speed_error: float = 0.0) -> Pings:
     """Echo profiles and detected ranges of one ping per route sample (see the module docs).
 
     Spurious returns: with probability ``p_spurious`` a ping carries a weak echo 0.3-3 m below
     the bottom; with probability ``p_report_spurious`` the detector then reports it (so about
     ``p_spurious * p_report_spurious`` of the raw points lie below the bed, as in the paper's
     Table 3).  Their echo evidence is low, so their ``p_confidence`` is low.
+
+    The route's heave and roll (:func:`lawnmower` with ``errors``) move the true transducer
+    and turn the true scan; the beams the mapper gets do not know it.  ``sound_speed_error``
+    (a fraction, :attr:`SurveyErrors.sound_speed`) scales every reported range and the
+    profile's range axis.
     """
     rng = np.random.default_rng(seed)
     n = len(route.t)
     ang, _ = scan_angles(scan, n)
+    roll = np.zeros(n) if route.roll_rad is None else np.asarray(route.roll_rad)
+    heave = np.zeros(n) if route.heave_m is None else np.asarray(route.heave_m)
     # the true beam (for the echoes) and the beam as the mapper sees it (measured pose)
-    tx, ty, tz, tyaw, tpitch = scan_beam_poses(route.x, route.y, route.heading, ang, mount_depth_m=scan.mount_depth_m)
+    tx, ty, tz, tyaw, tpitch = scan_beam_poses(route.x, route.y, route.heading, ang + roll,
+                                               mount_depth_m=scan.mount_depth_m)
+    tz = tz + heave
     bx, by, bz, yaw, pitch = scan_beam_poses(route.x_gps, route.y_gps, route.heading_meas, ang,
                                              mount_depth_m=scan.mount_depth_m)
     a = beam_axis(tyaw, tpitch)
@@ -291,10 +403,15 @@ def simulate_pings(lake: Lake, route: Route, scan: MechanicalScan, *, seed: int 
     det = np.where(peak > 6 * noise, det, np.inf)
     report_sp = spur & (rng.random(n) < p_report_spurious) & np.isfinite(true_r)
     det = np.where(report_sp, r_sp + rng.normal(0, 0.02, n), det)
+    if sound_speed_error:
+        # the sounder converts two-way time with the wrong speed: every range (and the profile's
+        # sample spacing) is off by the same factor
+        det = det * (1.0 + sound_speed_error)
+        spacing_m = spacing_m * (1.0 + sound_speed_error)
     det = np.where(det > scan.max_range_m, np.inf, det)
     return Pings(bx=bx, by=by, bz=bz, yaw=yaw, pitch=pitch, scan_angle=ang, range_m=det, true_range_m=true_r,
                  profile=prof, spacing_m=float(spacing_m), reflection_c=c_axis, spurious=report_sp,
                  source_level=source_level)
 
 
-__all__ = ["Lake", "make_lake", "Route", "lawnmower", "Pings", "simulate_pings", "MATERIALS"]
+__all__ = ["Lake", "make_lake", "Route", "SurveyErrors", "lawnmower", "Pings", "simulate_pings", "MATERIALS"]

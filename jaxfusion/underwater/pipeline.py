@@ -22,8 +22,11 @@ and its terrain out.
 * :func:`nmea_terrain`: an NMEA-0183 depth log (no echo profile: ``p_confidence = 1``), in a
   window of the track (a 26 km passage does not fit a fine 3D grid): by default the square
   around the place where the track comes back to itself most often.
-* :func:`track_crossings`: pairs of soundings close in space and far apart in time, and the
-  raw and grid depth differences there (the self-consistency check the data's README asks for).
+* :func:`track_crossings`: pairs of soundings close in space, from different lines (files) or
+  from one line far apart in time, the number of distinct crossings they rest on, and the raw
+  and grid depth differences there (the self-consistency check the data's README asks for).
+* :func:`jaxfusion.underwater.survey.survey_files_terrain`: a survey of many files (and tide and
+  draft reduction) to one grid, on top of these.
 
 How good a terrain is (the paper's Table 4) is :mod:`jaxfusion.eval.terrain`'s business.
 """
@@ -204,6 +207,13 @@ class TerrainResult:
         summary: what the reader and the quality step did (echo-sounder paths: ``format``,
             the counts of :func:`jaxfusion.underwater.quality.clean_soundings`, ``no_position``,
             ``outside_window``, ``time``, and the reader's damage counts); empty otherwise.
+            :func:`survey_files_terrain`: ``sources`` (one such dict per file, plus
+            ``outside_tide`` and ``above_datum``), ``total`` (their counts summed), ``datum``
+            (:func:`jaxfusion.underwater.datum.reduce_to_datum`'s settings and ``text``),
+            ``frame`` and ``skipped_files``.
+        line: ``(K,)`` int, the index into ``sources`` of the file each sounding came from
+            (all 0 for a single recording); track crossings pair soundings by it.
+        sources: the recordings read, in order (``str`` paths).
     """
 
     grid: Grid
@@ -220,6 +230,14 @@ class TerrainResult:
     coverage_m2: float
     raw_coverage_m2: float
     summary: dict = dataclasses.field(default_factory=dict)
+    line: np.ndarray | None = None
+    sources: tuple = ()
+
+    def __post_init__(self):
+        if self.line is None:
+            object.__setattr__(self, "line", np.zeros(np.shape(self.x), np.int64))
+        if np.shape(self.line) != np.shape(self.x):
+            raise ValueError(f"line must have x's shape {np.shape(self.x)}, got {np.shape(self.line)}")
 
     def depth_at(self, x, y) -> np.ndarray:
         """Grid terrain depth (m) at local ``(x, y)`` (nearest column; NaN outside / unobserved)."""
@@ -367,8 +385,13 @@ def _busiest_window(x, y, t, size_m, min_dt_s):
     return float(np.median(px[m])), float(np.median(py[m]))
 
 
-def _close_pairs(x, y, t, radius, min_dt):
-    """Index pairs ``(i, j)``, ``i < j``, within ``radius`` (m) and at least ``min_dt`` (s) apart."""
+def _close_pairs(x, y, t, radius, min_dt, *, line=None, same_line=False, max_pairs=None):
+    """Index pairs ``(i, j)``, ``i < j``, within ``radius`` (m) and at least ``min_dt`` (s) apart.
+
+    With ``line``: ``same_line=False`` keeps pairs of different lines (no time condition),
+    ``same_line=True`` pairs of one line at least ``min_dt`` apart.  The search stops after
+    ``max_pairs`` pairs (None: no limit); ``(pairs, truncated)`` is returned then.
+    """
     cell = max(radius, 1e-6)
     kx = np.floor(x / cell).astype(np.int64)
     ky = np.floor(y / cell).astype(np.int64)
@@ -377,6 +400,8 @@ def _close_pairs(x, y, t, radius, min_dt):
     for i in order:
         buckets.setdefault((int(kx[i]), int(ky[i])), []).append(int(i))
     out = []
+    n = 0
+    truncated = False
     for (cx, cy), members in buckets.items():
         cand = []
         for dx in (-1, 0, 1):
@@ -387,9 +412,24 @@ def _close_pairs(x, y, t, radius, min_dt):
             j = cand[cand > i]
             if len(j) == 0:
                 continue
-            near = (np.hypot(x[j] - x[i], y[j] - y[i]) <= radius) & (np.abs(t[j] - t[i]) >= min_dt)
-            out.extend((i, int(k)) for k in j[near])
-    return np.asarray(out, np.int64).reshape(-1, 2)
+            near = np.hypot(x[j] - x[i], y[j] - y[i]) <= radius
+            if line is None:
+                near &= np.abs(t[j] - t[i]) >= min_dt
+            elif same_line:
+                near &= (line[j] == line[i]) & (np.abs(t[j] - t[i]) >= min_dt)
+            else:
+                near &= line[j] != line[i]
+            k = j[near]
+            if len(k):
+                out.append(np.stack([np.full(len(k), i, np.int64), k.astype(np.int64)], axis=1))
+                n += len(k)
+            if max_pairs is not None and n >= max_pairs:
+                truncated = True
+                break
+        if truncated:
+            break
+    pairs = np.concatenate(out)[:max_pairs] if out else np.zeros((0, 2), np.int64)
+    return (pairs, truncated) if max_pairs is not None else pairs
 
 
 def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, min_revisit_s, max_depth_m,
@@ -418,7 +458,7 @@ def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, m
         summary["outside_window"] = 0
     summary["used"] = int(keep.sum())
     res = soundings_terrain(x[keep], y[keep], depth[keep], t=t[keep], **kw)
-    return dataclasses.replace(res, summary=summary)
+    return dataclasses.replace(res, summary=summary, sources=(str(summary["path"]),))
 
 
 def _fixes_summary(path, fixes, fmt):
@@ -521,7 +561,8 @@ def file_terrain(path, *, columns=None, resolution: float = 0.5, max_depth_m: fl
     CSV (:func:`n2k_terrain`) or a table of soundings (:func:`table_terrain`, or any file when
     ``columns`` is given).  ``max_depth_m`` and ``despike_window`` (the quality step) apply to
     the echo-sounder formats, not to the Humminbird's echo profiles; ``kw`` goes to the
-    reader's function.
+    reader's function.  One path only: a survey of several files (and a tide or draft
+    reduction) is :func:`jaxfusion.underwater.survey.survey_files_terrain`.
 
     Raises:
         ValueError: as :func:`~jaxfusion.io.soundings.sniff_format` (listing the formats) and
@@ -541,60 +582,180 @@ def file_terrain(path, *, columns=None, resolution: float = 0.5, max_depth_m: fl
 
 
 @dataclasses.dataclass(frozen=True)
-class Crossings:
-    """Depth differences where a track comes back to itself.
+class CrossingStats:
+    """Depth differences of one kind of sounding pairs (:func:`track_crossings`).
 
     Attributes:
-        n_pairs: pairs of soundings within ``radius_m`` and at least ``min_dt_s`` apart.
+        n_pairs: pairs of soundings within ``radius_m`` of each other.
+        n_crossings: the distinct places those pairs rest on: connected groups (8-neighbours)
+            of cells of side ``2 * radius_m`` holding the midpoints of pairs of the same two
+            lines (a revisit: of the same line), counted over every such pair of lines.  Two
+            straight lines that cross once give one crossing, two passes along the same
+            track one long one.
         raw_median_abs_m, raw_rms_m: of the raw depth differences of those pairs.
-        grid_median_abs_m, grid_rms_m: of the differences between each raw sounding and the grid
-            terrain at its position (the grid is the one consistent surface the passes vote for).
+        grid_median_abs_m, grid_rms_m: of the differences between each paired raw sounding and
+            the grid terrain at its position (the grid is the one consistent surface the
+            passes vote for).
         grid_split_median_abs_m: of the differences between two grids built from the first and
             the second half of the recording, at the pairs' midpoints (NaN if not computed).
+        truncated: the pair search stopped at ``max_pairs`` (the statistics rest on the pairs
+            found first).
     """
 
     n_pairs: int
+    n_crossings: int
     raw_median_abs_m: float
     raw_rms_m: float
     grid_median_abs_m: float
     grid_rms_m: float
     grid_split_median_abs_m: float = float("nan")
+    truncated: bool = False
 
 
-def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: float = 30.0,
-                    split=None) -> Crossings:
-    """Raw against grid depth differences where the track crosses or repeats itself.
+@dataclasses.dataclass(frozen=True)
+class Crossings:
+    """Depth differences where the survey's lines cross and where a line comes back to itself.
 
-    Args:
-        result: a :class:`TerrainResult`.
-        split: optional ``(first, second)`` :class:`TerrainResult` built from two halves of the
-            recording, for the grid-against-grid difference at the crossings.
+    Attributes:
+        between_lines: pairs of soundings from different lines (files; ``result.line``),
+            with no condition on time (a file's time field may be constant).
+        revisits: pairs from the same line at least ``min_dt_s`` apart (its time; where a
+            file has no time, the row order), reported apart; ``n_pairs`` 0 when switched off.
+        combined: both kinds together; ``n_pairs``, ``raw_median_abs_m`` and the other
+            attributes of :class:`CrossingStats` read from it.
+        radius_m, min_dt_s: the settings used.
     """
-    pairs = _close_pairs(result.x, result.y, result.t, radius_m, min_dt_s)
+
+    between_lines: CrossingStats
+    revisits: CrossingStats
+    combined: CrossingStats
+    radius_m: float
+    min_dt_s: float
+
+    @property
+    def n_pairs(self) -> int:
+        return self.combined.n_pairs
+
+    @property
+    def n_crossings(self) -> int:
+        return self.combined.n_crossings
+
+    @property
+    def raw_median_abs_m(self) -> float:
+        return self.combined.raw_median_abs_m
+
+    @property
+    def raw_rms_m(self) -> float:
+        return self.combined.raw_rms_m
+
+    @property
+    def grid_median_abs_m(self) -> float:
+        return self.combined.grid_median_abs_m
+
+    @property
+    def grid_rms_m(self) -> float:
+        return self.combined.grid_rms_m
+
+    @property
+    def grid_split_median_abs_m(self) -> float:
+        return self.combined.grid_split_median_abs_m
+
+
+def _n_crossings(mx, my, li, lj, cell) -> int:
+    """Connected groups (8-neighbours) of occupied ``cell``-sized cells per unordered line pair."""
+    if len(mx) == 0:
+        return 0
+    a, b = np.minimum(li, lj), np.maximum(li, lj)
+    keys = np.unique(np.stack([a, b, np.floor(mx / cell).astype(np.int64), np.floor(my / cell).astype(np.int64)],
+                              axis=1), axis=0)
+    parent = list(range(len(keys)))
+
+    def find(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    index = {tuple(int(v) for v in row): n for n, row in enumerate(keys)}
+    for n, (la, lb, cx, cy) in enumerate(keys.tolist()):
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                m = index.get((la, lb, cx + dx, cy + dy))
+                if m is not None:
+                    ra, rb = find(n), find(m)
+                    if ra != rb:
+                        parent[ra] = rb
+    return len({find(n) for n in range(len(keys))})
+
+
+def _pair_stats(result, pairs, split, cell, truncated=False) -> CrossingStats:
+    nan = float("nan")
     if len(pairs) == 0:
-        nan = float("nan")
-        return Crossings(0, nan, nan, nan, nan, nan)
+        return CrossingStats(0, 0, nan, nan, nan, nan, nan, truncated)
     i, j = pairs[:, 0], pairs[:, 1]
     raw = result.raw_depth[i] - result.raw_depth[j]
     gi = result.depth_at(result.x[i], result.y[i]) - result.raw_depth[i]
     gj = result.depth_at(result.x[j], result.y[j]) - result.raw_depth[j]
     g = np.concatenate([gi, gj])
     g = g[np.isfinite(g)]
-    split_med = float("nan")
+    mx, my = (result.x[i] + result.x[j]) / 2, (result.y[i] + result.y[j]) / 2
+    split_med = nan
     if split is not None:
         a, b = split
-        mx, my = (result.x[i] + result.x[j]) / 2, (result.y[i] + result.y[j]) / 2
         dd = a.depth_at(mx - (a.offset[0] - result.offset[0]), my - (a.offset[1] - result.offset[1])) - \
             b.depth_at(mx - (b.offset[0] - result.offset[0]), my - (b.offset[1] - result.offset[1]))
         dd = dd[np.isfinite(dd)]
-        split_med = float(np.median(np.abs(dd))) if len(dd) else float("nan")
-    return Crossings(n_pairs=int(len(pairs)), raw_median_abs_m=float(np.median(np.abs(raw))),
-                     raw_rms_m=float(np.sqrt(np.mean(raw * raw))),
-                     grid_median_abs_m=float(np.median(np.abs(g))) if len(g) else float("nan"),
-                     grid_rms_m=float(np.sqrt(np.mean(g * g))) if len(g) else float("nan"),
-                     grid_split_median_abs_m=split_med)
+        split_med = float(np.median(np.abs(dd))) if len(dd) else nan
+    line = np.asarray(result.line)
+    return CrossingStats(n_pairs=int(len(pairs)), n_crossings=_n_crossings(mx, my, line[i], line[j], cell),
+                         raw_median_abs_m=float(np.median(np.abs(raw))), raw_rms_m=float(np.sqrt(np.mean(raw * raw))),
+                         grid_median_abs_m=float(np.median(np.abs(g))) if len(g) else nan,
+                         grid_rms_m=float(np.sqrt(np.mean(g * g))) if len(g) else nan,
+                         grid_split_median_abs_m=split_med, truncated=bool(truncated))
+
+
+def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: float = 30.0,
+                    revisits: bool = True, split=None, max_pairs: int = 2_000_000) -> Crossings:
+    """Raw against grid depth differences where the survey's lines cross (soundings of
+    different lines, ``result.line``) and, apart, where a line comes back to itself.
+
+    Pairs of different lines need no time apart: that is what makes a file with a constant time
+    field usable.  (A line split over two files, as loggers cut a track by the hour, meets
+    itself where the files join: that junction counts as a crossing.)
+
+    Args:
+        result: a :class:`TerrainResult` (one line unless it came from :func:`survey_files_terrain`).
+        radius_m: how close (m) two soundings must be to pair.
+        min_dt_s: the least time (s) between the soundings of a same-line revisit.
+        revisits: False leaves the same-line pairs out (``revisits.n_pairs`` 0).
+        split: optional ``(first, second)`` :class:`TerrainResult` built from two halves of the
+            recording, for the grid-against-grid difference at the crossings.
+        max_pairs: each kind's pair search stops after this many pairs (``truncated``).
+
+    Raises:
+        ValueError: naming the argument for a non-positive ``radius_m`` or ``max_pairs``, or a
+            negative ``min_dt_s``.
+    """
+    if not (np.isfinite(radius_m) and radius_m > 0):
+        raise ValueError(f"radius_m must be a finite number > 0, got {radius_m!r}")
+    if not (np.isfinite(min_dt_s) and min_dt_s >= 0):
+        raise ValueError(f"min_dt_s must be a finite number >= 0, got {min_dt_s!r}")
+    if isinstance(max_pairs, bool) or not isinstance(max_pairs, (int, np.integer)) or max_pairs < 1:
+        raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
+    line = np.asarray(result.line)
+    cell = 2.0 * radius_m
+    x, y, t = result.x, result.y, result.t
+    between, tr_b = _close_pairs(x, y, t, radius_m, min_dt_s, line=line, same_line=False, max_pairs=max_pairs)
+    if revisits:
+        again, tr_a = _close_pairs(x, y, t, radius_m, min_dt_s, line=line, same_line=True, max_pairs=max_pairs)
+    else:
+        again, tr_a = np.zeros((0, 2), np.int64), False
+    sb = _pair_stats(result, between, split, cell, tr_b)
+    sa = _pair_stats(result, again, split, cell, tr_a)
+    sc = _pair_stats(result, np.concatenate([between, again]), split, cell, tr_a or tr_b)
+    return Crossings(between_lines=sb, revisits=sa, combined=sc, radius_m=float(radius_m), min_dt_s=float(min_dt_s))
 
 
 __all__ = ["map_pings", "straight_segments", "SurveyMap", "survey_terrain", "TerrainResult", "soundings_terrain",
            "humminbird_confidence", "humminbird_terrain", "nmea_terrain", "n2k_terrain", "table_terrain",
-           "file_terrain", "Crossings", "track_crossings"]
+           "file_terrain", "Crossings", "CrossingStats", "track_crossings"]

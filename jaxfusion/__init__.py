@@ -114,6 +114,7 @@ from jaxfusion.underwater import (
     occupied_points,
     ping_confidence,
     soundings_terrain,
+    survey_files_terrain,
     survey_terrain,
     terrain_from_grid,
     track_crossings,
@@ -145,7 +146,7 @@ __all__ = [
     # underwater
     "MechanicalScan", "Sonar3DConfig", "TerrainResult", "default_lee_model", "humminbird_terrain",
     "integrate_batched_3d", "integrate_sequential_3d", "integrate_survey_3d", "make_sonar_config", "nmea_terrain",
-    "occupied_points", "ping_confidence", "soundings_terrain", "survey_terrain", "terrain_from_grid",
-    "track_crossings",
+    "occupied_points", "ping_confidence", "soundings_terrain", "survey_files_terrain", "survey_terrain",
+    "terrain_from_grid", "track_crossings",
     "__version__",
 ]

@@ -9,6 +9,8 @@
   GeoTIFF).
 * :mod:`~jaxfusion.io.geotiff`: terrain depth as GeoTIFF (and back) and as ``x y depth`` text.
 * :mod:`~jaxfusion.io.geo`: latitude and longitude to local metres.
+* :mod:`~jaxfusion.io.sources`: the files of a survey (files, folders, patterns).
+* :mod:`~jaxfusion.io.tide`: tide tables (time, height above a datum).
 * :mod:`~jaxfusion.io.atomic`: the one way jaxfusion writes a file (a temporary file, then a
   rename), so nothing is ever half-written.
 """
@@ -25,7 +27,10 @@ from jaxfusion.io.maps import (
     save_map,
     save_terrain,
 )
+from jaxfusion.io.sources import SurveySources, survey_sources
+from jaxfusion.io.tide import TideTable, read_tide_table
 
 __all__ = ["PendingFile", "atomic_bytes", "atomic_path", "atomic_write", "Log", "LogWriter", "open_log",
            "export_costmap", "export_geotiff", "export_map", "export_occupancy_grid", "load_map", "save_map",
-           "save_terrain", "read_geotiff", "write_geotiff", "write_xyz"]
+           "save_terrain", "read_geotiff", "write_geotiff", "write_xyz", "SurveySources", "survey_sources", "TideTable",
+           "read_tide_table"]

@@ -12,6 +12,10 @@ One module per stage:
 * :mod:`~jaxfusion.underwater.pipeline`: the pipelines end to end: a scanned survey
   (:func:`survey_terrain`), soundings (Humminbird, NMEA depth logs, any x, y, depth table) to a
   terrain grid, and track crossings.
+* :mod:`~jaxfusion.underwater.quality`: the echo-sounder quality step (no-bottom, gate, despiker).
+* :mod:`~jaxfusion.underwater.datum`: soundings reduced to a datum (draft and tide).
+* :mod:`~jaxfusion.underwater.survey`: a survey of many files (each its own reader and quality
+  step, one frame, one grid, each sounding's line kept for the crossings).
 
 The paper's Table 4 metrics are in :mod:`jaxfusion.eval.terrain`; GeoTIFF and XYZ export in
 :mod:`jaxfusion.io.geotiff`.
@@ -27,8 +31,10 @@ from jaxfusion.underwater.acoustics import (
     reflection_coefficient,
     sonar_confidence,
 )
+from jaxfusion.underwater.datum import DatumReduction, reduce_to_datum
 from jaxfusion.underwater.pipeline import (
     Crossings,
+    CrossingStats,
     SurveyMap,
     TerrainResult,
     humminbird_terrain,
@@ -55,11 +61,13 @@ from jaxfusion.underwater.sonar3d import (
     integrate_survey_3d,
     make_sonar_config,
 )
+from jaxfusion.underwater.survey import survey_files_terrain
 from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 
 __all__ = ["AbsorptionModel", "ConstantAbsorption", "FrancoisGarrison", "Material", "echo_evidence",
            "paper_absorption", "reflection_coefficient", "sonar_confidence",
-           "Crossings", "SurveyMap", "TerrainResult", "humminbird_terrain", "map_pings", "nmea_terrain",
+           "Crossings", "CrossingStats", "DatumReduction", "reduce_to_datum", "survey_files_terrain",
+           "SurveyMap", "TerrainResult", "humminbird_terrain", "map_pings", "nmea_terrain",
            "soundings_terrain", "straight_segments", "survey_terrain", "track_crossings",
            "MechanicalScan", "beam_axis", "ping_confidence", "raw_points", "scan_angles", "scan_beam_poses",
            "Sonar3DConfig", "default_lee_model", "integrate_batched_3d", "integrate_sequential_3d",

@@ -8,7 +8,7 @@ Subcommands (``jaxfusion SUBCOMMAND --help`` for each):
 ``calibrate``    fit sensor-model parameters on a seeded simulated run (optimistix)
 ``experiment``   run a named experiment: glass_panes, lake_survey, calibrate_sensors
 ``convert``      convert a ROS 1 / ROS 2 bag to a jaxfusion log
-``terrain``      build a terrain grid from a Humminbird recording, an NMEA-0183 or NMEA-2000 depth log, or a table of soundings
+``terrain``      build a terrain grid from a survey: Humminbird recordings, NMEA-0183 / NMEA-2000 depth logs, tables
 ``inspect``      list a rerun recording's entities, time range and frames, and check it loads
 ``export``       export a map as costmap, occupancy-grid (PGM + YAML) or geotiff
 
@@ -256,16 +256,18 @@ def cmd_convert(args) -> int:
     return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
 
 
-def _terrain_summary(sm: dict) -> list:
+def _terrain_summary(sm: dict, *, tide: bool = False) -> list:
     """The lines ``jaxfusion terrain`` prints about an echo-sounder file's soundings."""
     if not sm:
         return []
     gate = f"> {sm['max_depth_m']:g} m" if sm.get("max_depth_m") else "gate off"
     spike = f"median/MAD over {sm['despike_window']}" if sm.get("despike_window") else "despiker off"
+    reduced = (f"{sm.get('outside_tide', 0)} outside the tide table's span, {sm.get('above_datum', 0)} at or above "
+               f"the datum, " if tide else "")
     out = [f"format: {sm['format']}",
            f"soundings: {sm['read']} read, {sm['no_bottom']} flagged no-bottom, {sm['zero']} zero (no reading), "
            f"{sm['gated']} gated ({gate}), {sm['despiked']} despiked ({spike}), {sm['no_position']} without "
-           f"position, {sm['outside_window']} outside the window, {sm['used']} used",
+           f"position, {reduced}{sm['outside_window']} outside the window, {sm['used']} used",
            f"time: {sm['time']}"]
     damage = [f"{sm['skipped_lines']} lines skipped"]
     for key, label in (("bad_checksum", "with a wrong checksum"), ("no_checksum", "read without a checksum"),
@@ -279,27 +281,94 @@ def _terrain_summary(sm: dict) -> list:
     return out
 
 
+def _survey_summary(sm: dict) -> list:
+    """The lines ``jaxfusion terrain`` prints about a survey: each file (indented under a
+    ``file i/N`` line when there are several), the totals, the frame and the datum."""
+    files = sm["sources"]
+    tide = bool(sm["datum"].get("tide"))
+    if len(files) == 1:
+        out = _terrain_summary(files[0], tide=tide)
+    else:
+        out = []
+        for i, f in enumerate(files):
+            out.append(f"file {i + 1}/{len(files)} (line {i}): {f['path']}")
+            out += [f"  {ln}" for ln in _terrain_summary(f, tide=tide)]
+        t = sm["total"]
+        reduced = (f"{t['outside_tide']} outside the tide table's span, {t['above_datum']} at or above the datum, "
+                   if tide else "")
+        out.append(f"total ({len(files)} files): {t['read']} read, {t['no_bottom']} flagged no-bottom, {t['zero']} zero, "
+                   f"{t['gated']} gated, {t['despiked']} despiked, {t['no_position']} without position, {reduced}"
+                   f"{t['outside_window']} outside the window, {t['used']} used")
+    for path, why in sm.get("skipped_files", []):
+        out.append(f"skipped {path}: {why}")
+    out.append(f"frame: {sm['frame']}")
+    out.append(f"datum: {sm['datum']['text']}")
+    return out
+
+
+def _crossing_lines(c) -> list:
+    """The lines ``jaxfusion terrain`` prints about the crossings (:func:`track_crossings`)."""
+
+    def one(label, st):
+        if st.n_pairs == 0:
+            return f"{label}: 0 pairs"
+        more = " (search stopped at the pair limit)" if st.truncated else ""
+        return (f"{label}: {st.n_pairs} pairs at {st.n_crossings} crossing{'s' * (st.n_crossings != 1)}{more}; "
+                f"raw difference median |d| {st.raw_median_abs_m:.3f} m, rms {st.raw_rms_m:.3f} m; "
+                f"sounding - grid median |d| {st.grid_median_abs_m:.3f} m, rms {st.grid_rms_m:.3f} m")
+
+    return [one(f"crossings between lines (within {c.radius_m:g} m)", c.between_lines),
+            one(f"revisits on the same line (within {c.radius_m:g} m, >= {c.min_dt_s:g} s apart)", c.revisits)]
+
+
 def cmd_terrain(args) -> int:
     import numpy as np
 
     from jaxfusion.io.maps import save_terrain
     from jaxfusion.underwater import pipeline as T
+    from jaxfusion.underwater.survey import survey_files_terrain
 
-    src = pathlib.Path(args.source)
-    if not src.exists():
-        raise InputError(f"{src}: no such recording")
+    for src in args.sources:
+        p = pathlib.Path(src)
+        if not p.exists() and not set("*?[") & set(str(src)):
+            raise InputError(f"{src}: no such recording")
+    if args.tide is not None and not pathlib.Path(args.tide).is_file():
+        raise InputError(f"{args.tide}: no such tide table")
     try:
-        res = T.file_terrain(src, columns=args.columns, resolution=args.resolution,
-                             max_depth_m=args.max_depth or None, despike_window=args.despike)
+        res = survey_files_terrain(args.sources, columns=args.columns, resolution=args.resolution,
+                                   max_depth_m=args.max_depth or None, despike_window=args.despike,
+                                   draft_m=args.draft, tide=args.tide, tide_offset_s=args.tide_offset)
     except ValueError as e:
         raise InputError(str(e)) from None
-    for line in _terrain_summary(res.summary):
+    for line in _survey_summary(res.summary):
+        print(line)
+    for line in _crossing_lines(T.track_crossings(res, radius_m=args.crossing_radius, min_dt_s=args.revisit_after)):
         print(line)
     path = save_terrain(args.output, res)
     d = res.depth[np.isfinite(res.depth)]
     print(f"terrain {path}: coverage {res.coverage_m2:.1f} m^2 (raw {res.raw_coverage_m2:.1f} m^2), "
           f"depth {d.min():.2f}-{d.max():.2f} m, EPSG:{res.epsg}")
     return EXIT_OK
+
+
+def _finite(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = float("nan")
+    if v != v or v in (float("inf"), float("-inf")):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {s!r}")
+    return v
+
+
+def _positive(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {s!r}")
+    return v
 
 
 def _despike_window(s: str) -> int:
@@ -436,8 +505,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="The format is told from the file's content: a Humminbird recording (.DAT, "
                        ".SON or their folder), an NMEA-0183 log, a canboat NMEA-2000 CSV, or a table of soundings "
                        "with a header (or --columns). Echo-sounder soundings pass a quality step first: no-bottom "
-                       "flags and zero depths dropped, a depth gate, a running median/MAD despiker.")
-    p.add_argument("source")
+                       "flags and zero depths dropped, a depth gate, a running median/MAD despiker (per file). Several "
+                       "files make one survey in one UTM zone; --draft and --tide reduce the depths to a datum. "
+                       "The summary gives the crossing statistics between the files (lines) and of same-line revisits.")
+    p.add_argument("sources", nargs="+", metavar="SRC",
+                   help="a recording, a folder of recordings (its files in a sounding format, sorted by name; a "
+                        "Humminbird folder is one recording) or a pattern such as 'day1/*.csv'; several make one "
+                        "survey: one frame, one grid, each file a line for the crossing statistics")
     p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
     p.add_argument("--resolution", type=float, default=0.5, help="cell size in metres")
     p.add_argument("--columns", metavar="MAP",
@@ -447,6 +521,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop echo-sounder depths beyond M metres (default 200; 0: off)")
     p.add_argument("--despike", type=_despike_window, default=11, metavar="N",
                    help="running median/MAD despiker window in soundings (odd, default 11; 0: off)")
+    p.add_argument("--draft", type=_non_negative, default=0.0, metavar="M",
+                   help="transducer depth below the waterline in metres, added to every depth (default 0)")
+    p.add_argument("--tide", metavar="FILE",
+                   help="tide table (time, height above the datum in m; CSV or columns, header optional; times ISO "
+                        "8601 or Unix seconds, UTC without a zone): depths reduced to its datum, depth + draft - "
+                        "tide(t), linearly interpolated; soundings outside its time span are dropped and counted")
+    p.add_argument("--tide-offset", type=_finite, default=0.0, metavar="S",
+                   help="seconds added to the tide table's times (e.g. -7200 for a table in UTC+2 local time "
+                        "written without a zone)")
+    p.add_argument("--crossing-radius", type=_positive, default=1.0, metavar="M",
+                   help="soundings closer than M metres pair up in the crossing statistics (default 1)")
+    p.add_argument("--revisit-after", type=_non_negative, default=300.0, metavar="S",
+                   help="same-line revisits must lie S seconds apart (default 300; rows for a file without time)")
     p.set_defaults(fn=cmd_terrain)
 
     p = sub.add_parser("inspect", help="entities, time range and frames of a rerun recording")

@@ -526,7 +526,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tide", metavar="FILE",
                    help="tide table (time, height above the datum in m; CSV or columns, header optional; times ISO "
                         "8601 or Unix seconds, UTC without a zone): depths reduced to its datum, depth + draft - "
-                        "tide(t), linearly interpolated; soundings outside its time span are dropped and counted")
+                        "tide(t), linearly interpolated; soundings outside its time span are dropped and counted; "
+                        "NMEA-0183 UTC times of day go on the table's day")
     p.add_argument("--tide-offset", type=_finite, default=0.0, metavar="S",
                    help="seconds added to the tide table's times (e.g. -7200 for a table in UTC+2 local time "
                         "written without a zone)")

@@ -179,8 +179,9 @@ def survey_files_terrain(paths, *, columns=None, resolution: float = 0.5, max_de
         draft_m: transducer depth below the waterline (m), added to every depth.
         tide: optional tide table: a path (:func:`jaxfusion.io.tide.read_tide_table`) or a
             :class:`jaxfusion.io.tide.TideTable`; heights above the datum (m) are subtracted.
-            Every file then needs a clock: Unix times, or NMEA-0183 UTC times of day (put on the
-            tide table's day, :func:`jaxfusion.underwater.datum.time_of_day_to_unix`).
+            Every file then needs a clock: Unix times, or UTC times of day (NMEA-0183, and a
+            table's times under 1e8 s: put on the tide table's day,
+            :func:`jaxfusion.underwater.datum.time_of_day_to_unix`; the summary's ``time`` says so).
         tide_offset_s: seconds added to the tide table's times.
         window_m: side (m) of the square mapped, None for everything; ``"auto"``: 300 m when the
             first file is an NMEA log (a long passage), else everything.

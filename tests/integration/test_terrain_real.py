@@ -58,3 +58,17 @@ def test_terrain_io_errors_name_the_argument(shared_data, tmp_path):
         G.write_geotiff(tmp_path / "x.tif", r)
     with pytest.raises(ValueError, match="no sounding falls"):
         T.nmea_terrain(shared_data / "nmea-depth-signalk" / "plaka.log", centre=(-1e7, -1e7))
+
+
+def test_one_file_through_the_survey_path_gives_the_single_file_grid(shared_data, powell):
+    """``jaxfusion terrain`` maps every source list through survey_files_terrain: one recording
+    must give the grid its own function gives."""
+    from jaxfusion.underwater.survey import survey_files_terrain
+
+    r = survey_files_terrain(shared_data / "humminbird-lake-powell" / "test.DAT", resolution=0.5)
+    np.testing.assert_array_equal(r.depth, powell.depth)
+    assert r.epsg == powell.epsg and np.array_equal(r.offset, powell.offset) and set(r.line.tolist()) == {0}
+    log = shared_data / "nmea-depth-signalk" / "plaka.log"
+    a, b = survey_files_terrain(log), T.nmea_terrain(log)
+    np.testing.assert_array_equal(a.depth, b.depth)
+    assert a.summary["sources"][0]["used"] == b.summary["used"] and a.sources == b.sources == (str(log),)

@@ -72,3 +72,5 @@ def test_one_file_through_the_survey_path_gives_the_single_file_grid(shared_data
     a, b = survey_files_terrain(log), T.nmea_terrain(log)
     np.testing.assert_array_equal(a.depth, b.depth)
     assert a.summary["sources"][0]["used"] == b.summary["used"] and a.sources == b.sources == (str(log),)
+    with pytest.raises(ValueError, match=r"beam must be one of \['B000', 'B001'\] \(in .*test.DAT\), got 'B009'"):
+        survey_files_terrain(shared_data / "humminbird-lake-powell" / "test.DAT", beam="B009")

@@ -246,3 +246,30 @@ def test_tide_errors_name_the_file_and_the_reason(tidal, tmp_path, capsys):
             cli.main(["terrain", str(csv), "-o", str(tmp_path / "x.npz"), *flags])
         assert e.value.code == cli.EXIT_USAGE
     assert "expected a number" in capsys.readouterr().err
+
+
+def test_surveys_with_nothing_usable_are_refused_naming_the_files(tidal, tmp_path, capsys):
+    tmp, log, csv, tide = tidal
+    flagged = tmp_path / "flagged.csv"
+    flagged.write_bytes(b"time;lat;lon;depth;quality\r\n1714550000;59.9;10.7;2.0;V\r\n1714550001;59.9;10.7;2.1;V\r\n")
+    rc, _, err = run(capsys, flagged, "-o", tmp_path / "x.map.npz")
+    assert rc == cli.EXIT_INPUT
+    assert f"path {flagged} holds no usable sounding with a position (read 2, no_bottom 2, zero 0" in err
+    rc, _, err = run(capsys, flagged, flagged, "-o", tmp_path / "x.map.npz")
+    assert rc == cli.EXIT_INPUT and "holds no usable sounding" in err  # the same file twice is one file
+    other = tmp_path / "flagged_too.csv"
+    other.write_bytes(flagged.read_bytes())
+    rc, _, err = run(capsys, flagged, other, "-o", tmp_path / "x.map.npz")
+    assert rc == cli.EXIT_INPUT and "none of the 2 paths holds a usable sounding with a position" in err
+    blind = tmp_path / "blind.nmea"
+    blind.write_bytes((nmea("SDDBT,6.56,f,2.00,M,1.09,F") + "\r\n").encode() * 3)
+    rc, _, err = run(capsys, blind, "-o", tmp_path / "x.map.npz")
+    assert rc == cli.EXIT_INPUT and f"path {blind} holds no depth with a position" in err
+    days = tmp_path / "seconds.csv"  # seconds since some start, neither Unix time nor a time of day
+    days.write_text("t,lat,lon,depth\n200000,59.9,10.7,2.0\n200001,59.9,10.70001,2.0\n")
+    rc, _, err = run(capsys, days, "-o", tmp_path / "x.map.npz", "--tide", tide)
+    assert rc == cli.EXIT_INPUT and "its times are neither Unix time nor a UTC time of day" in err
+    with pytest.raises(ValueError, match="no sounding falls in the 10.0 m window around"):
+        survey_files_terrain(csv, window_m=10.0, centre=(-1e6, -1e6))
+    with pytest.raises(ValueError, match="draft_m must be a finite number >= 0, got -1.0"):
+        survey_files_terrain(csv, draft_m=-1.0)

@@ -93,10 +93,18 @@ def cmd_demo(args) -> int:
     return EXIT_OK
 
 
+def _one_line(msg) -> str:
+    """``msg`` on one line (a reader's message may hold newlines)."""
+    return " ".join(str(msg).split())
+
+
 def _print_log_result(run) -> None:
-    """The line ``jaxfusion replay`` prints as each log finishes (from the thread that mapped it)."""
+    """The line ``jaxfusion replay`` prints as each log finishes (from the thread that mapped it):
+    ``error: ...`` for a log that is not usable as it stands (the message names the file),
+    ``FAILED path: ...`` for one that failed while it was mapped."""
     if not run.ok:
-        print(f"FAILED {run.path}: {run.error}", file=sys.stderr)
+        print(f"error: {_one_line(run.error)}" if run.bad_input else f"FAILED {run.path}: {_one_line(run.error)}",
+              file=sys.stderr)
         return
     sm = run.readings
     print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
@@ -105,7 +113,8 @@ def _print_log_result(run) -> None:
 
 def cmd_replay(args) -> int:
     """Map every log on its own grid, ``--workers`` logs at a time in host threads
-    (:func:`jaxfusion.replay.replay_logs_to_folder`)."""
+    (:func:`jaxfusion.replay.replay_logs_to_folder`); exit 3 when no log is usable as it stands
+    (one ``error:`` line each), 1 when some log failed."""
     from jaxfusion.replay.jobs import replay_logs_to_folder
 
     params = _params_from(args)
@@ -114,6 +123,8 @@ def cmd_replay(args) -> int:
                                 dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling,
                                 record_every=args.record_every, resume=args.resume, progress=_progress)
     n_failed = len(res.failed)
+    if n_failed == len(paths) and all(r.bad_input for r in res.failed):
+        return EXIT_INPUT
     if n_failed:
         print(f"{n_failed} of {len(paths)} logs failed; see {res.summary_path}", file=sys.stderr)
     return EXIT_FAILED if n_failed else EXIT_OK
@@ -137,15 +148,28 @@ def _floats(s: str):
 
 
 def cmd_sweep(args) -> int:
+    """Every log under every combination of the swept values; bad logs are reported as
+    ``replay`` reports them (one ``error:`` line each; exit 3 when no log is usable, 1 when
+    some are not)."""
+    from jaxfusion.io.log import LogError
     from jaxfusion.replay.jobs import sweep_table
 
     params = _params_from(args)
-    table = sweep_table(_sources(args.logs), params, dt=args.dt, chunk_s=args.chunk_s, progress=_progress("sweep"),
-                        threshold=args.threshold, model__sigma_r=args.sigma_r)
-    for name, err in table.failed:
-        print(f"FAILED {name}: {err}", file=sys.stderr)
-    if not table.names:
+    paths = _sources(args.logs)
+    try:
+        table = sweep_table(paths, params, dt=args.dt, chunk_s=args.chunk_s, progress=_progress("sweep"),
+                            threshold=args.threshold, model__sigma_r=args.sigma_r)
+    except LogError as e:  # a table of a log that opened could not be read
+        raise InputError(_one_line(e)) from None
+    except (ValueError, KeyError, OSError) as e:  # the logs batch together: one failing stops the sweep
+        print(f"error: {_one_line(e)}", file=sys.stderr)
         return EXIT_FAILED
+    for _, err in table.failed:
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+    if not table.names:
+        return EXIT_INPUT
+    if table.failed:
+        print(f"{len(table.failed)} of {len(paths)} logs failed", file=sys.stderr)
     for row in table.rows:
         print(f"threshold {row['threshold']:5.2f}  sigma_r {row['sigma_r']:6.3f}  occupied {row['occupied_cells']}  "
               f"gate C {row['gate_C']}")
@@ -402,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_calibrate)
 
     p = sub.add_parser("experiment", help="run a named experiment")
-    p.add_argument("name", choices=["glass_panes", "lake_survey", "calibrate_sensors"])
+    p.add_argument("name", choices=["glass_panes", "lake_survey", "calibrate_sensors"], help="the experiment to run")
     p.add_argument("--out", help="output folder")
     p.add_argument("rest", nargs=argparse.REMAINDER, help="further arguments for the experiment")
     p.set_defaults(fn=cmd_experiment)
@@ -419,7 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
                               "values in that sensor's Range messages.\n\n"
                               "exit codes: 0 converted; 1 nothing converted (no log written; one line per cause);\n"
                               "2 bad usage; 3 a bag, mounts file or output that is not usable")
-    p.add_argument("bag")
+    p.add_argument("bag", help="the bag: a ROS 1 .bag file or a ROS 2 bag directory (.db3 / .mcap with metadata.yaml)")
     p.add_argument("-o", "--output", required=True, help="log directory to write")
     p.add_argument("--topics", nargs="*", help="topic names or message types to convert (default: all supported)")
     p.add_argument("--base-frame", default="base_link", help="robot frame the mounting poses are relative to")
@@ -437,7 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
                        ".SON or their folder), an NMEA-0183 log, a canboat NMEA-2000 CSV, or a table of soundings "
                        "with a header (or --columns). Echo-sounder soundings pass a quality step first: no-bottom "
                        "flags and zero depths dropped, a depth gate, a running median/MAD despiker.")
-    p.add_argument("source")
+    p.add_argument("source", help="the echo-sounder file: a Humminbird .DAT/.SON (or their folder), an NMEA log, "
+                                  "a canboat NMEA-2000 CSV or a table of soundings")
     p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
     p.add_argument("--resolution", type=float, default=0.5, help="cell size in metres")
     p.add_argument("--columns", metavar="MAP",
@@ -450,12 +475,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(fn=cmd_terrain)
 
     p = sub.add_parser("inspect", help="entities, time range and frames of a rerun recording")
-    p.add_argument("recording")
+    p.add_argument("recording", help="the rerun recording (.rrd) to inspect")
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_inspect)
 
     p = sub.add_parser("export", help="export a map (.map.npz from replay or terrain)")
-    p.add_argument("map")
+    p.add_argument("map", help="the map to export: a .map.npz written by replay or terrain")
     p.add_argument("--format", required=True, choices=["costmap", "occupancy-grid", "geotiff"])
     p.add_argument("-o", "--output", help="output path without extension (default: next to the map)")
     p.set_defaults(fn=cmd_export)

@@ -117,6 +117,19 @@ def _interp_pose(t_query, t, x, y, yaw):
     return np.interp(t_query, t, x), np.interp(t_query, t, y), np.interp(t_query, t, yaw_u)
 
 
+def _no_poses_message(path, metadata: dict | None = None) -> str:
+    """The error for a log without robot poses: what it lacks and, in ``jaxfusion convert``'s
+    own syntax, how to write the log again with them (the bag is named when the log's metadata
+    holds it, as :func:`jaxfusion.io.rosbag.convert` writes it)."""
+    md = metadata or {}
+    bag = md.get("source") if md.get("converter") == "jaxfusion.io.rosbag.convert" else None
+    base = md.get("base_frame", "base_link")
+    return (f"{path}: the log has no robot poses; convert the bag again with them: "
+            f"`jaxfusion convert {bag or 'BAG'} -o LOG --static-pose X,Y,YAW` (m, m, rad) if the robot "
+            f"stood still, or keep its nav_msgs/Odometry topic (or the dynamic /tf to {base!r}, "
+            f"--base-frame) among --topics")
+
+
 class FileLogSource:
     """A jaxfusion log on disk (:mod:`jaxfusion.io.log`), read one time chunk at a time.
 
@@ -135,7 +148,7 @@ class FileLogSource:
         self.dt, self.chunk_s, self.leaf = float(dt), float(chunk_s), float(leaf)
         poses = self.log.read("poses")
         if len(poses) == 0:
-            raise ValueError(f"{self.path}: the log has no robot poses")
+            raise ValueError(_no_poses_message(self.path, self.log.metadata))
         self._poses = poses
         # Unix-epoch stamps (~1.7e9 s) are 2.4e-7 s apart as doubles: every time below is taken
         # relative to the log's first stamp (exact for nearby doubles) before it is binned

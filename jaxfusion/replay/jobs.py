@@ -30,6 +30,7 @@ import numpy as np
 from jaxfusion.codes import FREE_COST, LETHAL
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes
+from jaxfusion.io.log import LogError
 from jaxfusion.replay.driver import (
     FileLogSource,
     _check_workers,
@@ -59,6 +60,10 @@ class LogReplay:
         path: the log directory as given.
         name: the log's name (its directory name); the output files are named after it.
         error: why the log could not be mapped (names the file), or None.
+        bad_input: the failure is the log's own: it could not be opened as a jaxfusion log (not
+            one, missing, corrupt, no robot poses) or a table of it could not be read
+            (:class:`jaxfusion.io.log.LogError`); ``jaxfusion replay`` exits 3 when every
+            log fails so.  False for a log that failed while it was mapped for another reason.
         map: the map file written (None when failed).
         recording: the rerun recording written, or None (no recording asked for, a rolling
             map, or failed).
@@ -71,6 +76,7 @@ class LogReplay:
     path: pathlib.Path
     name: str
     error: str | None = None
+    bad_input: bool = False
     map: pathlib.Path | None = None
     recording: pathlib.Path | None = None
     occupied_cells: int = 0
@@ -114,7 +120,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     try:
         src = FileLogSource(path, dt=dt, chunk_s=chunk_s)
     except (ValueError, KeyError, OSError) as e:
-        return LogReplay(path=path, name=path.name, error=str(e))
+        return LogReplay(path=path, name=path.name, error=str(e), bad_input=True)
     p = params
     grid = None
     if not rolling:
@@ -146,7 +152,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
                      resume=resume, on_chunk=on_chunk, progress=None if progress is None else progress(src.name),
                      workers=1)
     except (ValueError, KeyError, OSError) as e:
-        return LogReplay(path=path, name=src.name, error=str(e))
+        return LogReplay(path=path, name=src.name, error=str(e), bad_input=isinstance(e, LogError))
     finally:
         if recorder is not None:
             recorder.close()

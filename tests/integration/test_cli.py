@@ -24,6 +24,13 @@ def test_every_subcommand_has_help(sub, capsys):
     assert "usage: jaxfusion " + sub in capsys.readouterr().out
 
 
+def test_every_positional_argument_has_help():
+    sub = cli.build_parser()._subparsers._group_actions[0]
+    missing = [(name, a.dest) for name, p in sub.choices.items() for a in p._actions
+               if not a.option_strings and not a.help]
+    assert missing == []
+
+
 def test_unknown_subcommand_is_a_usage_error():
     with pytest.raises(SystemExit) as e:
         cli.main(["frobnicate"])
@@ -116,6 +123,95 @@ def test_replay_workers_must_be_a_positive_integer(bad, capsys):
 def test_replay_of_only_missing_logs_is_an_input_error(tmp_path, capsys):
     assert cli.main(["replay", str(tmp_path / "nope.jflog")]) == cli.EXIT_INPUT
     assert "nope.jflog: no such log" in capsys.readouterr().err
+
+
+def _log_without_poses(path):
+    from jaxfusion.io.log import LogWriter
+
+    with LogWriter(path) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges([0.0, 0.1, 0.2], "us0", [1.0, 1.1, 1.2], min_range=0.05, max_range=3.0, fov=0.5)
+    return path
+
+
+def _log_with_a_bad_cloud_late(log, path):
+    """A copy of ``log`` whose last camera frame holds 4 values (not x, y, z triples): the log
+    opens, and the frame fails when its chunk is read."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    shutil.copytree(log, path)
+    part = next(path.glob("clouds-*.parquet"))
+    t = pq.read_table(part)
+    i = t.schema.get_field_index("points")
+    pts = t.column("points").to_pylist()
+    pts[-1] = pts[-1][:4]
+    pq.write_table(t.set_column(i, t.schema.field(i), pa.array(pts, t.schema.field(i).type)), part)
+    return path
+
+
+def _bad_logs(tmp_path, log):
+    """Logs that are not usable as they stand, and a piece of the one line each gets."""
+    notalog = tmp_path / "notalog"
+    notalog.mkdir()
+    (notalog / "notes.txt").write_text("not a log")
+    return {"not a log": (notalog, "notalog/manifest.json: not a jaxfusion log: manifest.json is missing"),
+            "no poses": (_log_without_poses(tmp_path / "still.jflog"), "still.jflog: the log has no robot poses"),
+            "bad cloud": (_log_with_a_bad_cloud_late(log, tmp_path / "badcloud.jflog"),
+                          "clouds-00000.parquet, field 'points', row")}
+
+
+def _errors(capsys):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return [line for line in err.splitlines() if "[" not in line]  # progress bars aside
+
+
+def test_replay_of_a_directory_that_is_not_a_log_exits_3_with_one_line(tmp_path, capsys):
+    d = tmp_path / "photos"
+    d.mkdir()
+    (d / "a.jpg").write_bytes(b"jpg")
+    assert cli.main(["replay", str(d), "--out", str(tmp_path / "o")]) == cli.EXIT_INPUT
+    assert _errors(capsys) == [f"error: {d}/manifest.json: not a jaxfusion log: manifest.json is missing"]
+
+
+def test_replay_of_a_log_without_poses_exits_3_saying_how_to_convert_it_with_poses(tmp_path, capsys):
+    log = _log_without_poses(tmp_path / "still.jflog")
+    assert cli.main(["replay", str(log), "--out", str(tmp_path / "o")]) == cli.EXIT_INPUT
+    (line,) = _errors(capsys)
+    assert line.startswith(f"error: {log}: the log has no robot poses; ")
+    # the fix in convert's own syntax, with flags convert has
+    assert "`jaxfusion convert BAG -o LOG --static-pose X,Y,YAW`" in line
+    opts = {o for a in cli.build_parser()._subparsers._group_actions[0].choices["convert"]._actions
+            for o in a.option_strings}
+    assert {"-o", "--static-pose", "--topics", "--base-frame"} <= opts
+    assert "--topics" in line and "--base-frame" in line
+
+
+@pytest.mark.parametrize("which", ["not a log", "no poses", "bad cloud"])
+def test_sweep_reports_a_bad_log_as_replay_does(replayed, tmp_path, capsys, which):
+    d, log, out, rc = replayed
+    bad, piece = _bad_logs(tmp_path, log)[which]
+    lines = {}
+    for sub, extra in (("replay", ["--out", str(tmp_path / "o"), "--record-every", "0"]),
+                       ("sweep", ["--threshold", "0.6", "--sigma-r", "0.04"])):
+        assert cli.main([sub, str(bad), "--chunk-s", "1.5", *extra]) == cli.EXIT_INPUT, sub
+        lines[sub] = _errors(capsys)
+    assert lines["sweep"] == lines["replay"]
+    (line,) = lines["replay"]
+    assert line.startswith("error: ") and piece in line
+
+
+def test_sweep_with_a_bad_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
+    d, log, out, rc = replayed
+    bad = _log_without_poses(tmp_path / "still.jflog")
+    assert cli.main(["sweep", str(log), str(bad), "--chunk-s", "1.5", "--threshold", "0.6",
+                     "--sigma-r", "0.04"]) == cli.EXIT_FAILED
+    err = capsys.readouterr().err
+    assert f"error: {bad}: the log has no robot poses" in err and "1 of 2 logs failed" in err
+    assert "Traceback" not in err
 
 
 def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):

@@ -146,3 +146,15 @@ def test_sweep_table_json_layout(tmp_path):
     import json
 
     assert json.loads(path.read_text()) == t.to_json()
+
+
+def test_a_log_without_poses_is_refused_with_the_convert_line_that_adds_them(tmp_path):
+    meta = {"source": "/data/run.bag", "converter": "jaxfusion.io.rosbag.convert", "base_frame": "base_footprint"}
+    with LogWriter(tmp_path / "still.jflog", metadata=meta) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges([0.05], "us0", [1.0], min_range=0.05, max_range=4.0, fov=0.5)
+    with pytest.raises(ValueError, match=r"still\.jflog: the log has no robot poses; .*`jaxfusion convert "
+                                         r"/data/run\.bag -o LOG --static-pose X,Y,YAW`.*'base_footprint'"):
+        FileLogSource(tmp_path / "still.jflog", dt=0.1, chunk_s=1.0)
+    run = jobs.replay_to_folder(tmp_path / "still.jflog", jf.fusion_params(), tmp_path)
+    assert not run.ok and run.bad_input and "no robot poses" in run.error

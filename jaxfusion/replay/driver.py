@@ -54,12 +54,29 @@ from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 # ---- sources ---------------------------------------------------------------------------------
 
 class ObservationSource:
-    """A log already turned into stacked :class:`Observation` steps (in host memory)."""
+    """A log already turned into stacked :class:`Observation` steps (in host memory).
 
-    def __init__(self, name: str, obs: Observation):
+    Args:
+        name: the log's name.
+        obs: :class:`Observation` steps stacked along a leading time axis ``(T, ...)``.
+        readings: optional ``(T,)`` ints, the ultrasound readings of each step (the
+            ``readings_per_step`` of :class:`jaxfusion.replay.timeline.TimelineInfo`): the
+            replay counts the rest of a step's beams as padding, not as ignored readings.
+            Default: the beams whose range is not NaN (a NaN reading cannot be told from
+            padding then, and is not counted).
+    """
+
+    def __init__(self, name: str, obs: Observation, readings=None):
         self.name = name
         self._obs = jax.tree_util.tree_map(np.asarray, obs)
         self.n_steps = int(self._obs.robot.shape[0])
+        if readings is None:
+            readings = _non_nan_beams(self._obs)
+        readings = np.asarray(readings)
+        if readings.shape != (self.n_steps,) or not np.issubdtype(readings.dtype, np.integer):
+            raise ValueError(f"readings must be ({self.n_steps},) ints, got shape {readings.shape} "
+                             f"dtype {readings.dtype}")
+        self._readings = readings.astype(np.int32)
         self.max_beams = int(self._obs.beams.range.shape[1])
         self.max_points = int(self._obs.cloud.shape[1])
         self.first_pose = self._obs.robot[0]
@@ -77,15 +94,26 @@ class ObservationSource:
 
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         """Steps ``[i * steps, (i + 1) * steps)``, padded with no-op steps past the end."""
+        return self.chunk_with_readings(i, steps, max_beams, max_points)[0]
+
+    def chunk_with_readings(self, i: int, steps: int, max_beams: int, max_points: int):
+        """:meth:`chunk` and the ``(steps,)`` int32 readings of each of its steps (0 past the end)."""
         lo, hi = i * steps, min((i + 1) * steps, self.n_steps)
         o = jax.tree_util.tree_map(lambda a: a[lo:hi], self._obs)
-        return pad_observation(o, steps, max_beams, max_points, last_pose=self._obs.robot[max(hi - 1, 0)])
+        n = np.zeros(steps, np.int32)
+        n[:max(hi - lo, 0)] = self._readings[lo:hi]
+        return pad_observation(o, steps, max_beams, max_points, last_pose=self._obs.robot[max(hi - 1, 0)]), n
+
+
+def _non_nan_beams(obs: Observation) -> np.ndarray:
+    """``(T,)`` int32: the beams of each step whose range is not NaN."""
+    return np.sum(~np.isnan(np.asarray(obs.beams.range)), axis=-1).astype(np.int32)
 
 
 def simlog_source(log, *, dt: float = 0.1, **kw) -> ObservationSource:
     """A :class:`ObservationSource` for a simulated :class:`jaxfusion.sim.indoor.SimLog`."""
-    obs, _ = observations_from_simlog(log, dt=dt, **kw)
-    return ObservationSource(f"{log.name}-seed{log.seed}", obs)
+    obs, info = observations_from_simlog(log, dt=dt, **kw)
+    return ObservationSource(f"{log.name}-seed{log.seed}", obs, readings=info.readings_per_step)
 
 
 def grid_around(x, y, resolution: float, margin: float) -> Grid:
@@ -190,6 +218,12 @@ class FileLogSource:
         return compose_mount(np.stack([x, y, yaw], 1), m[:, [0, 1, 3]]), m
 
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
+        """Chunk ``i``: the steps of ``[i, i + 1) * chunk_s`` after the log's start, padded to
+        ``steps`` steps, ``max_beams`` beams and ``max_points`` points."""
+        return self.chunk_with_readings(i, steps, max_beams, max_points)[0]
+
+    def chunk_with_readings(self, i: int, steps: int, max_beams: int, max_points: int):
+        """:meth:`chunk` and the ``(steps,)`` int32 ultrasound readings of each of its steps."""
         # chunk i is [i, i + 1) chunk_s after the log's start; both ends are computed the same
         # way for every chunk, so consecutive chunks share their boundary exactly
         a_rel, b_rel = i * self.chunk_s, (i + 1) * self.chunk_s
@@ -234,7 +268,10 @@ class FileLogSource:
                              f"{info.max_frames_per_bin} camera frames from {n_cams} camera(s) (a step takes one "
                              f"frame per camera); use a smaller dt")
         last = np.asarray(obs.robot)[-1]
-        return pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points, last_pose=last)
+        n = np.zeros(steps, np.int32)
+        n[:info.n_steps] = info.readings_per_step
+        return pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points,
+                               last_pose=last), n
 
 
 def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int, *, last_pose) -> Observation:
@@ -362,7 +399,8 @@ class ReplayResult:
         names: the ``N`` sources that ran (failed ones excluded), in order.
         states: final :class:`FusionState`, leaves with leading axes ``(N, C)``.
         step_metrics: dict of ``(N, C, T)`` arrays per step: ``hit, no_echo, too_close,
-            ignored`` (readings), ``gate_A, gate_B, gate_C`` (beams per gate case),
+            ignored`` (readings: their sum over a log is the log's readings, the padding of a
+            step's beams not counted), ``gate_A, gate_B, gate_C`` (beams per gate case),
             ``camera_points`` (valid points integrated), ``observed_cells`` (ultrasound layer).
         failed: ``[(source, error message)]`` for sources that could not be replayed.
         chunks_done: number of time chunks run (including those restored by ``resume``).
@@ -501,6 +539,29 @@ def _load_state(path: pathlib.Path, like, key: str):
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in leaves]), int(meta["chunk"])
 
 
+def _chunk_with_readings(src, i: int, steps: int, max_beams: int, max_points: int):
+    """A source's chunk ``i`` and the ``(steps,)`` readings of its steps (for a source with
+    only a ``chunk`` method: its beams whose range is not NaN)."""
+    if hasattr(src, "chunk_with_readings"):
+        return src.chunk_with_readings(i, steps, max_beams, max_points)
+    obs = src.chunk(i, steps, max_beams, max_points)
+    return obs, _non_nan_beams(obs)
+
+
+_HIT, _NO_ECHO, _TOO_CLOSE, _IGNORED = (METRIC_NAMES.index(k) for k in ("hit", "no_echo", "too_close", "ignored"))
+
+
+def _ignored_readings_only(m: np.ndarray, readings: np.ndarray) -> np.ndarray:
+    """``m`` (``(N, C, T, len(METRIC_NAMES))`` per-step metrics) with ``ignored`` counting
+    readings only: a step's beams are padded to ``max_beams`` with NaN ranges, which the step
+    counts as ignored; ``readings`` (``(N, T)``) says how many of them are real, and every real
+    reading is exactly one of hit, no echo, too close or ignored."""
+    m = np.array(m)
+    kinds = m[..., _HIT] + m[..., _NO_ECHO] + m[..., _TOO_CLOSE]
+    m[..., _IGNORED] = np.asarray(readings, np.int32)[:, None, :] - kinds
+    return m
+
+
 def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s: float = 30.0,
            grid: Grid | None = None, out_dir=None, resume: bool = False, shard: bool | None = None,
            on_chunk: Callable | None = None, progress: Callable | None = None,
@@ -616,7 +677,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                 metrics = [z["m"]]
     try:
         for ci in range(start, n_chunks):
-            chunk = [s.chunk(ci, steps, max_beams, max_points) for s in srcs]
+            chunk, readings = zip(*[_chunk_with_readings(s, ci, steps, max_beams, max_points) for s in srcs])
             nv = [min(steps, max(0, s.n_steps - ci * steps)) for s in srcs]
             args = []
             for a0, a1 in groups:
@@ -630,7 +691,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             else:
                 done = [f.result() for f in [pool.submit(run_group, g, *a) for g, a in enumerate(args)]]
             gstates = [d[0] for d in done]
-            m = np.concatenate([d[1] for d in done])  # (N, C, steps, metrics)
+            m = _ignored_readings_only(np.concatenate([d[1] for d in done]), np.stack(readings))  # (N, C, steps, M)
             metrics.append(m)
             if state_file is not None or on_chunk is not None:
                 states = joined()

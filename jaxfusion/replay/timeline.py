@@ -37,6 +37,8 @@ class TimelineInfo:
         points_cut: camera points beyond ``max_points`` (dropped, counted).
         max_frames_per_bin: the most camera frames that fell into one ``dt`` bin (each becomes
             a step of its own).
+        readings_per_step: ``(T,)`` int32, the ultrasound readings that went into each step
+            (the rest of its ``max_beams`` slots is padding, NaN ranges that are not readings).
     """
 
     step_time: np.ndarray
@@ -47,6 +49,7 @@ class TimelineInfo:
     n_frames: int
     points_cut: int
     max_frames_per_bin: int = 0
+    readings_per_step: np.ndarray | None = None
 
 
 def _per(name, v, n, dtype=np.float32):
@@ -201,7 +204,8 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
                       camera_pose=jnp.asarray(cpose, jnp.float32), has_frame=jnp.asarray(has))
     info = TimelineInfo(step_time=step_time, n_steps=T, max_beams=mb, max_points=N, n_readings=int(keep_us.sum()),
                         n_frames=int(keep_cam.sum()), points_cut=points_cut,
-                        max_frames_per_bin=int(frames_per_bin.max()) if has_cam else 0)
+                        max_frames_per_bin=int(frames_per_bin.max()) if has_cam else 0,
+                        readings_per_step=np.bincount(step_of, minlength=T).astype(np.int32))
     return obs, info
 
 

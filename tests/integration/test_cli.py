@@ -214,6 +214,23 @@ def test_sweep_with_a_bad_log_among_good_ones_exits_1_and_names_it(replayed, tmp
     assert "Traceback" not in err
 
 
+def test_replay_summary_counts_each_reading_of_the_log_once(tmp_path):
+    from jaxfusion.io.log import LogWriter
+
+    # 7 readings (3 hits, a NaN, a no-echo, one too close, one out of range), up to 3 a step
+    t = [0.01, 0.02, 0.03, 0.15, 0.25, 0.26, 0.45]
+    r = [1.0, 1.2, np.nan, np.inf, -np.inf, 5.0, 2.0]
+    log = tmp_path / "seven.jflog"
+    with LogWriter(log) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges(t, "us0", r, min_range=0.05, max_range=4.0, fov=0.5)
+        w.write_poses([0.0, 0.5], [0.0, 0.1], [0.0, 0.0], 0.0)
+    assert cli.main(["replay", str(log), "--out", str(tmp_path / "o"), "--record-every", "0"]) == cli.EXIT_OK
+    readings = json.loads((tmp_path / "o" / "replay_summary.json").read_text())["logs"][str(log)]["readings"]
+    assert {k: readings[k] for k in ("hit", "no_echo", "too_close", "ignored")} == \
+        {"hit": 3, "no_echo": 1, "too_close": 1, "ignored": 2}
+
+
 def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):
     d, log, out, rc = replayed
     cfg = tmp_path / "cfg.json"

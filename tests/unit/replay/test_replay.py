@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxfusion as jf
-from jaxfusion.replay.driver import FileLogSource, replay, simlog_source, sweep_params
+from jaxfusion.replay.driver import FileLogSource, ObservationSource, replay, simlog_source, sweep_params
 from jaxfusion.sim.scenarios import get_scenario, run_scenario
 from jaxfusion.sim.to_log import write_simlog
 
@@ -229,3 +229,39 @@ def test_a_log_stamped_in_unix_epoch_maps_as_the_same_log_stamped_from_zero(logs
             assert int(np.asarray(v)[..., -1].sum()) == int(np.asarray(w)[..., -1].sum()), k
         else:
             assert int(np.sum(v)) == int(np.sum(w)), k
+
+
+def _log_of_ten_readings(path):
+    """A log whose 10 readings are 4 hits, 2 no-echoes, 1 too close and 3 ignored, 1 to 3 in a
+    0.1 s step (so every step pads its beams)."""
+    from jaxfusion.io.log import LogWriter
+
+    t = [0.01, 0.02, 0.03, 0.15, 0.25, 0.26, 0.45, 0.55, 0.56, 0.57]
+    r = [1.0, 1.2, np.nan, np.inf, -np.inf, 5.0, 0.01, 2.0, 3.9, 4.0]
+    with LogWriter(path) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges(t, "us0", r, min_range=0.05, max_range=4.0, fov=0.5)
+        w.write_poses([0.0, 0.3, 0.6], [0.0, 0.1, 0.2], [0.0, 0.0, 0.0], 0.0)
+    return path, {"hit": 4, "no_echo": 2, "too_close": 1, "ignored": 3}
+
+
+def test_replay_counts_readings_not_the_padding_of_a_steps_beams(params, tmp_path):
+    path, kinds = _log_of_ten_readings(tmp_path / "ten.jflog")
+    src = FileLogSource(path, dt=0.1, chunk_s=0.4)
+    assert src.max_beams > 3  # a step holds at most 3 readings: the rest of its beams is padding
+    r = replay([src], params, chunk_s=0.4)
+    assert {k: int(r.step_metrics[k].sum()) for k in kinds} == kinds
+    # and per step: the readings of each 0.1 s bin, whatever the padding
+    per_step = sum(r.step_metrics[k][0, 0] for k in kinds)
+    assert per_step[:6].tolist() == [3, 1, 2, 0, 1, 3]
+
+
+def test_an_observation_source_counts_the_readings_it_is_given(logs, params):
+    from jaxfusion.replay.timeline import observations_from_simlog
+
+    obs, info = observations_from_simlog(logs[1])
+    r = replay([ObservationSource("s", obs, readings=info.readings_per_step)], params, chunk_s=1.0)
+    kinds = ("hit", "no_echo", "too_close", "ignored")
+    assert sum(int(r.step_metrics[k].sum()) for k in kinds) == info.n_readings == len(logs[1].us_time)
+    with pytest.raises(ValueError, match=r"readings must be \(\d+,\) ints"):
+        ObservationSource("s", obs, readings=np.zeros(3))

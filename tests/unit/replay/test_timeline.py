@@ -36,6 +36,14 @@ def test_two_frames_in_one_bin_become_two_steps():
     assert r[0, 0] == 1.0 and np.all(np.isnan(r[1]))  # readings go to the bin's first step
 
 
+def test_timeline_says_how_many_readings_each_step_holds_apart_from_padding():
+    _, info = build_timeline(**_args(us_range=[1.0, np.nan, 3.0, 4.0]), max_beams=5)
+    np.testing.assert_array_equal(info.readings_per_step, [2, 1, 1])  # a NaN reading is a reading
+    _, info = build_timeline(**_args(), cam_time=[0.03, 0.04], cam_points=np.ones((2, 1, 3)),
+                             cam_mask=np.ones((2, 1), bool), cam_pose=np.zeros((2, 5)))
+    np.testing.assert_array_equal(info.readings_per_step, [2, 0, 1, 1])  # the bin's second frame step
+
+
 def test_points_beyond_max_points_are_counted():
     obs, info = build_timeline(**_args(), cam_time=[0.03], cam_points=np.ones((1, 6, 3)), cam_mask=np.ones((1, 6), bool),
                                cam_pose=np.zeros((1, 5)), max_points=4)

@@ -11,6 +11,7 @@ settings mapped at once, in chunks that can resume.
 
 from jaxfusion.replay.driver import (
     METRIC_NAMES,
+    ChunkSteps,
     FileLogSource,
     ObservationSource,
     ReplayResult,
@@ -32,7 +33,7 @@ from jaxfusion.replay.jobs import (
 )
 from jaxfusion.replay.timeline import TimelineInfo, build_timeline, observations_from_simlog
 
-__all__ = ["METRIC_NAMES", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",
+__all__ = ["METRIC_NAMES", "ChunkSteps", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",
            "metrics_by_name", "replay", "run_chunked", "simlog_source", "sweep_params", "FolderReplay", "LogReplay",
            "SweepTable", "replay_logs_to_folder", "replay_to_folder", "sweep_table", "TimelineInfo", "build_timeline",
            "observations_from_simlog"]

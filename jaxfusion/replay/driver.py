@@ -29,6 +29,7 @@ logs go on.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -53,6 +54,23 @@ from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
 # ---- sources ---------------------------------------------------------------------------------
 
+@dataclasses.dataclass(frozen=True)
+class ChunkSteps:
+    """One log's steps of a time chunk, on the host: what a source's ``chunk_steps`` returns.
+
+    Attributes:
+        obs: the :class:`Observation` steps ``(steps, ...)``, padded as :func:`pad_observation` pads.
+        readings: ``(steps,)`` int32, the ultrasound readings of each step; they fill the
+            first beams of the step, the rest is padding.
+        time: ``(steps,)`` float64 end time of each step (s since the log's start), NaN for a
+            step past the log's end or when the source does not know it.
+    """
+
+    obs: Observation
+    readings: np.ndarray
+    time: np.ndarray
+
+
 class ObservationSource:
     """A log already turned into stacked :class:`Observation` steps (in host memory).
 
@@ -64,9 +82,12 @@ class ObservationSource:
             replay counts the rest of a step's beams as padding, not as ignored readings.
             Default: the beams whose range is not NaN (a NaN reading cannot be told from
             padding then, and is not counted).
+        step_time: optional ``(T,)`` end time of each step (s since the log's start, the
+            ``step_time`` of :class:`jaxfusion.replay.timeline.TimelineInfo`); default unknown
+            (NaN).
     """
 
-    def __init__(self, name: str, obs: Observation, readings=None):
+    def __init__(self, name: str, obs: Observation, readings=None, step_time=None):
         self.name = name
         self._obs = jax.tree_util.tree_map(np.asarray, obs)
         self.n_steps = int(self._obs.robot.shape[0])
@@ -77,6 +98,9 @@ class ObservationSource:
             raise ValueError(f"readings must be ({self.n_steps},) ints, got shape {readings.shape} "
                              f"dtype {readings.dtype}")
         self._readings = readings.astype(np.int32)
+        self._time = np.full(self.n_steps, np.nan) if step_time is None else np.asarray(step_time, np.float64)
+        if self._time.shape != (self.n_steps,):
+            raise ValueError(f"step_time must have shape ({self.n_steps},), got {self._time.shape}")
         self.max_beams = int(self._obs.beams.range.shape[1])
         self.max_points = int(self._obs.cloud.shape[1])
         self.first_pose = self._obs.robot[0]
@@ -94,15 +118,18 @@ class ObservationSource:
 
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         """Steps ``[i * steps, (i + 1) * steps)``, padded with no-op steps past the end."""
-        return self.chunk_with_readings(i, steps, max_beams, max_points)[0]
+        return self.chunk_steps(i, steps, max_beams, max_points).obs
 
-    def chunk_with_readings(self, i: int, steps: int, max_beams: int, max_points: int):
-        """:meth:`chunk` and the ``(steps,)`` int32 readings of each of its steps (0 past the end)."""
+    def chunk_steps(self, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:
+        """:meth:`chunk` with the readings and the time of each of its steps (0 and NaN past the end)."""
         lo, hi = i * steps, min((i + 1) * steps, self.n_steps)
         o = jax.tree_util.tree_map(lambda a: a[lo:hi], self._obs)
         n = np.zeros(steps, np.int32)
         n[:max(hi - lo, 0)] = self._readings[lo:hi]
-        return pad_observation(o, steps, max_beams, max_points, last_pose=self._obs.robot[max(hi - 1, 0)]), n
+        t = np.full(steps, np.nan)
+        t[:max(hi - lo, 0)] = self._time[lo:hi]
+        return ChunkSteps(pad_observation(o, steps, max_beams, max_points, last_pose=self._obs.robot[max(hi - 1, 0)]),
+                          n, t)
 
 
 def _non_nan_beams(obs: Observation) -> np.ndarray:
@@ -113,7 +140,8 @@ def _non_nan_beams(obs: Observation) -> np.ndarray:
 def simlog_source(log, *, dt: float = 0.1, **kw) -> ObservationSource:
     """A :class:`ObservationSource` for a simulated :class:`jaxfusion.sim.indoor.SimLog`."""
     obs, info = observations_from_simlog(log, dt=dt, **kw)
-    return ObservationSource(f"{log.name}-seed{log.seed}", obs, readings=info.readings_per_step)
+    return ObservationSource(f"{log.name}-seed{log.seed}", obs, readings=info.readings_per_step,
+                             step_time=info.step_time)
 
 
 def grid_around(x, y, resolution: float, margin: float) -> Grid:
@@ -220,10 +248,10 @@ class FileLogSource:
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         """Chunk ``i``: the steps of ``[i, i + 1) * chunk_s`` after the log's start, padded to
         ``steps`` steps, ``max_beams`` beams and ``max_points`` points."""
-        return self.chunk_with_readings(i, steps, max_beams, max_points)[0]
+        return self.chunk_steps(i, steps, max_beams, max_points).obs
 
-    def chunk_with_readings(self, i: int, steps: int, max_beams: int, max_points: int):
-        """:meth:`chunk` and the ``(steps,)`` int32 ultrasound readings of each of its steps."""
+    def chunk_steps(self, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:
+        """:meth:`chunk` with the readings and the time of each of its steps (:class:`ChunkSteps`)."""
         # chunk i is [i, i + 1) chunk_s after the log's start; both ends are computed the same
         # way for every chunk, so consecutive chunks share their boundary exactly
         a_rel, b_rel = i * self.chunk_s, (i + 1) * self.chunk_s
@@ -270,8 +298,10 @@ class FileLogSource:
         last = np.asarray(obs.robot)[-1]
         n = np.zeros(steps, np.int32)
         n[:info.n_steps] = info.readings_per_step
-        return pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points,
-                               last_pose=last), n
+        t = np.full(steps, np.nan)
+        t[:info.n_steps] = info.step_time
+        return ChunkSteps(pad_observation(jax.tree_util.tree_map(np.asarray, obs), steps, max_beams, max_points,
+                                          last_pose=last), n, t)
 
 
 def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int, *, last_pose) -> Observation:
@@ -428,19 +458,21 @@ def _is_stacked(params: FusionParams) -> bool:
     return jnp.ndim(params.threshold) == 1
 
 
-def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid):
+def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid, gates: bool = False):
     """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``,
     ``n_valid`` ``(N,)`` int32 steps of each log in this chunk (the rest is padding); returns
-    the states and ``(N, T, metrics)`` int32.  A step that is padding for every log (the tail
-    of the last chunk) is skipped (a real ``lax.cond``): padding changes nothing, and would
-    otherwise cost as much as a full step."""
+    the states and ``(N, T, metrics)`` int32, with ``gates`` the metrics and each beam's gate
+    case ``(N, T, B)`` int8 (0 past a log's end).  A step that is padding for every log (the
+    tail of the last chunk) is skipped (a real ``lax.cond``): padding changes nothing, and
+    would otherwise cost as much as a full step."""
     obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
     T = obs.robot.shape[1]
 
     def idle(s, o, t):
         seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
         zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
-        return s, jnp.concatenate([zeros, seen[..., None]], axis=-1)
+        m = jnp.concatenate([zeros, seen[..., None]], axis=-1)
+        return s, ((m, jnp.zeros(o.beams.range.shape, jnp.int8)) if gates else m)
 
     def live(s, o, t):
         s2, info = step_many(params, s, o)
@@ -453,14 +485,15 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_v
         # padded readings are not readings), whichever logs it shares the step with
         live_log = (t < n_valid).reshape((-1,) + (1,) * (m.ndim - 1))
         observed = (jnp.arange(m.shape[-1]) == len(METRIC_NAMES) - 1).reshape((1,) * (m.ndim - 1) + (-1,))
-        return s2, jnp.where(live_log | observed, m, 0)
+        m = jnp.where(live_log | observed, m, 0)
+        return s2, ((m, jnp.where(live_log, g, 0).astype(jnp.int8)) if gates else m)
 
     def body(s, x):
         o, t = x
         return jax.lax.cond(jnp.any(t < n_valid), live, idle, s, o, t)
 
     states, m = jax.lax.scan(body, states, (obs_t, jnp.arange(T, dtype=jnp.int32)))
-    return states, jnp.swapaxes(m, 0, 1)
+    return states, jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), m)
 
 
 METRIC_NAMES = ("hit", "no_echo", "too_close", "ignored", "gate_A", "gate_B", "gate_C", "camera_points",
@@ -481,19 +514,27 @@ def metrics_by_name(m) -> dict[str, np.ndarray]:
 # logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
 # window choice stays a real conditional); built once at import so that every replay reuses
 # the compilations of earlier ones with the same shapes
-def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid):
+def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid, gates: bool = False):
     # one configuration: drop the C axis rather than vmap over it (a size-1 vmap still turns
     # every dynamic slice into a gather)
-    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid)
-    return jax.tree_util.tree_map(lambda a: a[:, None], s), m[:, None]
+    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid, gates)
+    return jax.tree_util.tree_map(lambda a: a[:, None], s), jax.tree_util.tree_map(lambda a: a[:, None], m)
+
+
+def _scan_sweep(gates: bool):
+    return jax.vmap(functools.partial(_scan_chunk, gates=gates), in_axes=(0, 1, None, None), out_axes=(1, 1))
 
 
 _RUN_SINGLE = eqx.filter_jit(_scan_single)
-_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None, None), out_axes=(1, 1)))
+_RUN_SWEEP = {g: eqx.filter_jit(_scan_sweep(g)) for g in (False, True)}
 
 
-def _runner(params: FusionParams, stacked: bool):
-    return _RUN_SWEEP if stacked else _RUN_SINGLE
+def _runner(params: FusionParams, stacked: bool, gates: bool = False):
+    """``run(params, states, obs, n_valid)`` of one chunk: metrics, and with ``gates`` each
+    beam's gate case too (``(metrics, gates)``)."""
+    if stacked:
+        return _RUN_SWEEP[bool(gates)]
+    return functools.partial(_RUN_SINGLE, gates=bool(gates))
 
 
 def default_workers() -> int:
@@ -539,13 +580,13 @@ def _load_state(path: pathlib.Path, like, key: str):
     return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in leaves]), int(meta["chunk"])
 
 
-def _chunk_with_readings(src, i: int, steps: int, max_beams: int, max_points: int):
-    """A source's chunk ``i`` and the ``(steps,)`` readings of its steps (for a source with
-    only a ``chunk`` method: its beams whose range is not NaN)."""
-    if hasattr(src, "chunk_with_readings"):
-        return src.chunk_with_readings(i, steps, max_beams, max_points)
+def _chunk_steps(src, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:
+    """A source's chunk ``i`` as :class:`ChunkSteps` (for a source with only a ``chunk``
+    method: its beams whose range is not NaN are its readings, its times unknown)."""
+    if hasattr(src, "chunk_steps"):
+        return src.chunk_steps(i, steps, max_beams, max_points)
     obs = src.chunk(i, steps, max_beams, max_points)
-    return obs, _non_nan_beams(obs)
+    return ChunkSteps(obs, _non_nan_beams(obs), np.full(steps, np.nan))
 
 
 _HIT, _NO_ECHO, _TOO_CLOSE, _IGNORED = (METRIC_NAMES.index(k) for k in ("hit", "no_echo", "too_close", "ignored"))
@@ -564,8 +605,8 @@ def _ignored_readings_only(m: np.ndarray, readings: np.ndarray) -> np.ndarray:
 
 def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s: float = 30.0,
            grid: Grid | None = None, out_dir=None, resume: bool = False, shard: bool | None = None,
-           on_chunk: Callable | None = None, progress: Callable | None = None,
-           workers: int | None = None) -> ReplayResult:
+           on_chunk: Callable | None = None, on_steps: Callable | None = None,
+           progress: Callable | None = None, workers: int | None = None) -> ReplayResult:
     """Replay ``N`` logs through the fusion pipeline at once (see the module docs).
 
     Args:
@@ -584,6 +625,12 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         on_chunk: ``callback(chunk_index, states, metrics)`` after each chunk (host side, e.g.
             for rerun recordings); ``metrics`` is the chunk's ``(N, C, steps,
             len(METRIC_NAMES))`` int32 array, :func:`metrics_by_name` names its columns.
+        on_steps: ``callback(chunk_index, steps, gate)`` after each chunk, before
+            ``on_chunk``, to look at its steps one by one (e.g. a recording's robot path and
+            cones): ``steps`` holds one :class:`ChunkSteps` per log (in the order of
+            :attr:`ReplayResult.names`), ``gate`` each beam's gate case, ``(N, C, steps,
+            max_beams)`` int8 (:mod:`jaxfusion.codes`; 0 for padding).  Asking for it makes
+            the scan return the gate cases too (another compilation).
         progress: ``callback(done, total)`` for progress bars.
         workers: host threads that each step a contiguous group of the logs (a positive int;
             default: on the CPU backend, the cores this process may use, at most ``N``; else
@@ -650,7 +697,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             states, start = _load_state(state_file, states, key)
             if sharding is not None:
                 states = jax.device_put(states, sharding)
-    run = _runner(params, stacked)
+    run = _runner(params, stacked, gates=on_steps is not None)
     if sharded:
         workers = 1
     elif workers is None:
@@ -664,7 +711,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
 
     def run_group(g, obs, n_valid):
         st, m = run(params, gstates[g], obs, n_valid)
-        return st, np.asarray(m)  # waits for the group's computation in its own thread
+        # waits for the group's computation in its own thread
+        return (st, *map(np.asarray, m)) if on_steps is not None else (st, np.asarray(m))
 
     def joined():
         return gstates[0] if G == 1 else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *gstates)
@@ -677,7 +725,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                 metrics = [z["m"]]
     try:
         for ci in range(start, n_chunks):
-            chunk, readings = zip(*[_chunk_with_readings(s, ci, steps, max_beams, max_points) for s in srcs])
+            parts = [_chunk_steps(s, ci, steps, max_beams, max_points) for s in srcs]
+            chunk, readings = [c.obs for c in parts], [c.readings for c in parts]
             nv = [min(steps, max(0, s.n_steps - ci * steps)) for s in srcs]
             args = []
             for a0, a1 in groups:
@@ -693,6 +742,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             gstates = [d[0] for d in done]
             m = _ignored_readings_only(np.concatenate([d[1] for d in done]), np.stack(readings))  # (N, C, steps, M)
             metrics.append(m)
+            if on_steps is not None:
+                on_steps(ci, parts, np.concatenate([d[2] for d in done]))
             if state_file is not None or on_chunk is not None:
                 states = joined()
             if state_file is not None:
@@ -712,5 +763,5 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "run_chunked",
+__all__ = ["ChunkSteps", "ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "run_chunked",
            "sweep_params", "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]

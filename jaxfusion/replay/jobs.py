@@ -2,8 +2,10 @@
 
 * :func:`replay_to_folder`: one log on its own fixed grid (its robot poses plus the sensors'
   reach; or a rolling window), written to an output folder: the map ``<name>.map.npz``
-  (:func:`jaxfusion.io.maps.save_map`), a rerun recording ``<name>.rrd`` of the map every few
-  chunks (:class:`jaxfusion.viz.record.MapRecorder`) and the resumable state ``<name>.state/``.
+  (:func:`jaxfusion.io.maps.save_map`), a rerun recording ``<name>.rrd``
+  (:class:`jaxfusion.viz.record.MapRecorder`: the map every few chunks, the robot's pose, path
+  and cones at every step of those chunks, on the ``time`` timeline in seconds since the log's
+  start) and the resumable state ``<name>.state/``.
 * :func:`replay_logs_to_folder`: several logs, each as :func:`replay_to_folder` maps it,
   ``workers`` of them at once in host threads, and ``replay_summary.json``.  Each log keeps its
   own grid, so logs are not batched together (:func:`jaxfusion.replay.replay` batches logs
@@ -107,7 +109,8 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         dt, chunk_s: step length and seconds of log per chunk (s), as :func:`replay`.
         rolling: map in ``params``' rolling window instead of a fixed grid around the poses
             (``params.update.max_range + 0.5`` m of margin); no recording then.
-        record_every: log the merged map to ``<name>.rrd`` every this many chunks (0: none).
+        record_every: log the merged map to ``<name>.rrd`` every this many chunks, with the
+            robot and the cones of each of their steps (0: no recording).
         resume: continue from the state saved in ``<name>.state/`` by an interrupted run.
         progress: ``progress(name)`` returns the ``callback(done, total)`` of this log's
             chunks, called once the log is open.
@@ -132,6 +135,12 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
 
         recorder = MapRecorder(out / f"{src.name}.rrd", grid)
 
+    last = {}  # the step and time (s since the log's start) of the chunk's last step within the log
+
+    def on_steps(ci, parts, gate):
+        _record_steps(recorder, parts[0], gate[0, 0], first_step=ci * src.steps_per_chunk, dt=src.dt,
+                      span=src.t1 - src.t0, full=ci % record_every == 0, last=last)
+
     def on_chunk(ci, states, m):
         if recorder is None or ci % record_every:
             return
@@ -140,7 +149,8 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
         mm = merged(p, st)
         layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
-        recorder.set_time(ci, (ci + 1) * chunk_s)
+        recorder.set_time(last["step"], last["time"])
+        recorder.log_path()
         recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
         gate = {k: v[0, 0] for k, v in metrics_by_name(m).items()}
         recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
@@ -149,7 +159,8 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
 
     try:
         res = replay([src], p, dt=dt, chunk_s=chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
-                     resume=resume, on_chunk=on_chunk, progress=None if progress is None else progress(src.name),
+                     resume=resume, on_chunk=on_chunk, on_steps=None if recorder is None else on_steps,
+                     progress=None if progress is None else progress(src.name),
                      workers=1)
     except (ValueError, KeyError, OSError) as e:
         return LogReplay(path=path, name=src.name, error=str(e), bad_input=isinstance(e, LogError))
@@ -167,6 +178,33 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
                      recording=out / f"{src.name}.rrd" if recorder is not None else None,
                      occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
                      readings=readings, points_cut=src.points_cut)
+
+
+def _record_steps(recorder, steps, gate, *, first_step: int, dt: float, span: float, full: bool, last: dict) -> None:
+    """Record one chunk's steps of a log (a :class:`jaxfusion.replay.ChunkSteps`; ``gate``
+    ``(steps, max_beams)``) at the log's own times: the steps whose ``dt`` bin starts within
+    the log's ``span`` (s), numbered from ``first_step``.  With ``full`` each step's robot pose
+    and cones (its readings only, not the padding); else the poses only join the path.
+    ``last`` gets the ``step`` and ``time`` of the last step recorded."""
+    from jaxfusion.viz.record import cone_radius
+
+    t = np.asarray(steps.time)
+    keep = np.nonzero(np.isfinite(t) & (t - dt <= span + 1e-9))[0]
+    if keep.size == 0:
+        return
+    robot = np.asarray(steps.obs.robot)
+    if not full:
+        recorder.extend_path(robot[keep, :2])
+    else:
+        b = steps.obs.beams
+        x, y, yaw, fov = (np.asarray(v) for v in (b.x, b.y, b.yaw, b.fov))
+        radius = cone_radius(b.range, b.min_range, b.max_range)
+        for k in keep:
+            n = int(steps.readings[k])
+            recorder.set_time(first_step + int(k), float(t[k]))
+            recorder.log_pose(robot[k], path=False)
+            recorder.log_beams(x[k, :n], y[k, :n], yaw[k, :n], fov[k, :n], radius[k, :n], gate[k, :n])
+    last["step"], last["time"] = first_step + int(keep[-1]), float(t[keep[-1]])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,10 +7,11 @@ from jaxfusion.viz.record import (
     MapRecorder,
     RecordingError,
     Series,
+    cone_radius,
     default_blueprint,
     inspect_recording,
     read_recording,
 )
 
-__all__ = ["cone_polygon", "render_map", "save_png", "write_map_png", "MapRecorder", "Series", "default_blueprint",
+__all__ = ["cone_polygon", "render_map", "save_png", "write_map_png", "MapRecorder", "Series", "cone_radius", "default_blueprint",
            "RecordingError", "inspect_recording", "read_recording"]

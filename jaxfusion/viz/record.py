@@ -140,8 +140,12 @@ class MapRecorder:
         self.rec.set_time("step", sequence=int(step))
         self.rec.set_time("time", duration=float(time_s))
 
-    def log_pose(self, pose) -> None:
-        """The robot's ``(x, y, yaw)`` (m, m, rad): a point, a heading arrow, the path so far."""
+    def log_pose(self, pose, *, path: bool = True) -> None:
+        """The robot's ``(x, y, yaw)`` (m, m, rad): a point, a heading arrow, the path so far.
+
+        With ``path=False`` the pose joins the path but the path is not logged (log it with
+        :meth:`log_path`, e.g. once per chunk of a long run: each logged path holds every
+        point so far)."""
         x, y, yaw = (float(v) for v in np.asarray(pose, np.float64).reshape(3))
         self._path_xy.append((x, y))
         p = self.to_pixels([x, y])
@@ -149,8 +153,19 @@ class MapRecorder:
         self.rec.log("map/robot", rr.Points2D([p], radii=[3.0], colors=[(30, 90, 230)], draw_order=30.0))
         self.rec.log("map/robot/heading", rr.Arrows2D(origins=[p], vectors=[arrow], colors=[(30, 90, 230)],
                                                       draw_order=30.0))
-        self.rec.log("map/path", rr.LineStrips2D([self.to_pixels(self._path_xy)], colors=[(30, 90, 230)],
-                                                 draw_order=25.0))
+        if path:
+            self.log_path()
+
+    def extend_path(self, xy) -> None:
+        """Join ``(K, 2)`` map points (m) to the path without logging anything."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        self._path_xy.extend((float(x), float(y)) for x, y in xy)
+
+    def log_path(self) -> None:
+        """The path so far (``map/path``); nothing while it is empty."""
+        if self._path_xy:
+            self.rec.log("map/path", rr.LineStrips2D([self.to_pixels(self._path_xy)], colors=[(30, 90, 230)],
+                                                     draw_order=25.0))
 
     def log_beams(self, x, y, yaw, fov, radius, gate) -> None:
         """The step's ultrasound cones and the count of each gate case.
@@ -210,6 +225,14 @@ class MapRecorder:
             self.rec.disconnect()
             self._file.discard()
         return False
+
+
+def cone_radius(range_, min_range, max_range) -> np.ndarray:
+    """The radius (m) to draw a beam's cone at: the reading, ``max_range`` for no echo
+    (``+inf``), ``min_range`` for too close (``-inf``), NaN (not drawn) for a NaN reading."""
+    r = np.asarray(range_, np.float64)
+    return np.where(np.isposinf(r), np.asarray(max_range, np.float64),
+                    np.where(np.isneginf(r), np.asarray(min_range, np.float64), r))
 
 
 def _check_map(name, value, shape, dtype):
@@ -365,5 +388,5 @@ def inspect_recording(path) -> dict:
             "frames": len(steps), "time_range_s": span}
 
 
-__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "Series", "RecordingError",
+__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError",
            "read_recording", "inspect_recording"]

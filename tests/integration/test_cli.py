@@ -231,6 +231,38 @@ def test_replay_summary_counts_each_reading_of_the_log_once(tmp_path):
         {"hit": 3, "no_echo": 1, "too_close": 1, "ignored": 2}
 
 
+def test_replay_recording_is_stamped_with_the_logs_own_times_and_carries_the_path_and_cones(tmp_path):
+    from jaxfusion.io.log import LogWriter, open_log
+
+    # 2.05 s of log, replayed in one 5 s chunk: the recording must end with the log, not the chunk
+    t = np.linspace(0.0, 2.0, 21)
+    log = tmp_path / "walk.jflog"
+    with LogWriter(log) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges(t, "us0", np.where(np.arange(21) % 3 == 0, np.inf, 1.5), min_range=0.05, max_range=3.0,
+                       fov=0.5)
+        w.write_poses([0.0, 2.05], [0.0, 1.0], [0.0, 0.0], 0.0)
+    t0, t1 = open_log(log).time_range()
+    span, dt = t1 - t0, 0.1
+    out = tmp_path / "o"
+    assert cli.main(["replay", str(log), "--out", str(out), "--chunk-s", "5", "--dt", str(dt)]) == cli.EXIT_OK
+    rrd = out / "walk.jflog.rrd"
+    info = inspect_recording(rrd)
+    first, last = info["time_range_s"]
+    assert first <= dt + 1e-6 and abs(last - span) <= dt + 1e-6
+    assert {"/map/path", "/map/cones", "/map/robot", "/map/robot/heading"} <= set(info["entities"])
+    series = read_recording(rrd)
+    assert abs(series["map/fused"].times[-1] - span) <= dt + 1e-6  # the map at the log's end, not at 5 s
+    # one cone per reading: the gate cases of the steps add up to the log's readings
+    assert sum(sum(series[f"gate/{g}"].values) for g in ("none", "A", "B", "C")) == len(t)
+    # the path holds the robot's pose at every step recorded
+    from rerun.chunk import RrdReader
+
+    paths = [s for c in RrdReader(str(rrd)).stream() if str(c.entity_path) == "/map/path"
+             for s in c.to_record_batch().column("LineStrips2D:strips").to_pylist()]
+    assert len(paths[-1][0]) == len(series["gate/A"].steps) == round(span / dt) + 1
+
+
 def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):
     d, log, out, rc = replayed
     cfg = tmp_path / "cfg.json"

@@ -158,3 +158,27 @@ def test_log_maps_rejects_bad_layers_naming_them(tmp_path, which, value, error, 
     with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
         with pytest.raises(error, match=match):
             rec.log_maps(*layers)
+
+
+def test_a_pose_can_join_the_path_without_logging_it_and_the_path_is_logged_on_demand(tmp_path):
+    with viz.MapRecorder(tmp_path / "r.rrd", GRID) as rec:
+        rec.set_time(0, 0.1)
+        rec.log_pose([0.5, 0.5, 0.0], path=False)
+        rec.extend_path([[0.6, 0.5], [0.7, 0.6]])
+    assert "/map/path" not in viz.inspect_recording(tmp_path / "r.rrd")["entities"]
+    with viz.MapRecorder(tmp_path / "p.rrd", GRID) as rec:
+        rec.set_time(0, 0.1)
+        rec.log_pose([0.5, 0.5, 0.0], path=False)
+        rec.extend_path([[0.6, 0.5], [0.7, 0.6]])
+        rec.log_path()
+    from rerun.chunk import RrdReader
+
+    strips = [s for c in RrdReader(str(tmp_path / "p.rrd")).stream() if str(c.entity_path) == "/map/path"
+              for s in c.to_record_batch().column("LineStrips2D:strips").to_pylist()]
+    assert len(strips) == 1 and len(strips[0][0]) == 3
+
+
+def test_cone_radius_draws_no_echo_at_max_range_and_too_close_at_min_range():
+    r = viz.cone_radius([1.5, np.inf, -np.inf, np.nan], 0.05, [3.0, 4.0, 4.0, 4.0])
+    np.testing.assert_array_equal(r[:3], [1.5, 4.0, 0.05])
+    assert np.isnan(r[3])

@@ -24,6 +24,13 @@ def test_every_subcommand_has_help(sub, capsys):
     assert "usage: jaxfusion " + sub in capsys.readouterr().out
 
 
+def test_every_positional_argument_has_help():
+    sub = cli.build_parser()._subparsers._group_actions[0]
+    missing = [(name, a.dest) for name, p in sub.choices.items() for a in p._actions
+               if not a.option_strings and not a.help]
+    assert missing == []
+
+
 def test_unknown_subcommand_is_a_usage_error():
     with pytest.raises(SystemExit) as e:
         cli.main(["frobnicate"])
@@ -116,6 +123,144 @@ def test_replay_workers_must_be_a_positive_integer(bad, capsys):
 def test_replay_of_only_missing_logs_is_an_input_error(tmp_path, capsys):
     assert cli.main(["replay", str(tmp_path / "nope.jflog")]) == cli.EXIT_INPUT
     assert "nope.jflog: no such log" in capsys.readouterr().err
+
+
+def _log_without_poses(path):
+    from jaxfusion.io.log import LogWriter
+
+    with LogWriter(path) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges([0.0, 0.1, 0.2], "us0", [1.0, 1.1, 1.2], min_range=0.05, max_range=3.0, fov=0.5)
+    return path
+
+
+def _log_with_a_bad_cloud_late(log, path):
+    """A copy of ``log`` whose last camera frame holds 4 values (not x, y, z triples): the log
+    opens, and the frame fails when its chunk is read."""
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    shutil.copytree(log, path)
+    part = next(path.glob("clouds-*.parquet"))
+    t = pq.read_table(part)
+    i = t.schema.get_field_index("points")
+    pts = t.column("points").to_pylist()
+    pts[-1] = pts[-1][:4]
+    pq.write_table(t.set_column(i, t.schema.field(i), pa.array(pts, t.schema.field(i).type)), part)
+    return path
+
+
+def _bad_logs(tmp_path, log):
+    """Logs that are not usable as they stand, and a piece of the one line each gets."""
+    notalog = tmp_path / "notalog"
+    notalog.mkdir()
+    (notalog / "notes.txt").write_text("not a log")
+    return {"not a log": (notalog, "notalog/manifest.json: not a jaxfusion log: manifest.json is missing"),
+            "no poses": (_log_without_poses(tmp_path / "still.jflog"), "still.jflog: the log has no robot poses"),
+            "bad cloud": (_log_with_a_bad_cloud_late(log, tmp_path / "badcloud.jflog"),
+                          "clouds-00000.parquet, field 'points', row")}
+
+
+def _errors(capsys):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return [line for line in err.splitlines() if "[" not in line]  # progress bars aside
+
+
+def test_replay_of_a_directory_that_is_not_a_log_exits_3_with_one_line(tmp_path, capsys):
+    d = tmp_path / "photos"
+    d.mkdir()
+    (d / "a.jpg").write_bytes(b"jpg")
+    assert cli.main(["replay", str(d), "--out", str(tmp_path / "o")]) == cli.EXIT_INPUT
+    assert _errors(capsys) == [f"error: {d}/manifest.json: not a jaxfusion log: manifest.json is missing"]
+
+
+def test_replay_of_a_log_without_poses_exits_3_saying_how_to_convert_it_with_poses(tmp_path, capsys):
+    log = _log_without_poses(tmp_path / "still.jflog")
+    assert cli.main(["replay", str(log), "--out", str(tmp_path / "o")]) == cli.EXIT_INPUT
+    (line,) = _errors(capsys)
+    assert line.startswith(f"error: {log}: the log has no robot poses; ")
+    # the fix in convert's own syntax, with flags convert has
+    assert "`jaxfusion convert BAG -o LOG --static-pose X,Y,YAW`" in line
+    opts = {o for a in cli.build_parser()._subparsers._group_actions[0].choices["convert"]._actions
+            for o in a.option_strings}
+    assert {"-o", "--static-pose", "--topics", "--base-frame"} <= opts
+    assert "--topics" in line and "--base-frame" in line
+
+
+@pytest.mark.parametrize("which", ["not a log", "no poses", "bad cloud"])
+def test_sweep_reports_a_bad_log_as_replay_does(replayed, tmp_path, capsys, which):
+    d, log, out, rc = replayed
+    bad, piece = _bad_logs(tmp_path, log)[which]
+    lines = {}
+    for sub, extra in (("replay", ["--out", str(tmp_path / "o"), "--record-every", "0"]),
+                       ("sweep", ["--threshold", "0.6", "--sigma-r", "0.04"])):
+        assert cli.main([sub, str(bad), "--chunk-s", "1.5", *extra]) == cli.EXIT_INPUT, sub
+        lines[sub] = _errors(capsys)
+    assert lines["sweep"] == lines["replay"]
+    (line,) = lines["replay"]
+    assert line.startswith("error: ") and piece in line
+
+
+def test_sweep_with_a_bad_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
+    d, log, out, rc = replayed
+    bad = _log_without_poses(tmp_path / "still.jflog")
+    assert cli.main(["sweep", str(log), str(bad), "--chunk-s", "1.5", "--threshold", "0.6",
+                     "--sigma-r", "0.04"]) == cli.EXIT_FAILED
+    err = capsys.readouterr().err
+    assert f"error: {bad}: the log has no robot poses" in err and "1 of 2 logs failed" in err
+    assert "Traceback" not in err
+
+
+def test_replay_summary_counts_each_reading_of_the_log_once(tmp_path):
+    from jaxfusion.io.log import LogWriter
+
+    # 7 readings (3 hits, a NaN, a no-echo, one too close, one out of range), up to 3 a step
+    t = [0.01, 0.02, 0.03, 0.15, 0.25, 0.26, 0.45]
+    r = [1.0, 1.2, np.nan, np.inf, -np.inf, 5.0, 2.0]
+    log = tmp_path / "seven.jflog"
+    with LogWriter(log) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges(t, "us0", r, min_range=0.05, max_range=4.0, fov=0.5)
+        w.write_poses([0.0, 0.5], [0.0, 0.1], [0.0, 0.0], 0.0)
+    assert cli.main(["replay", str(log), "--out", str(tmp_path / "o"), "--record-every", "0"]) == cli.EXIT_OK
+    readings = json.loads((tmp_path / "o" / "replay_summary.json").read_text())["logs"][str(log)]["readings"]
+    assert {k: readings[k] for k in ("hit", "no_echo", "too_close", "ignored")} == \
+        {"hit": 3, "no_echo": 1, "too_close": 1, "ignored": 2}
+
+
+def test_replay_recording_is_stamped_with_the_logs_own_times_and_carries_the_path_and_cones(tmp_path):
+    from jaxfusion.io.log import LogWriter, open_log
+
+    # 2.05 s of log, replayed in one 5 s chunk: the recording must end with the log, not the chunk
+    t = np.linspace(0.0, 2.0, 21)
+    log = tmp_path / "walk.jflog"
+    with LogWriter(log) as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges(t, "us0", np.where(np.arange(21) % 3 == 0, np.inf, 1.5), min_range=0.05, max_range=3.0,
+                       fov=0.5)
+        w.write_poses([0.0, 2.05], [0.0, 1.0], [0.0, 0.0], 0.0)
+    t0, t1 = open_log(log).time_range()
+    span, dt = t1 - t0, 0.1
+    out = tmp_path / "o"
+    assert cli.main(["replay", str(log), "--out", str(out), "--chunk-s", "5", "--dt", str(dt)]) == cli.EXIT_OK
+    rrd = out / "walk.jflog.rrd"
+    info = inspect_recording(rrd)
+    first, last = info["time_range_s"]
+    assert first <= dt + 1e-6 and abs(last - span) <= dt + 1e-6
+    assert {"/map/path", "/map/cones", "/map/robot", "/map/robot/heading"} <= set(info["entities"])
+    series = read_recording(rrd)
+    assert abs(series["map/fused"].times[-1] - span) <= dt + 1e-6  # the map at the log's end, not at 5 s
+    # one cone per reading: the gate cases of the steps add up to the log's readings
+    assert sum(sum(series[f"gate/{g}"].values) for g in ("none", "A", "B", "C")) == len(t)
+    # the path holds the robot's pose at every step recorded
+    from rerun.chunk import RrdReader
+
+    paths = [s for c in RrdReader(str(rrd)).stream() if str(c.entity_path) == "/map/path"
+             for s in c.to_record_batch().column("LineStrips2D:strips").to_pylist()]
+    assert len(paths[-1][0]) == len(series["gate/A"].steps) == round(span / dt) + 1
 
 
 def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):

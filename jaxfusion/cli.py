@@ -256,10 +256,20 @@ def cmd_convert(args) -> int:
     return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
 
 
+def _grid_summary(sm: dict) -> list:
+    """The lines ``jaxfusion terrain`` prints about the grid (every format)."""
+    if "resolution_m" not in sm:
+        return []
+    D, H, W = sm["grid_shape"]
+    why = f" ({sm['resolution_why']})" if sm.get("resolution_why") else ""
+    return [f"grid: {sm['resolution_m']:g} m cells{why}; {sm['fov_deg']:g} deg cone; {D} x {H} x {W} = "
+            f"{sm['grid_cells']} cells"]
+
+
 def _terrain_summary(sm: dict) -> list:
     """The lines ``jaxfusion terrain`` prints about an echo-sounder file's soundings."""
-    if not sm:
-        return []
+    if "format" not in sm:
+        return _grid_summary(sm)
     gate = f"> {sm['max_depth_m']:g} m" if sm.get("max_depth_m") else "gate off"
     spike = f"median/MAD over {sm['despike_window']}" if sm.get("despike_window") else "despiker off"
     out = [f"format: {sm['format']}",
@@ -267,8 +277,22 @@ def _terrain_summary(sm: dict) -> list:
            f"{sm['gated']} gated ({gate}), {sm['despiked']} despiked ({spike}), {sm['no_position']} without "
            f"position, {sm['outside_window']} outside the window, {sm['used']} used",
            f"time: {sm['time']}"]
+    if "below_waterline" in sm:
+        kinds = ", ".join(f"{k} {v}" for k, v in sorted(sm["kinds"].items()))
+        out.append(f"depth: {sm['below_waterline']} below the waterline ({sm['offset_applied']} with the DPT "
+                   f"transducer offset added), {sm['below_transducer']} below the transducer, {sm['keel_offset']} "
+                   f"keel offsets not applied; {sm['duplicates']} duplicate depth sentences of the same fix dropped "
+                   f"(kept DPT over DBS over DBT; kept: {kinds or 'none'})")
+    if "crs" in sm:
+        out.append(f"crs: {sm['crs']}")
+    if sm.get("straight") == "off":
+        out.append("straight segments: off (--straight-only drops the turns)")
+    elif "straight" in sm:
+        out.append(f"straight segments (from the {sm['straight']}): {sm['not_straight']} soundings in turns removed")
     damage = [f"{sm['skipped_lines']} lines skipped"]
     for key, label in (("bad_checksum", "with a wrong checksum"), ("no_checksum", "read without a checksum"),
+                       ("bad_offset", "with a non-finite transducer offset"),
+                       ("comment_lines", "# comment lines"), ("blank_lines", "blank lines"),
                        ("repeated_positions", "rows at the previous row's position")):
         if key in sm:
             damage.append(f"{sm[key]} {label}")
@@ -276,7 +300,7 @@ def _terrain_summary(sm: dict) -> list:
         damage.append("proprietary skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(sm["proprietary"].items())))
     out.append("lines: " + "; ".join(damage))
     out += [f"  skipped line {ln}: {why}" for ln, why in sm.get("skipped", [])]
-    return out
+    return out + _grid_summary(sm)
 
 
 def cmd_terrain(args) -> int:
@@ -288,11 +312,22 @@ def cmd_terrain(args) -> int:
     src = pathlib.Path(args.source)
     if not src.exists():
         raise InputError(f"{src}: no such recording")
+    kw = {"fov_deg": args.fov, "max_cells": args.max_cells}
+    if args.window is not None:
+        kw["window_m"] = None if args.window == "none" else args.window
+    if args.straight_only:
+        kw["straight_only"] = True
+    if args.epsg is not None:
+        kw["crs_epsg"] = args.epsg
     try:
         res = T.file_terrain(src, columns=args.columns, resolution=args.resolution,
-                             max_depth_m=args.max_depth or None, despike_window=args.despike)
+                             max_depth_m=args.max_depth or None, despike_window=args.despike, **kw)
+    except T.GridTooLargeError as e:
+        raise InputError(e.advice(resolution="--resolution ", window="--window ", max_cells="--max-cells ",
+                                  unit="")) from None
     except ValueError as e:
-        raise InputError(str(e)) from None
+        raise InputError(str(e).replace("crs_epsg=", "--epsg ").replace("window_m", "--window")
+                         .replace("straight_only", "--straight-only")) from None
     for line in _terrain_summary(res.summary):
         print(line)
     path = save_terrain(args.output, res)
@@ -309,6 +344,40 @@ def _despike_window(s: str) -> int:
         v = -1
     if v != 0 and (v < 3 or v % 2 == 0):
         raise argparse.ArgumentTypeError(f"expected 0 (off) or an odd number of soundings >= 3, got {s!r}")
+    return v
+
+
+def _resolution(s: str):
+    if s.strip().lower() == "auto":
+        return "auto"
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a cell size in metres > 0 or 'auto', got {s!r}")
+    return v
+
+
+def _window(s: str):
+    if s.strip().lower() in ("none", "all", "whole"):
+        return "none"
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a window side in metres > 0 or 'none' (the whole track), got {s!r}")
+    return v
+
+
+def _fov(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        v = -1.0
+    if not 0 < v < 180:
+        raise argparse.ArgumentTypeError(f"expected the cone's full angle in degrees, in (0, 180), got {s!r}")
     return v
 
 
@@ -439,7 +508,24 @@ def build_parser() -> argparse.ArgumentParser:
                        "flags and zero depths dropped, a depth gate, a running median/MAD despiker.")
     p.add_argument("source")
     p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
-    p.add_argument("--resolution", type=float, default=0.5, help="cell size in metres")
+    p.add_argument("--resolution", type=_resolution, default=0.5, metavar="M|auto",
+                   help="cell size in metres (default 0.5), or auto: the coarsest round size at which a "
+                        "sounding at the 10th-percentile depth lights a cell centre (footprint 2 d tan(fov/2) "
+                        "over sqrt 2), no finer than half the along-track step, coarsened to fit --max-cells; "
+                        "the summary prints the value and why")
+    p.add_argument("--fov", type=_fov, default=20.0, metavar="DEG",
+                   help="the sounder's cone, full angle in degrees (default 20)")
+    p.add_argument("--max-cells", type=_positive_int, default=40_000_000, metavar="N",
+                   help="refuse grids of more cells than N (memory; default 40000000)")
+    p.add_argument("--window", type=_window, default=None, metavar="M|none",
+                   help="map an M-metre square of the track around where it revisits itself most, or none for "
+                        "the whole track (default: 300 for NMEA logs, none for tables; Humminbird: whole)")
+    p.add_argument("--straight-only", action="store_true",
+                   help="drop the turns (Lee et al.'s straight-segment filter) from the recorded heading, else "
+                        "from the course over ground; the summary counts what it removed (default: off)")
+    p.add_argument("--epsg", metavar="CODE",
+                   help="EPSG code of a table's easting/northing (e.g. 25832), so the terrain carries that CRS; "
+                        "lat/lon sources go to their UTM zone")
     p.add_argument("--columns", metavar="MAP",
                    help="0-based columns of a table without a usable header, e.g. time=0,lat=1,lon=2,depth=3,quality=4 "
                         "(fields: time, lat, lon, x, y, depth, quality)")

@@ -123,4 +123,29 @@ def to_local_metres(lat_deg, lon_deg, *, kind: str = "tm", origin=None
     return x, y, proj
 
 
-__all__ = ["LocalProjection", "local_tm", "utm_for", "to_local_metres"]
+def projected_crs(epsg) -> pyproj.CRS:
+    """The projected CRS of an EPSG code, for easting / northing in metres (UTM 32632, a
+    national grid such as 25832 or 3006, ...).
+
+    Raises:
+        ValueError: naming ``epsg`` when it is not a positive integer, pyproj does not know it,
+            or the CRS is not projected in metres (4326 is latitude / longitude, not metres).
+    """
+    text = str(epsg).strip().upper().removeprefix("EPSG:")
+    code = int(text) if text.isdigit() and not isinstance(epsg, bool) else -1
+    if code < 1:
+        raise ValueError(f"epsg must be a positive integer EPSG code such as 32632, got {epsg!r}")
+    try:
+        crs = pyproj.CRS.from_epsg(code)
+    except pyproj.exceptions.CRSError:
+        raise ValueError(f"epsg {code} is not an EPSG code pyproj knows") from None
+    if not crs.is_projected:
+        raise ValueError(f"epsg {code} ({crs.name}) is not a projected CRS; easting/northing in metres need one, "
+                         f"e.g. a UTM zone (326zz north, 327zz south)")
+    units = {a.unit_name for a in crs.axis_info}
+    if not units <= {"metre", "meter"}:
+        raise ValueError(f"epsg {code} ({crs.name}) measures in {', '.join(sorted(units))}, not metres")
+    return crs
+
+
+__all__ = ["LocalProjection", "local_tm", "utm_for", "to_local_metres", "projected_crs"]

@@ -1,16 +1,30 @@
 """Depth logs: NMEA-0183 text (``pynmea2``) and canboat NMEA-2000 CSV.
 
-NMEA-0183 (:func:`read_nmea_depths`): ``DBT`` (depth below transducer) and ``DPT`` (depth +
-transducer offset) give depths; ``GGA``, ``GLL`` and ``RMC`` give positions (only those flagged
-valid: GGA quality > 0, GLL / RMC status ``A``); ``GGA``, ``GLL``, ``RMC`` and ``ZDA`` give the
-UTC time of day.  Every checksum present is verified: a line whose checksum does not match is
+NMEA-0183 (:func:`read_nmea_depths`): ``DBT`` (depth below transducer), ``DBS`` (depth below
+surface) and ``DPT`` (depth below transducer + transducer offset) give depths; ``GGA``, ``GLL``
+and ``RMC`` give positions (only those flagged valid: GGA quality > 0, GLL / RMC status ``A``);
+``GGA``, ``GLL``, ``RMC`` and ``ZDA`` give the UTC time of day; ``HDT``, ``HDG`` and ``HDM`` the
+heading (only its changes matter, for the straight-segment filter, so magnetic is fine).  Every
+checksum present is verified: a line whose checksum does not match is
 skipped and listed with its 1-based line number.  Many loggers write no checksum at all: such a
-line is read and counted (``n_no_checksum``).  A ``DBT`` / ``DPT`` whose depth fields are empty is
+line is read and counted (``n_no_checksum``).  A depth sentence whose depth fields are empty is
 the sounder's "no bottom": it is kept as a sounding with ``valid`` False and a NaN depth, never
 read as a depth.  Proprietary sentences (``$P...``) are skipped and counted per sentence type
 (``proprietary``: ``{"PGRME": 12, ...}``).  Each depth is paired with the
 *latest* position and time seen *before* it in the file (a log rarely interleaves them exactly);
 a depth with no earlier position has NaN coordinates and ``has_position`` False.
+
+Depth reference.  DPT field 2 is the transducer offset: positive is the distance from the
+transducer up to the waterline, negative the distance down to the keel.  The depth a terrain
+uses (:meth:`DepthFixes.reference_depth_m`) is the depth below the *waterline* where the log says
+it: DPT (and PGN 128267) with a positive offset (depth + offset), and DBS; otherwise the depth
+below the transducer (DBT, DPT without an offset, or with a negative, keel offset, which says
+nothing about the waterline and is not applied).  ``reference`` says which, sounding by sounding.
+An offset that is not a finite number (``inf``, ``nan``, text) is damage: the line is skipped,
+listed and counted (``n_bad_offset``).  Sounders often send DBT, DPT and DBS for the same ping:
+:meth:`DepthFixes.one_per_fix` keeps one kind per fix (the soundings between two position or time
+sentences): a valid depth over a "no bottom", below the waterline over below the transducer,
+then DPT over DBS over DBT.
 
 NMEA-2000 (:func:`read_n2k_depths`): canboat / Actisense "plain" CSV lines
 ``ISO-time,prio,PGN,src,dst,len,byte,byte,...``; PGN 128267 *Water Depth* (SID u8, depth u32
@@ -38,7 +52,8 @@ class DepthFixes:
     """Depth soundings paired with the latest position.  ``K`` soundings.
 
     Attributes:
-        depth_m: ``(K,)`` float64 depth below the transducer (m).
+        depth_m: ``(K,)`` float64 depth as sent (m): below the transducer (DBT, DPT, 128267) or
+            below the surface (DBS); :meth:`reference_depth_m` applies the offsets.
         offset_m: ``(K,)`` float64 transducer offset (m; DPT / PGN 128267: positive = transducer
             to waterline, negative = transducer to keel), NaN where the sentence has none.
         latitude_deg, longitude_deg: ``(K,)`` float64 latest position before the sounding (deg),
@@ -56,6 +71,11 @@ class DepthFixes:
         valid: ``(K,)`` bool, False where the sounder reported no bottom (empty depth).
         n_no_checksum: lines read that carry no checksum.
         proprietary: ``{sentence type: count}`` of the proprietary sentences skipped.
+        fix: ``(K,)`` int, line number of the latest position or time sentence before the
+            sounding (0: none yet); soundings sharing it belong to one fix.
+        heading_deg: ``(K,)`` float64 latest HDT / HDG / HDM heading (deg) before the sounding,
+            NaN where none.
+        n_bad_offset: DPT lines skipped for a transducer offset that is not a finite number.
     """
 
     depth_m: np.ndarray
@@ -72,22 +92,70 @@ class DepthFixes:
     valid: np.ndarray | None = None
     n_no_checksum: int = 0
     proprietary: dict = dataclasses.field(default_factory=dict)
+    fix: np.ndarray | None = None
+    heading_deg: np.ndarray | None = None
+    n_bad_offset: int = 0
 
     def __post_init__(self):
         if self.valid is None:
             object.__setattr__(self, "valid", np.ones(self.depth_m.shape, bool))
+        if self.fix is None:
+            object.__setattr__(self, "fix", np.arange(1, len(self.depth_m) + 1, dtype=np.int64))
+        if self.heading_deg is None:
+            object.__setattr__(self, "heading_deg", np.full(self.depth_m.shape, np.nan))
+
+    @property
+    def offset_applied(self) -> np.ndarray:
+        """``(K,)`` bool: a positive (transducer to waterline) offset is added to the depth."""
+        return np.isfinite(self.offset_m) & (self.offset_m > 0) & (self.kind != "DBS")
+
+    @property
+    def keel_offset(self) -> np.ndarray:
+        """``(K,)`` bool: a negative (transducer to keel) offset, not applied."""
+        return np.isfinite(self.offset_m) & (self.offset_m < 0)
+
+    @property
+    def reference(self) -> np.ndarray:
+        """``(K,)`` str, what :meth:`reference_depth_m` is measured from: ``"waterline"`` (DBS,
+        or an offset applied) or ``"transducer"``."""
+        w = self.offset_applied | (self.kind == "DBS")
+        return np.where(w, "waterline", "transducer")
+
+    def reference_depth_m(self) -> np.ndarray:
+        """``(K,)`` depth (m) below :attr:`reference`: the depth plus a positive offset."""
+        return np.where(self.offset_applied, self.depth_m + np.where(self.offset_applied, self.offset_m, 0.0),
+                        self.depth_m)
+
+    def one_per_fix(self) -> tuple["DepthFixes", int]:
+        """Keep one kind of depth sentence per fix (see the module docstring for the order).
+
+        Returns:
+            ``(fixes, n_dropped)``: the soundings kept, in file order, and how many were dropped.
+        """
+        order = {"DPT": 0, "128267": 0, "DBS": 1, "DBT": 2}
+        rank = (~self.valid).astype(np.int64) * 100 + (self.reference != "waterline") * 10 + \
+            np.array([order.get(str(k), 3) for k in self.kind], np.int64)
+        best = {}
+        for f, r, k in zip(self.fix.tolist(), rank.tolist(), self.kind.tolist()):
+            if f not in best or r < best[f][0]:
+                best[f] = (r, k)
+        keep = np.array([best[f][1] == k for f, k in zip(self.fix.tolist(), self.kind.tolist())], bool)
+        return self.select(keep), int(np.sum(~keep))
 
     def __len__(self) -> int:
         return int(self.depth_m.shape[0])
 
     def with_position(self) -> "DepthFixes":
         """Only the soundings that have a position."""
-        k = self.has_position
+        return self.select(self.has_position)
+
+    def select(self, k) -> "DepthFixes":
+        """The soundings where the ``(K,)`` bool mask ``k`` is True."""
         return dataclasses.replace(
             self, depth_m=self.depth_m[k], offset_m=self.offset_m[k],
             latitude_deg=self.latitude_deg[k], longitude_deg=self.longitude_deg[k],
             has_position=self.has_position[k], time_s=self.time_s[k], line=self.line[k],
-            kind=self.kind[k], valid=self.valid[k])
+            kind=self.kind[k], valid=self.valid[k], fix=self.fix[k], heading_deg=self.heading_deg[k])
 
 
 def _seconds(t) -> float:
@@ -103,21 +171,37 @@ def _num(v) -> float:
         return float("nan")
 
 
-def _dbt_metres(msg) -> float:
-    m = _num(msg.depth_meters)
+def _dbt_metres(data) -> float:
+    """Metres from the feet, metres, fathoms fields of a DBT / DBS sentence (metres first)."""
+    data = list(data) + [""] * 6
+    m = _num(data[2])
     if np.isfinite(m):
         return m
-    f = _num(msg.depth_feet)
+    f = _num(data[0])
     if np.isfinite(f):
         return f * _FT
-    return _num(msg.depth_fathoms) * _FATHOM
+    return _num(data[4]) * _FATHOM
+
+
+def _offset(text) -> float:
+    """A DPT offset field: NaN when empty; ValueError when not a finite number."""
+    t = (text or "").strip()
+    if not t:
+        return float("nan")
+    try:
+        v = float(t)
+    except ValueError:
+        v = float("nan")
+    if not np.isfinite(v):
+        raise ValueError(f"transducer offset {t!r} is not a finite number")
+    return v
 
 
 def _build(rows, n_lines, n_bad, skipped, **extra) -> DepthFixes:
     if rows:
-        depth, off, lat, lon, t, line, kind = (list(c) for c in zip(*rows))
+        depth, off, lat, lon, t, line, kind, fix, hdg = (list(c) for c in zip(*rows))
     else:
-        depth = off = lat = lon = t = line = kind = []
+        depth = off = lat = lon = t = line = kind = fix = hdg = []
     lat_a = np.asarray(lat, np.float64)
     lon_a = np.asarray(lon, np.float64)
     return DepthFixes(depth_m=np.asarray(depth, np.float64), offset_m=np.asarray(off, np.float64),
@@ -125,7 +209,8 @@ def _build(rows, n_lines, n_bad, skipped, **extra) -> DepthFixes:
                       has_position=np.isfinite(lat_a) & np.isfinite(lon_a),
                       time_s=np.asarray(t, np.float64), line=np.asarray(line, np.int64),
                       kind=np.asarray(kind, dtype="<U6"), n_lines=n_lines, n_bad_checksum=n_bad,
-                      skipped=skipped, valid=np.isfinite(np.asarray(depth, np.float64)), **extra)
+                      skipped=skipped, valid=np.isfinite(np.asarray(depth, np.float64)),
+                      fix=np.asarray(fix, np.int64), heading_deg=np.asarray(hdg, np.float64), **extra)
 
 
 def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
@@ -135,8 +220,11 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
     n_bad = 0
     lat = lon = float("nan")
     tod = float("nan")
+    hdg = float("nan")
+    fix = 0
     n = 0
     n_no_cs = 0
+    n_bad_off = 0
     proprietary: dict[str, int] = {}
     for n, raw in enumerate(lines, start=1):
         text = raw.strip()
@@ -162,6 +250,7 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
         st = getattr(msg, "sentence_type", "")
         try:
             if st in ("GGA", "GLL", "RMC", "ZDA"):
+                fix = n
                 t = getattr(msg, "timestamp", None)
                 if isinstance(t, _dt.time):
                     tod = _seconds(t)
@@ -171,20 +260,31 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
             elif st in ("GLL", "RMC"):
                 if msg.status == "A" and msg.lat and msg.lon:
                     lat, lon = float(msg.latitude), float(msg.longitude)
-            elif st == "DBT":
-                d = _dbt_metres(msg)
-                rows.append((d, float("nan"), lat, lon, tod, n, "DBT"))
+            elif st in ("HDT", "HDG", "HDM"):
+                h = _num(msg.data[0])
+                if np.isfinite(h):
+                    hdg = h
+            elif st in ("DBT", "DBS"):
+                d = _dbt_metres(msg.data)
+                rows.append((d, float("nan"), lat, lon, tod, n, st, fix, hdg))
             elif st == "DPT":
-                d = _num(msg.depth)
-                rows.append((d, _num(msg.offset), lat, lon, tod, n, "DPT"))
+                try:
+                    off = _offset(msg.data[1] if len(msg.data) > 1 else "")
+                except ValueError as exc:
+                    n_bad_off += 1
+                    skipped.append((n, f"DPT: {exc}"))
+                    continue
+                d = _num(msg.data[0])
+                rows.append((d, off, lat, lon, tod, n, "DPT", fix, hdg))
         except (ValueError, TypeError, AttributeError, IndexError) as exc:
             skipped.append((n, f"bad field in {st}: {type(exc).__name__}"))
     _ = source
-    return _build(rows, n, n_bad, skipped, n_no_checksum=n_no_cs, proprietary=proprietary)
+    return _build(rows, n, n_bad, skipped, n_no_checksum=n_no_cs, proprietary=proprietary,
+                  n_bad_offset=n_bad_off)
 
 
 def read_nmea_depths(path) -> DepthFixes:
-    """Read DBT / DPT depths from an NMEA-0183 log, each with the latest GGA/GLL/RMC position.
+    """Read DBT / DBS / DPT depths from an NMEA-0183 log, each with the latest GGA/GLL/RMC position.
 
     Undecodable bytes are replaced, never fatal.
 
@@ -228,6 +328,7 @@ def read_n2k_depths(path) -> DepthFixes:
     rows = []
     skipped: list[tuple[int, str]] = []
     lat = lon = float("nan")
+    fix = 0
     n_ok = 0
     n = 0
     with p.open("r", encoding="ascii", errors="replace") as fh:
@@ -256,6 +357,7 @@ def read_n2k_depths(path) -> DepthFixes:
                 if la == 0x7FFFFFFF or lo == 0x7FFFFFFF:
                     continue
                 lat, lon = float(la) * 1e-7, float(lo) * 1e-7
+                fix = n
             elif pgn == 128267:
                 if length < 7:
                     skipped.append((n, "PGN 128267 shorter than 7 bytes"))
@@ -265,7 +367,7 @@ def read_n2k_depths(path) -> DepthFixes:
                 if d == 0xFFFFFFFF:
                     continue
                 off_m = float("nan") if off == 0x7FFF else off * 1e-3
-                rows.append((d * 0.01, off_m, lat, lon, t, n, "128267"))
+                rows.append((d * 0.01, off_m, lat, lon, t, n, "128267", fix, float("nan")))
     if n_ok == 0:
         raise ValueError(f"{p}: no canboat CSV line (time,prio,pgn,src,dst,len,bytes) from line 1")
     return _build(rows, n, 0, skipped)

@@ -9,13 +9,17 @@ case-insensitively, with any unit in brackets dropped (``Depth (m)`` is ``depth`
 * ``lat`` / ``lon``: lat, latitude / lon, lng, long, longitude: decimal degrees or
   degrees-minutes(-seconds), with an optional degree sign and hemisphere letter
   (``59°54.738'N``);
-* ``x`` / ``y``: x, easting, east / y, northing, north (projected metres, CRS unknown);
+* ``x`` / ``y``: x, easting, east / y, northing, north (projected metres; the CRS is unknown
+  unless the caller names it, ``jaxfusion terrain --epsg CODE``);
 * ``depth``: depth, depth_m, sounding, z (metres, positive down);
 * ``quality``: quality, q, flag, valid, status: ``A`` / ``1`` / ``ok`` / ``true`` is a bottom,
-  ``V`` / ``0`` / ``bad`` / ``false`` / ``nb`` is "no bottom" (another positive number: a bottom).
+  ``V`` / ``0`` / ``bad`` / ``false`` / ``nb`` is "no bottom" (another positive number: a bottom);
+* ``heading`` (optional): heading, hdg, course, cog, yaw (deg; only its changes are used, by the
+  straight-segment filter).
 
-Bytes that are not UTF-8 are read as latin-1 (a degree sign ``0xB0``); CRLF line ends, blank
-lines and ``#`` comments are fine; the delimiter is a tab, a semicolon (then a decimal comma is
+Bytes that are not UTF-8 are read as latin-1 (a degree sign ``0xB0``); CRLF line ends are fine;
+blank lines and ``#`` comment lines (before or after the header) are skipped and counted
+(``n_blank_lines``, ``n_comment_lines``), never refused; the delimiter is a tab, a semicolon (then a decimal comma is
 read as a point), a comma, or else runs of whitespace.  A time column that is missing, constant
 or unparsable is replaced by the row order, and ``time_source`` says which.  A row that cannot
 be read is skipped and listed with its 1-based line number and why (``skipped``).
@@ -41,6 +45,7 @@ ALIASES = {
     "y": ("y", "northing", "north", "y_m", "northing_m"),
     "depth": ("depth", "depth_m", "sounding", "z", "water_depth", "depth_below_transducer"),
     "quality": ("quality", "q", "flag", "valid", "status", "quality_flag"),
+    "heading": ("heading", "hdg", "heading_deg", "course", "cog", "yaw"),
 }
 FIELDS = tuple(ALIASES)
 _GOOD = {"a", "1", "ok", "true", "t", "y", "yes", "valid", "good"}
@@ -73,6 +78,8 @@ class SoundingTable:
         encoding: ``"utf-8"`` or ``"latin-1"``.
         n_lines: lines in the file; skipped: ``[(line_number, reason), ...]``.
         n_repeated_positions: rows at the same position as the row before (several pings per fix).
+        heading_deg: ``(K,)`` float64 heading (deg), NaN where the table has none.
+        n_comment_lines, n_blank_lines: ``#`` comment lines and empty lines skipped.
     """
 
     depth_m: np.ndarray
@@ -91,6 +98,13 @@ class SoundingTable:
     n_lines: int
     skipped: list
     n_repeated_positions: int
+    heading_deg: np.ndarray | None = None
+    n_comment_lines: int = 0
+    n_blank_lines: int = 0
+
+    def __post_init__(self):
+        if self.heading_deg is None:
+            object.__setattr__(self, "heading_deg", np.full(self.depth_m.shape, np.nan))
 
     def __len__(self) -> int:
         return int(self.depth_m.shape[0])
@@ -280,7 +294,7 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
             rows = body[1:]  # a header line, named over by columns
     geo = "lat" in cols and "lon" in cols
     need = max(cols.values()) + 1
-    out = {k: [] for k in ("d", "v", "a", "b", "t", "line")}
+    out = {k: [] for k in ("d", "v", "a", "b", "t", "line", "h")}
     skipped: list[tuple[int, str]] = []
     bad_time = None
     for no, ln in rows:
@@ -298,6 +312,7 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
             else:
                 a, b = _number(f[cols["x"]], delim), _number(f[cols["y"]], delim)
             v = _quality(f[cols["quality"]]) if "quality" in cols else True
+            h = _number(f[cols["heading"]], delim) if "heading" in cols else float("nan")
         except ValueError as exc:
             skipped.append((no, str(exc)))
             continue
@@ -307,7 +322,7 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
                 t = _time(f[cols["time"]])
             except ValueError:
                 bad_time = bad_time or no
-        for k, val in zip(("d", "v", "a", "b", "t", "line"), (d, v, a, b, t, no)):
+        for k, val in zip(("d", "v", "a", "b", "t", "line", "h"), (d, v, a, b, t, no, h)):
             out[k].append(val)
     if not out["d"]:
         why = skipped[0][1] if skipped else "no row after the header"
@@ -331,7 +346,9 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
                          x_m=nan if geo else a, y_m=nan if geo else b, geographic=geo, time_s=t,
                          time_source=src, line=np.asarray(out["line"], np.int64), columns=cols,
                          delimiter=delim, encoding=enc, n_lines=len(lines), skipped=skipped,
-                         n_repeated_positions=rep)
+                         n_repeated_positions=rep, heading_deg=np.asarray(out["h"], np.float64),
+                         n_comment_lines=sum(ln.lstrip().startswith("#") for ln in lines),
+                         n_blank_lines=sum(not ln.strip() for ln in lines))
 
 
 def _shown(b: bytes) -> str:
@@ -368,8 +385,9 @@ def sniff_format(path, *, columns=None) -> str:
         return "nmea0183"
     if lines and re.match(r"\d{4}-\d\d-\d\d[T ][^,]*,\d+,\d+,\d+,\d+,\d+,", lines[0]):
         return "n2k"
-    if lines and not lines[0].startswith("#"):
-        head = {_field(n) for n in _split(lines[0], _delimiter(lines[0]))}
+    data = [ln for ln in lines if not ln.startswith("#")]
+    if data:
+        head = {_field(n) for n in _split(data[0], _delimiter(data[0]))}
         if "depth" in head and ({"lat", "lon"} <= head or {"x", "y"} <= head):
             return "table"
     formats = "; ".join(FORMATS.values())

@@ -112,6 +112,37 @@ def straight_segments(heading, t, *, max_rate_rad_s: float = 0.05, window_s: flo
     return rate < max_rate_rad_s
 
 
+def course_over_ground(x, y, *, min_step_m: float = 3.0) -> np.ndarray:
+    """Heading (rad, counter-clockwise from east, unwrapped) of a track from its positions.
+
+    The track is cut into steps of at least ``min_step_m`` (GPS jitter of a slow or stopped
+    boat would otherwise read as turning); each step's direction is placed at its middle
+    sounding and interpolated in between.  A track that never moves ``min_step_m`` is straight
+    (heading 0).
+
+    Args:
+        x, y: ``(K,)`` finite positions (m) in track order.
+
+    Raises:
+        ValueError: for mismatched shapes or a non-positive ``min_step_m``.
+    """
+    xx, yy = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if xx.shape != yy.shape or xx.ndim != 1:
+        raise ValueError(f"x and y must be 1D of the same shape, got {xx.shape} and {yy.shape}")
+    step = V.positive("min_step_m", min_step_m)
+    anchors = [0]
+    for i in range(1, len(xx)):
+        a = anchors[-1]
+        if math.hypot(xx[i] - xx[a], yy[i] - yy[a]) >= step:
+            anchors.append(i)
+    if len(anchors) < 2:
+        return np.zeros(len(xx))
+    a = np.asarray(anchors)
+    h = np.unwrap(np.arctan2(np.diff(yy[a]), np.diff(xx[a])))
+    mid = (a[:-1] + a[1:]) / 2.0
+    return np.interp(np.arange(len(xx), dtype=np.float64), mid, h)
+
+
 @dataclasses.dataclass(frozen=True)
 class SurveyMap:
     """The result of :func:`survey_terrain`.
@@ -234,7 +265,133 @@ class TerrainResult:
         return out
 
 
-def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, resolution: float = 0.5,
+class GridTooLargeError(ValueError):
+    """A terrain grid over ``max_cells``, with what would make it fit.
+
+    Attributes:
+        cells, max_cells: the grid's cell count and the limit; shape: its ``(D, H, W)``.
+        resolution: the cell size asked for (m).
+        coarser_m: the finest cell size (m, a round value) whose grid fits, None if none does.
+        window_m: the largest square window (m) of the track whose grid fits at ``resolution``,
+            None where none does or a window does not apply.
+    """
+
+    def __init__(self, cells, max_cells, shape, resolution, coarser_m, window_m):
+        self.cells, self.max_cells, self.shape = int(cells), int(max_cells), tuple(shape)
+        self.resolution, self.coarser_m, self.window_m = float(resolution), coarser_m, window_m
+        super().__init__(self.advice())
+
+    def advice(self, resolution: str = "resolution=", window: str = "window_m=", max_cells: str = "max_cells=",
+               unit: str = " m") -> str:
+        """The message, naming the settings as ``resolution`` / ``window`` / ``max_cells`` say
+        (the CLI passes its flags)."""
+        D, H, W = self.shape
+        ways = []
+        if self.coarser_m is not None:
+            ways.append(f"coarser cells ({resolution}{self.coarser_m:g}{unit} or more)")
+        if self.window_m is not None:
+            ways.append(f"a smaller window ({window}{self.window_m:g}{unit} or less)")
+        ways.append(f"a larger limit ({max_cells}{self.cells} or more)")
+        how = ", ".join(ways[:-1]) + (" or " if len(ways) > 1 else "") + ways[-1]
+        return (f"the grid would hold {self.cells} cells ({D} deep x {H} x {W} at {self.resolution:g} m cells), "
+                f"over the limit of {self.max_cells}; use {how}")
+
+
+#: Round cell sizes (m) tried by ``resolution="auto"`` and the grid-too-large advice.
+_NICE_RES = tuple(sorted({round(k * 0.05, 2) for k in range(1, 21)} | {round(k * 0.25, 2) for k in range(5, 21)}
+                         | {float(k) for k in range(6, 51)}))
+
+
+def _grid_shape(x, y, d, res, fov_deg, transducer_depth_m, margin_m, extent=None):
+    """``(D, H, W, x0, y0, max_range)`` of the grid :func:`soundings_terrain` builds; ``extent``
+    optionally caps the soundings' ``(width, height)`` (m), for a window."""
+    max_d = float(np.max(d)) + transducer_depth_m
+    max_range = float(np.max(d)) * 1.1 + 0.5
+    pad = margin_m + max_range * math.tan(math.radians(fov_deg) / 2)
+    ex, ey = float(np.ptp(x)), float(np.ptp(y))
+    if extent is not None:
+        ex, ey = min(ex, extent[0]), min(ey, extent[1])
+    x0, y0 = np.min(x) - pad, np.min(y) - pad
+    W = int(math.ceil((ex + 2 * pad) / res))
+    H = int(math.ceil((ey + 2 * pad) / res))
+    D = int(math.ceil((max_d * 1.15 + 1.0) / res))
+    return D, H, W, x0, y0, max_range
+
+
+def _fitting_resolution(x, y, d, fov_deg, transducer_depth_m, margin_m, max_cells, at_least):
+    for r in _NICE_RES:
+        if r + 1e-9 >= at_least:
+            D, H, W, *_ = _grid_shape(x, y, d, r, fov_deg, transducer_depth_m, margin_m)
+            if D * H * W <= max_cells:
+                return r
+    return None
+
+
+def _fitting_window(x, y, d, res, fov_deg, transducer_depth_m, margin_m, max_cells):
+    def fits(w):
+        D, H, W, *_ = _grid_shape(x, y, d, res, fov_deg, transducer_depth_m, margin_m, extent=(w, w))
+        return D * H * W <= max_cells
+    big = max(float(np.ptp(x)), float(np.ptp(y)))
+    if not fits(0.0) or big <= 0:
+        return None
+    lo, hi = 0.0, big
+    for _ in range(40):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if fits(mid) else (lo, mid)
+    step = 10.0 if lo >= 20 else 1.0
+    w = math.floor(lo / step) * step
+    return w if w > 0 else None
+
+
+def auto_resolution(x, y, depth, *, fov_deg: float = 20.0, max_cells: int = 40_000_000,
+                    transducer_depth_m: float = 0.0, margin_m: float = 3.0) -> tuple[float, str]:
+    """The cell size ``resolution="auto"`` picks for soundings, and why (one line of text).
+
+    The rule, from the depth range, the beam footprint and the track spacing:
+
+    1. footprint: a cone of full angle ``fov_deg`` at depth ``d`` lights a disc of diameter
+       ``2 d tan(fov/2)``; a disc of diameter ``f`` always holds a cell centre of a square grid
+       of cells no larger than ``f / sqrt(2)``.  With ``d`` the 10th-percentile depth, cells of
+       ``r_foot = sqrt(2) d10 tan(fov/2)`` give a column to (nearly) every sounding but the
+       shallowest tenth, and to those too wherever neighbouring cones overlap.
+    2. track spacing: cells finer than half the median step between consecutive soundings
+       leave gaps along the track and buy nothing, so ``r = max(r_foot, step / 2, 0.05 m)``,
+       rounded down to a round value (0.05 m steps below 1 m).
+    3. depth range and extent: if that grid (the deepest sounding sets its depth, the track its
+       width) holds more than ``max_cells`` cells, the next round value that fits.
+
+    Args:
+        x, y: ``(K,)`` positions (m); depth: ``(K,)`` depths (m), finite and positive.
+        fov_deg, max_cells, transducer_depth_m, margin_m: as :func:`soundings_terrain`.
+
+    Returns:
+        ``(resolution_m, why)``.
+
+    Raises:
+        GridTooLargeError: when no round cell size up to 50 m fits ``max_cells``.
+    """
+    x, y, d = (np.asarray(v, np.float64) for v in (x, y, depth))
+    d10 = float(np.percentile(d, 10))
+    foot = 2 * d10 * math.tan(math.radians(fov_deg) / 2)
+    r_foot = foot / math.sqrt(2)
+    steps = np.hypot(np.diff(x), np.diff(y))
+    steps = steps[steps > 0]
+    step = float(np.median(steps)) if len(steps) else 0.0
+    want = max(r_foot, step / 2, 0.05)
+    r = max([v for v in _NICE_RES if v <= want + 1e-9] or [0.05])
+    why = (f"auto: 10th-percentile depth {d10:.2f} m, {fov_deg:g} deg cone footprint {foot:.2f} m -> cells <= "
+           f"{r_foot:.2f} m so each cone holds a cell centre; along-track step {step:.2f} m")
+    fit = _fitting_resolution(x, y, d, fov_deg, transducer_depth_m, margin_m, max_cells, r)
+    if fit is None:
+        D, H, W, *_ = _grid_shape(x, y, d, r, fov_deg, transducer_depth_m, margin_m)
+        raise GridTooLargeError(D * H * W, max_cells, (D, H, W), r, None,
+                                _fitting_window(x, y, d, r, fov_deg, transducer_depth_m, margin_m, max_cells))
+    if fit > r + 1e-9:
+        why += f"; {r:g} m would exceed max_cells {max_cells}, so {fit:g} m"
+    return fit, why
+
+
+def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, resolution=0.5,
                       fov_deg: float = 20.0, transducer_depth_m: float = 0.0, margin_m: float = 3.0,
                       threshold: float = 0.6, max_cells: int = 40_000_000, offset=(0.0, 0.0), epsg: int = 0,
                       crs_wkt: str = "", batch: int = 2048) -> TerrainResult:
@@ -242,18 +399,31 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     with Lee et al.'s model (:func:`map_pings` in batches of ``batch``).
 
     Args:
-        x, y: ``(K,)`` positions (m); depth: ``(K,)`` depth below the transducer (m).
+        x, y: ``(K,)`` positions (m); depth: ``(K,)`` depth below the cone's apex (m), which sits
+            ``transducer_depth_m`` below z = 0 (the waterline where the depth is below it).
         t: optional ``(K,)`` times (s); heading: optional ``(K,)`` (rad, only orients the cone).
         confidence: optional ``(K,)`` ``p_confidence`` in [0, 1] (default 1).
-        resolution: cell size (m); threshold: occupancy probability of a terrain cell.
+        resolution: cell size (m), or ``"auto"`` (:func:`auto_resolution`).
+        fov_deg: the cone's full opening angle (deg, in (0, 180)).
+        threshold: occupancy probability of a terrain cell.
         max_cells: refuse grids larger than this (memory).
 
+    The result's ``summary`` holds ``resolution_m``, ``resolution_why`` (for ``"auto"``),
+    ``fov_deg`` and ``grid_cells``.
+
     Raises:
-        ValueError: for mismatched shapes, no finite sounding, or a grid over ``max_cells``.
+        ValueError: for mismatched shapes, no finite sounding, a ``resolution`` that is neither
+            positive nor ``"auto"``, ``fov_deg`` outside (0, 180), a non-positive ``max_cells``.
+        GridTooLargeError: (a ValueError) for a grid over ``max_cells``, saying what would fit.
     """
     x, y, d = (np.asarray(V.array(n, v, ndim=1), np.float64) for n, v in (("x", x), ("y", y), ("depth", depth)))
     if not (x.shape == y.shape == d.shape):
         raise ValueError(f"x, y and depth must have the same shape, got {x.shape}, {y.shape}, {d.shape}")
+    fov_deg = V.positive("fov_deg", fov_deg)
+    if fov_deg >= 180:
+        raise ValueError(f"fov_deg must be a full cone angle in (0, 180) deg, got {fov_deg!r}")
+    if isinstance(max_cells, bool) or not isinstance(max_cells, (int, np.integer)) or max_cells < 1:
+        raise ValueError(f"max_cells must be a positive integer, got {max_cells!r}")
     tt = np.arange(len(x), dtype=np.float64) if t is None else np.asarray(t, np.float64)
     hd = np.zeros_like(x) if heading is None else np.asarray(heading, np.float64)
     conf = np.ones_like(x) if confidence is None else np.clip(np.asarray(confidence, np.float64), 0, 1)
@@ -261,18 +431,19 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     if not ok.any():
         raise ValueError("depth must hold at least one finite, positive sounding with a finite position")
     x, y, d, tt, hd, conf = x[ok], y[ok], d[ok], tt[ok], hd[ok], conf[ok]
+    why = ""
+    if isinstance(resolution, str):
+        if resolution.strip().lower() != "auto":
+            raise ValueError(f"resolution must be a cell size in metres or 'auto', got {resolution!r}")
+        resolution, why = auto_resolution(x, y, d, fov_deg=fov_deg, max_cells=max_cells,
+                                          transducer_depth_m=transducer_depth_m, margin_m=margin_m)
     res = V.positive("resolution", resolution)
-    max_d = float(np.max(d)) + transducer_depth_m
-    max_range = float(np.max(d)) * 1.1 + 0.5
-    half = math.radians(fov_deg) / 2
-    pad = margin_m + max_range * math.tan(half)
-    x0, y0 = np.min(x) - pad, np.min(y) - pad
-    W = int(math.ceil((np.max(x) + pad - x0) / res))
-    H = int(math.ceil((np.max(y) + pad - y0) / res))
-    D = int(math.ceil((max_d * 1.15 + 1.0) / res))
+    D, H, W, x0, y0, max_range = _grid_shape(x, y, d, res, fov_deg, transducer_depth_m, margin_m)
     if D * H * W > max_cells:
-        raise ValueError(f"the grid would hold {D * H * W} cells (> max_cells={max_cells}); raise the "
-                         f"resolution or pass a window of the track")
+        raise GridTooLargeError(
+            D * H * W, max_cells, (D, H, W), res,
+            _fitting_resolution(x, y, d, fov_deg, transducer_depth_m, margin_m, max_cells, res * 1.0001),
+            _fitting_window(x, y, d, res, fov_deg, transducer_depth_m, margin_m, max_cells))
     grid = make_grid((x0, y0, -D * res), res, (D, H, W))
     model = LeeSonarModel(eps=max(0.15, 0.6 * res))
     fov = math.radians(fov_deg)
@@ -288,7 +459,9 @@ def soundings_terrain(x, y, depth, *, t=None, heading=None, confidence=None, res
     raw_cov = len(np.unique(iy * W + ix)) * res * res
     return TerrainResult(grid=grid, logodds=Ln, depth=depth_map, x=x, y=y, raw_depth=d + transducer_depth_m, t=tt,
                          confidence=conf, offset=np.asarray(offset, np.float64), epsg=int(epsg), crs_wkt=crs_wkt,
-                         coverage_m2=float(obs.sum() * res * res), raw_coverage_m2=float(raw_cov))
+                         coverage_m2=float(obs.sum() * res * res), raw_coverage_m2=float(raw_cov),
+                         summary={"resolution_m": res, "resolution_why": why, "fov_deg": fov_deg,
+                                  "grid_cells": D * H * W, "grid_shape": (D, H, W)})
 
 
 def _utm_local(lat, lon):
@@ -348,8 +521,11 @@ def humminbird_terrain(path, *, beam: str = "B001", fov_deg: float = 20.0, resol
     x, y, off, epsg, wkt = _utm_local(b.latitude_deg, b.longitude_deg)
     conf = humminbird_confidence(b)
     yaw = np.pi / 2 - np.asarray(b.heading_rad, np.float64)
-    return soundings_terrain(x, y, b.depth_m, t=b.time_s, heading=yaw, confidence=conf, resolution=resolution,
-                             fov_deg=fov_deg, offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+    try:
+        return soundings_terrain(x, y, b.depth_m, t=b.time_s, heading=yaw, confidence=conf, resolution=resolution,
+                                 fov_deg=fov_deg, offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+    except GridTooLargeError as e:  # a recording is mapped whole: no window to advise
+        raise GridTooLargeError(e.cells, e.max_cells, e.shape, e.resolution, e.coarser_m, None) from None
 
 
 def _busiest_window(x, y, t, size_m, min_dt_s):
@@ -393,9 +569,11 @@ def _close_pairs(x, y, t, radius, min_dt):
 
 
 def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, min_revisit_s, max_depth_m,
-                          despike_window, **kw) -> TerrainResult:
+                          despike_window, heading=None, straight_only: bool = False, **kw) -> TerrainResult:
     """The quality step (:func:`jaxfusion.underwater.quality.clean_soundings`, in file order, over
-    the whole log), then the window, then :func:`soundings_terrain`; ``summary`` gains the counts."""
+    the whole log), then (``straight_only``) the straight-segment filter, then the window, then
+    :func:`soundings_terrain`; ``summary`` gains the counts.  ``heading``: optional ``(K,)``
+    recorded heading (rad, any convention: only its changes count), NaN where none."""
     from jaxfusion.underwater.quality import clean_soundings
 
     q = clean_soundings(depth, valid=valid, max_depth_m=max_depth_m, despike_window=despike_window)
@@ -406,6 +584,27 @@ def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, m
         raise ValueError(f"path {summary['path']} holds no usable sounding with a position "
                          f"({', '.join(f'{k} {v}' for k, v in q.counts.items())})")
     t = np.where(np.isfinite(t), t, np.arange(len(t)) * 2.0)
+    summary["not_straight"] = 0
+    summary["straight"] = "off"
+    if straight_only:
+        idx = np.nonzero(keep)[0]
+        hd = None if heading is None else np.asarray(heading, np.float64)[idx]
+        if hd is not None and np.isfinite(hd).mean() > 0.5:
+            ok = np.isfinite(hd)
+            hd = np.interp(np.arange(len(idx)), np.nonzero(ok)[0], np.unwrap(hd[ok]))
+            summary["straight"] = "recorded heading"
+        else:
+            hd = course_over_ground(x[idx], y[idx])
+            summary["straight"] = "course over ground from the track"
+        tk = t[idx]
+        if np.any(np.diff(tk) < 0):  # a time-of-day log past midnight, or shuffled rows
+            tk = np.arange(len(idx), dtype=np.float64)
+        straight = straight_segments(hd, tk)
+        summary["not_straight"] = int(np.sum(~straight))
+        keep[idx[~straight]] = False
+        if not keep.any():
+            raise ValueError(f"path {summary['path']}: the straight-segment filter removed every sounding "
+                             f"({len(idx)}); drop straight_only")
     if window_m is not None:
         xi, yi, ti = x[keep], y[keep], t[keep]
         cx, cy = centre if centre is not None else _busiest_window(xi, yi, ti, window_m, min_revisit_s)
@@ -418,13 +617,19 @@ def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, m
         summary["outside_window"] = 0
     summary["used"] = int(keep.sum())
     res = soundings_terrain(x[keep], y[keep], depth[keep], t=t[keep], **kw)
-    return dataclasses.replace(res, summary=summary)
+    return dataclasses.replace(res, summary={**summary, **res.summary})
 
 
-def _fixes_summary(path, fixes, fmt):
+def _fixes_summary(path, fixes, fmt, n_duplicates=0):
+    ref = fixes.reference
     return {"path": str(path), "format": fmt, "lines": fixes.n_lines, "skipped_lines": len(fixes.skipped),
+            "skipped": fixes.skipped[:5],
             "bad_checksum": fixes.n_bad_checksum, "no_checksum": fixes.n_no_checksum,
-            "proprietary": dict(fixes.proprietary),
+            "proprietary": dict(fixes.proprietary), "bad_offset": fixes.n_bad_offset,
+            "below_waterline": int(np.sum(ref == "waterline")), "below_transducer": int(np.sum(ref == "transducer")),
+            "offset_applied": int(np.sum(fixes.offset_applied)), "keel_offset": int(np.sum(fixes.keel_offset)),
+            "duplicates": int(n_duplicates),
+            "kinds": {str(k): int(v) for k, v in zip(*np.unique(fixes.kind, return_counts=True))},
             "time": "column" if np.all(np.isfinite(fixes.time_s)) else "row order (soundings before any time)"}
 
 
@@ -437,6 +642,14 @@ def nmea_terrain(path, *, window_m: float | None = 300.0, centre=None, resolutio
     whole log in file order: no-bottom (empty depth) and zero soundings are dropped, then depths
     beyond ``max_depth_m`` (None: off), then the spikes of the running median / MAD despiker over
     ``despike_window`` soundings (0: off).  ``result.summary`` counts each.
+
+    The depth mapped is the depth below the waterline where the log says it (DPT with a positive
+    transducer offset, DBS), else below the transducer; one kind of depth sentence is kept per
+    fix (:meth:`jaxfusion.io.nmea.DepthFixes.one_per_fix`); the summary counts both.
+
+    With ``straight_only`` (in ``kw``) the straight-segment filter of Lee et al.
+    (:func:`straight_segments`) drops the turns, from the recorded heading (HDT / HDG / HDM) where
+    the log has one, else from the course over ground (:func:`course_over_ground`).
 
     Args:
         window_m: side (m) of the square mapped; None maps the whole track.
@@ -469,30 +682,41 @@ def n2k_terrain(path, **kw) -> TerrainResult:
 
 
 def _fixes_terrain(path, fixes, fmt, **kw) -> TerrainResult:
+    fixes, n_dup = fixes.one_per_fix()
     pos = fixes.has_position
     if not pos.any():
         raise ValueError(f"path {path} holds no depth with a position")
     x = np.full(len(fixes), np.nan)
     y = np.full(len(fixes), np.nan)
     x[pos], y[pos], off, epsg, wkt = _utm_local(fixes.latitude_deg[pos], fixes.longitude_deg[pos])
-    return _echo_sounder_terrain(x, y, fixes.depth_m, fixes.valid, np.asarray(fixes.time_s, np.float64),
-                                 _fixes_summary(path, fixes, fmt), offset=off, epsg=epsg, crs_wkt=wkt, **kw)
+    return _echo_sounder_terrain(x, y, fixes.reference_depth_m(), fixes.valid, np.asarray(fixes.time_s, np.float64),
+                                 _fixes_summary(path, fixes, fmt, n_dup), heading=np.radians(fixes.heading_deg),
+                                 offset=off, epsg=epsg, crs_wkt=wkt, **kw)
 
 
-def table_terrain(path, *, columns=None, window_m: float | None = None, centre=None, resolution: float = 0.5,
+def table_terrain(path, *, columns=None, crs_epsg: int | None = None, window_m: float | None = None, centre=None,
+                  resolution=0.5,
                   fov_deg: float = 20.0, min_revisit_s: float = 300.0, max_depth_m: float | None = 200.0,
                   despike_window: int = 11, **kw) -> TerrainResult:
     """Terrain of a CSV / text table of soundings (:func:`jaxfusion.io.soundings.read_soundings_table`),
     through the same quality step as :func:`nmea_terrain` (in row order).  Latitude / longitude
     go to UTM (its EPSG code travels with the result); easting / northing are used as they are
-    (EPSG 0: unknown).  The whole table is mapped unless ``window_m`` is given.
+    (EPSG 0: unknown) unless ``crs_epsg`` names their projected CRS
+    (:func:`jaxfusion.io.geo.projected_crs`), which then travels with the result.  The whole
+    table is mapped unless ``window_m`` is given.  A heading column (``heading``, ``hdg``,
+    ``course``) feeds the straight-segment filter (``straight_only`` in ``kw``).
 
     Raises:
-        ValueError: as :func:`jaxfusion.io.soundings.read_soundings_table` and :func:`nmea_terrain`.
+        ValueError: as :func:`jaxfusion.io.soundings.read_soundings_table` and :func:`nmea_terrain`;
+            naming ``crs_epsg`` when the table has latitude / longitude, or as
+            :func:`~jaxfusion.io.geo.projected_crs`.
     """
     from jaxfusion.io.soundings import read_soundings_table
 
     tab = read_soundings_table(path, columns=columns)
+    if crs_epsg is not None and tab.geographic:
+        raise ValueError(f"crs_epsg={crs_epsg!r} applies to easting/northing tables; {path} has latitude/longitude, "
+                         f"which go to their UTM zone by themselves")
     if tab.geographic:
         pos = np.isfinite(tab.latitude_deg) & np.isfinite(tab.longitude_deg)
         if not pos.any():
@@ -503,41 +727,65 @@ def table_terrain(path, *, columns=None, window_m: float | None = None, centre=N
     else:
         off = np.array([np.floor(np.nanmin(tab.x_m) / 100.0) * 100.0, np.floor(np.nanmin(tab.y_m) / 100.0) * 100.0])
         x, y, epsg, wkt = tab.x_m - off[0], tab.y_m - off[1], 0, ""
+        if crs_epsg is not None:
+            from jaxfusion.io.geo import projected_crs
+
+            crs = projected_crs(crs_epsg)
+            epsg, wkt = int(crs.to_epsg() or 0), crs.to_wkt()
     summary = {"path": str(path), "format": f"table ({tab.delimiter}-separated, {tab.encoding})",
                "lines": tab.n_lines, "skipped_lines": len(tab.skipped), "skipped": tab.skipped[:5],
+               "comment_lines": tab.n_comment_lines, "blank_lines": tab.n_blank_lines,
                "repeated_positions": tab.n_repeated_positions, "time": tab.time_source,
-               "columns": dict(tab.columns)}
-    return _echo_sounder_terrain(x, y, tab.depth_m, tab.valid, tab.time_s, summary, window_m=window_m,
+               "columns": dict(tab.columns),
+               "crs": "UTM from latitude/longitude" if tab.geographic else
+               (f"EPSG:{epsg} (--epsg)" if epsg else "unknown (easting/northing without --epsg)")}
+    heading = None if np.all(np.isnan(tab.heading_deg)) else np.radians(tab.heading_deg)
+    return _echo_sounder_terrain(x, y, tab.depth_m, tab.valid, tab.time_s, summary, heading=heading,
+                                 window_m=window_m,
                                  centre=centre, min_revisit_s=min_revisit_s, max_depth_m=max_depth_m,
                                  despike_window=despike_window, resolution=resolution, fov_deg=fov_deg,
                                  offset=off, epsg=epsg, crs_wkt=wkt, **kw)
 
 
-def file_terrain(path, *, columns=None, resolution: float = 0.5, max_depth_m: float | None = 200.0,
-                 despike_window: int = 11, **kw) -> TerrainResult:
+def file_terrain(path, *, columns=None, resolution=0.5, max_depth_m: float | None = 200.0,
+                 despike_window: int = 11, crs_epsg: int | None = None, **kw) -> TerrainResult:
     """Terrain of any recording jaxfusion reads, told apart by content
     (:func:`jaxfusion.io.soundings.sniff_format`, never by suffix): a Humminbird recording
     (:func:`humminbird_terrain`), an NMEA-0183 log (:func:`nmea_terrain`), a canboat NMEA-2000
     CSV (:func:`n2k_terrain`) or a table of soundings (:func:`table_terrain`, or any file when
     ``columns`` is given).  ``max_depth_m`` and ``despike_window`` (the quality step) apply to
     the echo-sounder formats, not to the Humminbird's echo profiles; ``kw`` goes to the
-    reader's function.
+    reader's function (``window_m``, ``centre``, ``straight_only``: echo-sounder formats only;
+    ``crs_epsg``: easting / northing tables only).
 
     Raises:
         ValueError: as :func:`~jaxfusion.io.soundings.sniff_format` (listing the formats) and
-            as the reader's function.
+            as the reader's function; naming the option given to a format it does not apply to.
     """
     from jaxfusion.io.soundings import sniff_format
 
     fmt = sniff_format(path, columns=columns)
+    if crs_epsg is not None and fmt != "table":
+        raise ValueError(f"crs_epsg={crs_epsg!r} applies to tables with easting/northing; {path} is {FORMAT_NAMES[fmt]}, "
+                         f"whose latitude/longitude go to their UTM zone by themselves")
     if fmt == "humminbird":
+        bad = [k for k in ("window_m", "centre", "straight_only") if kw.get(k) not in (None, False)]
+        if bad:
+            raise ValueError(f"{bad[0]} applies to echo-sounder logs and tables, not to the Humminbird "
+                             f"recording {path} (mapped whole)")
+        kw = {k: v for k, v in kw.items() if k not in ("window_m", "centre", "straight_only")}
         return humminbird_terrain(path, resolution=resolution, **kw)
     kw.update(resolution=resolution, max_depth_m=max_depth_m, despike_window=despike_window)
     if fmt == "nmea0183":
         return nmea_terrain(path, **kw)
     if fmt == "n2k":
         return n2k_terrain(path, **kw)
-    return table_terrain(path, columns=columns, **kw)
+    return table_terrain(path, columns=columns, crs_epsg=crs_epsg, **kw)
+
+
+#: How :func:`file_terrain`'s messages name each format.
+FORMAT_NAMES = {"humminbird": "a Humminbird recording", "nmea0183": "an NMEA-0183 log",
+                "n2k": "an NMEA-2000 (canboat CSV) log", "table": "a table"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -596,5 +844,6 @@ def track_crossings(result: TerrainResult, *, radius_m: float = 1.0, min_dt_s: f
 
 
 __all__ = ["map_pings", "straight_segments", "SurveyMap", "survey_terrain", "TerrainResult", "soundings_terrain",
-           "humminbird_confidence", "humminbird_terrain", "nmea_terrain", "n2k_terrain", "table_terrain",
+           "humminbird_confidence", "humminbird_terrain", "GridTooLargeError", "auto_resolution",
+           "course_over_ground", "nmea_terrain", "n2k_terrain", "table_terrain",
            "file_terrain", "Crossings", "track_crossings"]

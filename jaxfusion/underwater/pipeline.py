@@ -112,7 +112,7 @@ def straight_segments(heading, t, *, max_rate_rad_s: float = 0.05, window_s: flo
     return rate < max_rate_rad_s
 
 
-def course_over_ground(x, y, *, min_step_m: float = 3.0) -> np.ndarray:
+def course_over_ground(x, y, *, min_step_m: float = 5.0) -> np.ndarray:
     """Heading (rad, counter-clockwise from east, unwrapped) of a track from its positions.
 
     The track is cut into steps of at least ``min_step_m`` (GPS jitter of a slow or stopped
@@ -599,8 +599,14 @@ def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, m
         tk = t[idx]
         if np.any(np.diff(tk) < 0):  # a time-of-day log past midnight, or shuffled rows
             tk = np.arange(len(idx), dtype=np.float64)
-        straight = straight_segments(hd, tk)
+        dt = np.diff(tk)
+        dt = dt[dt > 0]
+        # Lee et al.'s 2 s window assumes many pings a second; a logger writing a fix every 2 s
+        # would see no neighbour in it, so the rate is measured over at least +-2 soundings
+        win = max(2.0, 4.0 * float(np.median(dt))) if len(dt) else 2.0
+        straight = straight_segments(hd, tk, window_s=win)
         summary["not_straight"] = int(np.sum(~straight))
+        summary["straight"] += f", heading change < 0.05 rad/s over {win:g} s"
         keep[idx[~straight]] = False
         if not keep.any():
             raise ValueError(f"path {summary['path']}: the straight-segment filter removed every sounding "

@@ -175,3 +175,57 @@ def test_error_paths_name_the_argument(tmp_path):
         N.read_nmea_depths(txt)
     with pytest.raises(ValueError, match=r"plain\.txt: no canboat CSV line"):
         N.read_n2k_depths(txt)
+
+
+def test_dpt_positive_offset_gives_depth_below_the_waterline_and_a_keel_offset_is_not_applied():
+    f = N.parse_nmea_lines([_nmea("SDDPT,2.0,0.4,"), _nmea("SDDPT,2.0,-0.6,"), _nmea("SDDPT,2.0,,"),
+                            _nmea("SDDBS,,f,2.3,M,,F"), _nmea("SDDBT,,f,2.0,M,,F")])
+    assert f.kind.tolist() == ["DPT", "DPT", "DPT", "DBS", "DBT"]
+    np.testing.assert_allclose(f.reference_depth_m(), [2.4, 2.0, 2.0, 2.3, 2.0])
+    assert f.reference.tolist() == ["waterline", "transducer", "transducer", "waterline", "transducer"]
+    assert f.offset_applied.tolist() == [True, False, False, False, False]
+    assert f.keel_offset.tolist() == [False, True, False, False, False]
+
+
+@pytest.mark.parametrize("offset", ["inf", "nan", "-Infinity", "0.3x"])
+def test_a_non_finite_dpt_offset_is_damage_skipped_and_counted(offset):
+    f = N.parse_nmea_lines([_nmea("SDDPT,2.0,0.4,"), _nmea(f"SDDPT,2.0,{offset},")])
+    assert len(f) == 1 and f.n_bad_offset == 1
+    assert f.skipped == [(2, f"DPT: transducer offset {offset!r} is not a finite number")]
+
+
+def test_one_depth_sentence_per_fix_prefers_the_waterline_then_dpt_dbs_dbt():
+    gll = [_nmea(f"GPGLL,6005.0{i},N,02332.346,E,09555{i},A,D") for i in range(4)]
+    lines = [gll[0], _nmea("SDDBT,,f,2.0,M,,F"), _nmea("SDDPT,2.0,0.5,"), _nmea("SDDBS,,f,2.5,M,,F"),
+             gll[1], _nmea("SDDBT,,f,2.1,M,,F"), _nmea("SDDBS,,f,2.6,M,,F"),
+             gll[2], _nmea("SDDBT,,f,2.2,M,,F"), _nmea("SDDBT,,f,2.3,M,,F"),  # two pings, one fix
+             gll[3], _nmea("SDDPT,,0.5,"), _nmea("SDDBT,,f,2.4,M,,F")]  # DPT says no bottom, DBT has one
+    f, dropped = N.parse_nmea_lines(lines).one_per_fix()
+    assert f.kind.tolist() == ["DPT", "DBS", "DBT", "DBT", "DBT"] and dropped == 4
+    np.testing.assert_allclose(f.reference_depth_m(), [2.5, 2.6, 2.2, 2.3, 2.4])
+    assert f.line.tolist() == [3, 7, 9, 10, 13]
+
+
+def test_gofree_log_keeps_dpt_with_its_half_metre_offset_once_per_fix(shared_data):
+    f, dropped = N.read_nmea_depths(shared_data / SK / "gofree-merrimac.log").one_per_fix()
+    assert dropped == 142 and set(f.kind) == {"DPT"} and set(f.reference) == {"waterline"}
+    assert 0.9 < f.reference_depth_m().min() and f.reference_depth_m().max() < 1.2
+    assert np.isfinite(f.heading_deg).mean() > 0.9  # from the HDG sentences
+
+
+def test_heading_sentences_reach_each_depth():
+    f = N.parse_nmea_lines([_nmea("SDDBT,,f,2.0,M,,F"), _nmea("HEHDT,123.4,T"), _nmea("SDDBT,,f,2.0,M,,F"),
+                            _nmea("SDHDG,181.7,,,0.6,E"), _nmea("SDDBT,,f,2.0,M,,F")])
+    np.testing.assert_allclose(f.heading_deg, [np.nan, 123.4, 181.7])
+
+
+def test_projected_crs_for_easting_northing():
+    assert G.projected_crs(25832).to_epsg() == 25832 and G.projected_crs("EPSG:32632").to_epsg() == 32632
+    with pytest.raises(ValueError, match="epsg must be a positive integer EPSG code.*'x'"):
+        G.projected_crs("x")
+    with pytest.raises(ValueError, match="epsg 4326 .* is not a projected CRS"):
+        G.projected_crs(4326)
+    with pytest.raises(ValueError, match="epsg 2227 .* measures in US survey foot, not metres"):
+        G.projected_crs(2227)
+    with pytest.raises(ValueError, match="epsg 999999 is not an EPSG code pyproj knows"):
+        G.projected_crs(999999)

@@ -96,3 +96,15 @@ def test_sniff_by_content_not_suffix(tmp_path):
         S.sniff_format(write(tmp_path, "empty", b""))
     with pytest.raises(ValueError, match="does not exist"):
         S.sniff_format(tmp_path / "nope")
+
+
+def test_comment_and_blank_lines_are_skipped_and_counted_even_before_the_header(tmp_path):
+    body = ("# exported by a plotter\r\n# datum WGS84\r\n\r\neasting,northing,depth,heading\r\n"
+            "500000,6600000,3.0,90\r\n# a remark mid-table\r\n\r\n500001,6600000,3.1,91\r\n")
+    p = write(tmp_path, "c.csv", body.encode())
+    assert S.sniff_format(p) == "table"
+    t = S.read_soundings_table(p)
+    assert len(t) == 2 and t.n_comment_lines == 3 and t.n_blank_lines == 2 and t.skipped == []
+    assert t.heading_deg.tolist() == [90.0, 91.0] and t.line.tolist() == [5, 8]
+    t = S.read_soundings_table(write(tmp_path, "n.csv", b"lat,lon,depth\n59.9,10.7,2\n"))
+    assert np.isnan(t.heading_deg).all() and t.n_comment_lines == 0 and t.n_blank_lines == 0

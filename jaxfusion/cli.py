@@ -505,7 +505,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="The format is told from the file's content: a Humminbird recording (.DAT, "
                        ".SON or their folder), an NMEA-0183 log, a canboat NMEA-2000 CSV, or a table of soundings "
                        "with a header (or --columns). Echo-sounder soundings pass a quality step first: no-bottom "
-                       "flags and zero depths dropped, a depth gate, a running median/MAD despiker.")
+                       "flags and zero depths dropped, a depth gate, a running median/MAD despiker. NMEA depths are "
+                       "below the waterline where the log says so (DPT with a positive transducer offset, DBS), "
+                       "else below the transducer; one depth sentence kind is kept per fix (DPT over DBS over DBT).")
     p.add_argument("source")
     p.add_argument("-o", "--output", required=True, help="terrain map .npz to write")
     p.add_argument("--resolution", type=_resolution, default=0.5, metavar="M|auto",
@@ -522,7 +524,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "the whole track (default: 300 for NMEA logs, none for tables; Humminbird: whole)")
     p.add_argument("--straight-only", action="store_true",
                    help="drop the turns (Lee et al.'s straight-segment filter) from the recorded heading, else "
-                        "from the course over ground; the summary counts what it removed (default: off)")
+                        "from the course over ground; the summary counts what it removed (default: off, as a "
+                        "down-looking sounder's depth does not depend on the heading)")
     p.add_argument("--epsg", metavar="CODE",
                    help="EPSG code of a table's easting/northing (e.g. 25832), so the terrain carries that CRS; "
                         "lat/lon sources go to their UTM zone")

@@ -595,7 +595,7 @@ def _echo_sounder_terrain(x, y, depth, valid, t, summary, *, window_m, centre, m
             summary["straight"] = "recorded heading"
         else:
             hd = course_over_ground(x[idx], y[idx])
-            summary["straight"] = "course over ground from the track"
+            summary["straight"] = "course over ground (no heading in the file)"
         tk = t[idx]
         if np.any(np.diff(tk) < 0):  # a time-of-day log past midnight, or shuffled rows
             tk = np.arange(len(idx), dtype=np.float64)
@@ -655,7 +655,13 @@ def nmea_terrain(path, *, window_m: float | None = 300.0, centre=None, resolutio
 
     With ``straight_only`` (in ``kw``) the straight-segment filter of Lee et al.
     (:func:`straight_segments`) drops the turns, from the recorded heading (HDT / HDG / HDM) where
-    the log has one, else from the course over ground (:func:`course_over_ground`).
+    the log has one, else from the course over ground (:func:`course_over_ground`); the turn rate
+    is measured over at least +-2 soundings (Lee's 2 s window holds no neighbour in a log of one
+    fix every 2 s).  It is off by default: Lee et al. drop the turns because a mechanically
+    scanned pencil beam is misplaced while the vehicle yaws, but a down-looking echo sounder's
+    depth does not depend on the heading, and on a harbour log the turns are where the boat
+    works close to the quays, the shallow water a survey wants.  ``summary["not_straight"]``
+    counts what it removed (125 of 7189 soundings on the Plaka passage).
 
     Args:
         window_m: side (m) of the square mapped; None maps the whole track.

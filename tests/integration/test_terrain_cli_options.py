@@ -85,11 +85,13 @@ def test_resolution_auto_gives_shallow_soundings_a_column_where_half_a_metre_doe
 
 def test_epsg_gives_easting_northing_a_real_crs_and_comments_are_counted(tmp_path, capsys):
     x, y, d = lawnmower(4, 30, 20.0, 12.0, 3.0, 5.0)
+    x[[6, 7, 50]], y[[6, 7, 50]] = x[[5, 5, 49]], y[[5, 5, 49]]  # several pings per fix
     src = write_en(tmp_path / "en.csv", x, y, d, time=False)
     rc, out, err = run(capsys, src, "-o", tmp_path / "e.map.npz", "--epsg", "25832")
     assert rc == 0, err
     assert "crs: EPSG:25832 (--epsg)" in out and out.rstrip().endswith("EPSG:25832")
     assert "3 # comment lines" in out and "2 blank lines" in out and "time: row order (no time column)" in out
+    assert "3 rows at the previous row's position" in out and "120 used" in out
     m = load_map(tmp_path / "e.map.npz")
     assert int(m["epsg"]) == 25832 and "ETRS89 / UTM zone 32N" in str(m["crs_wkt"])
     assert E0 - 10 < m["origin"][0] < E0 and N0 - 10 < m["origin"][1] < N0
@@ -196,7 +198,7 @@ def test_straight_only_drops_the_turns_from_the_heading_or_the_track(tmp_path, c
     log = nmea_survey(tmp_path / "turn.log", x, y, d, damage=False)  # no heading sentence: from the track
     rc, out, err = run(capsys, log, "-o", tmp_path / "l.map.npz", "--resolution", "1", "--straight-only")
     assert rc == 0, err
-    removed = int(out.split("straight segments (from the course over ground from the track")[1]
+    removed = int(out.split("straight segments (from the course over ground (no heading in the file)")[1]
                   .split("): ")[1].split(" ")[0])
     assert n_turn - 4 <= removed <= n_turn + 8
 

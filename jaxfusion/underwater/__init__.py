@@ -29,8 +29,11 @@ from jaxfusion.underwater.acoustics import (
 )
 from jaxfusion.underwater.pipeline import (
     Crossings,
+    GridTooLargeError,
     SurveyMap,
     TerrainResult,
+    auto_resolution,
+    course_over_ground,
     humminbird_terrain,
     map_pings,
     nmea_terrain,
@@ -60,7 +63,8 @@ from jaxfusion.underwater.terrain import occupied_points, terrain_from_grid
 __all__ = ["AbsorptionModel", "ConstantAbsorption", "FrancoisGarrison", "Material", "echo_evidence",
            "paper_absorption", "reflection_coefficient", "sonar_confidence",
            "Crossings", "SurveyMap", "TerrainResult", "humminbird_terrain", "map_pings", "nmea_terrain",
-           "soundings_terrain", "straight_segments", "survey_terrain", "track_crossings",
+           "soundings_terrain", "straight_segments", "survey_terrain", "track_crossings", "GridTooLargeError",
+           "auto_resolution", "course_over_ground",
            "MechanicalScan", "beam_axis", "ping_confidence", "raw_points", "scan_angles", "scan_beam_poses",
            "Sonar3DConfig", "default_lee_model", "integrate_batched_3d", "integrate_sequential_3d",
            "integrate_survey_3d", "make_sonar_config",

@@ -531,7 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "lat/lon sources go to their UTM zone")
     p.add_argument("--columns", metavar="MAP",
                    help="0-based columns of a table without a usable header, e.g. time=0,lat=1,lon=2,depth=3,quality=4 "
-                        "(fields: time, lat, lon, x, y, depth, quality)")
+                        "(fields: time, lat, lon, x, y, depth, quality, heading)")
     p.add_argument("--max-depth", type=_non_negative, default=200.0, metavar="M",
                    help="drop echo-sounder depths beyond M metres (default 200; 0: off)")
     p.add_argument("--despike", type=_despike_window, default=11, metavar="N",

@@ -36,6 +36,7 @@ from jaxfusion.underwater.pipeline import (
     _fixes_summary,
     humminbird_confidence,
     soundings_terrain,
+    straight_filter,
 )
 from jaxfusion.underwater.quality import clean_soundings
 
@@ -44,7 +45,7 @@ AUTO = "auto"
 _WINDOW = {"nmea0183": 300.0, "n2k": 300.0, "table": None, "humminbird": None}
 #: The counts every source's summary carries, summed in ``total``.
 COUNTS = ("read", "no_bottom", "zero", "gated", "despiked", "no_position", "outside_tide", "above_datum",
-          "outside_window", "used")
+          "not_straight", "outside_window", "used")
 
 
 @dataclasses.dataclass
@@ -64,6 +65,7 @@ class _Source:
     quality: bool = True
     heading: np.ndarray | None = None
     confidence: np.ndarray | None = None
+    track_heading: np.ndarray | None = None  # recorded heading for the straight-segment filter (rad)
 
 
 def _clock(t, source: str) -> str:
@@ -94,36 +96,47 @@ def _read(path, fmt, *, columns, beam) -> _Source:
                         "skipped_lines": len(bm.skipped),
                         "time": "recording start + ping time" if start else "ping time (no .DAT start time)"},
                        quality=False, heading=np.pi / 2 - np.asarray(bm.heading_rad, np.float64),
-                       confidence=humminbird_confidence(bm))
+                       confidence=humminbird_confidence(bm),
+                       track_heading=np.pi / 2 - np.asarray(bm.heading_rad, np.float64))
     if fmt in ("nmea0183", "n2k"):
         from jaxfusion.io.nmea import read_n2k_depths, read_nmea_depths
 
         fx = read_nmea_depths(path) if fmt == "nmea0183" else read_n2k_depths(path)
+        fx, n_dup = fx.one_per_fix()  # one depth sentence kind per fix (DPT over DBS over DBT)
         label = "NMEA-0183" if fmt == "nmea0183" else "NMEA-2000 (canboat CSV)"
-        sm = _fixes_summary(p, fx, label)
+        sm = _fixes_summary(p, fx, label, n_dup)
         t = np.asarray(fx.time_s, np.float64)
         clock = _clock(t, sm["time"])
         if fmt == "nmea0183" and clock != "none":
             clock = "time_of_day"
         lat = np.where(fx.has_position, fx.latitude_deg, np.nan)
         lon = np.where(fx.has_position, fx.longitude_deg, np.nan)
-        return _Source(p, fmt, lat, lon, True, np.asarray(fx.depth_m, np.float64), np.asarray(fx.valid, bool), t,
-                       clock, sm)
+        return _Source(p, fmt, lat, lon, True, np.asarray(fx.reference_depth_m(), np.float64),
+                       np.asarray(fx.valid, bool), t, clock, sm, track_heading=np.radians(fx.heading_deg))
     from jaxfusion.io.soundings import read_soundings_table
 
     tab = read_soundings_table(path, columns=columns)
     sm = {"path": p, "format": f"table ({tab.delimiter}-separated, {tab.encoding})", "lines": tab.n_lines,
           "skipped_lines": len(tab.skipped), "skipped": tab.skipped[:5],
           "repeated_positions": tab.n_repeated_positions, "time": tab.time_source, "columns": dict(tab.columns)}
+    for k in ("comment_lines", "blank_lines"):
+        sm[k] = int(getattr(tab, f"n_{k}", 0))
     a, b = (tab.latitude_deg, tab.longitude_deg) if tab.geographic else (tab.x_m, tab.y_m)
+    hd = getattr(tab, "heading_deg", None)
     return _Source(p, "table", np.asarray(a, np.float64), np.asarray(b, np.float64), bool(tab.geographic),
                    np.asarray(tab.depth_m, np.float64), np.asarray(tab.valid, bool),
-                   np.asarray(tab.time_s, np.float64), _clock(tab.time_s, tab.time_source), sm)
+                   np.asarray(tab.time_s, np.float64), _clock(tab.time_s, tab.time_source), sm,
+                   track_heading=None if hd is None else np.radians(np.asarray(hd, np.float64)))
 
 
-def _frame(srcs):
-    """``(x list, y list, offset, epsg, wkt, text)``: every source in one frame (module docstring)."""
+def _frame(srcs, crs_epsg=None):
+    """``(x list, y list, offset, epsg, wkt, text)``: every source in one frame (module docstring);
+    ``crs_epsg`` names the projected CRS of x / y sources."""
     geo = [s.geographic for s in srcs]
+    if crs_epsg is not None and any(geo):
+        a = next(s.path for s in srcs if s.geographic)
+        raise ValueError(f"crs_epsg={crs_epsg!r} applies to easting/northing tables; {a} has latitude/longitude, "
+                         f"which go to their UTM zone")
     if any(geo) and not all(geo):
         a = next(s.path for s in srcs if s.geographic)
         b = next(s.path for s in srcs if not s.geographic)
@@ -157,7 +170,14 @@ def _frame(srcs):
         text = f"EPSG:{epsg} ({proj.crs.name})"
     else:
         xs, ys = [s.a.copy() for s in srcs], [s.b.copy() for s in srcs]
-        epsg, wkt, text = 0, "", "projected x / y as given (CRS unknown, EPSG 0)"
+        if crs_epsg is not None:
+            from jaxfusion.io.geo import projected_crs
+
+            crs = projected_crs(crs_epsg)
+            epsg, wkt = int(crs.to_epsg() or 0), crs.to_wkt()
+            text = f"EPSG:{epsg} ({crs.name}, --epsg)"
+        else:
+            epsg, wkt, text = 0, "", "projected x / y as given (CRS unknown, EPSG 0; --epsg names it)"
     allx = np.concatenate([x[np.isfinite(x)] for x in xs])
     ally = np.concatenate([y[np.isfinite(y)] for y in ys])
     off = np.array([np.floor(allx.min() / 100.0) * 100.0, np.floor(ally.min() / 100.0) * 100.0])
@@ -167,7 +187,8 @@ def _frame(srcs):
 def survey_files_terrain(paths, *, columns=None, resolution: float = 0.5, max_depth_m: float | None = 200.0,
                          despike_window: int = 11, draft_m: float = 0.0, tide=None, tide_offset_s: float = 0.0,
                          window_m=AUTO, centre=None, min_revisit_s: float = 300.0, beam: str = "B001",
-                         fov_deg: float = 20.0, **kw) -> TerrainResult:
+                         fov_deg: float = 20.0, straight_only: bool = False, crs_epsg: int | None = None,
+                         **kw) -> TerrainResult:
     """Terrain of a survey of one or many files, in one UTM frame and one grid (module docstring).
 
     Args:
@@ -187,7 +208,13 @@ def survey_files_terrain(paths, *, columns=None, resolution: float = 0.5, max_de
             first file is an NMEA log (a long passage), else everything.
         centre, min_revisit_s: the window's centre, as :func:`jaxfusion.underwater.pipeline.nmea_terrain`.
         beam: the Humminbird beam.
-        kw: as :func:`jaxfusion.underwater.pipeline.soundings_terrain`.
+        straight_only: drop the soundings in turns, per file
+            (:func:`jaxfusion.underwater.pipeline.straight_filter`: from the recorded heading, else
+            the course over ground).
+        crs_epsg: the projected CRS (EPSG code) of easting / northing tables
+            (:func:`jaxfusion.io.geo.projected_crs`); refused with latitude / longitude files.
+        kw: as :func:`jaxfusion.underwater.pipeline.soundings_terrain` (``max_cells``, ...);
+            ``resolution`` may be ``"auto"``.
 
     Returns:
         a :class:`~jaxfusion.underwater.pipeline.TerrainResult` with ``line``, ``sources`` and
@@ -244,7 +271,12 @@ def survey_files_terrain(paths, *, columns=None, resolution: float = 0.5, max_de
         keeps.append(keep)
         depths.append(red.depth)
         times.append(np.where(np.isfinite(t), t, np.arange(len(t)) * 2.0))
-    xs, ys, off, epsg, wkt, frame = _frame(srcs)
+    xs, ys, off, epsg, wkt, frame = _frame(srcs, crs_epsg)
+    for s, x, y, k, t in zip(srcs, xs, ys, keeps, times):
+        if straight_only:
+            straight_filter(x, y, t, k, s.track_heading, s.summary)
+        else:
+            s.summary.update(not_straight=0, straight="off")
     if not any(k.any() for k in keeps):
         s = srcs[0]
         raise ValueError(f"path {s.path} holds no usable sounding with a position "
@@ -276,8 +308,9 @@ def survey_files_terrain(paths, *, columns=None, resolution: float = 0.5, max_de
     if len(res.x) != int(keep.sum()):  # soundings_terrain dropped what this function kept
         raise ValueError(f"soundings_terrain kept {len(res.x)} of {int(keep.sum())} soundings; line would not align")
     total = {k: sum(int(s.summary.get(k, 0)) for s in srcs) for k in COUNTS}
-    summary = {"sources": [s.summary for s in srcs], "total": total, "datum": {**datum, "text": describe(datum)},
-               "frame": frame, "skipped_files": list(found.skipped), "window_m": window_m}
+    summary = {**res.summary, "sources": [s.summary for s in srcs], "total": total,
+               "datum": {**datum, "text": describe(datum)}, "frame": frame, "skipped_files": list(found.skipped),
+               "window_m": window_m}
     return dataclasses.replace(res, summary=summary, line=line[keep], sources=tuple(s.path for s in srcs))
 
 

@@ -1,9 +1,11 @@
+
 """``jaxfusion terrain``'s reader and grid options end to end (issue 15 items 8 and 11): DPT offsets
 and depth references, ``--epsg``, comment lines, ``--fov``, ``--max-cells``, ``--window``,
 ``--resolution auto`` and ``--straight-only``, each on a small synthetic survey built here with
 the property under test (stamps near 1.7e9 s, CRLF, latin-1 where a real export has them)."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -89,14 +91,14 @@ def test_epsg_gives_easting_northing_a_real_crs_and_comments_are_counted(tmp_pat
     src = write_en(tmp_path / "en.csv", x, y, d, time=False)
     rc, out, err = run(capsys, src, "-o", tmp_path / "e.map.npz", "--epsg", "25832")
     assert rc == 0, err
-    assert "crs: EPSG:25832 (--epsg)" in out and out.rstrip().endswith("EPSG:25832")
+    assert "frame: EPSG:25832 (ETRS89 / UTM zone 32N, --epsg)" in out and out.rstrip().endswith("EPSG:25832")
     assert "3 # comment lines" in out and "2 blank lines" in out and "time: row order (no time column)" in out
     assert "3 rows at the previous row's position" in out and "120 used" in out
     m = load_map(tmp_path / "e.map.npz")
     assert int(m["epsg"]) == 25832 and "ETRS89 / UTM zone 32N" in str(m["crs_wkt"])
     assert E0 - 10 < m["origin"][0] < E0 and N0 - 10 < m["origin"][1] < N0
     rc, out, err = run(capsys, src, "-o", tmp_path / "u.map.npz")
-    assert rc == 0 and "crs: unknown (easting/northing without --epsg)" in out and "EPSG:0" in out
+    assert rc == 0 and "frame: projected x / y as given (CRS unknown, EPSG 0; --epsg names it)" in out and "EPSG:0" in out
     for code, msg in (("4326", "epsg 4326 (WGS 84) is not a projected CRS"),
                       ("2227", "measures in US survey foot, not metres"), ("abc", "epsg must be a positive integer")):
         rc, _, err = run(capsys, src, "-o", tmp_path / "x.map.npz", "--epsg", code)
@@ -108,7 +110,7 @@ def test_epsg_gives_easting_northing_a_real_crs_and_comments_are_counted(tmp_pat
     log = tmp_path / "d.log"
     log.write_text(nmea("SDDBT,,f,2.0,M,,F") + "\n")
     rc, _, err = run(capsys, log, "-o", tmp_path / "x.map.npz", "--epsg", "25832")
-    assert rc == cli.EXIT_INPUT and "is an NMEA-0183 log, whose latitude/longitude go to their UTM zone" in err
+    assert rc == cli.EXIT_INPUT and "applies to easting/northing tables; " in err
 
 
 def nmea_survey(path, x, y, d, *, offset=0.4, heading=None, damage=True):
@@ -214,10 +216,9 @@ def test_bad_grid_options_are_usage_errors(tmp_path, capsys, flag, value, msg):
     assert e.value.code == cli.EXIT_USAGE and msg in capsys.readouterr().err
 
 
-def test_window_and_straight_only_do_not_apply_to_a_humminbird_recording(tmp_path, capsys):
-    rec = tmp_path / "Rec00001"
-    rec.mkdir()  # a folder is a Humminbird recording; refused before it is read
-    for opt in (["--window", "50"], ["--straight-only"]):
-        rc, _, err = run(capsys, rec, "-o", tmp_path / "x.map.npz", *opt)
-        assert rc == cli.EXIT_INPUT and "applies to echo-sounder logs and tables, not to the Humminbird" in err
-        assert opt[0] in err
+def test_window_and_straight_only_apply_to_a_humminbird_recording_from_its_heading(tmp_path, capsys, shared_data):
+    rec = shared_data / "humminbird-lake-powell"
+    rc, out, err = run(capsys, rec, "-o", tmp_path / "x.map.npz", "--window", "50", "--straight-only")
+    assert rc == 0, err
+    assert "straight segments (from the recorded heading" in out
+    assert re.search(r"\d+ outside the window", out)

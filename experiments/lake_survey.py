@@ -23,7 +23,12 @@ grid map) and writes, under ``--out`` (default ``out/``):
 Expected (the issue's bar): grid std at least 35 % below raw, grid coverage at least 85 % of
 raw.  ``--quick`` runs a 20 x 20 m lake at 0.1 m, the full run a 30 x 30 m lake.
 
-    python -m experiments.lake_survey [--out out] [--quick] [--seed 0]
+Then the truth-based table: the grid terrain and the hydrographers' baselines (per-cell mean and
+median, CUBE-style; :mod:`jaxfusion.reference.gridding`) on the same soundings, each against the
+true bed under IHO S-44 (6th edition) Order 1a and Special Order, and with ``--realistic`` the
+crossing-line differences.
+
+    python -m experiments.lake_survey [--out out] [--quick] [--seed 0] [--realistic]
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from jaxfusion.eval.lake_survey import format_table4, run_experiment
+from jaxfusion.eval.lake_survey import format_table4, format_truth, run_experiment
 
 
 def main(argv=None) -> dict:
@@ -39,10 +44,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="out", help="output folder (default: out)")
     ap.add_argument("--quick", action="store_true", help="a 20 x 20 m lake (well under 2 minutes on 2 cores)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--realistic", action="store_true",
+                    help="heave, roll, a 1 m wandering GNSS error, 1.5 %% sound-speed error and crossing lines")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    result = run_experiment(args.out, quick=args.quick, seed=args.seed)
+    result = run_experiment(args.out, quick=args.quick, seed=args.seed, realistic=args.realistic)
     print(format_table4(result, time.perf_counter() - t0))
+    print(format_truth(result))
     return result
 
 

@@ -237,7 +237,7 @@ def cmd_experiment(args) -> int:
 
 
 def _experiment_lake_survey(args) -> int:
-    """``experiment lake_survey [--quick] [--seed N]``: the library's harness
+    """``experiment lake_survey [--quick] [--seed N] [--realistic]``: the library's harness
     (:func:`jaxfusion.eval.lake_survey.run_experiment`), printed as the experiment prints it."""
     from jaxfusion.eval import lake_survey as LS
 
@@ -245,10 +245,13 @@ def _experiment_lake_survey(args) -> int:
     ap.add_argument("--out", default=args.out or "out", help="output folder (default: out)")
     ap.add_argument("--quick", action="store_true", help="a 20 x 20 m lake")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--realistic", action="store_true",
+                    help="heave, roll, a 1 m wandering GNSS error, 1.5 %% sound-speed error and crossing lines")
     a = ap.parse_args(list(args.rest))
     t0 = time.perf_counter()
-    result = LS.run_experiment(a.out, quick=a.quick, seed=a.seed)
+    result = LS.run_experiment(a.out, quick=a.quick, seed=a.seed, realistic=a.realistic)
     print(LS.format_table4(result, time.perf_counter() - t0))
+    print(LS.format_truth(result))
     return EXIT_OK
 
 

@@ -26,6 +26,7 @@ is written atomically (:mod:`jaxfusion.io.atomic`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -75,9 +76,13 @@ def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, d
     lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
     col = _colour(-p[:, 2], lo, hi)
     order = np.argsort(depth_key)
+    ix = np.round(px[order]).astype(np.int64)
+    iy = np.round(py[order]).astype(np.int64)
+    ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    buf = np.asarray(img).copy()
+    buf[iy[ok], ix[ok]] = col[order][ok]  # nearer points come later and are drawn over farther ones
+    img = Image.fromarray(buf)
     d = ImageDraw.Draw(img)
-    for i in order:
-        d.point((float(px[i]), float(py[i])), fill=tuple(int(k) for k in col[i]))
     d.text((8, 8), f"view {angle_deg} deg", fill=(0, 0, 0))
     return img
 
@@ -132,22 +137,161 @@ def _record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batc
     return m
 
 
-def run_experiment(out_dir="out", quick: bool = False, seed: int = 0) -> dict:
+#: Gridding methods judged beside the occupancy grid, with the cell size each runs at: the
+#: per-cell mean and median at Lee et al.'s 1 m columns and the median and CUBE at 0.5 m.
+BASELINES = (("mean", 1.0), ("median", 1.0), ("median", 0.5), ("cube", 0.5))
+
+
+def _subset(pings, mask):
+    """The pings where ``mask`` is True (every per-ping field sliced)."""
+    n = len(mask)
+    kw = {f.name: getattr(pings, f.name)[mask] for f in dataclasses.fields(pings)
+          if isinstance(getattr(pings, f.name), np.ndarray) and getattr(pings, f.name).shape[:1] == (n,)}
+    return dataclasses.replace(pings, **kw)
+
+
+def _true_depth(lake, grid_shape, cell_m):
+    H, W = grid_shape
+    cx, cy = np.meshgrid((np.arange(W) + 0.5) * cell_m, (np.arange(H) + 0.5) * cell_m)
+    return lake.depth(cx, cy)
+
+
+def _baseline(method, points, cell_m, shape, sigma_h_m, order):
+    from jaxfusion.reference.gridding import cube_grid, mean_grid, median_grid
+
+    if method == "mean":
+        return mean_grid(points, cell_m=cell_m, shape=shape)
+    if method == "median":
+        return median_grid(points, cell_m=cell_m, shape=shape)
+    return cube_grid(points, cell_m=cell_m, shape=shape, sigma_h_m=sigma_h_m, order=order).depth
+
+
+def surface_area(depth, cell_m) -> float:
+    """3D area (m^2) of the triangulated surface through the column centres of a depth grid
+    (quads whose four corners hold a depth), the "area of the terrain surface"."""
+    z = -np.asarray(depth, np.float64)
+    ok = np.isfinite(z)
+    quad = ok[:-1, :-1] & ok[1:, :-1] & ok[:-1, 1:] & ok[1:, 1:]
+    zz = np.nan_to_num(z)
+    a, b, c, d = zz[:-1, :-1], zz[:-1, 1:], zz[1:, :-1], zz[1:, 1:]
+
+    def tri(z0, z1, z2, z3):  # triangle (0,0,z0), (h,0,z1), (h,h,z3) split as the mesh does
+        u = np.stack([np.full_like(z0, cell_m), np.zeros_like(z0), z1 - z0], -1)
+        v = np.stack([np.full_like(z0, cell_m), np.full_like(z0, cell_m), z3 - z0], -1)
+        return 0.5 * np.linalg.norm(np.cross(u, v), axis=-1)
+
+    area = tri(a, b, c, d) + tri(a, c, b, d)
+    return float(area[quad].sum())
+
+
+def judge_survey(lake, route, pings, m, scan, *, resolution: float, threshold: float, sigma_h_m: float,
+                 orders=("special", "1a", "2"), batch: int = 2048) -> dict:
+    """The truth-based judgement of a survey map (:func:`jaxfusion.eval.terrain.judge_depth_grid`
+    against the simulated bed): the occupancy grid's terrain and each of :data:`BASELINES` on the
+    same soundings (the raw points of the pings the straight-segment filter kept), and, when the
+    route has a crossing line set, the crossing-line differences: a grid built from the first
+    line set only, at the second set's soundings, against the raw soundings' own differences
+    where the two sets meet (within one grid cell)."""
+    from jaxfusion.eval.terrain import judge_depth_grid
+    from jaxfusion.underwater.pipeline import survey_terrain
+
+    H, W = m.terrain.shape
+    out = {"grid": {"cell_m": resolution, **judge_depth_grid(-m.terrain, _true_depth(lake, (H, W), resolution),
+                                                             cell_m=resolution, orders=orders).as_dict()}}
+    raw = m.raw
+    order = route.t[m.keep]
+    ok = np.all(np.isfinite(raw), axis=1)
+    raw, order = raw[ok], order[ok]
+    for method, cell in BASELINES:
+        shape = (int(round(lake.height / cell)), int(round(lake.width / cell)))
+        dep = _baseline(method, raw, cell, shape, sigma_h_m, order)
+        out[f"{method}_{cell:g}m"] = {"cell_m": cell, **judge_depth_grid(dep, _true_depth(lake, shape, cell),
+                                                                           cell_m=cell, orders=orders).as_dict()}
+    if route.line is None or route.line.max() < 1:
+        return {"methods": out}
+    # crossing lines: the x lines are 0 .. n1 - 1, the y lines from n1 (lawnmower(crossing=True))
+    along = np.where(route.line >= 0, np.abs(np.cos(route.heading)) > 0.5, False)
+    cross = (route.line >= 0) & ~along
+    if not cross.any():
+        return {"methods": out}
+    first = _subset(pings, along | (route.line < 0) & (np.cumsum(cross) == 0))
+    sel = along | (route.line < 0) & (np.cumsum(cross) == 0)
+    ma = survey_terrain(first, scan, heading=route.heading_meas[sel], t=route.t[sel],
+                        extent_xy=(lake.width, lake.height), max_depth_m=lake.d_max, resolution=resolution,
+                        threshold=threshold, batch=batch)
+    kept = np.nonzero(m.keep)[0]
+    ka, kb = along[kept], cross[kept]
+    pa, pb = m.raw[ka], m.raw[kb]
+    pa, pb = pa[np.all(np.isfinite(pa), 1)], pb[np.all(np.isfinite(pb), 1)]
+    # grid of set A at each of set B's soundings
+    ix = np.floor(pb[:, 0] / resolution).astype(int)
+    iy = np.floor(pb[:, 1] / resolution).astype(int)
+    inb = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    g = np.full(len(pb), np.nan)
+    g[inb] = -ma.terrain[iy[inb], ix[inb]]
+    gd = g - (-pb[:, 2])
+    gd = gd[np.isfinite(gd)]
+    # raw against raw: set B's soundings against set A's soundings in the same cell
+    from jaxfusion.reference.gridding import median_grid
+
+    shape = (H, W)
+    a_med = median_grid(pa, cell_m=resolution, shape=shape)
+    rd = np.full(len(pb), np.nan)
+    rd[inb] = a_med[iy[inb], ix[inb]] - (-pb[inb, 2])
+    rd = rd[np.isfinite(rd)]
+
+    def stats(v):
+        return {"n": int(len(v)), "median_abs_m": float(np.median(np.abs(v))) if len(v) else float("nan"),
+                "rms_m": float(np.sqrt(np.mean(v * v))) if len(v) else float("nan")}
+
+    return {"methods": out, "crossing": {"grid_vs_soundings": stats(gd), "raw_vs_raw": stats(rd),
+                                         "cell_m": resolution}}
+
+
+def format_truth(result: dict) -> str:
+    """The truth-based table the experiment prints (IHO S-44 Order 1a, and the crossing lines)."""
+    t = result.get("truth")
+    if not t:
+        return ""
+    lines = ["Against the true bed (IHO S-44 6th ed., TVU at 95 %; each method at its own cell size)",
+             f"{'method':14s} {'cell m':>6s} {'mapped m^2':>10s} {'1a ok m^2':>10s} {'1a ok %':>7s} "
+             f"{'special %':>9s} {'bias m':>7s} {'rms m':>6s} {'p95 |e| m':>9s}"]
+    for name, j in t["methods"].items():
+        o = j["orders"]
+        lines.append(f"{name:14s} {j['cell_m']:6g} {j['mapped_m2']:10.1f} {o['1a']['compliant_m2']:10.1f} "
+                     f"{100 * o['1a']['fraction']:7.1f} {100 * o['special']['fraction']:9.1f} {j['bias_m']:7.3f} "
+                     f"{j['rms_m']:6.3f} {j['p95_abs_m']:9.3f}")
+    c = t.get("crossing")
+    if c:
+        g, r = c["grid_vs_soundings"], c["raw_vs_raw"]
+        lines.append(f"crossing lines: grid of the x lines at the y lines' soundings median |d| {g['median_abs_m']:.3f} m "
+                     f"(rms {g['rms_m']:.3f}, {g['n']} soundings); raw x-line median at the same soundings "
+                     f"{r['median_abs_m']:.3f} m (rms {r['rms_m']:.3f}, {r['n']})")
+    return "\n".join(lines)
+
+
+def run_experiment(out_dir="out", quick: bool = False, seed: int = 0, realistic: bool = False) -> dict:
     """Run the lake survey and write its files (see the module docs).
 
     Args:
         out_dir: folder to write into (created if needed).
         quick: a 20 x 20 m lake instead of 30 x 30 m, both at 0.1 m.
         seed: seeds the lake, the route's noise and the pings.
+        realistic: the survey with :meth:`jaxfusion.sim.lake.SurveyErrors.realistic` (heave,
+            roll, a wandering 1 m GNSS error, a 1.5 % sound-speed error) and a crossing line set,
+            so that the crossing-line differences are computed as on real data.
 
     Returns:
         what ``lake_survey.json`` holds: Table 4 (``raw_std_m``, ``grid_std_m``,
         ``raw_coverage_m2``, ``grid_coverage_m2``), ``std_reduction`` (1 - grid / raw std),
         ``coverage_ratio`` (grid / raw), ping and point counts, the settings and ``paper``
-        (:data:`PAPER_TABLE4`).
+        (:data:`PAPER_TABLE4`); ``paper_table4`` (the paper's two numbers as its text defines
+        them: the depth standard deviation over the terrain points, the area of the terrain
+        surface); ``truth`` (:func:`judge_survey`: the grid and the baselines against the true
+        bed under IHO S-44, and the crossing lines when ``realistic``).
     """
     from jaxfusion.eval.terrain import depth_std_and_coverage
-    from jaxfusion.sim.lake import lawnmower, make_lake, simulate_pings
+    from jaxfusion.sim.lake import SurveyErrors, lawnmower, make_lake, simulate_pings
     from jaxfusion.underwater.scan import MechanicalScan
 
     out = pathlib.Path(out_dir)
@@ -155,9 +299,10 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0) -> dict:
     size = 20.0 if quick else 30.0
     res, column_m, threshold = 0.1, 1.0, 0.7
     lake = make_lake(seed, size, size)
-    route = lawnmower(lake, spacing_m=3.0, seed=seed)
+    errors = SurveyErrors.realistic() if realistic else None
+    route = lawnmower(lake, spacing_m=3.0, seed=seed, crossing=realistic, errors=errors)
     scan = MechanicalScan()
-    pings = simulate_pings(lake, route, scan, seed=seed)
+    pings = simulate_pings(lake, route, scan, seed=seed, sound_speed_error=errors.sound_speed if errors else 0.0)
 
     with atomic_path(out / "lake_survey.rrd") as tmp:  # the recording streams to disk as the survey is mapped
         m = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
@@ -182,7 +327,13 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0) -> dict:
         "lake_m": [lake.width, lake.height], "resolution_m": res, "column_m": column_m,
         "threshold": threshold, "seed": seed, "quick": bool(quick),
         "paper": dict(PAPER_TABLE4),
+        "errors": dataclasses.asdict(errors) if errors else None, "crossing_lines": bool(realistic),
+        "paper_table4": {"terrain_depth_std_m": float(np.nanstd(-m.terrain)),
+                         "raw_depth_std_m": float(np.std(-m.raw[np.all(np.isfinite(m.raw), 1), 2])),
+                         "terrain_surface_m2": surface_area(-m.terrain, res)},
     }
+    sigma_h = math.hypot(errors.gnss_m if errors else 0.0, 0.05)
+    result["truth"] = judge_survey(lake, route, pings, m, scan, resolution=res, threshold=threshold, sigma_h_m=sigma_h)
     atomic_write(out / "lake_survey.json", lambda tmp: pathlib.Path(tmp).write_text(json.dumps(result, indent=2)))
     return result
 
@@ -204,4 +355,5 @@ def format_table4(result: dict, elapsed_s: float | None = None) -> str:
     ])
 
 
-__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "render_view", "terrain_mesh", "run_experiment", "format_table4"]
+__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "BASELINES", "render_view", "terrain_mesh", "surface_area", "judge_survey",
+           "format_truth", "run_experiment", "format_table4"]

@@ -110,6 +110,12 @@ def test_lake_survey_harness_writes_table4_and_its_figures(tmp_path):
     assert 100.0 < r["raw_coverage_m2"] <= 400.0 and 100.0 < r["grid_coverage_m2"] <= 400.0  # a 20 x 20 m lake
     assert 0 < r["n_pings_kept"] < r["n_pings"] and r["n_raw_points"] > 0 and r["n_grid_points"] > 0
     assert r["lake_m"] == [20.0, 20.0] and r["quick"] is True and r["seed"] == 0
+    # against the true bed (IHO S-44 Order 1a): the grid terrain complies in at least 95 % of the
+    # columns it maps, and its error is smaller than the per-cell mean's on the same soundings
+    grid, mean = r["truth"]["methods"]["grid"], r["truth"]["methods"]["mean_1m"]
+    assert grid["orders"]["1a"]["fraction"] >= 0.95 and grid["rms_m"] < mean["rms_m"]
+    assert abs(grid["bias_m"]) < abs(mean["bias_m"])  # the spurious returns below the bed pull the mean down
+    assert set(r["truth"]["methods"]) == {"grid", "mean_1m", "median_1m", "median_0.5m", "cube_0.5m"}
     assert json.loads((tmp_path / "lake_survey.json").read_text()) == r
     for ang in VIEW_ANGLES:
         for name in ("raw", "grid"):

@@ -114,7 +114,7 @@ def test_lake_survey_harness_writes_table4_and_its_figures(tmp_path):
     # columns it maps, and its error is smaller than the per-cell mean's on the same soundings
     grid, mean = r["truth"]["methods"]["grid"], r["truth"]["methods"]["mean_1m"]
     assert grid["orders"]["1a"]["fraction"] >= 0.95 and grid["rms_m"] < mean["rms_m"]
-    assert abs(grid["bias_m"]) < abs(mean["bias_m"])  # the spurious returns below the bed pull the mean down
+    assert abs(grid["bias_m"]) < abs(mean["bias_m"])  # the spurious returns below the bed make the mean too deep
     assert set(r["truth"]["methods"]) == {"grid", "mean_1m", "median_1m", "median_0.5m", "cube_0.5m"}
     assert json.loads((tmp_path / "lake_survey.json").read_text()) == r
     for ang in VIEW_ANGLES:

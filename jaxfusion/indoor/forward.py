@@ -1,0 +1,446 @@
+"""A forward sensor model and the maximum-likelihood map it implies, after Thrun, "Learning
+Occupancy Grid Maps with Forward Sensor Models" (Autonomous Robots 15, 2003).
+
+The inverse models of :mod:`jaxfusion.core.models` update every cell of a cone on its own, so a
+wide cone that meets a near surface with one edge paints an arc at that range across the whole
+opening (Forouher et al., section IV-B: the panes come out too wide) and clears, with its other
+readings, cells that another reading needs (Thrun's Fig. 1).  A forward model instead asks how
+likely each *reading* is under a whole map, and the map is the one that makes all readings
+jointly most likely.
+
+**Fan.**  A reading's cone is sampled as ``n_rays`` bearings evenly over the opening angle,
+each with ``n_samples`` points at ranges ``r_k = (k + 1/2) step`` (static shapes).  A point
+reads the cell it falls in; a cell met again by the same ray or by the neighbouring ray at the
+same range is masked, so each cell counts about once per range step.
+
+**Detection.**  An occupied cell at sample ``k`` of bearing ``b`` returns an echo with
+probability ``p_c * det(b, c)``, ``det`` the incidence term: the sigmoid of
+``(cos(inc) - cos(max_incidence)) / incidence_width`` (1 head-on, 0 past the specular
+threshold; ``max_incidence`` is settable).  ``cos^2(inc) = d^T J d / lambda_max(J)`` where
+``d`` is the bearing and ``J`` the cell's structure tensor (Gaussian-smoothed outer products of
+the occupancy gradient, :func:`structure_tensor`): a straight surface gives its normal,
+a corner, a blob or no structure gives ``cos = 1`` (diffuse).  ``J`` comes from the map
+(the starting map, then the map of the previous round, see :func:`fit_forward_map`) and is
+held fixed within a round.
+
+**Ray-casting order** (``fan="first"``, the default).  The sonar reports the first echo of the
+whole cone (the simulator's, and the SRF08's, rule: the minimum over the fan), so the fan is
+swept outward range by range: ``q_k = 1 - prod_b (1 - p_bk det_bk)`` is the chance that some
+bearing echoes at range ``k`` and ``P(first at k) = q_k prod_{j<k} (1 - q_j)``; ``P(none) =
+prod_k (1 - q_k)``.  ``fan="mixture"`` instead treats the reading as caused along one bearing
+drawn uniformly, ``P_b(first at k) = d_bk prod_{j<k}(1 - d_bj)``, averaged over bearings (the
+reading Thrun's paper gives for a narrow beam); it clears less, because one free bearing
+explains a long reading.
+
+**Range mixture** (Probabilistic Robotics 6.3, the components of :mod:`calib`'s beam
+mixture): given the first echo at ``r_k`` the reading ``z`` is ``w_hit N(z; r_k, sigma)``
+(its mass beyond ``max_range`` is a "no echo", below ``min_range`` a "too close") +
+``w_short`` a truncated exponential on ``[0, r_k)`` + ``w_max`` the "no echo" spike +
+``w_rand`` uniform on ``[0, max_range]``; given no echo at all, ``1 - w_rand`` goes to "no
+echo" and ``w_rand`` stays uniform.  ``log p(z | map)`` is the log-sum-exp over ``k`` and the
+no-echo case.  Ignored readings (NaN) carry no weight.
+
+**Optimiser.**  The negative sum log-likelihood over per-cell logits plus a weak Gaussian prior
+``prior_weight / 2 (l - logit(prior))^2`` per cell (it keeps the problem bounded: cells no
+reading constrains stay near the prior, and saturated cells cannot run off to infinite logits),
+minimised by ``optimistix.LBFGS``: the unknowns are the ~10^4 cells some cone touches (a static
+mask), too many for dense BFGS (a 10^4 x 10^4 inverse Hessian), while L-BFGS needs only the
+gradient (one reverse pass, scattered back over the fan's cells) and a short history.  It starts
+from the inverse-model map, whose walls are already where the readings say.  Cells no cone
+touches are left out of the unknowns; in fused mode the camera's occupied cells are fixed
+evidence (logit ``camera_logit``) and left out too.
+
+:func:`fit_forward_map` returns a :class:`ForwardFit` with the map, the result code, the steps
+and the final log-likelihood.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jax.scipy.special import log_ndtr
+from jaxtyping import Array, Bool, Float, Int
+
+from jaxfusion.codes import HIT, IGNORED, NO_ECHO, TOO_CLOSE
+from jaxfusion.core.beams import Beams, classify_readings
+from jaxfusion.core.grid import Grid
+
+FANS = ("first", "mixture")
+_EPS = 1.0e-6
+
+
+class ForwardModel(eqx.Module):
+    """Forward ultrasound model: the range mixture, the incidence term and the fan sampling.
+
+    Attributes:
+        sigma: standard deviation of the hit Gaussian (m).
+        lambda_short: rate of the short-reading exponential (1/m).
+        w_hit, w_short, w_max, w_rand: mixture weights (sum 1).
+        max_incidence: incidence angle (rad) past which an occupied cell no longer echoes.
+        incidence_width: softness of that edge, in units of ``cos(incidence)``.
+        p_detect: probability that an occupied cell met head-on echoes one bearing (below 1,
+            several occupied cells at one range explain a reading better than one).
+        n_rays: bearings per cone (static).
+        n_samples: samples per bearing (static).
+        step: spacing of the samples along a bearing (m, static).
+        fan: ``"first"`` or ``"mixture"`` (static, see the module docs).
+    """
+
+    sigma: Float[Array, ""]
+    lambda_short: Float[Array, ""]
+    w_hit: Float[Array, ""]
+    w_short: Float[Array, ""]
+    w_max: Float[Array, ""]
+    w_rand: Float[Array, ""]
+    max_incidence: Float[Array, ""]
+    incidence_width: Float[Array, ""]
+    p_detect: Float[Array, ""]
+    n_rays: int = eqx.field(static=True, default=15)
+    n_samples: int = eqx.field(static=True, default=100)
+    step: float = eqx.field(static=True, default=0.03)
+    fan: str = eqx.field(static=True, default="first")
+
+
+def forward_model(*, sigma: float = 0.03, lambda_short: float = 1.0, w_hit: float = 0.8, w_short: float = 0.05,
+                  w_max: float = 0.1, w_rand: float = 0.05, max_incidence: float = math.radians(50.0),
+                  incidence_width: float = 0.05, p_detect: float = 0.7, n_rays: int = 15, max_range: float = 3.0, step: float = 0.03,
+                  fan: str = "first") -> ForwardModel:
+    """A :class:`ForwardModel` (weights renormalised, ``n_samples = ceil(max_range / step)``).
+
+    Raises:
+        ValueError: naming the argument, for a non-positive sigma, rate, weight, width, step or
+            range, a ray count below 1, an incidence outside (0, pi/2] or an unknown fan.
+    """
+    for name, v in (("sigma", sigma), ("lambda_short", lambda_short), ("w_hit", w_hit), ("w_short", w_short),
+                    ("w_max", w_max), ("w_rand", w_rand), ("incidence_width", incidence_width),
+                    ("max_range", max_range), ("step", step)):
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+    if not (0 < max_incidence <= math.pi / 2):
+        raise ValueError(f"max_incidence must lie in (0, pi/2] rad, got {max_incidence!r}")
+    if isinstance(n_rays, bool) or int(n_rays) != n_rays or n_rays < 1:
+        raise ValueError(f"n_rays must be an int >= 1, got {n_rays!r}")
+    if not 0 < p_detect <= 1:
+        raise ValueError(f"p_detect must lie in (0, 1], got {p_detect!r}")
+    if fan not in FANS:
+        raise ValueError(f"fan must be one of {FANS}, got {fan!r}")
+    tot = w_hit + w_short + w_max + w_rand
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return ForwardModel(sigma=f(sigma), lambda_short=f(lambda_short), w_hit=f(w_hit / tot), w_short=f(w_short / tot),
+                        w_max=f(w_max / tot), w_rand=f(w_rand / tot), max_incidence=f(max_incidence),
+                        incidence_width=f(incidence_width), p_detect=f(p_detect), n_rays=int(n_rays),
+                        n_samples=int(math.ceil(max_range / step - 1e-9)), step=float(step), fan=fan)
+
+
+# ----------------------------------------------------------------------------------------------
+# geometry: the fan's cells
+
+
+class Fan(eqx.Module):
+    """The cells one reading's fan samples (leading batch axes allowed).
+
+    Attributes:
+        cell: ``(R, K)`` int32 flat cell index (0 where invalid).
+        valid: ``(R, K)`` bool, in bounds and not a repeat of a cell already counted.
+        dx, dy: ``(R,)`` float32 unit bearing of each ray.
+        r: ``(K,)`` float32 sample ranges (m).
+    """
+
+    cell: Int[Array, "R K"]
+    valid: Bool[Array, "R K"]
+    dx: Float[Array, " R"]
+    dy: Float[Array, " R"]
+    r: Float[Array, " K"]
+
+
+def fan_cells(model: ForwardModel, grid: Grid, x, y, yaw, fov) -> Fan:
+    """The fan of one reading from ``(x, y)`` (m) along ``yaw`` (rad) with opening ``fov`` (rad)."""
+    n_r, n_k = model.n_rays, model.n_samples
+    frac = jnp.linspace(-0.5, 0.5, n_r) if n_r > 1 else jnp.zeros(1)
+    ang = yaw + frac * fov
+    dx, dy = jnp.cos(ang), jnp.sin(ang)
+    r = (jnp.arange(n_k, dtype=jnp.float32) + 0.5) * jnp.float32(model.step)
+    px = x + dx[:, None] * r[None, :]
+    py = y + dy[:, None] * r[None, :]
+    res = jnp.float32(grid.resolution)
+    ix = jnp.floor((px - grid.origin[0]) / res).astype(jnp.int32)
+    iy = jnp.floor((py - grid.origin[1]) / res).astype(jnp.int32)
+    h, w = grid.shape
+    inb = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    cell = jnp.where(inb, iy * w + ix, -1)
+    # a repeat of the previous sample on the same ray, or of the previous ray at the same range
+    rep_k = jnp.concatenate([jnp.zeros((n_r, 1), bool), cell[:, 1:] == cell[:, :-1]], axis=1)
+    rep_b = jnp.concatenate([jnp.zeros((1, n_k), bool), cell[1:, :] == cell[:-1, :]], axis=0)
+    valid = inb & ~rep_k & ~rep_b
+    return Fan(cell=jnp.where(valid, cell, 0), valid=valid, dx=dx, dy=dy, r=r)
+
+
+def structure_tensor(prob: Float[Array, "H W"], sigma_cells: float = 1.5) -> Float[Array, "3 H W"]:
+    """Gaussian-smoothed ``(Jxx, Jxy, Jyy)`` of the occupancy field's gradient (central
+    differences; ``sigma_cells`` the smoothing in cells).  See the module docs."""
+    p = jnp.asarray(prob, jnp.float32)
+    pp = jnp.pad(p, 1, mode="edge")
+    gx = 0.5 * (pp[1:-1, 2:] - pp[1:-1, :-2])
+    gy = 0.5 * (pp[2:, 1:-1] - pp[:-2, 1:-1])
+    rad = max(1, int(math.ceil(3 * sigma_cells)))
+    t = jnp.arange(-rad, rad + 1, dtype=jnp.float32)
+    g = jnp.exp(-0.5 * (t / sigma_cells) ** 2)
+    g = g / g.sum()
+
+    def smooth(a):
+        a = jax.vmap(lambda row: jnp.convolve(row, g, mode="same"))(a)
+        return jax.vmap(lambda col: jnp.convolve(col, g, mode="same"), in_axes=1, out_axes=1)(a)
+
+    return jnp.stack([smooth(gx * gx), smooth(gx * gy), smooth(gy * gy)])
+
+
+def incidence_cos(tensor: Float[Array, "3 N"], dx, dy):
+    """``cos(incidence)`` of bearing ``(dx, dy)`` on cells of structure tensor ``(Jxx, Jxy, Jyy)``
+    (broadcasting); 1 where the tensor is (nearly) zero."""
+    jxx, jxy, jyy = tensor[0], tensor[1], tensor[2]
+    tr = jxx + jyy
+    disc = jnp.sqrt(jnp.square(0.5 * (jxx - jyy)) + jnp.square(jxy))
+    lmax = 0.5 * tr + disc
+    ok = lmax > 1e-6
+    q = dx * dx * jxx + 2 * dx * dy * jxy + dy * dy * jyy
+    c2 = jnp.where(ok, q / jnp.where(ok, lmax, 1.0), 1.0)
+    return jnp.sqrt(jnp.clip(c2, 0.0, 1.0) + 1e-12)
+
+
+def detection(model: ForwardModel, cos_inc):
+    """Probability that an occupied cell seen at ``cos(incidence)`` echoes."""
+    return model.p_detect * jax.nn.sigmoid((cos_inc - jnp.cos(model.max_incidence)) / model.incidence_width)
+
+
+# ----------------------------------------------------------------------------------------------
+# the likelihood of one reading
+
+
+def _log_range(model: ForwardModel, r, z, kind, min_range, max_range):
+    """``log p(z | first echo at r)`` for ranges ``r`` (any shape) and one reading."""
+    sig, lam = model.sigma, model.lambda_short
+    lw = jnp.log(jnp.stack([model.w_hit, model.w_short, model.w_max, model.w_rand]))
+    zc = jnp.where(kind == HIT, z, 0.5 * (min_range + max_range))
+    l_hit = -0.5 * jnp.square((zc - r) / sig) - jnp.log(sig) - 0.5 * math.log(2 * math.pi)
+    rr = jnp.maximum(r, 1e-3)
+    log_norm = jnp.log(-jnp.expm1(-lam * rr))
+    l_short = jnp.where(zc < rr, jnp.log(lam) - lam * zc - log_norm, -jnp.inf)
+    l_rand = -jnp.log(max_range)
+    cont = jnp.logaddexp(jnp.logaddexp(lw[0] + l_hit, lw[1] + l_short), lw[3] + l_rand)
+    ne = jnp.logaddexp(lw[2], lw[0] + log_ndtr((r - max_range) / sig))
+    zmin = jnp.maximum(min_range, 1e-6)
+    l_close = jnp.log(-jnp.expm1(-lam * jnp.minimum(zmin, rr))) - log_norm
+    tc = jnp.logaddexp(jnp.logaddexp(lw[0] + log_ndtr((zmin - r) / sig), lw[1] + l_close),
+                       lw[3] + jnp.log(zmin) - jnp.log(max_range))
+    return jnp.where(kind == NO_ECHO, ne, jnp.where(kind == TOO_CLOSE, tc, cont))
+
+
+def _log_none(model: ForwardModel, z, kind, min_range, max_range):
+    """``log p(z | no echo anywhere in the fan)``."""
+    lr = jnp.log(model.w_rand)
+    zmin = jnp.maximum(min_range, 1e-6)
+    return jnp.where(kind == NO_ECHO, jnp.log1p(-model.w_rand),
+                     jnp.where(kind == TOO_CLOSE, lr + jnp.log(zmin) - jnp.log(max_range), lr - jnp.log(max_range)))
+
+
+def _log1m_exp(s):
+    """``log(1 - exp(s))`` for ``s <= 0``, finite (and with finite gradients) at ``s = 0``."""
+    s = jnp.minimum(s, -1e-7)
+    return jnp.where(s > -0.693, jnp.log(-jnp.expm1(s)), jnp.log1p(-jnp.exp(s)))
+
+
+def reading_log_likelihood(model: ForwardModel, grid: Grid, logits: Float[Array, " N"],
+                           tensor: Float[Array, "3 N"], x, y, yaw, fov, range_, min_range, max_range):
+    """``log p(reading | map)`` of one reading (nats; 0 for an ignored reading).
+
+    Args:
+        model: the :class:`ForwardModel`.
+        grid: the map's 2D grid (``N = H * W`` cells, row-major).
+        logits: ``(N,)`` occupancy logits.
+        tensor: ``(3, N)`` structure tensor (:func:`structure_tensor`, flattened).
+        x, y, yaw, fov: the sensor pose (m, m, rad) and opening (rad), scalars.
+        range_, min_range, max_range: the reading and the sensor's interval (m).
+    """
+    kind, z = classify_readings(range_, min_range, max_range)
+    fan = fan_cells(model, grid, x, y, yaw, fov)
+    p = jax.nn.sigmoid(logits[fan.cell])
+    cos_inc = incidence_cos(tensor[:, fan.cell], fan.dx[:, None], fan.dy[:, None])
+    d = jnp.where(fan.valid, jnp.clip(p * detection(model, cos_inc), 0.0, 1.0 - _EPS), 0.0)  # (R, K)
+    lr = _log_range(model, fan.r, z, kind, min_range, max_range)  # (K,)
+    ln = _log_none(model, z, kind, min_range, max_range)
+    log_free = jnp.log1p(-d)  # (R, K)
+    if model.fan == "first":
+        s = jnp.sum(log_free, axis=0)  # log(1 - q_k)
+        before = jnp.cumsum(s) - s
+        lk = _log1m_exp(s) + before + lr
+        ll = jnp.logaddexp(jax.nn.logsumexp(lk), jnp.sum(s) + ln)
+    else:
+        before = jnp.cumsum(log_free, axis=1) - log_free
+        lk = jnp.log(jnp.maximum(d, 1e-30)) + before + lr[None, :]
+        lk = jnp.where(d > 0, lk, -jnp.inf)
+        per_ray = jnp.logaddexp(jax.nn.logsumexp(lk, axis=1), jnp.sum(log_free, axis=1) + ln)
+        ll = jax.nn.logsumexp(per_ray) - math.log(model.n_rays)
+    return jnp.where(kind == IGNORED, 0.0, ll)
+
+
+def log_likelihoods(model: ForwardModel, grid: Grid, logits: Float[Array, " N"], tensor: Float[Array, "3 N"],
+                    beams: Beams) -> Float[Array, " B"]:
+    """Per-reading :func:`reading_log_likelihood` of a flat ``(B,)`` batch of beams (vmapped)."""
+    f = lambda b: reading_log_likelihood(model, grid, logits, tensor, b.x, b.y, b.yaw, b.fov,  # noqa: E731
+                                         b.range, b.min_range, b.max_range)
+    return jax.vmap(f)(beams)
+
+
+log_likelihoods_jit = eqx.filter_jit(log_likelihoods)
+
+
+# ----------------------------------------------------------------------------------------------
+# the maximum-likelihood map
+
+
+def touched_cells(model: ForwardModel, grid: Grid, beams: Beams) -> np.ndarray:
+    """``(H, W)`` bool: the cells some fan of ``beams`` samples (non-ignored readings), on the host."""
+    kind, _ = classify_readings(beams.range, beams.min_range, beams.max_range)
+    fans = jax.jit(jax.vmap(lambda b: fan_cells(model, grid, b.x, b.y, b.yaw, b.fov)))(beams)
+    use = np.asarray(fans.valid) & (np.asarray(kind) != IGNORED)[:, None, None]
+    mask = np.zeros(grid.shape[0] * grid.shape[1], bool)
+    mask[np.asarray(fans.cell)[use]] = True
+    return mask.reshape(grid.shape)
+
+
+class ForwardFit(eqx.Module):
+    """The result of :func:`fit_forward_map`.
+
+    Attributes:
+        logits: ``(H, W)`` float32 occupancy logits of the maximum-likelihood map.
+        prob: ``(H, W)`` float32 occupancy probability.
+        occupied: ``(H, W)`` bool, ``prob > threshold``.
+        known: ``(H, W)`` bool, cells some cone touched (or fixed by the camera).
+        result: per round, the optimistix result code (0 = successful).
+        steps: per round, the L-BFGS steps taken.
+        log_likelihood: sum log-likelihood of all readings (nats) at the start and after each
+            round (each under the normals that round used).
+        seconds: wall time of the solve rounds, after compilation of the first.
+    """
+
+    logits: Float[Array, "H W"]
+    prob: Float[Array, "H W"]
+    occupied: Bool[Array, "H W"]
+    known: Bool[Array, "H W"]
+    result: tuple
+    steps: tuple
+    log_likelihood: tuple
+    seconds: float
+
+
+def _objective(x, args):
+    model, grid, base, cells, tensor, beams, prior_logit, prior_weight, n = args
+    logits = base.at[cells].set(x)
+    ll = jnp.sum(log_likelihoods(model, grid, logits, tensor, beams))
+    prior = 0.5 * prior_weight * jnp.sum(jnp.square(x - prior_logit))
+    return -(ll - prior)
+
+
+@eqx.filter_jit
+def _solve(model, grid, base, cells, tensor, beams, x0, prior_logit, prior_weight, rtol, atol, max_steps):
+    n = jnp.maximum(jnp.sum(jnp.isfinite(beams.range)), 1).astype(jnp.float32)
+    args = (model, grid, base, cells, tensor, beams, prior_logit, prior_weight, n)
+    solver = optx.LBFGS(rtol=rtol, atol=atol)
+    sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
+    return sol.value, sol.result._value, sol.stats["num_steps"]
+
+
+@eqx.filter_jit
+def _total_ll(model, grid, logits, tensor, beams):
+    return jnp.sum(log_likelihoods(model, grid, logits, tensor, beams))
+
+
+def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, *, fixed=None,
+                    prior: float = 0.05, prior_weight: float = 0.01, camera_logit: float = 6.0,
+                    rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
+                    max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0) -> ForwardFit:
+    """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
+
+    Args:
+        model: the :class:`ForwardModel`.
+        grid: the 2D map grid.
+        beams: a flat ``(B,)`` batch of every reading of the log (ignored ones allowed).
+        init_logits: ``(H, W)`` the starting map's logits (the inverse-model map).  They are
+            scaled by ``init_gain`` and clipped to ``+/- init_clip``; cells at exactly 0 (never
+            updated) start at the prior.  The gain matters: the inverse model's free cells sit
+            at ``p ~ 0.1``, and a fan of ~10^3 cells at 0.1 would never let an echo through,
+            so every reading would sit on the uniform floor where the gradient vanishes.
+        fixed: ``(H, W)`` bool cells held occupied as fixed evidence (the camera's occupied
+            cells in fused mode), or None.
+        prior: occupancy probability of the weak prior (and of cells no cone touches).
+        prior_weight: weight of the prior per cell, against one reading's log-likelihood.
+        camera_logit: the logit the fixed cells hold.
+        rounds: solve rounds; the structure tensor (surface normals) is re-estimated from the
+            map before each (the first from ``init_logits``).
+        threshold: occupancy probability above which a cell is occupied.
+        rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
+            normalised per reading).
+
+    Raises:
+        ValueError: naming the argument, for maps not of the grid's shape, a prior outside
+            (0, 1), a negative weight or a round count below 1.
+    """
+    h, w = grid.shape
+    init = np.asarray(init_logits, np.float32)
+    if init.shape != (h, w):
+        raise ValueError(f"init_logits must have shape {(h, w)}, got {init.shape}")
+    fx = np.zeros((h, w), bool) if fixed is None else np.asarray(fixed, bool)
+    if fx.shape != (h, w):
+        raise ValueError(f"fixed must have shape {(h, w)}, got {fx.shape}")
+    if not 0 < prior < 1:
+        raise ValueError(f"prior must lie in (0, 1), got {prior!r}")
+    if prior_weight < 0:
+        raise ValueError(f"prior_weight must be >= 0, got {prior_weight!r}")
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds!r}")
+    prior_logit = math.log(prior / (1 - prior))
+    touched = touched_cells(model, grid, beams)
+    free_cells = np.nonzero((touched & ~fx).reshape(-1))[0].astype(np.int32)
+    base = np.full(h * w, prior_logit, np.float32)
+    base[fx.reshape(-1)] = camera_logit
+    li = init.reshape(-1)[free_cells]
+    x0 = np.where(li == 0, prior_logit, np.clip(init_gain * li, -init_clip, init_clip)).astype(np.float32)
+    base_j, cells_j = jnp.asarray(base), jnp.asarray(free_cells)
+    x = jnp.asarray(x0)
+    logits = base_j.at[cells_j].set(x)
+    tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
+    lls = [float(_total_ll(model, grid, logits, tensor, beams))]
+    results, steps, seconds = [], [], 0.0
+    for i in range(rounds):
+        t0 = time.perf_counter()
+        x, res, n = _solve(model, grid, base_j, cells_j, tensor, beams, x, jnp.float32(prior_logit),
+                           jnp.float32(prior_weight), rtol, atol, max_steps)
+        x.block_until_ready()
+        if i > 0 or rounds == 1:
+            seconds += time.perf_counter() - t0
+        logits = base_j.at[cells_j].set(x)
+        lls.append(float(_total_ll(model, grid, logits, tensor, beams)))
+        tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
+        results.append(int(res))
+        steps.append(int(n))
+    L = logits.reshape(h, w)
+    prob = jax.nn.sigmoid(L)
+    known = jnp.asarray(touched | fx)
+    return ForwardFit(logits=L, prob=prob, occupied=(prob > threshold) & known, known=known,
+                      result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls), seconds=seconds)
+
+
+def flat_beams(beams: Beams) -> Beams:
+    """A stacked ``(T, B)`` :class:`Beams` (a replay's observations) as one flat ``(T * B,)`` batch."""
+    return jax.tree_util.tree_map(lambda a: jnp.reshape(a, (-1,)), beams)
+
+
+__all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structure_tensor", "incidence_cos",
+           "detection", "reading_log_likelihood", "log_likelihoods", "log_likelihoods_jit", "touched_cells",
+           "ForwardFit", "fit_forward_map", "flat_beams"]

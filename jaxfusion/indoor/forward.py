@@ -109,7 +109,7 @@ class ForwardModel(eqx.Module):
 
 def forward_model(*, sigma: float = 0.03, lambda_short: float = 1.0, w_hit: float = 0.8, w_short: float = 0.05,
                   w_max: float = 0.1, w_rand: float = 0.05, max_incidence: float = math.radians(50.0),
-                  incidence_width: float = 0.05, p_detect: float = 0.7, n_rays: int = 15, max_range: float = 3.0, step: float = 0.03,
+                  incidence_width: float = 0.05, p_detect: float = 0.3, n_rays: int = 15, max_range: float = 3.0, step: float = 0.03,
                   fan: str = "first") -> ForwardModel:
     """A :class:`ForwardModel` (weights renormalised, ``n_samples = ceil(max_range / step)``).
 
@@ -162,15 +162,16 @@ class Fan(eqx.Module):
 def fan_cells(model: ForwardModel, grid: Grid, x, y, yaw, fov) -> Fan:
     """The fan of one reading from ``(x, y)`` (m) along ``yaw`` (rad) with opening ``fov`` (rad)."""
     n_r, n_k = model.n_rays, model.n_samples
-    frac = jnp.linspace(-0.5, 0.5, n_r) if n_r > 1 else jnp.zeros(1)
+    dt = jnp.result_type(x)
+    frac = jnp.linspace(-0.5, 0.5, n_r, dtype=dt) if n_r > 1 else jnp.zeros(1, dt)
     ang = yaw + frac * fov
     dx, dy = jnp.cos(ang), jnp.sin(ang)
-    r = (jnp.arange(n_k, dtype=jnp.float32) + 0.5) * jnp.float32(model.step)
+    r = (jnp.arange(n_k, dtype=dt) + 0.5) * model.step
     px = x + dx[:, None] * r[None, :]
     py = y + dy[:, None] * r[None, :]
-    res = jnp.float32(grid.resolution)
-    ix = jnp.floor((px - grid.origin[0]) / res).astype(jnp.int32)
-    iy = jnp.floor((py - grid.origin[1]) / res).astype(jnp.int32)
+    origin = grid.origin.astype(dt)
+    ix = jnp.floor((px - origin[0]) / grid.resolution).astype(jnp.int32)
+    iy = jnp.floor((py - origin[1]) / grid.resolution).astype(jnp.int32)
     h, w = grid.shape
     inb = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     cell = jnp.where(inb, iy * w + ix, -1)
@@ -268,6 +269,7 @@ def reading_log_likelihood(model: ForwardModel, grid: Grid, logits: Float[Array,
         range_, min_range, max_range: the reading and the sensor's interval (m).
     """
     kind, z = classify_readings(range_, min_range, max_range)
+    z = z.astype(jnp.result_type(x))
     fan = fan_cells(model, grid, x, y, yaw, fov)
     p = jax.nn.sigmoid(logits[fan.cell])
     cos_inc = incidence_cos(tensor[:, fan.cell], fan.dx[:, None], fan.dy[:, None])
@@ -326,7 +328,7 @@ class ForwardFit(eqx.Module):
         steps: per round, the L-BFGS steps taken.
         log_likelihood: sum log-likelihood of all readings (nats) at the start and after each
             round (each under the normals that round used).
-        seconds: wall time of the solve rounds, after compilation of the first.
+        seconds: wall time of the solve rounds (s; the first call of a shape compiles too).
     """
 
     logits: Float[Array, "H W"]
@@ -417,13 +419,12 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
     lls = [float(_total_ll(model, grid, logits, tensor, beams))]
     results, steps, seconds = [], [], 0.0
-    for i in range(rounds):
+    for _ in range(rounds):
         t0 = time.perf_counter()
         x, res, n = _solve(model, grid, base_j, cells_j, tensor, beams, x, jnp.float32(prior_logit),
                            jnp.float32(prior_weight), rtol, atol, max_steps)
         x.block_until_ready()
-        if i > 0 or rounds == 1:
-            seconds += time.perf_counter() - t0
+        seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
         lls.append(float(_total_ll(model, grid, logits, tensor, beams)))
         tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
@@ -444,3 +445,32 @@ def flat_beams(beams: Beams) -> Beams:
 __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structure_tensor", "incidence_cos",
            "detection", "reading_log_likelihood", "log_likelihoods", "log_likelihoods_jit", "touched_cells",
            "ForwardFit", "fit_forward_map", "flat_beams"]
+
+
+def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
+                **fit_kw) -> ForwardFit:
+    """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
+
+    Args:
+        grid: the 2D map grid.
+        beams: every reading of the log, any stacked shape (flattened here).
+        us_prob: ``(H, W)`` the inverse model's ultrasound occupancy probability (the start).
+        camera_occupied: ``(H, W)`` bool camera-occupied cells, held fixed (fused mode), or None
+            (ultrasound only).  The returned ``occupied`` and ``known`` include them.
+        model: the :class:`ForwardModel`; None builds :func:`forward_model` with the beams'
+            largest ``max_range``.
+        fit_kw: passed to :func:`fit_forward_map`.
+    """
+    flat = flat_beams(beams)
+    if model is None:
+        model = forward_model(max_range=float(np.nanmax(np.asarray(flat.max_range))))
+    p = np.clip(np.asarray(us_prob, np.float64), 1e-6, 1 - 1e-6)
+    init = np.log(p / (1 - p)).astype(np.float32)
+    fit = fit_forward_map(model, grid, flat, init, fixed=camera_occupied, **fit_kw)
+    if camera_occupied is not None:
+        cam = jnp.asarray(camera_occupied, bool)
+        fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit, (fit.occupied | cam, fit.known | cam))
+    return fit
+
+
+__all__ += ["forward_map"]

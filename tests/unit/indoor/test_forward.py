@@ -1,0 +1,229 @@
+"""The forward sensor model and its maximum-likelihood mapper (:mod:`jaxfusion.indoor.forward`)."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfusion.codes import IGNORED, NO_ECHO, TOO_CLOSE
+from jaxfusion.core.beams import classify_readings, make_beams
+from jaxfusion.core.grid import make_grid
+from jaxfusion.core.models import ForouherGaussian
+from jaxfusion.core.update import apply_sequential, beam_updates, expit, make_config
+from jaxfusion.indoor import forward as F
+
+FOV = math.radians(35.0)
+
+
+def _corridor(res=0.05):
+    """A 3 x 2 m grid with a wall one cell thick along y = 1.5 m (Thrun's Fig. 1 corridor side)."""
+    grid = make_grid((0.0, 0.0), res, (40, 60))
+    truth = np.zeros(grid.shape, bool)
+    truth[int(1.5 / res), :] = True
+    return grid, truth
+
+
+def _cast(model, grid, truth, x, y, yaw, max_range=3.0):
+    """Noise-free reading: the first truth cell over the fan's rays (the simulator's rule)."""
+    fan = F.fan_cells(model, grid, jnp.float32(x), jnp.float32(y), jnp.float32(yaw), jnp.float32(FOV))
+    cell, valid, r = np.asarray(fan.cell), np.asarray(fan.valid), np.asarray(fan.r)
+    # the raw cells, repeats included: a repeat cannot be the first hit of its ray anyway
+    hit = truth.reshape(-1)[cell] & valid
+    first = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
+    rs = [r[k] for k in first if k >= 0]
+    return min(rs) if rs and min(rs) < max_range else np.inf
+
+
+def _readings(model, grid, truth):
+    xs, ys, yaws, rs = [], [], [], []
+    for x in np.arange(0.3, 2.5, 0.1):
+        for yaw in (math.radians(90.0), math.radians(30.0), math.radians(150.0)):
+            xs.append(x), ys.append(1.0), yaws.append(yaw)
+            rs.append(_cast(model, grid, truth, x, 1.0, yaw))
+    return make_beams(xs, ys, yaws, np.array(rs, np.float32), min_range=0.03, max_range=3.0, fov=FOV)
+
+
+def _inverse_map(grid, beams):
+    model = ForouherGaussian(sigma_r=0.04, band_sigmas=2.0)
+    cfg = make_config(grid.resolution, 3.0, FOV, model)
+    upd = beam_updates(cfg, grid, model, beams)
+    return np.asarray(expit(apply_sequential(cfg, grid, jnp.zeros(grid.shape), upd)))
+
+
+@pytest.mark.slow
+def test_forward_map_recovers_corridor_where_inverse_model_conflicts():
+    grid, truth = _corridor()
+    model = F.forward_model(n_rays=15, step=0.05, sigma=0.03)
+    beams = _readings(model, grid, truth)
+    inv = _inverse_map(grid, beams)
+    corridor = np.zeros(grid.shape, bool)
+    corridor[int(1.05 / 0.05):int(1.4 / 0.05), :] = True  # free space between the sensors and the wall
+    inv_fp = int((inv > 0.6)[corridor].sum())
+    assert inv_fp > 0  # the angled cones paint their short arcs into the corridor
+    fit = F.forward_map(grid, beams, inv, model=model)
+    assert all(r == 0 for r in fit.result)
+    assert fit.log_likelihood[-1] > fit.log_likelihood[0]
+    occ = np.asarray(fit.occupied)
+    assert int(occ[corridor].sum()) == 0
+    seen = truth & np.asarray(fit.known)
+    seen[:, :4] = seen[:, -4:] = False
+    near = occ | np.roll(occ, 1, axis=1) | np.roll(occ, -1, axis=1)
+    assert near[seen].mean() >= 0.9
+
+
+def _np_likelihood(model, grid, logits, tensor, x, y, yaw, fov, z, rmin, rmax):
+    """Slow reference of :func:`F.reading_log_likelihood` with explicit loops."""
+    h, w = grid.shape
+    res, ox, oy = grid.resolution, float(grid.origin[0]), float(grid.origin[1])
+    nr, nk = model.n_rays, model.n_samples
+    fr = np.linspace(-0.5, 0.5, nr) if nr > 1 else np.zeros(1)
+    r = (np.arange(nk) + 0.5) * model.step
+    cells = np.full((nr, nk), -1)
+    for b in range(nr):
+        a = yaw + fr[b] * fov
+        for k in range(nk):
+            ix = int(np.floor((x + math.cos(a) * r[k] - ox) / res))
+            iy = int(np.floor((y + math.sin(a) * r[k] - oy) / res))
+            if 0 <= ix < w and 0 <= iy < h:
+                cells[b, k] = iy * w + ix
+    sig, lam = float(model.sigma), float(model.lambda_short)
+    wh, ws, wm, wr = (float(v) for v in (model.w_hit, model.w_short, model.w_max, model.w_rand))
+    cmax = math.cos(float(model.max_incidence))
+    d = np.zeros((nr, nk))
+    for b in range(nr):
+        a = yaw + fr[b] * fov
+        dx, dy = math.cos(a), math.sin(a)
+        for k in range(nk):
+            c = cells[b, k]
+            if c < 0 or (k > 0 and cells[b, k - 1] == c) or (b > 0 and cells[b - 1, k] == c):
+                continue
+            jxx, jxy, jyy = tensor[:, c]
+            lmax = 0.5 * (jxx + jyy) + math.sqrt((0.5 * (jxx - jyy)) ** 2 + jxy ** 2)
+            c2 = (dx * dx * jxx + 2 * dx * dy * jxy + dy * dy * jyy) / lmax if lmax > 1e-6 else 1.0
+            cos_inc = math.sqrt(min(max(c2, 0.0), 1.0) + 1e-12)
+            det = float(model.p_detect) / (1 + math.exp(-(cos_inc - cmax) / float(model.incidence_width)))
+            d[b, k] = min(det / (1 + math.exp(-logits[c])), 1 - 1e-6)
+    kind = int(classify_readings(jnp.float32(z), rmin, rmax)[0])
+    if kind == IGNORED:
+        return 0.0
+    from scipy.stats import norm
+
+    def p_given(rk):
+        if kind == NO_ECHO:
+            return wm + wh * norm.sf((rmax - rk) / sig)
+        if kind == TOO_CLOSE:
+            short = (1 - math.exp(-lam * min(rmin, rk))) / (1 - math.exp(-lam * rk))
+            return wh * norm.cdf((rmin - rk) / sig) + ws * short + wr * rmin / rmax
+        short = lam * math.exp(-lam * z) / (1 - math.exp(-lam * rk)) if z < rk else 0.0
+        return wh * norm.pdf(z, rk, sig) + ws * short + wr / rmax
+
+    p_none = 1 - wr if kind == NO_ECHO else (wr * rmin / rmax if kind == TOO_CLOSE else wr / rmax)
+    total, free = 0.0, 1.0
+    for k in range(nk):
+        q = 1 - np.prod(1 - d[:, k])
+        total += free * q * p_given(r[k])
+        free *= 1 - q
+    return math.log(total + free * p_none)
+
+
+def _random_map(grid, seed):
+    rng = np.random.default_rng(seed)
+    logits = rng.normal(-3.0, 2.0, grid.shape).astype(np.float32)
+    tensor = F.structure_tensor(jax.nn.sigmoid(jnp.asarray(logits)))
+    return jnp.asarray(logits.reshape(-1)), tensor.reshape(3, -1)
+
+
+def _some_beams():
+    return make_beams([0.51, 0.61, 1.01, 0.41, 0.81], [0.52, 1.02, 0.31, 0.71, 0.91], [0.3, -0.5, 1.8, 0.05, 2.5],
+                      np.array([0.6, np.inf, 0.45, -np.inf, np.nan], np.float32), min_range=0.03, max_range=1.0,
+                      fov=FOV)
+
+
+def test_likelihood_matches_numpy_reference_under_jit_and_vmap():
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=7)
+    logits, tensor = _random_map(grid, 0)
+    beams = _some_beams()
+    got = np.asarray(F.log_likelihoods_jit(model, grid, logits, tensor, beams))
+    ref = [_np_likelihood(model, grid, np.asarray(logits), np.asarray(tensor), float(beams.x[i]), float(beams.y[i]),
+                          float(beams.yaw[i]), FOV, float(beams.range[i]), 0.03, 1.0) for i in range(beams.n)]
+    np.testing.assert_allclose(got, ref, rtol=2e-4, atol=2e-4)
+    assert got[-1] == 0.0  # the NaN reading carries no weight
+
+
+@pytest.mark.parametrize("fan", F.FANS)
+def test_batched_likelihood_equals_per_reading(fan):
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=7, fan=fan)
+    logits, tensor = _random_map(grid, 1)
+    beams = _some_beams()
+    batched = np.asarray(F.log_likelihoods_jit(model, grid, logits, tensor, beams))
+    one = jax.jit(lambda b: F.reading_log_likelihood(model, grid, logits, tensor, b.x, b.y, b.yaw, b.fov, b.range,
+                                                     b.min_range, b.max_range))
+    for i in range(beams.n):
+        bi = jax.tree_util.tree_map(lambda a, i=i: a[i], beams)
+        np.testing.assert_allclose(batched[i], float(one(bi)), rtol=1e-6, atol=1e-6)
+    assert np.all(np.isfinite(batched))
+
+
+@pytest.mark.parametrize("fan", F.FANS)
+def test_gradient_matches_finite_differences_in_float64(fan):
+    jax.config.update("jax_enable_x64", True)
+    try:
+        grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+        model = F.forward_model(max_range=1.0, step=0.05, n_rays=7, fan=fan)
+        model = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), model)
+        logits, tensor = _random_map(grid, 2)
+        logits, tensor = jnp.asarray(logits, jnp.float64), jnp.asarray(tensor, jnp.float64)
+        beams = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float64), _some_beams())
+        f = jax.jit(lambda L: jnp.sum(F.log_likelihoods(model, grid, L, tensor, beams)))
+        g = np.asarray(jax.grad(f)(logits))
+        cells = np.argsort(-np.abs(g))[:8]
+        assert np.abs(g[cells[0]]) > 1e-3
+        for c in cells:
+            e = jnp.zeros_like(logits).at[c].set(1e-5)
+            fd = (float(f(logits + e)) - float(f(logits - e))) / 2e-5
+            np.testing.assert_allclose(g[c], fd, rtol=1e-5, atol=1e-7)
+    finally:
+        jax.config.update("jax_enable_x64", False)
+
+
+def test_incidence_cos_reads_the_normal_of_a_straight_wall():
+    p = np.zeros((20, 20), np.float32)
+    p[10, :] = 1.0  # a wall along x: normal along y
+    t = F.structure_tensor(jnp.asarray(p))
+    c = t[:, 10, 10]
+    np.testing.assert_allclose(float(F.incidence_cos(c, 0.0, 1.0)), 1.0, atol=1e-3)
+    np.testing.assert_allclose(float(F.incidence_cos(c, 1.0, 0.0)), 0.0, atol=1e-3)
+    a = math.radians(60.0)
+    np.testing.assert_allclose(float(F.incidence_cos(c, math.cos(a), math.sin(a))), math.sin(a), atol=1e-3)
+    assert float(F.incidence_cos(jnp.zeros(3), 1.0, 0.0)) == pytest.approx(1.0)  # no structure: diffuse
+
+
+def test_specular_cells_do_not_block_a_reading():
+    model = F.forward_model(max_incidence=math.radians(50.0))
+    assert float(F.detection(model, math.cos(math.radians(70.0)))) < 1e-2 * float(model.p_detect)
+    assert float(F.detection(model, 1.0)) == pytest.approx(float(model.p_detect), rel=1e-4)
+
+
+@pytest.mark.parametrize("kw, match", [({"sigma": 0.0}, "sigma"), ({"n_rays": 0}, "n_rays"),
+                                       ({"fan": "all"}, "fan"), ({"max_incidence": 2.0}, "max_incidence"),
+                                       ({"p_detect": 1.5}, "p_detect")])
+def test_forward_model_rejects_bad_settings(kw, match):
+    with pytest.raises(ValueError, match=match):
+        F.forward_model(**kw)
+
+
+def test_fit_rejects_maps_of_the_wrong_shape():
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=5)
+    with pytest.raises(ValueError, match="init_logits"):
+        F.fit_forward_map(model, grid, _some_beams(), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="fixed"):
+        F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), fixed=np.zeros((2, 2), bool))
+    with pytest.raises(ValueError, match="prior"):
+        F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), prior=1.0)

@@ -1,0 +1,87 @@
+"""Benchmark of the forward-model maximum-likelihood mapper (issue 17, after Thrun 2003).
+
+Simulates a 60 s log in scenario 1's room (the 2 m pane, its stands, the box) with a ring of
+8 sonars (yaw -15 ... 90 deg, SRF08-like: 35 deg cones, 3 m range, 8 Hz each: about 3,800
+readings) driving loops at 0.3 m/s, maps it with the inverse model (the ultrasound layer of
+:mod:`jaxfusion.eval.glass_panes`) on a 200 x 200 grid at 0.03 m, then fits the forward map
+(:func:`jaxfusion.indoor.forward.forward_map`) from it: once to compile, then ``--repeats``
+timed fits.  Prints a table (readings, optimised cells, rounds, L-BFGS steps, result codes,
+log-likelihood before and after, seconds) and, last, one JSON object
+``{"forward_s": ..., "iterations": ..., "readings": ..., "cells": ...}`` (``forward_s`` the
+median seconds of a whole fit after compilation, ``iterations`` the L-BFGS steps of all its
+rounds).
+
+    python benchmarks/bench_forward.py [--seconds 60] [--repeats 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+from _common import last_line, machine, table
+
+from jaxfusion.core.grid import make_grid
+from jaxfusion.eval.glass_panes import kind_params
+from jaxfusion.indoor.forward import flat_beams, forward_map, forward_model, touched_cells
+from jaxfusion.indoor.fusion import init_state, merged_jit
+from jaxfusion.replay.driver import run_chunked
+from jaxfusion.replay.timeline import observations_from_simlog
+from jaxfusion.sim import indoor as I
+from jaxfusion.sim.scenarios import get_scenario
+
+YAWS = np.radians(np.arange(-15.0, 91.0, 15.0))  # 8 sonars
+
+
+def make_log(seconds: float, seed: int = 0):
+    sc = get_scenario("scenario1")
+    mounts = np.stack([0.25 * np.cos(YAWS), 0.25 * np.sin(YAWS), YAWS], axis=-1)
+    us = I.ultrasound_array(mounts, rate=8.0)
+    loop = [(0.6, 0.6), (2.3, 0.6), (2.3, 3.4), (0.6, 3.4)]
+    route = I.make_route([loop[0]] + loop[1:] * 4 + [loop[0]])
+    return I.simulate(sc.world, route, us, None, duration=seconds, seed=seed, name="bench_forward")
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(prog="python benchmarks/bench_forward.py")
+    ap.add_argument("--seconds", type=float, default=60.0, help="seconds of log (default 60)")
+    ap.add_argument("--repeats", type=int, default=1, help="timed fits after the compiling one (default 1)")
+    a = ap.parse_args(argv)
+    print(machine())
+    log = make_log(a.seconds)
+    obs, _ = observations_from_simlog(log, dt=0.1, use_camera=False)
+    grid = make_grid((-0.2, -0.2), 0.03, (200, 200))
+    params = kind_params("ultrasound")
+    start = init_state(params, grid=grid)
+    state = [s for _, s, _ in run_chunked(params, start, obs, 10_000)][-1]
+    us_prob = np.asarray(merged_jit(params, state).us_prob)
+    beams = flat_beams(obs.beams)
+    n_read = int(np.sum(np.isfinite(np.asarray(beams.range)) | np.isinf(np.asarray(beams.range))))
+    n_cells = int(touched_cells(forward_model(), grid, beams).sum())
+    t0 = time.perf_counter()
+    fit = forward_map(grid, beams, us_prob)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(max(1, a.repeats)):
+        t0 = time.perf_counter()
+        fit = forward_map(grid, beams, us_prob)
+        fit.prob.block_until_ready()
+        times.append(time.perf_counter() - t0)
+    med = statistics.median(times)
+    rows = [{"readings": n_read, "cells": n_cells, "rounds": len(fit.steps), "steps": "+".join(map(str, fit.steps)),
+             "result": ",".join(map(str, fit.result)), "ll start": fit.log_likelihood[0],
+             "ll end": fit.log_likelihood[-1], "first fit s": first, "fit s": med}]
+    print(table(rows, list(rows[0])))
+    out = {"forward_s": round(med, 3), "iterations": int(sum(fit.steps)), "readings": n_read, "cells": n_cells,
+           "first_fit_s": round(first, 3), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
+    if not math.isfinite(med):
+        raise SystemExit("no timing")
+    last_line(out)
+    return out
+
+
+if __name__ == "__main__":
+    main()

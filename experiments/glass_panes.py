@@ -29,7 +29,11 @@ Settings (:data:`jaxfusion.eval.glass_panes.SETTINGS`): 0.1 s steps, the paper's
 (:class:`jaxfusion.ForouherGaussian` with its defaults) and a filter threshold of 0.9 instead of
 0.6 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
 
-    python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N] [--quick]
+    python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N] [--quick] [--forward]
+
+``--forward`` adds the forward-model maps (:mod:`jaxfusion.indoor.forward`, after Thrun, "Learning
+Occupancy Grid Maps with Forward Sensor Models"): ``forward`` (ultrasound only) and
+``forward_fused`` (the camera's occupied cells as fixed evidence), rows of the same table.
 
 ``--quick`` runs scenario 1 only without recordings (what ``make demo`` shows is
 :func:`jaxfusion.eval.glass_panes.demo`).
@@ -53,13 +57,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--quick", action="store_true", help="scenario 1 only, no recordings")
     ap.add_argument("--no-record", action="store_true", help="skip the .rrd recordings")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    ap.add_argument("--forward", action="store_true",
+                    help="also map with the forward model (kinds forward and forward_fused, Thrun 2003)")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
     a = ap.parse_args(argv)
     if a.every < 1:
         ap.error("--every must be >= 1")
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
     res = G.run_experiment(a.out, scen, seed=a.seed, record=not (a.quick or a.no_record), figures=not a.no_figures,
-                           settings={"every": a.every}, verbose=True)
+                           settings={"every": a.every}, verbose=True,
+                           kinds=G.ALL_KINDS if a.forward else G.KINDS)
     print(res["table"])
     print(f"\n{len(res['results'])} scenario(s) in {res['seconds']:.1f} s; wrote:")
     for f in res["files"]:

@@ -44,6 +44,10 @@ from jaxfusion.sim.scenarios import SCENARIO_NAMES, get_scenario, run_scenario
 
 #: the map kinds: the camera layer alone, the ultrasound layer alone, and the gated fusion of both
 KINDS = ("camera", "ultrasound", "fused")
+#: the forward-model kinds (:mod:`jaxfusion.indoor.forward`, Thrun's maximum-likelihood map started
+#: from the ultrasound layer): ultrasound only, and with the camera's occupied cells as fixed evidence
+FORWARD_KINDS = ("forward", "forward_fused")
+ALL_KINDS = KINDS + FORWARD_KINDS
 
 #: the settings every map of the experiment uses (recorded in the JSON); ``prior`` is the
 #: occupancy probability every cell starts from (:func:`jaxfusion.init_state`)
@@ -139,8 +143,11 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     """
     t0 = time.perf_counter()
     kinds = tuple(kinds)
-    if not kinds or any(k not in KINDS for k in kinds):
-        raise ValueError(f"kinds must be a non-empty subset of {KINDS}, got {kinds!r}")
+    if not kinds or any(k not in ALL_KINDS for k in kinds):
+        raise ValueError(f"kinds must be a non-empty subset of {ALL_KINDS}, got {kinds!r}")
+    fwd = tuple(k for k in kinds if k in FORWARD_KINDS)
+    need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set())
+    kinds = tuple(k for k in KINDS if k in kinds or k in need)
     s = dict(SETTINGS, **(settings or {}))
     sc = get_scenario(name)
     log = run_scenario(name, seed)
@@ -186,6 +193,21 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                                  "us_prob": np.asarray(mm.us_prob)}
             if verbose:
                 print(f"  {name} {kind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        for kind in fwd:
+            from jaxfusion.indoor.forward import forward_map
+
+            cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
+            fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ)
+            occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
+            metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
+            metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),
+                                  "log_likelihood": list(fit.log_likelihood), "seconds": fit.seconds}
+            out["metrics"][kind] = metrics
+            out["summary"][kind] = map_summary(metrics, sc.pane)
+            out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}
+            if verbose:
+                print(f"  {name} {kind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        kinds = kinds + fwd
     except BaseException:
         if rec is not None:
             rec.__exit__(*sys.exc_info())
@@ -216,7 +238,7 @@ def format_table(results: dict) -> str:
             f"{'pane width':>11}{'real':>6}")
     lines = [head, "-" * len(head)]
     for name, res in results.items():
-        for kind in KINDS:
+        for kind in (k for k in ALL_KINDS if k in res["summary"]):
             s = res["summary"][kind]
             w = f"{s['pane_width']:>11.2f}{s['pane_real_width']:>6.2f}" if "pane_width" in s else f"{'-':>11}{'-':>6}"
             lines.append(f"{name:<17}{kind:<11}{s['pane_detection']:>9.3f}{s['other_detection']:>10.3f}"
@@ -240,7 +262,7 @@ def _write_json(path: pathlib.Path, data) -> str:
 
 
 def run_experiment(out_dir="out", scenarios=None, seed: int = 0, record: bool = True, figures: bool = True,
-                   settings: dict | None = None, verbose: bool = False) -> dict:
+                   settings: dict | None = None, verbose: bool = False, kinds: tuple[str, ...] = KINDS) -> dict:
     """Run the experiment (see the module docs) and write its files under ``out_dir``.
 
     Returns:
@@ -260,14 +282,15 @@ def run_experiment(out_dir="out", scenarios=None, seed: int = 0, record: bool = 
     results, files = {}, []
     for n in names:
         res = run_scenario_maps(n, seed, settings=s, recording=out / f"glass_panes_{n}.rrd" if record else None,
-                                figures_dir=out if figures else None, verbose=verbose)
+                                figures_dir=out if figures else None, verbose=verbose, kinds=kinds)
         results[n] = res
         files += res["files"]
-    data = {"seed": seed, "settings": s, "kinds": list(KINDS),
+    kinds = tuple(k for k in ALL_KINDS if k in kinds or (k in KINDS and any(f in kinds for f in FORWARD_KINDS)))
+    data = {"seed": seed, "settings": s, "kinds": list(kinds),
             "scenarios": {n: {"description": get_scenario(n).description, "pane": get_scenario(n).pane,
                               "seconds": r["seconds"],
-                              "metrics": {k: _json_safe(r["metrics"][k]) for k in KINDS},
-                              "summary": {k: _json_safe(r["summary"][k]) for k in KINDS}}
+                              "metrics": {k: _json_safe(r["metrics"][k]) for k in r["metrics"]},
+                              "summary": {k: _json_safe(r["summary"][k]) for k in r["summary"]}}
                           for n, r in results.items()}}
     jpath = _write_json(out / "glass_panes.json", data)
     return {"results": results, "json": jpath, "files": files + [jpath], "table": format_table(results),
@@ -287,5 +310,5 @@ def demo(out_dir="out") -> dict:
     return res
 
 
-__all__ = ["KINDS", "SETTINGS", "kind_params", "map_summary", "run_scenario_maps", "format_table", "run_experiment",
+__all__ = ["KINDS", "FORWARD_KINDS", "ALL_KINDS", "SETTINGS", "kind_params", "map_summary", "run_scenario_maps", "format_table", "run_experiment",
            "demo"]

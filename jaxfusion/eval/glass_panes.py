@@ -7,7 +7,11 @@ ways (:data:`KINDS`) on a fixed grid covering the room (:func:`run_scenario_maps
 only, **ultrasound** only, and **fused** (the A/B/C gate, the 4-neighbour filter, the merge).
 Each map is scored against the rasterised ground truth (:mod:`jaxfusion.eval.metrics`):
 per-object detection, false-positive cells, and the pane's apparent width against its real
-width (:func:`map_summary`).  :func:`run_experiment` runs the scenarios and writes, under its
+width (:func:`map_summary`).  On request (``kinds``, :data:`FORWARD_KINDS`) two more maps come from
+the forward model of :mod:`jaxfusion.indoor.forward` (Thrun's maximum-likelihood map, started from
+the ultrasound layer): ``forward`` (ultrasound only) and ``forward_fused`` (the camera's occupied
+cells as fixed evidence); their metrics carry the solver's result codes, steps and
+log-likelihoods under ``"forward"``.  :func:`run_experiment` runs the scenarios and writes, under its
 ``out_dir``:
 
 * ``glass_panes_<scenario>_<kind>.png``: the map like Figs. 8-10 (ground truth grey, occupied
@@ -131,7 +135,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         seed: the simulator's seed.
         settings: overrides of :data:`SETTINGS`.
         model: the ultrasound inverse model of every kind (see :func:`kind_params`).
-        kinds: the map kinds to build, a subset of :data:`KINDS` (figures are drawn for the
+        kinds: the map kinds to build, a subset of :data:`ALL_KINDS` (a forward kind brings the
+            inverse kinds it starts from; figures are drawn for the
             kinds built; a recording's gate cases and cones come with ``"fused"``).
         recording: a ``.rrd`` path to write (None: no recording).
         figures_dir: a folder for the PNG figures (None: none).

@@ -14,9 +14,14 @@ reads the cell it falls in; a cell met again by the same ray or by the neighbour
 same range is masked, so each cell counts about once per range step.
 
 **Detection.**  An occupied cell at sample ``k`` of bearing ``b`` returns an echo with
-probability ``p_c * det(b, c)``, ``det`` the incidence term: the sigmoid of
-``(cos(inc) - cos(max_incidence)) / incidence_width`` (1 head-on, 0 past the specular
-threshold; ``max_incidence`` is settable).  ``cos^2(inc) = d^T J d / lambda_max(J)`` where
+probability ``p_c * det(b, c)``, ``det = p_detect * sigmoid((cos(inc) - cos(max_incidence)) /
+incidence_width)`` (``p_detect`` head-on, 0 past the specular threshold; ``max_incidence`` is
+settable).  ``p_detect < 1`` (default 0.2) matters for the map's shape: with the first echo of a
+whole cone, one occupied cell at the right range explains a reading completely, so under a prior
+towards free the maximum-likelihood pane is a dotted line (one cell per reading's nearest
+ring); with ``p_detect = 0.3`` each further occupied cell at that range still raises the
+likelihood (``1 - 0.7^n``) and the runs close up (scenario 1, seed 0, ultrasound only: pane
+detection 0.70 at ``p_detect = 1``, 0.79 at 0.7, 0.87 at 0.5, 0.91 at 0.3, 0.94 at 0.2).  ``cos^2(inc) = d^T J d / lambda_max(J)`` where
 ``d`` is the bearing and ``J`` the cell's structure tensor (Gaussian-smoothed outer products of
 the occupancy gradient, :func:`structure_tensor`): a straight surface gives its normal,
 a corner, a blob or no structure gives ``cos = 1`` (diffuse).  ``J`` comes from the map
@@ -109,7 +114,7 @@ class ForwardModel(eqx.Module):
 
 def forward_model(*, sigma: float = 0.03, lambda_short: float = 1.0, w_hit: float = 0.8, w_short: float = 0.05,
                   w_max: float = 0.1, w_rand: float = 0.05, max_incidence: float = math.radians(50.0),
-                  incidence_width: float = 0.05, p_detect: float = 0.3, n_rays: int = 15, max_range: float = 3.0, step: float = 0.03,
+                  incidence_width: float = 0.05, p_detect: float = 0.2, n_rays: int = 15, max_range: float = 3.0, step: float = 0.03,
                   fan: str = "first") -> ForwardModel:
     """A :class:`ForwardModel` (weights renormalised, ``n_samples = ceil(max_range / step)``).
 
@@ -366,7 +371,8 @@ def _total_ll(model, grid, logits, tensor, beams):
 def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, *, fixed=None,
                     prior: float = 0.05, prior_weight: float = 0.01, camera_logit: float = 6.0,
                     rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
-                    max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0) -> ForwardFit:
+                    max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0,
+                    normal_sigma: float = 1.5) -> ForwardFit:
     """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
 
     Args:
@@ -386,6 +392,7 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         rounds: solve rounds; the structure tensor (surface normals) is re-estimated from the
             map before each (the first from ``init_logits``).
         threshold: occupancy probability above which a cell is occupied.
+        normal_sigma: smoothing of the structure tensor (cells, :func:`structure_tensor`).
         rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
             normalised per reading).
 
@@ -416,7 +423,7 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     base_j, cells_j = jnp.asarray(base), jnp.asarray(free_cells)
     x = jnp.asarray(x0)
     logits = base_j.at[cells_j].set(x)
-    tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
+    tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
     lls = [float(_total_ll(model, grid, logits, tensor, beams))]
     results, steps, seconds = [], [], 0.0
     for _ in range(rounds):
@@ -427,7 +434,7 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
         lls.append(float(_total_ll(model, grid, logits, tensor, beams)))
-        tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w))).reshape(3, -1)
+        tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
         results.append(int(res))
         steps.append(int(n))
     L = logits.reshape(h, w)

@@ -273,14 +273,46 @@ def reading_log_likelihood(model: ForwardModel, grid: Grid, logits: Float[Array,
         x, y, yaw, fov: the sensor pose (m, m, rad) and opening (rad), scalars.
         range_, min_range, max_range: the reading and the sensor's interval (m).
     """
+    pre = prepare_reading(model, grid, tensor, x, y, yaw, fov, range_, min_range, max_range)
+    return prepared_log_likelihood(model, logits, pre)
+
+
+class Prepared(eqx.Module):
+    """What one reading's likelihood needs that does not change with the logits (leading batch
+    axes allowed): its fan's cells, their detection terms under fixed normals, and the range
+    mixture at every sample.
+
+    Attributes:
+        cell: ``(R, K)`` int32 flat cell index (0 where invalid).
+        det: ``(R, K)`` float detection probability of an occupied cell (0 where invalid).
+        log_range: ``(K,)`` ``log p(z | first echo at r_k)``.
+        log_none: ``()`` ``log p(z | no echo)``.
+        used: ``()`` bool, the reading is not ignored.
+    """
+
+    cell: Int[Array, "R K"]
+    det: Float[Array, "R K"]
+    log_range: Float[Array, " K"]
+    log_none: Float[Array, ""]
+    used: Bool[Array, ""]
+
+
+def prepare_reading(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"], x, y, yaw, fov, range_,
+                    min_range, max_range) -> Prepared:
+    """The logit-independent part of :func:`reading_log_likelihood` (same arguments)."""
     kind, z = classify_readings(range_, min_range, max_range)
     z = z.astype(jnp.result_type(x))
     fan = fan_cells(model, grid, x, y, yaw, fov)
-    p = jax.nn.sigmoid(logits[fan.cell])
     cos_inc = incidence_cos(tensor[:, fan.cell], fan.dx[:, None], fan.dy[:, None])
-    d = jnp.where(fan.valid, jnp.clip(p * detection(model, cos_inc), 0.0, 1.0 - _EPS), 0.0)  # (R, K)
-    lr = _log_range(model, fan.r, z, kind, min_range, max_range)  # (K,)
-    ln = _log_none(model, z, kind, min_range, max_range)
+    det = jnp.where(fan.valid, detection(model, cos_inc), 0.0)
+    return Prepared(cell=fan.cell, det=det, log_range=_log_range(model, fan.r, z, kind, min_range, max_range),
+                    log_none=_log_none(model, z, kind, min_range, max_range), used=kind != IGNORED)
+
+
+def prepared_log_likelihood(model: ForwardModel, logits: Float[Array, " N"], pre: Prepared):
+    """``log p(reading | map)`` from a :class:`Prepared` reading (0 for an ignored one)."""
+    d = jnp.clip(jax.nn.sigmoid(logits[pre.cell]) * pre.det, 0.0, 1.0 - _EPS)  # (R, K)
+    lr, ln = pre.log_range, pre.log_none
     log_free = jnp.log1p(-d)  # (R, K)
     if model.fan == "first":
         s = jnp.sum(log_free, axis=0)  # log(1 - q_k)
@@ -293,7 +325,14 @@ def reading_log_likelihood(model: ForwardModel, grid: Grid, logits: Float[Array,
         lk = jnp.where(d > 0, lk, -jnp.inf)
         per_ray = jnp.logaddexp(jax.nn.logsumexp(lk, axis=1), jnp.sum(log_free, axis=1) + ln)
         ll = jax.nn.logsumexp(per_ray) - math.log(model.n_rays)
-    return jnp.where(kind == IGNORED, 0.0, ll)
+    return jnp.where(pre.used, ll, 0.0)
+
+
+def prepare(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"], beams: Beams) -> Prepared:
+    """:func:`prepare_reading` of a flat ``(B,)`` batch (vmapped)."""
+    f = lambda b: prepare_reading(model, grid, tensor, b.x, b.y, b.yaw, b.fov, b.range,  # noqa: E731
+                                  b.min_range, b.max_range)
+    return jax.vmap(f)(beams)
 
 
 def log_likelihoods(model: ForwardModel, grid: Grid, logits: Float[Array, " N"], tensor: Float[Array, "3 N"],
@@ -347,17 +386,18 @@ class ForwardFit(eqx.Module):
 
 
 def _objective(x, args):
-    model, grid, base, cells, tensor, beams, prior_logit, prior_weight, n = args
+    model, base, cells, pre, prior_logit, prior_weight = args
     logits = base.at[cells].set(x)
-    ll = jnp.sum(log_likelihoods(model, grid, logits, tensor, beams))
+    ll = jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0))(model, logits, pre))
     prior = 0.5 * prior_weight * jnp.sum(jnp.square(x - prior_logit))
     return -(ll - prior)
 
 
 @eqx.filter_jit
 def _solve(model, grid, base, cells, tensor, beams, x0, prior_logit, prior_weight, rtol, atol, max_steps):
-    n = jnp.maximum(jnp.sum(jnp.isfinite(beams.range)), 1).astype(jnp.float32)
-    args = (model, grid, base, cells, tensor, beams, prior_logit, prior_weight, n)
+    # the fans and their detection terms are fixed within a round: computed once, not per step
+    pre = prepare(model, grid, tensor, beams)
+    args = (model, base, cells, pre, prior_logit, prior_weight)
     solver = optx.LBFGS(rtol=rtol, atol=atol)
     sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
     return sol.value, sol.result._value, sol.stats["num_steps"]
@@ -450,7 +490,8 @@ def flat_beams(beams: Beams) -> Beams:
 
 
 __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structure_tensor", "incidence_cos",
-           "detection", "reading_log_likelihood", "log_likelihoods", "log_likelihoods_jit", "touched_cells",
+           "detection", "reading_log_likelihood", "Prepared", "prepare_reading", "prepared_log_likelihood", "prepare",
+           "log_likelihoods", "log_likelihoods_jit", "touched_cells",
            "ForwardFit", "fit_forward_map", "flat_beams"]
 
 

@@ -239,14 +239,14 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
 
 def format_table(results: dict) -> str:
     """The printed table: one row per scenario and map kind."""
-    head = (f"{'scenario':<17}{'kind':<11}{'pane det':>9}{'other det':>10}{'FP cells':>9}{'FP frac':>9}"
+    head = (f"{'scenario':<17}{'kind':<14}{'pane det':>9}{'other det':>10}{'FP cells':>9}{'FP frac':>9}"
             f"{'pane width':>11}{'real':>6}")
     lines = [head, "-" * len(head)]
     for name, res in results.items():
         for kind in (k for k in ALL_KINDS if k in res["summary"]):
             s = res["summary"][kind]
             w = f"{s['pane_width']:>11.2f}{s['pane_real_width']:>6.2f}" if "pane_width" in s else f"{'-':>11}{'-':>6}"
-            lines.append(f"{name:<17}{kind:<11}{s['pane_detection']:>9.3f}{s['other_detection']:>10.3f}"
+            lines.append(f"{name:<17}{kind:<14}{s['pane_detection']:>9.3f}{s['other_detection']:>10.3f}"
                          f"{s['false_positive_cells']:>9d}{s['false_positive_fraction']:>9.4f}{w}")
     return "\n".join(lines)
 

@@ -342,13 +342,18 @@ def _terrain_summary(sm: dict, *, tide: bool = False) -> list:
     for key, label in (("bad_checksum", "with a wrong checksum"), ("no_checksum", "read without a checksum"),
                        ("bad_offset", "with a non-finite transducer offset"),
                        ("comment_lines", "# comment lines"), ("blank_lines", "blank lines"),
-                       ("repeated_positions", "rows at the previous row's position")):
+                       ("repeated_positions", "rows at the previous row's position"),
+                       ("missing_records", "records missing (holes in the record numbers)"),
+                       ("index_problems", "places where the .IDX disagrees with the .SON")):
         if key in sm:
             damage.append(f"{sm[key]} {label}")
     if sm.get("proprietary"):
         damage.append("proprietary skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(sm["proprietary"].items())))
-    out.append("lines: " + "; ".join(damage))
-    out += [f"  skipped line {ln}: {why}" for ln, why in sm.get("skipped", [])]
+    son = str(sm.get("format", "")).startswith("Humminbird")
+    if son:  # a .SON is walked by records and byte offsets, not lines
+        damage[0] = f"{sm['skipped_lines']} records skipped"
+    out.append(("records: " if son else "lines: ") + "; ".join(damage))
+    out += [f"  skipped {'record at byte' if son else 'line'} {ln}: {why}" for ln, why in sm.get("skipped", [])]
     return out + _grid_summary(sm)
 
 

@@ -310,8 +310,8 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
     a = a[keep]
     profiles = [pr for pr, k in zip(profiles, keep) if k]
     width = int(a[:, 10].max())
-    amp = np.zeros((len(rows), width), np.uint8)
-    mask = np.zeros((len(rows), width), bool)
+    amp = np.zeros((len(a), width), np.uint8)
+    mask = np.zeros((len(a), width), bool)
     for k, prof in enumerate(profiles):
         amp[k, :len(prof)] = np.frombuffer(prof, np.uint8)
         mask[k, :len(prof)] = True

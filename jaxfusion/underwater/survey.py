@@ -93,7 +93,8 @@ def _read(path, fmt, *, columns, beam) -> _Source:
         lat, lon = np.asarray(bm.latitude_deg, np.float64), np.asarray(bm.longitude_deg, np.float64)
         return _Source(p, fmt, lat, lon, True, np.asarray(bm.depth_m, np.float64), np.ones(len(t), bool), t, clock,
                        {"path": p, "format": f"Humminbird (beam {beam})", "lines": bm.n_pings,
-                        "skipped_lines": len(bm.skipped),
+                        "skipped_lines": len(bm.skipped), "skipped": bm.skipped[:5],
+                        "missing_records": bm.n_missing_records, "index_problems": len(bm.index_problems),
                         "time": "recording start + ping time" if start else "ping time (no .DAT start time)"},
                        quality=False, heading=np.pi / 2 - np.asarray(bm.heading_rad, np.float64),
                        confidence=humminbird_confidence(bm),

@@ -212,7 +212,7 @@ def test_records_out_of_order_are_dropped_and_listed_with_their_offset(tmp_path)
     recs.insert(4, (3660, 250))  # a copy of an earlier record, out of place
     p, offs = _son(tmp_path, recs)
     beam = H.read_son(p, sample_spacing_m=0.02)
-    assert beam.n_pings == 6
+    assert beam.n_pings == 6 and beam.amplitude.shape[0] == beam.mask.shape[0] == 6
     assert beam.record_number.tolist() == [3648, 3654, 3660, 3666, 3672, 3678]
     assert beam.skipped == [(offs[4], "out of order: record 3660 at 250 ms after record 3666 at 300 ms (dropped)")]
     assert beam.gaps == [] and beam.n_missing_records == 0

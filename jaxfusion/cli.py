@@ -522,9 +522,15 @@ def cmd_inspect(args) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return EXIT_OK
-    print(f"{info['file']}: loads; {len(info['entities'])} entities, {info['frames']} frames (step timeline)")
-    if info["time_range_s"]:
-        print(f"time range {info['time_range_s'][0]:.2f} - {info['time_range_s'][1]:.2f} s")
+    print(f"{info['file']}: loads; {len(info['entities'])} entities, {len(info['timelines'])} timelines")
+    for name, tl in info["timelines"].items():
+        lo, hi = tl["range"]
+        span = f"{lo:.2f} - {hi:.2f} s" if tl["kind"] == "duration" else (
+            "wall clock of logging" if tl["kind"] == "timestamp" else f"{lo} - {hi}")
+        print(f"  timeline {name} ({tl['kind']}): {tl['frames']} frames, {span}")
+    if info.get("footer") is False:
+        print("  note: the file has no footer: it may have been cut short after its last whole chunk, or "
+              "written by an older rerun")
     for ent, comps in info["entities"].items():
         print(f"  {ent}: {', '.join(comps)}")
     return EXIT_OK

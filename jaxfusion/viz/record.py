@@ -349,43 +349,108 @@ def read_recording(path) -> dict[str, Series]:
     return out
 
 
-def inspect_recording(path) -> dict:
+def _inspect(path) -> dict:
+    """:func:`inspect_recording` in this process (the native reader may abort it on damage)."""
+    p = pathlib.Path(path)
+    entities: dict[str, set] = {}
+    values: dict[str, set] = {}
+    kinds: dict[str, str] = {}
+    try:
+        for ent, rb in _chunks(p):
+            comps = entities.setdefault(ent, set())
+            for f in rb.schema:
+                kind = (f.metadata or {}).get(b"rerun:kind")
+                if kind == b"index":
+                    col = rb.column(f.name)
+                    typ = str(col.type)
+                    if typ.startswith("duration"):
+                        kinds[f.name] = "duration"
+                    elif typ.startswith("timestamp"):
+                        kinds[f.name] = "timestamp"
+                    else:
+                        kinds[f.name] = "sequence"
+                    vals = col.cast("int64").to_pylist() if kinds[f.name] != "sequence" else col.to_pylist()
+                    values.setdefault(f.name, set()).update(v for v in vals if v is not None)
+                elif ":" in f.name and kind != b"control":
+                    comps.add(f.name.split(":")[0])
+    except RecordingError:
+        raise
+    except Exception as e:  # a chunk the reader returned but that does not read as a recording
+        raise _not_loading(p, e) from None
+    timelines = {}
+    for name, vals in sorted(values.items()):
+        scale = 1e-9 if kinds[name] != "sequence" else 1
+        lo, hi = min(vals), max(vals)
+        timelines[name] = {"kind": kinds[name], "frames": len(vals),
+                           "range": [lo * scale, hi * scale] if scale != 1 else [lo, hi]}
+    step = timelines.get("step")
+    time_ = timelines.get("time")
+    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
+            "frames": step["frames"] if step else 0,
+            "time_range_s": tuple(time_["range"]) if time_ and time_["kind"] == "duration" else None,
+            "timelines": timelines}
+
+
+def inspect_recording(path, *, isolate: bool = True) -> dict:
     """What a ``.rrd`` file holds, read with ``rerun.chunk.RrdReader`` (``jaxfusion inspect``).
+
+    Args:
+        isolate: read the file in a child Python process, so that a damaged file which makes the
+            native reader abort (a Rust panic raises SIGABRT, which no ``except`` catches) is a
+            :class:`RecordingError`, not the end of the caller; about a second slower.
 
     Returns:
         ``{"file": str, "entities": {entity path (with its leading "/"): sorted component
-        archetype names}, "frames": number of distinct ``step`` values, "time_range_s":
-        (first, last) ``time`` in seconds, or None when nothing was logged on it}``, entities
-        sorted by path.
+        archetype names}, "timelines": {name: {"kind": "sequence" | "duration" | "timestamp",
+        "frames": distinct values, "range": [first, last] (seconds for times)}}, "frames": the
+        ``step`` timeline's frames (0 without one), "time_range_s": the ``time`` timeline's
+        range in seconds, or None}``; entities and timelines sorted by name.  ``log_time``
+        (the wall clock of logging, which rerun adds) is one of the timelines.  With ``isolate``,
+        ``"footer"``: False when the file has no footer (cut short after its last whole chunk,
+        or written by an older rerun).
 
     Raises:
         RecordingError: naming the file when it is missing or does not load.
     """
     p = pathlib.Path(path)
-    entities: dict[str, set] = {}
-    steps, times = set(), []
-    try:
-        for ent, rb in _chunks(p):
-            comps = entities.setdefault(ent, set())
-            for name in rb.schema.names:
-                if ":" in name:
-                    comps.add(name.split(":")[0])
-            if "step" in rb.schema.names:
-                steps.update(v for v in rb.column("step").to_pylist() if v is not None)
-            if "time" in rb.schema.names:
-                col = rb.column("time")
-                vals = col.cast("int64").to_pylist() if str(col.type).startswith("duration") else col.to_pylist()
-                times.extend(v for v in vals if v is not None)
-    except RecordingError:
-        raise
-    except Exception as e:  # a chunk the reader returned but that does not read as a recording
-        raise _not_loading(p, e) from None
-    span = None
-    if times:
-        scale = 1e-9 if max(abs(t) for t in times) > 1e6 else 1.0
-        span = (min(times) * scale, max(times) * scale)
-    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
-            "frames": len(steps), "time_range_s": span}
+    if not isolate:
+        return _inspect(p)
+    if not p.exists():
+        raise RecordingError(f"{p}: no such recording")
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys\n"
+            "from jaxfusion.viz.record import RecordingError, _inspect\n"
+            "try:\n    print(json.dumps(_inspect(sys.argv[1])))\n"
+            "except RecordingError as e:\n    print(json.dumps({'error': str(e)}))\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([x for x in sys.path if x])}
+    env.setdefault("RUST_BACKTRACE", "0")
+    r = subprocess.run([sys.executable, "-c", code, os.fspath(p)], capture_output=True, text=True, env=env)
+    err = r.stderr.splitlines()
+    if r.returncode != 0:
+        why = f"signal {-r.returncode}" if r.returncode < 0 else f"exit {r.returncode}"
+        # a Rust panic prints "thread ... panicked at FILE:" and then its message
+        at = next((i for i, ln in enumerate(err) if " panicked at " in ln), None)
+        msg = err[at + 1].strip() if at is not None and at + 1 < len(err) else (err[-1].strip() if err else "")
+        raise RecordingError(f"{p}: does not load as a rerun recording (the reader aborted: {why}"
+                             f"{'; ' + msg[:200] if msg else ''})")
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    if "error" in out:
+        raise RecordingError(out["error"])
+    cut = next((ln for ln in err if "incomplete last message of a truncated RRD" in ln), None)
+    if cut is not None:  # the reader only warns, and returns what came before the cut
+        import re
+
+        m = re.search(r"(\d+) bytes at byte offset (\d+)", cut)
+        where = f": {m.group(1)} bytes at byte offset {m.group(2)} were cut off" if m else ""
+        raise RecordingError(f"{p}: is a truncated rerun recording{where}")
+    # without its footer a file may have lost its end, or come from an older rerun: say so
+    out["footer"] = not any("has no footer" in ln for ln in err)
+    if out["time_range_s"] is not None:
+        out["time_range_s"] = tuple(out["time_range_s"])
+    return out
 
 
 __all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError",

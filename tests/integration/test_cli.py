@@ -67,7 +67,9 @@ def test_inspect_prints_what_the_library_reads(replayed, capsys):
     assert json.loads(capsys.readouterr().out) == json.loads(json.dumps(info))
     assert cli.main(["inspect", str(rrd)]) == cli.EXIT_OK
     text = capsys.readouterr().out
-    assert f"{rrd}: loads; {len(info['entities'])} entities, {info['frames']} frames (step timeline)" in text
+    assert f"{rrd}: loads; {len(info['entities'])} entities, {len(info['timelines'])} timelines" in text
+    step = info["timelines"]["step"]
+    assert f"  timeline step (sequence): {step['frames']} frames, {step['range'][0]} - {step['range'][1]}" in text
     assert "  /map/fused: SegmentationImage" in text
 
 

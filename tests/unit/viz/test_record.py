@@ -182,3 +182,60 @@ def test_cone_radius_draws_no_echo_at_max_range_and_too_close_at_min_range():
     r = viz.cone_radius([1.5, np.inf, -np.inf, np.nan], 0.05, [3.0, 4.0, 4.0, 4.0])
     np.testing.assert_array_equal(r[:3], [1.5, 4.0, 0.05])
     assert np.isnan(r[3])
+
+
+def _small_recording(path):
+    import rerun as rr
+
+    rec = rr.RecordingStream("jaxfusion_test")
+    rec.save(str(path))
+    for i in range(4):
+        rec.set_time("step", sequence=i)
+        rec.set_time("time", duration=0.25 * i)
+        rec.set_time("batch", sequence=10 + 2 * i)
+        rec.log("metrics/x", rr.Scalars([float(i)]))
+    rec.flush()
+    rec.disconnect()
+    return path
+
+
+def test_inspect_reports_every_timeline_with_its_frames_and_range(tmp_path):
+    # the lake recording logs on a 'batch' timeline, which inspect used to report as 0 frames
+    info = viz.inspect_recording(_small_recording(tmp_path / "r.rrd"))
+    tl = info["timelines"]
+    assert tl["step"] == {"kind": "sequence", "frames": 4, "range": [0, 3]}
+    assert tl["batch"] == {"kind": "sequence", "frames": 4, "range": [10, 16]}
+    assert tl["time"]["kind"] == "duration" and tl["time"]["frames"] == 4
+    assert tl["time"]["range"] == pytest.approx([0.0, 0.75])
+    assert info["frames"] == 4 and info["time_range_s"] == pytest.approx((0.0, 0.75))
+    alone = viz.inspect_recording(tmp_path / "r.rrd", isolate=False)
+    assert {k: v for k, v in info.items() if k != "footer"} == alone | {"time_range_s": info["time_range_s"]}
+
+
+def test_inspect_refuses_a_truncated_recording_that_the_reader_only_warns_about(tmp_path):
+    data = _small_recording(tmp_path / "r.rrd").read_bytes()
+    (tmp_path / "cut.rrd").write_bytes(data[: int(len(data) * 0.3)])  # into a chunk
+    with pytest.raises(viz.RecordingError, match=r"cut\.rrd: is a truncated rerun recording: \d+ bytes at byte "
+                                                 r"offset \d+ were cut off"):
+        viz.inspect_recording(tmp_path / "cut.rrd")
+    (tmp_path / "end.rrd").write_bytes(data[: int(len(data) * 0.9)])  # the chunks whole, the footer lost
+    info = viz.inspect_recording(tmp_path / "end.rrd")
+    assert info["footer"] is False and info["timelines"]["step"]["frames"] == 4
+    assert viz.inspect_recording(tmp_path / "r.rrd")["footer"] is True
+
+
+def test_inspect_turns_a_native_abort_of_the_reader_into_a_recording_error(tmp_path, monkeypatch):
+    # a damaged .rrd can make rerun's Rust reader panic, which aborts the process (SIGABRT);
+    # inspect reads in a child process, and a child killed by a signal is reported by name
+    import subprocess
+
+    path = _small_recording(tmp_path / "r.rrd")
+
+    def aborted(cmd, **kw):
+        return subprocess.CompletedProcess(cmd, -6, "", "thread '<unnamed>' panicked at immutable.rs:298:9:\n"
+                                                        "the offset of the new Buffer cannot exceed the length\n")
+
+    monkeypatch.setattr(subprocess, "run", aborted)
+    with pytest.raises(viz.RecordingError, match=r"r\.rrd: does not load as a rerun recording \(the reader aborted: "
+                                                 r"signal 6; the offset of the new Buffer cannot exceed the length\)"):
+        viz.inspect_recording(path)

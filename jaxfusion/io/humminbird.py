@@ -253,7 +253,8 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
 
     Raises:
         ValueError: naming the file and the offset where no record could be decoded at all, or
-            naming ``sample_spacing_m`` if it is not a positive number.
+            naming the file when ``sample_spacing_m`` is None and the records do not let it be
+            estimated, or naming ``sample_spacing_m`` if it is not a positive number.
     """
     p = pathlib.Path(path)
     if sample_spacing_m is not None:
@@ -310,8 +311,8 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
     a = a[keep]
     profiles = [pr for pr, k in zip(profiles, keep) if k]
     width = int(a[:, 10].max())
-    amp = np.zeros((len(rows), width), np.uint8)
-    mask = np.zeros((len(rows), width), bool)
+    amp = np.zeros((len(a), width), np.uint8)  # the records kept, not every record decoded
+    mask = np.zeros((len(a), width), bool)
     for k, prof in enumerate(profiles):
         amp[k, :len(prof)] = np.frombuffer(prof, np.uint8)
         mask[k, :len(prof)] = True
@@ -322,7 +323,10 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
     beams = np.unique(a[:, 8])
     beam = int(beams[0]) if len(beams) == 1 else int(np.bincount(a[:, 8].clip(0, 255)).argmax())
     if sample_spacing_m is None:
-        spacing, estimated = estimate_sample_spacing(depth, amp, mask), True
+        try:
+            spacing, estimated = estimate_sample_spacing(depth, amp, mask), True
+        except ValueError as e:
+            raise ValueError(f"{p}: cannot estimate the sample spacing of its {len(a)} records: {e}") from None
     else:
         spacing, estimated = float(sample_spacing_m), False
     return HumminbirdBeam(

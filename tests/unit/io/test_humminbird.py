@@ -254,3 +254,23 @@ def test_a_son_that_is_a_directory_is_a_value_error_naming_it(tmp_path):
     (tmp_path / "B001.SON").mkdir()
     with pytest.raises(ValueError, match=r"B001\.SON: not a file"):
         H.read_recording(tmp_path)
+
+
+def test_records_dropped_out_of_order_leave_one_amplitude_row_per_ping(tmp_path):
+    # found by fuzzing (benchmarks/fuzz_readers.py): the amplitude kept a row per record decoded,
+    # so a dropped record left extra rows and the spacing estimate raised an IndexError
+    recs = [(10 * k, 100 * k, 30 + 3 * (k % 7)) for k in range(8)]
+    recs.insert(5, recs[2])  # a record repeated out of place
+    p, _ = _son(tmp_path, recs)
+    for spacing in (0.02, None):
+        beam = H.read_son(p, sample_spacing_m=spacing)
+        assert beam.n_pings == 8 and len(beam.skipped) == 1
+        assert beam.amplitude.shape[0] == beam.mask.shape[0] == 8
+        assert beam.mask.sum(1).tolist() == beam.n_samples.tolist()
+
+
+def test_a_spacing_that_cannot_be_estimated_is_a_value_error_naming_the_file(tmp_path):
+    # found by fuzzing: the estimator's ValueError did not say which file
+    p, _ = _son(tmp_path, [(0, 0, 0), (10, 100, 0), (20, 200, 0)])  # no positive depth
+    with pytest.raises(ValueError, match=r"B001\.SON: cannot estimate the sample spacing of its 3 records: depth_m"):
+        H.read_son(p)

@@ -485,8 +485,8 @@ def make_case(reader: str, rng: random.Random, seed: pathlib.Path, out: pathlib.
             if r < 0.65:
                 f.unlink()
                 return f"{f.name}:removed"
-            if r < 0.75:
-                g = rng.choice(parts)
+            if r < 0.75 and len(parts) > 1:
+                g = rng.choice([p for p in parts if p != f])
                 shutil.copy(g, f)
                 return f"{f.name}:replaced_by:{g.name}"
             return f"{f.name}:" + _parquet_rows(rng, f, out / "manifest.json" if rng.random() < 0.5 else None)
@@ -906,21 +906,25 @@ class Tally:
     seconds: float = 0.0
 
 
-def fuzz(readers=None, *, per_reader: int = 1000, seed: int = 0, timeout_s: float = 10.0,
-         workdir=None, keep_examples: int = 3, progress=None) -> dict:
-    """Run ``per_reader`` damaged inputs through each reader; ``{reader: Tally}``."""
+def fuzz(readers=None, *, per_reader=1000, seed: int = 0, timeout_s: float = 10.0,
+         workdir=None, keep_examples: int = 3, progress=None, seeds=None, worker=None) -> dict:
+    """Run ``per_reader`` damaged inputs (an int, or ``{reader: int}``) through each reader;
+    ``{reader: Tally}``.  ``seeds`` (from :func:`build_seeds`) and ``worker`` (a :class:`Worker`,
+    left running) may be shared between calls."""
     names = list(READERS) if readers is None else list(readers)
     tmp = pathlib.Path(workdir) if workdir else pathlib.Path(tempfile.mkdtemp(prefix="jf-fuzz-"))
-    seeds = build_seeds(tmp / "seeds")
+    seeds = build_seeds(tmp / "seeds") if seeds is None else seeds
     others = [p.read_bytes() for ps in seeds.values() for p in ps if p.is_file() and p.stat().st_size < 200_000]
-    worker = Worker(timeout_s)
+    own = worker is None
+    worker = Worker(timeout_s) if own else worker
     out = {}
     try:
         for name in names:
             rng = random.Random(f"{seed}:{name}")
             tally = Tally()
             t0 = time.perf_counter()
-            for k in range(per_reader):
+            total = per_reader[name] if isinstance(per_reader, dict) else per_reader
+            for k in range(total):
                 s = rng.choice(seeds[name])
                 case_dir = tmp / "cases" / name / f"{k:05d}"
                 case = case_dir / s.name
@@ -936,11 +940,12 @@ def fuzz(readers=None, *, per_reader: int = 1000, seed: int = 0, timeout_s: floa
                     ex.append({"case": str(keep / s.name), "seed": s.name, "mutation": op, "detail": res["detail"]})
                 shutil.rmtree(case_dir, ignore_errors=True)
                 if progress:
-                    progress(name, k + 1, per_reader)
+                    progress(name, k + 1, total)
             tally.seconds = time.perf_counter() - t0
             out[name] = tally
     finally:
-        worker.kill()
+        if own:
+            worker.kill()
     return out
 
 

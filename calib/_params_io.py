@@ -129,7 +129,7 @@ def validate_params(doc, name: str = "<params>") -> dict:
         if not isinstance(inv, dict):
             raise ValueError(f"{name}: at inverse_model: must be an object")
         t = inv.get("type")
-        if t not in MODEL_TYPES:
+        if not isinstance(t, str) or t not in MODEL_TYPES:
             raise ValueError(f"{name}: at inverse_model.type: must be one of {sorted(MODEL_TYPES)}, got {t!r}")
         ps = inv.get("params", {})
         if not isinstance(ps, dict):
@@ -193,7 +193,8 @@ def model_from_params(params) -> SensorModel:
     doc = _as_doc(params)
     inv = doc.get("inverse_model")
     if inv is None:
-        raise ValueError("params hold no inverse_model")
+        where = f"{params}: " if isinstance(params, (str, os.PathLike)) else ""
+        raise ValueError(f"{where}params hold no inverse_model")
     return check_model(MODEL_TYPES[inv["type"]](**inv.get("params", {})))
 
 

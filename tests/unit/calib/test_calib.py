@@ -318,6 +318,20 @@ def test_a_params_file_that_is_not_utf8_names_the_file_line_and_byte(tmp_path):
         calib.load_params(p)
 
 
+@pytest.mark.parametrize("doc, match", [
+    ({"inverse_model": {"type": ["LeeSonarModel"]}}, r"bad\.json: at inverse_model\.type: must be one of"),
+    ({"inverse_model": {"type": {}}}, r"bad\.json: at inverse_model\.type: must be one of"),
+    ({}, r"bad\.json: params hold no inverse_model"),
+])
+def test_a_params_file_without_a_usable_model_names_the_file(tmp_path, doc, match):
+    # found by fuzzing (benchmarks/fuzz_readers.py): a list as the type raised TypeError
+    # (unhashable), and a file with no inverse_model did not say which file
+    p = tmp_path / "bad.json"
+    p.write_text(json.dumps({"format": "jaxfusion.calibration", "version": 1, **doc}))
+    with pytest.raises(ValueError, match=match):
+        calib.model_from_params(p)
+
+
 def test_save_refuses_invalid_params_and_keeps_the_old_file(tmp_path):
     p = tmp_path / "cal.json"
     calib.save_params(p, {"fov": 0.5})

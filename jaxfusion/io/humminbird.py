@@ -409,21 +409,25 @@ def estimate_sample_spacing(depth_m, amplitude, mask, *, min_m: float = 0.002,
     d, amp = d[good], amp[good]
     n_s = amp.shape[1]
     cands = np.exp(np.arange(np.log(min_m), np.log(max_m), np.log1p(0.002)))
-    rows = np.arange(len(d))[:, None]
-    after = np.arange(0, 3)[None, :]
-    before = np.arange(-4, -1)[None, :]
+    rows = np.arange(len(d))[None, :, None]
+    after = np.arange(0, 3)[None, None, :]
+    before = np.arange(-4, -1)[None, None, :]
+    need = max(2, good.sum() // 2)
     best, best_s = -np.inf, float("nan")
-    for s in cands:
-        i = np.rint(d / s).astype(np.int64)[:, None]
-        ok = ((i + before) >= 0).all(1) & ((i + after) < n_s).all(1)
-        if ok.sum() < max(2, good.sum() // 2):
-            continue
+    block = max(1, (1 << 20) // (len(d) * 3))  # candidates per block: about 1 M gathered samples
+    for b0 in range(0, len(cands), block):
+        s = cands[b0:b0 + block]
+        i = np.rint(d[None, :] / s[:, None]).astype(np.int64)[:, :, None]  # (C, P, 1)
+        ok = ((i + before) >= 0).all(2) & ((i + after) < n_s).all(2)      # (C, P)
         ia = np.clip(i + after, 0, n_s - 1)
         ib = np.clip(i + before, 0, n_s - 1)
-        rise = amp[rows, ia].mean(1) - amp[rows, ib].mean(1)
-        score = rise[ok].mean()
-        if score > best:
-            best, best_s = score, float(s)
+        rise = amp[rows, ia].mean(2) - amp[rows, ib].mean(2)              # (C, P)
+        n_ok = ok.sum(1)
+        score = np.where(ok, rise, 0.0).sum(1) / np.maximum(n_ok, 1)
+        score = np.where(n_ok >= need, score, -np.inf)
+        k = int(np.argmax(score))  # the first best, as a loop with a strict > keeps
+        if score[k] > best:
+            best, best_s = float(score[k]), float(s[k])
     if not np.isfinite(best_s):
         raise ValueError("depth_m does not fit inside the profiles for any spacing in "
                          f"[{min_m}, {max_m}] m; pass sample_spacing_m")

@@ -398,12 +398,25 @@ def _check_schema(table: str, schema: pa.Schema, file) -> None:
             raise LogError(f"column has type {f.type}, expected {exp}", file=file, field=f.name)
 
 
-def _scalar_numpy(tab: pa.Table, name: str) -> np.ndarray:
+def _scalar_numpy(tab: pa.Table, name: str, *, file=None, row0: int = 0) -> np.ndarray:
     col = tab.column(name)
     dt = _np_dtype(_COLUMN_TYPES[name])
     if dt is object:
-        return np.asarray(col.to_pylist(), dtype=object)
+        try:
+            return np.asarray(col.to_pylist(), dtype=object)
+        except UnicodeDecodeError:  # a damaged string page: Parquet keeps no checksum by default
+            row = next((i for i in range(len(col)) if not _decodes(col, i)), 0)
+            raise LogError("string is not UTF-8 text (damaged data)", file=file, field=name,
+                           row=row0 + row) from None
     return col.to_numpy().astype(dt, copy=False)
+
+
+def _decodes(col, i: int) -> bool:
+    try:
+        col[i].as_py()
+    except UnicodeDecodeError:
+        return False
+    return True
 
 
 
@@ -432,7 +445,7 @@ def _from_arrow(table: str, tab: pa.Table, *, file=None, row0: int = 0):
     for f in SCHEMAS[table]:
         if table in _LIST_COLUMNS and f.name == _LIST_COLUMNS[table]:
             continue
-        out[f.name] = _scalar_numpy(tab, f.name)
+        out[f.name] = _scalar_numpy(tab, f.name, file=file, row0=row0)
     if table in _LIST_COLUMNS:
         lname = _LIST_COLUMNS[table]
         values, offs = _list_parts(tab.column(lname))

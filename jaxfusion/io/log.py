@@ -56,12 +56,13 @@ Validation
 ==========
 
 :func:`open_log` checks the manifest (format, version, table names, that each part exists and
-is a readable Parquet file), each part's schema (missing, extra and wrongly typed columns) and,
-row group by row group so a long log never sits in memory, the scalar columns: finite and
+is a readable Parquet file whose row count and time span ``t_min`` / ``t_max``, where given,
+are those of its rows), each part's schema (missing, extra and wrongly typed columns) and, row
+group by row group so a long log never sits in memory, the scalar columns: finite and
 non-decreasing timestamps, finite robot and mounting poses, known sensor types, unique sensor
 ids, every ``sensor_id`` of a data table declared in ``sensors`` (a sensor with no mounting pose
-is refused), sane ranges, intrinsics and coordinates.  The list columns (``points``, ``depth``,
-``samples``) are checked when read (length a multiple of 3, ``height * width`` depths).  Every
+is refused), sane ranges, intrinsics and coordinates, UTF-8 strings.  The list columns
+(``points``, ``depth``, ``samples``) are checked when read (length a multiple of 3, ``height * width`` depths).  Every
 failure is a :class:`LogError` (a ``ValueError``) whose ``file``, ``field`` and ``row`` (0-based
 row within that file) say where.
 
@@ -170,6 +171,12 @@ def _read_manifest(root: pathlib.Path) -> dict:
             if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows < 0):
                 raise LogError(f"part {f!r}: 'rows' must be an int >= 0, got {rows!r}", file=mpath,
                                field=f"tables.{name}")
+            for key in ("t_min", "t_max"):
+                v = p.get(key)
+                if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                      or not math.isfinite(v)):
+                    raise LogError(f"part {f!r}: {key!r} must be a finite number (s), got {v!r}",
+                                   file=mpath, field=f"tables.{name}")
     for key in ("metadata", "units"):
         if not isinstance(m.get(key, {}), dict):
             raise LogError(f"{key!r} must be an object, got {m[key]!r}", file=mpath, field=key)
@@ -187,6 +194,7 @@ class _Part:
     group_rows: list[int]  # first file row of each row group
     t_min: list[float]
     t_max: list[float]
+    entry: dict = dataclasses.field(default_factory=dict)  # the part's manifest entry
 
 
 def _open_parquet(path: pathlib.Path) -> pq.ParquetFile:
@@ -238,7 +246,7 @@ class Log:
                                    f"added or lost after the log was written)", file=fpath)
                 starts = list(np.cumsum([0] + [md.row_group(i).num_rows
                                                for i in range(md.num_row_groups)])[:-1])
-                plist.append(_Part(fpath, pf, [int(s) for s in starts], [], []))
+                plist.append(_Part(fpath, pf, [int(s) for s in starts], [], [], p))
             self._parts[name] = plist
         sens = [self._read_part_all("sensors", p) for p in self._parts["sensors"]]
         self.sensors: Sensors = _concat("sensors", sens)
@@ -275,13 +283,14 @@ class Log:
                 for g, row0 in enumerate(part.group_rows):
                     tab = _read_group(part, g, columns=scalar)
                     _check_nulls(tab, part.path, row0)
-                    cols = {c: _scalar_numpy(tab, c) for c in scalar}
+                    cols = {c: _scalar_numpy(tab, c, file=part.path, row0=row0) for c in scalar}
                     last_t = _check_scalars(name, cols, file=part.path, row0=row0, last_t=last_t)
                     if "sensor_id" in cols:
                         _check_sensor_ids(cols["sensor_id"], known, file=part.path, row0=row0)
                     t = cols["t"]
                     part.t_min.append(float(t[0]) if t.size else math.inf)
                     part.t_max.append(float(t[-1]) if t.size else -math.inf)
+                _check_span(part)
 
     def _group_times_from_stats(self) -> None:
         for name in TIMED_TABLES:
@@ -394,6 +403,18 @@ class Log:
                        else _empty(n)) for n in TIMED_TABLES}
             yield LogChunk(t0=lo, t1=hi, **got)
             k += 1
+
+
+def _check_span(part: _Part) -> None:
+    """The time span the manifest gives a part must be that of its rows (a row added, lost or
+    changed at either end after the log was written)."""
+    lo, hi = part.entry.get("t_min"), part.entry.get("t_max")
+    got = (min(part.t_min, default=math.inf), max(part.t_max, default=-math.inf))
+    if (lo is not None and float(lo) != got[0]) or (hi is not None and float(hi) != got[1]):
+        span = "no rows" if got[0] > got[1] else f"rows from t={got[0]!r} to t={got[1]!r} s"
+        raise LogError(f"the manifest says this part spans t={lo!r} to t={hi!r} s, it holds {span} "
+                       f"(rows added, lost or changed after the log was written)", file=part.path,
+                       field="t")
 
 
 def _select(table, obj, lo, hi):

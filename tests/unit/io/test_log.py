@@ -471,3 +471,39 @@ def test_a_manifest_row_count_that_is_not_an_int_is_refused(demo):
     (demo / "manifest.json").write_text(json.dumps(m))
     with pytest.raises(L.LogError, match=r"'rows' must be an int >= 0, got '13'"):
         L.open_log(demo)
+
+
+def test_a_part_whose_rows_no_longer_span_the_manifest_times_is_refused(demo):
+    # found by fuzzing: the last row deleted and the manifest's row count edited to match was
+    # read silently (the manifest's t_max still named the lost row)
+    tab = pq.read_table(demo / "gps-00000.parquet")
+    pq.write_table(tab.slice(0, 1), demo / "gps-00000.parquet")
+    m = json.loads((demo / "manifest.json").read_text())
+    m["tables"]["gps"]["parts"][0]["rows"] = 1
+    (demo / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(L.LogError, match=r"gps-00000\.parquet, field 't': the manifest says this part spans "
+                                         r"t=100\.0 to t=101\.0 s, it holds rows from t=100\.0 to t=100\.0 s"):
+        L.open_log(demo)
+
+
+@pytest.mark.parametrize("value", ["100", None, True, float("nan")])
+def test_a_manifest_time_span_that_is_not_a_finite_number_is_refused(demo, value):
+    m = json.loads((demo / "manifest.json").read_text())
+    m["tables"]["poses"]["parts"][0]["t_min"] = value
+    (demo / "manifest.json").write_text(json.dumps(m))
+    if value is None:  # an absent span is not checked (logs may leave it out)
+        L.open_log(demo)
+        return
+    with pytest.raises(L.LogError, match=r"manifest\.json, field 'tables\.poses': part 'poses-00000\.parquet': "
+                                         r"'t_min' must be a finite number \(s\)"):
+        L.open_log(demo)
+
+
+def test_a_string_that_is_not_utf8_is_a_log_error_naming_the_row(demo):
+    # found by fuzzing: a flipped byte in a sensor id page raised UnicodeDecodeError
+    tab = pq.read_table(demo / "clouds-00000.parquet")
+    ids = pa.array([b"cam"] * 2 + [b"c\xe3m"] + [b"cam"] * 3, pa.binary()).cast(pa.string(), safe=False)
+    i = tab.schema.get_field_index("sensor_id")
+    pq.write_table(tab.set_column(i, "sensor_id", ids), demo / "clouds-00000.parquet", row_group_size=4)
+    with pytest.raises(L.LogError, match=r"clouds-00000\.parquet, field 'sensor_id', row 2: string is not UTF-8"):
+        L.open_log(demo)

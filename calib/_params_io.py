@@ -104,8 +104,15 @@ def load_params(path) -> dict:
     return doc
 
 
+def _finite(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an int past the float range (JSON allows any number of digits)
+        return False
+
+
 def _num(doc_name, place, v, *, positive=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
         raise ValueError(f"{doc_name}: at {place}: must be a finite number, got {v!r}")
     if positive and float(v) <= 0:
         raise ValueError(f"{doc_name}: at {place}: must be > 0, got {v!r}")

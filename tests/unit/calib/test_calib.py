@@ -322,10 +322,13 @@ def test_a_params_file_that_is_not_utf8_names_the_file_line_and_byte(tmp_path):
     ({"inverse_model": {"type": ["LeeSonarModel"]}}, r"bad\.json: at inverse_model\.type: must be one of"),
     ({"inverse_model": {"type": {}}}, r"bad\.json: at inverse_model\.type: must be one of"),
     ({}, r"bad\.json: params hold no inverse_model"),
+    ({"fov": 10 ** 400}, r"bad\.json: at fov: must be a finite number"),
+    ({"range_model": {"sensors": [{"sigma": -10 ** 400}]}}, r"bad\.json: at range_model\.sensors\[0\]\.sigma: must be a finite"),
 ])
 def test_a_params_file_without_a_usable_model_names_the_file(tmp_path, doc, match):
     # found by fuzzing (benchmarks/fuzz_readers.py): a list as the type raised TypeError
-    # (unhashable), and a file with no inverse_model did not say which file
+    # (unhashable), an int of 400 digits OverflowError, and a file with no inverse_model did not
+    # say which file
     p = tmp_path / "bad.json"
     p.write_text(json.dumps({"format": "jaxfusion.calibration", "version": 1, **doc}))
     with pytest.raises(ValueError, match=match):

@@ -574,9 +574,11 @@ def _check_log(res):
         if not _mono(tab.t) or not np.all(np.isfinite(tab.t)):
             v.append(f"{n}: t not finite and non-decreasing")
         parts = lg.manifest["tables"].get(n, {}).get("parts", [])
-        rows = sum(p.get("rows", 0) or 0 for p in parts)
-        if rows != len(tab) or lg.num_rows(n) != len(tab):
+        rows = sum(p.get("rows") or 0 for p in parts)
+        if all("rows" in p for p in parts) and rows != len(tab):  # "rows" may be left out
             v.append(f"{n}: manifest says {rows} rows, {len(tab)} read")
+        if lg.num_rows(n) != len(tab):
+            v.append(f"{n}: num_rows says {lg.num_rows(n)}, {len(tab)} read")
         if sum(len(getattr(c, n)) for c in chunks) != len(tab):
             v.append(f"{n}: iter_chunks gives another row count than read")
         for p in parts:
@@ -678,6 +680,7 @@ def _check_humminbird(r):
             v.append(f"{name}: speed over 100 m/s")
     h = r.header
     if h is not None:
+        damage |= bool(h.get("problems"))
         if not (-90 <= h["latitude_deg"] <= 90 and -180 <= h["longitude_deg"] <= 180):
             v.append("DAT position outside the globe")
         if h["n_records"] < 0 or h["length_ms"] < 0:

@@ -157,7 +157,9 @@ def read_dat(path) -> dict:
     Returns:
         dict with ``water_code``, ``water_type``, ``unix_time_s``, ``easting_m``,
         ``northing_m``, ``latitude_deg``, ``longitude_deg``, ``name``, ``n_records``,
-        ``length_ms``.
+        ``length_ms`` and ``problems``: ``[(byte_offset, reason), ...]`` for fields no recording
+        holds (a position off the map, before 1970, a negative record count or length); the
+        header carries no checksum, so these are the damage it lets a reader see.
 
     Raises:
         ValueError: naming the file and offset 0 if it is shorter than 52 bytes or does not
@@ -173,10 +175,17 @@ def read_dat(path) -> dict:
     n_rec, length_ms = struct.unpack(">ii", b[44:52])
     lat, lon = humminbird_to_latlon(x, y)
     water = {0: "fresh", 1: "deep salt", 2: "shallow salt"}.get(b[1], "unknown")
+    edge = math.pi * HUMMINBIRD_RADIUS_M  # 180 deg of longitude; northing past it is beyond 85 deg
+    problems = [(off, f"{what} {v} {why}") for off, what, v, bad, why in (
+        (20, "start time", t, t < 0, "s is before 1970"),
+        (24, "easting", x, abs(x) > edge, f"m is off the map (|easting| <= {edge:.0f} m)"),
+        (28, "northing", y, abs(y) > edge, f"m is off the map (|northing| <= {edge:.0f} m)"),
+        (44, "record count", n_rec, n_rec < 0, "is negative"),
+        (48, "length", length_ms, length_ms < 0, "ms is negative")) if bad]
     return {"water_code": int(b[1]), "water_type": water, "unix_time_s": int(t),
             "easting_m": float(x), "northing_m": float(y), "latitude_deg": float(lat),
             "longitude_deg": float(lon), "name": name, "n_records": int(n_rec),
-            "length_ms": int(length_ms)}
+            "length_ms": int(length_ms), "problems": problems}
 
 
 def read_idx(path) -> tuple[np.ndarray, np.ndarray]:

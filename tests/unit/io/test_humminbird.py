@@ -274,3 +274,20 @@ def test_a_spacing_that_cannot_be_estimated_is_a_value_error_naming_the_file(tmp
     p, _ = _son(tmp_path, [(0, 0, 0), (10, 100, 0), (20, 200, 0)])  # no positive depth
     with pytest.raises(ValueError, match=r"B001\.SON: cannot estimate the sample spacing of its 3 records: depth_m"):
         H.read_son(p)
+
+
+def test_a_dat_header_with_impossible_fields_lists_them_with_their_offsets(tmp_path):
+    # found by fuzzing: a position off the map and a negative record count were read silently
+    b = bytearray(64)
+    b[0] = 0xC1
+    b[20:32] = struct.pack(">iii", 1_500_000_000, -12_380_000, 2_100_000_000)
+    b[44:52] = struct.pack(">ii", -5, 1000)
+    (tmp_path / "x.DAT").write_bytes(bytes(b))
+    h = H.read_dat(tmp_path / "x.DAT")
+    assert [off for off, _ in h["problems"]] == [28, 44]
+    assert h["problems"][0][1].startswith("northing 2100000000 m is off the map")
+    assert h["problems"][1][1] == "record count -5 is negative"
+    b[28:32] = struct.pack(">i", 4_430_000)
+    b[44:48] = struct.pack(">i", 5)
+    (tmp_path / "x.DAT").write_bytes(bytes(b))
+    assert H.read_dat(tmp_path / "x.DAT")["problems"] == []

@@ -878,7 +878,9 @@ class Worker:
             raise RuntimeError(f"fuzz worker did not start (exit {self.proc.poll()})")
 
     def run(self, reader: str, path: pathlib.Path) -> dict:
-        if self.proc is None or self.proc.poll() is not None:
+        if self.proc is not None and self.proc.poll() is not None:
+            self.kill()
+        if self.proc is None:
             self._start()
         self.proc.stdin.write(f"{reader}\t{path}\n")
         self.proc.stdin.flush()
@@ -889,7 +891,7 @@ class Worker:
         line = self.proc.stdout.readline()
         if not line:
             rc = self.proc.wait()
-            self.proc = None
+            self.kill()
             how = f"killed by signal {-rc}" if rc < 0 else f"exited with status {rc}"
             return {"outcome": "crash", "detail": f"the reader's process {how}"}
         return json.loads(line)
@@ -898,6 +900,11 @@ class Worker:
         if self.proc is not None:
             self.proc.kill()
             self.proc.wait()
+            for f in (self.proc.stdin, self.proc.stdout):
+                try:
+                    f.close()
+                except OSError:  # a pipe to a dead process
+                    pass
             self.proc = None
 
 

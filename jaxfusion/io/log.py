@@ -93,6 +93,7 @@ from jaxfusion.io._logformat import (
     _STR,
     FORMAT,
     MANIFEST,
+    MAX_STAMP_S,
     SCHEMAS,
     SENSOR_TYPES,
     TABLES,
@@ -174,7 +175,7 @@ def _read_manifest(root: pathlib.Path) -> dict:
             for key in ("t_min", "t_max"):
                 v = p.get(key)
                 if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
-                                      or not math.isfinite(v)):
+                                      or not abs(v) <= MAX_STAMP_S):  # NaN, inf, 400 digits
                     raise LogError(f"part {f!r}: {key!r} must be a finite number (s), got {v!r}",
                                    file=mpath, field=f"tables.{name}")
     for key in ("metadata", "units"):

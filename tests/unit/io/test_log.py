@@ -486,7 +486,7 @@ def test_a_part_whose_rows_no_longer_span_the_manifest_times_is_refused(demo):
         L.open_log(demo)
 
 
-@pytest.mark.parametrize("value", ["100", None, True, float("nan")])
+@pytest.mark.parametrize("value", ["100", None, True, float("nan"), 10 ** 400])
 def test_a_manifest_time_span_that_is_not_a_finite_number_is_refused(demo, value):
     m = json.loads((demo / "manifest.json").read_text())
     m["tables"]["poses"]["parts"][0]["t_min"] = value

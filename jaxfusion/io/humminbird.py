@@ -35,7 +35,9 @@ in ``gaps``; an ``.IDX`` beside a ``.SON`` is checked against it (``index_proble
 be decoded, whose length runs past the end of the file, or whose end does not land on the next
 record's magic is skipped and listed in ``skipped`` as ``(byte_offset, reason)``; the walk then
 resumes at the next magic.  Bytes between records are reported the same way.  A file with no
-decodable record raises ``ValueError`` naming the file and the offset.
+decodable record raises ``ValueError`` naming the file and the offset.  The records carry no
+checksum; one whose fields no recording holds (a position off the map, a speed over 100 m/s, a
+negative depth or time) is dropped and listed in ``skipped``.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ MAGIC = b"\xc0\xde\xab\x21"
 HUMMINBIRD_RADIUS_M = 6378388.0
 _LAT_FACTOR = 1.0067642927
 _MAX_SAMPLES = 1 << 16
+_MAX_SPEED_DM_S = 1000  # 100 m/s in the records' 0.1 m/s: no boat; -1 is "no speed"
 _REQUIRED = (0x81, 0x82, 0x83, 0x87, 0xA0)
 BEAM_NAMES = {0: "down_low", 1: "down_high", 2: "side_port", 3: "side_starboard", 4: "down_mega"}
 
@@ -306,6 +309,12 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
             continue
         g1, hd = _pair(fields.get(0x84))
         g2, sp = _pair(fields.get(0x85))
+        bad = _implausible(_i32(fields[0x82]), _i32(fields[0x83]), sp, _i32(fields[0x87]), _i32(fields[0x81]))
+        if bad:  # the records carry no checksum: a field no recording holds is damage
+            skipped.append((pos, f"implausible record: {bad} (dropped)"))
+            first_error = first_error or (pos, bad)
+            pos = stop if stop < n else -1
+            continue
         rows.append((_i32(fields.get(0x80, b"\xff\xff\xff\xff")), pos, _i32(fields[0x81]),
                      _i32(fields[0x82]), _i32(fields[0x83]), hd, sp, _i32(fields[0x87]),
                      fields.get(0x50, b"\xff")[0], _i32(fields.get(0x92, b"\x00\x00\x00\x00")),
@@ -345,6 +354,20 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
         heading_rad=np.radians(a[:, 5] / 10.0), speed_m_s=a[:, 6] / 10.0, depth_m=depth,
         amplitude=amp, mask=mask, n_samples=a[:, 10], sample_spacing_m=spacing,
         spacing_estimated=estimated, skipped=sorted(skipped), gaps=gaps, n_missing_records=n_missing)
+
+
+def _implausible(east: int, north: int, speed_dm_s: int, depth_dm: int, t_ms: int) -> str:
+    """Why a record's fields cannot be a recording's (empty when they can)."""
+    edge = math.pi * HUMMINBIRD_RADIUS_M
+    if abs(east) > edge or abs(north) > edge:
+        return f"position {east}, {north} m is off the map"
+    if speed_dm_s > _MAX_SPEED_DM_S or speed_dm_s < -1:
+        return f"speed {speed_dm_s / 10} m/s"
+    if depth_dm < 0:
+        return f"negative depth {depth_dm / 10} m"
+    if t_ms < 0:
+        return f"negative time {t_ms} ms"
+    return ""
 
 
 def _check_order(a: np.ndarray, skipped: list) -> tuple[np.ndarray, list, int]:

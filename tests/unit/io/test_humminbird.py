@@ -291,3 +291,23 @@ def test_a_dat_header_with_impossible_fields_lists_them_with_their_offsets(tmp_p
     b[44:48] = struct.pack(">i", 5)
     (tmp_path / "x.DAT").write_bytes(bytes(b))
     assert H.read_dat(tmp_path / "x.DAT")["problems"] == []
+
+
+@pytest.mark.parametrize("tag, value, reason", [
+    (0x82, struct.pack(">i", 2_100_000_000), "position 2100000000, 4430020 m is off the map"),
+    (0x85, struct.pack(">hh", 1, 2500), "speed 250.0 m/s"),
+    (0x87, struct.pack(">i", -30), "negative depth -3.0 m"),
+])
+def test_a_record_whose_fields_no_recording_holds_is_dropped_and_listed(tmp_path, tag, value, reason):
+    # found by fuzzing: a flipped byte in a record's easting or speed was read silently (the
+    # records carry no checksum)
+    recs = [_record(10 * k, 100 * k) for k in range(5)]
+    if tag == 0x85:  # the builder writes no speed: add one after the magic
+        recs[2] = H.MAGIC + bytes([tag]) + value + recs[2][4:]
+    else:
+        i = recs[2].index(bytes([tag]), 4)
+        recs[2] = recs[2][:i + 1] + value + recs[2][i + 5:]
+    (tmp_path / "B001.SON").write_bytes(b"".join(recs))
+    beam = H.read_son(tmp_path / "B001.SON", sample_spacing_m=0.02)
+    assert beam.record_number.tolist() == [0, 10, 30, 40]
+    assert beam.skipped == [(len(recs[0]) * 2, f"implausible record: {reason} (dropped)")]

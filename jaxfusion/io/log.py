@@ -203,14 +203,14 @@ def _open_parquet(path: pathlib.Path) -> pq.ParquetFile:
         raise LogError("part file listed in the manifest is missing", file=path)
     try:
         return pq.ParquetFile(path)
-    except (pa.ArrowException, OSError) as e:
+    except (pa.ArrowException, OSError, UnicodeDecodeError) as e:  # a damaged column name too
         raise LogError(f"corrupt or truncated Parquet file: {e}", file=path) from None
 
 
 def _read_group(part: _Part, i: int, columns=None) -> pa.Table:
     try:
         return part.pf.read_row_group(i, columns=columns)
-    except (pa.ArrowException, OSError) as e:
+    except (pa.ArrowException, OSError, UnicodeDecodeError) as e:
         raise LogError(f"corrupt Parquet data in row group {i}: {e}", file=part.path,
                        row=part.group_rows[i]) from None
 

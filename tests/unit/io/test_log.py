@@ -507,3 +507,12 @@ def test_a_string_that_is_not_utf8_is_a_log_error_naming_the_row(demo):
     pq.write_table(tab.set_column(i, "sensor_id", ids), demo / "clouds-00000.parquet", row_group_size=4)
     with pytest.raises(L.LogError, match=r"clouds-00000\.parquet, field 'sensor_id', row 2: string is not UTF-8"):
         L.open_log(demo)
+
+
+def test_a_part_whose_column_name_is_not_utf8_is_a_corrupt_parquet_log_error(demo):
+    # found by fuzzing: a flipped byte in the footer's column name raised UnicodeDecodeError
+    f = demo / "gps-00000.parquet"
+    b = f.read_bytes()
+    f.write_bytes(b.replace(b"lat", b"l\xc9t"))
+    with pytest.raises(L.LogError, match=r"gps-00000\.parquet: corrupt or truncated Parquet file"):
+        L.open_log(demo)

@@ -505,6 +505,11 @@ def _open_reader(path: pathlib.Path):
         reader.open()
     except Exception as e:  # rosbags raises several types; all mean "cannot read this bag"
         raise BagError(f"cannot open bag: {type(e).__name__}: {e}", file=path) from None
+    for c in reader.connections:  # rosbags takes a damaged metadata.yaml's empty fields as None
+        if not (isinstance(c.topic, str) and c.topic and isinstance(c.msgtype, str) and c.msgtype):
+            reader.close()
+            raise BagError(f"cannot open bag: connection {c.id} has topic {c.topic!r} and message type "
+                           f"{c.msgtype!r} (a damaged metadata.yaml or connection record)", file=path)
     return reader, path
 
 

@@ -485,3 +485,15 @@ def test_bad_mounts_json_and_missing_file_and_unknown_frame(tmp_path):
     assert not (tmp_path / "log").exists()
     with pytest.raises(RB.MountsError, match=r"mounts: frame 'sonar_0': must be 4 to 6 finite numbers"):
         RB.convert(_ring_bag(tmp_path), tmp_path / "log", mounts={"sonar_0": (1, 2)})
+
+
+def test_a_metadata_yaml_with_an_empty_message_type_is_a_bag_error(tmp_path):
+    # found by fuzzing (benchmarks/fuzz_readers.py): "type:" left empty reached the user as
+    # AttributeError: 'NoneType' object has no attribute 'strip'
+    bag = _bag(tmp_path, "mcap")
+    meta = bag / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("type: sensor_msgs/msg/PointCloud2", "type:", 1))
+    with pytest.raises(RB.BagError, match=re.escape(str(bag)) + r": cannot open bag: connection \d+ has topic "
+                                          r"'/camera/depth/points' and message type None"):
+        RB.convert(bag, tmp_path / "log")
+    assert not (tmp_path / "log").exists()

@@ -37,7 +37,7 @@ record's magic is skipped and listed in ``skipped`` as ``(byte_offset, reason)``
 resumes at the next magic.  Bytes between records are reported the same way.  A file with no
 decodable record raises ``ValueError`` naming the file and the offset.  The records carry no
 checksum; one whose fields no recording holds (a position off the map, a speed over 100 m/s, a
-negative depth or time) is dropped and listed in ``skipped``.
+depth outside [0, 11000] m, a negative time) is dropped and listed in ``skipped``.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ MAGIC = b"\xc0\xde\xab\x21"
 HUMMINBIRD_RADIUS_M = 6378388.0
 _LAT_FACTOR = 1.0067642927
 _MAX_SAMPLES = 1 << 16
+_MAX_DEPTH_DM = 110_000  # 11,000 m: the deepest sea
 _MAX_SPEED_DM_S = 1000  # 100 m/s in the records' 0.1 m/s: no boat; -1 is "no speed"
 _REQUIRED = (0x81, 0x82, 0x83, 0x87, 0xA0)
 BEAM_NAMES = {0: "down_low", 1: "down_high", 2: "side_port", 3: "side_starboard", 4: "down_mega"}
@@ -363,8 +364,8 @@ def _implausible(east: int, north: int, speed_dm_s: int, depth_dm: int, t_ms: in
         return f"position {east}, {north} m is off the map"
     if speed_dm_s > _MAX_SPEED_DM_S or speed_dm_s < -1:
         return f"speed {speed_dm_s / 10} m/s"
-    if depth_dm < 0:
-        return f"negative depth {depth_dm / 10} m"
+    if not 0 <= depth_dm <= _MAX_DEPTH_DM:
+        return f"depth {depth_dm / 10} m outside [0, {_MAX_DEPTH_DM // 10}] m"
     if t_ms < 0:
         return f"negative time {t_ms} ms"
     return ""

@@ -296,7 +296,8 @@ def test_a_dat_header_with_impossible_fields_lists_them_with_their_offsets(tmp_p
 @pytest.mark.parametrize("tag, value, reason", [
     (0x82, struct.pack(">i", 2_100_000_000), "position 2100000000, 4430020 m is off the map"),
     (0x85, struct.pack(">hh", 1, 2500), "speed 250.0 m/s"),
-    (0x87, struct.pack(">i", -30), "negative depth -3.0 m"),
+    (0x87, struct.pack(">i", -30), "depth -3.0 m outside [0, 11000] m"),
+    (0x87, struct.pack(">i", 200_000), "depth 20000.0 m outside [0, 11000] m"),
 ])
 def test_a_record_whose_fields_no_recording_holds_is_dropped_and_listed(tmp_path, tag, value, reason):
     # found by fuzzing: a flipped byte in a record's easting or speed was read silently (the

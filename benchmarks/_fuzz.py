@@ -575,7 +575,7 @@ def _check_log(res):
             v.append(f"{n}: t not finite and non-decreasing")
         parts = lg.manifest["tables"].get(n, {}).get("parts", [])
         rows = sum(p.get("rows") or 0 for p in parts)
-        if all("rows" in p for p in parts) and rows != len(tab):  # "rows" may be left out
+        if all(isinstance(p.get("rows"), int) for p in parts) and rows != len(tab):  # "rows" is optional
             v.append(f"{n}: manifest says {rows} rows, {len(tab)} read")
         if lg.num_rows(n) != len(tab):
             v.append(f"{n}: num_rows says {lg.num_rows(n)}, {len(tab)} read")
@@ -847,6 +847,16 @@ def _serve() -> None:
     logging.disable(logging.CRITICAL)
     out = sys.stdout
     sys.stdout = sys.stderr  # a reader that prints must not break the protocol
+    # import every reader now: a restart after a crash must not spend the next case's time limit
+    # importing JAX and rerun
+    import calib  # noqa: F401
+    import jaxfusion.cli  # noqa: F401
+    import jaxfusion.io.humminbird  # noqa: F401
+    import jaxfusion.io.log  # noqa: F401
+    import jaxfusion.io.nmea  # noqa: F401
+    import jaxfusion.io.rosbag  # noqa: F401
+    import jaxfusion.io.soundings  # noqa: F401
+    import jaxfusion.viz.record  # noqa: F401
     out.write("ready\n")
     out.flush()
     for line in sys.stdin:
@@ -914,6 +924,7 @@ class Tally:
     counts: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(OUTCOMES, 0))
     examples: dict = dataclasses.field(default_factory=dict)
     seconds: float = 0.0
+    causes: dict = dataclasses.field(default_factory=dict)  # "outcome: detail" -> count, bad outcomes
 
 
 def fuzz(readers=None, *, per_reader=1000, seed: int = 0, timeout_s: float = 10.0,
@@ -942,6 +953,9 @@ def fuzz(readers=None, *, per_reader=1000, seed: int = 0, timeout_s: float = 10.
                 res = worker.run(name, case)
                 tally.inputs += 1
                 tally.counts[res["outcome"]] += 1
+                if res["outcome"] in ("crash", "hang", "silent_detectable"):
+                    cause = f'{res["outcome"]}: ' + re.sub(r"\d+(\.\d+)?", "N", res["detail"].split(str(case))[-1])[:120]
+                    tally.causes[cause] = tally.causes.get(cause, 0) + 1
                 ex = tally.examples.get(res["outcome"], [])
                 if res["outcome"] in ("crash", "hang", "silent_detectable") and len(ex) < keep_examples:
                     tally.examples[res["outcome"]] = ex
@@ -978,4 +992,5 @@ def summary(results: dict) -> dict:
             "hangs": sum(t.counts["hang"] for t in results.values()),
             "silent_detectable": sum(t.counts["silent_detectable"] for t in results.values()),
             "inputs": sum(t.inputs for t in results.values()),
-            "per_reader": {n: dict(t.counts, inputs=t.inputs, examples=t.examples) for n, t in results.items()}}
+            "per_reader": {n: dict(t.counts, inputs=t.inputs, examples=t.examples, causes=t.causes)
+                           for n, t in results.items()}}

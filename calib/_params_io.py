@@ -104,8 +104,15 @@ def load_params(path) -> dict:
     return doc
 
 
+def _finite(v) -> bool:
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:  # an int past the float range (JSON allows any number of digits)
+        return False
+
+
 def _num(doc_name, place, v, *, positive=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not _finite(v):
         raise ValueError(f"{doc_name}: at {place}: must be a finite number, got {v!r}")
     if positive and float(v) <= 0:
         raise ValueError(f"{doc_name}: at {place}: must be > 0, got {v!r}")
@@ -129,7 +136,7 @@ def validate_params(doc, name: str = "<params>") -> dict:
         if not isinstance(inv, dict):
             raise ValueError(f"{name}: at inverse_model: must be an object")
         t = inv.get("type")
-        if t not in MODEL_TYPES:
+        if not isinstance(t, str) or t not in MODEL_TYPES:
             raise ValueError(f"{name}: at inverse_model.type: must be one of {sorted(MODEL_TYPES)}, got {t!r}")
         ps = inv.get("params", {})
         if not isinstance(ps, dict):
@@ -193,7 +200,8 @@ def model_from_params(params) -> SensorModel:
     doc = _as_doc(params)
     inv = doc.get("inverse_model")
     if inv is None:
-        raise ValueError("params hold no inverse_model")
+        where = f"{params}: " if isinstance(params, (str, os.PathLike)) else ""
+        raise ValueError(f"{where}params hold no inverse_model")
     return check_model(MODEL_TYPES[inv["type"]](**inv.get("params", {})))
 
 

@@ -35,7 +35,9 @@ in ``gaps``; an ``.IDX`` beside a ``.SON`` is checked against it (``index_proble
 be decoded, whose length runs past the end of the file, or whose end does not land on the next
 record's magic is skipped and listed in ``skipped`` as ``(byte_offset, reason)``; the walk then
 resumes at the next magic.  Bytes between records are reported the same way.  A file with no
-decodable record raises ``ValueError`` naming the file and the offset.
+decodable record raises ``ValueError`` naming the file and the offset.  The records carry no
+checksum; one whose fields no recording holds (a position off the map, a speed over 100 m/s, a
+depth outside [0, 11000] m, a negative time) is dropped and listed in ``skipped``.
 """
 
 from __future__ import annotations
@@ -52,6 +54,8 @@ MAGIC = b"\xc0\xde\xab\x21"
 HUMMINBIRD_RADIUS_M = 6378388.0
 _LAT_FACTOR = 1.0067642927
 _MAX_SAMPLES = 1 << 16
+_MAX_DEPTH_DM = 110_000  # 11,000 m: the deepest sea
+_MAX_SPEED_DM_S = 1000  # 100 m/s in the records' 0.1 m/s: no boat; -1 is "no speed"
 _REQUIRED = (0x81, 0x82, 0x83, 0x87, 0xA0)
 BEAM_NAMES = {0: "down_low", 1: "down_high", 2: "side_port", 3: "side_starboard", 4: "down_mega"}
 
@@ -157,7 +161,9 @@ def read_dat(path) -> dict:
     Returns:
         dict with ``water_code``, ``water_type``, ``unix_time_s``, ``easting_m``,
         ``northing_m``, ``latitude_deg``, ``longitude_deg``, ``name``, ``n_records``,
-        ``length_ms``.
+        ``length_ms`` and ``problems``: ``[(byte_offset, reason), ...]`` for fields no recording
+        holds (a position off the map, before 1970, a negative record count or length); the
+        header carries no checksum, so these are the damage it lets a reader see.
 
     Raises:
         ValueError: naming the file and offset 0 if it is shorter than 52 bytes or does not
@@ -173,10 +179,17 @@ def read_dat(path) -> dict:
     n_rec, length_ms = struct.unpack(">ii", b[44:52])
     lat, lon = humminbird_to_latlon(x, y)
     water = {0: "fresh", 1: "deep salt", 2: "shallow salt"}.get(b[1], "unknown")
+    edge = math.pi * HUMMINBIRD_RADIUS_M  # 180 deg of longitude; northing past it is beyond 85 deg
+    problems = [(off, f"{what} {v} {why}") for off, what, v, bad, why in (
+        (20, "start time", t, t < 0, "s is before 1970"),
+        (24, "easting", x, abs(x) > edge, f"m is off the map (|easting| <= {edge:.0f} m)"),
+        (28, "northing", y, abs(y) > edge, f"m is off the map (|northing| <= {edge:.0f} m)"),
+        (44, "record count", n_rec, n_rec < 0, "is negative"),
+        (48, "length", length_ms, length_ms < 0, "ms is negative")) if bad]
     return {"water_code": int(b[1]), "water_type": water, "unix_time_s": int(t),
             "easting_m": float(x), "northing_m": float(y), "latitude_deg": float(lat),
             "longitude_deg": float(lon), "name": name, "n_records": int(n_rec),
-            "length_ms": int(length_ms)}
+            "length_ms": int(length_ms), "problems": problems}
 
 
 def read_idx(path) -> tuple[np.ndarray, np.ndarray]:
@@ -253,7 +266,8 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
 
     Raises:
         ValueError: naming the file and the offset where no record could be decoded at all, or
-            naming ``sample_spacing_m`` if it is not a positive number.
+            naming the file when ``sample_spacing_m`` is None and the records do not let it be
+            estimated, or naming ``sample_spacing_m`` if it is not a positive number.
     """
     p = pathlib.Path(path)
     if sample_spacing_m is not None:
@@ -296,6 +310,12 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
             continue
         g1, hd = _pair(fields.get(0x84))
         g2, sp = _pair(fields.get(0x85))
+        bad = _implausible(_i32(fields[0x82]), _i32(fields[0x83]), sp, _i32(fields[0x87]), _i32(fields[0x81]))
+        if bad:  # the records carry no checksum: a field no recording holds is damage
+            skipped.append((pos, f"implausible record: {bad} (dropped)"))
+            first_error = first_error or (pos, bad)
+            pos = stop if stop < n else -1
+            continue
         rows.append((_i32(fields.get(0x80, b"\xff\xff\xff\xff")), pos, _i32(fields[0x81]),
                      _i32(fields[0x82]), _i32(fields[0x83]), hd, sp, _i32(fields[0x87]),
                      fields.get(0x50, b"\xff")[0], _i32(fields.get(0x92, b"\x00\x00\x00\x00")),
@@ -310,7 +330,7 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
     a = a[keep]
     profiles = [pr for pr, k in zip(profiles, keep) if k]
     width = int(a[:, 10].max())
-    amp = np.zeros((len(a), width), np.uint8)
+    amp = np.zeros((len(a), width), np.uint8)  # the records kept, not every record decoded
     mask = np.zeros((len(a), width), bool)
     for k, prof in enumerate(profiles):
         amp[k, :len(prof)] = np.frombuffer(prof, np.uint8)
@@ -322,7 +342,10 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
     beams = np.unique(a[:, 8])
     beam = int(beams[0]) if len(beams) == 1 else int(np.bincount(a[:, 8].clip(0, 255)).argmax())
     if sample_spacing_m is None:
-        spacing, estimated = estimate_sample_spacing(depth, amp, mask), True
+        try:
+            spacing, estimated = estimate_sample_spacing(depth, amp, mask), True
+        except ValueError as e:
+            raise ValueError(f"{p}: cannot estimate the sample spacing of its {len(a)} records: {e}") from None
     else:
         spacing, estimated = float(sample_spacing_m), False
     return HumminbirdBeam(
@@ -332,6 +355,20 @@ def read_son(path, *, sample_spacing_m: float | None = None) -> HumminbirdBeam:
         heading_rad=np.radians(a[:, 5] / 10.0), speed_m_s=a[:, 6] / 10.0, depth_m=depth,
         amplitude=amp, mask=mask, n_samples=a[:, 10], sample_spacing_m=spacing,
         spacing_estimated=estimated, skipped=sorted(skipped), gaps=gaps, n_missing_records=n_missing)
+
+
+def _implausible(east: int, north: int, speed_dm_s: int, depth_dm: int, t_ms: int) -> str:
+    """Why a record's fields cannot be a recording's (empty when they can)."""
+    edge = math.pi * HUMMINBIRD_RADIUS_M
+    if abs(east) > edge or abs(north) > edge:
+        return f"position {east}, {north} m is off the map"
+    if speed_dm_s > _MAX_SPEED_DM_S or speed_dm_s < -1:
+        return f"speed {speed_dm_s / 10} m/s"
+    if not 0 <= depth_dm <= _MAX_DEPTH_DM:
+        return f"depth {depth_dm / 10} m outside [0, {_MAX_DEPTH_DM // 10}] m"
+    if t_ms < 0:
+        return f"negative time {t_ms} ms"
+    return ""
 
 
 def _check_order(a: np.ndarray, skipped: list) -> tuple[np.ndarray, list, int]:
@@ -405,21 +442,25 @@ def estimate_sample_spacing(depth_m, amplitude, mask, *, min_m: float = 0.002,
     d, amp = d[good], amp[good]
     n_s = amp.shape[1]
     cands = np.exp(np.arange(np.log(min_m), np.log(max_m), np.log1p(0.002)))
-    rows = np.arange(len(d))[:, None]
-    after = np.arange(0, 3)[None, :]
-    before = np.arange(-4, -1)[None, :]
+    rows = np.arange(len(d))[None, :, None]
+    after = np.arange(0, 3)[None, None, :]
+    before = np.arange(-4, -1)[None, None, :]
+    need = max(2, good.sum() // 2)
     best, best_s = -np.inf, float("nan")
-    for s in cands:
-        i = np.rint(d / s).astype(np.int64)[:, None]
-        ok = ((i + before) >= 0).all(1) & ((i + after) < n_s).all(1)
-        if ok.sum() < max(2, good.sum() // 2):
-            continue
+    block = max(1, (1 << 20) // (len(d) * 3))  # candidates per block: about 1 M gathered samples
+    for b0 in range(0, len(cands), block):
+        s = cands[b0:b0 + block]
+        i = np.rint(d[None, :] / s[:, None]).astype(np.int64)[:, :, None]  # (C, P, 1)
+        ok = ((i + before) >= 0).all(2) & ((i + after) < n_s).all(2)      # (C, P)
         ia = np.clip(i + after, 0, n_s - 1)
         ib = np.clip(i + before, 0, n_s - 1)
-        rise = amp[rows, ia].mean(1) - amp[rows, ib].mean(1)
-        score = rise[ok].mean()
-        if score > best:
-            best, best_s = score, float(s)
+        rise = amp[rows, ia].mean(2) - amp[rows, ib].mean(2)              # (C, P)
+        n_ok = ok.sum(1)
+        score = np.where(ok, rise, 0.0).sum(1) / np.maximum(n_ok, 1)
+        score = np.where(n_ok >= need, score, -np.inf)
+        k = int(np.argmax(score))  # the first best, as a loop with a strict > keeps
+        if score[k] > best:
+            best, best_s = float(score[k]), float(s[k])
     if not np.isfinite(best_s):
         raise ValueError("depth_m does not fit inside the profiles for any spacing in "
                          f"[{min_m}, {max_m}] m; pass sample_spacing_m")

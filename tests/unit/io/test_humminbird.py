@@ -254,3 +254,61 @@ def test_a_son_that_is_a_directory_is_a_value_error_naming_it(tmp_path):
     (tmp_path / "B001.SON").mkdir()
     with pytest.raises(ValueError, match=r"B001\.SON: not a file"):
         H.read_recording(tmp_path)
+
+
+def test_records_dropped_out_of_order_leave_one_amplitude_row_per_ping(tmp_path):
+    # found by fuzzing (benchmarks/fuzz_readers.py): the amplitude kept a row per record decoded,
+    # so a dropped record left extra rows and the spacing estimate raised an IndexError
+    recs = [(10 * k, 100 * k, 30 + 3 * (k % 7)) for k in range(8)]
+    recs.insert(5, recs[2])  # a record repeated out of place
+    p, _ = _son(tmp_path, recs)
+    for spacing in (0.02, None):
+        beam = H.read_son(p, sample_spacing_m=spacing)
+        assert beam.n_pings == 8 and len(beam.skipped) == 1
+        assert beam.amplitude.shape[0] == beam.mask.shape[0] == 8
+        assert beam.mask.sum(1).tolist() == beam.n_samples.tolist()
+
+
+def test_a_spacing_that_cannot_be_estimated_is_a_value_error_naming_the_file(tmp_path):
+    # found by fuzzing: the estimator's ValueError did not say which file
+    p, _ = _son(tmp_path, [(0, 0, 0), (10, 100, 0), (20, 200, 0)])  # no positive depth
+    with pytest.raises(ValueError, match=r"B001\.SON: cannot estimate the sample spacing of its 3 records: depth_m"):
+        H.read_son(p)
+
+
+def test_a_dat_header_with_impossible_fields_lists_them_with_their_offsets(tmp_path):
+    # found by fuzzing: a position off the map and a negative record count were read silently
+    b = bytearray(64)
+    b[0] = 0xC1
+    b[20:32] = struct.pack(">iii", 1_500_000_000, -12_380_000, 2_100_000_000)
+    b[44:52] = struct.pack(">ii", -5, 1000)
+    (tmp_path / "x.DAT").write_bytes(bytes(b))
+    h = H.read_dat(tmp_path / "x.DAT")
+    assert [off for off, _ in h["problems"]] == [28, 44]
+    assert h["problems"][0][1].startswith("northing 2100000000 m is off the map")
+    assert h["problems"][1][1] == "record count -5 is negative"
+    b[28:32] = struct.pack(">i", 4_430_000)
+    b[44:48] = struct.pack(">i", 5)
+    (tmp_path / "x.DAT").write_bytes(bytes(b))
+    assert H.read_dat(tmp_path / "x.DAT")["problems"] == []
+
+
+@pytest.mark.parametrize("tag, value, reason", [
+    (0x82, struct.pack(">i", 2_100_000_000), "position 2100000000, 4430020 m is off the map"),
+    (0x85, struct.pack(">hh", 1, 2500), "speed 250.0 m/s"),
+    (0x87, struct.pack(">i", -30), "depth -3.0 m outside [0, 11000] m"),
+    (0x87, struct.pack(">i", 200_000), "depth 20000.0 m outside [0, 11000] m"),
+])
+def test_a_record_whose_fields_no_recording_holds_is_dropped_and_listed(tmp_path, tag, value, reason):
+    # found by fuzzing: a flipped byte in a record's easting or speed was read silently (the
+    # records carry no checksum)
+    recs = [_record(10 * k, 100 * k) for k in range(5)]
+    if tag == 0x85:  # the builder writes no speed: add one after the magic
+        recs[2] = H.MAGIC + bytes([tag]) + value + recs[2][4:]
+    else:
+        i = recs[2].index(bytes([tag]), 4)
+        recs[2] = recs[2][:i + 1] + value + recs[2][i + 5:]
+    (tmp_path / "B001.SON").write_bytes(b"".join(recs))
+    beam = H.read_son(tmp_path / "B001.SON", sample_spacing_m=0.02)
+    assert beam.record_number.tolist() == [0, 10, 30, 40]
+    assert beam.skipped == [(len(recs[0]) * 2, f"implausible record: {reason} (dropped)")]

@@ -89,17 +89,12 @@ def load_params(path) -> dict:
             A file that is not UTF-8 names the line and the byte.
         FileNotFoundError: when the file does not exist.
     """
+    from jaxfusion._validate import read_json_object
+
     p = pathlib.Path(path)
-    raw = p.read_bytes()
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
-        raise ValueError(f"{p}: line {line}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: line {e.lineno} column {e.colno}: not valid JSON ({e.msg})") from None
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such params file")
+    doc = read_json_object(p, "params file")
     validate_params(doc, str(p))
     return doc
 

@@ -106,3 +106,76 @@ def prior_in_clamp(prior, clamp_min, clamp_max) -> tuple[float, float, float]:
     if not lo <= l0 <= hi:
         raise ValueError(f"prior {prior} has log-odds {l0:.3f} outside the clamp [{lo}, {hi}]")
     return p, lo, hi
+
+
+def read_json_object(path, what: str = "settings file") -> dict:
+    """Read a JSON file that must hold one object, with errors naming the file and the place.
+
+    Raises:
+        ValueError: ``"<file>: ..."`` for a missing file, a directory, bytes that are not UTF-8
+            (line and byte), malformed JSON (line and column), or a top level that is not an object.
+    """
+    import json
+    import pathlib
+
+    p = pathlib.Path(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a directory, not a {what}")
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ValueError(f"{p}: no such {what}") from None
+    except OSError as e:
+        raise ValueError(f"{p}: cannot be read ({e.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ValueError(f"{p}: line {line}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: line {e.lineno} column {e.colno}: {e.msg}") from None
+    except RecursionError:
+        raise ValueError(f"{p}: nested too deeply to be a {what}") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{p}: must hold a JSON object of settings, got {type(doc).__name__}")
+    return doc
+
+
+def typed_settings(doc: dict, schema: dict, where: str) -> dict:
+    """Check each setting of ``doc`` against ``schema`` and return them converted.
+
+    ``schema`` maps a key to ``(kind, lo, hi)``: ``kind`` is ``"bool"`` (JSON true / false only:
+    the string "false" is not a bool), ``"int"`` or ``"float"`` (JSON numbers, not bools, finite),
+    and ``lo`` / ``hi`` bound numbers (inclusive; None for no bound).
+
+    Raises:
+        ValueError: ``"<where>: at <key>: ..."`` for an unknown key (listing the known ones), a
+            value of the wrong type, NaN or infinity, or a number out of its range.
+    """
+    out = {}
+    for key, v in doc.items():
+        if key not in schema:
+            raise ValueError(f"{where}: unknown setting {key!r}; known: {', '.join(sorted(schema))}")
+        kind, lo, hi = schema[key]
+        if kind == "bool":
+            if not isinstance(v, bool):
+                raise ValueError(f"{where}: at {key}: must be true or false, got {v!r}")
+            out[key] = v
+            continue
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError(f"{where}: at {key}: must be a number, got {v!r}")
+        if kind == "int" and not (isinstance(v, int) or float(v).is_integer()):
+            raise ValueError(f"{where}: at {key}: must be a whole number, got {v!r}")
+        try:
+            f = float(v)
+        except OverflowError:
+            f = math.inf
+        if not math.isfinite(f):
+            raise ValueError(f"{where}: at {key}: must be finite, got {str(v)[:40]}")
+        rng = (f"[{'-inf' if lo is None else lo:g}, {'inf' if hi is None else hi:g}]")
+        if (lo is not None and f < lo) or (hi is not None and f > hi):
+            raise ValueError(f"{where}: at {key}: must lie in {rng}, got {v!r}")
+        out[key] = int(f) if kind == "int" else f
+    return out

@@ -173,3 +173,53 @@ def test_prior_in_clamp_returns_the_checked_floats():
 def test_prior_in_clamp_names_what_is_wrong(prior, lo, hi, match):
     with pytest.raises(ValueError, match=match):
         V.prior_in_clamp(prior, lo, hi)
+
+
+@pytest.mark.parametrize("content, match", [
+    (b'{"threshold": "\xe9"}', r"c\.json: line 1: not UTF-8 text \(byte 0xe9 at offset 15\)"),
+    (b"[1, 2]", r"c\.json: must hold a JSON object of settings, got list"),
+    (b"7", r"c\.json: must hold a JSON object of settings, got int"),
+    (b'{"a": }', r"c\.json: line 1 column 7: Expecting value"),
+])
+def test_read_json_object_names_the_file_and_the_place(tmp_path, content, match):
+    from jaxfusion._validate import read_json_object
+
+    (tmp_path / "c.json").write_bytes(content)
+    with pytest.raises(ValueError, match=match):
+        read_json_object(tmp_path / "c.json")
+
+
+def test_read_json_object_refuses_a_directory_and_a_missing_file(tmp_path):
+    from jaxfusion._validate import read_json_object
+
+    with pytest.raises(ValueError, match=r": is a directory, not a settings file"):
+        read_json_object(tmp_path)
+    with pytest.raises(ValueError, match=r"nope\.json: no such settings file"):
+        read_json_object(tmp_path / "nope.json")
+
+
+SCHEMA = {"gate": ("bool", None, None), "threshold": ("float", 0.0, 1.0), "mean_k": ("int", 1, 64)}
+
+
+@pytest.mark.parametrize("doc, match", [
+    ({"gate": "false"}, r"c\.json: at gate: must be true or false, got 'false'"),
+    ({"threshold": True}, r"at threshold: must be a number, got True"),
+    ({"threshold": "high"}, r"at threshold: must be a number, got 'high'"),
+    ({"threshold": [1]}, r"at threshold: must be a number, got \[1\]"),
+    ({"threshold": 10**400}, r"at threshold: must be finite"),
+    ({"threshold": 2}, r"at threshold: must lie in \[0, 1\], got 2"),
+    ({"mean_k": 2.5}, r"at mean_k: must be a whole number, got 2\.5"),
+    ({"speed": 1}, r"c\.json: unknown setting 'speed'; known: gate, mean_k, threshold"),
+])
+def test_typed_settings_refuse_wrong_types_and_ranges_naming_the_key(doc, match):
+    from jaxfusion._validate import typed_settings
+
+    with pytest.raises(ValueError, match=match):
+        typed_settings(doc, SCHEMA, "c.json")
+
+
+def test_typed_settings_convert_what_they_accept():
+    from jaxfusion._validate import typed_settings
+
+    assert typed_settings({"gate": False, "threshold": 1, "mean_k": 8.0}, SCHEMA, "c") == \
+        {"gate": False, "threshold": 1.0, "mean_k": 8}

@@ -32,6 +32,20 @@ class InputError(Exception):
     """A file that is missing or cannot be parsed (exit code 3)."""
 
 
+def _output_dir(path, flag: str) -> pathlib.Path:
+    """Check, before any work, that ``path`` can be an output folder: not a file, and no plain
+    file where one of its parents should be."""
+    p = pathlib.Path(path)
+    if p.exists() and not p.is_dir():
+        raise InputError(f"{p}: is a file; {flag} takes a folder (it is created if missing)")
+    for parent in p.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise InputError(f"{p}: cannot be created, {parent} is a file, not a folder")
+            break
+    return p
+
+
 def _output_file(path, flag: str) -> pathlib.Path:
     """Check, before any work, that ``path`` can be written as a file (``flag`` names the option
     in the message): not a directory, and no plain file where its folder should be."""
@@ -131,6 +145,7 @@ def cmd_replay(args) -> int:
     (one ``error:`` line each), 1 when some log failed."""
     from jaxfusion.replay.jobs import replay_logs_to_folder
 
+    _output_dir(args.out, "--out")
     params = _params_from(args)
     paths = _sources(args.logs)
     res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
@@ -168,6 +183,8 @@ def cmd_sweep(args) -> int:
     from jaxfusion.io.log import LogError
     from jaxfusion.replay.jobs import sweep_table
 
+    if args.out:
+        _output_dir(args.out, "--out")
     params = _params_from(args)
     paths = _sources(args.logs)
     try:

@@ -58,3 +58,12 @@ def test_export_of_an_empty_or_damaged_map_is_bad_input(tmp_path, capsys, conten
     (tmp_path / "m.map.npz").write_bytes(content)
     rc, err = _run(capsys, "export", tmp_path / "m.map.npz", "--format", "costmap")
     assert rc == 3 and err.startswith(f"error: {tmp_path / 'm.map.npz'}: not a readable map .npz")
+
+
+@pytest.mark.parametrize("command", ["replay", "sweep"])
+def test_replay_and_sweep_refuse_an_output_folder_that_is_a_file(tmp_path, capsys, command):
+    # found by fuzzing: replay --out FILE raised FileExistsError after opening the logs
+    (tmp_path / "out").write_text("x")
+    (tmp_path / "log").mkdir()
+    rc, err = _run(capsys, command, tmp_path / "log", "--out", tmp_path / "out")
+    assert rc == 3 and err == f"error: {tmp_path / 'out'}: is a file; --out takes a folder (it is created if missing)"

@@ -31,8 +31,8 @@ class GateCase(IntEnum):
 
     NONE = 0  #: the beam marks nothing (no echo, or ignored)
     A = 1  #: the camera sees an obstacle at the echo: the camera layer has it
-    B = 2  #: the camera saw the echo's cells free: the echo is implausible, not marked
-    C = 3  #: the camera saw nothing there (glass, out of view): the ultrasound marks
+    B = 2  #: a camera obstacle in front of the echo (its clearing area): implausible, not marked
+    C = 3  #: no camera obstacle in the marking or clearing area (glass, out of view): the ultrasound marks
 
 
 class Cost(IntEnum):

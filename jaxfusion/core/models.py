@@ -41,17 +41,22 @@ class SensorModel(eqx.Module):
 
 
 class ForouherGaussian(SensorModel):
-    """Forouher et al.'s model (Fig. 3): one Gaussian over the marking area, one over the clearing area.
+    """The project's two-Gaussian inverse model of the SRF08, after Forouher et al.'s Fig. 3.
 
-    The paper shows the SRF08 model as two 2D Gaussian bumps in the cone's (range, bearing)
-    plane and gives no numbers; we write it as
+    The paper shows its SRF08 model only as a picture (Fig. 3: "two multidimensional Gaussian
+    distributions, one for the marking and one for the clearing area") and gives no formula
+    and no numbers.  The form below and its seven numbers (``amp_occ``, ``amp_free``,
+    ``sigma_r``, ``sigma_theta``, ``sigma_theta_free``, ``free_scale``, ``band_sigmas``; and
+    the output limits ``p_min``, ``p_max``) are the project's:
 
-    * marking cells: ``p = 0.5 + amp_occ * exp(-(r - R)^2 / (2 sigma_r^2)) * exp(-theta^2 / (2 sigma_theta^2))``
-    * clearing cells: ``p = 0.5 - amp_free * exp(-r^2 / (2 (free_scale R)^2)) * exp(-theta^2 / (2 sigma_theta_free^2))``
+    * marking cells: ``p = 0.5 + c * amp_occ * exp(-(r - R)^2 / (2 sigma_r^2)) * exp(-theta^2 / (2 sigma_theta^2))``
+    * clearing cells: ``p = 0.5 - c * amp_free * exp(-r^2 / (2 (free_scale R)^2)) * exp(-theta^2 / (2 sigma_theta_free^2))``
 
-    i.e. the clearing Gaussian is centred on the sensor and spreads with the reading, so free
-    space is surest near the sensor and on the axis and fades toward the echo and the cone's
-    edge.  The band is ``band_sigmas * sigma_r``.  Defaults fit a 35 degree SRF08 cone.
+    then clipped to ``[p_min, p_max]``, with ``c`` the beam's confidence in ``[0, 1]`` (1 for a
+    plain reading), so a low-confidence reading moves the cells less far from 0.5.  The
+    clearing Gaussian is centred on the sensor and spreads with the reading, so free space is
+    surest near the sensor and on the axis and fades toward the echo and the cone's edge.  The
+    band is ``band_sigmas * sigma_r``.  The defaults were chosen for a 35 degree cone.
 
     Attributes:
         amp_occ, amp_free: peak deviation from 0.5 (both in (0, 0.5)).

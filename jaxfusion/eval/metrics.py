@@ -181,7 +181,9 @@ def detection(occupied, truth: GroundTruth, *, within=None, radius: int = 1) -> 
         truth: :class:`GroundTruth` on the same grid.
         within: optional ``(H, W)`` bool: only object cells inside it count (e.g. the
             observed cells, or the part of a long wall that the robot passed).
-        radius: Chebyshev radius in cells (1 as the paper's comparison).
+        radius: Chebyshev radius in cells (default 1: a mark in a neighbouring cell counts).
+            The tolerance is the project's; Forouher et al. compare their maps by eye
+            (Figs. 8-10) and give no quantitative comparison.
 
     Returns:
         ``{name: fraction}``; NaN for an object with no (counted) cells.

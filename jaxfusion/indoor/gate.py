@@ -1,12 +1,15 @@
 """The plausibility gate and the 4-neighbour filter of Forouher et al.
 
 Forouher et al., "Sensor Fusion of Depth Camera and Ultrasound Data for Obstacle Detection and
-Robot Navigation", section III-C and Fig. 4: an ultrasound echo may mark cells only where the
-camera's picture makes it plausible.
+Robot Navigation", section II and Figs. 1 and 4: an ultrasound echo marks its cells unless the
+camera layer explains it (case A) or contradicts it (case B).  In case C the camera layer holds
+no obstacle in the echo's marking or clearing area, whether the camera saw those cells free
+(glass) or never saw them at all (out of its view, nearer than its minimum range, blinded): the
+echo marks without any camera evidence for it.
 
-* :func:`gate_cases`: per beam, case A (the camera sees an obstacle in the echo's marking
-  area), B (the camera sees one in front of it, in the clearing area: the echo is
-  implausible) or C (the camera sees nothing there, as with glass: the echo marks).
+* :func:`gate_cases`: per beam, case A (a camera obstacle in the echo's marking area), B (one
+  in front of it, in the clearing area: the echo is implausible) or C (neither: the echo
+  marks).
 * :func:`fused_update` / :func:`fused_update_many`: the one-pass batched log-odds update of
   :func:`jaxfusion.core.update.batched_update` with that gate: clearing cells always count,
   marking cells only in case C.

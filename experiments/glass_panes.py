@@ -25,11 +25,15 @@ width) and writes, under ``--out`` (default ``out/``):
   pose, each step's cones coloured by gate case, the gate counts and the metrics of all
   three kinds as time series, with a default blueprint.
 
-Settings (:data:`jaxfusion.eval.glass_panes.SETTINGS`): 0.1 s steps, the paper's SRF08 model
-(:class:`jaxfusion.ForouherGaussian` with its defaults) and a filter threshold of 0.9 instead of
-0.6 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
+Settings (:data:`jaxfusion.eval.glass_panes.SETTINGS`): 0.1 s steps, a fixed grid over the room
+(the pipeline's default map is the 6 m rolling window; the metrics score the whole room), the
+project's two-Gaussian SRF08 model (:class:`jaxfusion.ForouherGaussian` with its defaults; the
+paper gives its shape, Fig. 3, but no formula), and the filter threshold (0.9) and Fig. 6
+pre-processing of :mod:`jaxfusion.indoor.defaults` (see
+:func:`jaxfusion.eval.glass_panes.kind_params`).
 
     python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N] [--quick]
+        [--frame-every N] [--no-voxel-grid] [--leaf-size M] [--no-outlier-removal]
 
 ``--quick`` runs scenario 1 only without recordings (what ``make demo`` shows is
 :func:`jaxfusion.eval.glass_panes.demo`).
@@ -46,7 +50,9 @@ from jaxfusion.sim.scenarios import SCENARIO_NAMES
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m experiments.glass_panes",
                                  description="Forouher et al., sections IV-V: glass panes, camera vs ultrasound vs "
-                                             "fused.")
+                                             "fused. Differs from the pipeline's defaults (jaxfusion.indoor.defaults) "
+                                             "in one way: it maps a fixed grid over the room, not the 6 m rolling "
+                                             "window, because the metrics score the whole room.")
     ap.add_argument("--out", default="out", help="output folder (default out/)")
     ap.add_argument("--scenarios", nargs="+", default=None, choices=SCENARIO_NAMES, help="scenarios to run (default all)")
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
@@ -54,12 +60,24 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-record", action="store_true", help="skip the .rrd recordings")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
+    ap.add_argument("--frame-every", type=int, default=G.SETTINGS["frame_every"],
+                    help="Fig. 6 temporal down-sampling: keep every N-th frame of each camera (default %(default)s)")
+    ap.add_argument("--no-voxel-grid", action="store_true", help="switch the Fig. 6 voxel grid off")
+    ap.add_argument("--leaf-size", type=float, default=G.SETTINGS["leaf_size"],
+                    help="voxel-grid leaf in metres (default %(default)s)")
+    ap.add_argument("--no-outlier-removal", action="store_true", help="switch the Fig. 6 outlier filter off")
     a = ap.parse_args(argv)
     if a.every < 1:
         ap.error("--every must be >= 1")
+    if a.frame_every < 1:
+        ap.error("--frame-every must be >= 1")
+    if not a.leaf_size > 0:
+        ap.error("--leaf-size must be > 0")
+    pre = {"frame_every": a.frame_every, "voxel_grid": not a.no_voxel_grid, "leaf_size": a.leaf_size,
+           "outlier_removal": not a.no_outlier_removal}
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
     res = G.run_experiment(a.out, scen, seed=a.seed, record=not (a.quick or a.no_record), figures=not a.no_figures,
-                           settings={"every": a.every}, verbose=True)
+                           settings={"every": a.every, **pre}, verbose=True)
     print(res["table"])
     print(f"\n{len(res['results'])} scenario(s) in {res['seconds']:.1f} s; wrote:")
     for f in res["files"]:

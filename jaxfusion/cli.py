@@ -48,6 +48,21 @@ def _progress(label: str):
     return cb
 
 
+#: the settings a ``--config`` JSON file may hold (keywords of :func:`jaxfusion.fusion_params`)
+CONFIG_KEYS = ("threshold", "gate", "use_camera", "use_ultrasound", "rolling", "prior", "clamp_min", "clamp_max",
+               "max_range", "max_fov", "resolution", "frame_every", "voxel_grid", "leaf_size", "max_voxels",
+               "outlier_removal", "mean_k", "std_mul")
+
+
+def _defaults_help() -> str:
+    from jaxfusion.indoor import defaults as D
+
+    return (f"defaults (jaxfusion.indoor.defaults): threshold {D.THRESHOLD}, resolution {D.RESOLUTION} m, "
+            f"frame_every {D.FRAME_EVERY}, voxel_grid {str(D.VOXEL_GRID).lower()} (leaf_size {D.LEAF_SIZE} m, "
+            f"max_voxels {D.MAX_VOXELS}), outlier_removal {str(D.OUTLIER_REMOVAL).lower()} (mean_k {D.MEAN_K}, "
+            f"std_mul {D.STD_MUL})")
+
+
 def _params_from(args):
     import jaxfusion as jf
 
@@ -67,14 +82,15 @@ def _params_from(args):
             model = calib.model_from_params(args.params)
         except (ValueError, OSError) as e:
             raise InputError(str(e)) from None
-    allowed = {"threshold", "gate", "use_camera", "use_ultrasound", "rolling", "prior", "clamp_min", "clamp_max",
-               "max_range", "max_fov", "resolution"}
-    bad = set(kw) - allowed
+    bad = set(kw) - set(CONFIG_KEYS)
     if bad:
-        raise InputError(f"{args.config}: unknown setting(s) {sorted(bad)}; allowed: {sorted(allowed)}")
+        raise InputError(f"{args.config}: unknown setting(s) {sorted(bad)}; allowed: {sorted(CONFIG_KEYS)}")
     if model is not None:
         kw["model"] = model
-    return jf.fusion_params(**kw)
+    try:
+        return jf.fusion_params(**kw)
+    except (ValueError, TypeError) as e:  # the message names the key and its range
+        raise InputError(f"{args.config or args.params}: {e}") from None
 
 
 def _sources(paths):
@@ -370,7 +386,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     def replay_args(p):
         p.add_argument("logs", nargs="+", metavar="LOG", help="jaxfusion log directories")
-        p.add_argument("--config", help="JSON file of fusion settings (threshold, gate, use_camera, ...)")
+        p.add_argument("--config", help="JSON file of fusion settings: " + ", ".join(CONFIG_KEYS) + "; "
+                       + _defaults_help())
         p.add_argument("--params", help="JSON file of calibrated sensor-model parameters (from `calibrate`)")
         p.add_argument("--dt", type=float, default=0.1, help="step length in seconds (default 0.1)")
         p.add_argument("--chunk-s", type=float, default=30.0, help="seconds of log per streamed chunk (default 30)")
@@ -378,7 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="replay logs through the fusion pipeline")
     replay_args(p)
     p.add_argument("--out", default="out/replay", help="output folder (maps, summary, recordings, state)")
-    p.add_argument("--rolling", action="store_true", help="map in a 6 m rolling window instead of a fixed map")
+    p.add_argument("--rolling", action="store_true",
+                   help="map in the 6 m rolling window (the pipeline's default map) instead of replay's default, a "
+                        "fixed grid around each log's poses that keeps the whole run")
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="log the map to a rerun recording every N chunks (0: no recording)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
@@ -388,7 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("sweep", help="replay logs under a grid of parameter settings at once")
     replay_args(p)
-    p.add_argument("--threshold", type=_floats, default=[0.55, 0.6, 0.65, 0.7], help="comma-separated thresholds")
+    p.add_argument("--threshold", type=_floats, default=[0.6, 0.7, 0.8, 0.9],
+                   help="comma-separated thresholds (default 0.6,0.7,0.8,0.9, up to the pipeline's default 0.9)")
     p.add_argument("--sigma-r", type=_floats, default=[0.03, 0.04, 0.05, 0.06], help="comma-separated marking widths (m)")
     p.add_argument("--out", help="folder for sweep.json")
     p.set_defaults(fn=cmd_sweep)

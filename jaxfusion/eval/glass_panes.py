@@ -17,9 +17,11 @@ width (:func:`map_summary`).  :func:`run_experiment` runs the scenarios and writ
   ultrasound layer every ``every`` steps, the robot pose, each step's cones coloured by gate
   case, the gate counts and the metrics of all three kinds as time series.
 
-Settings (:data:`SETTINGS`): 0.1 s steps, a 0.03 m grid, the paper's SRF08 model
-(:class:`jaxfusion.ForouherGaussian`) and a filter threshold of 0.9 instead of 0.6 (see
-:func:`kind_params`).  :func:`format_table` is the printed table, :func:`demo` what
+Settings (:data:`SETTINGS`): 0.1 s steps, a 0.03 m grid fixed over the room (not the default
+rolling window: the metrics score the whole room), the project's two-Gaussian model of the
+SRF08 (:class:`jaxfusion.ForouherGaussian`; the paper shows its shape, Fig. 3, but gives no
+formula or numbers), the filter threshold and the Fig. 6 pre-processing of
+:mod:`jaxfusion.indoor.defaults` (see :func:`kind_params`).  :func:`format_table` is the printed table, :func:`demo` what
 ``make demo`` shows (scenario 1 end to end).
 """
 
@@ -36,6 +38,7 @@ import numpy as np
 from jaxfusion.core.models import ForouherGaussian, SensorModel
 from jaxfusion.eval import metrics as M
 from jaxfusion.indoor import camera_layer, voxel_layer_params
+from jaxfusion.indoor import defaults as D
 from jaxfusion.indoor.fusion import FusionParams, fusion_params, init_state, merged_jit
 from jaxfusion.io.atomic import atomic_bytes
 from jaxfusion.replay.driver import run_chunked
@@ -46,25 +49,36 @@ from jaxfusion.sim.scenarios import SCENARIO_NAMES, get_scenario, run_scenario
 KINDS = ("camera", "ultrasound", "fused")
 
 #: the settings every map of the experiment uses (recorded in the JSON); ``prior`` is the
-#: occupancy probability every cell starts from (:func:`jaxfusion.init_state`)
+#: occupancy probability every cell starts from (:func:`jaxfusion.init_state`); the
+#: resolution, the threshold and the pre-processing (``frame_every`` ... ``std_mul``) are the
+#: pipeline's defaults (:mod:`jaxfusion.indoor.defaults`)
 SETTINGS = {
-    "resolution": 0.03,
+    "resolution": D.RESOLUTION,
     "dt": 0.1,
-    "threshold": 0.9,
+    "threshold": D.THRESHOLD,
     "sigma_r": 0.04,
     "band_sigmas": 2.0,
     "min_obstacle_height": 0.05,
     "prior": 0.5,
     "every": 10,
+    "frame_every": D.FRAME_EVERY,
+    "voxel_grid": D.VOXEL_GRID,
+    "leaf_size": D.LEAF_SIZE,
+    "max_voxels": D.MAX_VOXELS,
+    "outlier_removal": D.OUTLIER_REMOVAL,
+    "mean_k": D.MEAN_K,
+    "std_mul": D.STD_MUL,
 }
+
+#: the pre-processing keys of :data:`SETTINGS` (arguments of :func:`jaxfusion.fusion_params`)
+PREPROCESS_KEYS = ("frame_every", "voxel_grid", "leaf_size", "max_voxels", "outlier_removal", "mean_k", "std_mul")
 
 
 def kind_params(kind: str, settings: dict | None = None, model: SensorModel | None = None) -> FusionParams:
     """The :class:`FusionParams` of one map kind on a fixed (non-rolling) grid.
 
-    One departure from :func:`jaxfusion.fusion_params`' defaults, measured on the seeded
-    scenarios (the paper gives no number): the 4-neighbour filter's threshold is 0.9 rather
-    than 0.6.  Case C beams (echoes the camera cannot explain) paint the whole 35 deg arc;
+    The 4-neighbour filter's threshold is :data:`jaxfusion.indoor.defaults.THRESHOLD`, 0.9,
+    measured on the seeded scenarios (the paper gives no number).  Case C beams (echoes the camera cannot explain) paint the whole 35 deg arc;
     away from the cone's axis the arc's cells reach only 0.6-0.9, and off a flat wall the arc
     bends away from it by ``R (1 - cos 17.5 deg)`` (5 cm at 1.1 m), so at 0.6 the arcs'
     ends are false positives: in scenario 2 they are 612 cells (3.3 % of the observed cells)
@@ -76,7 +90,8 @@ def kind_params(kind: str, settings: dict | None = None, model: SensorModel | No
     Args:
         kind: one of :data:`KINDS`.
         settings: overrides of :data:`SETTINGS` (``resolution``, ``threshold``, ``prior``,
-            ``sigma_r``, ``band_sigmas``, ``min_obstacle_height`` are used here).
+            ``sigma_r``, ``band_sigmas``, ``min_obstacle_height`` and :data:`PREPROCESS_KEYS`
+            are used here).
         model: the ultrasound inverse model; None builds :class:`ForouherGaussian` from the
             settings' ``sigma_r`` and ``band_sigmas`` (a calibrated model, from
             :func:`calib.fit_inverse_model` or :func:`calib.model_from_params`, replaces it).
@@ -94,7 +109,7 @@ def kind_params(kind: str, settings: dict | None = None, model: SensorModel | No
         model = ForouherGaussian(sigma_r=s["sigma_r"], band_sigmas=s["band_sigmas"])
     vox = voxel_layer_params(min_obstacle_height=s["min_obstacle_height"])
     return fusion_params(resolution=s["resolution"], rolling=False, model=model, voxels=vox,
-                         threshold=s["threshold"], prior=s["prior"], **kw)
+                         threshold=s["threshold"], prior=s["prior"], **{k: s[k] for k in PREPROCESS_KEYS}, **kw)
 
 
 def _cone_radius(beams):
@@ -144,7 +159,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     s = dict(SETTINGS, **(settings or {}))
     sc = get_scenario(name)
     log = run_scenario(name, seed)
-    obs, info = observations_from_simlog(log, dt=s["dt"])
+    obs, info = observations_from_simlog(log, dt=s["dt"], frame_every=s["frame_every"])
     grid = sc.grid(s["resolution"])
     truth = M.ground_truth(log.world, grid)
     truth_any = truth.any
@@ -287,5 +302,5 @@ def demo(out_dir="out") -> dict:
     return res
 
 
-__all__ = ["KINDS", "SETTINGS", "kind_params", "map_summary", "run_scenario_maps", "format_table", "run_experiment",
+__all__ = ["KINDS", "SETTINGS", "PREPROCESS_KEYS", "kind_params", "map_summary", "run_scenario_maps", "format_table", "run_experiment",
            "demo"]

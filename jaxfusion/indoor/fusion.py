@@ -3,8 +3,10 @@
 One time step (:func:`step`) is a chain of small pure stages, as Fig. 1 of the paper:
 
 1. the rolling window follows the robot (both layers recentre together, costmap semantics);
-2. a camera frame, if any, updates the voxel layer; its occupied columns form the binary
-   camera layer;
+2. a camera frame, if any, is pre-processed as Fig. 6 (voxel grid, then statistical outlier
+   removal, :func:`jaxfusion.indoor.preprocess.preprocess_kernel`; temporal down-sampling
+   happened where the log's frames became steps) and updates the voxel layer; its occupied
+   columns form the binary camera layer;
 3. each ultrasound beam is rasterised; its clearing cells always update the ultrasound
    layer; its marking cells update it only in gate case C (no camera obstacle in the marking
    area - case A - nor in front of it - case B);
@@ -29,6 +31,8 @@ from jaxfusion.core.grid import Grid, grid_2d, recentre_on
 from jaxfusion.core.models import ForouherGaussian, SensorModel
 from jaxfusion.core.update import UpdateConfig, expit, logit, make_config
 from jaxfusion.frames import as_pose_matrix, compose_mount
+from jaxfusion.indoor import defaults as D
+from jaxfusion.indoor import preprocess as pre
 from jaxfusion.indoor import voxel_layer as cam
 from jaxfusion.indoor.gate import fused_update, fused_update_many, neighbour_filter
 
@@ -78,6 +82,7 @@ class FusionParams(eqx.Module):
         update: ultrasound update config (window, prior, clamp), see :func:`make_config`.
         model: the ultrasound inverse sensor model.
         voxels: the camera's voxel-layer parameters.
+        preprocess: the Fig. 6 pre-processing of each camera frame.
         threshold: occupancy probability above which the neighbour filter marks a cell.
         gate: apply Forouher et al.'s A/B/C gate (False: ultrasound always marks, for comparison).
         use_camera: False drops camera frames (camera-blind / ultrasound-only maps).
@@ -89,21 +94,32 @@ class FusionParams(eqx.Module):
     update: UpdateConfig
     model: SensorModel
     voxels: cam.VoxelLayerParams
+    preprocess: pre.PreprocessParams
     threshold: Float[Array, ""]
     gate: bool = eqx.field(static=True, default=True)
     use_camera: bool = eqx.field(static=True, default=True)
     use_ultrasound: bool = eqx.field(static=True, default=True)
-    rolling: bool = eqx.field(static=True, default=True)
+    rolling: bool = eqx.field(static=True, default=D.ROLLING)
     chunk: int = eqx.field(static=True, default=64)
 
 
-def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: float = np.radians(40),
+def fusion_params(*, resolution: float = D.RESOLUTION, max_range: float = 3.0, max_fov: float = np.radians(40),
                   model: SensorModel | None = None, voxels: cam.VoxelLayerParams | None = None,
-                  threshold: float = 0.6, gate: bool = True, use_camera: bool = True,
-                  use_ultrasound: bool = True, rolling: bool = True, prior: float = 0.5,
+                  threshold: float = D.THRESHOLD, gate: bool = True, use_camera: bool = True,
+                  use_ultrasound: bool = True, rolling: bool = D.ROLLING, prior: float = 0.5,
                   clamp_min: float = -2.0, clamp_max: float = 3.5, chunk: int = 64,
-                  buckets: int = 4) -> FusionParams:
-    """Build :class:`FusionParams` with the paper's defaults (SRF08, 0.03 m, OctoMap clamps).
+                  buckets: int = 4, frame_every: int = D.FRAME_EVERY, voxel_grid: bool = D.VOXEL_GRID,
+                  leaf_size: float = D.LEAF_SIZE, max_voxels: int = D.MAX_VOXELS,
+                  outlier_removal: bool = D.OUTLIER_REMOVAL, mean_k: int = D.MEAN_K,
+                  std_mul: float = D.STD_MUL) -> FusionParams:
+    """Build :class:`FusionParams` (defaults: :mod:`jaxfusion.indoor.defaults`, which names the
+    paper's numbers - 0.03 m, the 6 m rolling window - and the project's own choices: the
+    filter threshold, the pre-processing; the ultrasound model is the project's
+    :class:`ForouherGaussian`, the clamps OctoMap's).
+
+    ``frame_every``, ``voxel_grid``, ``leaf_size``, ``max_voxels``, ``outlier_removal``,
+    ``mean_k`` and ``std_mul`` set the Fig. 6 pre-processing
+    (:func:`jaxfusion.indoor.preprocess.preprocess_params`).
 
     ``buckets`` windows of growing reach let short echoes use small windows (see
     :func:`jaxfusion.cone_windows`).  Replay steps many logs with :func:`step_many`, whose one
@@ -111,14 +127,17 @@ def fusion_params(*, resolution: float = 0.03, max_range: float = 3.0, max_fov: 
     every window's branch would run for every chunk.
 
     Raises:
-        ValueError: naming the argument for a threshold outside (0, 1) or bad update settings.
+        ValueError: naming the argument for a threshold outside (0, 1), bad update settings
+            or bad pre-processing settings.
     """
     model = ForouherGaussian() if model is None else model
     V.probability("threshold", threshold)
+    pp = pre.preprocess_params(frame_every=frame_every, voxel_grid=voxel_grid, leaf_size=leaf_size,
+                               max_voxels=max_voxels, outlier_removal=outlier_removal, mean_k=mean_k, std_mul=std_mul)
     upd = make_config(resolution, max_range, max_fov, model, prior=prior, clamp_min=clamp_min,
                       clamp_max=clamp_max, buckets=buckets)
     vox = cam.voxel_layer_params() if voxels is None else voxels
-    return FusionParams(update=upd, model=model, voxels=vox, threshold=jnp.float32(threshold), gate=gate,
+    return FusionParams(update=upd, model=model, voxels=vox, preprocess=pp, threshold=jnp.float32(threshold), gate=gate,
                         use_camera=use_camera, use_ultrasound=use_ultrasound, rolling=rolling,
                         chunk=int(chunk))
 
@@ -139,7 +158,7 @@ class FusionState(eqx.Module):
     voxels: UInt8[Array, "D H W"]
 
 
-def init_state(params: FusionParams, *, grid: Grid | None = None, size_m: float = 6.0,
+def init_state(params: FusionParams, *, grid: Grid | None = None, size_m: float = D.WINDOW_M,
                centre=(0.0, 0.0)) -> FusionState:
     """An empty state: every cell of the ultrasound layer at the prior's log-odds
     (``logit(params.update.prior)``, 0 at the default prior 0.5), nothing observed, the voxel
@@ -270,11 +289,13 @@ class StepInfo(eqx.Module):
         counts: ultrasound reading counts by kind.
         gate: ``(B,)`` int32 gate case of each beam (0 none, 1 A, 2 B, 3 C).
         camera: the camera update's point counts.
+        preprocess: what the Fig. 6 pre-processing did to the step's frame (zeros without one).
     """
 
     counts: ReadingCounts
     gate: Int[Array, " B"]
     camera: cam.CameraCounts
+    preprocess: pre.PreprocessCounts
 
 
 def _move(params: FusionParams, state: FusionState, robot) -> FusionState:
@@ -292,36 +313,42 @@ def _move(params: FusionParams, state: FusionState, robot) -> FusionState:
 
 
 def _see(params: FusionParams, state: FusionState, obs: Observation):
-    """Stage 2 of :func:`step`: integrate the camera frame.  Returns the voxels, the camera
-    counts, the camera-occupied mask the gate uses (or None) and the beams to integrate."""
+    """Stage 2 of :func:`step`: pre-process and integrate the camera frame.  Returns the voxels,
+    the camera counts, the pre-processing counts, the camera-occupied mask the gate uses (or
+    None) and the beams to integrate."""
     vox = state.voxels
     zero_counts = cam.CameraCounts(*(jnp.zeros((), jnp.int32),) * 4)
     if params.use_camera:
         def with_frame(v):
-            return cam.update_kernel(v, state.grid, obs.cloud, obs.cloud_mask, obs.camera_pose, params.voxels)
+            pts, msk, pcounts = pre.preprocess_kernel(obs.cloud, obs.cloud_mask, params.preprocess)
+            v, c = cam.update_kernel(v, state.grid, pts, msk, obs.camera_pose, params.voxels)
+            # the pre-processing drops NaN / inf points: count them in the frame as it arrived
+            bad = obs.cloud_mask & ~jnp.all(jnp.isfinite(obs.cloud), axis=-1)
+            return v, eqx.tree_at(lambda k: k.n_nonfinite, c, jnp.sum(bad.astype(jnp.int32))), pcounts
 
-        vox, ccounts = jax.lax.cond(obs.has_frame, with_frame, lambda v: (v, zero_counts), vox)
+        vox, ccounts, pcounts = jax.lax.cond(obs.has_frame, with_frame,
+                                             lambda v: (v, zero_counts, pre.zero_counts()), vox)
         layer = cam.camera_layer_kernel(vox, params.voxels)
     else:
-        ccounts = zero_counts
+        ccounts, pcounts = zero_counts, pre.zero_counts()
         layer = None
 
     beams = obs.beams
     if not params.use_ultrasound:
         beams = eqx.tree_at(lambda b: b.range, beams, jnp.full_like(beams.range, jnp.nan))
     cam_occ = (layer == LETHAL) if (params.gate and layer is not None) else None
-    return vox, ccounts, cam_occ, beams
+    return vox, ccounts, pcounts, cam_occ, beams
 
 
 def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
     """One pure time step of the fusion pipeline (see the module docs for the stages)."""
     state = _move(params, state, obs.robot)
-    vox, ccounts, cam_occ, beams = _see(params, state, obs)
+    vox, ccounts, pcounts, cam_occ, beams = _see(params, state, obs)
     L = state.us_logodds
     L_new, kind, gate = fused_update(params.update, state.grid, params.model, beams, L, cam_occ,
                                      chunk=params.chunk)
     seen = state.us_observed | (L_new != L)
-    info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts)
+    info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts, preprocess=pcounts)
     return FusionState(grid=state.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
 
 
@@ -332,12 +359,12 @@ def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tu
     :func:`step` on it alone (gate cases exactly, log-odds to float rounding); this is what
     :func:`jaxfusion.replay` scans over time."""
     states = jax.vmap(lambda s, r: _move(params, s, r))(states, obs.robot)
-    vox, ccounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
+    vox, ccounts, pcounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
     L = states.us_logodds
     L_new, kind, gate = fused_update_many(params.update, states.grid, params.model, beams, L, cam_occ,
                                           chunk=params.chunk)
     seen = states.us_observed | (L_new != L)
-    info = StepInfo(counts=jax.vmap(count_kinds)(kind), gate=gate, camera=ccounts)
+    info = StepInfo(counts=jax.vmap(count_kinds)(kind), gate=gate, camera=ccounts, preprocess=pcounts)
     return FusionState(grid=states.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
 
 

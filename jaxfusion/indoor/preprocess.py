@@ -10,6 +10,12 @@ point counts:
 3. statistical outlier removal exactly as PCL ``StatisticalOutlierRemoval``
    (:func:`statistical_outlier_removal`).
 
+The pipeline runs them in that order (:class:`PreprocessParams`, built by
+:func:`preprocess_params`, each stage switchable, the defaults in
+:mod:`jaxfusion.indoor.defaults`): step 1 on the host where a log's frames become steps
+(:func:`jaxfusion.observations_from_simlog`, :class:`jaxfusion.FileLogSource`), steps 2 and 3
+inside :func:`jaxfusion.step` (:func:`preprocess_kernel`) before the voxel layer.
+
 Step 4, the 3D voxel layer and its 2D camera layer, is :mod:`jaxfusion.indoor.voxel_layer`.
 Points are in the camera (body) frame: metres, ``x`` forward (along the optical axis), ``y``
 left, ``z`` up (:mod:`jaxfusion.frames`); :func:`depth_to_points` converts an *optical*-frame
@@ -25,13 +31,15 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
+from jaxfusion.indoor import defaults as D
 
 _BIG = 2.0**30  # coordinates are clipped to +-2**30 before flooring to int32
 
@@ -221,10 +229,12 @@ def statistical_outlier_removal_kernel(points, mask, mean_k: int, std_mul, block
     def one_block(qb):
         d2 = jnp.sum((qb[:, None, :] - p[None, :, :]) ** 2, axis=-1)  # (block, n)
         d2 = jnp.where(valid[None, :], d2, inf)
-        neg, _ = lax.top_k(-d2, k)
-        return jnp.sqrt(jnp.maximum(-neg[:, 1:], 0.0))  # drop the query point (distance 0)
+        return lax.top_k(-d2, k)[0]
 
-    nd = lax.map(one_block, q).reshape(nb * block, k - 1)[:n]
+    # the square root and the slice stay outside the map: fused with the top_k they made XLA's
+    # CPU backend lower it as a full sort, 13x slower at 4,096 points
+    neg = lax.map(one_block, q).reshape(nb * block, k)[:n]
+    nd = jnp.sqrt(jnp.maximum(-neg[:, 1:], 0.0))  # drop the query point (distance 0)
     n_valid = jnp.sum(valid.astype(jnp.int32))
     n_nb = jnp.minimum(n_valid - 1, mean_k)  # fewer neighbours when the cloud is small
     use = jnp.arange(k - 1, dtype=jnp.int32)[None, :] < n_nb
@@ -283,5 +293,150 @@ def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float =
                                             jnp.float32(sm), 256)
 
 
-__all__ = ["depth_to_points", "depth_to_points_kernel", "keep_frame", "voxel_downsample", "voxel_downsample_kernel",
+# ----------------------------------------------------------------------------------------------
+# the chain of Fig. 6
+
+
+class PreprocessParams(eqx.Module):
+    """Settings of the Fig. 6 pre-processing (all static; build with :func:`preprocess_params`).
+
+    Attributes:
+        frame_every: temporal down-sampling, keep frames ``0, k, 2k, ...`` of each camera
+            (1: every frame); applied on the host where frames become steps.
+        voxel_grid: spatial down-sampling on (:func:`voxel_downsample`) or off.
+        leaf_size: the voxel grid's leaf (m).
+        max_voxels: static voxel slots after the voxel grid (at most the frame's point count).
+        outlier_removal: statistical outlier removal on (:func:`statistical_outlier_removal`)
+            or off.
+        mean_k: the outlier filter's neighbours.
+        std_mul: the outlier filter's standard-deviation multiplier.
+    """
+
+    frame_every: int = eqx.field(static=True, default=D.FRAME_EVERY)
+    voxel_grid: bool = eqx.field(static=True, default=D.VOXEL_GRID)
+    leaf_size: float = eqx.field(static=True, default=D.LEAF_SIZE)
+    max_voxels: int = eqx.field(static=True, default=D.MAX_VOXELS)
+    outlier_removal: bool = eqx.field(static=True, default=D.OUTLIER_REMOVAL)
+    mean_k: int = eqx.field(static=True, default=D.MEAN_K)
+    std_mul: float = eqx.field(static=True, default=D.STD_MUL)
+
+
+def _int_at_least(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) < lo:
+        raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
+    return int(value)
+
+
+def _flag(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+    return bool(value)
+
+
+def preprocess_params(*, frame_every: int = D.FRAME_EVERY, voxel_grid: bool = D.VOXEL_GRID,
+                      leaf_size: float = D.LEAF_SIZE, max_voxels: int = D.MAX_VOXELS,
+                      outlier_removal: bool = D.OUTLIER_REMOVAL, mean_k: int = D.MEAN_K,
+                      std_mul: float = D.STD_MUL) -> PreprocessParams:
+    """Build :class:`PreprocessParams`, checking every field (defaults and their reasons:
+    :mod:`jaxfusion.indoor.defaults`).
+
+    Raises:
+        ValueError: naming the argument and its range: ``frame_every``, ``max_voxels`` and
+            ``mean_k`` must be ints >= 1, ``leaf_size`` > 0, ``std_mul`` finite and >= 0,
+            the switches booleans.
+    """
+    k = _int_at_least("frame_every", frame_every, 1)
+    vg = _flag("voxel_grid", voxel_grid)
+    leaf = V.positive("leaf_size", leaf_size)
+    mv = _int_at_least("max_voxels", max_voxels, 1)
+    orm = _flag("outlier_removal", outlier_removal)
+    mk = _int_at_least("mean_k", mean_k, 1)
+    try:
+        sm = float(std_mul)
+    except (TypeError, ValueError):
+        raise ValueError(f"std_mul must be a finite number >= 0, got {std_mul!r}") from None
+    if isinstance(std_mul, bool) or not math.isfinite(sm) or sm < 0.0:
+        raise ValueError(f"std_mul must be a finite number >= 0, got {std_mul!r}")
+    return PreprocessParams(frame_every=k, voxel_grid=vg, leaf_size=leaf, max_voxels=mv, outlier_removal=orm,
+                            mean_k=mk, std_mul=sm)
+
+
+class PreprocessCounts(eqx.Module):
+    """What :func:`preprocess_kernel` did to one frame, as int32 scalars.
+
+    Attributes:
+        n_in: valid (masked-in, finite) points that arrived.
+        n_voxels: occupied voxels (``n_in`` with the voxel grid off).
+        n_overflow: voxels dropped past ``max_voxels``.
+        n_outliers: points the outlier filter removed.
+    """
+
+    n_in: Int[Array, ""]
+    n_voxels: Int[Array, ""]
+    n_overflow: Int[Array, ""]
+    n_outliers: Int[Array, ""]
+
+
+def zero_counts() -> PreprocessCounts:
+    """:class:`PreprocessCounts` of a step without a frame."""
+    z = jnp.zeros((), jnp.int32)
+    return PreprocessCounts(z, z, z, z)
+
+
+def preprocess_kernel(points, mask, params: PreprocessParams):
+    """Fig. 6 steps 2-3 on one frame: voxel grid, then outlier removal (pure, static shapes).
+
+    Args:
+        points: ``(N, 3)`` camera-frame points (m).
+        mask: ``(N,)`` bool, valid points.
+        params: :class:`PreprocessParams` (``frame_every`` is not used here).
+
+    Returns:
+        ``(points, mask, counts)``: ``(M, 3)`` float32 and ``(M,)`` bool with ``M =
+        min(max_voxels, N)`` slots when the voxel grid is on, else ``M = N``; with both stages
+        off the input comes back unchanged.  ``counts`` is :class:`PreprocessCounts`.
+    """
+    valid, _ = _valid_points(points.astype(jnp.float32), mask)
+    n_in = jnp.sum(valid.astype(jnp.int32))
+    n_vox, n_over = n_in, jnp.zeros((), jnp.int32)
+    if params.voxel_grid:
+        inv = jnp.full((3,), np.float32(1.0) / np.float32(params.leaf_size), jnp.float32)
+        points, mask, n_vox, n_over = voxel_downsample_kernel(points, mask, inv, min(params.max_voxels,
+                                                                                     points.shape[0]))
+        n_vox = n_vox.astype(jnp.int32)
+    n_out = jnp.zeros((), jnp.int32)
+    if params.outlier_removal and points.shape[0] >= 2:
+        before, _ = _valid_points(points.astype(jnp.float32), mask)
+
+        def sor(pm):
+            return statistical_outlier_removal_kernel(pm[0], pm[1], params.mean_k, jnp.float32(params.std_mul))[0]
+
+        # an empty frame (a blinded camera) skips the neighbour search, the dearest stage
+        keep = lax.cond(jnp.any(before), sor, lambda pm: before, (points, mask))
+        n_out = jnp.sum(before.astype(jnp.int32)) - jnp.sum(keep.astype(jnp.int32))
+        mask = keep
+    return points, mask, PreprocessCounts(n_in=n_in, n_voxels=n_vox, n_overflow=n_over.astype(jnp.int32),
+                                          n_outliers=n_out)
+
+
+def frame_ordinals(camera_ids) -> np.ndarray:
+    """Per-camera frame numbers ``0, 1, 2, ...`` of frames listed in arrival order (host).
+
+    Args:
+        camera_ids: ``(F,)`` camera id of each frame (any hashable values), in time order.
+
+    Returns:
+        ``(F,)`` int64, the frame's number among its camera's frames.
+    """
+    ids = np.asarray(camera_ids)
+    out = np.zeros(ids.shape[0], np.int64)
+    seen: dict = {}
+    for i, c in enumerate(ids.tolist()):
+        out[i] = seen.get(c, 0)
+        seen[c] = out[i] + 1
+    return out
+
+
+__all__ = ["PreprocessParams", "preprocess_params", "PreprocessCounts", "preprocess_kernel", "frame_ordinals",
+           "zero_counts", "depth_to_points", "depth_to_points_kernel", "keep_frame", "voxel_downsample", "voxel_downsample_kernel",
            "statistical_outlier_removal", "statistical_outlier_removal_kernel", "check_cloud"]

@@ -47,7 +47,7 @@ from jaxfusion.core.grid import Grid, grid_2d
 from jaxfusion.frames import compose_mount, pose_matrix
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
 from jaxfusion.indoor.fusion import run as _run_log
-from jaxfusion.indoor.preprocess import voxel_downsample
+from jaxfusion.indoor.preprocess import frame_ordinals, keep_frame, voxel_downsample
 from jaxfusion.io.atomic import atomic_path
 from jaxfusion.replay.timeline import build_timeline, observations_from_simlog
 
@@ -123,10 +123,13 @@ class FileLogSource:
     Range readings and clouds are put in the map frame by composing the robot pose (linearly
     interpolated at each reading's time) with the sensor's mounting pose.  Frames with more
     points than ``max_points`` are voxel down-sampled (:func:`jaxfusion.indoor.preprocess.voxel_downsample`)
-    at ``leaf`` metres, then cut (counted in :attr:`points_cut`).
+    at ``leaf`` metres, then cut (counted in :attr:`points_cut`).  ``frame_every`` is Fig. 6's
+    temporal down-sampling: of each camera's frames, numbered from the log's start, only
+    ``0, k, 2k, ...`` are kept (the rest are counted in :attr:`frames_skipped`).
     """
 
-    def __init__(self, path, *, dt: float, chunk_s: float, leaf: float = 0.03, max_points: int = 20_000):
+    def __init__(self, path, *, dt: float, chunk_s: float, leaf: float = 0.03, max_points: int = 20_000,
+                 frame_every: int = 1):
         from jaxfusion.io.log import open_log
 
         self.path = pathlib.Path(path)
@@ -157,6 +160,11 @@ class FileLogSource:
         biggest = int(np.max(np.diff(first.offsets))) if len(first) else 1
         self.max_points = max(1, min(int(max_points), biggest))
         self.points_cut = 0
+        self.frame_every = int(frame_every)
+        keep_frame(0, self.frame_every)  # checks it
+        self.frames_skipped = 0
+        self._frames_seen: dict = {}  # camera -> frames before chunk self._next_chunk
+        self._next_chunk = 0
 
     @property
     def poses(self):
@@ -176,6 +184,31 @@ class FileLogSource:
         m = np.array([self._mount[s][:4] for s in sensor_id]).reshape(-1, 4) if len(sensor_id) else np.zeros((0, 4))
         return compose_mount(np.stack([x, y, yaw], 1), m[:, [0, 1, 3]]), m
 
+    def _frames_before(self, i: int) -> dict:
+        """Frames of each camera before chunk ``i``: carried from chunk to chunk, recounted
+        when chunks are read out of order (a resumed replay)."""
+        if i != self._next_chunk:
+            self._frames_seen = {}
+            if i > 0:
+                ids = self.log.read("clouds", self.t0, self.t0 + i * self.chunk_s).sensor_id
+                for sid in np.asarray(ids).tolist():
+                    self._frames_seen[sid] = self._frames_seen.get(sid, 0) + 1
+        return self._frames_seen
+
+    def _temporal_downsample(self, i: int, clouds):
+        """Chunk ``i``'s frames that Fig. 6's temporal down-sampling keeps."""
+        seen = self._frames_before(i)
+        ids = np.asarray(clouds.sensor_id)
+        ordinal = np.array([seen.get(sid, 0) for sid in ids.tolist()], np.int64) + frame_ordinals(ids)
+        for sid in ids.tolist():
+            seen[sid] = seen.get(sid, 0) + 1
+        keep = np.nonzero(np.asarray(keep_frame(ordinal, self.frame_every)))[0]
+        self.frames_skipped += len(ids) - len(keep)
+        parts = [clouds.cloud(f) for f in keep]
+        offsets = np.concatenate([[0], np.cumsum([len(c) for c in parts])]).astype(np.int64)
+        pts = np.concatenate(parts) if parts else np.zeros((0, 3), np.float32)
+        return type(clouds)(t=clouds.t[keep], sensor_id=ids[keep], points=pts, offsets=offsets)
+
     def chunk(self, i: int, steps: int, max_beams: int, max_points: int) -> Observation:
         # chunk i is [i, i + 1) chunk_s after the log's start; both ends are computed the same
         # way for every chunk, so consecutive chunks share their boundary exactly
@@ -187,8 +220,11 @@ class FileLogSource:
         pt = np.concatenate([[a_rel], self._pose_t[(self._pose_t >= a_rel) & (self._pose_t < b_rel)]])
         px, py, pyaw = _interp_pose(pt, self._pose_t, self._poses.x, self._poses.y, self._poses.yaw)
         kw = {}
-        if len(w.clouds):
-            clouds = w.clouds
+        clouds = w.clouds
+        if self.frame_every > 1 and len(clouds):
+            clouds = self._temporal_downsample(i, clouds)
+        self._next_chunk = i + 1
+        if len(clouds):
             pts = np.zeros((len(clouds), max_points, 3), np.float32)
             msk = np.zeros((len(clouds), max_points), bool)
             for f in range(len(clouds)):
@@ -529,11 +565,11 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     for s in sources:
         try:
             if isinstance(s, (str, os.PathLike)):
-                srcs.append(FileLogSource(s, dt=dt, chunk_s=chunk_s))
+                srcs.append(FileLogSource(s, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every))
             elif hasattr(s, "chunk"):
                 srcs.append(s)
             else:
-                srcs.append(simlog_source(s, dt=dt))
+                srcs.append(simlog_source(s, dt=dt, frame_every=params.preprocess.frame_every))
         except (ValueError, KeyError, OSError) as e:
             failed.append((str(s) if not hasattr(s, "name") else s.name, str(e)))
     if not srcs:

@@ -112,7 +112,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     """
     path, out = pathlib.Path(log), pathlib.Path(out)
     try:
-        src = FileLogSource(path, dt=dt, chunk_s=chunk_s)
+        src = FileLogSource(path, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every)
     except (ValueError, KeyError, OSError) as e:
         return LogReplay(path=path, name=path.name, error=str(e))
     p = params

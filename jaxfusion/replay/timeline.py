@@ -23,7 +23,9 @@ import numpy as np
 
 from jaxfusion.core.beams import Beams
 from jaxfusion.frames import as_pose_matrix
+from jaxfusion.indoor import defaults as D
 from jaxfusion.indoor.fusion import Observation
+from jaxfusion.indoor.preprocess import frame_ordinals, keep_frame
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,13 +208,22 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
 
 
 def observations_from_simlog(log, *, dt: float = 0.1, true_poses: bool = False, use_camera: bool = True,
-                             max_beams: int | None = None, max_points: int | None = None):
-    """:func:`build_timeline` for a :class:`jaxfusion.sim.indoor.SimLog`."""
+                             max_beams: int | None = None, max_points: int | None = None,
+                             frame_every: int = D.FRAME_EVERY):
+    """:func:`build_timeline` for a :class:`jaxfusion.sim.indoor.SimLog`.
+
+    ``frame_every`` is Fig. 6's temporal down-sampling: of each camera's logged frames only
+    ``0, k, 2k, ...`` are kept (:func:`jaxfusion.indoor.preprocess.keep_frame` on the
+    camera's frame number; 1 keeps them all, see :mod:`jaxfusion.indoor.defaults`).
+    """
     us = log.ultrasound
     cam_kw = {}
     if use_camera and log.camera is not None and len(log.cam_time):
-        cam_kw = dict(cam_time=log.cam_time, cam_points=log.cam_points, cam_mask=log.cam_mask,
-                      cam_pose=log.cam_pose_true if true_poses else log.cam_pose)
+        sel = np.asarray(keep_frame(frame_ordinals(log.cam_camera), frame_every))
+        sel = slice(None) if sel.all() else sel
+        pose = log.cam_pose_true if true_poses else log.cam_pose
+        cam_kw = dict(cam_time=log.cam_time[sel], cam_points=log.cam_points[sel], cam_mask=log.cam_mask[sel],
+                      cam_pose=pose[sel])
     return build_timeline(dt=dt, pose_time=log.pose_time, pose=log.pose_true if true_poses else log.pose,
                           us_time=log.us_time, us_pose=log.us_pose_true if true_poses else log.us_pose,
                           us_range=log.us_range, us_min_range=us.min_range, us_max_range=us.max_range,

@@ -279,3 +279,50 @@ def test_step_many_equals_stepping_each_run_alone():
         np.testing.assert_allclose(np.asarray(st.us_logodds[n]), np.asarray(alone[n].us_logodds), rtol=0, atol=1e-6)
         np.testing.assert_array_equal(np.asarray(st.voxels[n]), np.asarray(alone[n].voxels))
         np.testing.assert_array_equal(np.asarray(st.grid.origin[n]), np.asarray(alone[n].grid.origin))
+
+
+# ------------------------------------------------------------------------------ Fig. 6 pre-processing, defaults
+
+
+def test_step_with_preprocessing_off_feeds_the_raw_frame_to_the_voxel_layer():
+    from jaxfusion.indoor import voxel_layer as cam
+
+    params = jf.fusion_params(voxel_grid=False, outlier_removal=False)
+    state = jf.init_state(params)
+    rng = np.random.default_rng(4)
+    cloud = np.concatenate([rng.uniform([1.0, -0.5, 0.1], [1.1, 0.5, 0.8], (200, 3))]).astype(np.float32)
+    beams = jf.beams_from_mounts(np.zeros(3), np.zeros((1, 3)), np.array([np.nan]), min_range=0.02, max_range=3.0,
+                                 fov=np.radians(35))
+    obs = jf.make_observation(np.zeros(3), beams, cloud, camera_pose=(0.0, 0.0, 0.5, 0.0, 0.0))
+    s, info = jf.step_jit(params, state, obs)
+    want, _ = cam.update(state.voxels, state.grid, cloud, np.ones(200, bool), np.asarray(obs.camera_pose),
+                         params.voxels)
+    np.testing.assert_array_equal(np.asarray(s.voxels), np.asarray(want))
+    assert int(info.preprocess.n_in) == 200 and int(info.preprocess.n_outliers) == 0
+    on = jf.fusion_params(leaf_size=0.05, mean_k=10)
+    _, info_on = jf.step_jit(on, jf.init_state(on), obs)
+    assert int(info_on.preprocess.n_voxels) < 200  # the voxel grid ran
+
+
+def test_defaults_come_from_one_place():
+    import inspect
+
+    from jaxfusion.eval import glass_panes as G
+    from jaxfusion.indoor import defaults as D
+    from jaxfusion.indoor.preprocess import preprocess_params
+
+    p = jf.fusion_params()
+    assert float(p.threshold) == np.float32(D.THRESHOLD) and p.rolling is D.ROLLING
+    assert p.update.window.resolution == D.RESOLUTION
+    assert p.preprocess == preprocess_params()
+    sig = inspect.signature(jf.fusion_params).parameters
+    for name, value in [("threshold", D.THRESHOLD), ("rolling", D.ROLLING), ("resolution", D.RESOLUTION),
+                        ("frame_every", D.FRAME_EVERY), ("voxel_grid", D.VOXEL_GRID), ("leaf_size", D.LEAF_SIZE),
+                        ("max_voxels", D.MAX_VOXELS), ("outlier_removal", D.OUTLIER_REMOVAL), ("mean_k", D.MEAN_K),
+                        ("std_mul", D.STD_MUL)]:
+        assert sig[name].default == value, name
+    assert inspect.signature(jf.init_state).parameters["size_m"].default == D.WINDOW_M
+    assert G.SETTINGS["threshold"] == D.THRESHOLD and G.SETTINGS["resolution"] == D.RESOLUTION
+    for k in G.PREPROCESS_KEYS:
+        assert G.SETTINGS[k] == getattr(D, k.upper()), k
+    assert inspect.signature(jf.observations_from_simlog).parameters["frame_every"].default == D.FRAME_EVERY

@@ -140,3 +140,70 @@ def test_preprocessing_rejects_bad_arguments_naming_them():
         C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, float("nan"))
     with pytest.raises(ValueError, match="stride must be an int >= 1"):
         C.depth_to_points(np.zeros((2, 2)), 1.0, 1.0, 0.0, 0.0, stride=0)
+
+
+# ------------------------------------------------------------------------------ the Fig. 6 chain in the pipeline
+
+
+def _pp(**kw):
+    return C.preprocess_params(**kw)
+
+
+def test_chain_with_every_stage_off_is_the_identity():
+    pts, mask = _cloud(31, n=300)
+    out, m, counts = jax.jit(lambda p, k: C.preprocess_kernel(p, k, _pp(voxel_grid=False, outlier_removal=False)))(
+        jnp.asarray(pts), jnp.asarray(mask))
+    np.testing.assert_array_equal(np.asarray(out), pts)
+    np.testing.assert_array_equal(np.asarray(m), mask)
+    assert int(counts.n_in) == int(mask.sum()) == int(counts.n_voxels)
+    assert int(counts.n_overflow) == 0 and int(counts.n_outliers) == 0
+
+
+def test_chain_runs_voxel_grid_then_outlier_removal_each_switchable():
+    pts, mask = _cloud(32, n=400)
+    p, m = jnp.asarray(pts), jnp.asarray(mask)
+    cent, vmask, n_vox, _ = C.voxel_downsample(p, m, 0.3, 400)
+    only_vox = C.preprocess_kernel(p, m, _pp(leaf_size=0.3, max_voxels=400, outlier_removal=False))
+    np.testing.assert_array_equal(np.asarray(only_vox[0]), np.asarray(cent))
+    np.testing.assert_array_equal(np.asarray(only_vox[1]), np.asarray(vmask))
+    assert int(only_vox[2].n_voxels) == int(n_vox)
+    keep, _, _ = C.statistical_outlier_removal(p, m, mean_k=8, std_mul=0.5)
+    only_sor = C.preprocess_kernel(p, m, _pp(voxel_grid=False, mean_k=8, std_mul=0.5))
+    np.testing.assert_array_equal(np.asarray(only_sor[1]), np.asarray(keep))
+    assert int(only_sor[2].n_outliers) == int(mask.sum()) - int(np.asarray(keep).sum())
+    both = C.preprocess_kernel(p, m, _pp(leaf_size=0.3, max_voxels=400, mean_k=8, std_mul=0.5))
+    keep2, _, _ = C.statistical_outlier_removal(cent, vmask, mean_k=8, std_mul=0.5)
+    np.testing.assert_array_equal(np.asarray(both[1]), np.asarray(keep2))
+
+
+def test_voxel_slots_are_capped_and_the_overflow_counted():
+    pts, mask = _cloud(33, n=400)
+    out, m, counts = C.preprocess_kernel(jnp.asarray(pts), jnp.asarray(mask),
+                                         _pp(leaf_size=0.01, max_voxels=50, outlier_removal=False))
+    assert out.shape == (50, 3) and int(np.asarray(m).sum()) == 50
+    assert int(counts.n_overflow) == int(counts.n_voxels) - 50 > 0
+    out, _, _ = C.preprocess_kernel(jnp.asarray(pts), jnp.asarray(mask), _pp(max_voxels=10_000))
+    assert out.shape == (400, 3)  # never more slots than points
+
+
+@pytest.mark.parametrize("key, value, match", [
+    ("frame_every", 0, "frame_every must be an int >= 1"),
+    ("frame_every", 1.5, "frame_every must be an int >= 1"),
+    ("leaf_size", 0.0, "leaf_size must be > 0"),
+    ("leaf_size", float("nan"), "leaf_size must be > 0"),
+    ("max_voxels", 0, "max_voxels must be an int >= 1"),
+    ("mean_k", 0, "mean_k must be an int >= 1"),
+    ("mean_k", True, "mean_k must be an int >= 1"),
+    ("std_mul", -1.0, "std_mul must be a finite number >= 0"),
+    ("std_mul", "x", "std_mul must be a finite number >= 0"),
+    ("voxel_grid", 1, "voxel_grid must be true or false"),
+    ("outlier_removal", "yes", "outlier_removal must be true or false"),
+])
+def test_preprocess_params_reject_bad_values_naming_the_key_and_range(key, value, match):
+    with pytest.raises(ValueError, match=match):
+        C.preprocess_params(**{key: value})
+
+
+def test_frame_ordinals_count_each_camera_on_its_own():
+    assert C.frame_ordinals(["a", "b", "a", "a", "b"]).tolist() == [0, 0, 1, 2, 1]
+    assert C.frame_ordinals(np.zeros(0, np.int32)).tolist() == []

@@ -1,0 +1,68 @@
+"""The indoor pipeline's defaults, in one place: every builder, the CLI and the experiment read them here.
+
+Each value is the project's choice; where Forouher et al. give a number it is named, otherwise
+the reason (a measurement on the seeded scenarios, or the source of a convention) is given.
+
+Map
+    :data:`RESOLUTION` and :data:`WINDOW_M`: the paper's 6.0 x 6.0 m rolling window at 0.03 m
+    (section III).  :data:`ROLLING`: the window follows the robot, as the paper's costmap does;
+    :func:`jaxfusion.fusion_params` and :func:`jaxfusion.init_state` default to it.  Two runs
+    differ and say so in their ``--help``: ``jaxfusion replay`` maps each log on a fixed grid
+    around its poses (``--rolling`` for the window), because a window only holds the last 3 m
+    around the robot and a replay's map is meant to hold the whole run; the glass-pane
+    experiment maps a fixed grid covering the room, because its metrics score the whole room.
+
+Filter
+    :data:`THRESHOLD`: the 4-neighbour filter marks a cell whose ultrasound occupancy
+    probability (and one 4-neighbour's) exceeds 0.9.  The paper gives no number.  Measured on
+    the seeded glass-pane scenarios (seed 0): in scenario 2 the fused map has 612 false-positive
+    cells at 0.6, 366 at 0.7, 212 at 0.8 and 106 at 0.9, while the pane's detection in scenario
+    1 only falls from 0.985 to 0.955 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
+
+Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
+    The paper names the stages (temporal and spatial down-sampling, a statistical outlier
+    filter) but none of their parameters.
+
+    * :data:`FRAME_EVERY` = 1: every frame that arrives is used.  The simulated cameras already
+      log every 6th frame of 30 Hz (5 Hz, :func:`jaxfusion.sim.indoor.depth_camera`), and a
+      replayed log holds what was recorded; a larger divisor keeps frames ``0, k, 2k, ...`` of
+      each camera.
+    * :data:`VOXEL_GRID` on, :data:`LEAF_SIZE` = 0.05 m, :data:`MAX_VOXELS` = 4096 slots: a
+      simulated 160 x 120 frame gives a median of about 1,100-1,250 voxels at 0.05 m (at most
+      5,444 over scenarios 1, 2 and the side approach, sampled every 4th frame) against about
+      2,000-2,300 (at most 10,820) at 0.03 m; the outlier filter's brute-force neighbour search
+      grows with the square of the slots, so 0.05 m and 4,096 slots are what keeps it within
+      a frame period.  Voxels past the slots are dropped and counted
+      (:class:`jaxfusion.indoor.preprocess.PreprocessCounts`).
+    * :data:`OUTLIER_REMOVAL` on, :data:`MEAN_K` = 50, :data:`STD_MUL` = 1.0: the values of
+      PCL's ``StatisticalOutlierRemoval`` tutorial.
+"""
+
+from __future__ import annotations
+
+#: map cell size (m), section III
+RESOLUTION = 0.03
+#: edge of the rolling window (m), section III
+WINDOW_M = 6.0
+#: the map follows the robot (a rolling window) unless a run says otherwise
+ROLLING = True
+#: occupancy probability above which the 4-neighbour filter marks a cell (measured, see above)
+THRESHOLD = 0.9
+
+#: temporal down-sampling: keep every FRAME_EVERY-th frame of each camera (1: all)
+FRAME_EVERY = 1
+#: spatial down-sampling with a voxel grid on or off
+VOXEL_GRID = True
+#: voxel-grid leaf (m)
+LEAF_SIZE = 0.05
+#: static number of voxel slots after the voxel grid
+MAX_VOXELS = 4096
+#: statistical outlier removal on or off
+OUTLIER_REMOVAL = True
+#: neighbours of the outlier filter (PCL setMeanK)
+MEAN_K = 50
+#: standard-deviation multiplier of the outlier filter (PCL setStddevMulThresh)
+STD_MUL = 1.0
+
+__all__ = ["RESOLUTION", "WINDOW_M", "ROLLING", "THRESHOLD", "FRAME_EVERY", "VOXEL_GRID", "LEAF_SIZE", "MAX_VOXELS",
+           "OUTLIER_REMOVAL", "MEAN_K", "STD_MUL"]

@@ -33,7 +33,7 @@ pre-processing of :mod:`jaxfusion.indoor.defaults` (see
 :func:`jaxfusion.eval.glass_panes.kind_params`).
 
     python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N] [--quick]
-        [--frame-every N] [--no-voxel-grid] [--leaf-size M] [--no-outlier-removal]
+        [--frame-every N] [--no-voxel-grid] [--leaf-size M] [--max-voxels N] [--outlier-removal]
 
 ``--quick`` runs scenario 1 only without recordings (what ``make demo`` shows is
 :func:`jaxfusion.eval.glass_panes.demo`).
@@ -65,7 +65,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-voxel-grid", action="store_true", help="switch the Fig. 6 voxel grid off")
     ap.add_argument("--leaf-size", type=float, default=G.SETTINGS["leaf_size"],
                     help="voxel-grid leaf in metres (default %(default)s)")
-    ap.add_argument("--no-outlier-removal", action="store_true", help="switch the Fig. 6 outlier filter off")
+    ap.add_argument("--max-voxels", type=int, default=G.SETTINGS["max_voxels"],
+                    help="voxel slots after the voxel grid (default %(default)s)")
+    ap.add_argument("--outlier-removal", action="store_true",
+                    help="switch the Fig. 6 outlier filter on (default off: its cost; use --max-voxels 4096)")
     a = ap.parse_args(argv)
     if a.every < 1:
         ap.error("--every must be >= 1")
@@ -73,8 +76,10 @@ def main(argv=None) -> dict:
         ap.error("--frame-every must be >= 1")
     if not a.leaf_size > 0:
         ap.error("--leaf-size must be > 0")
+    if a.max_voxels < 1:
+        ap.error("--max-voxels must be >= 1")
     pre = {"frame_every": a.frame_every, "voxel_grid": not a.no_voxel_grid, "leaf_size": a.leaf_size,
-           "outlier_removal": not a.no_outlier_removal}
+           "max_voxels": a.max_voxels, "outlier_removal": a.outlier_removal}
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
     res = G.run_experiment(a.out, scen, seed=a.seed, record=not (a.quick or a.no_record), figures=not a.no_figures,
                            settings={"every": a.every, **pre}, verbose=True)

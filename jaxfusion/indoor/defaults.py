@@ -27,15 +27,20 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       log every 6th frame of 30 Hz (5 Hz, :func:`jaxfusion.sim.indoor.depth_camera`), and a
       replayed log holds what was recorded; a larger divisor keeps frames ``0, k, 2k, ...`` of
       each camera.
-    * :data:`VOXEL_GRID` on, :data:`LEAF_SIZE` = 0.05 m, :data:`MAX_VOXELS` = 4096 slots: a
-      simulated 160 x 120 frame gives a median of about 1,100-1,250 voxels at 0.05 m (at most
-      5,444 over scenarios 1, 2 and the side approach, sampled every 4th frame) against about
-      2,000-2,300 (at most 10,820) at 0.03 m; the outlier filter's brute-force neighbour search
-      grows with the square of the slots, so 0.05 m and 4,096 slots are what keeps it within
-      a frame period.  Voxels past the slots are dropped and counted
-      (:class:`jaxfusion.indoor.preprocess.PreprocessCounts`).
-    * :data:`OUTLIER_REMOVAL` on, :data:`MEAN_K` = 50, :data:`STD_MUL` = 1.0: the values of
-      PCL's ``StatisticalOutlierRemoval`` tutorial.
+    * :data:`VOXEL_GRID` on, :data:`LEAF_SIZE` = 0.03 m (the map's cell), :data:`MAX_VOXELS` =
+      20,000 slots (replay's cut of a large frame): a simulated 160 x 120 frame gives a median
+      of 1,800-2,300 voxels at 0.03 m and at most 10,820 (scenarios 1, 2 and the side
+      approach, every 4th frame), so no voxel is dropped; voxels past the slots would be
+      dropped and counted (:class:`jaxfusion.indoor.preprocess.PreprocessCounts`).  A leaf
+      coarser than the map's cell can leave holes in the camera layer: a wall's centroids
+      then lie 5 cm apart, and a 3 cm cell between two of them gets no point.
+    * :data:`OUTLIER_REMOVAL` off; when on, :data:`MEAN_K` = 50 and :data:`STD_MUL` = 1.0, the
+      values of PCL's ``StatisticalOutlierRemoval`` tutorial.  Off because of its cost: the
+      neighbour search is brute force (exact, as PCL's result), quadratic in the voxel slots,
+      and even at 4,096 slots and a 0.05 m leaf it costs about 25 times a whole step
+      (``benchmarks/bench_step.py``); switch it on with ``max_voxels`` of a few thousand.
+      The simulated depth noise is Gaussian (``1.2e-3 d^2``), without the stray returns
+      the filter is for.
 """
 
 from __future__ import annotations
@@ -54,11 +59,11 @@ FRAME_EVERY = 1
 #: spatial down-sampling with a voxel grid on or off
 VOXEL_GRID = True
 #: voxel-grid leaf (m)
-LEAF_SIZE = 0.05
+LEAF_SIZE = 0.03
 #: static number of voxel slots after the voxel grid
-MAX_VOXELS = 4096
-#: statistical outlier removal on or off
-OUTLIER_REMOVAL = True
+MAX_VOXELS = 20_000
+#: statistical outlier removal on or off (off: its cost, see above)
+OUTLIER_REMOVAL = False
 #: neighbours of the outlier filter (PCL setMeanK)
 MEAN_K = 50
 #: standard-deviation multiplier of the outlier filter (PCL setStddevMulThresh)

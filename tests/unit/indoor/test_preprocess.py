@@ -168,10 +168,11 @@ def test_chain_runs_voxel_grid_then_outlier_removal_each_switchable():
     np.testing.assert_array_equal(np.asarray(only_vox[1]), np.asarray(vmask))
     assert int(only_vox[2].n_voxels) == int(n_vox)
     keep, _, _ = C.statistical_outlier_removal(p, m, mean_k=8, std_mul=0.5)
-    only_sor = C.preprocess_kernel(p, m, _pp(voxel_grid=False, mean_k=8, std_mul=0.5))
+    only_sor = C.preprocess_kernel(p, m, _pp(voxel_grid=False, outlier_removal=True, mean_k=8, std_mul=0.5))
     np.testing.assert_array_equal(np.asarray(only_sor[1]), np.asarray(keep))
     assert int(only_sor[2].n_outliers) == int(mask.sum()) - int(np.asarray(keep).sum())
-    both = C.preprocess_kernel(p, m, _pp(leaf_size=0.3, max_voxels=400, mean_k=8, std_mul=0.5))
+    both = C.preprocess_kernel(p, m, _pp(leaf_size=0.3, max_voxels=400, outlier_removal=True, mean_k=8,
+                                         std_mul=0.5))
     keep2, _, _ = C.statistical_outlier_removal(cent, vmask, mean_k=8, std_mul=0.5)
     np.testing.assert_array_equal(np.asarray(both[1]), np.asarray(keep2))
 

@@ -544,11 +544,15 @@ def ultrasound_ranges(world: World, us: UltrasoundArray, poses, rng=None):
 # depth camera
 
 
-#: default depth cameras: one looking forward and one to the front-left (yaw 52 deg), so that
-#: together they cover the ultrasound cones (section III); rows ``(x, y, z, yaw, pitch)`` in
-#: the robot frame (m, m, m, rad, rad)
-DEFAULT_CAMERA_MOUNTS = np.array([[0.20, 0.00, 0.60, 0.0, 0.0],
-                                  [0.15, 0.10, 0.60, math.radians(52.0), 0.0]])
+#: default depth cameras: three on a 0.2 m arc at 0.6 m, facing -5, 30 and 65 deg, so that
+#: their views hold the ultrasound cones (-32.5 ... 92.5 deg), as section III and Fig. 5 of
+#: Forouher et al. state of their robot, from 0.8-0.85 m out from each sensor to its 3 m
+#: reach (:func:`cone_coverage`).  Nearer than that no camera sees (the Xtion's 0.8 m minimum
+#: depth): an echo there meets the gate with only what the cameras saw of those cells from
+#: further away.  Rows ``(x, y, z, yaw, pitch)`` in the robot frame (m, m, m, rad, rad)
+DEFAULT_CAMERA_YAWS = np.radians([-5.0, 30.0, 65.0])
+DEFAULT_CAMERA_MOUNTS = np.stack([0.2 * np.cos(DEFAULT_CAMERA_YAWS), 0.2 * np.sin(DEFAULT_CAMERA_YAWS),
+                                  np.full(3, 0.6), DEFAULT_CAMERA_YAWS, np.zeros(3)], axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -628,6 +632,48 @@ def depth_camera(mounts=None, *, hfov: float = math.radians(58.0), vfov: float =
                        noise=_non_negative("noise", noise), rate=V.positive("rate", rate),
                        frame_every=_positive_int("frame_every", frame_every),
                        blinded=bool(blinded), see_floor=bool(see_floor))
+
+
+def cone_coverage(ultrasound: UltrasoundArray, camera: DepthCamera, *, n_range: int = 281,
+                  n_bearing: int = 71) -> np.ndarray:
+    """How far out each ultrasound cone lies inside the cameras' views, in plan view (host).
+
+    A point of a cone (sensor ``s``, range ``r`` from the sensor, bearing within ``fov / 2``
+    of its axis) is covered when some camera sees it: its bearing from that camera is within
+    ``hfov / 2`` of the camera's axis and its depth along that axis within ``[min_range,
+    max_range]``.  Heights are not checked (the world is 2.5D: an object that stands on the
+    floor is seen by a camera whose view meets any part of its height).
+
+    Args:
+        ultrasound, camera: the rig (robot-frame mounts).
+        n_range, n_bearing: samples along ``[0, ultrasound.max_range]`` and across the cone.
+
+    Returns:
+        ``(n,)`` float64: for each sensor the nearest range (m from the sensor) from which its
+        cone, out to ``max_range``, is covered at every sampled bearing; ``inf`` where even
+        the cone's far end is not.
+    """
+    r = np.linspace(0.0, ultrasound.max_range, n_range)
+    b = np.linspace(-0.5 * ultrasound.fov, 0.5 * ultrasound.fov, n_bearing)
+    out = np.full(ultrasound.n, np.inf)
+    for i, (sx, sy, syaw) in enumerate(ultrasound.mounts):
+        ang = syaw + b[None, :]
+        px = sx + r[:, None] * np.cos(ang)
+        py = sy + r[:, None] * np.sin(ang)
+        seen = np.zeros(px.shape, bool)
+        for cx, cy, _, cyaw, _ in camera.mounts:
+            dx, dy = px - cx, py - cy
+            depth = dx * np.cos(cyaw) + dy * np.sin(cyaw)
+            lateral = -dx * np.sin(cyaw) + dy * np.cos(cyaw)
+            inside = (depth > 0) & (np.abs(np.arctan2(lateral, depth)) <= 0.5 * camera.hfov)
+            seen |= inside & (depth >= camera.min_range) & (depth <= camera.max_range)
+        row_ok = seen.all(axis=1)
+        bad = np.nonzero(~row_ok)[0]
+        if len(bad) == 0:
+            out[i] = 0.0
+        elif bad[-1] < len(r) - 1:
+            out[i] = r[bad[-1] + 1]
+    return out
 
 
 def camera_poses(robot_poses, mount):
@@ -954,6 +1000,6 @@ def simulate(world: World, route: Route, ultrasound: UltrasoundArray, camera: De
 __all__ = ["OPAQUE", "TRANSPARENT", "MATERIAL_NAMES", "SPECULAR_MODES", "PANE_MAX_INCIDENCE",
            "WorldObject", "make_object", "wall", "pane", "box", "World", "make_world",
            "cast_rays", "DEFAULT_US_MOUNTS", "UltrasoundArray", "ultrasound_array",
-           "sensor_poses", "ultrasound_ranges", "DEFAULT_CAMERA_MOUNTS", "DepthCamera",
-           "depth_camera", "camera_poses", "render_frame", "Route", "make_route", "SimLog",
+           "sensor_poses", "ultrasound_ranges", "DEFAULT_CAMERA_YAWS", "DEFAULT_CAMERA_MOUNTS", "DepthCamera",
+           "depth_camera", "cone_coverage", "camera_poses", "render_frame", "Route", "make_route", "SimLog",
            "simulate"]

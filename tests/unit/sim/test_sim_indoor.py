@@ -417,3 +417,15 @@ BAD_ARGUMENTS = [
 def test_bad_arguments_raise_value_errors_naming_them(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+def test_default_cameras_hold_every_ultrasound_cone_beyond_their_minimum_depth():
+    # section III / Fig. 5 of Forouher et al.: the cameras' views hold the ultrasound cones;
+    # here from 0.85 m out (the Xtion sees nothing nearer than 0.8 m) to the cones' 3 m reach
+    us, cam = I.ultrasound_array(), I.depth_camera()
+    near = I.cone_coverage(us, cam, n_range=601, n_bearing=141)
+    assert near.shape == (us.n,) and np.all(near <= 0.86), near
+    assert np.all(near >= cam.min_range - 0.05)  # the gap nearer than the minimum depth is real
+    # the old two-camera rig (-29 ... 81 deg) left the outer cones' edges unseen at any range
+    old = I.depth_camera([[0.20, 0.00, 0.60, 0.0, 0.0], [0.15, 0.10, 0.60, np.radians(52.0), 0.0]])
+    assert np.isinf(I.cone_coverage(us, old)[[0, -1]]).all()

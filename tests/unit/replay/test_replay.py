@@ -229,3 +229,28 @@ def test_a_log_stamped_in_unix_epoch_maps_as_the_same_log_stamped_from_zero(logs
             assert int(np.asarray(v)[..., -1].sum()) == int(np.asarray(w)[..., -1].sum()), k
         else:
             assert int(np.sum(v)) == int(np.sum(w)), k
+
+
+def test_file_source_keeps_every_kth_frame_of_each_camera_across_chunks(tmp_path):
+    log = run_scenario("scenario1", 0, duration=2.0)
+    path = tmp_path / "run.jflog"
+    write_simlog(log, path)
+
+    def frames(src, order):
+        got = {}
+        for i in order:
+            o = src.chunk(i, src.steps_per_chunk, src.max_beams, src.max_points)
+            got[i] = np.asarray(o.has_frame).sum()
+        return got
+
+    every = FileLogSource(path, dt=0.1, chunk_s=0.5)
+    third = FileLogSource(path, dt=0.1, chunk_s=0.5, frame_every=3)
+    n_all = sum(frames(every, range(every.n_chunks)).values())
+    in_order = frames(third, range(third.n_chunks))
+    per_cam = np.bincount(log.cam_camera)
+    assert n_all == len(log.cam_time)
+    assert sum(in_order.values()) == int(sum((n + 2) // 3 for n in per_cam)) < n_all
+    assert third.frames_skipped == n_all - sum(in_order.values())
+    # a resumed replay reads from a later chunk first: the frame count is carried over
+    resumed = FileLogSource(path, dt=0.1, chunk_s=0.5, frame_every=3)
+    assert frames(resumed, range(2, resumed.n_chunks)) == {i: in_order[i] for i in range(2, third.n_chunks)}

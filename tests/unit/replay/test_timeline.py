@@ -52,3 +52,17 @@ def test_points_beyond_max_points_are_counted():
 def test_build_timeline_rejects_bad_logs(kw, match):
     with pytest.raises(ValueError, match=match):
         build_timeline(**_args(**kw))
+
+
+def test_frame_every_keeps_every_kth_frame_of_each_camera():
+    from jaxfusion.replay.timeline import observations_from_simlog
+    from jaxfusion.sim.scenarios import run_scenario
+
+    log = run_scenario("scenario1", 0, duration=2.0)
+    _, all_info = observations_from_simlog(log)
+    _, half = observations_from_simlog(log, frame_every=2)
+    per_cam = np.bincount(log.cam_camera)
+    assert all_info.n_frames == len(log.cam_time)
+    assert half.n_frames == int(sum((n + 1) // 2 for n in per_cam))  # frames 0, 2, 4, ... of each camera
+    with pytest.raises(ValueError, match="every_k must be an int >= 1"):
+        observations_from_simlog(log, frame_every=0)

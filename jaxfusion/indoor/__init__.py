@@ -3,8 +3,10 @@ Obstacle Detection and Robot Navigation".
 
 One module per stage, in pipeline order:
 
+* :mod:`~jaxfusion.indoor.defaults`: the pipeline's defaults and their reasons, in one place.
 * :mod:`~jaxfusion.indoor.preprocess`: the depth camera's Fig. 6 pre-processing (temporal
-  down-sampling, voxel grid, statistical outlier removal).
+  down-sampling, voxel grid, statistical outlier removal), each stage switchable
+  (``PreprocessParams``).
 * :mod:`~jaxfusion.indoor.voxel_layer`: the 3D voxel layer and its binary 2D camera layer.
 * :mod:`~jaxfusion.indoor.gate`: the A/B/C plausibility gate inside the one-pass ultrasound
   update, and the 4-neighbour filter.
@@ -35,10 +37,19 @@ from jaxfusion.indoor.fusion import (
 )
 from jaxfusion.indoor.gate import fused_update, gate_cases, neighbour_filter
 from jaxfusion.indoor.nav2 import Nav2RangeParams, nav2_range_costmap
-from jaxfusion.indoor.preprocess import depth_to_points, keep_frame, statistical_outlier_removal, voxel_downsample
+from jaxfusion.indoor.preprocess import (
+    PreprocessCounts,
+    PreprocessParams,
+    depth_to_points,
+    keep_frame,
+    preprocess_params,
+    statistical_outlier_removal,
+    voxel_downsample,
+)
 from jaxfusion.indoor.voxel_layer import VoxelLayerParams, camera_layer, init_voxels, voxel_layer_params
 
-__all__ = ["fused_update", "gate_cases", "VoxelLayerParams", "camera_layer", "depth_to_points", "init_voxels",
+__all__ = ["PreprocessCounts", "PreprocessParams", "preprocess_params",
+           "fused_update", "gate_cases", "VoxelLayerParams", "camera_layer", "depth_to_points", "init_voxels",
            "keep_frame", "statistical_outlier_removal", "voxel_downsample", "voxel_layer_params", "FusionParams",
            "FusionState", "MergedMap", "Observation", "StepInfo", "beams_from_mounts", "fusion_params",
            "init_state", "make_observation", "merge", "merged", "merged_jit", "neighbour_filter", "run", "step",

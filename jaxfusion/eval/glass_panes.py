@@ -84,7 +84,8 @@ def kind_params(kind: str, settings: dict | None = None, model: SensorModel | No
     ends are false positives: in scenario 2 they are 612 cells (3.3 % of the observed cells)
     at 0.6, 366 at 0.7, 212 at 0.8 and 106 (0.6 %) at 0.9.  Cells that repeated echoes
     saturate (0.97 under the 3.5 log-odds clamp) pass any of these thresholds, so the panes
-    keep their detection (scenario 1: 0.985 at 0.6, 0.955 at 0.9).  A narrower angular
+    keep their detection (scenario 1: 0.985 at 0.6, 0.955 at 0.9).  These numbers were
+    measured on the two-camera rig before the Fig. 6 chain was wired in.  A narrower angular
     model or a thinner marking band cut the false positives too, but cost more of the panes.
 
     Args:

@@ -15,7 +15,8 @@ Map
 Filter
     :data:`THRESHOLD`: the 4-neighbour filter marks a cell whose ultrasound occupancy
     probability (and one 4-neighbour's) exceeds 0.9.  The paper gives no number.  Measured on
-    the seeded glass-pane scenarios (seed 0): in scenario 2 the fused map has 612 false-positive
+    the seeded glass-pane scenarios (seed 0, the two-camera rig, before the Fig. 6 chain was
+    wired in): in scenario 2 the fused map has 612 false-positive
     cells at 0.6, 366 at 0.7, 212 at 0.8 and 106 at 0.9, while the pane's detection in scenario
     1 only falls from 0.985 to 0.955 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
 

@@ -30,7 +30,7 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       each camera.
     * :data:`VOXEL_GRID` on, :data:`LEAF_SIZE` = 0.03 m (the map's cell), :data:`MAX_VOXELS` =
       20,000 slots (replay's cut of a large frame): a simulated 160 x 120 frame gives a median
-      of 1,800-2,300 voxels at 0.03 m and at most 10,820 (scenarios 1, 2 and the side
+      of 1,768-2,338 voxels at 0.03 m and at most 10,820 (scenarios 1, 2 and the side
       approach, every 4th frame), so no voxel is dropped; voxels past the slots would be
       dropped and counted (:class:`jaxfusion.indoor.preprocess.PreprocessCounts`).  A leaf
       coarser than the map's cell can leave holes in the camera layer: a wall's centroids
@@ -38,8 +38,8 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
     * :data:`OUTLIER_REMOVAL` off; when on, :data:`MEAN_K` = 50 and :data:`STD_MUL` = 1.0, the
       values of PCL's ``StatisticalOutlierRemoval`` tutorial.  Off because of its cost: the
       neighbour search is brute force (exact, as PCL's result), quadratic in the voxel slots,
-      and even at 4,096 slots and a 0.05 m leaf it costs about 25 times a whole step
-      (``benchmarks/bench_step.py``); switch it on with ``max_voxels`` of a few thousand.
+      and even at 4,096 slots and a 0.05 m leaf it cost about 50 times a whole step without
+      it in ``benchmarks/bench_step.py``; switch it on with ``max_voxels`` of a few thousand.
       The simulated depth noise is Gaussian (``1.2e-3 d^2``), without the stray returns
       the filter is for.
 """

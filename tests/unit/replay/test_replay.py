@@ -265,3 +265,28 @@ def test_an_observation_source_counts_the_readings_it_is_given(logs, params):
     assert sum(int(r.step_metrics[k].sum()) for k in kinds) == info.n_readings == len(logs[1].us_time)
     with pytest.raises(ValueError, match=r"readings must be \(\d+,\) ints"):
         ObservationSource("s", obs, readings=np.zeros(3))
+
+
+def test_file_source_keeps_every_kth_frame_of_each_camera_across_chunks(tmp_path):
+    log = run_scenario("scenario1", 0, duration=2.0)
+    path = tmp_path / "run.jflog"
+    write_simlog(log, path)
+
+    def frames(src, order):
+        got = {}
+        for i in order:
+            o = src.chunk(i, src.steps_per_chunk, src.max_beams, src.max_points)
+            got[i] = np.asarray(o.has_frame).sum()
+        return got
+
+    every = FileLogSource(path, dt=0.1, chunk_s=0.5)
+    third = FileLogSource(path, dt=0.1, chunk_s=0.5, frame_every=3)
+    n_all = sum(frames(every, range(every.n_chunks)).values())
+    in_order = frames(third, range(third.n_chunks))
+    per_cam = np.bincount(log.cam_camera)
+    assert n_all == len(log.cam_time)
+    assert sum(in_order.values()) == int(sum((n + 2) // 3 for n in per_cam)) < n_all
+    assert third.frames_skipped == n_all - sum(in_order.values())
+    # a resumed replay reads from a later chunk first: the frame count is carried over
+    resumed = FileLogSource(path, dt=0.1, chunk_s=0.5, frame_every=3)
+    assert frames(resumed, range(2, resumed.n_chunks)) == {i: in_order[i] for i in range(2, third.n_chunks)}

@@ -1,0 +1,74 @@
+"""The indoor pipeline's defaults, in one place: every builder, the CLI and the experiment read them here.
+
+Each value is the project's choice; where Forouher et al. give a number it is named, otherwise
+the reason (a measurement on the seeded scenarios, or the source of a convention) is given.
+
+Map
+    :data:`RESOLUTION` and :data:`WINDOW_M`: the paper's 6.0 x 6.0 m rolling window at 0.03 m
+    (section III).  :data:`ROLLING`: the window follows the robot, as the paper's costmap does;
+    :func:`jaxfusion.fusion_params` and :func:`jaxfusion.init_state` default to it.  Two runs
+    differ and say so in their ``--help``: ``jaxfusion replay`` maps each log on a fixed grid
+    around its poses (``--rolling`` for the window), because a window only holds the last 3 m
+    around the robot and a replay's map is meant to hold the whole run; the glass-pane
+    experiment maps a fixed grid covering the room, because its metrics score the whole room.
+
+Filter
+    :data:`THRESHOLD`: the 4-neighbour filter marks a cell whose ultrasound occupancy
+    probability (and one 4-neighbour's) exceeds 0.9.  The paper gives no number.  Measured on
+    the seeded glass-pane scenarios (seed 0, the two-camera rig, before the Fig. 6 chain was
+    wired in): in scenario 2 the fused map has 612 false-positive
+    cells at 0.6, 366 at 0.7, 212 at 0.8 and 106 at 0.9, while the pane's detection in scenario
+    1 only falls from 0.985 to 0.955 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
+
+Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
+    The paper names the stages (temporal and spatial down-sampling, a statistical outlier
+    filter) but none of their parameters.
+
+    * :data:`FRAME_EVERY` = 1: every frame that arrives is used.  The simulated cameras already
+      log every 6th frame of 30 Hz (5 Hz, :func:`jaxfusion.sim.indoor.depth_camera`), and a
+      replayed log holds what was recorded; a larger divisor keeps frames ``0, k, 2k, ...`` of
+      each camera.
+    * :data:`VOXEL_GRID` on, :data:`LEAF_SIZE` = 0.03 m (the map's cell), :data:`MAX_VOXELS` =
+      20,000 slots (replay's cut of a large frame): a simulated 160 x 120 frame gives a median
+      of 1,768-2,338 voxels at 0.03 m and at most 10,820 (scenarios 1, 2 and the side
+      approach, every 4th frame), so no voxel is dropped; voxels past the slots would be
+      dropped and counted (:class:`jaxfusion.indoor.preprocess.PreprocessCounts`).  A leaf
+      coarser than the map's cell can leave holes in the camera layer: a wall's centroids
+      then lie 5 cm apart, and a 3 cm cell between two of them gets no point.
+    * :data:`OUTLIER_REMOVAL` off; when on, :data:`MEAN_K` = 50 and :data:`STD_MUL` = 1.0, the
+      values of PCL's ``StatisticalOutlierRemoval`` tutorial.  Off because of its cost: the
+      neighbour search is brute force (exact, as PCL's result), quadratic in the voxel slots,
+      and even at 4,096 slots and a 0.05 m leaf it cost about 50 times a whole step without
+      it in ``benchmarks/bench_step.py``; switch it on with ``max_voxels`` of a few thousand.
+      The simulated depth noise is Gaussian (``1.2e-3 d^2``), without the stray returns
+      the filter is for.
+"""
+
+from __future__ import annotations
+
+#: map cell size (m), section III
+RESOLUTION = 0.03
+#: edge of the rolling window (m), section III
+WINDOW_M = 6.0
+#: the map follows the robot (a rolling window) unless a run says otherwise
+ROLLING = True
+#: occupancy probability above which the 4-neighbour filter marks a cell (measured, see above)
+THRESHOLD = 0.9
+
+#: temporal down-sampling: keep every FRAME_EVERY-th frame of each camera (1: all)
+FRAME_EVERY = 1
+#: spatial down-sampling with a voxel grid on or off
+VOXEL_GRID = True
+#: voxel-grid leaf (m)
+LEAF_SIZE = 0.03
+#: static number of voxel slots after the voxel grid
+MAX_VOXELS = 20_000
+#: statistical outlier removal on or off (off: its cost, see above)
+OUTLIER_REMOVAL = False
+#: neighbours of the outlier filter (PCL setMeanK)
+MEAN_K = 50
+#: standard-deviation multiplier of the outlier filter (PCL setStddevMulThresh)
+STD_MUL = 1.0
+
+__all__ = ["RESOLUTION", "WINDOW_M", "ROLLING", "THRESHOLD", "FRAME_EVERY", "VOXEL_GRID", "LEAF_SIZE", "MAX_VOXELS",
+           "OUTLIER_REMOVAL", "MEAN_K", "STD_MUL"]

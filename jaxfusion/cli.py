@@ -77,9 +77,17 @@ def _progress(label: str):
 
 
 #: the settings a ``--config`` JSON file may hold (keywords of :func:`jaxfusion.fusion_params`)
-CONFIG_KEYS = ("threshold", "gate", "use_camera", "use_ultrasound", "rolling", "prior", "clamp_min", "clamp_max",
-               "max_range", "max_fov", "resolution", "frame_every", "voxel_grid", "leaf_size", "max_voxels",
-               "outlier_removal", "mean_k", "std_mul")
+CONFIG_SCHEMA = {
+    # kind, and the outer bounds that keep every allocation sane; fusion_params checks the rest
+    "threshold": ("float", 0.0, 1.0), "gate": ("bool", None, None), "use_camera": ("bool", None, None),
+    "use_ultrasound": ("bool", None, None), "rolling": ("bool", None, None), "prior": ("float", 0.0, 1.0),
+    "clamp_min": ("float", -20.0, 0.0), "clamp_max": ("float", 0.0, 20.0), "max_range": ("float", 0.01, 50.0),
+    "max_fov": ("float", 0.001, 3.14), "resolution": ("float", 0.005, 1.0), "frame_every": ("int", 1, 1000),
+    "voxel_grid": ("bool", None, None), "leaf_size": ("float", 0.001, 1.0), "max_voxels": ("int", 1, 1_000_000),
+    "outlier_removal": ("bool", None, None), "mean_k": ("int", 1, 256), "std_mul": ("float", 0.0, 100.0),
+}
+#: the settings a ``--config`` JSON file may hold (keywords of :func:`jaxfusion.fusion_params`)
+CONFIG_KEYS = tuple(CONFIG_SCHEMA)
 
 
 def _defaults_help() -> str:
@@ -93,15 +101,15 @@ def _defaults_help() -> str:
 
 def _params_from(args):
     import jaxfusion as jf
+    from jaxfusion._validate import read_json_object, typed_settings
 
     kw = {}
     if getattr(args, "config", None):
-        try:
-            kw.update(json.loads(pathlib.Path(args.config).read_text()))
-        except FileNotFoundError:
-            raise InputError(f"{args.config}: no such config file") from None
-        except json.JSONDecodeError as e:
-            raise InputError(f"{args.config}: line {e.lineno} column {e.colno}: {e.msg}") from None
+        try:  # an object of typed settings: the string "false" is not a bool, NaN is not a number
+            kw = typed_settings(read_json_object(args.config, "config file"), CONFIG_SCHEMA, str(args.config))
+        except ValueError as e:
+            raise InputError(str(e)) from None
+    args.config_rolling = kw.get("rolling")  # replay's own default is a fixed grid; a config may ask for rolling
     model = None
     if getattr(args, "params", None):
         try:
@@ -110,9 +118,6 @@ def _params_from(args):
             model = calib.model_from_params(args.params)
         except (ValueError, OSError) as e:
             raise InputError(str(e)) from None
-    bad = set(kw) - set(CONFIG_KEYS)
-    if bad:
-        raise InputError(f"{args.config}: unknown setting(s) {sorted(bad)}; allowed: {sorted(CONFIG_KEYS)}")
     if model is not None:
         kw["model"] = model
     try:
@@ -165,7 +170,7 @@ def cmd_replay(args) -> int:
     params = _params_from(args)
     paths = _sources(args.logs)
     res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
-                                dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling,
+                                dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling or bool(args.config_rolling),
                                 record_every=args.record_every, resume=args.resume, progress=_progress)
     n_failed = len(res.failed)
     if n_failed == len(paths) and all(r.bad_input for r in res.failed):

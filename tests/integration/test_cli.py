@@ -273,7 +273,7 @@ def test_bad_config_json_names_the_file_and_place(replayed, tmp_path, capsys):
     assert f"{cfg}: line 2 column" in capsys.readouterr().err
     cfg.write_text('{"thresh": 0.7}')
     assert cli.main(["replay", str(log), "--config", str(cfg)]) == cli.EXIT_INPUT
-    assert "unknown setting(s) ['thresh']" in capsys.readouterr().err
+    assert "unknown setting 'thresh'; known: " in capsys.readouterr().err
 
 
 def test_calibrate_ultrasound_writes_params_that_replay_maps_with(replayed, tmp_path):

@@ -25,14 +25,24 @@ def test_config_sets_every_preprocessing_stage(tmp_path):
 
 
 @pytest.mark.parametrize("cfg, match", [
-    ({"mean_k": 0}, "mean_k must be an int >= 1"),
-    ({"frame_every": 2.5}, "frame_every must be an int >= 1"),
-    ({"leaf_size": -0.1}, "leaf_size must be > 0"),
-    ({"std_mul": -1}, "std_mul must be a finite number >= 0"),
-    ({"max_voxels": 0}, "max_voxels must be an int >= 1"),
-    ({"voxel_grid": "no"}, "voxel_grid must be true or false"),
-    ({"threshold": 1.5}, "threshold"),
-    ({"leaf": 0.03}, r"unknown setting\(s\) \['leaf'\]"),
+    ({"mean_k": 0}, r"c\.json: at mean_k: must lie in \[1, 256\], got 0"),
+    ({"frame_every": 2.5}, r"c\.json: at frame_every: must be a whole number, got 2\.5"),
+    ({"leaf_size": -0.1}, r"c\.json: at leaf_size: must lie in \[0\.001, 1\], got -0\.1"),
+    ({"std_mul": -1}, r"c\.json: at std_mul: must lie in \[0, 100\], got -1"),
+    ({"max_voxels": 0}, r"c\.json: at max_voxels: must lie in \[1, 1e\+06\], got 0"),
+    ({"voxel_grid": "no"}, r"c\.json: at voxel_grid: must be true or false, got 'no'"),
+    ({"threshold": 1.5}, r"c\.json: at threshold: must lie in \[0, 1\], got 1\.5"),
+    ({"threshold": 1.0}, r"c\.json: threshold must"),  # the open interval: fusion_params' check, with the file
+    ({"leaf": 0.03}, r"c\.json: unknown setting 'leaf'; known: clamp_max, clamp_min, frame_every"),
+    # found by fuzzing: each of these was a traceback or silently wrong
+    ({"gate": "false"}, r"at gate: must be true or false, got 'false'"),
+    ({"use_camera": "false"}, r"at use_camera: must be true or false"),
+    ({"clamp_max": False}, r"at clamp_max: must be a number, got False"),
+    ({"max_range": True}, r"at max_range: must be a number, got True"),
+    ({"threshold": "high"}, r"at threshold: must be a number, got 'high'"),
+    ({"clamp_min": [1]}, r"at clamp_min: must be a number, got \[1\]"),
+    ({"resolution": 1e-9}, r"at resolution: must lie in \[0\.005, 1\], got 1e-09"),
+    ({"threshold": 10**400}, r"at threshold: must be finite"),
 ])
 def test_bad_config_values_name_the_key_and_range_and_exit_3(tmp_path, cfg, match, capsys):
     with pytest.raises(cli.InputError, match=match):
@@ -42,6 +52,30 @@ def test_bad_config_values_name_the_key_and_range_and_exit_3(tmp_path, cfg, matc
     assert cli.main(["replay", str(log), "--config", str(tmp_path / "c.json"), "--out", str(tmp_path / "o")]) == \
         cli.EXIT_INPUT
     assert "c.json" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"[1, 2]", r"c\.json: must hold a JSON object of settings, got list"),
+    (b"null", r"c\.json: must hold a JSON object of settings, got NoneType"),
+    (b'{"threshold": "\xe9"}', r"c\.json: line 1: not UTF-8 text"),
+    (b'{"threshold": NaN}', r"c\.json: at threshold: must be finite, got nan"),
+])
+def test_a_config_file_that_is_not_an_object_of_settings_is_bad_input(tmp_path, content, match):
+    (tmp_path / "c.json").write_bytes(content)
+    with pytest.raises(cli.InputError, match=match):
+        cli._params_from(argparse.Namespace(config=str(tmp_path / "c.json"), params=None))
+
+
+def test_a_config_that_is_a_directory_is_bad_input(tmp_path):
+    with pytest.raises(cli.InputError, match=r": is a directory, not a config file"):
+        cli._params_from(argparse.Namespace(config=str(tmp_path), params=None))
+
+
+def test_rolling_in_a_config_is_used_by_replay(tmp_path):
+    # found by fuzzing: {"rolling": true} in a config was ignored by replay (its flag decided)
+    args = _args(tmp_path, {"rolling": True})
+    cli._params_from(args)
+    assert args.config_rolling is True
 
 
 def test_help_states_the_defaults_and_where_replay_differs(capsys):

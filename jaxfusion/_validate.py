@@ -75,6 +75,8 @@ def probability(name: str, value) -> float:
         raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}") from None
     if not (0.0 < v < 1.0):
         raise ValueError(f"{name} must be a probability in (0, 1), got {value!r}")
+    if not (0.0 < np.float32(v) < 1.0):  # maps are float32: 1e-320 would become 0
+        raise ValueError(f"{name} must be a probability in (0, 1) that float32 can hold, got {value!r}")
     return v
 
 

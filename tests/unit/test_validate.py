@@ -223,3 +223,12 @@ def test_typed_settings_convert_what_they_accept():
 
     assert typed_settings({"gate": False, "threshold": 1, "mean_k": 8.0}, SCHEMA, "c") == \
         {"gate": False, "threshold": 1.0, "mean_k": 8}
+
+
+@pytest.mark.parametrize("v", [1e-320, 1 - 1e-12])
+def test_a_probability_that_float32_rounds_to_0_or_1_is_refused(v):
+    # found by fuzzing: a config threshold of 1e-320 passed and became 0.0 in the float32 map
+    from jaxfusion._validate import probability
+
+    with pytest.raises(ValueError, match="float32 can hold"):
+        probability("threshold", v)

@@ -61,8 +61,12 @@ def test_positive_rejects_values_naming_the_argument(value, match):
 
 @settings(max_examples=25)
 @given(st.floats(min_value=0.0, max_value=1.0, exclude_min=True, exclude_max=True))
-def test_probability_returns_any_value_strictly_inside_zero_one(v):
-    assert V.probability("p", v) == v
+def test_probability_returns_any_value_strictly_inside_zero_one_that_float32_holds(v):
+    if 0.0 < np.float32(v) < 1.0:
+        assert V.probability("p", v) == v
+    else:
+        with pytest.raises(ValueError, match="float32 can hold"):
+            V.probability("p", v)
 
 
 @pytest.mark.parametrize("value", [0.0, 1.0, -0.2, 1.5, math.nan, math.inf, "half", None])

@@ -379,6 +379,8 @@ def _terrain_summary(sm: dict, *, tide: bool = False) -> list:
     damage = [f"{sm['skipped_lines']} lines skipped"]
     for key, label in (("bad_checksum", "with a wrong checksum"), ("no_checksum", "read without a checksum"),
                        ("bad_offset", "with a non-finite transducer offset"),
+                       ("bad_position", "soundings after a position off the globe (read without one)"),
+                       ("time_backwards", "places where the time goes back"),
                        ("comment_lines", "# comment lines"), ("blank_lines", "blank lines"),
                        ("repeated_positions", "rows at the previous row's position"),
                        ("missing_records", "records missing (holes in the record numbers)"),

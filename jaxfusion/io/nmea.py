@@ -73,6 +73,10 @@ class DepthFixes:
         proprietary: ``{sentence type: count}`` of the proprietary sentences skipped.
         fix: ``(K,)`` int, line number of the latest position or time sentence before the
             sounding (0: none yet); soundings sharing it belong to one fix.
+        n_bad_position: soundings whose latest position lay off the globe (|lat| > 90 or
+            |lon| > 180: an N/A marker or damage), read without a position.
+        n_time_backwards: places where the time goes back (damage or reordered lines; a time of
+            day that wraps at midnight is not counted).
         heading_deg: ``(K,)`` float64 latest HDT / HDG / HDM heading (deg) before the sounding,
             NaN where none.
         n_bad_offset: DPT lines skipped for a transducer offset that is not a finite number.
@@ -95,6 +99,8 @@ class DepthFixes:
     fix: np.ndarray | None = None
     heading_deg: np.ndarray | None = None
     n_bad_offset: int = 0
+    n_bad_position: int = 0
+    n_time_backwards: int = 0
 
     def __post_init__(self):
         if self.valid is None:
@@ -197,13 +203,40 @@ def _offset(text) -> float:
     return v
 
 
-def _build(rows, n_lines, n_bad, skipped, **extra) -> DepthFixes:
+#: The deepest sounding a reader accepts (m): the Challenger Deep is about 10,935 m.
+MAX_DEPTH_M = 11_000.0
+
+
+def _build(rows, n_lines, n_bad, skipped, *, time_of_day: bool = False, **extra) -> DepthFixes:
+    """The soundings of ``rows`` as :class:`DepthFixes`; a depth below 0 or beyond
+    :data:`MAX_DEPTH_M` is damage (dropped, listed in ``skipped``), a position off the globe
+    has no position (counted in ``n_bad_position``), and times that go backwards are counted in
+    ``n_time_backwards`` (a UTC time of day that falls by more than 12 h is midnight, not
+    damage)."""
+    kept = []
+    for r in rows:
+        d = r[0]
+        if np.isfinite(d) and not (0.0 <= d <= MAX_DEPTH_M):
+            skipped.append((r[5], f"{r[6]}: depth {d:g} m outside [0, {MAX_DEPTH_M:g}]"))
+            continue
+        kept.append(r)
+    rows = kept
+    skipped.sort()
     if rows:
         depth, off, lat, lon, t, line, kind, fix, hdg = (list(c) for c in zip(*rows))
     else:
         depth = off = lat = lon = t = line = kind = fix = hdg = []
     lat_a = np.asarray(lat, np.float64)
     lon_a = np.asarray(lon, np.float64)
+    off_globe = (np.abs(lat_a) > 90.0) | (np.abs(lon_a) > 180.0)
+    lat_a = np.where(off_globe, np.nan, lat_a)
+    lon_a = np.where(off_globe, np.nan, lon_a)
+    tt = np.asarray(t, np.float64)
+    ft = tt[np.isfinite(tt)]
+    drop = np.diff(ft) if len(ft) > 1 else np.zeros(0)
+    back = (drop < 0) & ~((drop < -43200.0) if time_of_day else np.zeros(drop.shape, bool))
+    extra.setdefault("n_bad_position", int(off_globe.sum()))
+    extra.setdefault("n_time_backwards", int(back.sum()))
     return DepthFixes(depth_m=np.asarray(depth, np.float64), offset_m=np.asarray(off, np.float64),
                       latitude_deg=lat_a, longitude_deg=lon_a,
                       has_position=np.isfinite(lat_a) & np.isfinite(lon_a),
@@ -254,11 +287,13 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
                 t = getattr(msg, "timestamp", None)
                 if isinstance(t, _dt.time):
                     tod = _seconds(t)
-            if st == "GGA":
-                if _num(msg.gps_qual) > 0 and msg.lat and msg.lon:
-                    lat, lon = float(msg.latitude), float(msg.longitude)
-            elif st in ("GLL", "RMC"):
-                if msg.status == "A" and msg.lat and msg.lon:
+            if st == "GGA" and _num(msg.gps_qual) > 0 and msg.lat and msg.lon or \
+                    st in ("GLL", "RMC") and msg.status == "A" and msg.lat and msg.lon:
+                bad = _bad_position(msg)
+                if bad:
+                    skipped.append((n, f"{st}: {bad}"))
+                    lat = lon = float("nan")  # the boat is somewhere else now: no stale position
+                else:
                     lat, lon = float(msg.latitude), float(msg.longitude)
             elif st in ("HDT", "HDG", "HDM"):
                 h = _num(msg.data[0])
@@ -279,8 +314,26 @@ def parse_nmea_lines(lines, *, source: str = "<lines>") -> DepthFixes:
         except (ValueError, TypeError, AttributeError, IndexError) as exc:
             skipped.append((n, f"bad field in {st}: {type(exc).__name__}"))
     _ = source
-    return _build(rows, n, n_bad, skipped, n_no_checksum=n_no_cs, proprietary=proprietary,
+    return _build(rows, n, n_bad, skipped, time_of_day=True, n_no_checksum=n_no_cs, proprietary=proprietary,
                   n_bad_offset=n_bad_off)
+
+
+def _bad_position(msg) -> str:
+    """Why an NMEA position is damage ("" when it is not): a hemisphere letter that is not
+    N/S/E/W, minutes of 60 or more (``ddmm.mm``), or degrees off the globe."""
+    lat_s, lon_s = str(msg.lat), str(msg.lon)
+    if getattr(msg, "lat_dir", "") not in ("N", "S") or getattr(msg, "lon_dir", "") not in ("E", "W"):
+        return f"hemisphere {getattr(msg, 'lat_dir', '')!r}/{getattr(msg, 'lon_dir', '')!r} is not N/S and E/W"
+    try:
+        lat_m, lon_m = float(lat_s[2:]), float(lon_s[3:])
+        lat_d, lon_d = float(lat_s[:2]), float(lon_s[:3])
+    except ValueError:
+        return f"position {lat_s!r}, {lon_s!r} is not ddmm.mm, dddmm.mm"
+    if not (0 <= lat_m < 60 and 0 <= lon_m < 60):
+        return f"position {lat_s}, {lon_s} has minutes of 60 or more"
+    if lat_d + lat_m / 60 > 90 or lon_d + lon_m / 60 > 180:
+        return f"position {lat_s}, {lon_s} is off the globe"
+    return ""
 
 
 def read_nmea_depths(path) -> DepthFixes:
@@ -354,9 +407,13 @@ def read_n2k_depths(path) -> DepthFixes:
                     skipped.append((n, "PGN 129025 shorter than 8 bytes"))
                     continue
                 la, lo = np.frombuffer(data[:8], "<i4")
-                if la == 0x7FFFFFFF or lo == 0x7FFFFFFF:
+                if la == 0x7FFFFFFF or lo == 0x7FFFFFFF:  # "data not available"
                     continue
                 lat, lon = float(la) * 1e-7, float(lo) * 1e-7
+                if abs(lat) > 90.0 or abs(lon) > 180.0:
+                    skipped.append((n, f"PGN 129025: position {lat:.7f}, {lon:.7f} off the globe"))
+                    lat = lon = float("nan")
+                    continue
                 fix = n
             elif pgn == 128267:
                 if length < 7:
@@ -373,4 +430,4 @@ def read_n2k_depths(path) -> DepthFixes:
     return _build(rows, n, 0, skipped)
 
 
-__all__ = ["DepthFixes", "read_nmea_depths", "parse_nmea_lines", "read_n2k_depths"]
+__all__ = ["DepthFixes", "read_nmea_depths", "parse_nmea_lines", "read_n2k_depths", "MAX_DEPTH_M"]

@@ -37,6 +37,8 @@ import re
 
 import numpy as np
 
+from jaxfusion.io.nmea import MAX_DEPTH_M
+
 ALIASES = {
     "time": ("time", "t", "timestamp", "datetime", "date_time", "utc", "time_s", "gps_time"),
     "lat": ("lat", "latitude", "lat_deg", "latitude_deg"),
@@ -304,6 +306,8 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
             continue
         try:
             d = _number(f[cols["depth"]], delim)
+            if np.isfinite(d) and not (0.0 <= d <= MAX_DEPTH_M):
+                raise ValueError(f"depth {d:g} m outside [0, {MAX_DEPTH_M:g}]")
             if geo:
                 a = parse_angle(f[cols["lat"]], positive="N", negative="S")
                 b = parse_angle(f[cols["lon"]], positive="E", negative="W")
@@ -337,7 +341,10 @@ def read_soundings_table(path, *, columns=None) -> SoundingTable:
         src = "row order (time column is constant)"
     else:
         src = "column"
-    if src != "column":
+        back = int(np.sum(np.diff(t) < 0))
+        if back:  # kept in the file's order, as an echo sounder logs; the summary says so
+            src = f"column ({back} place{'s' * (back != 1)} where the time goes back)"
+    if not src.startswith("column"):
         t = np.arange(len(a), dtype=np.float64)
     nan = np.full(len(a), np.nan)
     rep = int(np.sum((a[1:] == a[:-1]) & (b[1:] == b[:-1])))

@@ -689,6 +689,7 @@ def _fixes_summary(path, fixes, fmt, n_duplicates=0):
             "skipped": fixes.skipped[:5],
             "bad_checksum": fixes.n_bad_checksum, "no_checksum": fixes.n_no_checksum,
             "proprietary": dict(fixes.proprietary), "bad_offset": fixes.n_bad_offset,
+            "bad_position": fixes.n_bad_position, "time_backwards": fixes.n_time_backwards,
             "below_waterline": int(np.sum(ref == "waterline")), "below_transducer": int(np.sum(ref == "transducer")),
             "offset_applied": int(np.sum(fixes.offset_applied)), "keel_offset": int(np.sum(fixes.keel_offset)),
             "duplicates": int(n_duplicates),

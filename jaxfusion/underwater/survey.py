@@ -69,7 +69,7 @@ class _Source:
 
 
 def _clock(t, source: str) -> str:
-    if source != "column" or not np.all(np.isfinite(t)):
+    if not source.startswith("column") or not np.all(np.isfinite(t)):
         return "none"
     if np.min(t) > 1e8:
         return "unix"

@@ -229,3 +229,52 @@ def test_projected_crs_for_easting_northing():
         G.projected_crs(2227)
     with pytest.raises(ValueError, match="epsg 999999 is not an EPSG code pyproj knows"):
         G.projected_crs(999999)
+
+
+# ---- physical ranges (found by the fuzz campaign of issue 21: each was read silently) ----------
+
+def test_a_depth_below_zero_or_past_the_deepest_ocean_is_damage_with_its_line():
+    from jaxfusion.io.nmea import parse_nmea_lines
+
+    f = parse_nmea_lines(["$GPGGA,120000.00,5954.738,N,01043.452,E,1,08,0.9,5.0,M,40.0,M,,",
+                          "$SDDPT,5.10,0.30,", "$IIDBT,,f,-4530.0,M,,F", "$SDDPT,12000.0,,"])
+    assert f.depth_m.tolist() == [5.1]
+    assert f.skipped == [(3, "DBT: depth -4530 m outside [0, 11000]"), (4, "DPT: depth 12000 m outside [0, 11000]")]
+
+
+@pytest.mark.parametrize("sentence, why", [
+    ("$GPRMC,120000.00,A,5954.738,N,01043.452,0,0.0,0.0,010524,,,A", "hemisphere 'N'/'0' is not N/S and E/W"),
+    ("$GPGLL,5954.738,N,09060.000,E,120000.00,A,A", "has minutes of 60 or more"),
+    ("$GPGGA,120000.00,9130.000,N,01043.452,E,1,08,0.9,5.0,M,40.0,M,,", "is off the globe"),
+])
+def test_a_position_that_cannot_be_is_damage_and_leaves_no_stale_position(sentence, why):
+    from jaxfusion.io.nmea import parse_nmea_lines
+
+    f = parse_nmea_lines(["$GPGGA,115959.00,5954.738,N,01043.452,E,1,08,0.9,5.0,M,40.0,M,,", sentence,
+                          "$SDDPT,5.10,0.30,"])
+    assert len(f.skipped) == 1 and f.skipped[0][0] == 2 and why in f.skipped[0][1]
+    assert not f.has_position[0]  # the sounding after it is not put at the earlier fix
+
+
+def test_times_going_back_are_counted_but_midnight_is_not():
+    from jaxfusion.io.nmea import parse_nmea_lines
+
+    gga = "$GPGGA,{},5954.738,N,01043.452,E,1,08,0.9,5.0,M,40.0,M,,"
+    f = parse_nmea_lines([gga.format("120005.00"), "$SDDPT,5.1,,", gga.format("120001.00"), "$SDDPT,5.2,,"])
+    assert f.n_time_backwards == 1
+    f = parse_nmea_lines([gga.format("235959.00"), "$SDDPT,5.1,,", gga.format("000001.00"), "$SDDPT,5.2,,"])
+    assert f.n_time_backwards == 0
+
+
+def test_an_n2k_position_off_the_globe_is_damage(tmp_path):
+    from jaxfusion.io.nmea import read_n2k_depths
+
+    lat = (0x80000000).to_bytes(4, "little")  # -214.7 deg as a signed int: no position
+    pos = " ".join(f"{b:02x}" for b in lat + (0).to_bytes(4, "little"))
+    depth = " ".join(f"{b:02x}" for b in bytes([1]) + (510).to_bytes(4, "little") + (0).to_bytes(2, "little"))
+    p = tmp_path / "n2k.csv"
+    p.write_text(f"2024-05-01T12:00:00.000Z,2,129025,1,255,8,{pos.replace(' ', ',')}\n"
+                 f"2024-05-01T12:00:00.100Z,3,128267,1,255,7,{depth.replace(' ', ',')}\n")
+    f = read_n2k_depths(p)
+    assert f.skipped == [(1, "PGN 129025: position -214.7483648, 0.0000000 off the globe")]
+    assert f.depth_m.tolist() == pytest.approx([5.1]) and not f.has_position[0]

@@ -108,3 +108,14 @@ def test_comment_and_blank_lines_are_skipped_and_counted_even_before_the_header(
     assert t.heading_deg.tolist() == [90.0, 91.0] and t.line.tolist() == [5, 8]
     t = S.read_soundings_table(write(tmp_path, "n.csv", b"lat,lon,depth\n59.9,10.7,2\n"))
     assert np.isnan(t.heading_deg).all() and t.n_comment_lines == 0 and t.n_blank_lines == 0
+
+
+def test_a_negative_depth_is_damage_and_times_going_back_are_said(tmp_path):
+    # found by fuzzing: -4.5 m was read as a valid depth and the time's jump back went unsaid
+    p = tmp_path / "t.csv"
+    p.write_text("time,lat,lon,depth\n12:00:00,59.9,10.7,4.5\n12:00:01,59.9,10.7,-4.5\n"
+                 "12:00:02,59.9,10.7,4.4\n11:59:00,59.9,10.7,4.6\n")
+    t = S.read_soundings_table(p)
+    assert t.depth_m.tolist() == [4.5, 4.4, 4.6]
+    assert t.skipped == [(3, "depth -4.5 m outside [0, 11000]")]
+    assert t.time_source == "column (1 place where the time goes back)"

@@ -186,6 +186,11 @@ def _no_poses_message(path, metadata: dict | None = None) -> str:
             f"--base-frame) among --topics")
 
 
+#: The most time chunks one log may need (at 30 s a chunk, about a year): a log that spans
+#: more has a stamp far from the rest, and replaying it would walk empty chunks for hours.
+MAX_CHUNKS = 1_000_000
+
+
 class FileLogSource:
     """A jaxfusion log on disk (:mod:`jaxfusion.io.log`), read one time chunk at a time.
 
@@ -221,6 +226,10 @@ class FileLogSource:
         self.steps_per_chunk = int(math.ceil(self.chunk_s / self.dt)) * max(1, n_cams)
         self.bins_per_chunk = int(math.ceil(self.chunk_s / self.dt))
         self.n_chunks = max(1, int(math.ceil((self.t1 - self.t0 + 1e-9) / self.chunk_s)))
+        if self.n_chunks > MAX_CHUNKS:  # a stamp far from the rest: damage, not a year-long run
+            raise ValueError(f"{self.path}: the log spans {self.t1 - self.t0:.4g} s ({self.n_chunks} chunks of "
+                             f"{self.chunk_s:g} s, more than {MAX_CHUNKS}); a timestamp far from the others is "
+                             f"likely damage: check each table's first and last times (or use a larger --chunk-s)")
         self.n_steps = self.n_chunks * self.steps_per_chunk
         rng = self.log.read("ranges", self.t0, self.t0 + min(self.chunk_s, 60.0))
         per_bin = np.bincount(np.floor((rng.t - self.t0) / self.dt).astype(np.int64)) if len(rng) else np.zeros(1)

@@ -158,3 +158,17 @@ def test_a_log_without_poses_is_refused_with_the_convert_line_that_adds_them(tmp
         FileLogSource(tmp_path / "still.jflog", dt=0.1, chunk_s=1.0)
     run = jobs.replay_to_folder(tmp_path / "still.jflog", jf.fusion_params(), tmp_path)
     assert not run.ok and run.bad_input and "no robot poses" in run.error
+
+
+def test_a_log_with_a_stamp_far_from_the_rest_is_refused_not_walked_for_hours(tmp_path, monkeypatch):
+    # found by fuzzing: one row at t = 1e30 made replay walk empty chunks forever; stamps are now
+    # bounded on load, and a span of more chunks than any real run needs is refused by name
+    with LogWriter(tmp_path / "far.jflog") as w:
+        w.add_sensor("us0", "ultrasound", x=0.1, y=0.0, yaw=0.0)
+        w.write_ranges([0.05, 9e9], "us0", [1.0, 1.0], min_range=0.05, max_range=4.0, fov=0.5)
+        w.write_poses([0.0, 9e9], 0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match=r"far\.jflog: the log spans 9e\+09 s \(300000000 chunks of 30 s, more than "
+                                         r"1000000\); a timestamp far from the others is likely damage"):
+        FileLogSource(tmp_path / "far.jflog", dt=0.1, chunk_s=30.0)
+    run = jobs.replay_to_folder(tmp_path / "far.jflog", jf.fusion_params(), tmp_path)
+    assert not run.ok and run.bad_input

@@ -160,7 +160,7 @@ def test_a_log_without_poses_is_refused_with_the_convert_line_that_adds_them(tmp
     assert not run.ok and run.bad_input and "no robot poses" in run.error
 
 
-def test_a_log_with_a_stamp_far_from_the_rest_is_refused_not_walked_for_hours(tmp_path, monkeypatch):
+def test_a_log_with_a_stamp_far_from_the_rest_is_refused_not_walked_for_hours(tmp_path):
     # found by fuzzing: one row at t = 1e30 made replay walk empty chunks forever; stamps are now
     # bounded on load, and a span of more chunks than any real run needs is refused by name
     with LogWriter(tmp_path / "far.jflog") as w:

@@ -32,31 +32,18 @@ class InputError(Exception):
     """A file that is missing or cannot be parsed (exit code 3)."""
 
 
-def _output_dir(path, flag: str) -> pathlib.Path:
-    """Check, before any work, that ``path`` can be an output folder: not a file, and no plain
-    file where one of its parents should be."""
+def _output(path, flag: str, *, folder: bool) -> pathlib.Path:
+    """Check, before any work, that ``path`` can be written as an output folder (``folder``) or
+    file (``flag`` names the option in the message): not the other kind of thing already, and no
+    plain file where one of its parents should be."""
     p = pathlib.Path(path)
-    if p.exists() and not p.is_dir():
+    if folder and p.exists() and not p.is_dir():
         raise InputError(f"{p}: is a file; {flag} takes a folder (it is created if missing)")
-    for parent in p.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise InputError(f"{p}: cannot be created, {parent} is a file, not a folder")
-            break
-    return p
-
-
-def _output_file(path, flag: str) -> pathlib.Path:
-    """Check, before any work, that ``path`` can be written as a file (``flag`` names the option
-    in the message): not a directory, and no plain file where its folder should be."""
-    p = pathlib.Path(path)
-    if p.is_dir():
+    if not folder and p.is_dir():
         raise InputError(f"{p}: is a directory; {flag} takes a file path (for example {p / 'params.json'})")
-    for parent in p.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise InputError(f"{p}: cannot be written, {parent} is a file, not a folder")
-            break
+    parent = next((q for q in p.parents if q.exists()), None)
+    if parent is not None and not parent.is_dir():
+        raise InputError(f"{p}: cannot be {'created' if folder else 'written'}, {parent} is a file, not a folder")
     return p
 
 
@@ -166,7 +153,7 @@ def cmd_replay(args) -> int:
     (one ``error:`` line each), 1 when some log failed."""
     from jaxfusion.replay.jobs import replay_logs_to_folder
 
-    _output_dir(args.out, "--out")
+    _output(args.out, "--out", folder=True)
     params = _params_from(args)
     paths = _sources(args.logs)
     res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
@@ -205,7 +192,7 @@ def cmd_sweep(args) -> int:
     from jaxfusion.replay.jobs import sweep_table
 
     if args.out:
-        _output_dir(args.out, "--out")
+        _output(args.out, "--out", folder=True)
     params = _params_from(args)
     paths = _sources(args.logs)
     try:
@@ -239,7 +226,7 @@ def cmd_calibrate(args) -> int:
 
     import calib
 
-    _output_file(args.out, "--out")
+    _output(args.out, "--out", folder=False)
     if args.what == "ultrasound":
         _, rfit, _ = calib.calibrate_srf08(args.quick, seed=args.seed)
         inv, fov = calib.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)

@@ -3,6 +3,7 @@ each a small synthetic fixture built here with exactly the property under test."
 
 import numpy as np
 import pytest
+from _terrain_cli_helpers import ddmm, nmea, run
 
 from jaxfusion import cli
 from jaxfusion.io.maps import load_map
@@ -49,24 +50,6 @@ def write_csv(path, lat, lon, depth, flags=None, *, header=True, time="constant"
         rows.append(f"{t};{dm(a, 'N')};{dm(b, 'E')};{d:.2f};{q}")
     path.write_bytes(("\r\n".join(rows) + "\r\n").encode("latin-1"))
     return path
-
-
-def nmea(body):
-    c = 0
-    for ch in body:
-        c ^= ord(ch)
-    return f"${body}*{c:02X}"
-
-
-def ddmm(v, width):
-    deg = int(v)
-    return f"{deg:0{width}d}{(v - deg) * 60:07.4f}"
-
-
-def run(capsys, *argv):
-    rc = cli.main(["terrain", *map(str, argv)])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
 
 
 @pytest.fixture(scope="module")

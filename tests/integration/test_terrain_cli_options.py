@@ -9,6 +9,7 @@ import re
 
 import numpy as np
 import pytest
+from _terrain_cli_helpers import ddmm, nmea, run
 
 from jaxfusion import cli
 from jaxfusion.io.maps import load_map
@@ -17,24 +18,6 @@ LAT0, LON0 = 59.9, 10.7
 M_PER_DEG_LAT = 111_320.0
 E0, N0 = 597_000.0, 6_642_000.0  # ETRS89 / UTM 32N, near Oslo
 T0 = 1_714_557_600.0  # 2024-05-01T10:00:00Z
-
-
-def nmea(body):
-    c = 0
-    for ch in body:
-        c ^= ord(ch)
-    return f"${body}*{c:02X}"
-
-
-def ddmm(v, width):
-    deg = int(v)
-    return f"{deg:0{width}d}{(v - deg) * 60:07.4f}"
-
-
-def run(capsys, *argv):
-    rc = cli.main(["terrain", *map(str, argv)])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
 
 
 def lawnmower(lines, per, width, height, depth0, depth1, seed=0):

@@ -8,6 +8,7 @@ import re
 
 import numpy as np
 import pytest
+from _terrain_cli_helpers import ddmm, nmea, run
 
 from jaxfusion import cli
 from jaxfusion.io.geo import utm_for
@@ -40,18 +41,6 @@ def write_csv(path, lat, lon, depth, t=None):
     return path
 
 
-def nmea(body):
-    c = 0
-    for ch in body:
-        c ^= ord(ch)
-    return f"${body}*{c:02X}"
-
-
-def ddmm(v, width):
-    deg = int(v)
-    return f"{deg:0{width}d}{(v - deg) * 60:07.4f}"
-
-
 def write_nmea(path, lat, lon, depth, t):
     """RMC (UTC time of day and date) then DBT per sounding, CRLF."""
     out = []
@@ -61,12 +50,6 @@ def write_nmea(path, lat, lon, depth, t):
         out.append(nmea(f"SDDBT,{d / 0.3048:.2f},f,{d:.2f},M,{d / 1.8288:.2f},F"))
     path.write_bytes(("\r\n".join(out) + "\r\n").encode())
     return path
-
-
-def run(capsys, *argv):
-    rc = cli.main(["terrain", *map(str, argv)])
-    cap = capsys.readouterr()
-    return rc, cap.out, cap.err
 
 
 def stat(out, label):

@@ -15,13 +15,18 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(PY) -m jaxfusion demo
 
+# pytest-xdist: one worker per core (JAX compiles on one thread, so a single process leaves
+# the second core idle most of the time); --dist loadfile keeps a file's module fixtures on one
+# worker, so each is built once
+XDIST := -n $(or $(JOBS),2) --dist loadfile
+
 # the whole suite: lint, unit tests and the end-to-end runs (what CI runs)
 test: $(STAMP) lint
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q $(XDIST)
 
 # the unit tests only (no tests/integration), for your own loop
 test-fast: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q $(XDIST) -m "not slow"
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

@@ -9,6 +9,9 @@ The public API is re-exported here name by name; the modules behind it are priva
   frequencies of the cells around each beam (Forouher et al.'s Fig. 3);
 * ``_underwater``: absorption (dB/m) and reflection coefficients from echo intensity against
   range (Levenberg-Marquardt in the log domain);
+* ``underwater_logs``: the same from a user's recordings (Humminbird ``.SON`` pings, jaxfusion
+  logs with echo profiles): the bottom echo and its surface multiple per ping, source level,
+  spreading, absorption and bottom reflection with standard errors, and what the data identify;
 * ``_result``: :class:`FitResult` (parameters, standard errors, result code, steps);
 * ``_params_io``: the JSON file the mapping pipeline reads;
 * ``_scenes``: seeded simulated calibration runs with known truth;
@@ -98,6 +101,21 @@ from ._scenes import (
     srf08_calibration_log,
 )
 from ._underwater import PAPER_ABSORPTION, fit_absorption, nearest_materials
+from .underwater_logs import (
+    DB_PER_COUNT,
+    BottomEchoes,
+    EchoFit,
+    MissingAmplitudeError,
+    calibrate_underwater_recordings,
+    detect_bottom_echoes,
+    fit_bottom_echoes,
+    francois_garrison_db_per_m,
+    read_bottom_echoes,
+    simulate_echo_profiles,
+    underwater_failures,
+    underwater_params_doc,
+    underwater_report,
+)
 
 __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture", "expected_range",
            "fit_range_model", "log_likelihood", "pack", "range_data", "range_data_from_simlog",
@@ -111,4 +129,7 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "srf08_calibration_log", "office_world", "office_route", "office_holdout_route", "office_calibration_log",
            "office_grid", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials",
            "CLAIM_KIND", "DETECTION_TOLERANCE", "WIDTH_TOLERANCE_M", "calibrate_inverse", "calibrate_srf08",
-           "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration"]
+           "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration",
+           "DB_PER_COUNT", "BottomEchoes", "EchoFit", "MissingAmplitudeError", "calibrate_underwater_recordings",
+           "detect_bottom_echoes", "fit_bottom_echoes", "francois_garrison_db_per_m", "read_bottom_echoes",
+           "simulate_echo_profiles", "underwater_failures", "underwater_params_doc", "underwater_report"]

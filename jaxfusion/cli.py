@@ -227,6 +227,12 @@ def cmd_calibrate(args) -> int:
     import calib
 
     _output(args.out, "--out", folder=False)
+    if args.what == "underwater" and args.recordings and not args.simulated:
+        return _calibrate_underwater_recordings(args)
+    if args.recordings:
+        print(f"error: {'--simulated fits a seeded simulated run and takes' if args.simulated else 'calibrate ultrasound takes'} "
+              f"no recording, got {args.recordings[0]}", file=sys.stderr)
+        return EXIT_USAGE
     if args.what == "ultrasound":
         _, rfit, _ = calib.calibrate_srf08(args.quick, seed=args.seed)
         inv, fov = calib.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
@@ -246,6 +252,38 @@ def cmd_calibrate(args) -> int:
     for what, msg in failed:
         print(f"fit failed ({what}): {msg}", file=sys.stderr)
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def _calibrate_underwater_recordings(args) -> int:
+    """``calibrate underwater REC...``: the bottom echo's level against depth of Humminbird
+    recordings and jaxfusion logs with echo profiles (:mod:`calib.underwater_logs`); a table per
+    beam and the parameters JSON; exit 3 for a recording without echo samples, 1 when a fit fails."""
+    import calib
+
+    missing = [r for r in args.recordings if not pathlib.Path(r).exists()]
+    if missing:
+        raise InputError(f"{missing[0]}: no such recording or log")
+    beams = [b for b in args.beam.split(",") if b.strip()] if args.beam else None
+    try:
+        fits = calib.calibrate_underwater_recordings(args.recordings, temperature_c=args.temperature,
+                                                     salinity_ppt=args.salinity, frequency_hz=args.frequency,
+                                                     amplitude=args.amplitude, db_per_count=args.db_per_count,
+                                                     beams=beams, max_steps=args.max_steps)
+    except ValueError as e:  # MissingAmplitudeError too: the message names the file and what is missing
+        raise InputError(_one_line(e)) from None
+    for line in calib.underwater_report(fits):
+        print(line)
+    failed = [line for ef in fits for line in calib.underwater_failures(ef)]
+    for line in failed:  # no parameters file from a fit that did not converge
+        print(f"error: {line}", file=sys.stderr)
+    if failed:
+        return EXIT_FAILED
+    inputs = {"recordings": [str(r) for r in args.recordings], "temperature_c": args.temperature,
+              "salinity_ppt": args.salinity, "frequency_hz": args.frequency, "amplitude": args.amplitude,
+              "db_per_count": args.db_per_count, "beams": beams}
+    path = calib.save_params(args.out, calib.underwater_params_doc(fits, inputs))
+    print(f"wrote {path}")
+    return EXIT_OK
 
 
 def cmd_experiment(args) -> int:
@@ -626,6 +664,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/params.json", help="where to write the fitted parameters (JSON)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--quick", action="store_true", help="a shorter simulated run")
+    # underwater from recordings (calib.underwater_logs)
+    p.add_argument("recordings", nargs="*", metavar="REC",
+                   help="underwater: Humminbird recordings (.DAT, .SON folder) or jaxfusion logs with echo profiles; "
+                        "fits source level, spreading, absorption and bottom reflection from the bottom echo's "
+                        "level against depth (none: the seeded simulated run)")
+    p.add_argument("--simulated", action="store_true",
+                   help="fit the seeded simulated run (--seed, --quick), as without recordings")
+    p.add_argument("--temperature", type=_finite, default=None, metavar="DEG_C",
+                   help="underwater: water temperature for Francois-Garrison (default 15 deg C)")
+    p.add_argument("--salinity", type=_non_negative, default=None, metavar="PPT",
+                   help="underwater: salinity for Francois-Garrison (default: the recording's water type, fresh "
+                        "0.5 ppt, salt 35 ppt; fresh where it says nothing)")
+    p.add_argument("--frequency", type=_positive, default=None, metavar="HZ",
+                   help="underwater: sonar frequency for Francois-Garrison (default: the recording's, e.g. the "
+                        "Humminbird ping header; a log's metadata frequency_hz; else 200000)")
+    p.add_argument("--amplitude", choices=["auto", "db", "linear"], default="auto",
+                   help="underwater: the samples are proportional to dB (Humminbird counts, auto's choice for them) "
+                        "or linear echo strength (auto's choice for jaxfusion logs)")
+    p.add_argument("--db-per-count", type=_positive, default=None, metavar="DB",
+                   help="underwater: dB per count for --amplitude db (default 10 log10(1000)/255 = 0.1176, PyHum's)")
+    p.add_argument("--beam", metavar="NAMES", help="underwater: comma-separated beams (.SON stems such as B001, or "
+                                                   "log sensor ids) to fit (default: every down beam)")
+    p.add_argument("--max-steps", type=_positive_int, default=100, metavar="N",
+                   help="underwater: Levenberg-Marquardt step limit (default 100)")
     p.set_defaults(fn=cmd_calibrate)
 
     p = sub.add_parser("experiment", help="run a named experiment")

@@ -431,7 +431,8 @@ def estimate_sample_spacing(depth_m, amplitude, mask, *, min_m: float = 0.002,
         min_m, max_m: search range for the spacing (m).
 
     Raises:
-        ValueError: naming ``depth_m`` if fewer than two pings have a positive finite depth.
+        ValueError: naming ``depth_m`` if fewer than two pings have a positive finite depth, and
+            ``amplitude`` if the pings hold no samples.
     """
     d = np.asarray(depth_m, np.float64)
     amp = np.where(mask, np.asarray(amplitude, np.float64), 0.0)
@@ -441,6 +442,8 @@ def estimate_sample_spacing(depth_m, amplitude, mask, *, min_m: float = 0.002,
                          "the sample spacing; pass sample_spacing_m")
     d, amp = d[good], amp[good]
     n_s = amp.shape[1]
+    if n_s == 0:
+        raise ValueError("amplitude holds no echo samples (every ping's sample count is 0); pass sample_spacing_m")
     cands = np.exp(np.arange(np.log(min_m), np.log(max_m), np.log1p(0.002)))
     rows = np.arange(len(d))[None, :, None]
     after = np.arange(0, 3)[None, None, :]

@@ -665,6 +665,9 @@ def fit_bottom_echoes(echoes: BottomEchoes, *, temperature_c: float | None = Non
         add("spreading_n_at_fg_absorption", uf[2], sef[2], "", okn,
             f"with the absorption held at Francois-Garrison {fg:.3g} dB/m" + ("" if okn else f"; SE >= {lim:g}"))
     notes = _notes(echoes, sl_ok, a_ok, fg, conditions)
+    if echoes.amplitude == "db" and math.isfinite(c):
+        notes.append(f"BL, and with it C, is in the assumed dB per count: at twice that scale |C| would be "
+                     f"|C|^2 = {c * c:.3g}, at half sqrt|C| = {math.sqrt(c):.3g}")
     if fit_fixed is not None:
         nf, sf = float(np.asarray(fit_fixed.params)[2]), float(np.asarray(fit_fixed.stderr)[2])
         gap = abs(nf - float(u[2]))

@@ -14,6 +14,7 @@ from calib import underwater_logs as U
 from jaxfusion import cli
 from jaxfusion.io import humminbird as H
 from jaxfusion.io.log import LogWriter
+from jaxfusion.underwater import acoustics as A
 
 # the truth of the synthetic runs: a Lee et al. Clay bottom under 20 log R spreading
 TRUTH = {"source_level_db": 60.0, "spreading_n": 2.0, "reflection_c": 0.67}
@@ -38,7 +39,7 @@ def deep_sea_log(tmp_path_factory):
     rng = np.random.default_rng(7)
     depth = rng.uniform(2.0, 40.0, 400)
     a = U.francois_garrison_db_per_m(200e3, 10.0, 35.0, 20.0)
-    path = _echo_log(tmp_path_factory.mktemp("uw") / "sea.jflog", depth, absorption=a,
+    path = _echo_log(tmp_path_factory.mktemp("uw") / "sea.jflog", depth, absorption=a, spacing=0.04, pulse_m=0.16,
                      metadata={"frequency_hz": 200e3, "water_type": "salt"})
     return path, a
 
@@ -59,7 +60,9 @@ def test_synthetic_log_recovers_source_level_spreading_absorption_and_reflection
     assert abs(rows["reflection_c"]["value"] - TRUTH["reflection_c"]) < 0.03
     assert all(r["identified"] for r in ef.rows)
     assert ef.fit_fixed is None  # identified: no refit at Francois-Garrison
-    assert "Clay" in rows["reflection_c"]["why"]
+    # Table 2 crowds here (Sandstone 0.66, Clay 0.67, Concrete 0.68): the material named is one within the tolerance
+    named = rows["reflection_c"]["why"].split("material ")[1].split(" (")[0]
+    assert abs(abs(A.material(named).c) - TRUTH["reflection_c"]) < 0.03
 
 
 def test_lm_fit_and_standard_errors_match_a_numpy_least_squares_reference(deep_sea_log):
@@ -152,7 +155,8 @@ def test_small_depth_span_reports_absorption_not_identified(shallow_lake, tmp_pa
     # the multiples still give the reflection, and the spreading at the predicted absorption
     assert abs(table["reflection_c"]["value"] - TRUTH["reflection_c"]) < 0.05 and table["reflection_c"]["identified"]
     assert abs(table["spreading_n_at_fg_absorption"]["value"] - TRUTH["spreading_n"]) < 0.2
-    assert list(uw["reflection"]) == ["Clay"]
+    ((named, c),) = uw["reflection"].items()
+    assert c == table["reflection_c"]["value"] and abs(abs(A.material(named).c) - TRUTH["reflection_c"]) < 0.03
     assert doc["calibration"]["inputs"]["recordings"] == [str(shallow_lake)]
     assert doc["fits"]["underwater_B001"]["message"] == ["successful"]
 

@@ -179,7 +179,8 @@ def detect_bottom_echoes(profiles, mask, spacing_m: float, *, depth_m=None, ampl
 
     The first echo is the strongest sample (after a 3-sample running mean) in
     ``[depth - pre_m, depth + post_m]`` where the unit reports a depth, else beyond ``blank_m``;
-    its range is the reported depth, else the peak's range.  It counts when it stands
+    its range is the reported depth, else the echo's leading edge (the first sample, before the
+    peak, no more than 3 dB below it).  It counts when it stands
     ``min_snr_db`` above the median of the water column before it.  The multiple is the
     strongest sample in ``[2 R - pre_m, 2 R + 2 post_m]``, counted when that window lies inside
     the profile, after the first echo's window, and ``min_snr_db`` above the median between the
@@ -249,7 +250,13 @@ def detect_bottom_echoes(profiles, mask, spacing_m: float, *, depth_m=None, ampl
         bg1 = median_between(blank, d0 - pre_m)
     else:
         j1, pk1, raw1, any1 = window_peak(blank, np.full(n_p, np.inf))
-        r1 = np.where(any1, j1 * s, np.nan)
+        # the range is the echo's leading edge: the first sample after the last one, before the
+        # peak, that lies 3 dB or more below the peak (raw samples: the running mean smears it)
+        lv_raw = (10.0 * np.log10(np.maximum(raw, 1e-30))) if amplitude == "linear" else raw * float(db_per_count)
+        j = np.arange(n_s)[None, :]
+        below = (lv_raw < pk1[:, None] - 3.0) & (j < j1[:, None]) & (r_s[None, :] >= blank[:, None])
+        edge = np.where(below.any(1), (n_s - 1 - np.argmax(below[:, ::-1], axis=1)) + 1, j1)
+        r1 = np.where(any1, np.minimum(edge, j1) * s, np.nan)
         bg1 = median_between(blank, r1 - pre_m)
     bg1 = np.where(np.isfinite(bg1), bg1, median_between(blank, np.full(n_p, np.inf)))
     ok1 = any1 & np.isfinite(r1) & (r1 > 0) & np.isfinite(pk1) & (pk1 - bg1 >= min_snr_db)

@@ -2,12 +2,15 @@
 jaxfusion log and a Humminbird-like recording, what a small depth span cannot identify, and
 the exit codes of ``jaxfusion calibrate underwater REC``."""
 
+import dataclasses
 import json
 import math
 import struct
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import calib
 from calib import underwater_logs as U
@@ -208,3 +211,26 @@ def test_bad_detection_arguments_raise_naming_the_argument():
         calib.detect_bottom_echoes(np.ones((2, 10)), np.ones((2, 10), bool), 0.1, amplitude="volts")
     with pytest.raises(ValueError, match="amplitude must be 'auto', 'db' or 'linear'"):
         calib.read_bottom_echoes([], amplitude="volts")
+
+
+def test_detection_finds_each_echo_at_its_range_and_level_without_speckle():
+    depth = np.array([2.0, 3.5, 5.0, 7.25])
+    prof = U.simulate_echo_profiles(depth, spacing_m=0.025, n_samples=700, source_level_db=60.0, spreading_n=2.0,
+                                    absorption_db_per_m=0.05, reflection_c=0.67, speckle_db=0.0, seed=0)
+    det = calib.detect_bottom_echoes(prof, np.ones(prof.shape, bool), 0.025)
+    assert det["ok1"].all() and det["ok2"].all() and not det["clipped1"].any()
+    np.testing.assert_allclose(det["range_m"], depth, atol=0.025)  # within one sample
+    for k, key in ((1, "level1_db"), (2, "level2_db")):
+        want = 60.0 + 10 * k * np.log10(0.67) - 20 * np.log10(k * depth) - 2 * 0.05 * k * depth
+        np.testing.assert_allclose(det[key], want, atol=0.05)
+
+
+@settings(max_examples=8, deadline=None)
+@given(shift=st.floats(-30.0, 30.0), scale=st.floats(0.5, 2.0))
+def test_a_gain_offset_moves_only_the_source_level_and_a_count_scale_scales_every_db_figure(deep_sea_log, shift,
+                                                                                              scale):
+    e = calib.read_bottom_echoes([deep_sea_log[0]])["sonar0"]
+    base = np.asarray(calib.fit_bottom_echoes(e, temperature_c=10.0).fit.params, np.float64)
+    moved = dataclasses.replace(e, level_db=e.level_db * scale + shift)
+    got = np.asarray(calib.fit_bottom_echoes(moved, temperature_c=10.0).fit.params, np.float64)
+    np.testing.assert_allclose(got, base * scale + np.array([shift, 0, 0, 0]), rtol=1e-4, atol=1e-4)

@@ -234,3 +234,8 @@ def test_a_gain_offset_moves_only_the_source_level_and_a_count_scale_scales_ever
     moved = dataclasses.replace(e, level_db=e.level_db * scale + shift)
     got = np.asarray(calib.fit_bottom_echoes(moved, temperature_c=10.0).fit.params, np.float64)
     np.testing.assert_allclose(got, base * scale + np.array([shift, 0, 0, 0]), rtol=1e-4, atol=1e-4)
+
+
+def test_sample_spacing_estimate_says_when_the_pings_hold_no_samples():
+    with pytest.raises(ValueError, match="amplitude holds no echo samples"):
+        H.estimate_sample_spacing(np.array([2.0, 3.0]), np.zeros((2, 0), np.uint8), np.zeros((2, 0), bool))

@@ -141,6 +141,78 @@ def map_summary(m: dict, pane: str | None) -> dict:
     return out
 
 
+#: the recording's metric panels: (entity under ``metrics/``, legend text, panel, y range)
+_METRIC_SERIES = (("pane_detection", "pane found", "pane found (fraction)", (0.0, 1.05)),
+                  ("other_detection", "other objects found", "other objects found (fraction)", (0.0, 1.05)),
+                  ("false_positive_cells", "false positives", "false positives (cells)", None),
+                  ("pane_width", "pane width", "pane width (m)", None))
+#: line widths by kind, widest first drawn under the others, so equal series stay visible
+_KIND_WIDTHS = {"camera": 5.0, "ultrasound": 3.5, "fused": 2.0, "forward": 3.0, "forward_fused": 1.5}
+
+
+def _by_metric(summary: dict, kind: str) -> dict:
+    """``{metric: {kind: value}}`` of one kind's :func:`map_summary` (the real width on its own)."""
+    out = {k: {kind: v} for k, v in summary.items() if k not in ("pane_real_width", "false_positive_fraction")}
+    if "pane_real_width" in summary:
+        out["pane_width"]["real"] = summary["pane_real_width"]
+    return out
+
+
+def metric_panels(kinds, pane: bool = True) -> list:
+    """The :class:`jaxfusion.viz.record.PlotPanel` list of a glass-pane recording: one panel per
+    unit (fractions 0-1 for pane and other objects found, false-positive cells, the pane's width
+    in metres), each map kind in its fixed colour, then the gate cases."""
+    from jaxfusion.viz.record import GATE_PANEL, PlotPanel
+
+    rows = [r for r in _METRIC_SERIES if pane or not r[0].startswith("pane")]
+    return [PlotPanel(panel, (f"metrics/{key}/**",), rng) for key, _, panel, rng in rows] + [GATE_PANEL]
+
+
+def _style_metrics(rec, kinds, pane: bool) -> None:
+    from jaxfusion.viz.record import KIND_COLOURS
+
+    for key, _, _, _ in _METRIC_SERIES:
+        if not pane and key.startswith("pane"):
+            continue
+        for kind in kinds:
+            rec.style_series(f"metrics/{key}/{kind}", kind, KIND_COLOURS[kind], width=_KIND_WIDTHS[kind])
+        if key == "pane_width":
+            rec.style_series(f"metrics/{key}/real", "real width", (150, 150, 150), width=1.0)
+
+
+def open_recording(path, grid, truth, step_time, *, dt: float, kinds, pane: bool, recording_id: str):
+    """The glass-pane recording (:class:`jaxfusion.viz.record.MapRecorder` with the metric panels
+    of :func:`metric_panels` and each kind's colours), with every map unknown at step 0; returns
+    it and each step's own time (:func:`jaxfusion.viz.record.distinct_times` of ``step_time``)."""
+    from jaxfusion.viz.record import MapRecorder, distinct_times  # rerun: imported when asked for
+
+    rec = MapRecorder(path, grid, truth=truth, recording_id=recording_id, plots=metric_panels(kinds, pane))
+    _style_metrics(rec, kinds, pane)
+    times = distinct_times(step_time, dt)  # the sub-steps of one bin get times of their own
+    rec.set_time(0, times[0])
+    rec.log_unknown_maps()  # the map before the first reading
+    return rec, times
+
+
+def record_chunk(rec, kind: str, summary: dict, end: int, times, *, robot=None, beams=None, gate=None, maps=None):
+    """One chunk of steps ending at ``end`` (exclusive) of map kind ``kind``: its
+    :func:`map_summary` at the chunk's last step and, with ``gate`` (``(n, B)``, the chunk's
+    steps), each step's robot pose, cones and gate counts (steps with readings only), and with
+    ``maps`` (costmap, camera layer, ultrasound probability) the maps at the last step."""
+    rec.set_time(end - 1, times[end - 1])
+    rec.log_metrics(_by_metric(summary, kind))
+    if gate is not None:
+        first = end - gate.shape[0]
+        for k in range(first, end):
+            rec.set_time(k, times[k])
+            rec.log_pose(robot[k])
+            b = jax.tree_util.tree_map(lambda x: np.asarray(x[k]), beams)
+            rec.log_beams(b.x, b.y, b.yaw, b.fov, _cone_radius(b), gate[k - first])
+    if maps is not None:
+        rec.set_time(end - 1, times[end - 1])
+        rec.log_maps(*maps)
+
+
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
                       figures_dir=None, verbose: bool = False, model: SensorModel | None = None,
                       kinds: tuple[str, ...] = KINDS) -> dict:
@@ -177,14 +249,13 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     truth = M.ground_truth(log.world, grid)
     truth_any = truth.any
     every = int(s["every"])
-    rec = None
-    if recording:
-        from jaxfusion.viz.record import MapRecorder  # rerun and the figures: imported when asked for
-
-        rec = MapRecorder(recording, grid, truth=truth_any, recording_id=f"glass_panes_{name}_{seed}")
     beams = obs.beams
     robot = np.asarray(obs.robot)
     step_time = np.asarray(info.step_time)
+    rec = None
+    if recording:
+        rec, step_time = open_recording(recording, grid, truth_any, step_time, dt=s["dt"], kinds=kinds,
+                                        pane=sc.pane is not None, recording_id=f"glass_panes_{name}_{seed}")
     out = {"metrics": {}, "summary": {}, "maps": {}, "grid": grid, "truth": truth, "log": log, "files": []}
     try:
         for kind in kinds:
@@ -195,18 +266,11 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                 occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
                 metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
                 if rec is not None:
-                    rec.set_time(end - 1, step_time[end - 1])
-                    rec.log_metrics(map_summary(metrics, sc.pane), f"metrics/{kind}")
-                    if kind == "fused":
-                        gate = np.asarray(infos.gate)
-                        for k in range(end - gate.shape[0], end):
-                            rec.set_time(k, step_time[k])
-                            rec.log_pose(robot[k])
-                            b = jax.tree_util.tree_map(lambda x: np.asarray(x[k]), beams)
-                            rec.log_beams(b.x, b.y, b.yaw, b.fov, _cone_radius(b), gate[k - (end - gate.shape[0])])
-                        rec.set_time(end - 1, step_time[end - 1])
-                        rec.log_maps(np.asarray(mm.costmap), np.asarray(camera_layer(state.voxels, params.voxels)),
-                                     np.asarray(mm.us_prob))
+                    record_chunk(rec, kind, map_summary(metrics, sc.pane), end, step_time, robot=robot, beams=beams,
+                                 gate=np.asarray(infos.gate) if kind == "fused" else None,
+                                 maps=None if kind != "fused" else (
+                                     np.asarray(mm.costmap), np.asarray(camera_layer(state.voxels, params.voxels)),
+                                     np.asarray(mm.us_prob)))
             out["metrics"][kind] = metrics
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "costmap": np.asarray(mm.costmap),
@@ -332,5 +396,5 @@ def demo(out_dir="out") -> dict:
 
 
 __all__ = ["KINDS", "FORWARD_KINDS", "ALL_KINDS", "SETTINGS", "PREPROCESS_KEYS", "kind_params", "map_summary",
-           "run_scenario_maps", "format_table", "run_experiment",
+           "metric_panels", "open_recording", "record_chunk", "run_scenario_maps", "format_table", "run_experiment",
            "demo"]

@@ -42,12 +42,22 @@ PAPER_TABLE4 = {"raw_std_m": 0.7115, "grid_std_m": 0.464, "raw_coverage_m2": 231
 VIEW_ANGLES = (0, 30, 50, 70, 90)
 
 
-def _colour(depth, lo, hi):
-    """Depth to RGB (shallow yellow -> deep blue)."""
-    t = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)[:, None]
-    a = np.array([250, 220, 60], np.float64)
-    b = np.array([20, 40, 160], np.float64)
-    return (a * (1 - t) + b * t).astype(np.uint8)
+#: viridis at nine stops (Matplotlib's table, 0 to 1): the depth colour scale, deep purple to
+#: shallow yellow
+_VIRIDIS = np.array([[68, 1, 84], [71, 44, 122], [59, 81, 139], [44, 113, 142], [33, 144, 141],
+                     [39, 173, 129], [92, 200, 99], [170, 220, 50], [253, 231, 37]], np.float64)
+
+
+def depth_colours(depth, lo, hi):
+    """``(K, 3)`` uint8 colours of depths (m, positive down) on one perceptual scale (viridis):
+    ``lo`` (shallow) yellow, ``hi`` (deep) dark purple; NaN takes the deep end."""
+    d = np.asarray(depth, np.float64)
+    t = 1.0 - np.clip((np.nan_to_num(d, nan=hi) - lo) / max(hi - lo, 1e-6), 0, 1)
+    x = t * (len(_VIRIDIS) - 1)
+    i = np.minimum(np.floor(x).astype(np.int64), len(_VIRIDIS) - 2)
+    f = (x - i)[..., None]
+    return np.round(_VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f).astype(np.uint8)
+
 
 
 def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, depth_range=None):
@@ -74,7 +84,7 @@ def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, d
     px = W / 2 + u / s * (W * 0.8)
     py = H / 2 - v / s * (W * 0.8)
     lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
-    col = _colour(-p[:, 2], lo, hi)
+    col = depth_colours(-p[:, 2], lo, hi)
     order = np.argsort(depth_key)
     ix = np.round(px[order]).astype(np.int64)
     iy = np.round(py[order]).astype(np.int64)
@@ -103,37 +113,150 @@ def terrain_mesh(grid, elevation):
     return verts.astype(np.float32), tris.astype(np.uint32)
 
 
-def _record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
-    """Map the survey while a rerun recording saved to ``tmp`` logs the path, each batch's pings
-    and the occupied cells so far, then the terrain mesh; returns the survey map."""
+def survey_blueprint(shape):
+    """The lake recording's layout: the 3D terrain (with the vehicle and its path), the top-down
+    depth map with its colour scale, the raw soundings so far (every batch up to the cursor),
+    and the depth std and coverage over the batches.  ``shape``: the depth map's ``(H, W)``."""
+    import rerun.blueprint as rrb
+
+    h, w = (int(v) for v in shape)
+    so_far = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.infinite(),
+                                  end=rrb.TimeRangeBoundary.cursor_relative())
+    legend = rrb.PlotLegend(corner="LeftTop", visible=True)
+    top = rrb.Horizontal(
+        rrb.Spatial3DView(name="terrain (grid map, coloured by depth)", origin="world",
+                          contents=["world/terrain", "world/vehicle/**"]),
+        rrb.Spatial2DView(name="depth map from above (m; north up)", origin="depth_map",
+                          visual_bounds=rrb.VisualBounds2D(x_range=[0.0, w * 1.3], y_range=[0.0, float(h)])),
+        rrb.Spatial3DView(name="raw soundings so far (coloured by depth)", origin="world",
+                          contents=["world/pings", "world/vehicle/path"], time_ranges=so_far),
+        column_shares=[3, 2, 3])
+    plots = rrb.Horizontal(
+        rrb.TimeSeriesView(name="depth std per 1 m column (m)", contents=["metrics/depth_std/**"], plot_legend=legend),
+        rrb.TimeSeriesView(name="coverage (m²)", contents=["metrics/coverage/**"], plot_legend=legend))
+    return rrb.Blueprint(rrb.Vertical(top, plots, row_shares=[3, 2]), collapse_panels=True)
+
+
+def _depth_legend(rec, shape, lo, hi):
+    """A static colour scale beside the depth map (``depth_map/legend``): a bar from ``lo`` to
+    ``hi`` m with five labelled ticks, and a 5 m scale bar under the map."""
     import rerun as rr
 
-    from jaxfusion.underwater.pipeline import survey_terrain
-    from jaxfusion.underwater.scan import raw_points
-    from jaxfusion.underwater.terrain import occupied_points
+    h, w = shape
+    bar_w = max(2, w // 20)
+    d = np.linspace(lo, hi, h)
+    bar = np.repeat(depth_colours(d, lo, hi)[:, None, :], bar_w, axis=1)  # row 0 (top) shallow
+    x0 = w * 1.04
+    rec.log("depth_map/legend", rr.Transform3D(translation=[x0, 0.0, 0.0]), static=True)
+    rec.log("depth_map/legend", rr.Image(np.ascontiguousarray(bar)), static=True)
+    ticks = np.linspace(lo, hi, 5)
+    rec.log("depth_map/legend/ticks", rr.Points2D([[bar_w + 1.0, (t - lo) / max(hi - lo, 1e-6) * (h - 1) + 0.5]
+                                                   for t in ticks], radii=0.5, colors=[(200, 200, 200)],
+                                                  labels=[f"{t:.1f} m" for t in ticks], show_labels=True), static=True)
 
-    rec = rr.RecordingStream("jaxfusion_lake")
-    rec.save(str(tmp))
-    path_xyz = np.stack([route.x_gps, route.y_gps, np.zeros_like(route.x_gps)], -1)
-    rec.log("world/vehicle/path", rr.LineStrips3D([path_xyz.astype(np.float32)], colors=[[200, 60, 60]]), static=True)
 
-    def on_batch(i, grid, L, sl):
-        rec.set_time("batch", sequence=i)
-        r = np.where(np.isfinite(pings.range_m[sl]), pings.range_m[sl], 0.0)
+class SurveyRecorder:
+    """The lake survey's rerun recording, saved to ``path`` (see :func:`record_survey`): call
+    :meth:`log_batch` after each batch of pings (``survey_terrain``'s ``on_batch``), then
+    :meth:`close`.
+
+    Args:
+        path: the ``.rrd`` file (written in place: pass a temporary path and move it).
+        lake, route, pings: the survey (:mod:`jaxfusion.sim.lake`).
+        shape: the depth map's ``(H, W)`` (the 3D grid's columns).
+        resolution, threshold: the grid's cell (m) and the terrain's occupancy threshold.
+    """
+
+    def __init__(self, path, lake, route, pings, *, shape, resolution: float, threshold: float):
+        import rerun as rr
+
+        self.lake, self.route, self.pings = lake, route, pings
+        self.res, self.threshold = float(resolution), float(threshold)
+        self.lo, self.hi = lake.d_min, lake.d_max
+        self.shape = tuple(int(v) for v in shape)
+        from jaxfusion.viz.record import batcher
+
+        self.rec = rr.RecordingStream("jaxfusion_lake", batcher_config=batcher())
+        self.rec.save(str(path))
+        self.rec.send_blueprint(survey_blueprint(self.shape))
+        _depth_legend(self.rec, self.shape, self.lo, self.hi)
+        for name, label, rgb in (("depth_std/raw", "raw soundings", (230, 120, 20)),
+                                 ("depth_std/grid", "grid terrain", (40, 120, 220)),
+                                 ("coverage/raw", "raw soundings", (230, 120, 20)),
+                                 ("coverage/grid", "grid terrain", (40, 120, 220)),
+                                 ("coverage/grid_1a", "grid within IHO Order 1a", (40, 160, 40))):
+            self.rec.log(f"metrics/{name}", rr.SeriesLines(colors=[rgb], names=[label], widths=[2.0]), static=True)
+        self.t0 = float(route.t[0])
+        self._truth = _true_depth(lake, self.shape, self.res)
+        self._raw: list[np.ndarray] = []
+
+    def log_batch(self, i, grid, L, sl) -> None:
+        """Batch ``i``: ``grid`` and ``L`` the 3D map so far, ``sl`` the batch's ping indices."""
+        import rerun as rr
+
+        from jaxfusion.eval.terrain import depth_std_and_coverage, judge_depth_grid
+        from jaxfusion.underwater.scan import raw_points
+        from jaxfusion.underwater.terrain import terrain_from_grid
+
+        rec, route, pings, lo, hi = self.rec, self.route, self.pings, self.lo, self.hi
+        sl = np.asarray(sl)
+        last = int(sl[-1])
+        rec.set_time("batch", sequence=int(i))
+        rec.set_time("time", duration=float(route.t[last]) - self.t0)
+        path = np.stack([route.x_gps[:last + 1], route.y_gps[:last + 1], np.zeros(last + 1)], -1)
+        rec.log("world/vehicle/path", rr.LineStrips3D([path.astype(np.float32)], colors=[(230, 60, 60)],
+                                                      radii=rr.Radius.ui_points(1.5)))
+        rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.4, colors=[(230, 60, 60)]))
+        r = np.where(np.isfinite(pings.range_m[sl]), pings.range_m[sl], np.nan)
         pts = raw_points(pings.bx[sl], pings.by[sl], pings.bz[sl], pings.yaw[sl], pings.pitch[sl], r)
-        rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=0.03, colors=[[60, 60, 60]]))
-        occ = occupied_points(grid, np.asarray(L), threshold=threshold)
-        rec.log("world/grid/occupied", rr.Points3D(occ.astype(np.float32), radii=grid.resolution / 2,
-                                                   colors=_colour(-occ[:, 2], lake.d_min, lake.d_max)))
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        self._raw.append(pts)
+        rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=self.res / 2,
+                                           colors=depth_colours(-pts[:, 2], lo, hi)))
+        elev, _ = terrain_from_grid(grid, np.asarray(L), threshold=self.threshold)
+        verts, tris = terrain_mesh(grid, elev)
+        if len(tris):
+            rec.log("world/terrain", rr.Mesh3D(vertex_positions=verts, triangle_indices=tris,
+                                               vertex_colors=depth_colours(-verts[:, 2], lo, hi)))
+        ok = np.isfinite(elev)
+        rgba = np.zeros(elev.shape + (4,), np.uint8)
+        rgba[ok, :3] = depth_colours(-elev[ok], lo, hi)
+        rgba[ok, 3] = 255
+        rec.log("depth_map/image", rr.Image(np.ascontiguousarray(rgba[::-1]), color_model="RGBA"))
+        ext = (self.lake.width, self.lake.height)
+        rs = depth_std_and_coverage(np.concatenate(self._raw), column_m=1.0, extent_xy=ext)
+        gs = depth_std_and_coverage(verts[ok.reshape(-1)], column_m=1.0, extent_xy=ext)
+        j = judge_depth_grid(-elev, self._truth, cell_m=self.res, orders=("1a",)).as_dict()
+        for name, v in (("depth_std/raw", rs.std_mean_m), ("depth_std/grid", gs.std_mean_m),
+                        ("coverage/raw", rs.coverage_m2), ("coverage/grid", gs.coverage_m2),
+                        ("coverage/grid_1a", j["orders"]["1a"]["compliant_m2"])):
+            if np.isfinite(v):
+                rec.log(f"metrics/{name}", rr.Scalars(float(v)))
 
-    m = survey_terrain(pings, scan, heading=route.heading_meas, t=route.t, extent_xy=(lake.width, lake.height),
-                       max_depth_m=lake.d_max, resolution=resolution, threshold=threshold, batch=batch,
-                       on_batch=on_batch)
-    verts, tris = terrain_mesh(m.grid, m.terrain)
-    rec.log("world/terrain", rr.Mesh3D(vertex_positions=verts, triangle_indices=tris,
-                                       vertex_colors=_colour(-verts[:, 2], lake.d_min, lake.d_max)), static=True)
-    rec.flush()
-    rec.disconnect()
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
+    """Map the survey while a rerun recording saved to ``tmp`` logs, after each batch of pings
+    (timelines ``batch`` and ``time``: seconds of the survey at the batch's last ping), the
+    vehicle and its path so far, the batch's raw soundings (``world/pings``; the blueprint shows
+    every batch up to the cursor), the terrain so far as a mesh (``world/terrain``) and as a
+    top-down depth image (``depth_map/image``, north up), the depth std and coverage so far
+    (``metrics/depth_std/{raw,grid}``, ``metrics/coverage/{raw,grid,grid_1a}``, the last the grid's
+    columns within IHO S-44 Order 1a of the true bed), all coloured on one depth scale
+    (:func:`depth_colours`, with a legend beside the depth map); returns the survey map."""
+    from jaxfusion.underwater.pipeline import survey_terrain
+
+    shape = (math.ceil(lake.height / resolution), math.ceil(lake.width / resolution))  # as survey_terrain's grid
+    sr = SurveyRecorder(tmp, lake, route, pings, shape=shape, resolution=resolution, threshold=threshold)
+    try:
+        m = survey_terrain(pings, scan, heading=route.heading_meas, t=route.t, extent_xy=(lake.width, lake.height),
+                           max_depth_m=lake.d_max, resolution=resolution, threshold=threshold, batch=batch,
+                           on_batch=sr.log_batch)
+    finally:
+        sr.close()
     return m
 
 
@@ -305,7 +428,7 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0, realistic:
     pings = simulate_pings(lake, route, scan, seed=seed, sound_speed_error=errors.sound_speed if errors else 0.0)
 
     with atomic_path(out / "lake_survey.rrd") as tmp:  # the recording streams to disk as the survey is mapped
-        m = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
+        m = record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
 
     lo_hi = (lake.d_min, lake.d_max)
     centre = np.array([lake.width / 2, lake.height / 2, -lake.d_max / 2])
@@ -355,5 +478,6 @@ def format_table4(result: dict, elapsed_s: float | None = None) -> str:
     ])
 
 
-__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "BASELINES", "render_view", "terrain_mesh", "surface_area", "judge_survey",
-           "format_truth", "run_experiment", "format_table4"]
+__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "BASELINES", "depth_colours", "survey_blueprint", "SurveyRecorder",
+           "record_survey", "render_view", "terrain_mesh", "surface_area", "judge_survey", "format_truth",
+           "run_experiment", "format_table4"]

@@ -131,9 +131,12 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         p = dataclasses.replace(params, rolling=False)
     recorder = None
     if record_every > 0 and grid is not None:
-        from jaxfusion.viz.record import MapRecorder
+        from jaxfusion.viz.record import GATE_PANEL, MapRecorder, PlotPanel
 
-        recorder = MapRecorder(out / f"{src.name}.rrd", grid)
+        plots = [PlotPanel("occupied cells", ("metrics/occupied_cells",)),
+                 PlotPanel("gate cases per recorded chunk (beams)", ("metrics/gate_A", "metrics/gate_B", "metrics/gate_C")),
+                 GATE_PANEL]
+        recorder = MapRecorder(out / f"{src.name}.rrd", grid, plots=plots)
 
     last = {}  # the step and time (s since the log's start) of the chunk's last step within the log
 
@@ -186,12 +189,14 @@ def _record_steps(recorder, steps, gate, *, first_step: int, dt: float, span: fl
     the log's ``span`` (s), numbered from ``first_step``.  With ``full`` each step's robot pose
     and cones (its readings only, not the padding); else the poses only join the path.
     ``last`` gets the ``step`` and ``time`` of the last step recorded."""
-    from jaxfusion.viz.record import cone_radius
+    from jaxfusion.viz.record import cone_radius, distinct_times
 
-    t = np.asarray(steps.time)
+    t = np.asarray(steps.time, np.float64)
     keep = np.nonzero(np.isfinite(t) & (t - dt <= span + 1e-9))[0]
     if keep.size == 0:
         return
+    t = t.copy()
+    t[keep] = distinct_times(t[keep], dt)  # the sub-steps of one bin get times of their own
     robot = np.asarray(steps.obs.robot)
     if not full:
         recorder.extend_path(robot[keep, :2])

@@ -1,14 +1,17 @@
 """Host-side map figures (PNG, Pillow), in the manner of Figs. 8-10 of Forouher et al.
 
 A figure is one cell per ``scale`` x ``scale`` pixels, north (+y) up, with a text header of
-:data:`HEADER_PX` pixels on top (title and a colour legend).  Layers, bottom to top:
+:data:`HEADER_PX` pixels on top (title and a colour legend).  The default ``scale`` is the
+smallest that makes the figure at least :data:`MIN_WIDTH_PX` wide (2 at least).  Layers, bottom
+to top:
 
 * unknown cells dark (:data:`COLOURS` ``"unknown"``), observed free cells light;
 * the ground truth in grey;
 * occupied map cells in yellow (olive where they cover a ground-truth cell);
 * a 1 m grid (thin lines at every whole metre of the map frame);
 * the ultrasound cones (outlines; :func:`cone_polygon`) and the robot's path (blue, with the
-  final pose as a small arrow).
+  final pose as a small arrow);
+* a 1 m scale bar in the lower left corner (where the map is at least 1.5 m and 200 px wide).
 
 Nothing here touches JAX: pass NumPy (or anything ``np.asarray`` takes).  Files are written
 atomically (a temporary file in the same folder, then ``os.replace``), so a reader never sees
@@ -26,7 +29,11 @@ from jaxfusion.core.grid import Grid
 from jaxfusion.io.atomic import atomic_write
 
 #: height (px) of the text header above the map
-HEADER_PX = 34
+HEADER_PX = 58
+#: the default scale makes a figure at least this wide (px)
+MIN_WIDTH_PX = 1200
+#: font sizes (px) of the title and of the legend and scale bar
+TITLE_PT, LEGEND_PT = 20, 16
 
 #: RGB colours of the figure's layers
 COLOURS = {
@@ -52,10 +59,18 @@ def _mask(name, value, shape):
     return a
 
 
-def figure_size(grid: Grid, scale: int = 2) -> tuple[int, int]:
-    """``(width, height)`` in pixels of a :func:`render_map` figure of ``grid``."""
+def default_scale(grid: Grid) -> int:
+    """Pixels per cell of a figure of ``grid`` by default: the smallest making it at least
+    :data:`MIN_WIDTH_PX` wide, and at least 2."""
+    return max(2, math.ceil(MIN_WIDTH_PX / int(grid.shape[1])))
+
+
+def figure_size(grid: Grid, scale: int | None = None) -> tuple[int, int]:
+    """``(width, height)`` in pixels of a :func:`render_map` figure of ``grid`` (``scale``
+    None: :func:`default_scale`)."""
     h, w = tuple(grid.shape)
-    return w * int(scale), h * int(scale) + HEADER_PX
+    scale = default_scale(grid) if scale is None else int(scale)
+    return w * scale, h * scale + HEADER_PX
 
 
 def cone_polygon(x: float, y: float, yaw: float, fov: float, r: float, n: int = 12) -> np.ndarray:
@@ -77,7 +92,7 @@ def cone_polygon(x: float, y: float, yaw: float, fov: float, r: float, n: int = 
 
 
 def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None, cones=(), title: str = "",
-               legend: bool = True, scale: int = 2) -> Image.Image:
+               legend: bool = True, scale: int | None = None) -> Image.Image:
     """Render one map as a Pillow image (see the module docs for the layers).
 
     Args:
@@ -90,7 +105,8 @@ def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None,
         cones: an iterable of ``(K, 2)`` map-frame polylines (m), e.g. :func:`cone_polygon`.
         title: first header line.
         legend: draw the colour legend as the second header line.
-        scale: pixels per cell (int >= 1).
+        scale: pixels per cell (int >= 1; None: :func:`default_scale`, at least
+            :data:`MIN_WIDTH_PX` wide).
 
     Returns:
         An RGB image of :func:`figure_size` pixels.
@@ -100,6 +116,8 @@ def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None,
     """
     if not isinstance(grid, Grid) or grid.ndim != 2:
         raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
+    if scale is None:
+        scale = default_scale(grid)
     if isinstance(scale, bool) or int(scale) != scale or scale < 1:
         raise ValueError(f"scale must be an int >= 1, got {scale!r}")
     scale = int(scale)
@@ -163,15 +181,27 @@ def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None,
             right = (x + 0.12 * math.cos(yaw - 2.5), y + 0.12 * math.sin(yaw - 2.5))
             draw.polygon(px([tip, left, right]), fill=COLOURS["path"])
 
-    font = ImageFont.load_default()
-    draw.text((4, 3), title, fill=COLOURS["text"], font=font)
+    title_font = ImageFont.load_default(size=TITLE_PT)
+    font = ImageFont.load_default(size=LEGEND_PT)
+    draw.text((6, 4), title, fill=COLOURS["text"], font=title_font)
     if legend:
-        u = 4
+        u, top = 6, 32
         for label, key in (("truth", "truth"), ("occupied", "occupied"), ("occupied on truth", "hit"),
-                           ("unknown", "unknown"), ("path", "path"), ("cones", "cone"), ("1 m grid", "grid")):
-            draw.rectangle([u, 19, u + 9, 28], fill=COLOURS[key], outline=COLOURS["text"])
-            draw.text((u + 12, 18), label, fill=COLOURS["text"], font=font)
-            u += 12 + int(draw.textlength(label, font=font)) + 10
+                           ("unknown", "unknown"), ("free", "free"), ("path", "path"), ("cones", "cone"),
+                           ("1 m grid", "grid")):
+            draw.rectangle([u, top, u + 16, top + 16], fill=COLOURS[key], outline=COLOURS["text"])
+            draw.text((u + 21, top - 1), label, fill=COLOURS["text"], font=font)
+            u += 21 + int(draw.textlength(label, font=font)) + 16
+    if w * res >= 1.5 and h * res >= 0.5 and w * scale >= 200:  # a 1 m scale bar, lower left
+        bx, by = x0 + 0.05 * w * res, y0 + 0.06 * h * res
+        (ua, va), (ub, _) = px([(bx, by), (bx + 1.0, by)])
+        lw = max(3, scale)
+        label = "1 m"
+        tw = int(draw.textlength(label, font=font))
+        draw.rectangle([ua - 6, va - LEGEND_PT - 10, ub + 6, va + lw + 4], fill=COLOURS["header"],
+                       outline=COLOURS["text"])
+        draw.rectangle([ua, va, ub, va + lw], fill=COLOURS["text"])
+        draw.text(((ua + ub - tw) / 2, va - LEGEND_PT - 7), label, fill=COLOURS["text"], font=font)
     return img
 
 
@@ -186,4 +216,4 @@ def write_map_png(path, grid: Grid, occupied, **kwargs) -> str:
     return save_png(render_map(grid, occupied, **kwargs), path)
 
 
-__all__ = ["HEADER_PX", "COLOURS", "figure_size", "cone_polygon", "render_map", "save_png", "write_map_png"]
+__all__ = ["HEADER_PX", "MIN_WIDTH_PX", "COLOURS", "default_scale", "figure_size", "cone_polygon", "render_map", "save_png", "write_map_png"]

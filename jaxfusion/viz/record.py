@@ -39,6 +39,7 @@ viewer shows the map the right way round; pixel ``(u, v)`` of cell ``(ix, iy)`` 
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import math
 import os
 import pathlib
@@ -55,34 +56,139 @@ from jaxfusion.core.grid import Grid
 from jaxfusion.io.atomic import PendingFile
 from jaxfusion.viz.png import cone_polygon
 
-#: colour of each gate case (none, A, B, C) for the cones
+#: colour of each gate case (none, A, B, C), for the cones and the gate plot alike
 GATE_COLOURS = ((150, 150, 150), (40, 160, 40), (230, 120, 20), (220, 30, 30))
 GATE_LABELS = GATE_NAMES
 
+#: fixed colour of each map kind in every plot (camera, ultrasound, fused, and the forward kinds)
+KIND_COLOURS = {"camera": (0, 150, 220), "ultrasound": (230, 60, 160), "fused": (40, 160, 40),
+                "forward": (150, 100, 220), "forward_fused": (140, 90, 40)}
+
+#: the one colour scale of the three maps: free (occupancy probability 0) light, unknown
+#: (0.5) dark, occupied (1) yellow; the costmap classes take the same three colours
+FREE_RGB, UNKNOWN_RGB, OCCUPIED_RGB = (238, 238, 238), (70, 72, 84), (255, 212, 0)
+#: the ultrasound layer is logged as probability classes 0 .. PROB_LEVELS (class / PROB_LEVELS)
+PROB_LEVELS = 200
+#: colour of the 1 m grid and the scale bar (as in the PNG figures)
+GRID_RGB = (110, 160, 210)
+ROBOT_RGB = (30, 90, 230)
+
 #: annotation classes of the costmap-valued layers
-_LAYER_CLASSES = [rr.AnnotationInfo(id=0, label="free", color=(238, 238, 238, 255)),
-                  rr.AnnotationInfo(id=254, label="lethal", color=(255, 212, 0, 255)),
-                  rr.AnnotationInfo(id=255, label="unknown", color=(70, 72, 84, 255))]
+_LAYER_CLASSES = [rr.AnnotationInfo(id=0, label="free", color=(*FREE_RGB, 255)),
+                  rr.AnnotationInfo(id=254, label="lethal", color=(*OCCUPIED_RGB, 255)),
+                  rr.AnnotationInfo(id=255, label="unknown", color=(*UNKNOWN_RGB, 255))]
 _TRUTH_CLASSES = [rr.AnnotationInfo(id=0, label="", color=(0, 0, 0, 0)),
                   rr.AnnotationInfo(id=1, label="ground truth", color=(120, 120, 255, 255))]
+
+
+def probability_colours(p) -> np.ndarray:
+    """``(..., 3)`` uint8 colours of occupancy probabilities ``p`` on the maps' one scale:
+    light at 0 (free), dark at 0.5 (unknown), yellow at 1 (occupied), linear between."""
+    p = np.clip(np.asarray(p, np.float64), 0.0, 1.0)[..., None]
+    f, u, o = (np.asarray(c, np.float64) for c in (FREE_RGB, UNKNOWN_RGB, OCCUPIED_RGB))
+    lo = f + (u - f) * (p / 0.5)
+    hi = u + (o - u) * ((p - 0.5) / 0.5)
+    return np.round(np.where(p <= 0.5, lo, hi)).astype(np.uint8)
+
+
+def _prob_classes():
+    levels = np.arange(PROB_LEVELS + 1) / PROB_LEVELS
+    cols = probability_colours(levels)
+    return [rr.AnnotationInfo(id=int(k), label=f"P(occupied) {levels[k]:.3f}", color=(*map(int, cols[k]), 255))
+            for k in range(PROB_LEVELS + 1)]
+
 
 # rerun's ChannelDatatype codes (ImageFormat.channel_datatype) -> NumPy dtypes
 _CHANNEL_DTYPES = {6: np.uint8, 7: np.int8, 8: np.uint16, 9: np.int16, 10: np.uint32, 11: np.int32,
                    12: np.uint64, 13: np.int64, 33: np.float16, 34: np.float32, 35: np.float64}
 
 
-def default_blueprint(metric_origin: str = "metrics") -> rrb.Blueprint:
-    """The default layout: the fused map, the camera and ultrasound layers side by side
-    (each with the robot and the cones), the metrics and the gate counts as time series."""
-    overlay = ["map/robot/**", "map/path/**", "map/cones/**"]
+def batcher() -> rr.ChunkBatcherConfig:
+    """The recordings' chunk batcher: rows wait until 2 MiB of them are held (or the stream is
+    flushed), not 200 ms as by default, so a slow run does not write one small chunk per row."""
+    return rr.ChunkBatcherConfig(flush_tick=datetime.timedelta(hours=1), flush_num_bytes=2 * 1024 * 1024)
+
+
+@dataclasses.dataclass(frozen=True)
+class PlotPanel:
+    """One time-series panel of :func:`default_blueprint`.
+
+    Attributes:
+        name: the panel's title.
+        contents: the entity paths (or ``path/**`` patterns) it plots.
+        y_range: fixed ``(lo, hi)`` of the y axis (None: fit to the data).
+    """
+
+    name: str
+    contents: tuple[str, ...]
+    y_range: tuple[float, float] | None = None
+
+
+#: the gate-count panel every map recording has
+GATE_PANEL = PlotPanel("gate cases per step (beams)", ("gate/**",))
+
+_MAP_KEY = "light free · yellow occupied · dark unknown"
+
+
+def default_blueprint(shape: tuple[int, int] | None = None, plots=None) -> rrb.Blueprint:
+    """The layout of a map recording: the fused map, the camera and ultrasound layers side by
+    side (each with the 1 m grid, the scale bar, the robot, the path and the cones), and below
+    them one time-series panel per :class:`PlotPanel` of ``plots`` (default: everything under
+    ``metrics`` in one panel, then :data:`GATE_PANEL`).
+
+    Args:
+        shape: the maps' ``(H, W)`` in cells: each map view is fixed to the map's extent
+            (``rrb.VisualBounds2D``), so it neither zooms onto the robot at the start nor jumps.
+        plots: the :class:`PlotPanel` list (the gate panel is not added to a given list).
+    """
+    layers = ("map/fused", "map/truth", "map/camera", "map/ultrasound")
+
+    def only(*shown):  # everything under map/ (grid, robot, path, cones) but the other layers
+        return ["+ map/**", *(f"- {x}" for x in layers if x not in shown)]
+
+    bounds = None
+    if shape is not None:
+        h, w = (int(v) for v in shape)
+        bounds = rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)])
     maps = rrb.Horizontal(
-        rrb.Spatial2DView(name="fused map", origin="map", contents=["map/fused", "map/truth", *overlay]),
-        rrb.Spatial2DView(name="camera layer", origin="map", contents=["map/camera", *overlay]),
-        rrb.Spatial2DView(name="ultrasound layer", origin="map", contents=["map/ultrasound", *overlay]),
+        rrb.Spatial2DView(name=f"fused map ({_MAP_KEY}; blue truth)", origin="map",
+                          contents=only("map/fused", "map/truth"), visual_bounds=bounds),
+        rrb.Spatial2DView(name=f"camera layer ({_MAP_KEY})", origin="map",
+                          contents=only("map/camera"), visual_bounds=bounds),
+        rrb.Spatial2DView(name="ultrasound P(occupied): light 0 · dark 0.5 · yellow 1", origin="map",
+                          contents=only("map/ultrasound"), visual_bounds=bounds),
     )
-    plots = rrb.Horizontal(rrb.TimeSeriesView(name="metrics", origin=metric_origin),
-                           rrb.TimeSeriesView(name="gate cases per step", origin="gate"))
-    return rrb.Blueprint(rrb.Vertical(maps, plots, row_shares=[3, 2]), collapse_panels=True)
+    panels = [PlotPanel("metrics", ("metrics/**",)), GATE_PANEL] if plots is None else list(plots)
+    views = [rrb.TimeSeriesView(name=pl.name, contents=list(pl.contents),
+                                axis_y=None if pl.y_range is None else rrb.ScalarAxis(range=pl.y_range),
+                                plot_legend=rrb.PlotLegend(corner="LeftTop", visible=True))
+             for pl in panels]
+    return rrb.Blueprint(rrb.Vertical(maps, rrb.Horizontal(*views), row_shares=[3, 2]), collapse_panels=True)
+
+
+def distinct_times(step_time, dt: float) -> np.ndarray:
+    """Each step's own time (s): a run of ``n`` steps that share an end time ``t`` (the
+    sub-steps of one ``dt`` bin, e.g. several camera frames in it) is spread over the bin, at
+    ``t - dt + (i + 1) dt / n``; the run's last step keeps ``t``, so the span is unchanged.
+
+    Raises:
+        ValueError: for a ``dt`` that is not > 0, or times that go back.
+    """
+    t = np.asarray(step_time, np.float64).reshape(-1)
+    if not (float(dt) > 0):
+        raise ValueError(f"dt must be > 0, got {dt!r}")
+    if t.size and np.any(np.diff(t) < 0):
+        raise ValueError("step_time must not go back")
+    out = t.copy()
+    if t.size == 0:
+        return out
+    starts = np.concatenate([[0], np.nonzero(np.diff(t) > 0)[0] + 1])
+    ends = np.concatenate([starts[1:], [t.size]])
+    for a, b in zip(starts, ends):
+        n = b - a
+        if n > 1:
+            out[a:b] = t[a] - dt + (np.arange(1, n + 1)) * (dt / n)
+    return out
 
 
 class MapRecorder:
@@ -92,13 +198,22 @@ class MapRecorder:
         path: the ``.rrd`` file to write (its folder is created).
         grid: the fixed 2D :class:`~jaxfusion.Grid` of every logged map.
         truth: optional ``(H, W)`` bool ground-truth mask, logged once (static).
-        blueprint: the layout sent with the recording (default :func:`default_blueprint`).
+        blueprint: the layout sent with the recording (default :func:`default_blueprint` with
+            ``plots``).
+        plots: the :class:`PlotPanel` list of the default blueprint.
         application_id, recording_id: rerun identifiers.
 
+    The per-step rows (robot, path, cones, gate counts, metrics) are kept and sent as columns
+    (``send_columns``, one chunk per entity and batch of :data:`BATCH_ROWS` rows) when the
+    batch is full and at :meth:`close`; the SDK's batcher gathers the maps into chunks of up to
+    2 MiB (:func:`batcher`), so the file is near rerun's lower bound of chunks.
     Use as a context manager or call :meth:`close`.
     """
 
-    def __init__(self, path, grid: Grid, *, truth=None, blueprint: rrb.Blueprint | None = None,
+    #: per-step rows held before they are sent as one chunk per entity
+    BATCH_ROWS = 8192
+
+    def __init__(self, path, grid: Grid, *, truth=None, blueprint: rrb.Blueprint | None = None, plots=None,
                  application_id: str = "jaxfusion", recording_id: str | None = None):
         if not isinstance(grid, Grid) or grid.ndim != 2:
             raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
@@ -109,19 +224,26 @@ class MapRecorder:
         self._res = float(grid.resolution)
         self._file = PendingFile(self.path)
         try:
-            self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+            self.rec = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher())
             self.rec.save(os.fspath(self._file.tmp))
         except BaseException:
             self._file.discard()
             raise
         self._closed = False
         self._path_xy: list[tuple[float, float]] = []
+        self._step, self._time = 0, 0.0
+        self._rows: dict[str, list] = {}  # entity -> [(step, time, kind, payload)]
+        self._n_rows = 0
         self.rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
+        self.rec.log("map/ultrasound", rr.AnnotationContext(_prob_classes()), static=True)
         if truth is not None:
             t = self._flip(_check_map("truth", truth, self.shape, np.bool_)).astype(np.uint8)
             self.rec.log("map/truth", rr.AnnotationContext(_TRUTH_CLASSES), static=True)
             self.rec.log("map/truth", rr.SegmentationImage(t, opacity=0.6, draw_order=5.0), static=True)
-        self.rec.send_blueprint(default_blueprint() if blueprint is None else blueprint)
+        self._log_grid()
+        for k, label in enumerate(GATE_LABELS):
+            self.style_series(f"gate/{label}", label, GATE_COLOURS[k])
+        self.rec.send_blueprint(default_blueprint(self.shape, plots) if blueprint is None else blueprint)
 
     # -- coordinates -------------------------------------------------------------------------
     def _flip(self, a):
@@ -134,11 +256,70 @@ class MapRecorder:
         v = self.shape[0] - (xy[..., 1] - self._origin[1]) / self._res
         return np.stack([u, v], axis=-1).astype(np.float32)
 
+    def _log_grid(self) -> None:
+        """The static 1 m grid (``map/grid/lines``) and a 1 m scale bar (``map/grid/scale``)."""
+        h, w = self.shape
+        x0, y0 = self._origin
+        x1, y1 = x0 + w * self._res, y0 + h * self._res
+        lines = [[(gx, y0), (gx, y1)] for gx in range(math.ceil(x0), math.floor(x1) + 1)]
+        lines += [[(x0, gy), (x1, gy)] for gy in range(math.ceil(y0), math.floor(y1) + 1)]
+        if lines:
+            self.rec.log("map/grid/lines", rr.LineStrips2D([self.to_pixels(s) for s in lines], colors=[GRID_RGB],
+                                                           radii=rr.Radius.ui_points(0.75), draw_order=10.0),
+                         static=True)
+        if x1 - x0 >= 1.5 and y1 - y0 >= 0.5:
+            bx, by = x0 + 0.1 * (x1 - x0), y0 + 0.05 * (y1 - y0)
+            self.rec.log("map/grid/scale", rr.LineStrips2D([self.to_pixels([(bx, by), (bx + 1.0, by)])],
+                                                           colors=[(20, 20, 20)], radii=rr.Radius.ui_points(3.0),
+                                                           labels=["1 m"], show_labels=True, draw_order=40.0),
+                         static=True)
+
+    def style_series(self, entity: str, name: str, colour, width: float = 2.0) -> None:
+        """The legend name, colour and width of the scalar series ``entity`` (static)."""
+        self.rec.log(entity, rr.SeriesLines(colors=[tuple(int(c) for c in colour)], names=[name], widths=[width]),
+                     static=True)
+
     # -- logging -----------------------------------------------------------------------------
     def set_time(self, step: int, time_s: float) -> None:
         """Set the ``step`` sequence and the ``time`` duration (s) for what follows."""
-        self.rec.set_time("step", sequence=int(step))
-        self.rec.set_time("time", duration=float(time_s))
+        self._step, self._time = int(step), float(time_s)
+        self.rec.set_time("step", sequence=self._step)
+        self.rec.set_time("time", duration=self._time)
+
+    def _row(self, entity: str, kind: str, payload) -> None:
+        self._rows.setdefault(entity, []).append((self._step, self._time, kind, payload))
+        self._n_rows += 1
+        if self._n_rows >= self.BATCH_ROWS:
+            self.flush_rows()
+
+    def flush_rows(self) -> None:
+        """Send the per-step rows held so far, one ``send_columns`` chunk per entity."""
+        for entity, rows in self._rows.items():
+            steps = [r[0] for r in rows]
+            times = np.array([r[1] for r in rows], np.float64)
+            idx = [rr.TimeColumn("step", sequence=steps), rr.TimeColumn("time", duration=times)]
+            kind = rows[0][2]
+            if kind == "scalar":
+                cols = rr.Scalars.columns(scalars=np.array([r[3] for r in rows], np.float64))
+            elif kind == "point":
+                cols = rr.Points2D.columns(positions=np.array([r[3] for r in rows], np.float32).reshape(-1, 2),
+                                           radii=np.full(len(rows), 3.0, np.float32),
+                                           colors=np.tile(np.array(ROBOT_RGB, np.uint8), (len(rows), 1)),
+                                           draw_order=np.full(len(rows), 30.0, np.float32))
+            elif kind == "arrow":
+                o = np.array([r[3][0] for r in rows], np.float32).reshape(-1, 2)
+                v = np.array([r[3][1] for r in rows], np.float32).reshape(-1, 2)
+                cols = rr.Arrows2D.columns(origins=o, vectors=v, colors=np.tile(np.array(ROBOT_RGB, np.uint8),
+                                                                                (len(rows), 1)),
+                                           draw_order=np.full(len(rows), 30.0, np.float32))
+            else:  # "strips": (strips, colours) per row
+                lengths = [len(r[3][0]) for r in rows]
+                strips = [s for r in rows for s in r[3][0]]
+                colours = np.array([c for r in rows for c in r[3][1]], np.uint8).reshape(-1, 3)
+                cols = rr.LineStrips2D.columns(strips=strips, colors=colours).partition(lengths)
+            self.rec.send_columns(entity, indexes=idx, columns=cols)
+        self._rows.clear()
+        self._n_rows = 0
 
     def log_pose(self, pose, *, path: bool = True) -> None:
         """The robot's ``(x, y, yaw)`` (m, m, rad): a point, a heading arrow, the path so far.
@@ -150,9 +331,8 @@ class MapRecorder:
         self._path_xy.append((x, y))
         p = self.to_pixels([x, y])
         arrow = np.array([math.cos(yaw), -math.sin(yaw)], np.float32) * (0.3 / self._res)
-        self.rec.log("map/robot", rr.Points2D([p], radii=[3.0], colors=[(30, 90, 230)], draw_order=30.0))
-        self.rec.log("map/robot/heading", rr.Arrows2D(origins=[p], vectors=[arrow], colors=[(30, 90, 230)],
-                                                      draw_order=30.0))
+        self._row("map/robot", "point", p)
+        self._row("map/robot/heading", "arrow", (p, arrow))
         if path:
             self.log_path()
 
@@ -164,36 +344,49 @@ class MapRecorder:
     def log_path(self) -> None:
         """The path so far (``map/path``); nothing while it is empty."""
         if self._path_xy:
-            self.rec.log("map/path", rr.LineStrips2D([self.to_pixels(self._path_xy)], colors=[(30, 90, 230)],
-                                                     draw_order=25.0))
+            self._row("map/path", "strips", ([self.to_pixels(self._path_xy)], [ROBOT_RGB]))
 
     def log_beams(self, x, y, yaw, fov, radius, gate) -> None:
-        """The step's ultrasound cones and the count of each gate case.
+        """The step's ultrasound cones and the count of each gate case, for a step with readings.
 
         Args:
             x, y, yaw, fov: ``(B,)`` sensor poses and opening angles (m, m, rad, rad).
-            radius: ``(B,)`` cone radius (m), e.g. the reading (max range for no echo);
-                beams with a non-finite radius are not drawn.
+            radius: ``(B,)`` cone radius (m), e.g. the reading (max range for no echo); a NaN
+                radius is a slot without a reading (padding): neither counted nor drawn;
+                an infinite one is counted, not drawn.
             gate: ``(B,)`` int gate case (0 none, 1 A, 2 B, 3 C), as :class:`StepInfo.gate`.
+
+        A step without readings logs nothing, so the viewer keeps showing the last step's cones
+        and counts instead of an empty frame.
         """
         x, y, yaw, fov, r = (np.asarray(v, np.float64).reshape(-1) for v in (x, y, yaw, fov, radius))
         g = np.asarray(gate).reshape(-1).astype(np.int64)
+        reading = ~np.isnan(r)
+        if not reading.any():
+            return
         for k, label in enumerate(GATE_LABELS):
-            self.rec.log(f"gate/{label}", rr.Scalars(float(np.sum(g == k))))
+            self._row(f"gate/{label}", "scalar", float(np.sum(g[reading] == k)))
         ok = np.isfinite(r)
         strips = [self.to_pixels(cone_polygon(*v)) for v in zip(x[ok], y[ok], yaw[ok], fov[ok], r[ok])]
-        self.rec.log("map/cones", rr.LineStrips2D(strips, colors=[GATE_COLOURS[c] for c in g[ok]],
-                                                  labels=[GATE_LABELS[c] for c in g[ok]], draw_order=20.0))
+        if strips:
+            self._row("map/cones", "strips", (strips, [GATE_COLOURS[c] for c in g[ok]]))
 
     def log_maps(self, costmap, camera_layer, us_prob) -> None:
         """The fused costmap and camera layer (``(H, W)`` uint8, 0 / 254 / 255) and the
-        ultrasound probabilities (``(H, W)`` float32), all indexed ``[iy, ix]``."""
-        self.rec.log("map/fused", rr.SegmentationImage(self._flip(_check_map("costmap", costmap, self.shape,
-                                                                             np.uint8)), draw_order=0.0))
-        self.rec.log("map/camera", rr.SegmentationImage(self._flip(_check_map("camera_layer", camera_layer,
-                                                                              self.shape, np.uint8)), draw_order=0.0))
-        self.rec.log("map/ultrasound", rr.Image(self._flip(_check_map("us_prob", us_prob, self.shape,
-                                                                      np.float32)), draw_order=0.0))
+        ultrasound probabilities (``(H, W)`` float32, logged as classes of 1 / :data:`PROB_LEVELS`
+        on the maps' colour scale), all indexed ``[iy, ix]``."""
+        cost = _check_map("costmap", costmap, self.shape, np.uint8)
+        cam = _check_map("camera_layer", camera_layer, self.shape, np.uint8)
+        prob = _check_map("us_prob", us_prob, self.shape, np.float32)
+        self.rec.log("map/fused", rr.SegmentationImage(self._flip(cost), draw_order=0.0))
+        self.rec.log("map/camera", rr.SegmentationImage(self._flip(cam), draw_order=0.0))
+        q = np.round(np.clip(np.nan_to_num(prob, nan=0.5), 0.0, 1.0) * PROB_LEVELS).astype(np.uint8)
+        self.rec.log("map/ultrasound", rr.SegmentationImage(self._flip(q), draw_order=0.0))
+
+    def log_unknown_maps(self) -> None:
+        """Every map all unknown (costmap 255, probability 0.5): the start of a run."""
+        u = np.full(self.shape, 255, np.uint8)
+        self.log_maps(u, u, np.full(self.shape, 0.5, np.float32))
 
     def log_metrics(self, metrics: dict, prefix: str = "metrics") -> None:
         """Every finite number of a nested dict as ``prefix/key/subkey`` scalars."""
@@ -203,12 +396,13 @@ class MapRecorder:
                 self.log_metrics(value, name)
             elif isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool):
                 if math.isfinite(float(value)):
-                    self.rec.log(name, rr.Scalars(float(value)))
+                    self._row(name, "scalar", float(value))
 
     def close(self) -> str:
-        """Flush, close the file and move it into place; returns the path."""
+        """Send the rows held, flush, close the file and move it into place; returns the path."""
         if not self._closed:
             self._closed = True
+            self.flush_rows()
             self.rec.flush()
             self.rec.disconnect()
             self._file.commit()
@@ -334,6 +528,8 @@ def read_recording(path) -> dict[str, Series]:
                 raw = np.asarray(buf[i].values[0].values.to_numpy(zero_copy_only=False), np.uint8)
                 img = raw.view(_CHANNEL_DTYPES[int(f["channel_datatype"])]).reshape(f["height"], f["width"], -1)
                 img = img[..., 0] if img.shape[-1] == 1 else img
+                if entity == "map/ultrasound" and arch == "SegmentationImage":
+                    img = img.astype(np.float32) / np.float32(PROB_LEVELS)
                 rows.setdefault(entity, []).append((steps[i], times[i], np.ascontiguousarray(img[::-1])))
         elif "Scalars:scalars" in names:
             col = rb.column("Scalars:scalars")
@@ -348,6 +544,82 @@ def read_recording(path) -> dict[str, Series]:
                              values=tuple(r[k][2] for k in order))
     return out
 
+
+def blueprint_views(path) -> list[dict]:
+    """The views of the blueprint a ``.rrd`` file carries: ``[{"name", "class" ("2D", "3D",
+    "TimeSeries", ...), "origin", "contents": [entity path patterns]}]`` sorted by name
+    (empty without a blueprint).
+
+    Raises:
+        RecordingError: naming the file when it is missing or does not load.
+    """
+    p = pathlib.Path(path)
+    if not p.exists():
+        raise RecordingError(f"{p}: no such recording")
+    views: dict[str, dict] = {}
+    try:
+        reader = RrdReader(os.fspath(p))
+        for store in reader.blueprints():
+            for chunk in reader.stream(store=store):
+                ent = str(chunk.entity_path).strip("/").split("/")
+                if len(ent) < 2 or ent[0] != "view":
+                    continue
+                rb = chunk.to_record_batch()
+                v = views.setdefault(ent[1], {"name": None, "class": None, "origin": None, "contents": []})
+                for col, key in (("ViewBlueprint:display_name", "name"), ("ViewBlueprint:class_identifier", "class"),
+                                 ("ViewBlueprint:space_origin", "origin"), ("ViewContents:query", "contents")):
+                    if col in rb.schema.names:
+                        val = rb.column(col).to_pylist()[-1]
+                        v[key] = list(val) if key == "contents" else (val[0] if val else None)
+    except Exception as e:
+        raise _not_loading(p, e) from None
+    return sorted(views.values(), key=lambda v: str(v["name"]))
+
+def step_times(path, sequence: str = "step") -> dict[int, set]:
+    """``{step: {time (s), ...}}`` over every row of a ``.rrd`` file that has both the
+    ``sequence`` timeline (``step``; ``batch`` in the lake survey's) and ``time``."""
+    out: dict[int, set] = {}
+    for _, rb in _chunks(path):
+        names = rb.schema.names
+        if sequence in names and "time" in names:
+            n = rb.num_rows
+            for s, t in zip(_index(rb, sequence, n, np.int64), _index(rb, "time", n, np.float64)):
+                out.setdefault(int(s), set()).add(round(float(t), 9))
+    return out
+
+
+def recording_problems(path, sequence: str = "step") -> list[str]:
+    """What would make a recording hard to read, as sentences (empty: none): a step of the
+    ``sequence`` timeline logged at more than one ``time``, a ``time`` shared by several steps
+    (the viewer shows only one of them), and a blueprint view whose contents name no entity of
+    the recording."""
+    problems = []
+    st = step_times(path, sequence)
+    for s in sorted(k for k, v in st.items() if len(v) > 1):
+        problems.append(f"step {s} is logged at {len(st[s])} times: {sorted(st[s])[:4]}")
+    by_time: dict[float, list] = {}
+    for s, ts in st.items():
+        for t in ts:
+            by_time.setdefault(t, []).append(s)
+    for t in sorted(k for k, v in by_time.items() if len(v) > 1):
+        problems.append(f"time {t:g} s is shared by steps {sorted(by_time[t])[:6]}")
+    entities = {e.lstrip("/") for e in _inspect(path)["entities"]}
+    for v in blueprint_views(path):
+        origin = (v["origin"] or "/").strip("/")
+        for pat in v["contents"]:
+            q = pat.replace("$origin", origin).strip("/")
+            if q.startswith("+ "):
+                q = q[2:]
+            if q.startswith("- "):
+                continue
+            if q.endswith("**"):
+                base = q[:-2].rstrip("/")
+                ok = base == "" or any(e == base or e.startswith(base + "/") for e in entities)
+            else:
+                ok = q in entities
+            if not ok:
+                problems.append(f"view {v['name']!r} shows {pat!r}, which names no entity of the recording")
+    return problems
 
 def _inspect(path) -> dict:
     """:func:`inspect_recording` in this process (the native reader may abort it on damage)."""
@@ -453,5 +725,7 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
     return out
 
 
-__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError",
-           "read_recording", "inspect_recording"]
+__all__ = ["GATE_COLOURS", "GATE_LABELS", "KIND_COLOURS", "PROB_LEVELS", "PlotPanel", "GATE_PANEL",
+           "probability_colours", "distinct_times", "blueprint_views", "step_times", "recording_problems", "batcher",
+           "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError", "read_recording",
+           "inspect_recording"]

@@ -173,5 +173,24 @@ def test_save_png_replaces_an_existing_file(tmp_path):
     path.write_bytes(b"old")
     viz.save_png(viz.render_map(GRID, np.zeros((4, 5), bool)), path)
     with Image.open(path) as img:
-        assert img.format == "PNG" and img.size == _viz.figure_size(GRID, 2)
+        assert img.format == "PNG" and img.size == _viz.figure_size(GRID)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.png"]
+
+
+@pytest.mark.parametrize("cells", [5, 214, 1300])
+def test_default_figure_is_at_least_1200_px_wide_at_two_px_per_cell_or_more(cells):
+    grid = jf.make_grid((0.0, 0.0), 0.03, (4, cells))
+    w, h = _viz.figure_size(grid)
+    assert w >= _viz.MIN_WIDTH_PX and _viz.default_scale(grid) >= 2
+    assert _viz.default_scale(grid) == 2 or (_viz.default_scale(grid) - 1) * cells < _viz.MIN_WIDTH_PX  # the least
+
+
+def test_a_wide_enough_figure_has_a_1_m_scale_bar_of_1_m():
+    grid = jf.make_grid((0.0, 0.0), 0.05, (40, 60))  # 3 x 2 m
+    img = np.asarray(viz.render_map(grid, np.zeros((40, 60), bool), legend=False))
+    scale = _viz.default_scale(grid)
+    black = np.all(img[_viz.HEADER_PX:] == _viz.COLOURS["text"], axis=-1)
+    rows = np.nonzero(black.sum(axis=1) > 0)[0]
+    counts = np.bincount([int(black[r].sum()) for r in rows])
+    bar = int(np.argmax(counts)) - 2  # the bar's rows: the bar and the two sides of its box
+    assert abs(bar - 1.0 / 0.05 * scale) <= 1  # the bar is 1 m long

@@ -20,7 +20,8 @@ def test_recorder_round_trip_small(tmp_path):
             rec.log_metrics({"a": {"b": float(k)}, "skip": float("nan")})
     got = viz.read_recording(tmp_path / "r.rrd")
     np.testing.assert_array_equal(got["map/fused"].at(1), cost)
-    np.testing.assert_array_equal(got["map/ultrasound"].at(0), prob)
+    np.testing.assert_allclose(got["map/ultrasound"].at(0), prob, atol=0.5 / viz.record.PROB_LEVELS)  # quantised
+    np.testing.assert_array_equal(got["map/ultrasound"].at(1), np.ones_like(prob))  # clipped to 1
     assert got["map/ultrasound"].times[1] == pytest.approx(0.1)
     assert got["metrics/a/b"].values == (0.0, 1.0)
     assert "metrics/skip" not in got
@@ -126,7 +127,8 @@ def test_default_blueprint_is_a_rerun_blueprint():
     import rerun.blueprint as rrb
 
     assert isinstance(viz.default_blueprint(), rrb.Blueprint)
-    assert isinstance(viz.default_blueprint("metrics/fused"), rrb.Blueprint)
+    assert isinstance(viz.default_blueprint((3, 4), [viz.record.PlotPanel("x", ("metrics/x",), (0.0, 1.0))]),
+                      rrb.Blueprint)
 
 
 @pytest.mark.parametrize("grid", [jf.make_grid((0.0, 0.0, 0.0), 0.1, (2, 3, 4)), (3, 4)])

@@ -150,7 +150,7 @@ def _depth_legend(rec, shape, lo, hi):
     rec.log("depth_map/legend", rr.Transform3D(translation=[x0, 0.0, 0.0]), static=True)
     rec.log("depth_map/legend", rr.Image(np.ascontiguousarray(bar)), static=True)
     ticks = np.linspace(lo, hi, 5)
-    rec.log("depth_map/legend/ticks", rr.Points2D([[bar_w + 1.0, (t - lo) / max(hi - lo, 1e-6) * (h - 1) + 0.5]
+    rec.log("depth_map/legend/ticks", rr.Points2D([[bar_w + 2.0, (t - lo) / max(hi - lo, 1e-6) * (h - 1) + 0.5]
                                                    for t in ticks], radii=0.5, colors=[(200, 200, 200)],
                                                   labels=[f"{t:.1f} m" for t in ticks], show_labels=True), static=True)
 
@@ -166,6 +166,9 @@ class SurveyRecorder:
         shape: the depth map's ``(H, W)`` (the 3D grid's columns).
         resolution, threshold: the grid's cell (m) and the terrain's occupancy threshold.
     """
+
+    #: the vehicle and the soundings are logged every this many pings
+    PING_STEP = 256
 
     def __init__(self, path, lake, route, pings, *, shape, resolution: float, threshold: float):
         import rerun as rr
@@ -200,19 +203,27 @@ class SurveyRecorder:
 
         rec, route, pings, lo, hi = self.rec, self.route, self.pings, self.lo, self.hi
         sl = np.asarray(sl)
-        last = int(sl[-1])
+        ext = (self.lake.width, self.lake.height)
+        # the vehicle and the soundings every PING_STEP pings, the map once per batch (at its last ping)
+        for piece in np.array_split(sl, max(1, -(-len(sl) // self.PING_STEP))):
+            last = int(piece[-1])
+            rec.set_time("ping", sequence=last)
+            rec.set_time("time", duration=float(route.t[last]) - self.t0)
+            path = np.stack([route.x_gps[:last + 1], route.y_gps[:last + 1], np.zeros(last + 1)], -1)
+            rec.log("world/vehicle/path", rr.LineStrips3D([path.astype(np.float32)], colors=[(230, 60, 60)],
+                                                          radii=rr.Radius.ui_points(1.5)))
+            rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.4, colors=[(230, 60, 60)]))
+            r = np.where(np.isfinite(pings.range_m[piece]), pings.range_m[piece], np.nan)
+            pts = raw_points(pings.bx[piece], pings.by[piece], pings.bz[piece], pings.yaw[piece], pings.pitch[piece], r)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            self._raw.append(pts)
+            rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=self.res / 2,
+                                               colors=depth_colours(-pts[:, 2], lo, hi)))
+            rs = depth_std_and_coverage(np.concatenate(self._raw), column_m=1.0, extent_xy=ext)
+            for name, v in (("depth_std/raw", rs.std_mean_m), ("coverage/raw", rs.coverage_m2)):
+                if np.isfinite(v):
+                    rec.log(f"metrics/{name}", rr.Scalars(float(v)))
         rec.set_time("batch", sequence=int(i))
-        rec.set_time("time", duration=float(route.t[last]) - self.t0)
-        path = np.stack([route.x_gps[:last + 1], route.y_gps[:last + 1], np.zeros(last + 1)], -1)
-        rec.log("world/vehicle/path", rr.LineStrips3D([path.astype(np.float32)], colors=[(230, 60, 60)],
-                                                      radii=rr.Radius.ui_points(1.5)))
-        rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.4, colors=[(230, 60, 60)]))
-        r = np.where(np.isfinite(pings.range_m[sl]), pings.range_m[sl], np.nan)
-        pts = raw_points(pings.bx[sl], pings.by[sl], pings.bz[sl], pings.yaw[sl], pings.pitch[sl], r)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        self._raw.append(pts)
-        rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=self.res / 2,
-                                           colors=depth_colours(-pts[:, 2], lo, hi)))
         elev, _ = terrain_from_grid(grid, np.asarray(L), threshold=self.threshold)
         verts, tris = terrain_mesh(grid, elev)
         if len(tris):
@@ -223,12 +234,9 @@ class SurveyRecorder:
         rgba[ok, :3] = depth_colours(-elev[ok], lo, hi)
         rgba[ok, 3] = 255
         rec.log("depth_map/image", rr.Image(np.ascontiguousarray(rgba[::-1]), color_model="RGBA"))
-        ext = (self.lake.width, self.lake.height)
-        rs = depth_std_and_coverage(np.concatenate(self._raw), column_m=1.0, extent_xy=ext)
         gs = depth_std_and_coverage(verts[ok.reshape(-1)], column_m=1.0, extent_xy=ext)
         j = judge_depth_grid(-elev, self._truth, cell_m=self.res, orders=("1a",)).as_dict()
-        for name, v in (("depth_std/raw", rs.std_mean_m), ("depth_std/grid", gs.std_mean_m),
-                        ("coverage/raw", rs.coverage_m2), ("coverage/grid", gs.coverage_m2),
+        for name, v in (("depth_std/grid", gs.std_mean_m), ("coverage/grid", gs.coverage_m2),
                         ("coverage/grid_1a", j["orders"]["1a"]["compliant_m2"])):
             if np.isfinite(v):
                 rec.log(f"metrics/{name}", rr.Scalars(float(v)))
@@ -239,10 +247,11 @@ class SurveyRecorder:
 
 
 def record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
-    """Map the survey while a rerun recording saved to ``tmp`` logs, after each batch of pings
-    (timelines ``batch`` and ``time``: seconds of the survey at the batch's last ping), the
-    vehicle and its path so far, the batch's raw soundings (``world/pings``; the blueprint shows
-    every batch up to the cursor), the terrain so far as a mesh (``world/terrain``) and as a
+    """Map the survey while a rerun recording saved to ``tmp`` logs, every
+    :attr:`SurveyRecorder.PING_STEP` pings (timelines ``ping``, the last ping's index, and
+    ``time``, seconds of the survey at it), the vehicle and its path so far and those pings' raw
+    soundings (``world/pings``; the blueprint shows all of them up to the cursor), and after
+    each batch of pings (also on the ``batch`` timeline) the terrain so far as a mesh (``world/terrain``) and as a
     top-down depth image (``depth_map/image``, north up), the depth std and coverage so far
     (``metrics/depth_std/{raw,grid}``, ``metrics/coverage/{raw,grid,grid_1a}``, the last the grid's
     columns within IHO S-44 Order 1a of the true bed), all coloured on one depth scale

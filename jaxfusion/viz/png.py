@@ -166,7 +166,7 @@ def render_map(grid: Grid, occupied, *, known=None, truth=None, trajectory=None,
         c = np.asarray(c, np.float64)
         if c.ndim != 2 or c.shape[1] != 2:
             raise ValueError(f"each cone must be a (K, 2) polyline, got shape {c.shape}")
-        draw.line(px(c), fill=COLOURS["cone"], width=1)
+        draw.line(px(c), fill=COLOURS["cone"], width=max(1, scale // 3))
 
     if trajectory is not None:
         p = np.asarray(trajectory, np.float64)

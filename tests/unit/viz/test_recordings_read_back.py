@@ -133,11 +133,13 @@ def test_lake_recording_grows_per_batch_and_spans_the_survey(tmp_path):
         sr.log_batch(i, grid, Lo, sl)
     sr.close()
     path = tmp_path / "lake.rrd"
-    assert R.recording_problems(path, sequence="batch") == []
+    assert R.recording_problems(path, sequence="ping") == []
     info = R.inspect_recording(path, isolate=False)
     t0 = route.t[0]
     assert info["timelines"]["batch"]["frames"] == 3
-    assert info["timelines"]["time"]["range"] == pytest.approx([route.t[b[-1]] - t0 for b in (batches[0], batches[-1])])
+    first = np.array_split(batches[0], -(-len(batches[0]) // SurveyRecorder.PING_STEP))[0][-1]
+    assert info["timelines"]["time"]["range"] == pytest.approx([route.t[first] - t0, route.t[batches[-1][-1]] - t0])
+    assert info["timelines"]["ping"]["frames"] == sum(-(-len(b) // SurveyRecorder.PING_STEP) for b in batches)
     assert info["timelines"]["time"]["range"][1] == pytest.approx(route.t[-1] - t0)  # the survey's span
     views = {v["name"]: v for v in R.blueprint_views(path)}
     assert {v["class"] for v in views.values()} == {"3D", "2D", "TimeSeries"}

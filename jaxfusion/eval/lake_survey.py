@@ -60,40 +60,60 @@ def depth_colours(depth, lo, hi):
 
 
 
-def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, depth_range=None):
+def render_view(points, angle_deg, *, size=(1280, 960), centre=None, span=None, depth_range=None, title=None,
+                dot: int = 2):
     """Orthographic view of ``(K, 3)`` points (m) from elevation ``angle_deg`` (90 = top), as a
-    PIL image; farther points are drawn first."""
-    from PIL import Image, ImageDraw
+    PIL image; farther points are drawn first, each ``dot`` x ``dot`` pixels, coloured by depth
+    (:func:`depth_colours`) with the colour scale on the right and ``title`` (default
+    ``"view <angle> deg"``) on top."""
+    from PIL import Image, ImageDraw, ImageFont
 
     img = Image.new("RGB", size, (255, 255, 255))
-    if len(points) == 0:
-        return img
-    p = np.asarray(points, np.float64)
-    c = np.nanmean(p, axis=0) if centre is None else np.asarray(centre)
-    q = p - c
-    el = math.radians(angle_deg)
-    az = math.radians(-30.0)
-    # rotate about z by the azimuth, then tilt the camera down by the elevation
-    x1 = q[:, 0] * math.cos(az) - q[:, 1] * math.sin(az)
-    y1 = q[:, 0] * math.sin(az) + q[:, 1] * math.cos(az)
-    u = x1
-    v = y1 * math.sin(el) + q[:, 2] * math.cos(el) * 1.5  # depth exaggerated 1.5x, as usual for bathymetry
-    depth_key = -y1 * math.cos(el) + q[:, 2] * math.sin(el)
-    s = span or max(np.ptp(u), np.ptp(v), 1e-6)
     W, H = size
-    px = W / 2 + u / s * (W * 0.8)
-    py = H / 2 - v / s * (W * 0.8)
-    lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
-    col = depth_colours(-p[:, 2], lo, hi)
-    order = np.argsort(depth_key)
-    ix = np.round(px[order]).astype(np.int64)
-    iy = np.round(py[order]).astype(np.int64)
-    ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-    buf = np.asarray(img).copy()
-    buf[iy[ok], ix[ok]] = col[order][ok]  # nearer points come later and are drawn over farther ones
-    img = Image.fromarray(buf)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p):
+        lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
+    else:
+        lo, hi = depth_range or (0.0, 1.0)
+    if len(p):
+        c = np.nanmean(p, axis=0) if centre is None else np.asarray(centre)
+        q = p - c
+        el = math.radians(angle_deg)
+        az = math.radians(-30.0)
+        # rotate about z by the azimuth, then tilt the camera down by the elevation
+        x1 = q[:, 0] * math.cos(az) - q[:, 1] * math.sin(az)
+        y1 = q[:, 0] * math.sin(az) + q[:, 1] * math.cos(az)
+        u = x1
+        v = y1 * math.sin(el) + q[:, 2] * math.cos(el) * 1.5  # depth exaggerated 1.5x, as usual for bathymetry
+        depth_key = -y1 * math.cos(el) + q[:, 2] * math.sin(el)
+        s = span or max(np.ptp(u), np.ptp(v), 1e-6)
+        px = W * 0.45 + u / s * (W * 0.65)
+        py = H / 2 - v / s * (W * 0.65)
+        col = depth_colours(-p[:, 2], lo, hi)
+        order = np.argsort(depth_key)
+        buf = np.asarray(img).copy()
+        for dy in range(int(dot)):
+            for dx in range(int(dot)):
+                ix = np.round(px[order]).astype(np.int64) + dx
+                iy = np.round(py[order]).astype(np.int64) + dy
+                ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+                buf[iy[ok], ix[ok]] = col[order][ok]  # nearer points come later, drawn over farther ones
+        img = Image.fromarray(buf)
     d = ImageDraw.Draw(img)
-    d.text((8, 8), f"view {angle_deg} deg", fill=(0, 0, 0))
+    font = ImageFont.load_default(size=max(12, W // 64))
+    small = ImageFont.load_default(size=max(10, W // 80))
+    d.text((12, 10), f"view {angle_deg} deg" if title is None else title, fill=(0, 0, 0), font=font)
+    # the depth colour scale: shallow at the top
+    x0, y0, y1 = W - W // 10, H // 8, H - H // 8
+    bar = depth_colours(np.linspace(lo, hi, y1 - y0), lo, hi)
+    for k, rgb in enumerate(bar):
+        d.line([(x0, y0 + k), (x0 + W // 60, y0 + k)], fill=tuple(int(c) for c in rgb))
+    d.rectangle([x0, y0, x0 + W // 60, y1], outline=(0, 0, 0))
+    d.text((x0 - W // 40, y0 - 2 * small.size), "depth (m)", fill=(0, 0, 0), font=small)
+    for t in np.linspace(lo, hi, 5):
+        yy = y0 + (t - lo) / max(hi - lo, 1e-6) * (y1 - y0)
+        d.line([(x0 + W // 60, yy), (x0 + W // 60 + 6, yy)], fill=(0, 0, 0))
+        d.text((x0 + W // 60 + 9, yy - small.size / 2), f"{t:.1f}", fill=(0, 0, 0), font=small)
     return img
 
 
@@ -113,23 +133,27 @@ def terrain_mesh(grid, elevation):
     return verts.astype(np.float32), tris.astype(np.uint32)
 
 
-def survey_blueprint(shape):
+def survey_blueprint(shape, extent_m=None, max_depth_m: float = 10.0):
     """The lake recording's layout: the 3D terrain (with the vehicle and its path), the top-down
     depth map with its colour scale, the raw soundings so far (every batch up to the cursor),
     and the depth std and coverage over the batches.  ``shape``: the depth map's ``(H, W)``."""
     import rerun.blueprint as rrb
 
     h, w = (int(v) for v in shape)
+    ex, ey = (float(w), float(h)) if extent_m is None else (float(extent_m[0]), float(extent_m[1]))
+    # both 3D views look at the lake's centre from above its south-west corner, not at the vehicle
+    eye = rrb.EyeControls3D(position=[-0.35 * ex, -0.55 * ey, 0.9 * max(ex, ey)],
+                            look_target=[ex / 2, ey / 2, -max_depth_m / 2], eye_up=[0.0, 0.0, 1.0])
     so_far = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.infinite(),
                                   end=rrb.TimeRangeBoundary.cursor_relative())
     legend = rrb.PlotLegend(corner="LeftTop", visible=True)
     top = rrb.Horizontal(
         rrb.Spatial3DView(name="terrain (grid map, coloured by depth)", origin="world",
-                          contents=["world/terrain", "world/vehicle/**"]),
+                          contents=["world/terrain", "world/vehicle/**"], eye_controls=eye),
         rrb.Spatial2DView(name="depth map from above (m; north up)", origin="depth_map",
                           visual_bounds=rrb.VisualBounds2D(x_range=[0.0, w * 1.3], y_range=[0.0, float(h)])),
         rrb.Spatial3DView(name="raw soundings so far (coloured by depth)", origin="world",
-                          contents=["world/pings", "world/vehicle/path"], time_ranges=so_far),
+                          contents=["world/pings", "world/vehicle/path"], time_ranges=so_far, eye_controls=eye),
         column_shares=[3, 2, 3])
     plots = rrb.Horizontal(
         rrb.TimeSeriesView(name="depth std per 1 m column (m)", contents=["metrics/depth_std/**"], plot_legend=legend),
@@ -147,6 +171,8 @@ def _depth_legend(rec, shape, lo, hi):
     d = np.linspace(lo, hi, h)
     bar = np.repeat(depth_colours(d, lo, hi)[:, None, :], bar_w, axis=1)  # row 0 (top) shallow
     x0 = w * 1.04
+    rec.log("depth_map/outline", rr.LineStrips2D([[(0, 0), (w, 0), (w, h), (0, h), (0, 0)]], colors=[(150, 150, 150)],
+                                                 radii=rr.Radius.ui_points(1.0), labels=["lake"]), static=True)
     rec.log("depth_map/legend", rr.Transform3D(translation=[x0, 0.0, 0.0]), static=True)
     rec.log("depth_map/legend", rr.Image(np.ascontiguousarray(bar)), static=True)
     ticks = np.linspace(lo, hi, 5)
@@ -181,7 +207,7 @@ class SurveyRecorder:
 
         self.rec = rr.RecordingStream("jaxfusion_lake", batcher_config=batcher())
         self.rec.save(str(path))
-        self.rec.send_blueprint(survey_blueprint(self.shape))
+        self.rec.send_blueprint(survey_blueprint(self.shape, (lake.width, lake.height), lake.d_max))
         _depth_legend(self.rec, self.shape, self.lo, self.hi)
         for name, label, rgb in (("depth_std/raw", "raw soundings", (230, 120, 20)),
                                  ("depth_std/grid", "grid terrain", (40, 120, 220)),
@@ -212,7 +238,7 @@ class SurveyRecorder:
             path = np.stack([route.x_gps[:last + 1], route.y_gps[:last + 1], np.zeros(last + 1)], -1)
             rec.log("world/vehicle/path", rr.LineStrips3D([path.astype(np.float32)], colors=[(230, 60, 60)],
                                                           radii=rr.Radius.ui_points(1.5)))
-            rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.4, colors=[(230, 60, 60)]))
+            rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.2, colors=[(230, 60, 60)]))
             r = np.where(np.isfinite(pings.range_m[piece]), pings.range_m[piece], np.nan)
             pts = raw_points(pings.bx[piece], pings.by[piece], pings.bz[piece], pings.yaw[piece], pings.pitch[piece], r)
             pts = pts[np.all(np.isfinite(pts), axis=1)]
@@ -443,7 +469,9 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0, realistic:
     centre = np.array([lake.width / 2, lake.height / 2, -lake.d_max / 2])
     for ang in VIEW_ANGLES:
         for name, pts in (("raw", m.raw), ("grid", m.grid_points)):
-            img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi)
+            what = "raw sonar points" if name == "raw" else "grid terrain"
+            img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi,
+                              title=f"{what} ({size:g} x {size:g} m lake, seed {seed}), view {ang} deg")
             atomic_write(out / f"lake_{name}_{ang}.png", lambda tmp, img=img: img.save(tmp, format="PNG"))
 
     ext = (lake.width, lake.height)

@@ -12,23 +12,37 @@ read the file with ``rerun.chunk.RrdReader`` through one chunk loop and raise
 :class:`RecordingError` (a ``ValueError`` naming the file) for a file that is missing or does
 not load.
 
-Timelines: ``step`` (sequence, the scan step) and ``time`` (duration, seconds of the log).
+Timelines: ``step`` (sequence, the scan step) and ``time`` (duration, seconds of the log).  Each
+step should have a time of its own (:func:`distinct_times` spreads the sub-steps of one bin), or
+the viewer shows only one of the steps that share a time.
 
 Entities (all 2D, in the pixel frame of the map images):
 
-* ``map``: the annotation context of the layers: class 0 ``free``, 254 ``lethal``, 255
-  ``unknown`` (costmap_2d values, so a costmap is logged as it is);
+* ``map``: the annotation context of the layers: class 0 ``free`` (light), 254 ``lethal``
+  (yellow), 255 ``unknown`` (dark) (costmap_2d values, so a costmap is logged as it is);
 * ``map/fused``: the fused costmap (``rr.SegmentationImage``, uint8 0 / 254 / 255);
 * ``map/camera``: the binary camera layer (``rr.SegmentationImage``, same values);
-* ``map/ultrasound``: the ultrasound layer's occupancy probability (``rr.Image``, float32);
+* ``map/ultrasound``: the ultrasound layer's occupancy probability as classes ``0 ..``
+  :data:`PROB_LEVELS` (``rr.SegmentationImage``, its own annotation context on the same scale:
+  :func:`probability_colours`, light 0, dark 0.5, yellow 1), so free space has one colour in all
+  three maps;
 * ``map/truth``: the ground truth (static ``rr.SegmentationImage``, 1 = object, its own
   annotation context, 0 transparent);
+* ``map/grid/lines`` and ``map/grid/scale``: the 1 m grid and a 1 m scale bar (static);
 * ``map/robot``: the robot's position (``rr.Points2D``) and ``map/robot/heading``
   (``rr.Arrows2D``); ``map/path``: the path so far (``rr.LineStrips2D``);
-* ``map/cones``: the step's ultrasound cones (``rr.LineStrips2D``), coloured and labelled by
-  gate case (:data:`GATE_COLOURS`);
-* ``gate/<case>``: the number of beams of each gate case in the step (``rr.Scalars``);
-* ``metrics/...``: whatever :meth:`MapRecorder.log_metrics` is given (``rr.Scalars``).
+* ``map/cones``: the step's ultrasound cones (``rr.LineStrips2D``), coloured by gate case
+  (:data:`GATE_COLOURS`; no text labels), only for steps with readings;
+* ``gate/<case>``: the number of readings of each gate case in the step (``rr.Scalars``, in
+  the cones' colours), only for steps with readings;
+* ``metrics/...``: whatever :meth:`MapRecorder.log_metrics` is given (``rr.Scalars``;
+  :meth:`MapRecorder.style_series` names and colours a series).
+
+The per-step rows go out with ``send_columns`` and the maps through a batcher holding 2 MiB
+(:func:`batcher`), so ``rerun rrd stats`` finds the file at its lower bound of chunks.  The
+blueprint (:func:`default_blueprint`) fixes the map views to the map's extent and shows one
+time-series panel per :class:`PlotPanel`.  :func:`blueprint_views` reads the views back and
+:func:`recording_problems` names what would make a recording hard to read.
 
 Map images are logged **north up**: image row 0 is the grid's last row (largest y), so the
 viewer shows the map the right way round; pixel ``(u, v)`` of cell ``(ix, iy)`` is

@@ -106,33 +106,43 @@ def test_figures_written_at_the_map_size(experiment):
             path = out / f"glass_panes_{name}_{kind}.png"
             with Image.open(path) as img:
                 assert img.format == "PNG"
-                assert img.size == _viz.figure_size(grid, 2)
+                assert img.size == _viz.figure_size(grid) and img.size[0] >= 1200
     assert not list(out.glob(".tmp-*"))
 
 
 def test_recording_holds_the_computed_maps(experiment):
     out, res = experiment
     r = res["results"]["scenario1"]
-    rec = _record.read_recording(out / "glass_panes_scenario1.rrd")
-    n_steps = len(rec["gate/C"].steps)  # one gate count per step
+    path = out / "glass_panes_scenario1.rrd"
+    rec = _record.read_recording(path)
+    assert _record.recording_problems(path) == []  # a time of its own per step, no view of nothing
+    info = _record.inspect_recording(path, isolate=False)
+    n_steps = info["frames"]
     fused = rec["map/fused"]
+    assert fused.steps[0] == 0 and np.all(fused.values[0] == jf.NO_INFORMATION)  # the empty map first
     assert fused.steps[-1] == n_steps - 1
-    assert len(fused.steps) == -(-n_steps // G.SETTINGS["every"])
+    assert len(fused.steps) == 1 + -(-n_steps // G.SETTINGS["every"])
+    # the recording spans the run: from step 0 to the end of the bin of the last reading or frame
+    dt = G.SETTINGS["dt"]
+    end = max(r["log"].us_time.max(), r["log"].cam_time.max())
+    assert info["time_range_s"] == pytest.approx((fused.times[0], fused.times[-1]))
+    assert 0 < fused.times[0] <= dt and end <= fused.times[-1] <= end + dt + 1e-9
     np.testing.assert_array_equal(fused.last, r["maps"]["fused"]["costmap"])
     assert fused.last.dtype == np.uint8
     np.testing.assert_array_equal(rec["map/camera"].last, r["maps"]["fused"]["camera_layer"])
-    np.testing.assert_array_equal(rec["map/ultrasound"].last, r["maps"]["fused"]["us_prob"])
+    np.testing.assert_allclose(rec["map/ultrasound"].last, r["maps"]["fused"]["us_prob"],
+                               atol=0.5 / _record.PROB_LEVELS)
     truth = rec["map/truth"]
     np.testing.assert_array_equal(truth.last.astype(bool), r["truth"].any)
     # the maps evolve: fewer unknown cells at the end than after the first chunk
     assert np.sum(fused.values[0] == jf.NO_INFORMATION) > np.sum(fused.last == jf.NO_INFORMATION)
-    # gate cases: one count per step and case, summing to the marking beams
+    # gate cases: one count per step with readings and case, summing to the marking beams
     counts = sum(np.asarray(rec[f"gate/{c}"].values) for c in ("A", "B", "C"))
-    assert counts.sum() > 0 and np.all(np.diff(rec["gate/A"].steps) == 1)
-    last = rec["metrics/fused/pane_detection"]
+    assert counts.sum() > 0 and np.all(np.diff(rec["gate/A"].steps) >= 1)
+    last = rec["metrics/pane_detection/fused"]
     assert last.last == pytest.approx(r["summary"]["fused"]["pane_detection"])
     for kind in G.KINDS:
-        assert f"metrics/{kind}/false_positive_cells" in rec
+        assert f"metrics/false_positive_cells/{kind}" in rec
 
 
 def test_json_has_every_scenario_kind_and_metric(experiment):

@@ -120,7 +120,11 @@ def test_lake_survey_harness_writes_table4_and_its_figures(tmp_path):
     for ang in VIEW_ANGLES:
         for name in ("raw", "grid"):
             assert (tmp_path / f"lake_{name}_{ang}.png").stat().st_size > 0
-    assert (tmp_path / "lake_survey.rrd").stat().st_size > 0
+    from jaxfusion.viz.record import inspect_recording, recording_problems
+
+    assert recording_problems(tmp_path / "lake_survey.rrd", sequence="ping") == []
+    span = inspect_recording(tmp_path / "lake_survey.rrd", isolate=False)["timelines"]["time"]["range"]
+    assert span[1] <= r["n_pings"] * 0.0312 + 1e-6  # within the survey's time; the map at its last kept ping
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary file left
     text = format_table4(r, 1.0)
     assert text.startswith("Table 4") and f"{r['grid_std_m']:11.4f}" in text and text.endswith("; 1.0 s")

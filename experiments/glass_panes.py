@@ -21,9 +21,10 @@ width) and writes, under ``--out`` (default ``out/``):
   yellow, unknown dark, the path, the last step's ultrasound cones, a 1 m grid);
 * ``glass_panes.json``: every metric by scenario, map kind and object, with the settings;
 * ``glass_panes_<scenario>.rrd``: a rerun recording (``rerun out/glass_panes_scenario1.rrd``):
-  the fused costmap, camera layer and ultrasound layer every ``--every`` steps, the robot
-  pose, each step's cones coloured by gate case, the gate counts and the metrics of all
-  three kinds as time series, with a default blueprint.
+  the fused costmap, camera layer and ultrasound layer (all unknown at step 0, then every
+  ``--every`` steps, on one colour scale, with the 1 m grid and a scale bar), the robot pose,
+  each step's cones coloured by gate case, the gate counts and the metrics as time series, one
+  panel per unit with each map kind in its own colour (:func:`jaxfusion.eval.glass_panes.metric_panels`).
 
 Settings (:data:`jaxfusion.eval.glass_panes.SETTINGS`): 0.1 s steps, a fixed grid over the room
 (the pipeline's default map is the 6 m rolling window; the metrics score the whole room), the

@@ -17,8 +17,10 @@ grid map) and writes, under ``--out`` (default ``out/``):
   ``grid_coverage_m2``, their ratios and the run's settings;
 * ``lake_raw_<angle>.png`` and ``lake_grid_<angle>.png`` for view angles 0, 30, 50, 70, 90 deg
   (Table 3; 90 deg looks straight down, 0 deg from the side; points coloured by depth);
-* ``lake_survey.rrd``: a rerun recording (vehicle path, pings, the 3D grid evolving as points,
-  the terrain as a mesh).
+* ``lake_survey.rrd``: a rerun recording with its own layout (the terrain so far in 3D and as a
+  top-down depth map with its colour scale, the raw soundings so far, the vehicle's path, the
+  depth std and coverage over the batches; depth on one viridis scale; see
+  :func:`jaxfusion.eval.lake_survey.record_survey`).
 
 Expected (the issue's bar): grid std at least 35 % below raw, grid coverage at least 85 % of
 raw.  ``--quick`` runs a 20 x 20 m lake at 0.1 m, the full run a 30 x 30 m lake.

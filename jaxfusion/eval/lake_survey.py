@@ -17,8 +17,10 @@ Table 4 does (:func:`jaxfusion.eval.terrain.depth_std_and_coverage`) and writes,
   ``grid_coverage_m2``, their ratios and the run's settings (the dict it returns);
 * ``lake_raw_<angle>.png`` and ``lake_grid_<angle>.png`` for view angles 0, 30, 50, 70, 90 deg
   (Table 3; 90 deg looks straight down, 0 deg from the side; points coloured by depth);
-* ``lake_survey.rrd``: a rerun recording (vehicle path, pings, the 3D grid evolving as points,
-  the terrain as a mesh).
+* ``lake_survey.rrd``: a rerun recording with its own layout (the terrain so far in 3D and as a
+  top-down depth map with its colour scale, the raw soundings so far, the vehicle's path, the
+  depth std and coverage over the batches; depth on one viridis scale; see
+  :func:`jaxfusion.eval.lake_survey.record_survey`).
 
 :func:`format_table4` renders the returned dict as the table the experiment prints.  Every file
 is written atomically (:mod:`jaxfusion.io.atomic`).
@@ -172,7 +174,7 @@ def _depth_legend(rec, shape, lo, hi):
     bar = np.repeat(depth_colours(d, lo, hi)[:, None, :], bar_w, axis=1)  # row 0 (top) shallow
     x0 = w * 1.04
     rec.log("depth_map/outline", rr.LineStrips2D([[(0, 0), (w, 0), (w, h), (0, h), (0, 0)]], colors=[(150, 150, 150)],
-                                                 radii=rr.Radius.ui_points(1.0), labels=["lake"]), static=True)
+                                                 radii=rr.Radius.ui_points(1.0)), static=True)
     rec.log("depth_map/legend", rr.Transform3D(translation=[x0, 0.0, 0.0]), static=True)
     rec.log("depth_map/legend", rr.Image(np.ascontiguousarray(bar)), static=True)
     ticks = np.linspace(lo, hi, 5)

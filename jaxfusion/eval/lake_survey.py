@@ -17,8 +17,10 @@ Table 4 does (:func:`jaxfusion.eval.terrain.depth_std_and_coverage`) and writes,
   ``grid_coverage_m2``, their ratios and the run's settings (the dict it returns);
 * ``lake_raw_<angle>.png`` and ``lake_grid_<angle>.png`` for view angles 0, 30, 50, 70, 90 deg
   (Table 3; 90 deg looks straight down, 0 deg from the side; points coloured by depth);
-* ``lake_survey.rrd``: a rerun recording (vehicle path, pings, the 3D grid evolving as points,
-  the terrain as a mesh).
+* ``lake_survey.rrd``: a rerun recording with its own layout (the terrain so far in 3D and as a
+  top-down depth map with its colour scale, the raw soundings so far, the vehicle's path, the
+  depth std and coverage over the batches; depth on one viridis scale; see
+  :func:`jaxfusion.eval.lake_survey.record_survey`).
 
 :func:`format_table4` renders the returned dict as the table the experiment prints.  Every file
 is written atomically (:mod:`jaxfusion.io.atomic`).
@@ -42,48 +44,78 @@ PAPER_TABLE4 = {"raw_std_m": 0.7115, "grid_std_m": 0.464, "raw_coverage_m2": 231
 VIEW_ANGLES = (0, 30, 50, 70, 90)
 
 
-def _colour(depth, lo, hi):
-    """Depth to RGB (shallow yellow -> deep blue)."""
-    t = np.clip((depth - lo) / max(hi - lo, 1e-6), 0, 1)[:, None]
-    a = np.array([250, 220, 60], np.float64)
-    b = np.array([20, 40, 160], np.float64)
-    return (a * (1 - t) + b * t).astype(np.uint8)
+#: viridis at nine stops (Matplotlib's table, 0 to 1): the depth colour scale, deep purple to
+#: shallow yellow
+_VIRIDIS = np.array([[68, 1, 84], [71, 44, 122], [59, 81, 139], [44, 113, 142], [33, 144, 141],
+                     [39, 173, 129], [92, 200, 99], [170, 220, 50], [253, 231, 37]], np.float64)
 
 
-def render_view(points, angle_deg, *, size=(640, 480), centre=None, span=None, depth_range=None):
+def depth_colours(depth, lo, hi):
+    """``(K, 3)`` uint8 colours of depths (m, positive down) on one perceptual scale (viridis):
+    ``lo`` (shallow) yellow, ``hi`` (deep) dark purple; NaN takes the deep end."""
+    d = np.asarray(depth, np.float64)
+    t = 1.0 - np.clip((np.nan_to_num(d, nan=hi) - lo) / max(hi - lo, 1e-6), 0, 1)
+    x = t * (len(_VIRIDIS) - 1)
+    i = np.minimum(np.floor(x).astype(np.int64), len(_VIRIDIS) - 2)
+    f = (x - i)[..., None]
+    return np.round(_VIRIDIS[i] * (1 - f) + _VIRIDIS[i + 1] * f).astype(np.uint8)
+
+
+
+def render_view(points, angle_deg, *, size=(1280, 960), centre=None, span=None, depth_range=None, title=None,
+                dot: int = 2):
     """Orthographic view of ``(K, 3)`` points (m) from elevation ``angle_deg`` (90 = top), as a
-    PIL image; farther points are drawn first."""
-    from PIL import Image, ImageDraw
+    PIL image; farther points are drawn first, each ``dot`` x ``dot`` pixels, coloured by depth
+    (:func:`depth_colours`) with the colour scale on the right and ``title`` (default
+    ``"view <angle> deg"``) on top."""
+    from PIL import Image, ImageDraw, ImageFont
 
     img = Image.new("RGB", size, (255, 255, 255))
-    if len(points) == 0:
-        return img
-    p = np.asarray(points, np.float64)
-    c = np.nanmean(p, axis=0) if centre is None else np.asarray(centre)
-    q = p - c
-    el = math.radians(angle_deg)
-    az = math.radians(-30.0)
-    # rotate about z by the azimuth, then tilt the camera down by the elevation
-    x1 = q[:, 0] * math.cos(az) - q[:, 1] * math.sin(az)
-    y1 = q[:, 0] * math.sin(az) + q[:, 1] * math.cos(az)
-    u = x1
-    v = y1 * math.sin(el) + q[:, 2] * math.cos(el) * 1.5  # depth exaggerated 1.5x, as usual for bathymetry
-    depth_key = -y1 * math.cos(el) + q[:, 2] * math.sin(el)
-    s = span or max(np.ptp(u), np.ptp(v), 1e-6)
     W, H = size
-    px = W / 2 + u / s * (W * 0.8)
-    py = H / 2 - v / s * (W * 0.8)
-    lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
-    col = _colour(-p[:, 2], lo, hi)
-    order = np.argsort(depth_key)
-    ix = np.round(px[order]).astype(np.int64)
-    iy = np.round(py[order]).astype(np.int64)
-    ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-    buf = np.asarray(img).copy()
-    buf[iy[ok], ix[ok]] = col[order][ok]  # nearer points come later and are drawn over farther ones
-    img = Image.fromarray(buf)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(p):
+        lo, hi = depth_range or (np.nanmin(-p[:, 2]), np.nanmax(-p[:, 2]))
+    else:
+        lo, hi = depth_range or (0.0, 1.0)
+    if len(p):
+        c = np.nanmean(p, axis=0) if centre is None else np.asarray(centre)
+        q = p - c
+        el = math.radians(angle_deg)
+        az = math.radians(-30.0)
+        # rotate about z by the azimuth, then tilt the camera down by the elevation
+        x1 = q[:, 0] * math.cos(az) - q[:, 1] * math.sin(az)
+        y1 = q[:, 0] * math.sin(az) + q[:, 1] * math.cos(az)
+        u = x1
+        v = y1 * math.sin(el) + q[:, 2] * math.cos(el) * 1.5  # depth exaggerated 1.5x, as usual for bathymetry
+        depth_key = -y1 * math.cos(el) + q[:, 2] * math.sin(el)
+        s = span or max(np.ptp(u), np.ptp(v), 1e-6)
+        px = W * 0.45 + u / s * (W * 0.65)
+        py = H / 2 - v / s * (W * 0.65)
+        col = depth_colours(-p[:, 2], lo, hi)
+        order = np.argsort(depth_key)
+        buf = np.asarray(img).copy()
+        for dy in range(int(dot)):
+            for dx in range(int(dot)):
+                ix = np.round(px[order]).astype(np.int64) + dx
+                iy = np.round(py[order]).astype(np.int64) + dy
+                ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+                buf[iy[ok], ix[ok]] = col[order][ok]  # nearer points come later, drawn over farther ones
+        img = Image.fromarray(buf)
     d = ImageDraw.Draw(img)
-    d.text((8, 8), f"view {angle_deg} deg", fill=(0, 0, 0))
+    font = ImageFont.load_default(size=max(12, W // 64))
+    small = ImageFont.load_default(size=max(10, W // 80))
+    d.text((12, 10), f"view {angle_deg} deg" if title is None else title, fill=(0, 0, 0), font=font)
+    # the depth colour scale: shallow at the top
+    x0, y0, y1 = W - W // 10, H // 8, H - H // 8
+    bar = depth_colours(np.linspace(lo, hi, y1 - y0), lo, hi)
+    for k, rgb in enumerate(bar):
+        d.line([(x0, y0 + k), (x0 + W // 60, y0 + k)], fill=tuple(int(c) for c in rgb))
+    d.rectangle([x0, y0, x0 + W // 60, y1], outline=(0, 0, 0))
+    d.text((x0 - W // 40, y0 - 2 * small.size), "depth (m)", fill=(0, 0, 0), font=small)
+    for t in np.linspace(lo, hi, 5):
+        yy = y0 + (t - lo) / max(hi - lo, 1e-6) * (y1 - y0)
+        d.line([(x0 + W // 60, yy), (x0 + W // 60 + 6, yy)], fill=(0, 0, 0))
+        d.text((x0 + W // 60 + 9, yy - small.size / 2), f"{t:.1f}", fill=(0, 0, 0), font=small)
     return img
 
 
@@ -103,37 +135,165 @@ def terrain_mesh(grid, elevation):
     return verts.astype(np.float32), tris.astype(np.uint32)
 
 
-def _record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
-    """Map the survey while a rerun recording saved to ``tmp`` logs the path, each batch's pings
-    and the occupied cells so far, then the terrain mesh; returns the survey map."""
+def survey_blueprint(shape, extent_m=None, max_depth_m: float = 10.0):
+    """The lake recording's layout: the 3D terrain (with the vehicle and its path), the top-down
+    depth map with its colour scale, the raw soundings so far (every batch up to the cursor),
+    and the depth std and coverage over the batches.  ``shape``: the depth map's ``(H, W)``."""
+    import rerun.blueprint as rrb
+
+    h, w = (int(v) for v in shape)
+    ex, ey = (float(w), float(h)) if extent_m is None else (float(extent_m[0]), float(extent_m[1]))
+    # both 3D views look at the lake's centre from above its south-west corner, not at the vehicle
+    eye = rrb.EyeControls3D(position=[-0.35 * ex, -0.55 * ey, 0.9 * max(ex, ey)],
+                            look_target=[ex / 2, ey / 2, -max_depth_m / 2], eye_up=[0.0, 0.0, 1.0])
+    so_far = rrb.VisibleTimeRange("time", start=rrb.TimeRangeBoundary.infinite(),
+                                  end=rrb.TimeRangeBoundary.cursor_relative())
+    legend = rrb.PlotLegend(corner="LeftTop", visible=True)
+    top = rrb.Horizontal(
+        rrb.Spatial3DView(name="terrain (grid map, coloured by depth)", origin="world",
+                          contents=["world/terrain", "world/vehicle/**"], eye_controls=eye),
+        rrb.Spatial2DView(name="depth map from above (m; north up)", origin="depth_map",
+                          visual_bounds=rrb.VisualBounds2D(x_range=[0.0, w * 1.3], y_range=[0.0, float(h)])),
+        rrb.Spatial3DView(name="raw soundings so far (coloured by depth)", origin="world",
+                          contents=["world/pings", "world/vehicle/path"], time_ranges=so_far, eye_controls=eye),
+        column_shares=[3, 2, 3])
+    plots = rrb.Horizontal(
+        rrb.TimeSeriesView(name="depth std per 1 m column (m)", contents=["metrics/depth_std/**"], plot_legend=legend),
+        rrb.TimeSeriesView(name="coverage (m²)", contents=["metrics/coverage/**"], plot_legend=legend))
+    return rrb.Blueprint(rrb.Vertical(top, plots, row_shares=[3, 2]), collapse_panels=True)
+
+
+def _depth_legend(rec, shape, lo, hi):
+    """A static colour scale beside the depth map (``depth_map/legend``): a bar from ``lo`` to
+    ``hi`` m with five labelled ticks, and a 5 m scale bar under the map."""
     import rerun as rr
 
+    h, w = shape
+    bar_w = max(2, w // 20)
+    d = np.linspace(lo, hi, h)
+    bar = np.repeat(depth_colours(d, lo, hi)[:, None, :], bar_w, axis=1)  # row 0 (top) shallow
+    x0 = w * 1.04
+    rec.log("depth_map/outline", rr.LineStrips2D([[(0, 0), (w, 0), (w, h), (0, h), (0, 0)]], colors=[(150, 150, 150)],
+                                                 radii=rr.Radius.ui_points(1.0)), static=True)
+    rec.log("depth_map/legend", rr.Transform3D(translation=[x0, 0.0, 0.0]), static=True)
+    rec.log("depth_map/legend", rr.Image(np.ascontiguousarray(bar)), static=True)
+    ticks = np.linspace(lo, hi, 5)
+    rec.log("depth_map/legend/ticks", rr.Points2D([[bar_w + 2.0, (t - lo) / max(hi - lo, 1e-6) * (h - 1) + 0.5]
+                                                   for t in ticks], radii=0.5, colors=[(200, 200, 200)],
+                                                  labels=[f"{t:.1f} m" for t in ticks], show_labels=True), static=True)
+
+
+class SurveyRecorder:
+    """The lake survey's rerun recording, saved to ``path`` (see :func:`record_survey`): call
+    :meth:`log_batch` after each batch of pings (``survey_terrain``'s ``on_batch``), then
+    :meth:`close`.
+
+    Args:
+        path: the ``.rrd`` file (written in place: pass a temporary path and move it).
+        lake, route, pings: the survey (:mod:`jaxfusion.sim.lake`).
+        shape: the depth map's ``(H, W)`` (the 3D grid's columns).
+        resolution, threshold: the grid's cell (m) and the terrain's occupancy threshold.
+    """
+
+    #: the vehicle and the soundings are logged every this many pings
+    PING_STEP = 256
+
+    def __init__(self, path, lake, route, pings, *, shape, resolution: float, threshold: float):
+        import rerun as rr
+
+        self.lake, self.route, self.pings = lake, route, pings
+        self.res, self.threshold = float(resolution), float(threshold)
+        self.lo, self.hi = lake.d_min, lake.d_max
+        self.shape = tuple(int(v) for v in shape)
+        from jaxfusion.viz.record import batcher
+
+        self.rec = rr.RecordingStream("jaxfusion_lake", batcher_config=batcher())
+        self.rec.save(str(path))
+        self.rec.send_blueprint(survey_blueprint(self.shape, (lake.width, lake.height), lake.d_max))
+        _depth_legend(self.rec, self.shape, self.lo, self.hi)
+        for name, label, rgb in (("depth_std/raw", "raw soundings", (230, 120, 20)),
+                                 ("depth_std/grid", "grid terrain", (40, 120, 220)),
+                                 ("coverage/raw", "raw soundings", (230, 120, 20)),
+                                 ("coverage/grid", "grid terrain", (40, 120, 220)),
+                                 ("coverage/grid_1a", "grid within IHO Order 1a", (40, 160, 40))):
+            self.rec.log(f"metrics/{name}", rr.SeriesLines(colors=[rgb], names=[label], widths=[2.0]), static=True)
+        self.t0 = float(route.t[0])
+        self._truth = _true_depth(lake, self.shape, self.res)
+        self._raw: list[np.ndarray] = []
+
+    def log_batch(self, i, grid, L, sl) -> None:
+        """Batch ``i``: ``grid`` and ``L`` the 3D map so far, ``sl`` the batch's ping indices."""
+        import rerun as rr
+
+        from jaxfusion.eval.terrain import depth_std_and_coverage, judge_depth_grid
+        from jaxfusion.underwater.scan import raw_points
+        from jaxfusion.underwater.terrain import terrain_from_grid
+
+        rec, route, pings, lo, hi = self.rec, self.route, self.pings, self.lo, self.hi
+        sl = np.asarray(sl)
+        ext = (self.lake.width, self.lake.height)
+        # the vehicle and the soundings every PING_STEP pings, the map once per batch (at its last ping)
+        for piece in np.array_split(sl, max(1, -(-len(sl) // self.PING_STEP))):
+            last = int(piece[-1])
+            rec.set_time("ping", sequence=last)
+            rec.set_time("time", duration=float(route.t[last]) - self.t0)
+            path = np.stack([route.x_gps[:last + 1], route.y_gps[:last + 1], np.zeros(last + 1)], -1)
+            rec.log("world/vehicle/path", rr.LineStrips3D([path.astype(np.float32)], colors=[(230, 60, 60)],
+                                                          radii=rr.Radius.ui_points(1.5)))
+            rec.log("world/vehicle", rr.Points3D(path[-1:].astype(np.float32), radii=0.2, colors=[(230, 60, 60)]))
+            r = np.where(np.isfinite(pings.range_m[piece]), pings.range_m[piece], np.nan)
+            pts = raw_points(pings.bx[piece], pings.by[piece], pings.bz[piece], pings.yaw[piece], pings.pitch[piece], r)
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            self._raw.append(pts)
+            rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=self.res / 2,
+                                               colors=depth_colours(-pts[:, 2], lo, hi)))
+            rs = depth_std_and_coverage(np.concatenate(self._raw), column_m=1.0, extent_xy=ext)
+            for name, v in (("depth_std/raw", rs.std_mean_m), ("coverage/raw", rs.coverage_m2)):
+                if np.isfinite(v):
+                    rec.log(f"metrics/{name}", rr.Scalars(float(v)))
+        rec.set_time("batch", sequence=int(i))
+        elev, _ = terrain_from_grid(grid, np.asarray(L), threshold=self.threshold)
+        verts, tris = terrain_mesh(grid, elev)
+        if len(tris):
+            rec.log("world/terrain", rr.Mesh3D(vertex_positions=verts, triangle_indices=tris,
+                                               vertex_colors=depth_colours(-verts[:, 2], lo, hi)))
+        ok = np.isfinite(elev)
+        rgba = np.zeros(elev.shape + (4,), np.uint8)
+        rgba[ok, :3] = depth_colours(-elev[ok], lo, hi)
+        rgba[ok, 3] = 255
+        rec.log("depth_map/image", rr.Image(np.ascontiguousarray(rgba[::-1]), color_model="RGBA"))
+        gs = depth_std_and_coverage(verts[ok.reshape(-1)], column_m=1.0, extent_xy=ext)
+        j = judge_depth_grid(-elev, self._truth, cell_m=self.res, orders=("1a",)).as_dict()
+        for name, v in (("depth_std/grid", gs.std_mean_m), ("coverage/grid", gs.coverage_m2),
+                        ("coverage/grid_1a", j["orders"]["1a"]["compliant_m2"])):
+            if np.isfinite(v):
+                rec.log(f"metrics/{name}", rr.Scalars(float(v)))
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+def record_survey(tmp, lake, route, pings, scan, *, resolution, threshold, batch):
+    """Map the survey while a rerun recording saved to ``tmp`` logs, every
+    :attr:`SurveyRecorder.PING_STEP` pings (timelines ``ping``, the last ping's index, and
+    ``time``, seconds of the survey at it), the vehicle and its path so far and those pings' raw
+    soundings (``world/pings``; the blueprint shows all of them up to the cursor), and after
+    each batch of pings (also on the ``batch`` timeline) the terrain so far as a mesh (``world/terrain``) and as a
+    top-down depth image (``depth_map/image``, north up), the depth std and coverage so far
+    (``metrics/depth_std/{raw,grid}``, ``metrics/coverage/{raw,grid,grid_1a}``, the last the grid's
+    columns within IHO S-44 Order 1a of the true bed), all coloured on one depth scale
+    (:func:`depth_colours`, with a legend beside the depth map); returns the survey map."""
     from jaxfusion.underwater.pipeline import survey_terrain
-    from jaxfusion.underwater.scan import raw_points
-    from jaxfusion.underwater.terrain import occupied_points
 
-    rec = rr.RecordingStream("jaxfusion_lake")
-    rec.save(str(tmp))
-    path_xyz = np.stack([route.x_gps, route.y_gps, np.zeros_like(route.x_gps)], -1)
-    rec.log("world/vehicle/path", rr.LineStrips3D([path_xyz.astype(np.float32)], colors=[[200, 60, 60]]), static=True)
-
-    def on_batch(i, grid, L, sl):
-        rec.set_time("batch", sequence=i)
-        r = np.where(np.isfinite(pings.range_m[sl]), pings.range_m[sl], 0.0)
-        pts = raw_points(pings.bx[sl], pings.by[sl], pings.bz[sl], pings.yaw[sl], pings.pitch[sl], r)
-        rec.log("world/pings", rr.Points3D(pts.astype(np.float32), radii=0.03, colors=[[60, 60, 60]]))
-        occ = occupied_points(grid, np.asarray(L), threshold=threshold)
-        rec.log("world/grid/occupied", rr.Points3D(occ.astype(np.float32), radii=grid.resolution / 2,
-                                                   colors=_colour(-occ[:, 2], lake.d_min, lake.d_max)))
-
-    m = survey_terrain(pings, scan, heading=route.heading_meas, t=route.t, extent_xy=(lake.width, lake.height),
-                       max_depth_m=lake.d_max, resolution=resolution, threshold=threshold, batch=batch,
-                       on_batch=on_batch)
-    verts, tris = terrain_mesh(m.grid, m.terrain)
-    rec.log("world/terrain", rr.Mesh3D(vertex_positions=verts, triangle_indices=tris,
-                                       vertex_colors=_colour(-verts[:, 2], lake.d_min, lake.d_max)), static=True)
-    rec.flush()
-    rec.disconnect()
+    shape = (math.ceil(lake.height / resolution), math.ceil(lake.width / resolution))  # as survey_terrain's grid
+    sr = SurveyRecorder(tmp, lake, route, pings, shape=shape, resolution=resolution, threshold=threshold)
+    try:
+        m = survey_terrain(pings, scan, heading=route.heading_meas, t=route.t, extent_xy=(lake.width, lake.height),
+                           max_depth_m=lake.d_max, resolution=resolution, threshold=threshold, batch=batch,
+                           on_batch=sr.log_batch)
+    finally:
+        sr.close()
     return m
 
 
@@ -305,13 +465,15 @@ def run_experiment(out_dir="out", quick: bool = False, seed: int = 0, realistic:
     pings = simulate_pings(lake, route, scan, seed=seed, sound_speed_error=errors.sound_speed if errors else 0.0)
 
     with atomic_path(out / "lake_survey.rrd") as tmp:  # the recording streams to disk as the survey is mapped
-        m = _record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
+        m = record_survey(tmp, lake, route, pings, scan, resolution=res, threshold=threshold, batch=2048)
 
     lo_hi = (lake.d_min, lake.d_max)
     centre = np.array([lake.width / 2, lake.height / 2, -lake.d_max / 2])
     for ang in VIEW_ANGLES:
         for name, pts in (("raw", m.raw), ("grid", m.grid_points)):
-            img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi)
+            what = "raw sonar points" if name == "raw" else "grid terrain"
+            img = render_view(pts, ang, centre=centre, span=size * 1.1, depth_range=lo_hi,
+                              title=f"{what} ({size:g} x {size:g} m lake, seed {seed}), view {ang} deg")
             atomic_write(out / f"lake_{name}_{ang}.png", lambda tmp, img=img: img.save(tmp, format="PNG"))
 
     ext = (lake.width, lake.height)
@@ -355,5 +517,6 @@ def format_table4(result: dict, elapsed_s: float | None = None) -> str:
     ])
 
 
-__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "BASELINES", "render_view", "terrain_mesh", "surface_area", "judge_survey",
-           "format_truth", "run_experiment", "format_table4"]
+__all__ = ["PAPER_TABLE4", "VIEW_ANGLES", "BASELINES", "depth_colours", "survey_blueprint", "SurveyRecorder",
+           "record_survey", "render_view", "terrain_mesh", "surface_area", "judge_survey", "format_truth",
+           "run_experiment", "format_table4"]

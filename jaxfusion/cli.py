@@ -142,6 +142,9 @@ def _print_log_result(run) -> None:
         print(f"error: {_one_line(run.error)}" if run.bad_input else f"FAILED {run.path}: {_one_line(run.error)}",
               file=sys.stderr)
         return
+    if run.complete:
+        print(f"{run.name}: complete already (--resume); nothing changed; map {run.map}")
+        return
     sm = run.readings
     print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
           f"{sm['gate_C']}; map {run.map}")
@@ -159,6 +162,10 @@ def cmd_replay(args) -> int:
     res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
                                 dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling or bool(args.config_rolling),
                                 record_every=args.record_every, resume=args.resume, progress=_progress)
+    if res.removed:
+        print(f"removed {len(res.removed)} temporary file(s) an interrupted run left in {args.out}", file=sys.stderr)
+    if res.complete:
+        print(f"{args.out}: the replay was complete already; no file changed")
     n_failed = len(res.failed)
     if n_failed == len(paths) and all(r.bad_input for r in res.failed):
         return EXIT_INPUT
@@ -566,6 +573,8 @@ def cmd_inspect(args) -> int:
 def cmd_export(args) -> int:
     from jaxfusion.io.maps import default_export_path, export_map, load_map
 
+    if args.output:
+        _output(args.output, "-o", folder=False)
     try:
         m = load_map(args.map)
     except ValueError as e:
@@ -607,7 +616,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "fixed grid around each log's poses that keeps the whole run")
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="log the map to a rerun recording every N chunks (0: no recording)")
-    p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted replay from its last finished chunk (a finished one is left as it is)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="logs mapped at once, each in its own host thread (default: the usable cores on the CPU)")
     p.set_defaults(fn=cmd_replay)

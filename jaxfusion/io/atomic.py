@@ -14,7 +14,8 @@ uses one of its three forms:
 
 Temporary files are named ``.tmp-<target name>.<random><target suffix>`` beside the target
 (same folder, so the rename never crosses file systems; the target's suffix kept for writers
-that go by it).  Committed files get mode 0644.
+that go by it).  Committed files get mode 0644.  :func:`remove_leftovers` removes the temporary
+files of writes that were killed before they committed.
 """
 
 from __future__ import annotations
@@ -124,4 +125,30 @@ def atomic_bytes(path, data: bytes, *, fsync: bool = False) -> pathlib.Path:
     return atomic_write(path, lambda tmp: pathlib.Path(tmp).write_bytes(data), fsync=fsync)
 
 
-__all__ = ["TMP_PREFIX", "PendingFile", "atomic_path", "atomic_write", "atomic_bytes"]
+def remove_leftovers(folder, *, depth: int = 3) -> list[pathlib.Path]:
+    """Remove the temporary files (``.tmp-*``) that writes killed before their commit left in
+    ``folder`` and its subfolders down to ``depth`` levels (``folder`` itself is level 1);
+    returns them.  Only for a folder no other process is writing in (a run's own output)."""
+    folder = pathlib.Path(folder)
+    found = []
+    for level in range(max(1, int(depth))):
+        found += [p for p in folder.glob("/".join(["*"] * level + [TMP_PREFIX + "*"])) if p.is_file()]
+    for p in found:
+        p.unlink(missing_ok=True)
+    return sorted(found)
+
+
+def atomic_write_if_changed(path, data: bytes) -> pathlib.Path:
+    """:func:`atomic_bytes`, except that a file that holds ``data`` already is left untouched
+    (its bytes, inode and times), so that rewriting an unchanged result changes nothing."""
+    p = pathlib.Path(path)
+    try:
+        if p.is_file() and p.read_bytes() == data:
+            return p
+    except OSError:
+        pass
+    return atomic_bytes(p, data)
+
+
+__all__ = ["TMP_PREFIX", "PendingFile", "atomic_path", "atomic_write", "atomic_bytes", "atomic_write_if_changed",
+           "remove_leftovers"]

@@ -17,8 +17,10 @@ With several devices (GPUs, or CPU devices forced with
 one-axis ``jax.sharding.Mesh`` with an ``Auto`` axis; the results equal the unsharded run.
 
 With ``out_dir`` the state after each chunk is saved atomically (``replay_state.npz``, no
-pickle) with a JSON note of the chunk reached; ``resume=True`` continues from there, so an
-interrupted replay loses nothing it had finished.
+pickle), in one file with the per-step metrics so far, the sources' counters and a JSON note
+of the chunk reached; ``resume=True`` continues from there, so an interrupted replay loses
+nothing it had finished.  ``on_chunk`` runs before the state of its chunk is saved, so what it
+writes for a chunk (a recording's segment) is on disk whenever the state says the chunk is done.
 
 A source that cannot be opened or read (a corrupt or truncated log, timestamps going
 backwards, a sensor without a mounting pose) does not stop the batch: it is listed in
@@ -185,6 +187,9 @@ def _no_poses_message(path, metadata: dict | None = None) -> str:
             f"stood still, or keep its nav_msgs/Odometry topic (or the dynamic /tf to {base!r}, "
             f"--base-frame) among --topics")
 
+
+#: the file of ``out_dir`` that :func:`replay` saves its state in after each chunk
+STATE_FILE = "replay_state.npz"
 
 #: The most time chunks one log may need (at 30 s a chunk, about a year): a log that spans
 #: more has a stamp far from the rest, and replaying it would walk empty chunks for hours.
@@ -608,21 +613,46 @@ def _save_npz(path: pathlib.Path, **arrays) -> None:
         np.savez(fh, **arrays)
 
 
-def _save_state(path: pathlib.Path, states, chunk: int, key: str) -> None:
+#: what a source counts as it reads chunks (:class:`FileLogSource`): saved with the state, so
+#: that a resumed replay reports the counts of the whole run
+_SOURCE_COUNTERS = ("points_cut", "frames_skipped")
+
+
+def _save_state(path: pathlib.Path, states, chunk: int, key: str, metrics: np.ndarray, srcs) -> None:
+    """The state after ``chunk`` chunks, the per-step metrics so far and the sources' counters,
+    in one file written atomically: a kill leaves either the old state or the new one, never a
+    state without the metrics of its last chunk."""
     leaves = jax.tree_util.tree_leaves(states)
-    _save_npz(path, **{f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)},
-              meta=np.asarray(json.dumps({"chunk": chunk, "key": key})))
+    counters = [{k: int(getattr(s, k)) for k in _SOURCE_COUNTERS if hasattr(s, k)} for s in srcs]
+    _save_npz(path, **{f"leaf{i}": np.asarray(a) for i, a in enumerate(leaves)}, metrics=metrics,
+              meta=np.asarray(json.dumps({"chunk": chunk, "key": key, "counters": counters})))
 
 
-def _load_state(path: pathlib.Path, like, key: str):
+def _load_state(path: pathlib.Path, like, key: str, srcs):
+    """``(states, chunks done, metrics so far)`` saved by :func:`_save_state`; the sources'
+    counters are set back to what they were."""
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
         if meta.get("key") != key:
             raise ValueError(f"{path}: the saved replay state belongs to another run (different logs, "
                              f"parameters or chunking); remove it or use another --out")
+        if "metrics" not in z.files:
+            raise ValueError(f"{path}: the saved replay state has no metrics (written by an older jaxfusion); "
+                             f"remove it or use another --out")
         leaves = [z[f"leaf{i}"] for i in range(len(jax.tree_util.tree_leaves(like)))]
+        metrics = np.asarray(z["metrics"])
+    for s, c in zip(srcs, meta.get("counters", [])):
+        for k, v in c.items():
+            if k in _SOURCE_COUNTERS and hasattr(s, k):
+                setattr(s, k, int(v))
     treedef = jax.tree_util.tree_structure(like)
-    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in leaves]), int(meta["chunk"])
+    return jax.tree_util.tree_unflatten(treedef, [jnp.asarray(a) for a in leaves]), int(meta["chunk"]), metrics
+
+
+def params_fingerprint(params) -> str:
+    """The array values of a parameter pytree as text: equal for equal settings (part of the
+    key that ties a saved replay state to the run that wrote it)."""
+    return str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), eqx.filter(params, eqx.is_array)))
 
 
 def _chunk_steps(src, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:
@@ -668,8 +698,9 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         shard: shard the log axis over the devices (default: when there are several and they
             divide ``N``).
         on_chunk: ``callback(chunk_index, states, metrics)`` after each chunk (host side, e.g.
-            for rerun recordings); ``metrics`` is the chunk's ``(N, C, steps,
-            len(METRIC_NAMES))`` int32 array, :func:`metrics_by_name` names its columns.
+            for rerun recordings), before the chunk's state is saved in ``out_dir``; ``metrics``
+            is the chunk's ``(N, C, steps, len(METRIC_NAMES))`` int32 array,
+            :func:`metrics_by_name` names its columns.
         on_steps: ``callback(chunk_index, steps, gate)`` after each chunk, before
             ``on_chunk``, to look at its steps one by one (e.g. a recording's robot path and
             cones): ``steps`` holds one :class:`ChunkSteps` per log (in the order of
@@ -732,14 +763,16 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
         sharding = NamedSharding(mesh, PartitionSpec("logs"))
         states = jax.device_put(states, sharding)
     key = hashlib.sha256(json.dumps([[s.name for s in srcs], C, steps, n_chunks, max_beams, max_points,
-                                     str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(),
-                                                                eqx.filter(params, eqx.is_array)))]).encode()).hexdigest()
-    state_file = pathlib.Path(out_dir) / "replay_state.npz" if out_dir is not None else None
+                                     params_fingerprint(params)]).encode()).hexdigest()
+    state_file = pathlib.Path(out_dir) / STATE_FILE if out_dir is not None else None
     start = 0
+    metrics = []
     if state_file is not None:
         state_file.parent.mkdir(parents=True, exist_ok=True)
         if resume and state_file.exists():
-            states, start = _load_state(state_file, states, key)
+            states, start, done_metrics = _load_state(state_file, states, key, srcs)
+            if start:
+                metrics = [done_metrics]
             if sharding is not None:
                 states = jax.device_put(states, sharding)
     run = _runner(params, stacked, gates=on_steps is not None)
@@ -762,12 +795,6 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     def joined():
         return gstates[0] if G == 1 else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *gstates)
 
-    metrics = []
-    if start:
-        prev = pathlib.Path(out_dir) / "replay_metrics.npz"
-        if prev.exists():
-            with np.load(prev, allow_pickle=False) as z:
-                metrics = [z["m"]]
     try:
         for ci in range(start, n_chunks):
             parts = [_chunk_steps(s, ci, steps, max_beams, max_points) for s in srcs]
@@ -791,11 +818,11 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                 on_steps(ci, parts, np.concatenate([d[2] for d in done]))
             if state_file is not None or on_chunk is not None:
                 states = joined()
-            if state_file is not None:
-                _save_state(state_file, states, ci + 1, key)
-                _save_npz(state_file.parent / "replay_metrics.npz", m=np.concatenate(metrics, axis=2))
-            if on_chunk is not None:
+            if on_chunk is not None:  # before the state is saved: what it writes for the chunk is done then
                 on_chunk(ci, states, m)
+            if state_file is not None:
+                metrics = [np.concatenate(metrics, axis=2)]
+                _save_state(state_file, states, ci + 1, key, metrics[0], srcs)
             if progress is not None:
                 progress(ci + 1, n_chunks)
     finally:
@@ -808,5 +835,6 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["ChunkSteps", "ObservationSource", "FileLogSource", "simlog_source", "grid_around", "pad_observation", "run_chunked",
+__all__ = ["STATE_FILE", "params_fingerprint", "ChunkSteps", "ObservationSource", "FileLogSource", "simlog_source",
+           "grid_around", "pad_observation", "run_chunked",
            "sweep_params", "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]

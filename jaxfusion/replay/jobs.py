@@ -3,11 +3,18 @@
 * :func:`replay_to_folder`: one log on its own fixed grid (its robot poses plus the sensors'
   reach; or a rolling window), written to an output folder: the map ``<name>.map.npz``
   (:func:`jaxfusion.io.maps.save_map`), a rerun recording ``<name>.rrd``
-  (:class:`jaxfusion.viz.record.MapRecorder`: the map every few chunks, the robot's pose, path
-  and cones at every step of those chunks, on the ``time`` timeline in seconds since the log's
-  start) and the resumable state ``<name>.state/``.
+  (:class:`jaxfusion.viz.record.SegmentedRecorder`: the map every few chunks, the robot's pose,
+  path and cones at every step of those chunks, on the ``time`` timeline in seconds since the
+  log's start) and the resumable state ``<name>.state/``.  The recording is written one segment
+  per chunk beside the chunk's state, each before the state says the chunk is done, and the
+  ``.rrd`` is assembled from them at the end (atomically), so a run killed at any point and
+  resumed writes every frame an uninterrupted run writes, and the same summary.  Resuming a
+  finished log (``<name>.state/done.json`` with the same settings, its map and recording
+  there) writes nothing.
 * :func:`replay_logs_to_folder`: several logs, each as :func:`replay_to_folder` maps it,
-  ``workers`` of them at once in host threads, and ``replay_summary.json``.  Each log keeps its
+  ``workers`` of them at once in host threads, and ``replay_summary.json``; first it removes
+  the temporary files (``.tmp-*``) an interrupted run left in the folder (one run per output
+  folder at a time).  Each log keeps its
   own grid, so logs are not batched together (:func:`jaxfusion.replay.replay` batches logs
   that share one grid); a log's map is the same whichever thread maps it and whatever else
   runs beside it.
@@ -21,9 +28,11 @@ holds the error (which names the file) and the summary lists it under ``failed``
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import itertools
 import json
 import pathlib
+import shutil
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
@@ -31,27 +40,36 @@ import numpy as np
 
 from jaxfusion.codes import FREE_COST, LETHAL
 from jaxfusion.indoor.fusion import FusionParams, merged
-from jaxfusion.io.atomic import atomic_bytes
+from jaxfusion.io.atomic import atomic_bytes, atomic_write_if_changed, remove_leftovers
 from jaxfusion.io.log import LogError
 from jaxfusion.replay.driver import (
     FileLogSource,
     _check_workers,
     default_workers,
     metrics_by_name,
+    params_fingerprint,
     replay,
     sweep_params,
 )
 
 #: the summary :func:`replay_logs_to_folder` writes in its output folder
 SUMMARY_FILE = "replay_summary.json"
+#: the note in ``<name>.state/`` that says a log's run finished (its summary entry and settings)
+DONE_FILE = "done.json"
+#: the folder in ``<name>.state/`` of the recording's per-chunk segments while a run is going on
+SEGMENTS_DIR = "recording"
 #: the table :meth:`SweepTable.save` writes in its folder
 SWEEP_FILE = "sweep.json"
 
 Progress = Callable[[str], Callable[[int, int], None]]
 
 
+def _json_bytes(obj) -> bytes:
+    return json.dumps(obj, indent=2, default=float).encode()
+
+
 def _write_json(path: pathlib.Path, obj) -> pathlib.Path:
-    return atomic_bytes(path, json.dumps(obj, indent=2, default=float).encode())
+    return atomic_bytes(path, _json_bytes(obj))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +91,8 @@ class LogReplay:
         readings: the summed per-step metrics of the run (:data:`jaxfusion.replay.METRIC_NAMES`
             but ``observed_cells``), ints.
         points_cut: camera points cut after down-sampling (:attr:`FileLogSource.points_cut`).
+        complete: ``resume`` found the log mapped already, with the same settings: nothing was
+            run and no file was written (the other fields are those of the finished run).
     """
 
     path: pathlib.Path
@@ -85,6 +105,7 @@ class LogReplay:
     known_cells: int = 0
     readings: dict = dataclasses.field(default_factory=dict)
     points_cut: int = 0
+    complete: bool = False
 
     @property
     def ok(self) -> bool:
@@ -111,7 +132,9 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             (``params.update.max_range + 0.5`` m of margin); no recording then.
         record_every: log the merged map to ``<name>.rrd`` every this many chunks, with the
             robot and the cones of each of their steps (0: no recording).
-        resume: continue from the state saved in ``<name>.state/`` by an interrupted run.
+        resume: continue from the state saved in ``<name>.state/`` by an interrupted run
+            (nothing is written when the run finished already); without it an earlier run's
+            ``<name>.state/`` is removed first.
         progress: ``progress(name)`` returns the ``callback(done, total)`` of this log's
             chunks, called once the log is open.
 
@@ -129,55 +152,99 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     if not rolling:
         grid = src.fixed_grid(params.update.window.resolution, params.update.max_range + 0.5)
         p = dataclasses.replace(params, rolling=False)
+    state_dir = out / f"{src.name}.state"
+    map_file, rrd_file = out / f"{src.name}.map.npz", out / f"{src.name}.rrd"
+    recording = rrd_file if record_every > 0 and grid is not None else None
+    key = hashlib.sha256(json.dumps([src.name, float(dt), float(chunk_s), bool(rolling), int(record_every),
+                                     params_fingerprint(p)]).encode()).hexdigest()
+    if resume:
+        done = _finished(state_dir, key, map_file, recording)
+        if done is not None:  # nothing left to do: every file stays as it is
+            return LogReplay(path=path, name=src.name, map=map_file, recording=recording, complete=True,
+                             occupied_cells=int(done["occupied_cells"]), known_cells=int(done["known_cells"]),
+                             readings={k: int(v) for k, v in done["readings"].items()},
+                             points_cut=int(done["points_cut"]))
+    elif state_dir.exists():  # a new run: nothing of an earlier one may be resumed into it later
+        shutil.rmtree(state_dir)
     recorder = None
-    if record_every > 0 and grid is not None:
-        from jaxfusion.viz.record import MapRecorder
+    if recording is not None:
+        from jaxfusion.viz.record import SegmentedRecorder
 
-        recorder = MapRecorder(out / f"{src.name}.rrd", grid)
+        recorder = SegmentedRecorder(rrd_file, grid, state_dir / SEGMENTS_DIR)
 
     last = {}  # the step and time (s since the log's start) of the chunk's last step within the log
+    next_chunk = [0]
 
     def on_steps(ci, parts, gate):
+        if ci != next_chunk[0]:  # a resumed run: carry on the path of the segments written already
+            last.clear()
+            last.update(recorder.restore(ci))
+        recorder.begin_segment(ci)
         _record_steps(recorder, parts[0], gate[0, 0], first_step=ci * src.steps_per_chunk, dt=src.dt,
                       span=src.t1 - src.t0, full=ci % record_every == 0, last=last)
 
     def on_chunk(ci, states, m):
-        if recorder is None or ci % record_every:
+        if recorder is None:
             return
-        import jax
+        if ci % record_every == 0 and "step" in last:
+            import jax
 
-        st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
-        mm = merged(p, st)
-        layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
-        recorder.set_time(last["step"], last["time"])
-        recorder.log_path()
-        recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
-        gate = {k: v[0, 0] for k, v in metrics_by_name(m).items()}
-        recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
-                              "gate_C": float(gate["gate_C"].sum()), "gate_A": float(gate["gate_A"].sum()),
-                              "gate_B": float(gate["gate_B"].sum())})
+            st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
+            mm = merged(p, st)
+            layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
+            recorder.set_time(last["step"], last["time"])
+            recorder.log_path()
+            recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))
+            gate = {k: v[0, 0] for k, v in metrics_by_name(m).items()}
+            recorder.log_metrics({"occupied_cells": float(np.asarray(mm.occupied).sum()),
+                                  "gate_C": float(gate["gate_C"].sum()), "gate_A": float(gate["gate_A"].sum()),
+                                  "gate_B": float(gate["gate_B"].sum())})
+        recorder.commit_segment(dict(last))  # before the driver saves the chunk's state
+        next_chunk[0] = ci + 1
+
+    from jaxfusion.io.maps import save_map
 
     try:
-        res = replay([src], p, dt=dt, chunk_s=chunk_s, grid=grid, out_dir=out / f"{src.name}.state",
+        res = replay([src], p, dt=dt, chunk_s=chunk_s, grid=grid, out_dir=state_dir,
                      resume=resume, on_chunk=on_chunk, on_steps=None if recorder is None else on_steps,
                      progress=None if progress is None else progress(src.name),
                      workers=1)
+        if recorder is not None:
+            recorder.assemble(src.n_chunks)
+        m = res.merged(p)
+        origin = np.asarray(res.states.grid.origin)[0, 0]
+        map_path = save_map(map_file, costmap=np.asarray(m.costmap), origin=origin,
+                            resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
     except (ValueError, KeyError, OSError) as e:
         return LogReplay(path=path, name=src.name, error=str(e), bad_input=isinstance(e, LogError))
     finally:
         if recorder is not None:
             recorder.close()
-    from jaxfusion.io.maps import save_map
-
-    m = res.merged(p)
-    origin = np.asarray(res.states.grid.origin)[0, 0]
-    map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
-                        resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
     readings = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
-    return LogReplay(path=path, name=src.name, map=map_path,
-                     recording=out / f"{src.name}.rrd" if recorder is not None else None,
-                     occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
-                     readings=readings, points_cut=src.points_cut)
+    run = LogReplay(path=path, name=src.name, map=map_path, recording=recording,
+                    occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
+                    readings=readings, points_cut=src.points_cut)
+    # the run is done once this note is written; the segments are in the recording by then
+    _write_json(state_dir / DONE_FILE, {"key": key, "occupied_cells": run.occupied_cells,
+                                        "known_cells": run.known_cells, "readings": readings,
+                                        "points_cut": run.points_cut})
+    shutil.rmtree(state_dir / SEGMENTS_DIR, ignore_errors=True)
+    return run
+
+
+def _finished(state_dir: pathlib.Path, key: str, map_file: pathlib.Path, recording) -> dict | None:
+    """The note of a run that finished with the same settings (``key``) and whose map (and
+    recording) are there, else None."""
+    try:
+        done = json.loads((state_dir / DONE_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(done, dict) or done.get("key") != key or not map_file.is_file():
+        return None
+    if recording is not None and not pathlib.Path(recording).is_file():
+        return None
+    need = {"occupied_cells", "known_cells", "readings", "points_cut"}
+    return done if need <= set(done) and isinstance(done["readings"], dict) else None
 
 
 def _record_steps(recorder, steps, gate, *, first_step: int, dt: float, span: float, full: bool, last: dict) -> None:
@@ -216,11 +283,20 @@ class FolderReplay:
         summary: the contents of ``replay_summary.json``: ``{"logs": {path: entry},
             "failed": {path: error}}``, logs in the order given.
         summary_path: where the summary was written.
+        removed: the temporary files (``.tmp-*``) of an interrupted run that were removed
+            from the output folder before this one started.
     """
 
     runs: list
     summary: dict
     summary_path: pathlib.Path
+    removed: list = dataclasses.field(default_factory=list)
+
+    @property
+    def complete(self) -> bool:
+        """Every log was found mapped already (a ``resume`` of a finished folder): nothing was
+        written."""
+        return bool(self.runs) and all(r.complete for r in self.runs)
 
     @property
     def failed(self) -> list:
@@ -258,6 +334,8 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
     paths = [pathlib.Path(p) for p in logs]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # temporary files of a run that was killed: out/, out/<log>.state/, its recording segments
+    removed = remove_leftovers(out, depth=3)
     n = min(workers if workers is not None else default_workers(), len(paths))
 
     def one(path):
@@ -278,8 +356,9 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
             summary["logs"][str(path)] = run.summary_entry()
         else:
             summary["failed"][str(path)] = run.error
-    summary_path = _write_json(out / SUMMARY_FILE, summary)
-    return FolderReplay(runs=runs, summary=summary, summary_path=summary_path)
+    # an unchanged summary (a --resume of a finished folder) is left as it is, byte for byte
+    summary_path = atomic_write_if_changed(out / SUMMARY_FILE, _json_bytes(summary))
+    return FolderReplay(runs=runs, summary=summary, summary_path=summary_path, removed=removed)
 
 
 @dataclasses.dataclass(frozen=True)

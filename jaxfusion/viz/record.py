@@ -39,6 +39,7 @@ viewer shows the map the right way round; pixel ``(u, v)`` of cell ``(ix, iy)`` 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import os
 import pathlib
@@ -52,7 +53,7 @@ from rerun.chunk import RrdReader
 
 from jaxfusion.codes import GATE_NAMES
 from jaxfusion.core.grid import Grid
-from jaxfusion.io.atomic import PendingFile
+from jaxfusion.io.atomic import TMP_PREFIX, PendingFile
 from jaxfusion.viz.png import cone_polygon
 
 #: colour of each gate case (none, A, B, C) for the cones
@@ -116,12 +117,21 @@ class MapRecorder:
             raise
         self._closed = False
         self._path_xy: list[tuple[float, float]] = []
-        self.rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
+        try:
+            self._log_static(self.rec, truth, blueprint)
+        except BaseException:
+            self.rec.disconnect()
+            self._file.discard()
+            raise
+
+    def _log_static(self, rec: rr.RecordingStream, truth, blueprint) -> None:
+        """The annotation contexts, the ground truth (static) and the blueprint."""
+        rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
         if truth is not None:
             t = self._flip(_check_map("truth", truth, self.shape, np.bool_)).astype(np.uint8)
-            self.rec.log("map/truth", rr.AnnotationContext(_TRUTH_CLASSES), static=True)
-            self.rec.log("map/truth", rr.SegmentationImage(t, opacity=0.6, draw_order=5.0), static=True)
-        self.rec.send_blueprint(default_blueprint() if blueprint is None else blueprint)
+            rec.log("map/truth", rr.AnnotationContext(_TRUTH_CLASSES), static=True)
+            rec.log("map/truth", rr.SegmentationImage(t, opacity=0.6, draw_order=5.0), static=True)
+        rec.send_blueprint(default_blueprint() if blueprint is None else blueprint)
 
     # -- coordinates -------------------------------------------------------------------------
     def _flip(self, a):
@@ -224,6 +234,147 @@ class MapRecorder:
             self._closed = True
             self.rec.disconnect()
             self._file.discard()
+        return False
+
+
+class SegmentedRecorder(MapRecorder):
+    """A :class:`MapRecorder` that writes its recording one segment at a time, for a run in
+    chunks that may be killed and resumed (:func:`jaxfusion.replay.replay_to_folder`).
+
+    Each chunk's logging goes between :meth:`begin_segment` and :meth:`commit_segment`, into
+    its own small ``.rrd`` file in the folder ``segments`` (``seg-000000.rrd``, ...), written
+    under a temporary name and moved into place; beside it ``seg-000000.npz`` holds the path
+    points the segment added and a JSON note from the caller, so that a resumed run can carry
+    on the path (:meth:`restore`).  :meth:`assemble` writes the recording ``path`` atomically
+    from the static data (annotation contexts, ground truth, blueprint) and every segment in
+    order, so the recording of a run that was killed and resumed has every frame the
+    recording of an uninterrupted run has.
+
+    Args:
+        path: the ``.rrd`` file :meth:`assemble` writes.
+        grid, truth, blueprint, application_id: as :class:`MapRecorder`.
+        segments: the folder of the segments (created).
+        recording_id: rerun's recording id of the assembled file (default ``path``'s stem, so
+            that a resumed run writes the same id).
+    """
+
+    def __init__(self, path, grid: Grid, segments, *, truth=None, blueprint: rrb.Blueprint | None = None,
+                 application_id: str = "jaxfusion", recording_id: str | None = None):
+        if not isinstance(grid, Grid) or grid.ndim != 2:
+            raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
+        self.path = os.fspath(path)
+        self.grid = grid
+        self.shape = tuple(grid.shape)
+        self._origin = np.asarray(grid.origin, np.float64)
+        self._res = float(grid.resolution)
+        self.segments = pathlib.Path(segments)
+        self.segments.mkdir(parents=True, exist_ok=True)
+        if truth is not None:
+            truth = _check_map("truth", truth, self.shape, np.bool_)
+        self._truth, self._blueprint = truth, blueprint
+        self._app, self._rid = application_id, recording_id or pathlib.Path(self.path).stem
+        self.rec = None
+        self._seg: tuple[int, PendingFile, int] | None = None  # (index, pending .rrd, path length at begin)
+        self._closed = False
+        self._path_xy = []
+
+    def segment_path(self, i: int) -> pathlib.Path:
+        """Segment ``i``'s ``.rrd`` file (its ``.npz`` note has the same stem)."""
+        return self.segments / f"seg-{int(i):06d}.rrd"
+
+    def begin_segment(self, i: int) -> None:
+        """Start segment ``i``: what is logged from now on goes to it (an open, uncommitted
+        segment is discarded)."""
+        self.discard_segment()
+        pending = PendingFile(self.segment_path(i))
+        try:
+            self.rec = rr.RecordingStream(self._app, recording_id=self._rid)
+            self.rec.save(os.fspath(pending.tmp))
+        except BaseException:
+            pending.discard()
+            raise
+        self._seg = (int(i), pending, len(self._path_xy))
+
+    def commit_segment(self, note: dict | None = None) -> pathlib.Path:
+        """Close the open segment and move it into place, with its ``.npz`` (the path points it
+        added and ``note``, a JSON-able dict given back by :meth:`restore`); returns its path."""
+        if self._seg is None:
+            raise ValueError(f"{self.path}: no segment is open")
+        i, pending, n0 = self._seg
+        self.rec.flush()
+        self.rec.disconnect()
+        self.rec, self._seg = None, None
+        from jaxfusion.io.atomic import atomic_path
+
+        with atomic_path(self.segment_path(i).with_suffix(".npz")) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, path=np.asarray(self._path_xy[n0:], np.float64).reshape(-1, 2),
+                     note=np.asarray(json.dumps(note or {})))
+        return pending.commit()
+
+    def discard_segment(self) -> None:
+        """Drop the open segment, if any (its temporary file is removed)."""
+        if self._seg is not None:
+            _, pending, n0 = self._seg
+            self.rec.disconnect()
+            pending.discard()
+            del self._path_xy[n0:]
+            self.rec, self._seg = None, None
+
+    def restore(self, n: int) -> dict:
+        """Carry on after segments ``0 .. n-1`` (a resumed run): the path becomes theirs;
+        returns the note of segment ``n - 1`` (``{}`` for ``n == 0``).
+
+        Raises:
+            RecordingError: when one of them is missing or unreadable.
+        """
+        self.discard_segment()
+        path, note = [], {}
+        for i in range(int(n)):
+            f = self.segment_path(i).with_suffix(".npz")
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    path.extend(map(tuple, np.asarray(z["path"], np.float64).reshape(-1, 2).tolist()))
+                    note = json.loads(str(z["note"]))
+            except (OSError, ValueError, KeyError) as e:
+                raise RecordingError(f"{f}: segment {i} of the recording cannot be read ({e}); remove "
+                                     f"{self.segments.parent} to start the run again") from None
+        self._path_xy = path
+        return note
+
+    def assemble(self, n: int) -> str:
+        """Write :attr:`path` atomically from the static data and segments ``0 .. n-1``;
+        returns the path.
+
+        Raises:
+            RecordingError: when a segment is missing.
+        """
+        self.discard_segment()
+        missing = [self.segment_path(i) for i in range(int(n)) if not self.segment_path(i).is_file()]
+        if missing:
+            raise RecordingError(f"{missing[0]}: segment of the recording missing ({len(missing)} of {n}); remove "
+                                 f"{self.segments.parent} to start the run again")
+        with PendingFile(self.path) as out:
+            rec = rr.RecordingStream(self._app, recording_id=self._rid)
+            rec.save(os.fspath(out.tmp))
+            try:
+                self._log_static(rec, self._truth, self._blueprint)
+                for i in range(int(n)):
+                    reader = RrdReader(os.fspath(self.segment_path(i)))
+                    if reader.recordings():  # a segment where nothing was logged holds no store
+                        rec.send_chunks(reader.stream())
+                rec.flush()
+            finally:
+                rec.disconnect()
+        return self.path
+
+    def close(self) -> str:
+        """Drop an open segment (nothing is assembled); returns :attr:`path`."""
+        self.discard_segment()
+        self._closed = True
+        return self.path
+
+    def __exit__(self, exc_type, exc, tb):
+        self.close()
         return False
 
 
@@ -413,11 +564,15 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
         RecordingError: naming the file when it is missing or does not load.
     """
     p = pathlib.Path(path)
+    if p.name.startswith(TMP_PREFIX):
+        target = p.name[len(TMP_PREFIX):].rsplit(".", 2)[0] if p.name.count(".") >= 3 else None
+        raise RecordingError(f"{p}: is the temporary file of a write that did not finish (an interrupted run); "
+                             f"it is not a recording" + (f": the finished file is {p.with_name(target)}" if target
+                                                         else "") + "; the next run or --resume removes it")
     if not isolate:
         return _inspect(p)
     if not p.exists():
         raise RecordingError(f"{p}: no such recording")
-    import json
     import subprocess
     import sys
 
@@ -453,5 +608,5 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
     return out
 
 
-__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError",
+__all__ = ["GATE_COLOURS", "GATE_LABELS", "default_blueprint", "MapRecorder", "SegmentedRecorder", "cone_radius", "Series", "RecordingError",
            "read_recording", "inspect_recording"]

@@ -118,3 +118,22 @@ def test_a_failing_rename_removes_the_temporary_file(tmp_path):
     with pytest.raises(OSError):
         A.atomic_bytes(target, b"data")
     assert _leftovers(tmp_path) == [] and (target / "inside").exists()
+
+
+def test_remove_leftovers_removes_temporary_files_down_to_the_given_depth(tmp_path):
+    keep = [tmp_path / "a.npz", tmp_path / "s" / "b.npz", tmp_path / "s" / "t" / "u" / f"{A.TMP_PREFIX}deep"]
+    gone = [tmp_path / f"{A.TMP_PREFIX}a.npz.x.npz", tmp_path / "s" / f"{A.TMP_PREFIX}b", tmp_path / "s" / "t" / f"{A.TMP_PREFIX}c"]
+    for p in keep + gone:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+    assert A.remove_leftovers(tmp_path, depth=3) == sorted(gone)
+    assert all(p.exists() for p in keep) and not any(p.exists() for p in gone)
+
+
+def test_an_unchanged_write_leaves_the_file_untouched_and_a_changed_one_replaces_it(tmp_path):
+    f = A.atomic_bytes(tmp_path / "s.json", b"{}")
+    st = f.stat()
+    assert A.atomic_write_if_changed(f, b"{}") == f
+    assert (f.stat().st_ino, f.stat().st_mtime_ns) == (st.st_ino, st.st_mtime_ns)
+    A.atomic_write_if_changed(f, b"[]")
+    assert f.read_bytes() == b"[]" and f.stat().st_ino != st.st_ino

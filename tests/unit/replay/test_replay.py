@@ -86,7 +86,8 @@ def test_interrupted_replay_resumes_from_its_last_chunk(logs, params, tmp_path):
         pass
 
     def stop_after_two(ci, states, m):
-        if ci == 1:
+        # on_chunk runs before its chunk's state is saved: failing in chunk 2 leaves chunks 0, 1
+        if ci == 2:
             raise Stop
 
     with pytest.raises(Stop):
@@ -97,6 +98,8 @@ def test_interrupted_replay_resumes_from_its_last_chunk(logs, params, tmp_path):
     assert seen[0] == 2  # chunks 0 and 1 were not run again
     np.testing.assert_array_equal(np.asarray(resumed.states.us_logodds), np.asarray(full.states.us_logodds))
     np.testing.assert_array_equal(resumed.step_metrics["hit"], full.step_metrics["hit"])
+    # the metrics of the chunks done are in the state file itself, saved with the state
+    assert not (tmp_path / "replay_metrics.npz").exists()
 
 
 def test_resume_refuses_a_state_from_another_run(logs, params, tmp_path):

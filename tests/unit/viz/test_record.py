@@ -239,3 +239,55 @@ def test_inspect_turns_a_native_abort_of_the_reader_into_a_recording_error(tmp_p
     with pytest.raises(viz.RecordingError, match=r"r\.rrd: does not load as a rerun recording \(the reader aborted: "
                                                  r"signal 6; the offset of the new Buffer cannot exceed the length\)"):
         viz.inspect_recording(path)
+
+
+def _segment(rec, i, value):
+    rec.begin_segment(i)
+    if value is not None:
+        rec.set_time(i, 0.5 * i)
+        rec.log_pose([0.1 * i, 0.2, 0.0], path=False)
+        rec.log_maps(np.full(GRID.shape, value, np.uint8), np.zeros(GRID.shape, np.uint8),
+                     np.full(GRID.shape, 0.5, np.float32))
+    rec.commit_segment({"step": i})
+
+
+def test_a_segmented_recording_holds_every_segment_in_order_and_skips_empty_ones(tmp_path):
+    rec = viz.SegmentedRecorder(tmp_path / "r.rrd", GRID, tmp_path / "segs")
+    for i, v in enumerate([0, 254, None, 255]):
+        _segment(rec, i, v)
+    assert not (tmp_path / "r.rrd").exists()  # nothing in place before it is assembled
+    rec.assemble(4)
+    fused = viz.read_recording(tmp_path / "r.rrd")["map/fused"]
+    assert fused.steps.tolist() == [0, 1, 3] and fused.times.tolist() == [0.0, 0.5, 1.5]
+    assert [int(v[0, 0]) for v in fused.values] == [0, 254, 255]
+    assert "/map" in viz.inspect_recording(tmp_path / "r.rrd", isolate=False)["entities"]  # the static part
+
+
+def test_a_resumed_segmented_recorder_carries_on_the_path_and_note_of_its_segments(tmp_path):
+    rec = viz.SegmentedRecorder(tmp_path / "r.rrd", GRID, tmp_path / "segs")
+    for i in range(3):
+        _segment(rec, i, 0)
+    again = viz.SegmentedRecorder(tmp_path / "r.rrd", GRID, tmp_path / "segs")
+    assert again.restore(2) == {"step": 1}
+    assert again._path_xy == [(0.0, 0.2), (0.1, 0.2)]
+
+
+def test_an_uncommitted_segment_leaves_no_file_and_a_missing_one_stops_the_assembly(tmp_path):
+    rec = viz.SegmentedRecorder(tmp_path / "r.rrd", GRID, tmp_path / "segs")
+    _segment(rec, 0, 0)
+    rec.begin_segment(1)
+    rec.close()
+    assert sorted(p.name for p in (tmp_path / "segs").iterdir()) == ["seg-000000.npz", "seg-000000.rrd"]
+    with pytest.raises(viz.RecordingError, match=r"seg-000001\.rrd: segment of the recording missing \(1 of 2\)"):
+        rec.assemble(2)
+    with pytest.raises(viz.RecordingError, match=r"seg-000001\.npz: segment 1 of the recording cannot be read"):
+        rec.restore(2)
+    assert not (tmp_path / "r.rrd").exists()
+
+
+def test_inspect_refuses_the_temporary_file_of_an_unfinished_write(tmp_path):
+    tmp = tmp_path / ".tmp-run.rrd.k2j3h4.rrd"
+    tmp.write_bytes(b"half")
+    with pytest.raises(viz.RecordingError, match=r"temporary file of a write that did not finish.*"
+                                                 r"the finished file is .*/run\.rrd"):
+        viz.inspect_recording(tmp)

@@ -5,6 +5,7 @@ checked before any work is done (found by the fuzz campaign of issue 21)."""
 import importlib.util
 import pathlib
 
+import numpy as np
 import pytest
 
 from jaxfusion import cli
@@ -67,3 +68,12 @@ def test_replay_and_sweep_refuse_an_output_folder_that_is_a_file(tmp_path, capsy
     (tmp_path / "log").mkdir()
     rc, err = _run(capsys, command, tmp_path / "log", "--out", tmp_path / "out")
     assert rc == 3 and err == f"error: {tmp_path / 'out'}: is a file; --out takes a folder (it is created if missing)"
+
+
+def test_export_refuses_an_output_below_a_plain_file(tmp_path, capsys):
+    from jaxfusion.io.maps import save_map
+
+    save_map(tmp_path / "m.map.npz", costmap=np.zeros((4, 4), np.uint8), origin=(0.0, 0.0), resolution=0.1)
+    (tmp_path / "f").write_text("x")
+    rc, err = _run(capsys, "export", tmp_path / "m.map.npz", "--format", "costmap", "-o", tmp_path / "f" / "m")
+    assert rc == 3 and err == f"error: {tmp_path / 'f' / 'm'}: cannot be written, {tmp_path / 'f'} is a file, not a folder"

@@ -43,7 +43,6 @@ import json
 import math
 import os
 import pathlib
-from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
@@ -54,6 +53,7 @@ from rerun.chunk import RrdReader
 from jaxfusion.codes import GATE_NAMES
 from jaxfusion.core.grid import Grid
 from jaxfusion.io.atomic import TMP_PREFIX, PendingFile
+from jaxfusion.viz._rrd import RecordingError, _chunks, _inspect, _not_loading  # noqa: F401 -- public here
 from jaxfusion.viz.png import cone_polygon
 
 #: colour of each gate case (none, A, B, C) for the cones
@@ -429,32 +429,6 @@ def _index(rb: pa.RecordBatch, name: str, n: int, cast) -> np.ndarray:
     return col.astype(np.int64) if cast is np.int64 else col.astype(np.float64) / 1e9
 
 
-class RecordingError(ValueError):
-    """A ``.rrd`` file that is missing or does not load as a rerun recording; the message
-    names the file."""
-
-
-def _not_loading(path: pathlib.Path, e: Exception) -> RecordingError:
-    return RecordingError(f"{path}: does not load as a rerun recording ({type(e).__name__}: {e})")
-
-
-def _chunks(path) -> Iterator[tuple[str, pa.RecordBatch]]:
-    """``(entity path as stored, with its leading "/"; record batch)`` of every chunk of a
-    ``.rrd`` file, in file order: the one loop over ``rerun.chunk.RrdReader``.
-
-    Raises:
-        RecordingError: when the file is missing or the reader fails on it.
-    """
-    p = pathlib.Path(path)
-    if not p.exists():
-        raise RecordingError(f"{p}: no such recording")
-    try:
-        for chunk in RrdReader(os.fspath(p)).stream():
-            yield str(chunk.entity_path), chunk.to_record_batch()
-    except Exception as e:  # the reader raises its own error types
-        raise _not_loading(p, e) from None
-
-
 def read_recording(path) -> dict[str, Series]:
     """Read back the images and scalars of a ``.rrd`` file (the first recording store).
 
@@ -500,48 +474,6 @@ def read_recording(path) -> dict[str, Series]:
     return out
 
 
-def _inspect(path) -> dict:
-    """:func:`inspect_recording` in this process (the native reader may abort it on damage)."""
-    p = pathlib.Path(path)
-    entities: dict[str, set] = {}
-    values: dict[str, set] = {}
-    kinds: dict[str, str] = {}
-    try:
-        for ent, rb in _chunks(p):
-            comps = entities.setdefault(ent, set())
-            for f in rb.schema:
-                kind = (f.metadata or {}).get(b"rerun:kind")
-                if kind == b"index":
-                    col = rb.column(f.name)
-                    typ = str(col.type)
-                    if typ.startswith("duration"):
-                        kinds[f.name] = "duration"
-                    elif typ.startswith("timestamp"):
-                        kinds[f.name] = "timestamp"
-                    else:
-                        kinds[f.name] = "sequence"
-                    vals = col.cast("int64").to_pylist() if kinds[f.name] != "sequence" else col.to_pylist()
-                    values.setdefault(f.name, set()).update(v for v in vals if v is not None)
-                elif ":" in f.name and kind != b"control":
-                    comps.add(f.name.split(":")[0])
-    except RecordingError:
-        raise
-    except Exception as e:  # a chunk the reader returned but that does not read as a recording
-        raise _not_loading(p, e) from None
-    timelines = {}
-    for name, vals in sorted(values.items()):
-        scale = 1e-9 if kinds[name] != "sequence" else 1
-        lo, hi = min(vals), max(vals)
-        timelines[name] = {"kind": kinds[name], "frames": len(vals),
-                           "range": [lo * scale, hi * scale] if scale != 1 else [lo, hi]}
-    step = timelines.get("step")
-    time_ = timelines.get("time")
-    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
-            "frames": step["frames"] if step else 0,
-            "time_range_s": tuple(time_["range"]) if time_ and time_["kind"] == "duration" else None,
-            "timelines": timelines}
-
-
 def inspect_recording(path, *, isolate: bool = True) -> dict:
     """What a ``.rrd`` file holds, read with ``rerun.chunk.RrdReader`` (``jaxfusion inspect``).
 
@@ -576,13 +508,18 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
     import subprocess
     import sys
 
-    code = ("import json, sys\n"
-            "from jaxfusion.viz.record import RecordingError, _inspect\n"
-            "try:\n    print(json.dumps(_inspect(sys.argv[1])))\n"
-            "except RecordingError as e:\n    print(json.dumps({'error': str(e)}))\n")
+    # the child loads jaxfusion/viz/_rrd.py from its file: rerun and pyarrow, no jaxfusion or JAX
+    code = ("import importlib.util, json, sys\n"
+            "spec = importlib.util.spec_from_file_location('_jaxfusion_rrd', sys.argv[2])\n"
+            "m = importlib.util.module_from_spec(spec)\nspec.loader.exec_module(m)\n"
+            "try:\n    print(json.dumps(m._inspect(sys.argv[1])))\n"
+            "except m.RecordingError as e:\n    print(json.dumps({'error': str(e)}))\n")
+    from jaxfusion.viz import _rrd
+
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([x for x in sys.path if x])}
     env.setdefault("RUST_BACKTRACE", "0")
-    r = subprocess.run([sys.executable, "-c", code, os.fspath(p)], capture_output=True, text=True, env=env)
+    r = subprocess.run([sys.executable, "-c", code, os.fspath(p), _rrd.__file__], capture_output=True, text=True,
+                       env=env)
     err = r.stderr.splitlines()
     if r.returncode != 0:
         why = f"signal {-r.returncode}" if r.returncode < 0 else f"exit {r.returncode}"

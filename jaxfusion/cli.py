@@ -32,7 +32,7 @@ class InputError(Exception):
     """A file that is missing or cannot be parsed (exit code 3)."""
 
 
-def _output(path, flag: str, *, folder: bool) -> pathlib.Path:
+def _output(path, flag: str, *, folder: bool, example: str = "params.json") -> pathlib.Path:
     """Check, before any work, that ``path`` can be written as an output folder (``folder``) or
     file (``flag`` names the option in the message): not the other kind of thing already, and no
     plain file where one of its parents should be."""
@@ -40,7 +40,7 @@ def _output(path, flag: str, *, folder: bool) -> pathlib.Path:
     if folder and p.exists() and not p.is_dir():
         raise InputError(f"{p}: is a file; {flag} takes a folder (it is created if missing)")
     if not folder and p.is_dir():
-        raise InputError(f"{p}: is a directory; {flag} takes a file path (for example {p / 'params.json'})")
+        raise InputError(f"{p}: is a directory; {flag} takes a file path (for example {p / example})")
     parent = next((q for q in p.parents if q.exists()), None)
     if parent is not None and not parent.is_dir():
         raise InputError(f"{p}: cannot be {'created' if folder else 'written'}, {parent} is a file, not a folder")
@@ -438,6 +438,7 @@ def cmd_terrain(args) -> int:
     from jaxfusion.underwater import pipeline as T
     from jaxfusion.underwater.survey import survey_files_terrain
 
+    _output(args.output, "-o", folder=False, example="terrain.npz")  # before the work, not at the write after it
     for src in args.sources:
         p = pathlib.Path(src)
         if not p.exists() and not set("*?[") & set(str(src)):
@@ -574,7 +575,7 @@ def cmd_export(args) -> int:
     from jaxfusion.io.maps import default_export_path, export_map, load_map
 
     if args.output:
-        _output(args.output, "-o", folder=False)
+        _output(args.output, "-o", folder=False, example="map")
     try:
         m = load_map(args.map)
     except ValueError as e:

@@ -77,3 +77,13 @@ def test_export_refuses_an_output_below_a_plain_file(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
     rc, err = _run(capsys, "export", tmp_path / "m.map.npz", "--format", "costmap", "-o", tmp_path / "f" / "m")
     assert rc == 3 and err == f"error: {tmp_path / 'f' / 'm'}: cannot be written, {tmp_path / 'f'} is a file, not a folder"
+
+
+def test_terrain_refuses_an_output_that_is_a_folder_or_below_a_plain_file_before_the_work(tmp_path, capsys):
+    # a missing source would fail first: the output check must come before it
+    (tmp_path / "f").write_text("x")
+    (tmp_path / "d").mkdir()
+    rc, err = _run(capsys, "terrain", tmp_path / "missing.log", "-o", tmp_path / "d")
+    assert rc == 3 and err == f"error: {tmp_path / 'd'}: is a directory; -o takes a file path (for example {tmp_path / 'd' / 'terrain.npz'})"
+    rc, err = _run(capsys, "terrain", tmp_path / "missing.log", "-o", tmp_path / "f" / "t.npz")
+    assert rc == 3 and err.endswith(f"cannot be written, {tmp_path / 'f'} is a file, not a folder")

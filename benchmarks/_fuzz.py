@@ -611,7 +611,10 @@ def _run_n2k(path):
 
 
 def _check_fixes(r, *, tod: bool):
-    damage = bool(r.skipped) or r.n_bad_checksum > 0
+    # what the reader counts without skipping a line is reported damage too (the terrain
+    # pipeline's report prints these counts)
+    damage = bool(r.skipped) or r.n_bad_checksum > 0 or r.n_time_backwards > 0 or r.n_bad_position > 0 \
+        or r.n_bad_offset > 0
     v = _depths(r.depth_m, r.valid) + _latlon(r.latitude_deg, r.longitude_deg)
     if np.any(np.diff(r.line) <= 0):
         v.append("line numbers not increasing")
@@ -784,6 +787,124 @@ def _check_rrd(info):
     return False, v
 
 
+# ---- CLI path cases: each case file is JSON {"argv": [...], "bad": the path at fault}
+
+def cli_path_cases(d: pathlib.Path) -> list:
+    """Every CLI path case (an input that is missing, a folder, empty, random bytes, below a
+    plain file, a symbolic-link loop, a ``.tmp-*`` leftover; an output that is a plain file or
+    below one), written as case files under ``d``; returns their paths."""
+    d.mkdir(parents=True, exist_ok=True)
+    _cli_seeds(d)
+    plain = d / "plain"
+    plain.write_text("x")
+    inputs = {"missing": lambda q: q, "folder": lambda q: (q.mkdir(), q)[1],
+              "empty": lambda q: (q.write_bytes(b""), q)[1],
+              "random": lambda q: (q.write_bytes(random.Random(str(q)).randbytes(97)), q)[1],
+              "below_a_file": lambda q: plain / q.name,
+              "link_loop": lambda q: (os.symlink(q.name, q), q)[1],
+              "tmp_leftover": lambda q: (q.with_name(f".tmp-{q.name}.abc123{q.suffix}").write_bytes(b"half"),
+                                         q.with_name(f".tmp-{q.name}.abc123{q.suffix}"))[1]}
+    # (what, file name, argv with {} for the path)
+    takes = [("replay LOG", "x.jflog", ["replay", "{}", "--out", "{out}"]),
+             ("sweep LOG", "x.jflog", ["sweep", "{}"]),
+             ("replay --config", "c.json", ["replay", "{log}", "--config", "{}", "--out", "{out}"]),
+             ("replay --params", "p.json", ["replay", "{log}", "--params", "{}", "--out", "{out}"]),
+             ("inspect", "r.rrd", ["inspect", "{}"]),
+             ("export", "m.map.npz", ["export", "{}", "--format", "costmap"]),
+             ("convert", "b.bag", ["convert", "{}", "-o", "{out}"]),
+             ("convert --mounts", "mounts.json", ["convert", "{bag}", "-o", "{out}", "--mounts", "{}"]),
+             ("terrain", "B001.SON", ["terrain", "{}", "-o", "{out}/t.npz"])]
+    cases = []
+    for what, name, argv in takes:
+        for kind, make in inputs.items():
+            k = len(cases)
+            case = d / f"{k:03d}"
+            case.mkdir()
+            bad = make(case / name)
+            out = case / "out"
+            fill = {"out": str(out), "log": str(case / "missing-log.jflog"), "bag": str(d / "seed.bag")}
+            if what in ("replay --config", "replay --params"):  # the log must not be what fails first
+                fill["log"] = str(_tiny_log(d))
+            args = [a.replace("{}", str(bad)).format(**fill) if "{" in a else a for a in argv]
+            f = case / "case.json"
+            f.write_text(json.dumps({"what": f"{what}: {kind}", "argv": args, "bad": str(bad)}))
+            cases.append(f)
+    outputs = [("replay --out a plain file", ["replay", "{log}", "--out", "{plain}"], "{plain}"),
+               ("replay --out below a plain file", ["replay", "{log}", "--out", "{plain}/o"], "{plain}"),
+               ("convert -o a plain file", ["convert", "{bag}", "-o", "{plain}"], "{plain}"),
+               ("convert -o a log", ["convert", "{bag}", "-o", "{log}"], "{log}"),
+               ("terrain -o a folder", ["terrain", "{son}", "-o", "{folder}"], "{folder}"),
+               ("terrain -o below a plain file", ["terrain", "{son}", "-o", "{plain}/t.npz"], "{plain}"),
+               ("calibrate --out a folder", ["calibrate", "ultrasound", "--quick", "--out", "{folder}"], "{folder}"),
+               ("export -o below a plain file", ["export", "{map}", "--format", "costmap", "-o", "{plain}/m.pgm"],
+                "{plain}")]
+    for what, argv, bad in outputs:
+        k = len(cases)
+        case = d / f"{k:03d}"
+        case.mkdir()
+        (case / "folder").mkdir()
+        fill = {"plain": str(plain), "log": str(_tiny_log(d)), "folder": str(case / "folder"),
+                "bag": str(d / "seed.bag"), "son": str(d / "seed-son"), "map": str(d / "seed.map.npz")}
+        f = case / "case.json"
+        f.write_text(json.dumps({"what": what, "argv": [a.format(**fill) for a in argv], "bad": bad.format(**fill)}))
+        cases.append(f)
+    return cases
+
+
+def _tiny_log(d: pathlib.Path) -> pathlib.Path:
+    log = d / "tiny.jflog"
+    if not log.exists():
+        from jaxfusion.sim.scenarios import run_scenario
+        from jaxfusion.sim.to_log import write_simlog
+        write_simlog(run_scenario("scenario2", 0, duration=1.0), log)
+    return log
+
+
+def _cli_seeds(d: pathlib.Path) -> None:
+    """The valid inputs the output cases read (a bag, a Humminbird recording, a map)."""
+    if not (d / "seed.bag").exists():
+        (d / "bags").mkdir(parents=True, exist_ok=True)
+        bags = _write_bags(d / "bags")
+        src = next((b for b in bags if pathlib.Path(b).suffix == ".bag"), bags[0])
+        (d / "seed.bag").symlink_to(pathlib.Path(src).resolve())
+    if not (d / "seed-son").exists():
+        _write_humminbird(d / "seed-son")
+    if not (d / "seed.map.npz").exists():
+        from jaxfusion.io.maps import save_map
+        save_map(d / "seed.map.npz", costmap=np.zeros((4, 4), np.uint8), origin=(0.0, 0.0), resolution=0.1)
+
+
+def _run_cli(path):
+    """One CLI path case: exit 3 (bad input), 2 (usage) or 1 (the work failed) with one message
+    naming the path at fault is documented; a traceback or another exit is a crash; exit 0 is a
+    bad path accepted."""
+    import contextlib
+    import io
+
+    from jaxfusion import cli
+
+    case = json.loads(pathlib.Path(path).read_text())
+    err, out = io.StringIO(), io.StringIO()
+    try:
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            try:
+                rc = cli.main(case["argv"])
+            except SystemExit as e:
+                rc = e.code if isinstance(e.code, int) else 2
+    except Exception as e:  # noqa: BLE001 -- a traceback for a user's mistake
+        return {"outcome": "crash", "detail": f"{case['what']}: {type(e).__name__}: {e}"[:400]}
+    text = err.getvalue().strip()
+    bad = case["bad"]
+    named = bad in text or pathlib.Path(bad).name in text
+    if "Traceback" in text or rc not in (0, 1, 2, 3):
+        return {"outcome": "crash", "detail": f"{case['what']}: exit {rc}: {text[-200:]}"}
+    if rc == 0:
+        return {"outcome": "silent_detectable", "detail": f"{case['what']}: exit 0"}
+    if not named:
+        return {"outcome": "crash", "detail": f"{case['what']}: exit {rc}, message does not name {bad}: {text[:200]}"}
+    return {"outcome": "documented", "detail": f"{case['what']}: exit {rc}"}
+
+
 @dataclasses.dataclass(frozen=True)
 class Reader:
     run: object
@@ -807,7 +928,10 @@ READERS = {
     "params": Reader(_run_params, _check_params),
     "config": Reader(_run_config, _check_config, errors=None),
     "rrd": Reader(_run_rrd, _check_rrd),
+    "cli_paths": Reader(_run_cli, None),
 }
+#: readers whose cases are a fixed list (:func:`cli_path_cases`), not seeded mutations
+FIXED_CASES = {"cli_paths": cli_path_cases}
 
 
 def classify(reader: str, path: str) -> dict:
@@ -815,6 +939,8 @@ def classify(reader: str, path: str) -> dict:
     spec = READERS[reader]
     errors = spec.errors if spec.errors is not None else _errors_config()
     p = pathlib.Path(path)
+    if spec.check is None:  # the run classifies its own case
+        return spec.run(p)
     try:
         res = spec.run(p)
     except KeyboardInterrupt:
@@ -944,6 +1070,20 @@ def fuzz(readers=None, *, per_reader=1000, seed: int = 0, timeout_s: float = 10.
             rng = random.Random(f"{seed}:{name}")
             tally = Tally()
             t0 = time.perf_counter()
+            if name in FIXED_CASES:  # every case once
+                cases = FIXED_CASES[name](tmp / "cases" / name)
+                for k, case in enumerate(cases):
+                    res = worker.run(name, case)
+                    tally.inputs += 1
+                    tally.counts[res["outcome"]] += 1
+                    if res["outcome"] in ("crash", "hang", "silent_detectable"):
+                        what = json.loads(case.read_text())["what"]
+                        tally.causes[f'{res["outcome"]}: {what}: {res["detail"]}'[:200]] = 1
+                    if progress:
+                        progress(name, k + 1, len(cases))
+                tally.seconds = time.perf_counter() - t0
+                out[name] = tally
+                continue
             total = per_reader[name] if isinstance(per_reader, dict) else per_reader
             for k in range(total):
                 s = rng.choice(seeds[name])
@@ -971,6 +1111,117 @@ def fuzz(readers=None, *, per_reader=1000, seed: int = 0, timeout_s: float = 10.
         if own:
             worker.kill()
     return out
+
+
+# ---- kill and resume: `jaxfusion replay` SIGKILLed mid-run, then --resume
+
+def _replay_proc(log, out, cache, *extra):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+               JAXFUSION_CACHE_DIR=str(cache), JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    return subprocess.Popen([sys.executable, "-m", "jaxfusion", "replay", str(log), "--out", str(out), "--chunk-s",
+                             "0.5", *map(str, extra)], env=env, cwd=str(ROOT), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _chunks_done(state: pathlib.Path) -> int:
+    try:
+        with np.load(state, allow_pickle=False) as z:
+            return int(json.loads(str(z["meta"]))["chunk"])
+    except (OSError, ValueError, KeyError):
+        return 0
+
+
+def replay_outputs(out: pathlib.Path, log: pathlib.Path) -> dict:
+    """What a replay of ``log`` left in ``out``, to compare two runs: every recorded series
+    (entity -> steps, times, values), the summary entry without its paths and the map arrays."""
+    from jaxfusion.viz.record import read_recording
+
+    rec = {k: (v.steps.tobytes(), v.times.tobytes(), [np.asarray(x).tobytes() for x in v.values])
+           for k, v in read_recording(out / f"{log.name}.rrd").items()}
+    entry = dict(json.loads((out / "replay_summary.json").read_text())["logs"][str(log)])
+    entry.pop("map"), entry.pop("recording")
+    with np.load(out / f"{log.name}.map.npz") as z:
+        arrays = {k: z[k].tobytes() for k in z.files}
+    return {"recording": rec, "summary": entry, "map": arrays}
+
+
+def _file_bytes(folder: pathlib.Path) -> dict:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def fuzz_resume(runs: int = 3, *, seed: int = 0, workdir=None, timeout_s: float = 600.0, progress=None) -> Tally:
+    """``runs`` replays of a small simulated log (3 s, 0.5 s chunks), each SIGKILLed once a
+    random number of chunks is done (plus a random 0-300 ms, so the kill also lands between a
+    segment and its state), then resumed, and compared with an uninterrupted run: recording
+    frame by frame, summary and map.  Then ``--resume`` of the finished folder must leave every
+    file byte-identical.  ``documented``: both hold; ``silent_detectable``: something differs;
+    ``crash``: a run or resume failed; ``hang``: over ``timeout_s``."""
+    from jaxfusion.sim.scenarios import run_scenario
+    from jaxfusion.sim.to_log import write_simlog
+
+    rng = random.Random(f"{seed}:resume")
+    d = pathlib.Path(workdir or tempfile.mkdtemp(prefix="jf-fuzz-")) / "resume"
+    shutil.rmtree(d, ignore_errors=True)
+    d.mkdir(parents=True)
+    log, cache = d / "s2.jflog", d / "xla"
+    write_simlog(run_scenario("scenario2", 0, duration=3.0), log)
+    tally = Tally()
+    t0 = time.perf_counter()
+    full = _replay_proc(log, d / "full", cache)
+    _, err = full.communicate(timeout=timeout_s)
+    if full.returncode != 0:
+        raise RuntimeError(f"the uninterrupted replay failed: {err[-400:]}")
+    ref = replay_outputs(d / "full", log)
+    n_chunks = _chunks_done(d / "full" / f"{log.name}.state" / "replay_state.npz")
+
+    def bad(outcome, detail):
+        tally.counts[outcome] += 1
+        tally.causes[f"{outcome}: {detail}"[:200]] = tally.causes.get(f"{outcome}: {detail}"[:200], 0) + 1
+
+    for k in range(runs):
+        tally.inputs += 1
+        out = d / f"cut{k}"
+        state = out / f"{log.name}.state" / "replay_state.npz"
+        target = rng.randint(1, max(1, n_chunks - 1))
+        extra = rng.uniform(0.0, 0.3)
+        p = _replay_proc(log, out, cache)
+        t_start = time.monotonic()
+        while p.poll() is None and _chunks_done(state) < target and time.monotonic() - t_start < timeout_s:
+            time.sleep(0.01)
+        time.sleep(extra)
+        killed = p.poll() is None
+        p.kill()
+        p.communicate()
+        r = _replay_proc(log, out, cache, "--resume")
+        try:
+            _, err = r.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            r.kill()
+            r.communicate()
+            bad("hang", f"run {k}: --resume over {timeout_s:g} s")
+            continue
+        if r.returncode != 0:
+            bad("crash", f"run {k}: --resume exit {r.returncode}: {err.strip()[-200:]}")
+            continue
+        got = replay_outputs(out, log)
+        diff = [part for part in ref if got[part] != ref[part]]
+        before = _file_bytes(out)
+        again = _replay_proc(log, out, cache, "--resume")
+        stdout, err = again.communicate(timeout=timeout_s)
+        if again.returncode != 0 or "complete already" not in stdout:
+            diff.append(f"--resume of the finished folder: exit {again.returncode}")
+        elif _file_bytes(out) != before:
+            diff.append("--resume of the finished folder changed files")
+        if diff:
+            bad("silent_detectable", f"run {k} (killed after chunk {target} + {extra:.2f} s): {', '.join(diff)} differ")
+        else:
+            tally.counts["documented"] += 1
+            tally.examples.setdefault("runs", []).append({"killed_after_chunks": target, "extra_s": round(extra, 3),
+                                                          "killed_mid_run": killed})
+        if progress:
+            progress("resume", k + 1, runs)
+    tally.seconds = time.perf_counter() - t0
+    return tally
 
 
 def table(results: dict) -> str:

@@ -54,10 +54,10 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import json
 import math
 import os
 import pathlib
-from collections.abc import Iterator
 
 import numpy as np
 import pyarrow as pa
@@ -67,7 +67,8 @@ from rerun.chunk import RrdReader
 
 from jaxfusion.codes import GATE_NAMES
 from jaxfusion.core.grid import Grid
-from jaxfusion.io.atomic import PendingFile
+from jaxfusion.io.atomic import TMP_PREFIX, PendingFile
+from jaxfusion.viz._rrd import RecordingError, _chunks, _inspect, _not_loading  # noqa: F401 -- public here
 from jaxfusion.viz.png import cone_polygon
 
 #: colour of each gate case (none, A, B, C), for the cones and the gate plot alike
@@ -248,16 +249,29 @@ class MapRecorder:
         self._step, self._time = 0, 0.0
         self._rows: dict[str, list] = {}  # entity -> [(step, time, kind, payload)]
         self._n_rows = 0
-        self.rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
-        self.rec.log("map/ultrasound", rr.AnnotationContext(_prob_classes()), static=True)
+        self._styles: list[tuple] = []
+        try:
+            self._log_static(self.rec, truth, blueprint, plots)
+            for k, label in enumerate(GATE_LABELS):
+                self.style_series(f"gate/{label}", label, GATE_COLOURS[k])
+        except BaseException:
+            self.rec.disconnect()
+            self._file.discard()
+            raise
+
+    def _log_static(self, rec: rr.RecordingStream, truth, blueprint, plots=None) -> None:
+        """The annotation contexts, the ground truth, the 1 m grid and scale bar, the series
+        styles held (:meth:`style_series`; all static) and the blueprint."""
+        rec.log("map", rr.AnnotationContext(_LAYER_CLASSES), static=True)
+        rec.log("map/ultrasound", rr.AnnotationContext(_prob_classes()), static=True)
         if truth is not None:
             t = self._flip(_check_map("truth", truth, self.shape, np.bool_)).astype(np.uint8)
-            self.rec.log("map/truth", rr.AnnotationContext(_TRUTH_CLASSES), static=True)
-            self.rec.log("map/truth", rr.SegmentationImage(t, opacity=0.6, draw_order=5.0), static=True)
-        self._log_grid()
-        for k, label in enumerate(GATE_LABELS):
-            self.style_series(f"gate/{label}", label, GATE_COLOURS[k])
-        self.rec.send_blueprint(default_blueprint(self.shape, plots) if blueprint is None else blueprint)
+            rec.log("map/truth", rr.AnnotationContext(_TRUTH_CLASSES), static=True)
+            rec.log("map/truth", rr.SegmentationImage(t, opacity=0.6, draw_order=5.0), static=True)
+        self._log_grid(rec)
+        for entity, lines in self._styles:
+            rec.log(entity, lines, static=True)
+        rec.send_blueprint(default_blueprint(self.shape, plots) if blueprint is None else blueprint)
 
     # -- coordinates -------------------------------------------------------------------------
     def _flip(self, a):
@@ -270,7 +284,7 @@ class MapRecorder:
         v = self.shape[0] - (xy[..., 1] - self._origin[1]) / self._res
         return np.stack([u, v], axis=-1).astype(np.float32)
 
-    def _log_grid(self) -> None:
+    def _log_grid(self, rec: rr.RecordingStream) -> None:
         """The static 1 m grid (``map/grid/lines``) and a 1 m scale bar (``map/grid/scale``)."""
         h, w = self.shape
         x0, y0 = self._origin
@@ -278,20 +292,23 @@ class MapRecorder:
         lines = [[(gx, y0), (gx, y1)] for gx in range(math.ceil(x0), math.floor(x1) + 1)]
         lines += [[(x0, gy), (x1, gy)] for gy in range(math.ceil(y0), math.floor(y1) + 1)]
         if lines:
-            self.rec.log("map/grid/lines", rr.LineStrips2D([self.to_pixels(s) for s in lines], colors=[GRID_RGB],
-                                                           radii=rr.Radius.ui_points(0.75), draw_order=10.0),
-                         static=True)
+            rec.log("map/grid/lines", rr.LineStrips2D([self.to_pixels(s) for s in lines], colors=[GRID_RGB],
+                                                      radii=rr.Radius.ui_points(0.75), draw_order=10.0),
+                    static=True)
         if x1 - x0 >= 1.5 and y1 - y0 >= 0.5:
             bx, by = x0 + 0.1 * (x1 - x0), y0 + 0.05 * (y1 - y0)
-            self.rec.log("map/grid/scale", rr.LineStrips2D([self.to_pixels([(bx, by), (bx + 1.0, by)])],
-                                                           colors=[(20, 20, 20)], radii=rr.Radius.ui_points(3.0),
-                                                           labels=["1 m"], show_labels=True, draw_order=40.0),
-                         static=True)
+            rec.log("map/grid/scale", rr.LineStrips2D([self.to_pixels([(bx, by), (bx + 1.0, by)])],
+                                                      colors=[(20, 20, 20)], radii=rr.Radius.ui_points(3.0),
+                                                      labels=["1 m"], show_labels=True, draw_order=40.0),
+                    static=True)
 
     def style_series(self, entity: str, name: str, colour, width: float = 2.0) -> None:
-        """The legend name, colour and width of the scalar series ``entity`` (static)."""
-        self.rec.log(entity, rr.SeriesLines(colors=[tuple(int(c) for c in colour)], names=[name], widths=[width]),
-                     static=True)
+        """The legend name, colour and width of the scalar series ``entity`` (static; a
+        :class:`SegmentedRecorder` holds it for the assembled file)."""
+        lines = rr.SeriesLines(colors=[tuple(int(c) for c in colour)], names=[name], widths=[width])
+        self._styles.append((entity, lines))
+        if self.rec is not None:
+            self.rec.log(entity, lines, static=True)
 
     # -- logging -----------------------------------------------------------------------------
     def set_time(self, step: int, time_s: float) -> None:
@@ -435,6 +452,155 @@ class MapRecorder:
         return False
 
 
+class SegmentedRecorder(MapRecorder):
+    """A :class:`MapRecorder` that writes its recording one segment at a time, for a run in
+    chunks that may be killed and resumed (:func:`jaxfusion.replay.replay_to_folder`).
+
+    Each chunk's logging goes between :meth:`begin_segment` and :meth:`commit_segment`, into
+    its own small ``.rrd`` file in the folder ``segments`` (``seg-000000.rrd``, ...), written
+    under a temporary name and moved into place; beside it ``seg-000000.npz`` holds the path
+    points the segment added and a JSON note from the caller, so that a resumed run can carry
+    on the path (:meth:`restore`).  :meth:`assemble` writes the recording ``path`` atomically
+    from the static data (annotation contexts, ground truth, blueprint) and every segment in
+    order, so the recording of a run that was killed and resumed has every frame the
+    recording of an uninterrupted run has.
+
+    Args:
+        path: the ``.rrd`` file :meth:`assemble` writes.
+        grid, truth, blueprint, plots, application_id: as :class:`MapRecorder`.
+        segments: the folder of the segments (created).
+        recording_id: rerun's recording id of the assembled file (default ``path``'s stem, so
+            that a resumed run writes the same id).
+    """
+
+    def __init__(self, path, grid: Grid, segments, *, truth=None, blueprint: rrb.Blueprint | None = None,
+                 plots=None, application_id: str = "jaxfusion", recording_id: str | None = None):
+        if not isinstance(grid, Grid) or grid.ndim != 2:
+            raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
+        self.path = os.fspath(path)
+        self.grid = grid
+        self.shape = tuple(grid.shape)
+        self._origin = np.asarray(grid.origin, np.float64)
+        self._res = float(grid.resolution)
+        self.segments = pathlib.Path(segments)
+        self.segments.mkdir(parents=True, exist_ok=True)
+        if truth is not None:
+            truth = _check_map("truth", truth, self.shape, np.bool_)
+        self._truth, self._blueprint, self._plots = truth, blueprint, plots
+        self._app, self._rid = application_id, recording_id or pathlib.Path(self.path).stem
+        self.rec = None
+        self._seg: tuple[int, PendingFile, int] | None = None  # (index, pending .rrd, path length at begin)
+        self._closed = False
+        self._path_xy = []
+        self._step, self._time = 0, 0.0
+        self._rows, self._n_rows = {}, 0
+        self._styles = []
+        for k, label in enumerate(GATE_LABELS):
+            self.style_series(f"gate/{label}", label, GATE_COLOURS[k])
+
+    def segment_path(self, i: int) -> pathlib.Path:
+        """Segment ``i``'s ``.rrd`` file (its ``.npz`` note has the same stem)."""
+        return self.segments / f"seg-{int(i):06d}.rrd"
+
+    def begin_segment(self, i: int) -> None:
+        """Start segment ``i``: what is logged from now on goes to it (an open, uncommitted
+        segment is discarded)."""
+        self.discard_segment()
+        pending = PendingFile(self.segment_path(i))
+        try:
+            self.rec = rr.RecordingStream(self._app, recording_id=self._rid, batcher_config=batcher())
+            self.rec.save(os.fspath(pending.tmp))
+        except BaseException:
+            pending.discard()
+            raise
+        self._rows, self._n_rows = {}, 0
+        self._seg = (int(i), pending, len(self._path_xy))
+
+    def commit_segment(self, note: dict | None = None) -> pathlib.Path:
+        """Close the open segment and move it into place, with its ``.npz`` (the path points it
+        added and ``note``, a JSON-able dict given back by :meth:`restore`); returns its path."""
+        if self._seg is None:
+            raise ValueError(f"{self.path}: no segment is open")
+        i, pending, n0 = self._seg
+        self.flush_rows()
+        self.rec.flush()
+        self.rec.disconnect()
+        self.rec, self._seg = None, None
+        from jaxfusion.io.atomic import atomic_path
+
+        with atomic_path(self.segment_path(i).with_suffix(".npz")) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, path=np.asarray(self._path_xy[n0:], np.float64).reshape(-1, 2),
+                     note=np.asarray(json.dumps(note or {})))
+        return pending.commit()
+
+    def discard_segment(self) -> None:
+        """Drop the open segment, if any (its temporary file is removed)."""
+        if self._seg is not None:
+            _, pending, n0 = self._seg
+            self.rec.disconnect()
+            pending.discard()
+            self._rows, self._n_rows = {}, 0
+            del self._path_xy[n0:]
+            self.rec, self._seg = None, None
+
+    def restore(self, n: int) -> dict:
+        """Carry on after segments ``0 .. n-1`` (a resumed run): the path becomes theirs;
+        returns the note of segment ``n - 1`` (``{}`` for ``n == 0``).
+
+        Raises:
+            RecordingError: when one of them is missing or unreadable.
+        """
+        self.discard_segment()
+        path, note = [], {}
+        for i in range(int(n)):
+            f = self.segment_path(i).with_suffix(".npz")
+            try:
+                with np.load(f, allow_pickle=False) as z:
+                    path.extend(map(tuple, np.asarray(z["path"], np.float64).reshape(-1, 2).tolist()))
+                    note = json.loads(str(z["note"]))
+            except (OSError, ValueError, KeyError) as e:
+                raise RecordingError(f"{f}: segment {i} of the recording cannot be read ({e}); remove "
+                                     f"{self.segments.parent} to start the run again") from None
+        self._path_xy = path
+        return note
+
+    def assemble(self, n: int) -> str:
+        """Write :attr:`path` atomically from the static data and segments ``0 .. n-1``;
+        returns the path.
+
+        Raises:
+            RecordingError: when a segment is missing.
+        """
+        self.discard_segment()
+        missing = [self.segment_path(i) for i in range(int(n)) if not self.segment_path(i).is_file()]
+        if missing:
+            raise RecordingError(f"{missing[0]}: segment of the recording missing ({len(missing)} of {n}); remove "
+                                 f"{self.segments.parent} to start the run again")
+        with PendingFile(self.path) as out:
+            rec = rr.RecordingStream(self._app, recording_id=self._rid, batcher_config=batcher())
+            rec.save(os.fspath(out.tmp))
+            try:
+                self._log_static(rec, self._truth, self._blueprint, self._plots)
+                for i in range(int(n)):
+                    reader = RrdReader(os.fspath(self.segment_path(i)))
+                    if reader.recordings():  # a segment where nothing was logged holds no store
+                        rec.send_chunks(reader.stream())
+                rec.flush()
+            finally:
+                rec.disconnect()
+        return self.path
+
+    def close(self) -> str:
+        """Drop an open segment (nothing is assembled); returns :attr:`path`."""
+        self.discard_segment()
+        self._closed = True
+        return self.path
+
+    def __exit__(self, exc_type, exc, tb):
+        self.close()
+        return False
+
+
 def cone_radius(range_, min_range, max_range) -> np.ndarray:
     """The radius (m) to draw a beam's cone at: the reading, ``max_range`` for no echo
     (``+inf``), ``min_range`` for too close (``-inf``), NaN (not drawn) for a NaN reading."""
@@ -484,32 +650,6 @@ def _index(rb: pa.RecordBatch, name: str, n: int, cast) -> np.ndarray:
         return np.full(n, -1 if cast is np.int64 else np.nan)
     col = rb.column(name).cast(pa.int64()).to_numpy(zero_copy_only=False)
     return col.astype(np.int64) if cast is np.int64 else col.astype(np.float64) / 1e9
-
-
-class RecordingError(ValueError):
-    """A ``.rrd`` file that is missing or does not load as a rerun recording; the message
-    names the file."""
-
-
-def _not_loading(path: pathlib.Path, e: Exception) -> RecordingError:
-    return RecordingError(f"{path}: does not load as a rerun recording ({type(e).__name__}: {e})")
-
-
-def _chunks(path) -> Iterator[tuple[str, pa.RecordBatch]]:
-    """``(entity path as stored, with its leading "/"; record batch)`` of every chunk of a
-    ``.rrd`` file, in file order: the one loop over ``rerun.chunk.RrdReader``.
-
-    Raises:
-        RecordingError: when the file is missing or the reader fails on it.
-    """
-    p = pathlib.Path(path)
-    if not p.exists():
-        raise RecordingError(f"{p}: no such recording")
-    try:
-        for chunk in RrdReader(os.fspath(p)).stream():
-            yield str(chunk.entity_path), chunk.to_record_batch()
-    except Exception as e:  # the reader raises its own error types
-        raise _not_loading(p, e) from None
 
 
 def read_recording(path) -> dict[str, Series]:
@@ -635,47 +775,6 @@ def recording_problems(path, sequence: str = "step") -> list[str]:
                 problems.append(f"view {v['name']!r} shows {pat!r}, which names no entity of the recording")
     return problems
 
-def _inspect(path) -> dict:
-    """:func:`inspect_recording` in this process (the native reader may abort it on damage)."""
-    p = pathlib.Path(path)
-    entities: dict[str, set] = {}
-    values: dict[str, set] = {}
-    kinds: dict[str, str] = {}
-    try:
-        for ent, rb in _chunks(p):
-            comps = entities.setdefault(ent, set())
-            for f in rb.schema:
-                kind = (f.metadata or {}).get(b"rerun:kind")
-                if kind == b"index":
-                    col = rb.column(f.name)
-                    typ = str(col.type)
-                    if typ.startswith("duration"):
-                        kinds[f.name] = "duration"
-                    elif typ.startswith("timestamp"):
-                        kinds[f.name] = "timestamp"
-                    else:
-                        kinds[f.name] = "sequence"
-                    vals = col.cast("int64").to_pylist() if kinds[f.name] != "sequence" else col.to_pylist()
-                    values.setdefault(f.name, set()).update(v for v in vals if v is not None)
-                elif ":" in f.name and kind != b"control":
-                    comps.add(f.name.split(":")[0])
-    except RecordingError:
-        raise
-    except Exception as e:  # a chunk the reader returned but that does not read as a recording
-        raise _not_loading(p, e) from None
-    timelines = {}
-    for name, vals in sorted(values.items()):
-        scale = 1e-9 if kinds[name] != "sequence" else 1
-        lo, hi = min(vals), max(vals)
-        timelines[name] = {"kind": kinds[name], "frames": len(vals),
-                           "range": [lo * scale, hi * scale] if scale != 1 else [lo, hi]}
-    step = timelines.get("step")
-    time_ = timelines.get("time")
-    return {"file": str(p), "entities": {k: sorted(v) for k, v in sorted(entities.items())},
-            "frames": step["frames"] if step else 0,
-            "time_range_s": tuple(time_["range"]) if time_ and time_["kind"] == "duration" else None,
-            "timelines": timelines}
-
 
 def inspect_recording(path, *, isolate: bool = True) -> dict:
     """What a ``.rrd`` file holds, read with ``rerun.chunk.RrdReader`` (``jaxfusion inspect``).
@@ -699,21 +798,30 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
         RecordingError: naming the file when it is missing or does not load.
     """
     p = pathlib.Path(path)
+    if p.name.startswith(TMP_PREFIX):
+        target = p.name[len(TMP_PREFIX):].rsplit(".", 2)[0] if p.name.count(".") >= 3 else None
+        raise RecordingError(f"{p}: is the temporary file of a write that did not finish (an interrupted run); "
+                             f"it is not a recording" + (f": the finished file is {p.with_name(target)}" if target
+                                                         else "") + "; the next run or --resume removes it")
     if not isolate:
         return _inspect(p)
     if not p.exists():
         raise RecordingError(f"{p}: no such recording")
-    import json
     import subprocess
     import sys
 
-    code = ("import json, sys\n"
-            "from jaxfusion.viz.record import RecordingError, _inspect\n"
-            "try:\n    print(json.dumps(_inspect(sys.argv[1])))\n"
-            "except RecordingError as e:\n    print(json.dumps({'error': str(e)}))\n")
+    # the child loads jaxfusion/viz/_rrd.py from its file: rerun and pyarrow, no jaxfusion or JAX
+    code = ("import importlib.util, json, sys\n"
+            "spec = importlib.util.spec_from_file_location('_jaxfusion_rrd', sys.argv[2])\n"
+            "m = importlib.util.module_from_spec(spec)\nspec.loader.exec_module(m)\n"
+            "try:\n    print(json.dumps(m._inspect(sys.argv[1])))\n"
+            "except m.RecordingError as e:\n    print(json.dumps({'error': str(e)}))\n")
+    from jaxfusion.viz import _rrd
+
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([x for x in sys.path if x])}
     env.setdefault("RUST_BACKTRACE", "0")
-    r = subprocess.run([sys.executable, "-c", code, os.fspath(p)], capture_output=True, text=True, env=env)
+    r = subprocess.run([sys.executable, "-c", code, os.fspath(p), _rrd.__file__], capture_output=True, text=True,
+                       env=env)
     err = r.stderr.splitlines()
     if r.returncode != 0:
         why = f"signal {-r.returncode}" if r.returncode < 0 else f"exit {r.returncode}"
@@ -741,5 +849,5 @@ def inspect_recording(path, *, isolate: bool = True) -> dict:
 
 __all__ = ["GATE_COLOURS", "GATE_LABELS", "KIND_COLOURS", "PROB_LEVELS", "PlotPanel", "GATE_PANEL",
            "probability_colours", "distinct_times", "blueprint_views", "step_times", "recording_problems", "batcher",
-           "default_blueprint", "MapRecorder", "cone_radius", "Series", "RecordingError", "read_recording",
-           "inspect_recording"]
+           "default_blueprint", "MapRecorder", "SegmentedRecorder", "cone_radius", "Series", "RecordingError",
+           "read_recording", "inspect_recording"]

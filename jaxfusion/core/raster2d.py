@@ -472,7 +472,7 @@ def run_buffer_shape(grid: Grid, window: ConeWindow) -> tuple[int, int]:
     return H + W + 1, max(H, W) + 2 * window.pad
 
 
-_RUN_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(1,), inserted_window_dims=(0,),
+_RUN_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(1, 2), inserted_window_dims=(),
                                           scatter_dims_to_operand_dims=(0, 1))
 _RUN_GDN = jax.lax.GatherDimensionNumbers(offset_dims=(1,), collapsed_slice_dims=(0,),
                                           start_index_map=(0, 1))
@@ -492,7 +492,7 @@ def scatter_runs(grid: Grid, window: ConeWindow, row, start, values) -> Float[Ar
 def add_runs(buf, window: ConeWindow, row, start, values):
     """Slice scatter-add of ``(..., n_u, n_v)`` run-order values into a run buffer."""
     idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
-    return jax.lax.scatter_add(buf, idx, values.reshape(-1, values.shape[-1]), _RUN_DN,
+    return jax.lax.scatter_add(buf, idx, values.reshape(-1, 1, values.shape[-1]), _RUN_DN,
                                mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 

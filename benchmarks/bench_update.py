@@ -1,9 +1,20 @@
-"""Benchmark of the batched log-odds update (issue: core kernels).
+"""Benchmark of the batched log-odds update (issue: core kernels; issue 22).
 
 Batches of 1, 64, 1024 and 8192 beams into a 200 x 200 grid at 0.03 m (6 m x 6 m), max range
 3 m, 35 degree cone, Nav2's sensor model, warm, plus compile time; the same workload through
 the NumPy reference (``jaxfusion.reference.update_numpy.integrate_numpy``) in the same run,
 and the ratio.  Prints a table; the last line is one JSON object with the headline figures.
+
+The JAX batches are timed the same way with and without ``--quick`` (only the NumPy sample is
+smaller there), so both report the same figure within noise: after compiling all of them,
+``ROUNDS`` rounds time each batch in turn for ``MIN_TIME`` seconds, so a burst of load from
+other jobs falls on every batch alike instead of on whichever ran then.  A batch's figure is
+the median over all its calls; ``lo``/``hi`` are the slowest and fastest round's medians, and
+``cpu_ms`` the process CPU time per call (less sensitive to other jobs than wall time; both
+cores' time counts).  The machine line gives the load average before and after.
+
+Sections are functions returning table rows and JSON keys (:func:`jax_section`,
+:func:`numpy_section`); :func:`main` runs them and prints.
 
     python benchmarks/bench_update.py [--quick]
 """
@@ -12,17 +23,21 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
+import statistics
 import time
 
 import jax
 import numpy as np
-from _common import last_line, machine, peak_rss_mib, table, timed
+from _common import last_line, machine, peak_rss_mib, table
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
 from jaxfusion.reference.update_numpy import integrate_numpy, nav2_prob_np
 
 RES, SIZE, MAX_RANGE, FOV = 0.03, 200, 3.0, math.radians(35)
+BATCHES = (1, 64, 1024, 8192)
+ROUNDS, MIN_TIME, MIN_CALLS = 3, 0.4, 3
 
 
 def beams(rng, n):
@@ -33,28 +48,63 @@ def beams(rng, n):
     return x, y, yaw, r
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
-    args = ap.parse_args(argv)
-    rng = np.random.default_rng(0)
+def setup():
     grid = jf.make_grid((0.0, 0.0), RES, (SIZE, SIZE))
     model = jf.Nav2RangeModel()
     cfg = jf.make_config(RES, MAX_RANGE, FOV, model)
+    return grid, model, cfg
+
+
+def _time_call(fn, args, min_time):
+    """Calls of ``fn(*args)`` for ``min_time`` s (at least ``MIN_CALLS``): wall times, CPU s per call."""
+    walls = []
+    c0 = time.process_time()
+    t_start = time.perf_counter()
+    while len(walls) < MIN_CALLS or time.perf_counter() - t_start < min_time:
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t)
+    return walls, (time.process_time() - c0) / len(walls)
+
+
+def jax_section(args, rng):
+    """``integrate_batched`` at each batch size: compile all, then interleaved timing rounds."""
+    grid, model, cfg = setup()
     L0 = jf.empty_logodds(grid)
-    cone_cells = None
-    rows = []
-    for B in (1, 64, 1024, 8192):
+    fn = lambda bb, L: jf.integrate_batched(cfg, grid, model, bb, L)[0]  # noqa: E731
+    data, compile_s, cone_cells = {}, {}, None
+    for B in BATCHES:
         x, y, yaw, r = beams(rng, B)
-        b = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=MAX_RANGE, fov=FOV)
-        if cone_cells is None or B == 1024:
-            upd = jax.jit(lambda bb: core_update.beam_updates(cfg, grid, model, bb))(b)
+        data[B] = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=MAX_RANGE, fov=FOV)
+        if B == 1024:  # cells touched per beam, on a realistic batch
+            upd = jax.jit(lambda bb: core_update.beam_updates(cfg, grid, model, bb))(data[B])
             cone_cells = float(np.mean(np.sum(np.asarray(upd.flat) < SIZE * SIZE, axis=(1, 2))))
-        fn = lambda bb, L: jf.integrate_batched(cfg, grid, model, bb, L)[0]  # noqa: E731
-        comp, med, _ = timed(fn, b, L0, repeats=3 if args.quick else 9, min_time=0.2 if args.quick else 1.0)
-        rows.append(dict(batch=B, impl="jax", compile_s=comp, ms=med * 1e3, beams_per_s=B / med,
-                         cells_per_s=B * cone_cells / med, window_cells_per_s=B * cfg.window.size / med))
-    # NumPy reference on a sample of beams (its cost is linear in beams)
+            del upd
+        t = time.perf_counter()
+        jax.block_until_ready(fn(data[B], L0))
+        compile_s[B] = time.perf_counter() - t
+    walls = {B: [] for B in BATCHES}
+    rounds = {B: [] for B in BATCHES}
+    cpu = {B: [] for B in BATCHES}
+    for _ in range(ROUNDS):
+        for B in BATCHES:
+            w, c = _time_call(fn, (data[B], L0), MIN_TIME)
+            walls[B] += w
+            rounds[B].append(statistics.median(w))
+            cpu[B].append(c)
+    rows = []
+    for B in BATCHES:
+        med = statistics.median(walls[B])
+        compile_s[B] = max(compile_s[B] - med, 0.0)
+        rows.append(dict(batch=B, impl="jax", compile_s=compile_s[B], calls=len(walls[B]), ms=med * 1e3,
+                         cpu_ms=statistics.median(cpu[B]) * 1e3, beams_per_s=B / med,
+                         lo=B / max(rounds[B]), hi=B / min(rounds[B]), cells_per_s=B * cone_cells / med,
+                         window_cells_per_s=B * cfg.window.size / med))
+    return rows, dict(cone_cells=cone_cells, window=cfg.window)
+
+
+def numpy_section(args, rng):
+    """The NumPy reference on a sample of beams (its cost is linear in beams)."""
     n_np = 64 if args.quick else 256
     x, y, yaw, r = beams(rng, n_np)
     dicts = [dict(x=x[i], y=y[i], yaw=yaw[i], range=r[i], min_range=0.02, max_range=MAX_RANGE, fov=FOV,
@@ -66,20 +116,36 @@ def main(argv=None):
         integrate_numpy(np.zeros((SIZE, SIZE)), (0.0, 0.0), RES, dicts, model_np, lambda R: RES * R,
                         reach_margin=0.1)
         ts.append(time.perf_counter() - t)
-    np_bps = n_np / float(np.median(ts))
-    rows.append(dict(batch=n_np, impl="numpy", ms=float(np.median(ts)) * 1e3, beams_per_s=np_bps,
-                     cells_per_s=np_bps * cone_cells))
+    med = float(np.median(ts))
+    return [dict(batch=n_np, impl="numpy", calls=len(ts), ms=med * 1e3, beams_per_s=n_np / med,
+                 lo=n_np / max(ts), hi=n_np / min(ts))]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller NumPy sample (the JAX timing is the same)")
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(0)
+    load0 = os.getloadavg()[0]
+    jax_rows, info = jax_section(args, rng)
+    np_rows = numpy_section(args, rng)
+    np_bps = np_rows[0]["beams_per_s"]
+    rows = jax_rows + np_rows
     for row in rows:
         row["x_numpy"] = row["beams_per_s"] / np_bps
-    print(f"machine: {machine()}")
+    np_rows[0]["cells_per_s"] = np_bps * info["cone_cells"]
+    w = info["window"]
+    print(f"machine: {machine()}; load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after")
     print(f"grid {SIZE}x{SIZE} at {RES} m, max range {MAX_RANGE} m, cone {math.degrees(FOV):.0f} deg, "
-          f"window {cfg.window.n_u}x{cfg.window.n_v} = {cfg.window.size} cells, "
-          f"{cone_cells:.0f} cells touched per beam on average")
-    print(table(rows, ["batch", "impl", "compile_s", "ms", "beams_per_s", "cells_per_s", "window_cells_per_s", "x_numpy"]))
+          f"window {w.n_u}x{w.n_v} = {w.size} cells, {info['cone_cells']:.0f} cells touched per beam on average; "
+          f"{ROUNDS} interleaved rounds of >= {MIN_TIME} s per batch")
+    print(table(rows, ["batch", "impl", "compile_s", "calls", "ms", "cpu_ms", "beams_per_s", "lo", "hi",
+                       "cells_per_s", "window_cells_per_s", "x_numpy"]))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
-    bps = {r_["batch"]: r_["beams_per_s"] for r_ in rows if r_["impl"] == "jax"}
-    last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_8192": round(bps[8192]),
-               "ratio_vs_numpy": round(bps[8192] / np_bps, 1)})
+    bps = {r_["batch"]: r_["beams_per_s"] for r_ in jax_rows}
+    last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_1024_full": None if args.quick else round(bps[1024]),
+               "beams_per_s_8192": round(bps[8192]), "ratio_vs_numpy": round(bps[8192] / np_bps, 1),
+               "quick": bool(args.quick)})
 
 
 if __name__ == "__main__":

@@ -8,9 +8,15 @@ rolling-window recentre, the voxel grid and outlier removal of the frame, voxel 
 ray-trace clearing, the camera layer, 8 ultrasound beams through the A/B/C gate - and the
 merge, on the frame cut to 20,000 points at 0.03 m (what replay does to a large frame), with
 the pre-processing on (the default) and off.  Also a 100-step ``lax.scan`` with a frame
-every step, pre-processing on.  The last line is one JSON object ``{"ms_per_step": ...,
-"ms_per_step_no_preprocess": ..., "ms_per_step_scan": ..., "ms_temporal": ..., "ms_voxel_grid": ...,
-"ms_outlier_removal": ...}``.
+every step, pre-processing on; the step with outlier removal on as well (at ``SOR_SLOTS``
+voxel slots: its exact neighbour search is quadratic in them); and each stage of a step
+jitted and timed on its own (:func:`stage_shares`: recentre, pre-processing, camera marking
+with Bresenham clearing and the camera layer, ultrasound update, the gate as the gated
+update's extra time, filter, merge) with its share of their sum, for both chains.  The last
+line is one JSON object ``{"ms_per_step": ..., "ms_per_step_no_preprocess": ...,
+"ms_per_step_scan": ..., "ms_temporal": ..., "ms_voxel_grid": ..., "ms_outlier_removal": ...,
+"ms_per_step_outlier_removal": ..., "stage_share_pct": {...},
+"stage_share_pct_outlier_removal": {...}}``.
 
     python benchmarks/bench_step.py [--quick]
 """
@@ -25,11 +31,16 @@ import numpy as np
 from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
+from jaxfusion.core.update import batched_update
 from jaxfusion.indoor import preprocess as cam
+from jaxfusion.indoor import voxel_layer as vl
+from jaxfusion.indoor.fusion import merge
+from jaxfusion.indoor.gate import fused_update, neighbour_filter
 
 FX = FY = 570.0
 CX, CY = 319.5, 239.5
 MAX_POINTS = 20_000
+SOR_SLOTS = 4096  # voxel slots when outlier removal is on (its neighbour search is quadratic in them)
 
 
 def synthetic_depth(rng) -> np.ndarray:
@@ -42,6 +53,57 @@ def synthetic_depth(rng) -> np.ndarray:
     d = np.minimum(np.minimum(wall, floor), box)
     d = d + rng.normal(0, 1.2e-3, d.shape) * d**2
     return d.astype(np.float32)
+
+
+def stage_shares(params, state, obs, reps: int, label: str):
+    """Each stage of one step (as :func:`jaxfusion.step` chains them) jitted and timed on its
+    own, on the step's inputs: rows with each stage's ms and its share of their sum."""
+    from jaxfusion.indoor.fusion import _move
+    moved = jax.jit(lambda s, r: _move(params, s, r))(state, obs.robot)
+    grid = moved.grid
+    pre_j = jax.jit(lambda c, m: cam.preprocess_kernel(c, m, params.preprocess)[:2])
+    pts, msk = pre_j(obs.cloud, obs.cloud_mask)
+    mark_j = jax.jit(lambda v, p, m: vl.update_kernel(v, grid, p, m, obs.camera_pose, params.voxels)[0])
+    vox = mark_j(moved.voxels, pts, msk)
+    layer_j = jax.jit(lambda v: vl.camera_layer_kernel(v, params.voxels))
+    cam_occ = layer_j(vox) == 254
+    L = moved.us_logodds
+    us_j = jax.jit(lambda b, L: batched_update(params.update, grid, params.model, b, L, chunk=params.chunk)[0])
+    gated_j = jax.jit(lambda b, L, c: fused_update(params.update, grid, params.model, b, L, c, chunk=params.chunk)[0])
+    filt_j = jax.jit(lambda L: neighbour_filter(jax.nn.sigmoid(L), params.threshold))
+    merge_j = jax.jit(lambda lay, L, seen: merge(lay, L, seen, params.threshold).costmap)
+    lay = layer_j(vox)
+    stages = [
+        ("rolling window recentre", jax.jit(lambda s, r: _move(params, s, r).us_logodds), (state, obs.robot)),
+        ("Fig. 6 pre-processing of the frame", pre_j, (obs.cloud, obs.cloud_mask)),
+        ("camera marking + Bresenham clearing", mark_j, (moved.voxels, pts, msk)),
+        ("camera layer (voxel columns)", layer_j, (vox,)),
+        ("ultrasound update, no gate", us_j, (obs.beams, L)),
+        ("ultrasound update with the A/B/C gate", gated_j, (obs.beams, L, cam_occ)),
+        ("4-neighbour filter", filt_j, (L,)),
+        ("merge (filter included)", merge_j, (lay, L, moved.us_observed)),
+    ]
+    out = []
+    for name, f, a in stages:
+        comp, med, _ = timed(f, *a, repeats=reps)
+        out.append(dict(stage=f"  {label}: {name}", points=None, compile_s=comp, ms=med * 1e3))
+    ms = {r["stage"].split(": ", 1)[1]: r["ms"] for r in out}
+    gate_ms = max(ms["ultrasound update with the A/B/C gate"] - ms["ultrasound update, no gate"], 0.0)
+    parts = {"recentre": ms["rolling window recentre"], "preprocess": ms["Fig. 6 pre-processing of the frame"],
+             "camera_marking": ms["camera marking + Bresenham clearing"] + ms["camera layer (voxel columns)"],
+             "ultrasound": ms["ultrasound update, no gate"], "gate": gate_ms,
+             "filter": ms["4-neighbour filter"],
+             "merge": max(ms["merge (filter included)"] - ms["4-neighbour filter"], 0.0)}
+    total = sum(parts.values())
+    shares = {k: round(100 * v / total, 1) for k, v in parts.items()}
+    for r in out:
+        key = r["stage"].split(": ", 1)[1]
+        r["share_pct"] = None
+        for k, name in (("preprocess", "Fig. 6 pre-processing of the frame"), ("recentre", "rolling window recentre"),
+                        ("ultrasound", "ultrasound update, no gate")):
+            if key == name:
+                r["share_pct"] = shares[k]
+    return out, shares, total
 
 
 def main(argv=None):
@@ -62,8 +124,11 @@ def main(argv=None):
     comp_v, voxel_s, _ = timed(vox, raw, raw_mask, repeats=reps)
     vpts, vmask, n_vox, n_over = vox(raw, raw_mask)
     sor = jax.jit(lambda p, m: cam.statistical_outlier_removal_kernel(p, m, pp.mean_k, jnp.float32(pp.std_mul))[0])
-    comp_o, sor_s, _ = timed(sor, vpts, vmask, repeats=reps)
-    n_kept = int(np.asarray(sor(vpts, vmask)).sum())
+    # outlier removal on the frame's first SOR_SLOTS voxels (quadratic in the slots: at the
+    # default 20,000 slots one call took 40 s on the shared 2-core machine)
+    spts, smask, _, _ = jax.jit(lambda p, m: cam.voxel_downsample_kernel(p, m, inv, SOR_SLOTS))(raw, raw_mask)
+    comp_o, sor_s, _ = timed(sor, spts, smask, repeats=reps)
+    n_kept = int(np.asarray(sor(spts, smask)).sum())
 
     @jax.jit
     def preprocess(depth):  # the old path: the frame cut to MAX_POINTS at 0.03 m, no outlier removal
@@ -100,7 +165,7 @@ def main(argv=None):
         dict(stage="Fig. 6 temporal: keep_frame, 640 frames", points=640, compile_s=comp_t, ms=temporal_s * 1e3),
         dict(stage=f"Fig. 6 voxel grid {pp.leaf_size} m, 640x480", points=int(n_vox), compile_s=comp_v,
              ms=voxel_s * 1e3),
-        dict(stage=f"Fig. 6 outlier removal k={pp.mean_k}, {pp.max_voxels} slots", points=n_kept, compile_s=comp_o,
+        dict(stage=f"Fig. 6 outlier removal k={pp.mean_k}, {SOR_SLOTS} slots", points=n_kept, compile_s=comp_o,
              ms=sor_s * 1e3),
         dict(stage="old cut: 640x480 -> 20k voxels at 0.03 m", points=npre, compile_s=comp_pre, ms=pre_s * 1e3),
         dict(stage="step + merge, Fig. 6 chain on", points=npre, compile_s=comp_step, ms=step_s * 1e3, hz=1 / step_s),
@@ -108,15 +173,30 @@ def main(argv=None):
         dict(stage=f"{T}-step scan, per step", points=int(np.asarray(pmask).sum()), compile_s=comp_scan,
              ms=scan_s / T * 1e3, hz=T / scan_s),
     ]
+    sh_rows, shares, sum_ms = stage_shares(params, state, obs, reps, "chain on")
+    on = jf.fusion_params(outlier_removal=True, max_voxels=SOR_SLOTS)
+    sor_rows, sor_shares, sor_sum = stage_shares(on, jf.init_state(on, centre=(0.0, 0.0)), obs, 3,
+                                                 f"outlier removal on, {SOR_SLOTS} slots")
+    on_j = jax.jit(lambda s, o: one(s, o, on))
+    comp_on, on_s, _ = timed(on_j, jf.init_state(on, centre=(0.0, 0.0)), obs, repeats=3)
+    rows += [dict(stage=f"step + merge, voxel grid + outlier removal on ({SOR_SLOTS} slots)", points=npre,
+                  compile_s=comp_on, ms=on_s * 1e3, hz=1 / on_s)]
+    rows += sh_rows + sor_rows
     print(f"machine: {machine()}")
     print(f"window {state.grid.shape[1]}x{state.grid.shape[0]} at 0.03 m, {params.voxels.z_voxels} z voxels; "
           f"{int(n_vox)} voxels at {pp.leaf_size} m from the frame ({int(n_over)} over the {pp.max_voxels} slots), "
           f"{n_kept} kept by the outlier filter")
-    print(table(rows, ["stage", "points", "compile_s", "ms", "hz"]))
+    print(table(rows, ["stage", "points", "compile_s", "ms", "hz", "share_pct"]))
+    print(f"stage shares, chain on (% of the {sum_ms:.1f} ms the stages take alone): "
+          + ", ".join(f"{k} {v}" for k, v in shares.items()))
+    print(f"stage shares, outlier removal on (% of {sor_sum:.1f} ms): "
+          + ", ".join(f"{k} {v}" for k, v in sor_shares.items()))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     last_line({"ms_per_step": round(step_s * 1e3, 2), "ms_per_step_no_preprocess": round(off_s * 1e3, 2),
                "ms_per_step_scan": round(scan_s / T * 1e3, 2), "ms_temporal": round(temporal_s * 1e3, 3),
-               "ms_voxel_grid": round(voxel_s * 1e3, 2), "ms_outlier_removal": round(sor_s * 1e3, 2)})
+               "ms_voxel_grid": round(voxel_s * 1e3, 2), "ms_outlier_removal": round(sor_s * 1e3, 2),
+               "ms_per_step_outlier_removal": round(on_s * 1e3, 2), "stage_share_pct": shares,
+               "stage_share_pct_outlier_removal": sor_shares})
 
 
 if __name__ == "__main__":

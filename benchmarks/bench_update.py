@@ -11,7 +11,9 @@ smaller there), so both report the same figure within noise: after compiling all
 other jobs falls on every batch alike instead of on whichever ran then.  A batch's figure is
 the median over all its calls; ``lo``/``hi`` are the slowest and fastest round's medians, and
 ``cpu_ms`` the process CPU time per call (less sensitive to other jobs than wall time; both
-cores' time counts).  The machine line gives the load average before and after.
+cores' time counts; ``beams_per_cpu_s_*`` in the JSON line).  The machine line gives the load
+average before and after.  ``beams_per_s_1024_full`` is the headline ``beams_per_s_1024`` of a
+full run (None with ``--quick``).
 
 Sections are functions returning table rows and JSON keys (:func:`jax_section`,
 :func:`numpy_section`); :func:`main` runs them and prints.
@@ -143,8 +145,10 @@ def main(argv=None):
                        "cells_per_s", "window_cells_per_s", "x_numpy"]))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     bps = {r_["batch"]: r_["beams_per_s"] for r_ in jax_rows}
+    cpu_bps = {r_["batch"]: r_["batch"] / (r_["cpu_ms"] * 1e-3) for r_ in jax_rows}
     last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_1024_full": None if args.quick else round(bps[1024]),
                "beams_per_s_8192": round(bps[8192]), "ratio_vs_numpy": round(bps[8192] / np_bps, 1),
+               "beams_per_cpu_s_1024": round(cpu_bps[1024]), "beams_per_cpu_s_8192": round(cpu_bps[8192]),
                "quick": bool(args.quick)})
 
 

@@ -148,6 +148,25 @@ def test_gather_runs_reads_the_cells_the_raster_names():
         np.testing.assert_array_equal(got[m], np.asarray(field).ravel()[flat[m]])
 
 
+def test_scatter_runs_adds_each_cell_value_where_the_raster_names_it():
+    # several beams (some partly off the grid) at once, values only where a cell is in the grid,
+    # against a per-cell np.add.at on the flat indices
+    g = jf.make_grid((0.0, 0.0), 0.05, (30, 41))
+    window = raster2d.cone_window(0.05, 1.0, math.radians(30), 0.05)
+    rng = np.random.default_rng(2)
+    xs, ys, yaws = rng.uniform(-0.3, 2.3, 6), rng.uniform(-0.3, 1.8, 6), rng.uniform(-np.pi, np.pi, 6)
+    ras = jax.vmap(lambda x, y, yaw: jf.rasterise(window, g, x, y, yaw, 0.26, 0.8, 0.05, jnp.int32(jf.HIT), 1.0))(
+        jnp.asarray(xs, jnp.float32), jnp.asarray(ys, jnp.float32), jnp.asarray(yaws, jnp.float32))
+    flat = np.asarray(ras.flat)
+    inside = flat < g.shape[0] * g.shape[1]
+    vals = np.where(inside, rng.normal(size=flat.shape), 0.0).astype(np.float32)
+    got = np.asarray(jax.jit(lambda r, s, v: raster2d.scatter_runs(g, window, r, s, v))(ras.row, ras.start, vals))
+    want = np.zeros(g.shape[0] * g.shape[1], np.float64)
+    np.add.at(want, flat[inside], vals[inside])
+    assert inside.sum() > 100  # the beams touch cells at all
+    np.testing.assert_allclose(got.ravel(), want, atol=1e-5)
+
+
 @pytest.mark.parametrize("args, match", [
     ((0.0, 1.0, 0.5), "resolution must be > 0"),
     ((0.03, -1.0, 0.5), "max_range must be > 0"),

@@ -227,32 +227,42 @@ class _Static(eqx.Module):
     params: Nav2RangeParams = eqx.field(static=True)
 
 
-def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
-                      message: Float[Array, " 4"], origin: Float[Array, " 2"],
-                      fences: Int[Array, "wy wx"], static: _Static
-                      ) -> tuple[UInt8[Array, "H W"], Int[Array, " 5"]]:
-    """One ``processRangeMsg`` on the probability-cost map; pure, un-jitted, float64.
+class _Geometry(eqx.Module):
+    """Per-reading scalars of ``processRangeMsg`` / ``updateCostmap`` (all arrays, vmappable)."""
 
-    Args:
-        prob: ``(H, W)`` uint8 probability costs (``p * 254``), indexed ``[iy, ix]``.
-        pose: ``(3,)`` float64 sensor pose ``(x m, y m, yaw rad)`` in the map frame.
-        message: ``(4,)`` float32 ``(range, min_range, max_range, field_of_view)`` (m, m, m, rad).
-        origin: ``(2,)`` float64 world position (m) of the corner of cell 0.
-        fences: int64 run-time zeros of the window's shape (see :func:`_rounded`).
-        static: grid shape/resolution, window shape and :class:`Nav2RangeParams`.
+    run: Bool[Array, ""]
+    clear: Bool[Array, ""]
+    r: Float[Array, ""]
+    max_angle: Float[Array, ""]
+    ox: Float[Array, ""]
+    oy: Float[Array, ""]
+    theta: Float[Array, ""]
+    t_in: Bool[Array, ""]
+    t_ix: Int[Array, ""]
+    t_iy: Int[Array, ""]
+    o_x: Int[Array, ""]
+    o_y: Int[Array, ""]
+    a_x: Int[Array, ""]
+    a_y: Int[Array, ""]
+    b_x: Int[Array, ""]
+    b_y: Int[Array, ""]
+    bx0: Int[Array, ""]
+    by0: Int[Array, ""]
+    bx1: Int[Array, ""]
+    by1: Int[Array, ""]
+    no_wrap: Bool[Array, ""]
+    x_start: Int[Array, ""]
+    y_start: Int[Array, ""]
+    rect: Int[Array, " 5"]
 
-    Returns:
-        ``(prob, rect)``: the updated map and the master-costmap region this update cycle resets
-        and recomputes, ``(x0, xn, y0, yn, nonempty)`` with cells ``[x0, xn) x [y0, yn)``.
-    """
+
+def _geometry(pose, message, origin, fence, static: _Static) -> _Geometry:
+    """``processRangeMsg`` up to the cell loop: what is dropped or cleared, the cone's corners,
+    its integer bounding box, the end-point cell and the master region of the update cycle."""
     p = static.params
     sy, sx = static.shape
     wy, wx_ = static.window
-    fence = fences[0, 0]
     rn = lambda v: _rounded(v, fence)  # noqa: E731
-    # XLA rewrites ``x / constant`` and ``x / broadcast(scalar)`` as ``x * (1 / divisor)``, which
-    # is not the IEEE quotient; divisors are made run-time values of the full window shape
-    div = lambda v: _rounded(jnp.broadcast_to(v, (wy, wx_)), fences)  # noqa: E731
     res = static.resolution
     res_div = rn(jnp.float64(res))
     orx, ory = origin[0], origin[1]
@@ -291,7 +301,6 @@ def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
     t_ix, t_iy = _int_cast((tx - orx) / res_div), _int_cast((ty - ory) / res_div)
     t_in = (tx >= orx) & (ty >= ory) & (t_ix < sx) & (t_iy < sy) & run
     t_ixc, t_iyc = jnp.clip(t_ix, 0, sx - 1), jnp.clip(t_iy, 0, sy - 1)
-    prob = prob.at[t_iyc, t_ixc].set(jnp.where(t_in, jnp.uint8(233), prob[t_iyc, t_ixc]))
 
     # integer bounds: origin and the two cone corners at 1.2 d (worldToMapNoBounds)
     o_x, o_y = _int_cast((ox - orx) / res_div), _int_cast((oy - ory) / res_div)
@@ -306,52 +315,6 @@ def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
     bx1 = jnp.minimum(sx, jnp.maximum(o_x, jnp.maximum(a_x, b_x)))
     by1 = jnp.minimum(sy, jnp.maximum(o_y, jnp.maximum(a_y, b_y)))
     no_wrap = (bx1 >= 0) & (by1 >= 0)
-
-    # a fixed window, placed to contain the clipped bounding box
-    x_start = jnp.clip(bx0, 0, sx - wx_)
-    y_start = jnp.clip(by0, 0, sy - wy)
-    win = lax.dynamic_slice(prob, (y_start, x_start), (wy, wx_))
-    cx = (x_start + jnp.arange(wx_, dtype=jnp.int64)).reshape(1, wx_)
-    cy = (y_start + jnp.arange(wy, dtype=jnp.int64)).reshape(wy, 1)
-    mask = (cx >= bx0) & (cx <= bx1) & (cx < sx) & (cy >= by0) & (cy <= by1) & (cy < sy)
-    mask = mask & run & no_wrap
-    if p.inflate_cone < 1.0:
-        w0 = (b_x - a_x) * (cy - a_y) - (b_y - a_y) * (cx - a_x)
-        w1 = (o_x - b_x) * (cy - b_y) - (o_y - b_y) * (cx - b_x)
-        w2 = (a_x - o_x) * (cy - o_y) - (a_y - o_y) * (cx - o_x)
-        twice = a_x * (b_y - o_y) + b_x * (o_y - a_y) + o_x * (a_y - b_y)
-        area = jnp.abs(twice.astype(jnp.float64) / 2.0).astype(jnp.float32)
-        bcciath = -(jnp.float32(p.inflate_cone) * area)
-        mask = mask & ((w0.astype(jnp.float32) >= bcciath) & (w1.astype(jnp.float32) >= bcciath)
-                       & (w2.astype(jnp.float32) >= bcciath))
-
-    # update_cell at every window cell centre (mapToWorld)
-    wxc = orx + rn((cx.astype(jnp.float64) + 0.5) * res)
-    wyc = ory + rn((cy.astype(jnp.float64) + 0.5) * res)
-    ddx, ddy = wxc - ox, wyc - oy
-    cell_theta = _normalize_angle(jnp.arctan2(ddy, ddx) - theta)
-    phi = jnp.sqrt(rn(ddx * ddx) + rn(ddy * ddy))
-    # sensor_model(r, phi, theta)
-    q = cell_theta / div(max_angle)
-    gamma = jnp.where(jnp.abs(cell_theta) > max_angle, 0.0, 1.0 - rn(q * q))
-    delta = 1.0 - (1.0 + _tanh_glibc(2.0 * (phi - p.phi), fence)) / 2.0
-    lbda = delta * gamma
-    dr = rn(res * r)
-    two_dr = rn((2.0 * res) * r)
-    s1 = (1.0 - lbda) * 0.5
-    q2 = (phi - (r - two_dr)) / div(dr)
-    s2 = rn(rn(lbda * 0.5) * rn(q2 * q2)) + rn((1.0 - lbda) * 0.5)
-    jj = (r - phi) / div(dr)
-    s3 = rn(lbda * ((1.0 - rn(0.5 * rn(jj * jj))) - 0.5)) + 0.5
-    sensor = jnp.where((phi >= 0.0) & (phi < r - two_dr), s1,
-                       jnp.where(phi < r - dr, s2, jnp.where(phi < r + dr, s3, 0.5)))
-    sensor = jnp.where(clear, 0.0, sensor)
-    prior = win.astype(jnp.float64) / div(jnp.float64(254.0))
-    prob_occ = rn(sensor * prior)
-    prob_not = rn((1.0 - sensor) * (1.0 - prior))
-    new_prob = prob_occ / (prob_occ + prob_not)
-    cost = jnp.clip(jnp.trunc(new_prob * 254.0), 0.0, 254.0).astype(jnp.uint8)
-    prob = lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (y_start, x_start))
 
     # touched bounds -> the master region of this update cycle (worldToMapEnforceBounds)
     inf = jnp.inf
@@ -372,7 +335,120 @@ def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
     yn = jnp.minimum(sy, enforce(max_y, ory, sy) + 1)
     nonempty = ~((xn < x0) | (yn < y0))
     rect = jnp.stack([x0, xn, y0, yn, nonempty.astype(jnp.int64)])
-    return prob, rect
+    return _Geometry(run=run, clear=clear, r=r, max_angle=max_angle, ox=ox, oy=oy, theta=theta,
+                     t_in=t_in, t_ix=t_ixc, t_iy=t_iyc, o_x=o_x, o_y=o_y, a_x=a_x, a_y=a_y,
+                     b_x=b_x, b_y=b_y, bx0=bx0, by0=by0, bx1=bx1, by1=by1, no_wrap=no_wrap,
+                     x_start=jnp.clip(bx0, 0, sx - wx_), y_start=jnp.clip(by0, 0, sy - wy),
+                     rect=rect)
+
+
+def _window_cells(g: _Geometry, static: _Static):
+    """Cell indices ``(cx (1, wx), cy (wy, 1))`` of the reading's window and the mask of the
+    cells ``updateCostmap`` visits (bounding box, grid, and the C++'s triangle test)."""
+    p = static.params
+    sy, sx = static.shape
+    wy, wx_ = static.window
+    cx = (g.x_start + jnp.arange(wx_, dtype=jnp.int64)).reshape(1, wx_)
+    cy = (g.y_start + jnp.arange(wy, dtype=jnp.int64)).reshape(wy, 1)
+    mask = ((cx >= g.bx0) & (cx <= g.bx1) & (cx < sx) & (cy >= g.by0) & (cy <= g.by1)
+            & (cy < sy))
+    mask = mask & g.run & g.no_wrap
+    if p.inflate_cone < 1.0:
+        a_x, a_y, b_x, b_y, o_x, o_y = g.a_x, g.a_y, g.b_x, g.b_y, g.o_x, g.o_y
+        w0 = (b_x - a_x) * (cy - a_y) - (b_y - a_y) * (cx - a_x)
+        w1 = (o_x - b_x) * (cy - b_y) - (o_y - b_y) * (cx - b_x)
+        w2 = (a_x - o_x) * (cy - o_y) - (a_y - o_y) * (cx - o_x)
+        twice = a_x * (b_y - o_y) + b_x * (o_y - a_y) + o_x * (a_y - b_y)
+        area = jnp.abs(twice.astype(jnp.float64) / 2.0).astype(jnp.float32)
+        bcciath = -(jnp.float32(p.inflate_cone) * area)
+        mask = mask & ((w0.astype(jnp.float32) >= bcciath) & (w1.astype(jnp.float32) >= bcciath)
+                       & (w2.astype(jnp.float32) >= bcciath))
+    return cx, cy, mask
+
+
+def _cell_offsets(g: _Geometry, cx, cy, origin, fence, static: _Static):
+    """``mapToWorld`` cell centres relative to the sensor origin, and their distance ``phi``."""
+    rn = lambda v: _rounded(v, fence)  # noqa: E731
+    res = static.resolution
+    wxc = origin[0] + rn((cx.astype(jnp.float64) + 0.5) * res)
+    wyc = origin[1] + rn((cy.astype(jnp.float64) + 0.5) * res)
+    ddx, ddy = wxc - g.ox, wyc - g.oy
+    return ddx, ddy, jnp.sqrt(rn(ddx * ddx) + rn(ddy * ddy))
+
+
+def _sensor(g: _Geometry, ddx, ddy, phi, fence, fences, static: _Static):
+    """``sensor_model(r, phi, theta)`` at cells with offsets ``(ddx, ddy)`` (``clear`` ignored).
+
+    ``fences`` is an int64 run-time zero array of the cells' shape: divisors are made arrays of
+    that shape so that XLA keeps the IEEE quotient (see the module docstring)."""
+    rn = lambda v: _rounded(v, fence)  # noqa: E731
+    div = lambda v: _rounded(jnp.broadcast_to(v, fences.shape), fences)  # noqa: E731
+    res, r, max_angle = static.resolution, g.r, g.max_angle
+    cell_theta = _normalize_angle(jnp.arctan2(ddy, ddx) - g.theta)
+    q = cell_theta / div(max_angle)
+    gamma = jnp.where(jnp.abs(cell_theta) > max_angle, 0.0, 1.0 - rn(q * q))
+    delta = 1.0 - (1.0 + _tanh_glibc(2.0 * (phi - static.params.phi), fence)) / 2.0
+    lbda = delta * gamma
+    dr = rn(res * r)
+    two_dr = rn((2.0 * res) * r)
+    s1 = (1.0 - lbda) * 0.5
+    q2 = (phi - (r - two_dr)) / div(dr)
+    s2 = rn(rn(lbda * 0.5) * rn(q2 * q2)) + rn((1.0 - lbda) * 0.5)
+    jj = (r - phi) / div(dr)
+    s3 = rn(lbda * ((1.0 - rn(0.5 * rn(jj * jj))) - 0.5)) + 0.5
+    return jnp.where((phi >= 0.0) & (phi < r - two_dr), s1,
+                     jnp.where(phi < r - dr, s2, jnp.where(phi < r + dr, s3, 0.5)))
+
+
+def _bayes(sensor, win, fence, fences):
+    """``update_cell``'s Bayes update of the uint8 probability costs ``win`` by ``sensor``."""
+    rn = lambda v: _rounded(v, fence)  # noqa: E731
+    prior = win.astype(jnp.float64) / _rounded(jnp.broadcast_to(jnp.float64(254.0), fences.shape),
+                                               fences)
+    prob_occ = rn(sensor * prior)
+    prob_not = rn((1.0 - sensor) * (1.0 - prior))
+    new_prob = prob_occ / (prob_occ + prob_not)
+    return jnp.clip(jnp.trunc(new_prob * 254.0), 0.0, 254.0).astype(jnp.uint8)
+
+
+def _mark_end(prob, g: _Geometry):
+    """The end point's cell is set to 233 before the cone update."""
+    old = prob[g.t_iy, g.t_ix]
+    return prob.at[g.t_iy, g.t_ix].set(jnp.where(g.t_in, jnp.uint8(233), old))
+
+
+def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
+                      message: Float[Array, " 4"], origin: Float[Array, " 2"],
+                      fences: Int[Array, "wy wx"], static: _Static
+                      ) -> tuple[UInt8[Array, "H W"], Int[Array, " 5"]]:
+    """One ``processRangeMsg`` on the probability-cost map; pure, un-jitted, float64.
+
+    Every window cell is evaluated; :func:`nav2_range_costmap` runs the same arithmetic batched
+    (the sensor model of many readings at once, only where it is not exactly 0.5).
+
+    Args:
+        prob: ``(H, W)`` uint8 probability costs (``p * 254``), indexed ``[iy, ix]``.
+        pose: ``(3,)`` float64 sensor pose ``(x m, y m, yaw rad)`` in the map frame.
+        message: ``(4,)`` float32 ``(range, min_range, max_range, field_of_view)`` (m, m, m, rad).
+        origin: ``(2,)`` float64 world position (m) of the corner of cell 0.
+        fences: int64 run-time zeros of the window's shape (see :func:`_rounded`).
+        static: grid shape/resolution, window shape and :class:`Nav2RangeParams`.
+
+    Returns:
+        ``(prob, rect)``: the updated map and the master-costmap region this update cycle resets
+        and recomputes, ``(x0, xn, y0, yn, nonempty)`` with cells ``[x0, xn) x [y0, yn)``.
+    """
+    wy, wx_ = static.window
+    fence = fences[0, 0]
+    g = _geometry(pose, message, origin, fence, static)
+    prob = _mark_end(prob, g)
+    win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
+    cx, cy, mask = _window_cells(g, static)
+    ddx, ddy, phi = _cell_offsets(g, cx, cy, origin, fence, static)
+    sensor = jnp.where(g.clear, 0.0, _sensor(g, ddx, ddy, phi, fence, fences, static))
+    cost = _bayes(sensor, win, fence, fences)
+    prob = lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
+    return prob, g.rect
 
 
 def nav2_master(prob: UInt8[Array, "H W"], touched: Bool[Array, "H W"],
@@ -408,17 +484,98 @@ def _touched(rects: Int[Array, "N 5"], shape: tuple[int, int]) -> Bool[Array, "H
     return count[:sy, :sx] > 0
 
 
-@eqx.filter_jit
-def _run(poses, messages, origin, fences, static: _Static):
-    def step(prob, reading):
-        pose, message = reading
-        return nav2_range_update(prob, pose, message, origin, fences, static)
+def _candidates(g: _Geometry, ddx, ddy, phi, mask, static: _Static):
+    """Cells where the sensor model may differ from 0.5: visited, not a clearing reading, closer
+    than ``r + dr`` and inside the cone (with a margin; every other cell has ``gamma = 0`` or
+    ``phi >= r + dr``, where the model is exactly 0.5).
 
+    Every condition is a convex set (box, half-planes, disc, a slightly widened cone), so each
+    window row's candidates are one run of consecutive cells, which :func:`_compact` relies on.
+    """
+    dr = _rounded(static.resolution * g.r, jnp.zeros((), jnp.int64))
+    c, s = jnp.cos(g.theta), jnp.sin(g.theta)
+    dot = ddx * c + ddy * s
+    cross = ddy * c - ddx * s
+    slack = 1e-9 * static.resolution
+    in_cone = (dot >= -slack) & (jnp.abs(cross) <= jnp.tan(g.max_angle) * (1 + 1e-7) * dot + slack)
+    return mask & ~g.clear & (phi <= (g.r + dr) * (1 + 1e-9)) & in_cone
+
+
+def _compact(cand: Bool[Array, "wy wx"], k: int) -> tuple[Int[Array, " k"], Int[Array, ""]]:
+    """Flat window indices of the candidate cells (each row one run), padded with ``wy * wx``.
+
+    A prefix sum over the window would be the general way, but XLA's CPU cumsum is quadratic;
+    with one run per row only the rows' counts need one (``wy`` long)."""
+    wy, wx_ = cand.shape
+    counts = jnp.sum(cand, axis=1, dtype=jnp.int64)
+    first = jnp.argmax(cand, axis=1).astype(jnp.int64)
+    ends = jnp.cumsum(counts)
+    j = jnp.arange(k, dtype=jnp.int64)
+    row = jnp.searchsorted(ends, j, side="right", method="scan").astype(jnp.int64)
+    rowc = jnp.minimum(row, wy - 1)
+    col = first[rowc] + j - (ends[rowc] - counts[rowc])
+    idx = jnp.where(j < ends[-1], rowc * wx_ + col, wy * wx_)
+    return idx, ends[-1]
+
+
+def _max_candidates(r_max: float, half_angle: float, res: float) -> int:
+    """Upper bound on the cell centres in a sector (radius ``r_max (1 + res)``, half-angle
+    ``half_angle``): each cell's square lies in the sector grown by ``res / sqrt 2``, whose area
+    is ``area + perimeter rho + pi rho^2`` (Steiner's formula for a convex set)."""
+    big_r = r_max * (1.0 + res) * (1.0 + 1e-6) + res
+    a = half_angle * (1.0 + 1e-6) + 1e-6
+    rho = res / math.sqrt(2.0)
+    area = a * big_r**2 + (2.0 * big_r + 2.0 * a * big_r) * rho + math.pi * rho**2
+    return int(math.ceil(area / res**2)) + 16
+
+
+@eqx.filter_jit
+def _run(poses, messages, origin, fences, fences_k, static: _Static, chunk: int):
+    """All readings, bit for bit as one :func:`nav2_range_update` after another, in two phases
+    per chunk of ``chunk`` readings: the sensor model (which does not depend on the map) of all
+    of them at once, vectorised over readings and over their candidate cells (at most ``k`` per
+    reading, ``k = fences_k.size``), then a scan over the chunk's readings doing only the sequential part, the end-point
+    mark and the Bayes update of each window in order, so overlapping readings compose as in
+    Nav2."""
     sy, sx = static.shape
+    wy, wx_ = static.window
+    n_cells = wy * wx_
+    fence = fences[0, 0]
+    k = fences_k.shape[0]  # a run-time zero array (a derived one XLA would fold, see _rounded)
+
+    def sensors(pose, message):
+        g = _geometry(pose, message, origin, fence, static)
+        cx, cy, mask = _window_cells(g, static)
+        ddx, ddy, phi = _cell_offsets(g, cx, cy, origin, fence, static)
+        idx, count = _compact(_candidates(g, ddx, ddy, phi, mask, static), k)
+        # the candidates' offsets recomputed (the same doubles) rather than gathered
+        kx, ky = g.x_start + idx % wx_, g.y_start + idx // wx_
+        vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fences_k,
+                       static)
+        return g, idx, vals, count
+
+    def apply(prob, item):
+        g, idx, vals = item
+        prob = _mark_end(prob, g)
+        win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
+        _, _, mask = _window_cells(g, static)
+        base = jnp.full((n_cells,), jnp.where(g.clear, 0.0, 0.5))
+        sensor = base.at[idx].set(vals, mode="drop").reshape(wy, wx_)
+        cost = _bayes(sensor, win, fence, fences)
+        return lax.dynamic_update_slice(prob, jnp.where(mask, cost, win),
+                                        (g.y_start, g.x_start)), None
+
+    def chunk_step(prob, xs):
+        g, idx, vals, count = jax.vmap(sensors)(*xs)
+        prob, _ = lax.scan(apply, prob, (g, idx, vals))
+        return prob, (g.rect, jnp.max(count))
+
     prob0 = jnp.full((sy, sx), _to_cost(0.5), jnp.uint8)
-    prob, rects = lax.scan(step, prob0, (poses, messages))
-    master = nav2_master(prob, _touched(rects, static.shape), static.params)
-    return master, prob
+    n = poses.shape[0]
+    xs = (poses.reshape(n // chunk, chunk, 3), messages.reshape(n // chunk, chunk, 4))
+    prob, (rects, counts) = lax.scan(chunk_step, prob0, xs)
+    master = nav2_master(prob, _touched(rects.reshape(n, 5), static.shape), static.params)
+    return master, prob, jnp.max(counts)
 
 
 def _per_reading(name: str, value, n: int, *, allow_inf: bool) -> np.ndarray:
@@ -495,10 +652,19 @@ def nav2_range_costmap(poses, ranges, min_range, max_range, field_of_view, grid:
     static = _Static(shape=(sy, sx), resolution=res, window=(min(side, sy), min(side, sx)),
                      params=params)
     messages = np.stack([rng, rmin, rmax, fov], axis=1)
+    # readings in chunks (a power of two up to 64, padded with readings Nav2 drops)
+    chunk = min(64, 1 << (n - 1).bit_length())
+    pad = -n % chunk
+    pz = np.concatenate([pz, np.zeros((pad, 3))])
+    messages = np.concatenate([messages, np.tile(np.float32([-1.0, 0.0, 1.0, 0.5]), (pad, 1))])
+    n_cells = static.window[0] * static.window[1]
+    k = min(n_cells, _max_candidates(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res))
     with jax.enable_x64(True):
-        master, prob = _run(jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
-                            jnp.asarray(org, jnp.float64),
-                            jnp.zeros(static.window, jnp.int64), static)
+        args = (jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
+                jnp.asarray(org, jnp.float64), jnp.zeros(static.window, jnp.int64))
+        master, prob, most = _run(*args, jnp.zeros((k,), jnp.int64), static, chunk)
+        if int(most) > k:  # the bound above is a proof; this only guards against a slip in it
+            master, prob, _ = _run(*args, jnp.zeros((n_cells,), jnp.int64), static, chunk)
     return master, prob
 
 

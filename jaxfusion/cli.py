@@ -147,22 +147,69 @@ def _print_log_result(run) -> None:
           f"{sm['gate_C']}; map {run.map}")
 
 
+def _without_processes(argv: list) -> list:
+    """``argv`` less its ``--processes N`` (for the processes ``--processes`` starts)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--processes":
+            skip = True
+        elif not a.startswith("--processes="):
+            out.append(a)
+    return out
+
+
 def cmd_replay(args) -> int:
     """Map every log on its own grid, ``--workers`` logs at a time in host threads
-    (:func:`jaxfusion.replay.replay_logs_to_folder`); exit 3 when no log is usable as it stands
-    (one ``error:`` line each), 1 when some log failed."""
+    (:func:`jaxfusion.replay.replay_logs_to_folder`); with ``--processes N`` or
+    ``--coordinator`` the logs are shared out over the processes of a ``jax.distributed`` job
+    (:mod:`jaxfusion.replay.distributed`). Exit 3 when no log is usable as it stands (one
+    ``error:`` line each), 1 when some log failed."""
+    from jaxfusion.replay import distributed
     from jaxfusion.replay.jobs import replay_logs_to_folder
 
+    cluster = (args.coordinator, args.num_processes, args.process_id)
+    if args.processes is not None and any(v is not None for v in cluster):
+        print("error: --processes starts its own local job; it does not go with --coordinator, "
+              "--num-processes or --process-id", file=sys.stderr)
+        return EXIT_USAGE
+    if args.coordinator is None and (args.num_processes is not None or args.process_id is not None):
+        print("error: --num-processes and --process-id need --coordinator HOST:PORT", file=sys.stderr)
+        return EXIT_USAGE
+    if args.coordinator not in (None, "auto") and (args.num_processes is None or args.process_id is None):
+        print("error: --coordinator HOST:PORT needs --num-processes and --process-id "
+              "(or --coordinator auto under SLURM)", file=sys.stderr)
+        return EXIT_USAGE
+    if args.processes is not None and args.processes > 1:
+        _output(args.out, "--out", folder=True)
+        argv = _without_processes(args.argv)
+        if args.workers is None:  # the host's cores shared out among its processes
+            from jaxfusion.replay.driver import default_workers
+
+            argv += ["--workers", str(max(1, default_workers() // args.processes))]
+        return distributed.spawn_local(argv, args.processes)
+    pid = 0
+    if args.coordinator is not None:  # before any JAX computation, as jax.distributed needs
+        try:
+            if args.coordinator == "auto":
+                pid, _ = distributed.initialize()
+            else:
+                pid, _ = distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return EXIT_USAGE
     _output(args.out, "--out", folder=True)
     params = _params_from(args)
     paths = _sources(args.logs)
-    res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
-                                dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling or bool(args.config_rolling),
-                                record_every=args.record_every, resume=args.resume, progress=_progress)
+    run = replay_logs_to_folder if args.coordinator is None else distributed.replay_logs_distributed
+    res = run(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
+              dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling or bool(args.config_rolling),
+              record_every=args.record_every, resume=args.resume, progress=_progress)
     n_failed = len(res.failed)
     if n_failed == len(paths) and all(r.bad_input for r in res.failed):
         return EXIT_INPUT
-    if n_failed:
+    if n_failed and pid == 0:
         print(f"{n_failed} of {len(paths)} logs failed; see {res.summary_path}", file=sys.stderr)
     return EXIT_FAILED if n_failed else EXIT_OK
 
@@ -610,6 +657,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="logs mapped at once, each in its own host thread (default: the usable cores on the CPU)")
+    p.add_argument("--processes", type=_positive_int, default=None, metavar="N",
+                   help="share the logs out over N processes on this host (a local jax.distributed job)")
+    p.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="join a jax.distributed job whose process 0 listens at HOST:PORT (one command per "
+                        "host, each with --num-processes and --process-id; 'auto' finds the job under SLURM); "
+                        "each process maps its share of the logs, process 0 writes the summary")
+    p.add_argument("--num-processes", type=_positive_int, default=None, metavar="N",
+                   help="processes in the job (with --coordinator)")
+    p.add_argument("--process-id", type=int, default=None, metavar="I",
+                   help="this process's index in the job, 0 to N-1 (with --coordinator)")
     p.set_defaults(fn=cmd_replay)
 
     p = sub.add_parser("sweep", help="replay logs under a grid of parameter settings at once")
@@ -731,6 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
     from jaxfusion.cache import enable_compilation_cache
 
     enable_compilation_cache()  # JAXFUSION_CACHE_DIR moves it or switches it off

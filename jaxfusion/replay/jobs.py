@@ -258,28 +258,40 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
     paths = [pathlib.Path(p) for p in logs]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    runs = _map_logs(paths, params, out, workers=workers, on_done=on_done, dt=dt, chunk_s=chunk_s,
+                     rolling=rolling, record_every=record_every, resume=resume, progress=progress)
+    summary, summary_path = _summary(paths, runs, out)
+    return FolderReplay(runs=runs, summary=summary, summary_path=summary_path)
+
+
+def _map_logs(paths: list, params: FusionParams, out: pathlib.Path, *, workers: int | None,
+              on_done: Callable[[LogReplay], None] | None, **kw) -> list:
+    """:func:`replay_to_folder` of every path, ``workers`` at once in host threads (also the
+    part of :func:`jaxfusion.replay.distributed.replay_logs_distributed` each process runs)."""
+    _check_workers(workers)
     n = min(workers if workers is not None else default_workers(), len(paths))
 
     def one(path):
-        run = replay_to_folder(path, params, out, dt=dt, chunk_s=chunk_s, rolling=rolling,
-                               record_every=record_every, resume=resume, progress=progress)
+        run = replay_to_folder(path, params, out, **kw)
         if on_done is not None:
             on_done(run)
         return run
 
     if n > 1:
         with ThreadPoolExecutor(max_workers=n, thread_name_prefix="jaxfusion-replay-log") as pool:
-            runs = list(pool.map(one, paths))
-    else:
-        runs = [one(path) for path in paths]
+            return list(pool.map(one, paths))
+    return [one(path) for path in paths]
+
+
+def _summary(paths: list, runs: list, out: pathlib.Path) -> tuple[dict, pathlib.Path]:
+    """``replay_summary.json`` of the runs (the logs in the order given), written to ``out``."""
     summary = {"logs": {}, "failed": {}}
-    for path, run in zip(paths, runs):  # the summary lists the logs in the order given
+    for path, run in zip(paths, runs):
         if run.ok:
             summary["logs"][str(path)] = run.summary_entry()
         else:
             summary["failed"][str(path)] = run.error
-    summary_path = _write_json(out / SUMMARY_FILE, summary)
-    return FolderReplay(runs=runs, summary=summary, summary_path=summary_path)
+    return summary, _write_json(out / SUMMARY_FILE, summary)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -6,12 +6,20 @@ the NumPy reference (``jaxfusion.reference.update_numpy.integrate_numpy``) in th
 and the ratio.  Prints a table; the last line is one JSON object with the headline figures.
 
     python benchmarks/bench_update.py [--quick]
+
+Then (:func:`nav2_mode`) the Nav2-exact mode (``jf.nav2_range_costmap``) on 2,000 readings of
+the same geometry, against its NumPy port of Nav2's C++ (on a sample) and, where ``g++`` is
+there, Nav2's update loop compiled from ``nav2_range_layer.cpp``, all on the same readings.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import pathlib
+import shutil
+import subprocess
+import tempfile
 import time
 
 import jax
@@ -31,6 +39,60 @@ def beams(rng, n):
     yaw = rng.uniform(-np.pi, np.pi, n)
     r = rng.uniform(0.2, MAX_RANGE, n)
     return x, y, yaw, r
+
+
+def nav2_mode(quick: bool) -> dict:
+    """Readings/s of the Nav2-exact mode, its NumPy port and the C++ update loop, same readings.
+
+    Each figure is over >= 3 runs (the C++ one of all the readings per run, the port on a sample:
+    its cost is linear in readings); prints a table and returns the JSON keys."""
+    from jaxfusion.reference.nav2_numpy import nav2_range_costmap_reference
+
+    rng = np.random.default_rng(1)
+    n = 2000
+    x, y, yaw, r = beams(rng, n)
+    poses = np.column_stack([x, y, yaw])
+    grid = jf.make_grid((0.0, 0.0), RES, (SIZE, SIZE))
+    fn = lambda: jf.nav2_range_costmap(poses, r, 0.02, MAX_RANGE, FOV, grid)  # noqa: E731
+    comp, med, runs = timed(fn, repeats=3 if quick else 5)
+    jax_rps = [n / t for t in runs]
+    rows = [dict(impl="jax nav2 mode", readings=n, compile_s=comp, readings_per_s=n / med,
+                 low=min(jax_rps), high=max(jax_rps))]
+    n_np = 30 if quick else 100
+    np_rps = []
+    for _ in range(3):
+        t = time.perf_counter()
+        nav2_range_costmap_reference(poses[:n_np], r[:n_np], [0.02] * n_np, [MAX_RANGE] * n_np,
+                                     [FOV] * n_np, (0.0, 0.0), RES, (SIZE, SIZE))
+        np_rps.append(n_np / (time.perf_counter() - t))
+    np_med = float(np.median(np_rps))
+    rows.append(dict(impl="numpy port", readings=n_np, readings_per_s=np_med, low=min(np_rps),
+                     high=max(np_rps)))
+    out = {"nav2_readings_per_s": round(n / med), "nav2_vs_numpy_port": round(n / med / np_med, 1)}
+    cxx = shutil.which("g++")
+    if cxx is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = pathlib.Path(tmp)
+            src = pathlib.Path(__file__).with_name("nav2_range_layer.cpp")
+            subprocess.run([cxx, "-O2", "-o", tmp / "nav2", src], check=True)
+            fov = np.float32(FOV)
+            table_ = np.column_stack([poses, r, np.full(n, 0.02), np.full(n, MAX_RANGE), np.full(n, fov)])
+            table_.astype(np.float64).tofile(tmp / "readings.f64")
+            res = subprocess.run([tmp / "nav2", tmp / "readings.f64", str(SIZE), str(SIZE), "0", "0", str(RES),
+                                  "1.2", "3", tmp / "maps.u8"], check=True, capture_output=True, text=True)
+            cpp_rps = [float(v) for v in res.stdout.split()[1:]]
+            maps = np.fromfile(tmp / "maps.u8", np.uint8).reshape(2, SIZE, SIZE)
+        master, prob = fn()
+        same = bool(np.array_equal(maps[0], np.asarray(prob)) and np.array_equal(maps[1], np.asarray(master)))
+        cpp_med = float(np.median(cpp_rps))
+        rows.append(dict(impl="C++ update loop (g++ -O2)", readings=n, readings_per_s=cpp_med,
+                         low=min(cpp_rps), high=max(cpp_rps), maps_equal_jax=same))
+        out.update(nav2_cpp_readings_per_s=round(cpp_med), nav2_vs_cpp=round(n / med / cpp_med, 2),
+                   nav2_cpp_maps_equal=same)
+    print(f"Nav2-exact mode: {n} readings into {SIZE}x{SIZE} at {RES} m, ranges 0.2-{MAX_RANGE} m, "
+          f"cone {math.degrees(FOV):.0f} deg; one update cycle per reading")
+    print(table(rows, ["impl", "readings", "compile_s", "readings_per_s", "low", "high", "maps_equal_jax"]))
+    return out
 
 
 def main(argv=None):
@@ -78,8 +140,9 @@ def main(argv=None):
     print(table(rows, ["batch", "impl", "compile_s", "ms", "beams_per_s", "cells_per_s", "window_cells_per_s", "x_numpy"]))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     bps = {r_["batch"]: r_["beams_per_s"] for r_ in rows if r_["impl"] == "jax"}
+    nav2 = nav2_mode(args.quick)
     last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_8192": round(bps[8192]),
-               "ratio_vs_numpy": round(bps[8192] / np_bps, 1)})
+               "ratio_vs_numpy": round(bps[8192] / np_bps, 1), **nav2})
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ settings mapped at once, in chunks that can resume.
   several processes or hosts (:func:`replay_logs_distributed`).
 """
 
+from jaxfusion.replay.distributed import replay_logs_distributed
 from jaxfusion.replay.driver import (
     METRIC_NAMES,
     ChunkSteps,
@@ -25,7 +26,6 @@ from jaxfusion.replay.driver import (
     simlog_source,
     sweep_params,
 )
-from jaxfusion.replay.distributed import replay_logs_distributed
 from jaxfusion.replay.jobs import (
     FolderReplay,
     LogReplay,

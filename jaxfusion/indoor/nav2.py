@@ -31,6 +31,12 @@ same way; and XLA's own ``tanh`` differs from glibc's by a few ulps, so glibc's 
 written out (:func:`_tanh_glibc`).  ``sin``, ``cos``, ``atan2``, ``sqrt`` and ``fmod`` from XLA's CPU backend
 equal the C library's.  On GPU the transcendental functions differ in the last bits.
 
+Batched, and still sequential: the sensor model does not depend on the map, so
+:func:`nav2_range_costmap` evaluates it for 64 readings at once, and only on each reading's
+candidate cells (inside the cone and nearer than ``r + dr``; elsewhere it is exactly 0.5, which
+leaves every cost as it is); a scan then applies the readings' end-point marks and Bayes updates
+in order, so readings whose cones overlap compose exactly as Nav2 applies them one after another.
+
 Ambiguities resolved: each reading is its own update cycle; a cone wholly at negative cell
 indices (where the C++ casts a negative bound to unsigned and loops ~forever) updates nothing;
 ``(int)`` casts outside the int32 range are clipped; the sensor-to-map transform is what tf2
@@ -554,16 +560,24 @@ def _run(poses, messages, origin, fences, fences_k, static: _Static, chunk: int)
                        static)
         return g, idx, vals, count
 
+    def dense(prob, g, idx, vals):  # a clearing reading: sensor 0 on every visited cell
+        win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
+        _, _, mask = _window_cells(g, static)
+        cost = _bayes(jnp.zeros((wy, wx_)), win, fence, fences)
+        return lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
+
+    def sparse(prob, g, idx, vals):
+        # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
+        # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
+        iy = jnp.where(idx < n_cells, g.y_start + idx // wx_, sy)  # padding: off the map
+        ix = g.x_start + idx % wx_
+        prior = prob.at[iy, ix].get(mode="fill", fill_value=0)
+        return prob.at[iy, ix].set(_bayes(vals, prior, fence, fences_k), mode="drop")
+
     def apply(prob, item):
         g, idx, vals = item
         prob = _mark_end(prob, g)
-        win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
-        _, _, mask = _window_cells(g, static)
-        base = jnp.full((n_cells,), jnp.where(g.clear, 0.0, 0.5))
-        sensor = base.at[idx].set(vals, mode="drop").reshape(wy, wx_)
-        cost = _bayes(sensor, win, fence, fences)
-        return lax.dynamic_update_slice(prob, jnp.where(mask, cost, win),
-                                        (g.y_start, g.x_start)), None
+        return lax.cond(g.clear, dense, sparse, prob, g, idx, vals), None
 
     def chunk_step(prob, xs):
         g, idx, vals, count = jax.vmap(sensors)(*xs)

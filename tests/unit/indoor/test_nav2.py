@@ -257,3 +257,15 @@ def test_resolution_error_from_make_grid():
 def test_bad_params_raise_naming_them(kwargs, match):
     with pytest.raises(ValueError, match=match):
         Nav2RangeParams(**kwargs)
+
+
+def test_sensor_one_half_leaves_every_probability_cost_as_it_is():
+    """The batched kernel skips cells whose sensor value is exactly 0.5: the Bayes update keeps
+    every cost 0..254 there (255 never occurs in the probability map)."""
+    from jaxfusion.indoor.nav2 import _bayes
+
+    with jax.enable_x64(True):
+        costs = jnp.arange(255, dtype=jnp.uint8)
+        fences = jnp.zeros((255,), jnp.int64)
+        got = _bayes(jnp.full((255,), 0.5), costs, fences[0], fences)
+    np.testing.assert_array_equal(np.asarray(got), np.arange(255))

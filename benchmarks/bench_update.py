@@ -39,7 +39,7 @@ import time
 
 import jax
 import numpy as np
-from _common import last_line, machine, peak_rss_mib, table
+from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update

@@ -26,6 +26,9 @@ import sys
 import time
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INPUT = 0, 1, 2, 3
+#: ``replay --mapper`` choices (:data:`jaxfusion.replay.forward.MAPPERS`, kept here so that the
+#: parser is built without importing JAX; a test checks the two agree)
+MAPPERS = ("inverse", "forward")
 
 
 class InputError(Exception):
@@ -145,6 +148,14 @@ def _print_log_result(run) -> None:
     sm = run.readings
     print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
           f"{sm['gate_C']}; map {run.map}")
+    if run.forward is not None:
+        f = run.forward
+        state = "converged" if f["converged"] else f"NOT converged (optimistix result codes {f['result']})"
+        print(f"{run.name}: forward map of {f['readings']} readings{' with the camera fixed' if f['fused'] else ''}: "
+              f"{state} in {sum(f['steps'])} L-BFGS steps, log-posterior {f['log_posterior'][0][0]:.1f} -> "
+              f"{f['log_posterior'][-1][1]:.1f} nats (readings' log-likelihood {f['log_likelihood'][0]:.1f} -> "
+              f"{f['log_likelihood'][-1]:.1f}), {f['occupied_cells']} occupied cells; "
+              f"inverse map {run.inverse_map}")
 
 
 def cmd_replay(args) -> int:
@@ -153,12 +164,18 @@ def cmd_replay(args) -> int:
     (one ``error:`` line each), 1 when some log failed."""
     from jaxfusion.replay.jobs import replay_logs_to_folder
 
-    _output(args.out, "--out", folder=True)
     params = _params_from(args)
+    rolling = args.rolling or bool(args.config_rolling)
+    if args.mapper == "forward" and rolling:
+        print("usage error: --mapper forward fits every reading of the run on its fixed grid; it cannot map in the "
+              "rolling window (drop --rolling, or \"rolling\" from --config)", file=sys.stderr)
+        return EXIT_USAGE
+    _output(args.out, "--out", folder=True)
     paths = _sources(args.logs)
     res = replay_logs_to_folder(paths, params, args.out, workers=args.workers, on_done=_print_log_result,
-                                dt=args.dt, chunk_s=args.chunk_s, rolling=args.rolling or bool(args.config_rolling),
-                                record_every=args.record_every, resume=args.resume, progress=_progress)
+                                dt=args.dt, chunk_s=args.chunk_s, rolling=rolling,
+                                record_every=args.record_every, resume=args.resume, progress=_progress,
+                                mapper=args.mapper)
     n_failed = len(res.failed)
     if n_failed == len(paths) and all(r.bad_input for r in res.failed):
         return EXIT_INPUT
@@ -608,6 +625,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--record-every", type=int, default=1, metavar="N",
                    help="log the map to a rerun recording every N chunks (0: no recording)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted replay from its last chunk")
+    p.add_argument("--mapper", choices=MAPPERS, default="inverse",
+                   help="inverse: the fusion pipeline's map (default); forward: then fit the map that makes every "
+                        "reading of the log most likely (Thrun's forward sensor model), started from it; the "
+                        "pipeline's map is kept as NAME.inverse.map.npz (fixed grid only, not --rolling)")
     p.add_argument("--workers", type=_positive_int, default=None, metavar="N",
                    help="logs mapped at once, each in its own host thread (default: the usable cores on the CPU)")
     p.set_defaults(fn=cmd_replay)

@@ -372,6 +372,11 @@ class ForwardFit(eqx.Module):
         steps: per round, the L-BFGS steps taken.
         log_likelihood: sum log-likelihood of all readings (nats) at the start and after each
             round (each under the normals that round used).
+        log_posterior: per round, ``(before, after)``: what L-BFGS maximises, the readings'
+            sum log-likelihood minus the prior's penalty (nats), under that round's normals.  It
+            rises in every round that succeeds; the likelihood alone may fall where few
+            readings face many cells the prior pulls back (the prior is the price of a
+            bounded problem).
         seconds: wall time of the solve rounds (s; the first call of a shape compiles too).
     """
 
@@ -382,6 +387,7 @@ class ForwardFit(eqx.Module):
     result: tuple
     steps: tuple
     log_likelihood: tuple
+    log_posterior: tuple
     seconds: float
 
 
@@ -400,7 +406,8 @@ def _solve(model, grid, base, cells, tensor, beams, x0, prior_logit, prior_weigh
     args = (model, base, cells, pre, prior_logit, prior_weight)
     solver = optx.LBFGS(rtol=rtol, atol=atol)
     sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
-    return sol.value, sol.result._value, sol.stats["num_steps"]
+    return (sol.value, sol.result._value, sol.stats["num_steps"], -_objective(x0, args),
+            -_objective(sol.value, args))
 
 
 @eqx.filter_jit
@@ -465,11 +472,12 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     logits = base_j.at[cells_j].set(x)
     tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
     lls = [float(_total_ll(model, grid, logits, tensor, beams))]
-    results, steps, seconds = [], [], 0.0
+    results, steps, posts, seconds = [], [], [], 0.0
     for _ in range(rounds):
         t0 = time.perf_counter()
-        x, res, n = _solve(model, grid, base_j, cells_j, tensor, beams, x, jnp.float32(prior_logit),
-                           jnp.float32(prior_weight), rtol, atol, max_steps)
+        x, res, n, before, after = _solve(model, grid, base_j, cells_j, tensor, beams, x, jnp.float32(prior_logit),
+                                          jnp.float32(prior_weight), rtol, atol, max_steps)
+        posts.append((float(before), float(after)))
         x.block_until_ready()
         seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
@@ -481,7 +489,8 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     prob = jax.nn.sigmoid(L)
     known = jnp.asarray(touched | fx)
     return ForwardFit(logits=L, prob=prob, occupied=(prob > threshold) & known, known=known,
-                      result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls), seconds=seconds)
+                      result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls),
+                      log_posterior=tuple(posts), seconds=seconds)
 
 
 def flat_beams(beams: Beams) -> Beams:

@@ -7,6 +7,8 @@ settings mapped at once, in chunks that can resume.
 * :mod:`~jaxfusion.replay.jobs`: what ``jaxfusion replay`` and ``jaxfusion sweep`` do: logs
   mapped into an output folder (:func:`replay_logs_to_folder`), a sweep table
   (:func:`sweep_table`).
+* :mod:`~jaxfusion.replay.forward`: the forward-model map of a whole run
+  (``jaxfusion replay --mapper forward``, :func:`forward_map_of_log`).
 """
 
 from jaxfusion.replay.driver import (
@@ -23,6 +25,7 @@ from jaxfusion.replay.driver import (
     simlog_source,
     sweep_params,
 )
+from jaxfusion.replay.forward import MAPPERS, ForwardReplay, forward_map_of_log, log_readings
 from jaxfusion.replay.jobs import (
     FolderReplay,
     LogReplay,
@@ -36,4 +39,4 @@ from jaxfusion.replay.timeline import TimelineInfo, build_timeline, observations
 __all__ = ["METRIC_NAMES", "ChunkSteps", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",
            "metrics_by_name", "replay", "run_chunked", "simlog_source", "sweep_params", "FolderReplay", "LogReplay",
            "SweepTable", "replay_logs_to_folder", "replay_to_folder", "sweep_table", "TimelineInfo", "build_timeline",
-           "observations_from_simlog"]
+           "observations_from_simlog", "MAPPERS", "ForwardReplay", "forward_map_of_log", "log_readings"]

@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from jaxfusion.codes import FREE_COST, LETHAL
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes
 from jaxfusion.io.log import LogError
@@ -41,6 +41,7 @@ from jaxfusion.replay.driver import (
     replay,
     sweep_params,
 )
+from jaxfusion.replay.forward import check_mapper
 
 #: the summary :func:`replay_logs_to_folder` writes in its output folder
 SUMMARY_FILE = "replay_summary.json"
@@ -73,6 +74,10 @@ class LogReplay:
         readings: the summed per-step metrics of the run (:data:`jaxfusion.replay.METRIC_NAMES`
             but ``observed_cells``), ints.
         points_cut: camera points cut after down-sampling (:attr:`FileLogSource.points_cut`).
+        forward: with ``mapper="forward"``, the forward-model fit's record
+            (:meth:`jaxfusion.replay.forward.ForwardReplay.summary`); ``map`` is then the forward
+            map and ``inverse_map`` the inverse pipeline's, which started it.
+        inverse_map: the inverse pipeline's map when ``map`` is the forward one, else None.
     """
 
     path: pathlib.Path
@@ -85,6 +90,8 @@ class LogReplay:
     known_cells: int = 0
     readings: dict = dataclasses.field(default_factory=dict)
     points_cut: int = 0
+    forward: dict | None = None
+    inverse_map: pathlib.Path | None = None
 
     @property
     def ok(self) -> bool:
@@ -92,14 +99,17 @@ class LogReplay:
 
     def summary_entry(self) -> dict:
         """The log's entry under ``logs`` in ``replay_summary.json``."""
-        return dict(map=str(self.map), occupied_cells=self.occupied_cells, known_cells=self.known_cells,
-                    readings=dict(self.readings), points_cut=self.points_cut,
-                    recording=str(self.recording) if self.recording is not None else None)
+        entry = dict(map=str(self.map), occupied_cells=self.occupied_cells, known_cells=self.known_cells,
+                     readings=dict(self.readings), points_cut=self.points_cut,
+                     recording=str(self.recording) if self.recording is not None else None)
+        if self.forward is not None:
+            entry.update(mapper="forward", forward=dict(self.forward), inverse_map=str(self.inverse_map))
+        return entry
 
 
 def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s: float = 30.0,
                      rolling: bool = False, record_every: int = 1, resume: bool = False,
-                     progress: Progress | None = None) -> LogReplay:
+                     progress: Progress | None = None, mapper: str = "inverse") -> LogReplay:
     """Map one jaxfusion log into the folder ``out`` (see the module docs).
 
     Args:
@@ -114,11 +124,19 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         resume: continue from the state saved in ``<name>.state/`` by an interrupted run.
         progress: ``progress(name)`` returns the ``callback(done, total)`` of this log's
             chunks, called once the log is open.
+        mapper: ``"inverse"`` (the fusion pipeline's map) or ``"forward"``: then the
+            pipeline's map is the start of a forward-model fit over every reading of the log
+            (:mod:`jaxfusion.replay.forward`), ``<name>.map.npz`` is the forward map and
+            ``<name>.inverse.map.npz`` the pipeline's.  Needs the fixed grid (not ``rolling``).
 
     Returns:
         A :class:`LogReplay`; a log that cannot be opened or replayed gives one with
         ``error`` set (``ValueError``, ``KeyError`` and ``OSError`` are caught).
+
+    Raises:
+        ValueError: for an unknown ``mapper``, or ``mapper="forward"`` with ``rolling``.
     """
+    check_mapper(mapper, rolling=rolling)
     path, out = pathlib.Path(log), pathlib.Path(out)
     try:
         src = FileLogSource(path, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every)
@@ -171,13 +189,31 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
 
     m = res.merged(p)
     origin = np.asarray(res.states.grid.origin)[0, 0]
-    map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
-                        resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
+    res_m = p.update.window.resolution
     readings = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
+    occupied, known = int(np.asarray(m.occupied).sum()), int(np.asarray(m.known).sum())
+    forward = inverse_map = None
+    if mapper == "forward":
+        from jaxfusion.replay.forward import forward_map_of_log
+
+        cam = np.asarray(m.camera_occupied) if p.use_camera else None
+        try:
+            fr = forward_map_of_log(src, grid, np.asarray(m.us_prob), camera_occupied=cam)
+        except ValueError as e:
+            return LogReplay(path=path, name=src.name, error=str(e), bad_input=True)
+        inverse_map = save_map(out / f"{src.name}.inverse.map.npz", costmap=np.asarray(m.costmap), origin=origin,
+                               resolution=res_m, us_prob=np.asarray(m.us_prob))
+        costmap = np.where(fr.occupied, LETHAL, np.where(fr.known, FREE_COST, NO_INFORMATION)).astype(np.uint8)
+        map_path = save_map(out / f"{src.name}.map.npz", costmap=costmap, origin=origin, resolution=res_m,
+                            us_prob=fr.prob)
+        forward, occupied, known = fr.summary(), int(fr.occupied.sum()), int(fr.known.sum())
+    else:
+        map_path = save_map(out / f"{src.name}.map.npz", costmap=np.asarray(m.costmap), origin=origin,
+                            resolution=res_m, us_prob=np.asarray(m.us_prob))
     return LogReplay(path=path, name=src.name, map=map_path,
                      recording=out / f"{src.name}.rrd" if recorder is not None else None,
-                     occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
-                     readings=readings, points_cut=src.points_cut)
+                     occupied_cells=occupied, known_cells=known, readings=readings, points_cut=src.points_cut,
+                     forward=forward, inverse_map=inverse_map)
 
 
 def _record_steps(recorder, steps, gate, *, first_step: int, dt: float, span: float, full: bool, last: dict) -> None:
@@ -231,7 +267,8 @@ class FolderReplay:
 def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers: int | None = None,
                           on_done: Callable[[LogReplay], None] | None = None, dt: float = 0.1,
                           chunk_s: float = 30.0, rolling: bool = False, record_every: int = 1,
-                          resume: bool = False, progress: Progress | None = None) -> FolderReplay:
+                          resume: bool = False, progress: Progress | None = None,
+                          mapper: str = "inverse") -> FolderReplay:
     """Map every log into ``out`` as :func:`replay_to_folder` does, ``workers`` logs at once,
     each in its own host thread, then write ``out/replay_summary.json``.
 
@@ -240,7 +277,7 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
 
     Args:
         logs: jaxfusion log directories.
-        params, dt, chunk_s, rolling, record_every, resume, progress: as
+        params, dt, chunk_s, rolling, record_every, resume, progress, mapper: as
             :func:`replay_to_folder`.
         out: the output folder (created).
         workers: logs mapped at once (a positive int; default :func:`default_workers`, at most
@@ -252,9 +289,11 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
         A :class:`FolderReplay`.
 
     Raises:
-        ValueError: for ``workers`` that is not a positive int.
+        ValueError: for ``workers`` that is not a positive int, and as :func:`replay_to_folder`
+            for ``mapper``.
     """
     _check_workers(workers)
+    check_mapper(mapper, rolling=rolling)
     paths = [pathlib.Path(p) for p in logs]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -262,7 +301,7 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
 
     def one(path):
         run = replay_to_folder(path, params, out, dt=dt, chunk_s=chunk_s, rolling=rolling,
-                               record_every=record_every, resume=resume, progress=progress)
+                               record_every=record_every, resume=resume, progress=progress, mapper=mapper)
         if on_done is not None:
             on_done(run)
         return run

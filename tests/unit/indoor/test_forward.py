@@ -67,6 +67,7 @@ def test_forward_map_recovers_corridor_where_inverse_model_conflicts():
     fit = F.forward_map(grid, beams, inv, model=model)
     assert all(r == 0 for r in fit.result)
     assert fit.log_likelihood[-1] > fit.log_likelihood[0]
+    assert len(fit.log_posterior) == len(fit.result) and all(b > a for a, b in fit.log_posterior)
     occ = np.asarray(fit.occupied)
     assert int(occ[corridor].sum()) == 0
     seen = truth & np.asarray(fit.known)

@@ -9,6 +9,8 @@ settings mapped at once, in chunks that can resume.
   (:func:`sweep_table`).
 * :mod:`~jaxfusion.replay.distributed`: the same folder of maps from a ``jax.distributed`` job of
   several processes or hosts (:func:`replay_logs_distributed`).
+* :mod:`~jaxfusion.replay.forward`: the forward-model map of a whole run
+  (``jaxfusion replay --mapper forward``, :func:`forward_map_of_log`).
 """
 
 from jaxfusion.replay.distributed import replay_logs_distributed
@@ -26,6 +28,7 @@ from jaxfusion.replay.driver import (
     simlog_source,
     sweep_params,
 )
+from jaxfusion.replay.forward import MAPPERS, ForwardReplay, forward_map_of_log, log_readings
 from jaxfusion.replay.jobs import (
     FolderReplay,
     LogReplay,
@@ -38,5 +41,6 @@ from jaxfusion.replay.timeline import TimelineInfo, build_timeline, observations
 
 __all__ = ["METRIC_NAMES", "ChunkSteps", "FileLogSource", "ObservationSource", "ReplayResult", "default_workers", "grid_around",
            "metrics_by_name", "replay", "run_chunked", "simlog_source", "sweep_params", "FolderReplay", "LogReplay",
-           "SweepTable", "replay_logs_to_folder", "replay_logs_distributed", "replay_to_folder", "sweep_table", "TimelineInfo", "build_timeline",
-           "observations_from_simlog"]
+           "SweepTable", "replay_logs_to_folder", "replay_logs_distributed", "replay_to_folder", "sweep_table",
+           "TimelineInfo", "build_timeline", "observations_from_simlog", "MAPPERS", "ForwardReplay",
+           "forward_map_of_log", "log_readings"]

@@ -44,14 +44,14 @@ DEFAULT_TIMEOUT_S = 7 * 24 * 3600.0
 
 def _run_to_json(run: LogReplay) -> str:
     d = dataclasses.asdict(run)
-    for k in ("path", "map", "recording"):
+    for k in ("path", "map", "recording", "inverse_map"):
         d[k] = None if d[k] is None else str(d[k])
     return json.dumps(d)
 
 
 def _run_from_json(s: str) -> LogReplay:
     d = json.loads(s)
-    for k in ("path", "map", "recording"):
+    for k in ("path", "map", "recording", "inverse_map"):
         d[k] = None if d[k] is None else pathlib.Path(d[k])
     return LogReplay(**d)
 

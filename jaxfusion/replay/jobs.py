@@ -38,7 +38,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from jaxfusion.codes import FREE_COST, LETHAL
+from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes, atomic_write_if_changed, remove_leftovers
 from jaxfusion.io.log import LogError
@@ -51,6 +51,7 @@ from jaxfusion.replay.driver import (
     replay,
     sweep_params,
 )
+from jaxfusion.replay.forward import check_mapper
 
 #: the summary :func:`replay_logs_to_folder` writes in its output folder
 SUMMARY_FILE = "replay_summary.json"
@@ -93,6 +94,10 @@ class LogReplay:
         points_cut: camera points cut after down-sampling (:attr:`FileLogSource.points_cut`).
         complete: ``resume`` found the log mapped already, with the same settings: nothing was
             run and no file was written (the other fields are those of the finished run).
+        forward: with ``mapper="forward"``, the forward-model fit's record
+            (:meth:`jaxfusion.replay.forward.ForwardReplay.summary`); ``map`` is then the forward
+            map and ``inverse_map`` the inverse pipeline's, which started it.
+        inverse_map: the inverse pipeline's map when ``map`` is the forward one, else None.
     """
 
     path: pathlib.Path
@@ -106,6 +111,8 @@ class LogReplay:
     readings: dict = dataclasses.field(default_factory=dict)
     points_cut: int = 0
     complete: bool = False
+    forward: dict | None = None
+    inverse_map: pathlib.Path | None = None
 
     @property
     def ok(self) -> bool:
@@ -113,14 +120,17 @@ class LogReplay:
 
     def summary_entry(self) -> dict:
         """The log's entry under ``logs`` in ``replay_summary.json``."""
-        return dict(map=str(self.map), occupied_cells=self.occupied_cells, known_cells=self.known_cells,
-                    readings=dict(self.readings), points_cut=self.points_cut,
-                    recording=str(self.recording) if self.recording is not None else None)
+        entry = dict(map=str(self.map), occupied_cells=self.occupied_cells, known_cells=self.known_cells,
+                     readings=dict(self.readings), points_cut=self.points_cut,
+                     recording=str(self.recording) if self.recording is not None else None)
+        if self.forward is not None:
+            entry.update(mapper="forward", forward=dict(self.forward), inverse_map=str(self.inverse_map))
+        return entry
 
 
 def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s: float = 30.0,
                      rolling: bool = False, record_every: int = 1, resume: bool = False,
-                     progress: Progress | None = None) -> LogReplay:
+                     progress: Progress | None = None, mapper: str = "inverse") -> LogReplay:
     """Map one jaxfusion log into the folder ``out`` (see the module docs).
 
     Args:
@@ -137,11 +147,19 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             ``<name>.state/`` is removed first.
         progress: ``progress(name)`` returns the ``callback(done, total)`` of this log's
             chunks, called once the log is open.
+        mapper: ``"inverse"`` (the fusion pipeline's map) or ``"forward"``: then the
+            pipeline's map is the start of a forward-model fit over every reading of the log
+            (:mod:`jaxfusion.replay.forward`), ``<name>.map.npz`` is the forward map and
+            ``<name>.inverse.map.npz`` the pipeline's.  Needs the fixed grid (not ``rolling``).
 
     Returns:
         A :class:`LogReplay`; a log that cannot be opened or replayed gives one with
         ``error`` set (``ValueError``, ``KeyError`` and ``OSError`` are caught).
+
+    Raises:
+        ValueError: for an unknown ``mapper``, or ``mapper="forward"`` with ``rolling``.
     """
+    check_mapper(mapper, rolling=rolling)
     path, out = pathlib.Path(log), pathlib.Path(out)
     try:
         src = FileLogSource(path, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every)
@@ -156,14 +174,15 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     map_file, rrd_file = out / f"{src.name}.map.npz", out / f"{src.name}.rrd"
     recording = rrd_file if record_every > 0 and grid is not None else None
     key = hashlib.sha256(json.dumps([src.name, float(dt), float(chunk_s), bool(rolling), int(record_every),
-                                     params_fingerprint(p)]).encode()).hexdigest()
+                                     params_fingerprint(p), mapper]).encode()).hexdigest()
     if resume:
         done = _finished(state_dir, key, map_file, recording)
         if done is not None:  # nothing left to do: every file stays as it is
             return LogReplay(path=path, name=src.name, map=map_file, recording=recording, complete=True,
                              occupied_cells=int(done["occupied_cells"]), known_cells=int(done["known_cells"]),
                              readings={k: int(v) for k, v in done["readings"].items()},
-                             points_cut=int(done["points_cut"]))
+                             points_cut=int(done["points_cut"]), forward=done.get("forward"),
+                             inverse_map=None if done.get("inverse_map") is None else pathlib.Path(done["inverse_map"]))
     elif state_dir.exists():  # a new run: nothing of an earlier one may be resumed into it later
         shutil.rmtree(state_dir)
     recorder = None
@@ -216,8 +235,22 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             recorder.assemble(src.n_chunks)
         m = res.merged(p)
         origin = np.asarray(res.states.grid.origin)[0, 0]
-        map_path = save_map(map_file, costmap=np.asarray(m.costmap), origin=origin,
-                            resolution=p.update.window.resolution, us_prob=np.asarray(m.us_prob))
+        res_m = p.update.window.resolution
+        occupied, known = int(np.asarray(m.occupied).sum()), int(np.asarray(m.known).sum())
+        forward = inverse_map = None
+        if mapper == "forward":
+            from jaxfusion.replay.forward import forward_map_of_log
+
+            cam = np.asarray(m.camera_occupied) if p.use_camera else None
+            fr = forward_map_of_log(src, grid, np.asarray(m.us_prob), camera_occupied=cam)
+            inverse_map = save_map(out / f"{src.name}.inverse.map.npz", costmap=np.asarray(m.costmap),
+                                   origin=origin, resolution=res_m, us_prob=np.asarray(m.us_prob))
+            costmap = np.where(fr.occupied, LETHAL, np.where(fr.known, FREE_COST, NO_INFORMATION)).astype(np.uint8)
+            map_path = save_map(map_file, costmap=costmap, origin=origin, resolution=res_m, us_prob=fr.prob)
+            forward, occupied, known = fr.summary(), int(fr.occupied.sum()), int(fr.known.sum())
+        else:
+            map_path = save_map(map_file, costmap=np.asarray(m.costmap), origin=origin, resolution=res_m,
+                                us_prob=np.asarray(m.us_prob))
     except (ValueError, KeyError, OSError) as e:
         return LogReplay(path=path, name=src.name, error=str(e), bad_input=isinstance(e, LogError))
     finally:
@@ -225,19 +258,20 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             recorder.close()
     readings = {k: int(v.sum()) for k, v in res.step_metrics.items() if k != "observed_cells"}
     run = LogReplay(path=path, name=src.name, map=map_path, recording=recording,
-                    occupied_cells=int(np.asarray(m.occupied).sum()), known_cells=int(np.asarray(m.known).sum()),
-                    readings=readings, points_cut=src.points_cut)
+                    occupied_cells=occupied, known_cells=known, readings=readings, points_cut=src.points_cut,
+                    forward=forward, inverse_map=inverse_map)
     # the run is done once this note is written; the segments are in the recording by then
     _write_json(state_dir / DONE_FILE, {"key": key, "occupied_cells": run.occupied_cells,
                                         "known_cells": run.known_cells, "readings": readings,
-                                        "points_cut": run.points_cut})
+                                        "points_cut": run.points_cut, "forward": forward,
+                                        "inverse_map": None if inverse_map is None else str(inverse_map)})
     shutil.rmtree(state_dir / SEGMENTS_DIR, ignore_errors=True)
     return run
 
 
 def _finished(state_dir: pathlib.Path, key: str, map_file: pathlib.Path, recording) -> dict | None:
     """The note of a run that finished with the same settings (``key``) and whose map (and
-    recording) are there, else None."""
+    recording, and with the forward mapper the inverse map) are there, else None."""
     try:
         done = json.loads((state_dir / DONE_FILE).read_text())
     except (OSError, ValueError):
@@ -245,6 +279,8 @@ def _finished(state_dir: pathlib.Path, key: str, map_file: pathlib.Path, recordi
     if not isinstance(done, dict) or done.get("key") != key or not map_file.is_file():
         return None
     if recording is not None and not pathlib.Path(recording).is_file():
+        return None
+    if done.get("inverse_map") is not None and not pathlib.Path(done["inverse_map"]).is_file():
         return None
     need = {"occupied_cells", "known_cells", "readings", "points_cut"}
     return done if need <= set(done) and isinstance(done["readings"], dict) else None
@@ -312,7 +348,8 @@ class FolderReplay:
 def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers: int | None = None,
                           on_done: Callable[[LogReplay], None] | None = None, dt: float = 0.1,
                           chunk_s: float = 30.0, rolling: bool = False, record_every: int = 1,
-                          resume: bool = False, progress: Progress | None = None) -> FolderReplay:
+                          resume: bool = False, progress: Progress | None = None,
+                          mapper: str = "inverse") -> FolderReplay:
     """Map every log into ``out`` as :func:`replay_to_folder` does, ``workers`` logs at once,
     each in its own host thread, then write ``out/replay_summary.json``.
 
@@ -321,7 +358,7 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
 
     Args:
         logs: jaxfusion log directories.
-        params, dt, chunk_s, rolling, record_every, resume, progress: as
+        params, dt, chunk_s, rolling, record_every, resume, progress, mapper: as
             :func:`replay_to_folder`.
         out: the output folder (created).
         workers: logs mapped at once (a positive int; default :func:`default_workers`, at most
@@ -333,16 +370,18 @@ def replay_logs_to_folder(logs: Sequence, params: FusionParams, out, *, workers:
         A :class:`FolderReplay`.
 
     Raises:
-        ValueError: for ``workers`` that is not a positive int.
+        ValueError: for ``workers`` that is not a positive int, and as :func:`replay_to_folder`
+            for ``mapper``.
     """
     _check_workers(workers)
+    check_mapper(mapper, rolling=rolling)
     paths = [pathlib.Path(p) for p in logs]
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # temporary files of a run that was killed: out/, out/<log>.state/, its recording segments
     removed = remove_leftovers(out, depth=3)
     runs = _map_logs(paths, params, out, workers=workers, on_done=on_done, dt=dt, chunk_s=chunk_s,
-                     rolling=rolling, record_every=record_every, resume=resume, progress=progress)
+                     rolling=rolling, record_every=record_every, resume=resume, progress=progress, mapper=mapper)
     summary, summary_path = _summary(paths, runs, out)
     return FolderReplay(runs=runs, summary=summary, summary_path=summary_path, removed=removed)
 

@@ -13,6 +13,8 @@ The public API is re-exported here name by name; the modules behind it are priva
 * ``_params_io``: the JSON file the mapping pipeline reads;
 * ``_scenes``: seeded simulated calibration runs with known truth;
 * ``_pioneer``: the real 8-sonar Pioneer log and its reference map;
+* ``_from_logs``: calibration from the user's own logs against a reference map (or the logs'
+  own camera layer), with held-out validation (``jaxfusion calibrate ultrasound LOG...``);
 * ``_pipelines``: the calibration pipelines (fit on a seeded run, print the fit, check that the
   calibrated model maps no worse than the default) and the calibration JSON they write.
 
@@ -34,6 +36,20 @@ from ._beam_mixture import (
     segments_from_occupancy,
     segments_from_world,
     unpack,
+)
+from ._from_logs import (
+    HOLDOUT,
+    INVERSE_MODELS,
+    CalibrationInputError,
+    LogCalibration,
+    LogReadings,
+    Reference,
+    SensorFit,
+    calibrate_logs,
+    camera_reference,
+    check_frames,
+    read_log_readings,
+    read_reference,
 )
 from ._inverse import (
     ANGLE_BOUND,
@@ -61,6 +77,7 @@ from ._params_io import (
 from ._pioneer import (
     BEAM_WIDTH_RAD,
     BEARINGS_DEG,
+    SONAR_IDS,
     PioneerLog,
     ReferenceMap,
     class_agreement,
@@ -69,6 +86,7 @@ from ._pioneer import (
     read_pioneer,
     reference_map,
     udacity_reference_map,
+    write_pioneer_log,
 )
 from ._pipelines import (
     CLAIM_KIND,
@@ -111,4 +129,7 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "srf08_calibration_log", "office_world", "office_route", "office_holdout_route", "office_calibration_log",
            "office_grid", "PAPER_ABSORPTION", "fit_absorption", "nearest_materials",
            "CLAIM_KIND", "DETECTION_TOLERANCE", "WIDTH_TOLERANCE_M", "calibrate_inverse", "calibrate_srf08",
-           "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration"]
+           "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration",
+           "HOLDOUT", "INVERSE_MODELS", "CalibrationInputError", "LogCalibration", "LogReadings", "Reference",
+           "SensorFit", "calibrate_logs", "camera_reference", "check_frames", "read_log_readings", "read_reference",
+           "SONAR_IDS", "write_pioneer_log"]

@@ -148,6 +148,56 @@ def read_pioneer(folder) -> PioneerLog:
                       bearing=np.radians(np.asarray(BEARINGS_DEG)), raw_pose=poses[:, 1:].copy())
 
 
+#: the sensor ids :func:`write_pioneer_log` gives the eight sonars (r1 .. r8)
+SONAR_IDS = tuple(f"sonar{k + 1}" for k in range(len(BEARINGS_DEG)))
+
+
+def write_pioneer_log(folder, out, *, reference_out=None) -> dict:
+    """Convert the Pioneer folder (``measurement.txt``, ``poses.txt`` and, where present,
+    ``Map_reference_output.png``) into a jaxfusion log, and its reference map into a ``.map.npz``.
+
+    The log holds eight ``ultrasound`` sensors ``sonar1`` .. ``sonar8`` at the robot's centre
+    with the bearings :data:`BEARINGS_DEG` as mounting yaw, the poses (odometry frame, ``t`` the
+    logged milliseconds / 1000) and every reading (``Zmin`` 0.17 m, ``Zmax`` 5 m, 20 deg
+    cones; 5110 mm as ``+inf``, no echo).  The reference (:func:`reference_map`, Udacity's
+    result) is written with :func:`jaxfusion.io.maps.save_map`: occupied 254, free 0, unknown 255
+    on :func:`pioneer_grid`, to ``reference_out`` (default ``<out>.reference.map.npz``).
+
+    Returns:
+        ``{"log": path, "reference": path or None, "readings": n, "lines": n}``.
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`read_pioneer`; ``FileExistsError`` when ``out`` exists.
+    """
+    from jaxfusion.io.log import LogWriter
+    from jaxfusion.io.maps import save_map
+
+    d = pathlib.Path(folder)
+    log = read_pioneer(d)
+    meas = _read_table(d / "measurement.txt", 9)
+    t = meas[:, 0] / 1000.0
+    out = pathlib.Path(out)
+    with LogWriter(out, metadata={"source": str(d), "converter": "calib.write_pioneer_log",
+                                  "note": "Udacity RoboND 8-sonar log; poses are odometry"}) as w:
+        for sid, b in zip(SONAR_IDS, BEARINGS_DEG):
+            w.add_sensor(sid, "ultrasound", x=0.0, y=0.0, z=0.0, yaw=math.radians(b))
+        w.write_poses(t, log.pose[:, 0], log.pose[:, 1], log.pose[:, 2])
+        n = len(SONAR_IDS)
+        ids = np.tile(np.asarray(SONAR_IDS, dtype=object), len(t))
+        w.write_ranges(np.repeat(t, n), ids, log.range.reshape(-1).astype(np.float32), min_range=MIN_RANGE_M,
+                       max_range=MAX_RANGE_M, fov=BEAM_WIDTH_RAD)
+    ref_path = None
+    png = d / "Map_reference_output.png"
+    if png.is_file():
+        from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
+
+        ref = reference_map(png)
+        cm = np.where(ref.occupied, LETHAL, np.where(ref.free, FREE_COST, NO_INFORMATION)).astype(np.uint8)
+        ref_path = pathlib.Path(reference_out) if reference_out else out.with_name(out.name + ".reference.map.npz")
+        save_map(ref_path, costmap=cm, origin=GRID_ORIGIN, resolution=RESOLUTION_M)
+    return {"log": out, "reference": ref_path, "readings": int(log.range.size), "lines": int(t.size)}
+
+
 def pioneer_grid() -> Grid:
     """The reference map's grid in the world frame: origin (-6, -10) m, 0.1 m, 150 x 300."""
     return make_grid(GRID_ORIGIN, RESOLUTION_M, GRID_SHAPE)
@@ -320,4 +370,4 @@ def class_agreement(a: ReferenceMap, b: ReferenceMap) -> dict[str, float]:
 
 __all__ = ["BEARINGS_DEG", "NO_ECHO_MM", "MIN_RANGE_M", "MAX_RANGE_M", "BEAM_WIDTH_RAD", "THICKNESS_M",
            "PioneerLog", "read_pioneer", "pioneer_grid", "ReferenceMap", "reference_map", "occupied_iou",
-           "udacity_reference_map", "class_agreement"]
+           "udacity_reference_map", "class_agreement", "SONAR_IDS", "write_pioneer_log"]

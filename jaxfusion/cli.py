@@ -5,7 +5,7 @@ Subcommands (``jaxfusion SUBCOMMAND --help`` for each):
 ``demo``         scenario 1 of the glass-pane experiment end to end (table, PNG, ``.rrd``)
 ``replay``       replay logs through the fusion pipeline; maps, a summary and recordings
 ``sweep``        replay logs under a grid of parameter settings (vmapped), one table
-``calibrate``    fit sensor-model parameters on a seeded simulated run (optimistix)
+``calibrate``    fit sensor-model parameters on logs against a reference, or on a seeded simulated run
 ``experiment``   run a named experiment: glass_panes, lake_survey, calibrate_sensors
 ``convert``      convert a ROS 1 / ROS 2 bag to a jaxfusion log
 ``terrain``      build a terrain grid from a survey: Humminbird recordings, NMEA-0183 / NMEA-2000 depth logs, tables
@@ -218,15 +218,18 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_calibrate(args) -> int:
-    """Fit on seeded simulated calibration runs (ultrasound: the SRF08 ring's range model, then
-    the glass-pane robot's inverse model on its office run with the fitted opening angle;
-    underwater: the 881L echo log) and write the parameters JSON that ``replay --params``
-    reads; exit 1 with optimistix's message when a fit fails."""
+    """``--simulated``: fit on seeded simulated calibration runs (ultrasound: the SRF08 ring's
+    range model, then the glass-pane robot's inverse model on its office run with the fitted
+    opening angle; underwater: the 881L echo log).  ``ultrasound LOG... --reference REF``: fit
+    the user's logs (:func:`calib.calibrate_logs`).  Either writes the parameters JSON that
+    ``replay --params`` reads; exit 1 with optimistix's message when a fit fails."""
     import numpy as np
 
     import calib
 
     _output(args.out, "--out", folder=False)
+    if args.what == "ultrasound" and not args.simulated:
+        return _calibrate_ultrasound_logs(args)
     if args.what == "ultrasound":
         _, rfit, _ = calib.calibrate_srf08(args.quick, seed=args.seed)
         inv, fov = calib.calibrate_inverse(float(np.median(rfit.value("fov"))), args.quick)
@@ -246,6 +249,42 @@ def cmd_calibrate(args) -> int:
     for what, msg in failed:
         print(f"fit failed ({what}): {msg}", file=sys.stderr)
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def _calibrate_ultrasound_logs(args) -> int:
+    """``calibrate ultrasound LOG... --reference REF``: exit 3 naming the file for input that
+    cannot be calibrated, 1 with optimistix's message and the parameters at failure when a fit
+    fails (the JSON is written either way once the fits ran)."""
+    import calib
+
+    if not args.inputs:
+        raise InputError("calibrate ultrasound needs LOG... (jaxfusion logs) and --reference, or --simulated "
+                         "for the seeded simulated run")
+    if not args.reference:
+        raise InputError("calibrate ultrasound LOG... needs --reference: a map_server map.yaml, a .map.npz "
+                         "or camera")
+    try:
+        cal = calib.calibrate_logs(args.inputs, args.reference, holdout=args.holdout, model=args.model,
+                                   max_steps=args.max_steps)
+    except calib.CalibrationInputError as e:
+        raise InputError(_one_line(e)) from None
+    print(cal.report())
+    path = calib.save_params(args.out, cal.doc)
+    print(f"wrote {path}")
+    for what, msg, params in cal.failed:
+        ps = ", ".join(f"{k} {v:.4g}" for k, v in params.items())
+        print(f"fit failed ({what}): {msg}" + (f"; parameters at failure: {ps}" if ps else ""), file=sys.stderr)
+    return EXIT_FAILED if cal.failed else EXIT_OK
+
+
+def _holdout(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {s!r}") from None
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {s!r}")
+    return v
 
 
 def cmd_experiment(args) -> int:
@@ -297,6 +336,8 @@ def cmd_convert(args) -> int:
         what = "a log" if (out / "manifest.json").exists() else ("a file" if not out.is_dir() else "a folder")
         if what != "a folder" or any(out.iterdir()):
             raise InputError(f"{out}: {what} exists here already; choose another -o or remove it first")
+    if (pathlib.Path(args.bag) / "measurement.txt").is_file():  # the 8-sonar Pioneer text format
+        return _convert_pioneer(args.bag, out)
     try:
         rep = convert(args.bag, args.output, topics=args.topics or None, base_frame=args.base_frame,
                       mounts=args.mounts, static_pose=args.static_pose, keep_empty=False)
@@ -326,6 +367,23 @@ def cmd_convert(args) -> int:
               f"{args.base_frame!r}), so replay refuses it; pass --static-pose X,Y,YAW if the robot "
               f"stood still", file=sys.stderr)
     return EXIT_FAILED if rep.n_failed and args.strict else EXIT_OK
+
+
+def _convert_pioneer(folder, out: pathlib.Path) -> int:
+    """A folder in the 8-sonar Pioneer text format (``measurement.txt``, ``poses.txt``, and
+    ``Map_reference_output.png`` as its reference): :func:`calib.write_pioneer_log`."""
+    import calib
+
+    if out.exists() and out.is_dir() and not any(out.iterdir()):
+        out.rmdir()  # LogWriter makes the folder itself
+    try:
+        r = calib.write_pioneer_log(folder, out)
+    except (ValueError, FileNotFoundError) as e:
+        raise InputError(_one_line(e)) from None
+    print(f"{folder}: 8-sonar Pioneer text log, {r['lines']} lines, {r['readings']} readings -> {r['log']}")
+    if r["reference"] is not None:
+        print(f"reference map (Udacity's result, its own rules) -> {r['reference']}")
+    return EXIT_OK
 
 
 def _grid_summary(sm: dict) -> list:
@@ -620,12 +678,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="folder for sweep.json")
     p.set_defaults(fn=cmd_sweep)
 
-    p = sub.add_parser("calibrate", help="fit sensor-model parameters on a seeded simulated run (optimistix)")
+    p = sub.add_parser("calibrate", help="fit sensor-model parameters on logs or a seeded simulated run (optimistix)")
     p.add_argument("what", choices=["ultrasound", "underwater"],
-                   help="ultrasound: SRF08 beam-mixture range model + inverse model; underwater: absorption, reflection")
+                   help="ultrasound: beam-mixture range model + inverse model; underwater: absorption, reflection")
+    p.add_argument("inputs", nargs="*", metavar="INPUT",
+                   help="ultrasound: jaxfusion logs (LOG...)")
     p.add_argument("--out", default="out/params.json", help="where to write the fitted parameters (JSON)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--quick", action="store_true", help="a shorter simulated run")
+    p.add_argument("--simulated", action="store_true",
+                   help="fit the seeded simulated calibration run instead of recordings (--seed, --quick)")
+    p.add_argument("--seed", type=int, default=1, help="--simulated: the run's seed")
+    p.add_argument("--quick", action="store_true", help="--simulated: a shorter simulated run")
+    g = p.add_argument_group("ultrasound from logs (calibrate ultrasound LOG... --reference REF)")
+    g.add_argument("--reference", metavar="REF",
+                   help="the room's known layout: a map_server map .yaml (+ its image, as `jaxfusion export "
+                        "--format occupancy-grid` writes), a .map.npz, or camera: the logs' own depth-camera layer, "
+                        "used only in cells the camera observed")
+    g.add_argument("--holdout", type=_holdout, default=0.3, metavar="F",
+                   help="fraction of each log, its last part by time, held out of the fit and scored (default 0.3)")
+    g.add_argument("--model", default="ForouherGaussian", choices=["ForouherGaussian", "TextbookModel", "LeeSonarModel"],
+                   help="the mapper's inverse model to fit (default ForouherGaussian, the fusion pipeline's)")
+    g.add_argument("--max-steps", type=_positive_int, default=200, metavar="N",
+                   help="step limit of each BFGS / Levenberg-Marquardt fit (default 200)")
     p.set_defaults(fn=cmd_calibrate)
 
     p = sub.add_parser("experiment", help="run a named experiment")
@@ -646,7 +719,9 @@ def build_parser() -> argparse.ArgumentParser:
                               "values in that sensor's Range messages.\n\n"
                               "exit codes: 0 converted; 1 nothing converted (no log written; one line per cause);\n"
                               "2 bad usage; 3 a bag, mounts file or output that is not usable")
-    p.add_argument("bag", help="the bag: a ROS 1 .bag file or a ROS 2 bag directory (.db3 / .mcap with metadata.yaml)")
+    p.add_argument("bag", help="the bag: a ROS 1 .bag file or a ROS 2 bag directory (.db3 / .mcap with metadata.yaml); "
+                               "or a folder in the 8-sonar Pioneer text format (measurement.txt, poses.txt), whose "
+                               "Map_reference_output.png becomes LOG.reference.map.npz beside the log")
     p.add_argument("-o", "--output", required=True, help="log directory to write")
     p.add_argument("--topics", nargs="*", help="topic names or message types to convert (default: all supported)")
     p.add_argument("--base-frame", default="base_link", help="robot frame the mounting poses are relative to")

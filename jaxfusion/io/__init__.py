@@ -24,6 +24,7 @@ from jaxfusion.io.maps import (
     export_map,
     export_occupancy_grid,
     load_map,
+    load_occupancy_grid,
     save_map,
     save_terrain,
 )
@@ -31,6 +32,6 @@ from jaxfusion.io.sources import SurveySources, survey_sources
 from jaxfusion.io.tide import TideTable, read_tide_table
 
 __all__ = ["PendingFile", "atomic_bytes", "atomic_path", "atomic_write", "Log", "LogWriter", "open_log",
-           "export_costmap", "export_geotiff", "export_map", "export_occupancy_grid", "load_map", "save_map",
-           "save_terrain", "read_geotiff", "write_geotiff", "write_xyz", "SurveySources", "survey_sources", "TideTable",
-           "read_tide_table"]
+           "export_costmap", "export_geotiff", "export_map", "export_occupancy_grid", "load_map", "load_occupancy_grid",
+           "save_map", "save_terrain", "read_geotiff", "write_geotiff", "write_xyz", "SurveySources", "survey_sources",
+           "TideTable", "read_tide_table"]

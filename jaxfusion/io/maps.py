@@ -8,6 +8,8 @@
   is written top row first (largest y), ``negate: 0``, ``occupied_thresh`` / ``free_thresh``,
   ``origin: [x, y, yaw]`` of the lower-left pixel; pixel values 0 (occupied), 254 (free),
   205 (unknown), which ``map_server`` turns back into 100 / 0 / -1.
+  :func:`load_occupancy_grid` reads such a pair back (map_server's trinary rule) in
+  :func:`load_map`'s layout.
 * :func:`export_geotiff`: a terrain map's depth as GeoTIFF (through :mod:`jaxfusion.io.geotiff`).
 * :func:`export_map`: any of them by name (:data:`EXPORT_FORMATS`, as ``jaxfusion export
   --format`` names them).
@@ -116,6 +118,76 @@ def export_occupancy_grid(m: dict, out, *, occupied_thresh: float = 0.65, free_t
     return [pgm, ym]
 
 
+def load_occupancy_grid(path) -> dict:
+    """Read a ``map_server`` map (its ``.yaml`` and the image it names) as :func:`load_map` reads
+    a ``.npz``: ``costmap`` (0 free, 254 lethal, 255 unknown, rows along y), ``origin``,
+    ``resolution``, and ``frame`` when the YAML has a ``frame_id`` key (map_server has none;
+    jaxfusion reads it to check a reference's frame).
+
+    Cells follow map_server's trinary rule: ``p = (255 - v) / 255`` (``1 - p`` with
+    ``negate: 1``), occupied where ``p > occupied_thresh``, free where ``p < free_thresh``,
+    unknown between.  The image row 0 is the top of the map (largest y).
+
+    Raises:
+        ValueError: naming the file and the key or problem: a missing file, malformed YAML, a
+            missing ``image`` / ``resolution`` / ``origin``, a rotated origin (yaw != 0: not
+            supported), or an image that cannot be read.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such map file")
+    from ruamel.yaml import YAML
+    from ruamel.yaml.error import YAMLError
+
+    try:
+        doc = YAML(typ="safe", pure=True).load(path.read_text(encoding="utf-8"))
+    except (YAMLError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: not a readable map YAML ({_one_line(e)})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: a map YAML must be a mapping of keys (image, resolution, origin, ...)")
+    for k in ("image", "resolution", "origin"):
+        if k not in doc:
+            raise ValueError(f"{path}: at {k}: missing (map_server needs image, resolution and origin)")
+    try:
+        res = float(doc["resolution"])
+        origin = [float(v) for v in doc["origin"]]
+        occ_t = float(doc.get("occupied_thresh", 0.65))
+        free_t = float(doc.get("free_thresh", 0.196))
+        negate = int(doc.get("negate", 0))
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{path}: a map key is not a number ({e})") from None
+    if not (np.isfinite(res) and res > 0):
+        raise ValueError(f"{path}: at resolution: must be a finite number > 0, got {doc['resolution']!r}")
+    if len(origin) < 2 or not np.all(np.isfinite(origin)):
+        raise ValueError(f"{path}: at origin: must be [x, y, yaw] with finite numbers, got {doc['origin']!r}")
+    if len(origin) > 2 and abs(origin[2]) > 1e-9:
+        raise ValueError(f"{path}: at origin: a rotated map (yaw {origin[2]!r}) is not supported")
+    img_path = pathlib.Path(str(doc["image"]))
+    if not img_path.is_absolute():
+        img_path = path.parent / img_path
+    try:
+        from PIL import Image
+
+        with Image.open(img_path) as im:
+            v = np.asarray(im.convert("L"), np.float64)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: at image: {img_path} is not a readable image ({_one_line(e)})") from None
+    p = (255.0 - v) / 255.0
+    if negate:
+        p = 1.0 - p
+    cm = np.full(v.shape, NO_INFORMATION, np.uint8)
+    cm[p > occ_t] = LETHAL
+    cm[p < free_t] = FREE_COST
+    out = dict(costmap=cm[::-1].copy(), origin=np.asarray(origin[:2], np.float64), resolution=np.asarray(res))
+    if doc.get("frame_id") is not None:
+        out["frame"] = np.asarray(str(doc["frame_id"]))
+    return out
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split())
+
+
 def save_terrain(path, result) -> pathlib.Path:
     """Write a :class:`jaxfusion.underwater.pipeline.TerrainResult` as a terrain map ``.npz``: ``depth``
     (m, positive down, NaN unobserved), ``origin`` in projected metres (the UTM corner of
@@ -171,5 +243,5 @@ def default_export_path(map_path) -> str:
     return str(pathlib.Path(map_path).with_suffix("")).removesuffix(".map")
 
 
-__all__ = ["save_map", "save_terrain", "load_map", "export_costmap", "export_occupancy_grid", "export_geotiff",
+__all__ = ["save_map", "save_terrain", "load_map", "load_occupancy_grid", "export_costmap", "export_occupancy_grid", "export_geotiff",
            "EXPORT_FORMATS", "export_map", "default_export_path"]

@@ -281,7 +281,7 @@ def test_calibrate_ultrasound_writes_params_that_replay_maps_with(replayed, tmp_
     import jaxfusion as jf
     d, log, out, rc = replayed
     params = tmp_path / "params.json"
-    assert cli.main(["calibrate", "ultrasound", "--quick", "--out", str(params)]) == cli.EXIT_OK
+    assert cli.main(["calibrate", "ultrasound", "--simulated", "--quick", "--out", str(params)]) == cli.EXIT_OK
     doc = calib.load_params(params)
     assert isinstance(calib.model_from_params(doc), jf.ForouherGaussian)
     assert abs(doc["fov"] - np.radians(35.0)) < 0.05 * np.radians(35.0)

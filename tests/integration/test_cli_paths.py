@@ -18,7 +18,7 @@ def _run(capsys, *argv):
 
 
 def test_calibrate_refuses_an_output_that_is_a_directory_before_fitting(tmp_path, capsys):
-    rc, err = _run(capsys, "calibrate", "ultrasound", "--quick", "--out", tmp_path)
+    rc, err = _run(capsys, "calibrate", "ultrasound", "--simulated", "--quick", "--out", tmp_path)
     assert rc == 3
     assert err == f"error: {tmp_path}: is a directory; --out takes a file path (for example {tmp_path / 'params.json'})"
 

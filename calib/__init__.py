@@ -23,16 +23,21 @@ Fits never raise for a solver failure (``throw=False``): the result code says so
 
 from ._beam_mixture import (
     PARAM_NAMES,
+    TABLE_STEP_DEG,
     BeamMixture,
     RangeData,
+    RayTable,
     Segments,
     beam_mixture,
     expected_range,
+    expected_range_table,
     fit_range_model,
     log_likelihood,
     pack,
     range_data,
     range_data_from_simlog,
+    ray_table,
+    segment_neighbours,
     segments_from_occupancy,
     segments_from_world,
     unpack,
@@ -132,4 +137,5 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration",
            "HOLDOUT", "INVERSE_MODELS", "CalibrationInputError", "LogCalibration", "LogReadings", "Reference",
            "SensorFit", "calibrate_logs", "camera_reference", "check_frames", "read_log_readings", "read_reference",
-           "SONAR_IDS", "write_pioneer_log"]
+           "SONAR_IDS", "write_pioneer_log", "TABLE_STEP_DEG", "RayTable", "expected_range_table", "ray_table",
+           "segment_neighbours"]

@@ -277,6 +277,43 @@ def _first_surface(ang, x, y, seg: Segments):
     return kmin & ((1 << bits) - 1), (kmin >> bits) < limit
 
 
+def _crossing(ang, x, y, seg: Segments, idx, has, *, check_span: bool = False):
+    """Range (m) along rays ``ang`` ``(N, K[, C])`` from ``(x, y)`` ``(N,)`` to segment ``idx``
+    (same shape) where ``has``, with gradient (a double ``where`` around every division); ``_BIG`` where the ray
+    misses it, is lost by specular reflection there, or (``check_span``) crosses its line off the
+    segment."""
+    idx = jnp.maximum(idx, 0)
+    dx, dy = jnp.cos(ang), jnp.sin(ang)
+    a, b = seg.a[idx], seg.b[idx]  # (N, K, 2)
+    ex, ey = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    lead = (-1,) + (1,) * (idx.ndim - 1)  # x, y broadcast over the rays (and candidates)
+    wx, wy = a[..., 0] - x.reshape(lead), a[..., 1] - y.reshape(lead)
+    denom = dx * ey - dy * ex
+    ok = has & (jnp.abs(denom) > 1e-9)
+    safe = jnp.where(ok, denom, 1.0)
+    t = (wx * ey - wy * ex) / safe
+    if check_span:
+        sp = jax.lax.stop_gradient((wx * dy - wy * dx) / safe)
+        ok = ok & (sp >= -1e-6) & (sp <= 1.0 + 1e-6) & (jax.lax.stop_gradient(t) > 1e-6)
+    # specular loss at the first surface: incidence against the surface normal
+    elen = jnp.sqrt(jnp.square(ex) + jnp.square(ey))
+    elen = jnp.where(elen > 0, elen, 1.0)
+    cos_inc = jnp.abs(dx * (-ey / elen) + dy * (ex / elen))
+    lost = jax.lax.stop_gradient(cos_inc < seg.cos_max[idx] - 1e-6)
+    return jnp.where(ok & ~lost, t, _BIG)
+
+
+def _soft_min(t_ray, n_rays: int, tau: float):
+    if tau <= 0 or n_rays == 1:
+        return jnp.min(t_ray, axis=-1)
+    tau32 = jnp.float32(tau)
+    return -tau32 * jax.nn.logsumexp(-t_ray / tau32, axis=-1)
+
+
+def _fractions(n_rays: int):
+    return jnp.linspace(-1.0, 1.0, n_rays, dtype=jnp.float32) if n_rays > 1 else jnp.zeros(1, jnp.float32)
+
+
 def expected_range(half_angle, x, y, yaw, seg: Segments, *, n_rays: int = 15, tau: float = 0.002):
     """First echo (m) inside a cone of half-angle ``half_angle`` (rad), soft-min over rays.
 
@@ -295,26 +332,91 @@ def expected_range(half_angle, x, y, yaw, seg: Segments, *, n_rays: int = 15, ta
     Returns:
         ``(N,)`` float32 expected range (m); ``1e3`` where no ray meets a surface.
     """
-    f = jnp.linspace(-1.0, 1.0, n_rays, dtype=jnp.float32) if n_rays > 1 else jnp.zeros(1, jnp.float32)
-    ang = yaw[:, None] + f[None, :] * half_angle  # (N, K)
+    ang = yaw[:, None] + _fractions(n_rays)[None, :] * half_angle  # (N, K)
     first, has = jax.lax.stop_gradient(_first_surface(ang, x, y, seg))
-    dx, dy = jnp.cos(ang), jnp.sin(ang)
-    a, b = seg.a[first], seg.b[first]  # (N, K, 2)
-    ex, ey = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    wx, wy = a[..., 0] - x[:, None], a[..., 1] - y[:, None]
-    denom = dx * ey - dy * ex
-    ok = has & (jnp.abs(denom) > 1e-9)
-    t = (wx * ey - wy * ex) / jnp.where(ok, denom, 1.0)
-    # specular loss at the first surface: incidence against the surface normal
-    elen = jnp.sqrt(jnp.square(ex) + jnp.square(ey))
-    elen = jnp.where(elen > 0, elen, 1.0)
-    cos_inc = jnp.abs(dx * (-ey / elen) + dy * (ex / elen))
-    lost = jax.lax.stop_gradient(cos_inc < seg.cos_max[first] - 1e-6)
-    t_ray = jnp.where(ok & ~lost, t, _BIG)
-    if tau <= 0 or n_rays == 1:
-        return jnp.min(t_ray, axis=-1)
-    tau32 = jnp.float32(tau)
-    return -tau32 * jax.nn.logsumexp(-t_ray / tau32, axis=-1)
+    return _soft_min(_crossing(ang, x, y, seg, first, has), n_rays, tau)
+
+
+#: the bearings a :class:`RayTable` casts: every TABLE_STEP_DEG degrees across +-90 deg of the axis
+TABLE_STEP_DEG = 0.5
+
+
+class RayTable(eqx.Module):
+    """The first surface met by rays cast once at fixed bearings off each reading's axis.
+
+    Attributes:
+        first: ``(N, J)`` int32 index of the first segment along bearing ``j`` (-1: none).
+        step: bearing step (rad); bearing ``j`` is ``-pi/2 + j * step`` off the axis.
+    """
+
+    first: Array
+    step: float = eqx.field(static=True)
+
+
+@eqx.filter_jit
+def _table_chunk(x, y, yaw, seg: Segments, step: float, n_bearings: int):
+    off = -_HALF_MAX + step * jnp.arange(n_bearings, dtype=jnp.float32)
+    ang = yaw[:, None] + off[None, :]
+    first, has = _first_surface(ang, x, y, seg)
+    return jnp.where(has, first, -1).astype(jnp.int32)
+
+
+def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chunk: int = 256) -> RayTable:
+    """Cast the :class:`RayTable` of readings from ``(x, y, yaw)`` ``(N,)`` (m, m, rad): one
+    ``N x J x M`` search, done once, in chunks of ``chunk`` readings (memory)."""
+    step = math.radians(float(step_deg))
+    n_b = int(round(math.pi / step)) + 1
+    x, y, yaw = (jnp.asarray(np.asarray(v, np.float32)) for v in (x, y, yaw))
+    n = int(x.shape[0])
+    pad = (-n) % chunk
+    padf = lambda a: jnp.concatenate([a, jnp.zeros(pad, jnp.float32)])  # noqa: E731
+    xs, ys, yaws = padf(x), padf(y), padf(yaw)
+    parts = [_table_chunk(xs[i:i + chunk], ys[i:i + chunk], yaws[i:i + chunk], seg, step, n_b)
+             for i in range(0, n + pad, chunk)]  # a loop over chunks of readings (memory)
+    first = jnp.concatenate(parts)[:n] if parts else jnp.zeros((0, n_b), jnp.int32)
+    return RayTable(first=first, step=step)
+
+
+def segment_neighbours(seg: Segments, *, k: int = 4) -> Array:
+    """``(M, k)`` int32: for each segment, up to ``k`` others that share an end point with it
+    (-1 pads), found on the host.  On an occupancy map's staircase edge a riser's neighbours are
+    the treads either side."""
+    a, b = np.asarray(seg.a, np.float64), np.asarray(seg.b, np.float64)
+    m = a.shape[0]
+    ends = {}
+    for i in range(m):  # a loop over segments (host, once per map)
+        for p in (a[i], b[i]):
+            ends.setdefault((round(float(p[0]), 5), round(float(p[1]), 5)), []).append(i)
+    out = np.full((m, k), -1, np.int32)
+    for i in range(m):
+        nb = []
+        for p in (a[i], b[i]):
+            nb += [j for j in ends[(round(float(p[0]), 5), round(float(p[1]), 5))] if j != i and j not in nb]
+        out[i, :min(k, len(nb))] = nb[:k]
+    return jnp.asarray(out)
+
+
+def expected_range_table(half_angle, x, y, yaw, seg: Segments, first, step: float, neighbours, *,
+                         n_rays: int = 15, tau: float = 0.002):
+    """:func:`expected_range` with each ray's first surface looked up in a :class:`RayTable`
+    (``first`` ``(N, J)``, bearing step ``step`` rad) instead of searched among all ``M``
+    segments.  The candidates are the surfaces of the two table bearings either side of the
+    ray and the segments that touch them (``neighbours`` from :func:`segment_neighbours`: on a
+    staircase edge, the tread between two risers); the crossings with them are recomputed with
+    gradient and the nearest one the ray really meets is kept.  It differs from
+    :func:`expected_range` only where the ray's first surface is none of those (a surface that
+    lies wholly between two table bearings and touches neither's: an object narrower than
+    ``step`` x range).  Each call costs ``N x K x (2 + 2 k)``, not ``N x K x M``."""
+    off = _fractions(n_rays)[None, :] * half_angle * jnp.ones_like(yaw)[:, None]  # (N, K)
+    ang = yaw[:, None] + off
+    n_b = first.shape[-1]
+    j0 = jnp.clip(jnp.floor(jax.lax.stop_gradient((off + _HALF_MAX) / step)).astype(jnp.int32), 0, n_b - 2)
+    c = jnp.stack([jnp.take_along_axis(first, j0, axis=-1), jnp.take_along_axis(first, j0 + 1, axis=-1)], -1)
+    nb = jnp.where((c >= 0)[..., None], neighbours[jnp.maximum(c, 0)], -1)  # (N, K, 2, k)
+    cand = jnp.concatenate([c, nb.reshape(c.shape[:-1] + (-1,))], axis=-1)  # (N, K, 2 + 2 k)
+    angc = jnp.broadcast_to(ang[..., None], cand.shape)
+    t = jnp.min(_crossing(angc, x, y, seg, cand, cand >= 0, check_span=True), axis=-1)
+    return _soft_min(t, n_rays, tau)
 
 
 def log_likelihood(m: BeamMixture, mu, z, min_range: float, max_range: float):
@@ -346,9 +448,16 @@ def log_likelihood(m: BeamMixture, mu, z, min_range: float, max_range: float):
     return jnp.where(no_echo, ne, jnp.where(close, tc, cont))
 
 
-def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau):
+def _mu(half, xs, y, yaw, seg, n_rays, tau, table):
+    if table is None:
+        return expected_range(half, xs, y, yaw, seg, n_rays=n_rays, tau=tau)
+    first, step, nbr = table
+    return expected_range_table(half, xs, y, yaw, seg, first, step, nbr, n_rays=n_rays, tau=tau)
+
+
+def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
     m = unpack(u)
-    mu = expected_range(m.fov / 2, xs, y, yaw, seg, n_rays=n_rays, tau=tau)
+    mu = _mu(m.fov / 2, xs, y, yaw, seg, n_rays, tau, table)
     ll = log_likelihood(m, mu, z, min_range, max_range)
     return -jnp.sum(jnp.where(mask, ll, 0.0))
 
@@ -356,14 +465,14 @@ def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau):
 _GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
 
 
-def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau):
+def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
     """A data-driven start: for each opening angle of a coarse grid, the robust bias
     (median of ``z - mu``) and noise (1.4826 MAD) of the echoes, scale 1; the grid point of
     lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``."""
     echo = mask & (z >= min_range) & (z < max_range)
 
     def at(fov):
-        mu = jax.lax.stop_gradient(expected_range(fov / 2, xs, y, yaw, seg, n_rays=n_rays, tau=tau))
+        mu = jax.lax.stop_gradient(_mu(fov / 2, xs, y, yaw, seg, n_rays, tau, table))
         use = echo & (mu < max_range)
         r = jnp.where(use, z - mu, jnp.nan)
         b = jnp.nanmedian(r)
@@ -372,7 +481,7 @@ def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, 
         sd = jnp.clip(jnp.where(jnp.isfinite(sd), sd, 0.05), 0.003, 1.0)
         h = fov / 2 / _HALF_MAX
         u = u_init.at[0].set(jnp.log(h) - jnp.log1p(-h)).at[1].set(jnp.log(sd)).at[2].set(0.0).at[3].set(b)
-        return u, _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau)
+        return u, _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table)
 
     fovs = jnp.radians(jnp.asarray(_GRID_FOV_DEG, jnp.float32))
     us, nll = jax.lax.map(at, fovs)
@@ -381,12 +490,12 @@ def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, 
 
 
 def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau, rtol, atol, max_steps,
-             starts):
+             starts, table=None):
     n = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
     ridge_w = jnp.asarray([0, 0, 0, 0, 1, 1, 1, 1], jnp.float32) * _RIDGE
 
     def objective(u, centre):
-        nll = _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau) / n
+        nll = _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table) / n
         return nll + jnp.sum(ridge_w * jnp.square(u - centre))
 
     def solve(start):
@@ -398,13 +507,13 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     if starts in ("init", "both"):
         cand.append(u0)
     if starts in ("grid", "both"):
-        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau))
+        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))
     us, codes, steps, losses = jax.vmap(solve)(jnp.stack(cand))
     # keep the successful start of lowest objective (a failure only when every start failed)
     rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
     best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank), jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
     u, code, loss = us[best], codes[best], losses[best]
-    hess = jax.hessian(lambda v: _nll_sum(v, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau))(u)
+    hess = jax.hessian(lambda v: _nll_sum(v, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))(u)
     hess = 0.5 * (hess + hess.T)
     cov_u = safe_inverse(hess)
     # physical parameters and the Jacobian of the (non-diagonal) map u -> physical, for the delta method
@@ -418,16 +527,21 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
 
 @eqx.filter_jit
 def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
-               max_steps: int, starts: str):
-    fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
+               max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None):
+    if first is None:
+        fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
+            u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
+            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts)
+        return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask)
+    fn = lambda u, x, y, yaw, z, mk, fs: _fit_one(  # noqa: E731
         u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
-        rtol=rtol, atol=atol, max_steps=max_steps, starts=starts)
-    return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask)
+        rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr))
+    return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask, first)
 
 
 def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | None = None,
                     n_rays: int = 15, tau: float = 0.002, rtol: float = 1e-4, atol: float = 1e-4,
-                    max_steps: int = 200, starts: str | None = None) -> FitResult:
+                    max_steps: int = 200, starts: str | None = None, table_step_deg: float | None = None) -> FitResult:
     """Fit the beam mixture of every sensor of ``data`` by maximum likelihood (BFGS, ``vmap``).
 
     Args:
@@ -443,6 +557,10 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
         tau: soft-min temperature (m).
         rtol, atol: BFGS tolerances (on the unconstrained vector and the mean NLL).
         max_steps: BFGS step limit; reaching it is reported as a result code.
+        table_step_deg: None searches every segment for every ray at every step; a bearing step
+            (deg) casts a :class:`RayTable` per reading once and looks the first surfaces up in it
+            (:func:`expected_range_table`): for maps of many segments (an occupancy map's cell
+            edges) each step then costs ``N x K`` instead of ``N x K x M``.
 
     Returns:
         A :class:`FitResult` (``steps`` summed over the starts) with ``(S, 9)`` parameters in :data:`PARAM_NAMES` order (``fov`` in
@@ -469,12 +587,24 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
     u0 = jnp.broadcast_to(pack(init), (data.n_sensors, 8)).astype(jnp.float32)
     if not bool(jnp.all(jnp.isfinite(u0))):
         raise ValueError("init must hold finite parameters with fov in (0, pi) and positive sigma, scale, weights")
+    first, step = None, 0.0
+    if table_step_deg is not None:
+        if not (float(table_step_deg) > 0 and math.isfinite(float(table_step_deg))):
+            raise ValueError(f"table_step_deg must be > 0, got {table_step_deg!r}")
+        s_, n_ = data.range.shape
+        tab = ray_table(np.asarray(data.x).reshape(-1), np.asarray(data.y).reshape(-1), np.asarray(data.yaw).reshape(-1),
+                        segments, step_deg=float(table_step_deg))
+        first, step = tab.first.reshape(s_, n_, -1), tab.step
+        nbr = segment_neighbours(segments)
+    else:
+        nbr = None
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
-                                             float(atol), int(max_steps), starts)
+                                             float(atol), int(max_steps), starts, first, step, nbr)
     return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
                      loss=loss, n=n)
 
 
 __all__ = ["PARAM_NAMES", "Segments", "segments_from_world", "segments_from_occupancy", "RangeData",
            "range_data", "range_data_from_simlog", "BeamMixture", "beam_mixture", "pack", "unpack",
-           "expected_range", "log_likelihood", "fit_range_model"]
+           "expected_range", "log_likelihood", "fit_range_model", "RayTable", "ray_table", "expected_range_table",
+           "TABLE_STEP_DEG", "segment_neighbours"]

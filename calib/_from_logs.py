@@ -13,7 +13,8 @@ The path from a recording to a fit, with an honest report of what the data ident
    id in several logs is one sensor.
 3. :func:`calibrate_logs` fits, on the readings that are not held out, the beam-mixture range
    model of every sensor (:func:`calib.fit_range_model`, BFGS, against the reference's
-   occupied cells as line segments) and then the inverse model of the mapper in use
+   occupied cells as line segments, each ray's first surface looked up in a ray table cast once
+   per reading at 0.5 deg bearings, :func:`calib.expected_range_table`) and then the inverse model of the mapper in use
    (:func:`calib.fit_inverse_model`, Levenberg-Marquardt, against the reference's empirical
    occupancy around the echoes, one model for all sensors at the median fitted opening angle,
    as the mapper uses one model).  It then scores the default against the calibrated models
@@ -40,6 +41,7 @@ from jaxfusion.codes import FREE_COST, LETHAL
 
 from ._beam_mixture import (
     PARAM_NAMES,
+    TABLE_STEP_DEG,
     beam_mixture,
     expected_range,
     fit_range_model,
@@ -542,7 +544,9 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         fov0 = float(np.median(train.fov[sel]))
         # the data-driven start only (a grid of opening angles, 8-130 deg, with the robust bias
         # and noise of each): a second start from the logged angle would double the cost
-        fit = fit_range_model(data, seg, init=beam_mixture(fov=fov0), max_steps=int(max_steps), starts="grid")
+        # first surfaces from a ray table cast once (an occupancy map has hundreds of cell edges)
+        fit = fit_range_model(data, seg, init=beam_mixture(fov=fov0), max_steps=int(max_steps), starts="grid",
+                              table_step_deg=TABLE_STEP_DEG)
         for k, i in enumerate(idx):
             fits[i] = (fit, k)
     range_json = {}

@@ -126,3 +126,36 @@ def test_unknown_inverse_model_is_refused(tmp_path):
     log = _log(tmp_path / "a.jflog", [1.0, 1.1], [1.0, 1.0])
     with pytest.raises(ValueError, match=r"model must be one of .*got 'Nav2'"):
         calib.calibrate_logs([log], tmp_path / "x.map.npz", model="Nav2")
+
+
+def test_convert_reads_the_pioneer_text_format_into_a_log(tmp_path, capsys):
+    from jaxfusion import cli
+    from jaxfusion.io.log import open_log
+
+    d = tmp_path / "pio"
+    d.mkdir()
+    (d / "measurement.txt").write_text("1000 5110 800 900 1000 1100 1200 1300 100\n"
+                                       "1210 5110 810 910 1010 1110 1210 1310 5000\n")
+    (d / "poses.txt").write_text("1000 0 0 0\n1210 100 0 900\n")
+    assert cli.main(["convert", str(d), "-o", str(tmp_path / "p.jflog")]) == cli.EXIT_OK
+    assert "8-sonar Pioneer text log, 2 lines, 16 readings" in capsys.readouterr().out
+    log = open_log(tmp_path / "p.jflog")
+    r = log.read("ranges")
+    assert len(r) == 16 and list(r.sensor_id[:8]) == list(calib.SONAR_IDS)
+    assert np.isposinf(r.range[0]) and r.range[1] == pytest.approx(0.8)
+    assert np.allclose(r.t[::8], [1.0, 1.21])
+    p = log.read("poses")
+    assert p.x[1] == pytest.approx(0.1) and p.yaw[1] == pytest.approx(math.pi / 2)
+    assert log.sensors.pose("sonar1")[3] == pytest.approx(math.radians(-90.0))
+    assert not (tmp_path / "p.jflog.reference.map.npz").exists()  # no Map_reference_output.png here
+
+
+def test_convert_of_a_damaged_pioneer_file_exits_3_naming_the_line(tmp_path, capsys):
+    from jaxfusion import cli
+
+    d = tmp_path / "pio"
+    d.mkdir()
+    (d / "measurement.txt").write_text("1000 5110 800\n")
+    (d / "poses.txt").write_text("1000 0 0 0\n")
+    assert cli.main(["convert", str(d), "-o", str(tmp_path / "p.jflog")]) == cli.EXIT_INPUT
+    assert "measurement.txt: line 1: expected 9 numbers, got 3" in capsys.readouterr().err

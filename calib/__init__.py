@@ -16,6 +16,8 @@ The public API is re-exported here name by name; the modules behind it are priva
 * ``_params_io``: the JSON file the mapping pipeline reads;
 * ``_scenes``: seeded simulated calibration runs with known truth;
 * ``_pioneer``: the real 8-sonar Pioneer log and its reference map;
+* ``_from_logs``: calibration from the user's own logs against a reference map (or the logs'
+  own camera layer), with held-out validation (``jaxfusion calibrate ultrasound LOG...``);
 * ``_pipelines``: the calibration pipelines (fit on a seeded run, print the fit, check that the
   calibrated model maps no worse than the default) and the calibration JSON they write.
 
@@ -24,19 +26,38 @@ Fits never raise for a solver failure (``throw=False``): the result code says so
 
 from ._beam_mixture import (
     PARAM_NAMES,
+    TABLE_STEP_DEG,
     BeamMixture,
     RangeData,
+    RayTable,
     Segments,
     beam_mixture,
     expected_range,
+    expected_range_table,
     fit_range_model,
     log_likelihood,
     pack,
     range_data,
     range_data_from_simlog,
+    ray_table,
+    segment_neighbours,
     segments_from_occupancy,
     segments_from_world,
     unpack,
+)
+from ._from_logs import (
+    HOLDOUT,
+    INVERSE_MODELS,
+    CalibrationInputError,
+    LogCalibration,
+    LogReadings,
+    Reference,
+    SensorFit,
+    calibrate_logs,
+    camera_reference,
+    check_frames,
+    read_log_readings,
+    read_reference,
 )
 from ._inverse import (
     ANGLE_BOUND,
@@ -64,6 +85,7 @@ from ._params_io import (
 from ._pioneer import (
     BEAM_WIDTH_RAD,
     BEARINGS_DEG,
+    SONAR_IDS,
     PioneerLog,
     ReferenceMap,
     class_agreement,
@@ -72,6 +94,7 @@ from ._pioneer import (
     read_pioneer,
     reference_map,
     udacity_reference_map,
+    write_pioneer_log,
 )
 from ._pipelines import (
     CLAIM_KIND,
@@ -132,4 +155,8 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "calibrate_underwater", "glass_pane", "no_worse", "office_holdout", "pioneer", "run_calibration",
            "DB_PER_COUNT", "BottomEchoes", "EchoFit", "MissingAmplitudeError", "calibrate_underwater_recordings",
            "detect_bottom_echoes", "fit_bottom_echoes", "francois_garrison_db_per_m", "read_bottom_echoes",
-           "simulate_echo_profiles", "underwater_failures", "underwater_params_doc", "underwater_report"]
+           "simulate_echo_profiles", "underwater_failures", "underwater_params_doc", "underwater_report",
+           "HOLDOUT", "INVERSE_MODELS", "CalibrationInputError", "LogCalibration", "LogReadings", "Reference",
+           "SensorFit", "calibrate_logs", "camera_reference", "check_frames", "read_log_readings", "read_reference",
+           "SONAR_IDS", "write_pioneer_log", "TABLE_STEP_DEG", "RayTable", "expected_range_table", "ray_table",
+           "segment_neighbours"]

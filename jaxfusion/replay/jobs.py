@@ -39,6 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
+from jaxfusion.indoor import camera_layer
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes, atomic_write_if_changed, remove_leftovers
 from jaxfusion.io.log import LogError
@@ -187,12 +188,16 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         shutil.rmtree(state_dir)
     recorder = None
     if recording is not None:
-        from jaxfusion.viz.record import GATE_PANEL, PlotPanel, SegmentedRecorder
+        from jaxfusion.viz.record import GATE_COLOURS, GATE_PANEL, KIND_COLOURS, PlotPanel, SegmentedRecorder
 
         plots = [PlotPanel("occupied cells", ("metrics/occupied_cells",)),
                  PlotPanel("gate cases per recorded chunk (beams)", ("metrics/gate_A", "metrics/gate_B", "metrics/gate_C")),
                  GATE_PANEL]
         recorder = SegmentedRecorder(rrd_file, grid, state_dir / SEGMENTS_DIR, plots=plots)
+        # the gate cases in the colours of the cones and of the per-step gate panel
+        recorder.style_series("metrics/occupied_cells", "occupied cells (fused map)", KIND_COLOURS["fused"])
+        for k, case in enumerate(("A", "B", "C"), start=1):
+            recorder.style_series(f"metrics/gate_{case}", case, GATE_COLOURS[k])
 
     last = {}  # the step and time (s since the log's start) of the chunk's last step within the log
     next_chunk = [0]
@@ -213,7 +218,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
 
             st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
             mm = merged(p, st)
-            layer = np.where(np.asarray(mm.camera_occupied), LETHAL, FREE_COST).astype(np.uint8)
+            layer = np.asarray(camera_layer(st.voxels, p.voxels))  # unknown where the camera never looked
             recorder.set_time(last["step"], last["time"])
             recorder.log_path()
             recorder.log_maps(np.asarray(mm.costmap), layer, np.asarray(mm.us_prob))

@@ -145,7 +145,7 @@ GATE_PANEL = PlotPanel("gate cases per step (beams)", ("gate/**",))
 _MAP_KEY = "light free · yellow occupied · dark unknown"
 
 
-def default_blueprint(shape: tuple[int, int] | None = None, plots=None) -> rrb.Blueprint:
+def default_blueprint(shape: tuple[int, int] | None = None, plots=None, *, truth: bool = True) -> rrb.Blueprint:
     """The layout of a map recording: the fused map, the camera and ultrasound layers side by
     side (each with the 1 m grid, the scale bar, the robot, the path and the cones), and below
     them one time-series panel per :class:`PlotPanel` of ``plots`` (default: everything under
@@ -155,6 +155,7 @@ def default_blueprint(shape: tuple[int, int] | None = None, plots=None) -> rrb.B
         shape: the maps' ``(H, W)`` in cells: each map view is fixed to the map's extent
             (``rrb.VisualBounds2D``), so it neither zooms onto the robot at the start nor jumps.
         plots: the :class:`PlotPanel` list (the gate panel is not added to a given list).
+        truth: the recording draws the ground truth over the fused map (the title says so).
     """
     layers = ("map/fused", "map/truth", "map/camera", "map/ultrasound")
 
@@ -166,7 +167,7 @@ def default_blueprint(shape: tuple[int, int] | None = None, plots=None) -> rrb.B
         h, w = (int(v) for v in shape)
         bounds = rrb.VisualBounds2D(x_range=[0.0, float(w)], y_range=[0.0, float(h)])
     maps = rrb.Horizontal(
-        rrb.Spatial2DView(name=f"fused map ({_MAP_KEY}; blue truth)", origin="map",
+        rrb.Spatial2DView(name=f"fused map ({_MAP_KEY}{'; blue truth' if truth else ''})", origin="map",
                           contents=only("map/fused", "map/truth"), visual_bounds=bounds),
         rrb.Spatial2DView(name=f"camera layer ({_MAP_KEY})", origin="map",
                           contents=only("map/camera"), visual_bounds=bounds),
@@ -271,7 +272,8 @@ class MapRecorder:
         self._log_grid(rec)
         for entity, lines in self._styles:
             rec.log(entity, lines, static=True)
-        rec.send_blueprint(default_blueprint(self.shape, plots) if blueprint is None else blueprint)
+        rec.send_blueprint(default_blueprint(self.shape, plots, truth=truth is not None) if blueprint is None
+                           else blueprint)
 
     # -- coordinates -------------------------------------------------------------------------
     def _flip(self, a):

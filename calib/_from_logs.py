@@ -371,13 +371,25 @@ class LogCalibration:
         return "\n".join(_report_lines(self))
 
 
+#: a fitted range scale below this marks a degenerate range fit (see :func:`_identification`)
+DEGENERATE_SCALE = 0.5
+
+
 def _identification(fit: FitResult, i: int) -> dict:
     """Per parameter of row ``i``: "" (identified), "at bound" or "not identified (...)"."""
     out = {}
-    for j, n in enumerate(fit.names):
-        v = float(np.asarray(fit.params)[i, j])
+    names = list(fit.names)
+    row = np.asarray(fit.params)[i]
+    sigma = float(row[names.index("sigma")]) if "sigma" in names else math.inf
+    # a range scale far below 1 is a degenerate optimum: the reading no longer follows the range
+    # expected from the reference, so the cone's geometry says nothing about the sensor
+    degenerate = "scale" in names and float(row[names.index("scale")]) < DEGENERATE_SCALE
+    for j, n in enumerate(names):
+        v = float(row[j])
         e = float(np.asarray(fit.stderr)[i, j])
-        if n == "fov" and v > math.radians(175.0):
+        if degenerate and n in ("fov", "scale", "bias"):
+            out[n] = f"not identified (degenerate fit: range scale < {DEGENERATE_SCALE})"
+        elif n == "fov" and v > math.radians(175.0):
             out[n] = "at bound (180 deg)"
         elif n == "fov" and v < math.radians(1.0):
             out[n] = "at bound (0 deg)"
@@ -385,6 +397,9 @@ def _identification(fit: FitResult, i: int) -> dict:
             out[n] = "at bound (0)"
         elif not math.isfinite(e):
             out[n] = "not identified (singular curvature)"
+        elif n == "bias" and e > sigma:
+            # a bias near 0 is a result, not a failure: it is unpinned when its error exceeds the range noise
+            out[n] = "not identified (stderr > range noise)"
         elif e > abs(v) and n != "bias":
             out[n] = "not identified (stderr > value)"
         else:

@@ -302,6 +302,12 @@ def cmd_calibrate(args) -> int:
         print(f"error: --simulated fits a seeded simulated run and takes no INPUT, got {args.inputs[0]}",
               file=sys.stderr)
         return EXIT_USAGE
+    if not args.simulated and not args.inputs:
+        what = "LOG... --reference REF (jaxfusion logs)" if args.what == "ultrasound" else \
+            "REC... (Humminbird recordings or jaxfusion logs with echo profiles)"
+        print(f"usage error: calibrate {args.what} needs {what}, or --simulated for the seeded simulated run",
+              file=sys.stderr)
+        return EXIT_USAGE
     if args.what == "ultrasound" and not args.simulated:
         return _calibrate_ultrasound_logs(args)
     if args.what == "underwater" and args.inputs:
@@ -365,12 +371,10 @@ def _calibrate_ultrasound_logs(args) -> int:
     fails (the JSON is written either way once the fits ran)."""
     import calib
 
-    if not args.inputs:
-        raise InputError("calibrate ultrasound needs LOG... (jaxfusion logs) and --reference, or --simulated "
-                         "for the seeded simulated run")
     if not args.reference:
-        raise InputError("calibrate ultrasound LOG... needs --reference: a map_server map.yaml, a .map.npz "
-                         "or camera")
+        print("usage error: calibrate ultrasound LOG... needs --reference: a map_server map.yaml, a .map.npz "
+              "or camera", file=sys.stderr)
+        return EXIT_USAGE
     try:
         cal = calib.calibrate_logs(args.inputs, args.reference, holdout=args.holdout, model=args.model,
                                    max_steps=args.max_steps or 200)
@@ -812,8 +816,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "jaxfusion logs with echo profiles (REC...), fitted from the bottom echo's level against depth")
     p.add_argument("--out", default="out/params.json", help="where to write the fitted parameters (JSON)")
     p.add_argument("--simulated", action="store_true",
-                   help="fit the seeded simulated calibration run instead of recordings (--seed, --quick); "
-                        "calibrate underwater without INPUT does so too")
+                   help="fit the seeded simulated calibration run instead of recordings (--seed, --quick)")
     p.add_argument("--seed", type=int, default=1, help="--simulated: the run's seed")
     p.add_argument("--quick", action="store_true", help="--simulated: a shorter simulated run")
     p.add_argument("--max-steps", type=_positive_int, default=None, metavar="N",

@@ -75,11 +75,21 @@ def test_a_log_outside_the_reference_exits_3_with_one_line_naming_it(simulated, 
     assert len(err) == 1 and "run.jflog: none of its" in err[0] and "inside the reference's extent" in err[0]
 
 
-def test_logs_without_a_reference_exit_3(simulated, tmp_path, capsys):
+def test_logs_without_a_reference_are_a_usage_error(simulated, tmp_path, capsys):
     log, _ = simulated
     rc = cli.main(["calibrate", "ultrasound", str(log), "--out", str(tmp_path / "p.json")])
-    assert rc == cli.EXIT_INPUT
+    assert rc == cli.EXIT_USAGE
     assert "needs --reference" in capsys.readouterr().err
+    assert not (tmp_path / "p.json").exists()
+
+
+@pytest.mark.parametrize("what", ["ultrasound", "underwater"])
+def test_calibrate_without_inputs_or_simulated_is_a_usage_error(what, tmp_path, capsys):
+    rc = cli.main(["calibrate", what, "--out", str(tmp_path / "p.json")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == cli.EXIT_USAGE
+    assert len(err) == 1 and f"calibrate {what} needs" in err[0] and "--simulated" in err[0]
+    assert not (tmp_path / "p.json").exists()
 
 
 def test_pioneer_log_converts_and_calibrates_against_its_reference(shared_data, tmp_path, capsys):

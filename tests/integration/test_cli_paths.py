@@ -26,7 +26,8 @@ def test_calibrate_refuses_an_output_that_is_a_directory_before_fitting(tmp_path
 
 def test_calibrate_refuses_an_output_below_a_plain_file(tmp_path, capsys):
     (tmp_path / "f").write_text("x")
-    rc, err = _run(capsys, "calibrate", "underwater", "--quick", "--out", tmp_path / "f" / "p.json")
+    rc, err = _run(capsys, "calibrate", "underwater", "--simulated", "--quick", "--out",
+                   tmp_path / "f" / "p.json")
     assert rc == 3 and err.endswith(f"cannot be written, {tmp_path / 'f'} is a file, not a folder")
 
 

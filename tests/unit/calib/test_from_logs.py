@@ -159,3 +159,35 @@ def test_convert_of_a_damaged_pioneer_file_exits_3_naming_the_line(tmp_path, cap
     (d / "poses.txt").write_text("1000 0 0 0\n")
     assert cli.main(["convert", str(d), "-o", str(tmp_path / "p.jflog")]) == cli.EXIT_INPUT
     assert "measurement.txt: line 1: expected 9 numbers, got 3" in capsys.readouterr().err
+
+
+def _range_fit(**values):
+    from calib._beam_mixture import PARAM_NAMES, PARAM_UNITS
+    from calib._result import FitResult
+
+    base = {"fov": math.radians(30), "sigma": 0.02, "scale": 1.0, "bias": 0.0, "lambda_short": 1.0,
+            "w_hit": 0.8, "w_short": 0.05, "w_max": 0.1, "w_rand": 0.05}
+    err = {k: 0.1 * abs(v) + 1e-3 for k, v in base.items()}
+    for k, (v, e) in values.items():
+        base[k], err[k] = v, e
+    p = np.array([[base[k] for k in PARAM_NAMES]])
+    s = np.array([[err[k] for k in PARAM_NAMES]])
+    return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=s, result=np.zeros(1, np.int32),
+                     steps=np.zeros(1, np.int32), loss=np.zeros(1), n=np.full(1, 100, np.int32))
+
+
+def test_a_bias_is_unidentified_only_when_its_error_exceeds_the_range_noise():
+    from calib._from_logs import _identification
+
+    assert _identification(_range_fit(bias=(0.001, 0.01)), 0)["bias"] == ""  # near 0, pinned within 2 cm
+    assert _identification(_range_fit(bias=(0.014, 1.25)), 0)["bias"] == "not identified (stderr > range noise)"
+
+
+def test_a_range_scale_near_zero_marks_the_cone_geometry_not_identified():
+    from calib._from_logs import DEGENERATE_SCALE, _identification
+
+    notes = _identification(_range_fit(scale=(0.09, 0.08), fov=(math.radians(115), 0.28)), 0)
+    want = f"not identified (degenerate fit: range scale < {DEGENERATE_SCALE})"
+    assert notes["fov"] == notes["scale"] == notes["bias"] == want
+    assert notes["sigma"] == ""
+    assert _identification(_range_fit(), 0)["fov"] == ""

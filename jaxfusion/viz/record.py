@@ -231,13 +231,7 @@ class MapRecorder:
 
     def __init__(self, path, grid: Grid, *, truth=None, blueprint: rrb.Blueprint | None = None, plots=None,
                  application_id: str = "jaxfusion", recording_id: str | None = None):
-        if not isinstance(grid, Grid) or grid.ndim != 2:
-            raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
-        self.path = os.fspath(path)
-        self.grid = grid
-        self.shape = tuple(grid.shape)
-        self._origin = np.asarray(grid.origin, np.float64)
-        self._res = float(grid.resolution)
+        self._set_grid(path, grid)
         self._file = PendingFile(self.path)
         try:
             self.rec = rr.RecordingStream(application_id, recording_id=recording_id, batcher_config=batcher())
@@ -245,12 +239,7 @@ class MapRecorder:
         except BaseException:
             self._file.discard()
             raise
-        self._closed = False
-        self._path_xy: list[tuple[float, float]] = []
-        self._step, self._time = 0, 0.0
-        self._rows: dict[str, list] = {}  # entity -> [(step, time, kind, payload)]
-        self._n_rows = 0
-        self._styles: list[tuple] = []
+        self._reset_rows()
         try:
             self._log_static(self.rec, truth, blueprint, plots)
             for k, label in enumerate(GATE_LABELS):
@@ -259,6 +248,25 @@ class MapRecorder:
             self.rec.disconnect()
             self._file.discard()
             raise
+
+    def _set_grid(self, path, grid: Grid) -> None:
+        """The output path and the map grid (checked: a 2D :class:`Grid`)."""
+        if not isinstance(grid, Grid) or grid.ndim != 2:
+            raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
+        self.path = os.fspath(path)
+        self.grid = grid
+        self.shape = tuple(grid.shape)
+        self._origin = np.asarray(grid.origin, np.float64)
+        self._res = float(grid.resolution)
+
+    def _reset_rows(self) -> None:
+        """A recorder that has logged nothing yet: no path, no rows held, no series styles."""
+        self._closed = False
+        self._path_xy: list[tuple[float, float]] = []
+        self._step, self._time = 0, 0.0
+        self._rows: dict[str, list] = {}  # entity -> [(step, time, kind, payload)]
+        self._n_rows = 0
+        self._styles: list[tuple] = []
 
     def _log_static(self, rec: rr.RecordingStream, truth, blueprint, plots=None) -> None:
         """The annotation contexts, the ground truth, the 1 m grid and scale bar, the series
@@ -477,13 +485,7 @@ class SegmentedRecorder(MapRecorder):
 
     def __init__(self, path, grid: Grid, segments, *, truth=None, blueprint: rrb.Blueprint | None = None,
                  plots=None, application_id: str = "jaxfusion", recording_id: str | None = None):
-        if not isinstance(grid, Grid) or grid.ndim != 2:
-            raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
-        self.path = os.fspath(path)
-        self.grid = grid
-        self.shape = tuple(grid.shape)
-        self._origin = np.asarray(grid.origin, np.float64)
-        self._res = float(grid.resolution)
+        self._set_grid(path, grid)
         self.segments = pathlib.Path(segments)
         self.segments.mkdir(parents=True, exist_ok=True)
         if truth is not None:
@@ -492,11 +494,7 @@ class SegmentedRecorder(MapRecorder):
         self._app, self._rid = application_id, recording_id or pathlib.Path(self.path).stem
         self.rec = None
         self._seg: tuple[int, PendingFile, int] | None = None  # (index, pending .rrd, path length at begin)
-        self._closed = False
-        self._path_xy = []
-        self._step, self._time = 0, 0.0
-        self._rows, self._n_rows = {}, 0
-        self._styles = []
+        self._reset_rows()
         for k, label in enumerate(GATE_LABELS):
             self.style_series(f"gate/{label}", label, GATE_COLOURS[k])
 

@@ -150,15 +150,18 @@ def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=
         fit_kw: passed to :func:`jaxfusion.indoor.forward.fit_forward_map`.
 
     Raises:
-        ValueError: when the log has no ultrasound reading, or for maps not of the grid's shape.
+        jaxfusion.io.log.LogError: (a ValueError) when the log has no ultrasound reading.
+        ValueError: for maps not of the grid's shape.
     """
     from jaxfusion.indoor.forward import forward_map
 
     beams = log_readings(src)
     n = int(beams.x.shape[0])
     if n == 0:
-        raise ValueError(f"{getattr(src, 'path', src.name)}: the log has no ultrasound reading to fit a "
-                         "forward-model map to")
+        from jaxfusion.io.log import LogError  # the log's own content: bad input, not a failed fit
+
+        raise LogError(f"{getattr(src, 'path', src.name)}: the log has no ultrasound reading to fit a "
+                       "forward-model map to")
     shape = tuple(grid.shape)
     if np.shape(us_prob) != shape:
         raise ValueError(f"us_prob must have the grid's shape {shape}, got {np.shape(us_prob)}")

@@ -1,6 +1,8 @@
 """The forward-model map of a logged run (:mod:`jaxfusion.replay.forward`): the readings it
 gathers from a log, the padding that keeps shapes stable, and the mapper argument's checks."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -66,3 +68,16 @@ def test_check_mapper_names_the_choices_and_refuses_forward_in_the_rolling_windo
 
 def test_the_cli_offers_the_librarys_mappers():
     assert cli.MAPPERS == MAPPERS
+
+
+def test_a_log_without_ultrasound_readings_is_bad_input_for_the_forward_mapper(tmp_path):
+    from jaxfusion.io.log import LogError
+    from jaxfusion.replay.forward import forward_map_of_log
+
+    _seven(tmp_path / "seven.jflog")
+    src = FileLogSource(tmp_path / "seven.jflog", dt=0.1, chunk_s=0.2)
+    src.chunk_steps = lambda i, steps, mb, mp, f=src.chunk_steps: dataclasses.replace(
+        f(i, steps, mb, mp), readings=np.zeros(steps, np.int32))  # every beam of every step is padding
+    grid = src.fixed_grid(0.03, 1.0)
+    with pytest.raises(LogError, match="seven.jflog: the log has no ultrasound reading"):
+        forward_map_of_log(src, grid, np.full(grid.shape, 0.5, np.float32))

@@ -31,11 +31,13 @@ same way; and XLA's own ``tanh`` differs from glibc's by a few ulps, so glibc's 
 written out (:func:`_tanh_glibc`).  ``sin``, ``cos``, ``atan2``, ``sqrt`` and ``fmod`` from XLA's CPU backend
 equal the C library's.  On GPU the transcendental functions differ in the last bits.
 
-Batched, and still sequential: the sensor model does not depend on the map, so
-:func:`nav2_range_costmap` evaluates it for 64 readings at once, and only on each reading's
-candidate cells (inside the cone and nearer than ``r + dr``; elsewhere it is exactly 0.5, which
-leaves every cost as it is); a scan then applies the readings' end-point marks and Bayes updates
-in order, so readings whose cones overlap compose exactly as Nav2 applies them one after another.
+Sparse, and still sequential: the sensor model is evaluated only on each reading's candidate
+cells (a superset of those inside the cone and nearer than ``r + dr``; elsewhere it is exactly
+0.5, which leaves every cost as it is), found per window row as the run where the row crosses
+the sector, and in a static cell budget sized to the reading's own range (the smallest of four
+sizes that a bound on its sector's cells fits), so a 0.5 m reading does not pay for a 3 m one;
+a scan applies the readings' end-point marks and Bayes updates in order, so readings whose cones
+overlap compose exactly as Nav2 applies them one after another.
 
 Ambiguities resolved: each reading is its own update cycle; a cone wholly at negative cell
 indices (where the C++ casts a negative bound to unsigned and loops ~forever) updates nothing;
@@ -360,16 +362,21 @@ def _window_cells(g: _Geometry, static: _Static):
             & (cy < sy))
     mask = mask & g.run & g.no_wrap
     if p.inflate_cone < 1.0:
-        a_x, a_y, b_x, b_y, o_x, o_y = g.a_x, g.a_y, g.b_x, g.b_y, g.o_x, g.o_y
-        w0 = (b_x - a_x) * (cy - a_y) - (b_y - a_y) * (cx - a_x)
-        w1 = (o_x - b_x) * (cy - b_y) - (o_y - b_y) * (cx - b_x)
-        w2 = (a_x - o_x) * (cy - o_y) - (a_y - o_y) * (cx - o_x)
-        twice = a_x * (b_y - o_y) + b_x * (o_y - a_y) + o_x * (a_y - b_y)
-        area = jnp.abs(twice.astype(jnp.float64) / 2.0).astype(jnp.float32)
-        bcciath = -(jnp.float32(p.inflate_cone) * area)
-        mask = mask & ((w0.astype(jnp.float32) >= bcciath) & (w1.astype(jnp.float32) >= bcciath)
-                       & (w2.astype(jnp.float32) >= bcciath))
+        mask = mask & _in_triangle(g, cx, cy, p)
     return cx, cy, mask
+
+
+def _in_triangle(g: _Geometry, cx, cy, p: Nav2RangeParams):
+    """The C++'s integer barycentric test of ``inflate_cone < 1`` at cells ``(cx, cy)``."""
+    a_x, a_y, b_x, b_y, o_x, o_y = g.a_x, g.a_y, g.b_x, g.b_y, g.o_x, g.o_y
+    w0 = (b_x - a_x) * (cy - a_y) - (b_y - a_y) * (cx - a_x)
+    w1 = (o_x - b_x) * (cy - b_y) - (o_y - b_y) * (cx - b_x)
+    w2 = (a_x - o_x) * (cy - o_y) - (a_y - o_y) * (cx - o_x)
+    twice = a_x * (b_y - o_y) + b_x * (o_y - a_y) + o_x * (a_y - b_y)
+    area = jnp.abs(twice.astype(jnp.float64) / 2.0).astype(jnp.float32)
+    bcciath = -(jnp.float32(p.inflate_cone) * area)
+    return ((w0.astype(jnp.float32) >= bcciath) & (w1.astype(jnp.float32) >= bcciath)
+            & (w2.astype(jnp.float32) >= bcciath))
 
 
 def _cell_offsets(g: _Geometry, cx, cy, origin, fence, static: _Static):
@@ -490,36 +497,52 @@ def _touched(rects: Int[Array, "N 5"], shape: tuple[int, int]) -> Bool[Array, "H
     return count[:sy, :sx] > 0
 
 
-def _candidates(g: _Geometry, ddx, ddy, phi, mask, static: _Static):
-    """Cells where the sensor model may differ from 0.5: visited, not a clearing reading, closer
-    than ``r + dr`` and inside the cone (with a margin; every other cell has ``gamma = 0`` or
-    ``phi >= r + dr``, where the model is exactly 0.5).
+def _row_runs(g: _Geometry, origin, k: int, static: _Static) -> tuple[Int[Array, " k"], Int[Array, ""]]:
+    """Flat window indices (padded with ``wy * wx``) of a superset of the cells where the sensor
+    model may differ from 0.5: visited, not a clearing reading, and with the centre inside the
+    sector of radius ``r + dr`` and half-angle ``max_angle`` (slightly widened), one run per row.
 
-    Every condition is a convex set (box, half-planes, disc, a slightly widened cone), so each
-    window row's candidates are one run of consecutive cells, which :func:`_compact` relies on.
+    Every other visited cell has ``gamma = 0`` or ``phi >= r + dr``, where the model is exactly
+    0.5 and the Bayes update leaves its cost as it is, so any superset gives the same map.  Each
+    row's run is where the row's line of cell centres crosses the sector (a disc and two
+    half-planes, convex since the half-angle is below 90 degrees), widened by a cell on each
+    side: ``wy`` scalar evaluations instead of ``wy * wx`` cell tests.
     """
-    dr = _rounded(static.resolution * g.r, jnp.zeros((), jnp.int64))
-    c, s = jnp.cos(g.theta), jnp.sin(g.theta)
-    dot = ddx * c + ddy * s
-    cross = ddy * c - ddx * s
-    slack = 1e-9 * static.resolution
-    in_cone = (dot >= -slack) & (jnp.abs(cross) <= jnp.tan(g.max_angle) * (1 + 1e-7) * dot + slack)
-    return mask & ~g.clear & (phi <= (g.r + dr) * (1 + 1e-9)) & in_cone
-
-
-def _compact(cand: Bool[Array, "wy wx"], k: int) -> tuple[Int[Array, " k"], Int[Array, ""]]:
-    """Flat window indices of the candidate cells (each row one run), padded with ``wy * wx``.
-
-    A prefix sum over the window would be the general way, but XLA's CPU cumsum is quadratic;
-    with one run per row only the rows' counts need one (``wy`` long)."""
-    wy, wx_ = cand.shape
-    counts = jnp.sum(cand, axis=1, dtype=jnp.int64)
-    first = jnp.argmax(cand, axis=1).astype(jnp.int64)
+    sy, sx = static.shape
+    wy, wx_ = static.window
+    res = static.resolution
+    cy = g.y_start + jnp.arange(wy, dtype=jnp.int64)
+    yc = origin[1] + (cy.astype(jnp.float64) + 0.5) * res - g.oy  # row centres, sensor-relative
+    big_r = (g.r + res * g.r) * (1.0 + 1e-6) + 1e-6 * res
+    half = jnp.sqrt(jnp.maximum(big_r * big_r - yc * yc, 0.0))
+    lo, hi = -half, jnp.where(big_r * big_r >= yc * yc, half, -jnp.inf)
+    a = g.max_angle * (1.0 + 1e-6) + 1e-9
+    wedge = a < (0.5 * math.pi - 1e-6)  # else the disc alone (a superset)
+    for ang, sign in ((g.theta - a, 1.0), (g.theta + a, -1.0)):
+        # half-plane sign * cross(u, p) >= 0 for p = (t, yc): c0 + c1 t >= 0
+        ux, uy = jnp.cos(ang), jnp.sin(ang)
+        c0, c1 = sign * ux * yc, -sign * uy
+        c1 = jnp.broadcast_to(c1, yc.shape)
+        safe = jnp.where(c1 == 0.0, 1.0, c1)
+        bound = -c0 / safe
+        lo = jnp.where(wedge & (c1 > 0.0), jnp.maximum(lo, bound), lo)
+        hi = jnp.where(wedge & (c1 < 0.0), jnp.minimum(hi, bound), hi)
+        hi = jnp.where(wedge & (c1 == 0.0) & (c0 < 0.0), -jnp.inf, hi)
+    # centres x_c = origin + (cx + 0.5) res in [ox + lo, ox + hi], one cell of margin each side
+    u_lo = (g.ox + lo - origin[0]) / res - 0.5
+    u_hi = (g.ox + hi - origin[0]) / res - 0.5
+    big = 4.0 * (sx + wx_)
+    first = jnp.ceil(jnp.clip(u_lo, -big, big)).astype(jnp.int64) - 1
+    last = jnp.floor(jnp.clip(u_hi, -big, big)).astype(jnp.int64) + 1
+    first = jnp.maximum(first, jnp.maximum(g.bx0, g.x_start))
+    last = jnp.minimum(last, jnp.minimum(jnp.minimum(g.bx1, sx - 1), g.x_start + wx_ - 1))
+    row_ok = (cy >= g.by0) & (cy <= g.by1) & (cy < sy) & g.run & g.no_wrap & ~g.clear
+    counts = jnp.where(row_ok & (hi >= lo), jnp.maximum(last - first + 1, 0), 0)
     ends = jnp.cumsum(counts)
     j = jnp.arange(k, dtype=jnp.int64)
     row = jnp.searchsorted(ends, j, side="right", method="scan").astype(jnp.int64)
     rowc = jnp.minimum(row, wy - 1)
-    col = first[rowc] + j - (ends[rowc] - counts[rowc])
+    col = first[rowc] - g.x_start + j - (ends[rowc] - counts[rowc])
     idx = jnp.where(j < ends[-1], rowc * wx_ + col, wy * wx_)
     return idx, ends[-1]
 
@@ -536,60 +559,73 @@ def _max_candidates(r_max: float, half_angle: float, res: float) -> int:
 
 
 @eqx.filter_jit
-def _run(poses, messages, origin, fences, fences_k, static: _Static, chunk: int):
-    """All readings, bit for bit as one :func:`nav2_range_update` after another, in two phases
-    per chunk of ``chunk`` readings: the sensor model (which does not depend on the map) of all
-    of them at once, vectorised over readings and over their candidate cells (at most ``k`` per
-    reading, ``k = fences_k.size``), then a scan over the chunk's readings doing only the sequential part, the end-point
-    mark and the Bayes update of each window in order, so overlapping readings compose as in
-    Nav2."""
+def _run(poses, messages, origin, fences, fences_k, static: _Static):
+    """All readings, bit for bit as one :func:`nav2_range_update` after another: a scan over
+    the readings, each marking its end point and then updating only its candidate cells
+    (:func:`_row_runs`) in the smallest static budget that holds them (at most ``k`` cells,
+    ``k = fences_k.size``, a run-time zero array that keeps divisors opaque, see
+    :func:`_rounded`), or its whole window for a clearing reading. Returns the master and
+    probability maps and the largest excess of a reading's candidates over its budget (> 0
+    only if a bound slipped; the caller then reruns with the whole window)."""
     sy, sx = static.shape
     wy, wx_ = static.window
     n_cells = wy * wx_
     fence = fences[0, 0]
     k = fences_k.shape[0]  # a run-time zero array (a derived one XLA would fold, see _rounded)
 
-    def sensors(pose, message):
-        g = _geometry(pose, message, origin, fence, static)
-        cx, cy, mask = _window_cells(g, static)
-        ddx, ddy, phi = _cell_offsets(g, cx, cy, origin, fence, static)
-        idx, count = _compact(_candidates(g, ddx, ddy, phi, mask, static), k)
-        # the candidates' offsets recomputed (the same doubles) rather than gathered
-        kx, ky = g.x_start + idx % wx_, g.y_start + idx // wx_
-        vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fences_k,
-                       static)
-        return g, idx, vals, count
+    # cell budgets: a reading's candidate cells are bounded by its own sector (see
+    # _max_candidates), so each reading takes the smallest of these static sizes that holds it
+    sizes = sorted({min(k, max(64, k >> s)) for s in (3, 2, 1)} | {k})
 
-    def dense(prob, g, idx, vals):  # a clearing reading: sensor 0 on every visited cell
+    def bound(g):
+        rho = static.resolution / math.sqrt(2.0)
+        big_r = g.r * (1.0 + static.resolution) * (1.0 + 1e-6) + static.resolution
+        a = g.max_angle * (1.0 + 1e-6) + 1e-6
+        area = a * big_r**2 + (2.0 * big_r + 2.0 * a * big_r) * rho + math.pi * rho**2
+        rows = 2.0 * big_r / static.resolution + 3.0
+        return area / static.resolution**2 + 16.0 + 3.0 * rows + 1.0
+
+    def sparse_of(kb):
+        fk = fences_k[:kb]
+
+        def sparse(prob, g):
+            idx, count = _row_runs(g, origin, kb, static)
+            # the candidates' offsets recomputed (the same doubles) rather than gathered
+            kx, ky = g.x_start + idx % wx_, g.y_start + idx // wx_
+            vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fk, static)
+            if static.params.inflate_cone < 1.0:  # cells the triangle test skips keep their cost
+                vals = jnp.where(_in_triangle(g, kx, ky, static.params), vals, 0.5)
+            # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
+            # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
+            iy = jnp.where(idx < n_cells, g.y_start + idx // wx_, sy)  # padding: off the map
+            ix = g.x_start + idx % wx_
+            prior = prob.at[iy, ix].get(mode="fill", fill_value=0)
+            prob = prob.at[iy, ix].set(_bayes(vals, prior, fence, fk), mode="drop")
+            return prob, count - kb
+
+        return sparse
+
+    def dense(prob, g):  # a clearing reading: sensor 0 on every visited cell
         win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
         _, _, mask = _window_cells(g, static)
         cost = _bayes(jnp.zeros((wy, wx_)), win, fence, fences)
-        return lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
+        prob = lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
+        return prob, jnp.int64(-1)
 
-    def sparse(prob, g, idx, vals):
-        # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
-        # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
-        iy = jnp.where(idx < n_cells, g.y_start + idx // wx_, sy)  # padding: off the map
-        ix = g.x_start + idx % wx_
-        prior = prob.at[iy, ix].get(mode="fill", fill_value=0)
-        return prob.at[iy, ix].set(_bayes(vals, prior, fence, fences_k), mode="drop")
+    branches = [dense] + [sparse_of(kb) for kb in sizes]
 
     def apply(prob, item):
-        g, idx, vals = item
+        g = _geometry(*item, origin, fence, static)
         prob = _mark_end(prob, g)
-        return lax.cond(g.clear, dense, sparse, prob, g, idx, vals), None
-
-    def chunk_step(prob, xs):
-        g, idx, vals, count = jax.vmap(sensors)(*xs)
-        prob, _ = lax.scan(apply, prob, (g, idx, vals))
-        return prob, (g.rect, jnp.max(count))
+        fits = jnp.asarray([bound(g) <= kb for kb in sizes[:-1]] + [True])
+        which = jnp.where(g.clear, 0, 1 + jnp.argmax(fits))
+        prob, over = lax.switch(which, branches, prob, g)
+        return prob, (g.rect, over)
 
     prob0 = jnp.full((sy, sx), _to_cost(0.5), jnp.uint8)
-    n = poses.shape[0]
-    xs = (poses.reshape(n // chunk, chunk, 3), messages.reshape(n // chunk, chunk, 4))
-    prob, (rects, counts) = lax.scan(chunk_step, prob0, xs)
-    master = nav2_master(prob, _touched(rects.reshape(n, 5), static.shape), static.params)
-    return master, prob, jnp.max(counts)
+    prob, (rects, over) = lax.scan(apply, prob0, (poses, messages))
+    master = nav2_master(prob, _touched(rects, static.shape), static.params)
+    return master, prob, jnp.max(over)
 
 
 def _per_reading(name: str, value, n: int, *, allow_inf: bool) -> np.ndarray:
@@ -666,19 +702,22 @@ def nav2_range_costmap(poses, ranges, min_range, max_range, field_of_view, grid:
     static = _Static(shape=(sy, sx), resolution=res, window=(min(side, sy), min(side, sx)),
                      params=params)
     messages = np.stack([rng, rmin, rmax, fov], axis=1)
-    # readings in chunks (a power of two up to 64, padded with readings Nav2 drops)
+    # readings padded to a power of two up to a multiple of 64 with readings Nav2 drops, so
+    # nearby lengths share one compilation
     chunk = min(64, 1 << (n - 1).bit_length())
     pad = -n % chunk
     pz = np.concatenate([pz, np.zeros((pad, 3))])
     messages = np.concatenate([messages, np.tile(np.float32([-1.0, 0.0, 1.0, 0.5]), (pad, 1))])
     n_cells = static.window[0] * static.window[1]
-    k = min(n_cells, _max_candidates(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res))
+    # the sector's cells plus each row's run widened by a cell on each side (and one rounding)
+    k = min(n_cells, _max_candidates(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res)
+            + 3 * static.window[0])
     with jax.enable_x64(True):
         args = (jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
                 jnp.asarray(org, jnp.float64), jnp.zeros(static.window, jnp.int64))
-        master, prob, most = _run(*args, jnp.zeros((k,), jnp.int64), static, chunk)
-        if int(most) > k:  # the bound above is a proof; this only guards against a slip in it
-            master, prob, _ = _run(*args, jnp.zeros((n_cells,), jnp.int64), static, chunk)
+        master, prob, most = _run(*args, jnp.zeros((k,), jnp.int64), static)
+        if int(most) > 0:  # the bounds are a proof; this only guards against a slip in them
+            master, prob, _ = _run(*args, jnp.zeros((n_cells,), jnp.int64), static)
     return master, prob
 
 

@@ -9,7 +9,8 @@ timed fits.  Prints a table (readings, optimised cells, rounds, L-BFGS steps, re
 log-likelihood before and after, seconds) and, last, one JSON object
 ``{"forward_s": ..., "iterations": ..., "readings": ..., "cells": ...}`` (``forward_s`` the
 median seconds of a whole fit after compilation, ``iterations`` the L-BFGS steps of all its
-rounds).
+rounds; ``forward_cpu_s`` the process CPU time of that fit, the figure to compare on a shared
+machine, and ``load`` the 1-minute load average at the end).
 
     python benchmarks/bench_forward.py [--seconds 60] [--repeats 1]
 """
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import statistics
 import time
 
@@ -26,7 +28,7 @@ from _common import last_line, machine, table
 
 from jaxfusion.core.grid import make_grid
 from jaxfusion.eval.glass_panes import kind_params
-from jaxfusion.indoor.forward import flat_beams, forward_map, forward_model, touched_cells
+from jaxfusion.indoor.forward import flat_beams, forward_map
 from jaxfusion.indoor.fusion import init_state, merged_jit
 from jaxfusion.replay.driver import run_chunked
 from jaxfusion.replay.timeline import observations_from_simlog
@@ -60,23 +62,27 @@ def main(argv=None) -> dict:
     us_prob = np.asarray(merged_jit(params, state).us_prob)
     beams = flat_beams(obs.beams)
     n_read = int(np.sum(np.isfinite(np.asarray(beams.range)) | np.isinf(np.asarray(beams.range))))
-    n_cells = int(touched_cells(forward_model(), grid, beams).sum())
     t0 = time.perf_counter()
     fit = forward_map(grid, beams, us_prob)
     first = time.perf_counter() - t0
-    times = []
+    times, cpus = [], []
     for _ in range(max(1, a.repeats)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fit = forward_map(grid, beams, us_prob)
         fit.prob.block_until_ready()
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     med = statistics.median(times)
+    n_cells = int(np.asarray(fit.known).sum())  # the unknowns: cells some (cut) fan samples
+    cpu = statistics.median(cpus)
     rows = [{"readings": n_read, "cells": n_cells, "rounds": len(fit.steps), "steps": "+".join(map(str, fit.steps)),
              "result": ",".join(map(str, fit.result)), "ll start": fit.log_likelihood[0],
-             "ll end": fit.log_likelihood[-1], "first fit s": first, "fit s": med}]
+             "ll end": fit.log_likelihood[-1], "first fit s": first, "fit s": med,
+             "fit cpu s": cpu, "ms/step": 1e3 * med / max(1, sum(fit.steps))}]
     print(table(rows, list(rows[0])))
     out = {"forward_s": round(med, 3), "iterations": int(sum(fit.steps)), "readings": n_read, "cells": n_cells,
-           "first_fit_s": round(first, 3), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
+           "first_fit_s": round(first, 3), "forward_cpu_s": round(cpu, 3),
+           "load": round(os.getloadavg()[0], 2), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
     if not math.isfinite(med):
         raise SystemExit("no timing")
     last_line(out)

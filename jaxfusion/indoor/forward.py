@@ -45,6 +45,13 @@ mixture): given the first echo at ``r_k`` the reading ``z`` is ``w_hit N(z; r_k,
 echo" and ``w_rand`` stays uniform.  ``log p(z | map)`` is the log-sum-exp over ``k`` and the
 no-echo case.  Ignored readings (NaN) carry no weight.
 
+**Cut fans.**  :func:`fit_forward_map` ends each hit reading's fan ``cut_sigmas`` hit sigmas
+past the reading (:func:`length_classes`): the cells beyond change its likelihood only through
+the short-reading term, and they are scored as empty there.  On the benchmark's log this
+drops a third of the fan's samples; readings are grouped by fan length (static shapes) and
+the NaN padding of a replay is left out.  The first-echo fan's reverse pass is written out
+(:func:`_first_echo_ll`), one product per sample and the scatter back to the cells.
+
 **Optimiser.**  The negative sum log-likelihood over per-cell logits plus a weak Gaussian prior
 ``prior_weight / 2 (l - logit(prior))^2`` per cell (it keeps the problem bounded: cells no
 reading constrains stay near the prior, and saturated cells cannot run off to infinite logits),
@@ -61,6 +68,7 @@ and the final log-likelihood.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -309,22 +317,55 @@ def prepare_reading(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"]
                     log_none=_log_none(model, z, kind, min_range, max_range), used=kind != IGNORED)
 
 
+def _first_core(s, lr, ln):
+    """The first-echo log-likelihood from ``s_k = log(1 - q_k)`` of each range ring."""
+    before = jnp.cumsum(s) - s
+    lk = _log1m_exp(s) + before + lr
+    return jnp.logaddexp(jax.nn.logsumexp(lk), jnp.sum(s) + ln)
+
+
+@jax.custom_vjp
+def _first_echo_ll(pe, det, lr, ln):
+    """``log p(z | map)`` of the ``"first"`` fan from the occupancy ``pe`` (``(R, K)``, gathered)
+    of its cells.  Its reverse pass is written out: the ``(R, K)`` part of the gradient is one
+    product per cell, ``ds_k / dpe = -det / (1 - pe det)``; autodiff of the same formula kept
+    four ``(R, K)`` intermediates and ran at a third of the speed."""
+    d = jnp.minimum(pe * det, 1.0 - _EPS)
+    return _first_core(jnp.sum(jnp.log1p(-d), axis=0), lr, ln)
+
+
+def _first_echo_fwd(pe, det, lr, ln):
+    d = pe * det
+    dc = jnp.minimum(d, 1.0 - _EPS)
+    s = jnp.sum(jnp.log1p(-dc), axis=0)
+    return _first_core(s, lr, ln), (pe, det, dc, d < 1.0 - _EPS, s, lr, ln)
+
+
+def _first_echo_bwd(res, g):
+    pe, det, dc, free, s, lr, ln = res
+    _, vjp = jax.vjp(_first_core, s, lr, ln)
+    g_s, g_lr, g_ln = vjp(g)
+    w = jnp.where(free, -g_s[None, :] / (1.0 - dc), 0.0)
+    return w * det, w * pe, g_lr, g_ln
+
+
+_first_echo_ll.defvjp(_first_echo_fwd, _first_echo_bwd)
+
+
 def prepared_log_likelihood(model: ForwardModel, logits: Float[Array, " N"], pre: Prepared):
     """``log p(reading | map)`` from a :class:`Prepared` reading (0 for an ignored one)."""
-    d = jnp.clip(jax.nn.sigmoid(logits[pre.cell]) * pre.det, 0.0, 1.0 - _EPS)  # (R, K)
     lr, ln = pre.log_range, pre.log_none
-    log_free = jnp.log1p(-d)  # (R, K)
     if model.fan == "first":
-        s = jnp.sum(log_free, axis=0)  # log(1 - q_k)
-        before = jnp.cumsum(s) - s
-        lk = _log1m_exp(s) + before + lr
-        ll = jnp.logaddexp(jax.nn.logsumexp(lk), jnp.sum(s) + ln)
-    else:
-        before = jnp.cumsum(log_free, axis=1) - log_free
-        lk = jnp.log(jnp.maximum(d, 1e-30)) + before + lr[None, :]
-        lk = jnp.where(d > 0, lk, -jnp.inf)
-        per_ray = jnp.logaddexp(jax.nn.logsumexp(lk, axis=1), jnp.sum(log_free, axis=1) + ln)
-        ll = jax.nn.logsumexp(per_ray) - math.log(model.n_rays)
+        # the sigmoid on the N cells (once, outside any vmap over readings), then the gather
+        ll = _first_echo_ll(jax.nn.sigmoid(logits)[pre.cell], pre.det, lr, ln)
+        return jnp.where(pre.used, ll, 0.0)
+    d = jnp.clip(jax.nn.sigmoid(logits[pre.cell]) * pre.det, 0.0, 1.0 - _EPS)  # (R, K)
+    log_free = jnp.log1p(-d)  # (R, K)
+    before = jnp.cumsum(log_free, axis=1) - log_free
+    lk = jnp.log(jnp.maximum(d, 1e-30)) + before + lr[None, :]
+    lk = jnp.where(d > 0, lk, -jnp.inf)
+    per_ray = jnp.logaddexp(jax.nn.logsumexp(lk, axis=1), jnp.sum(log_free, axis=1) + ln)
+    ll = jax.nn.logsumexp(per_ray) - math.log(model.n_rays)
     return jnp.where(pre.used, ll, 0.0)
 
 
@@ -352,12 +393,57 @@ log_likelihoods_jit = eqx.filter_jit(log_likelihoods)
 
 def touched_cells(model: ForwardModel, grid: Grid, beams: Beams) -> np.ndarray:
     """``(H, W)`` bool: the cells some fan of ``beams`` samples (non-ignored readings), on the host."""
+    return np.asarray(_touched(model, grid, beams)).reshape(grid.shape)
+
+
+@eqx.filter_jit
+def _touched(model, grid, beams):
     kind, _ = classify_readings(beams.range, beams.min_range, beams.max_range)
-    fans = jax.jit(jax.vmap(lambda b: fan_cells(model, grid, b.x, b.y, b.yaw, b.fov)))(beams)
-    use = np.asarray(fans.valid) & (np.asarray(kind) != IGNORED)[:, None, None]
-    mask = np.zeros(grid.shape[0] * grid.shape[1], bool)
-    mask[np.asarray(fans.cell)[use]] = True
-    return mask.reshape(grid.shape)
+    fans = jax.vmap(lambda b: fan_cells(model, grid, b.x, b.y, b.yaw, b.fov))(beams)
+    use = fans.valid & (kind != IGNORED)[:, None, None]
+    n = grid.shape[0] * grid.shape[1]
+    return jnp.zeros(n, bool).at[jnp.where(use, fans.cell, n)].set(True, mode="drop")
+
+
+def length_classes(model: ForwardModel, beams: Beams, *, cut_sigmas: float | None = 5.0, n_classes: int = 5,
+                   pad: int = 32) -> tuple:
+    """The readings of ``beams`` that carry weight, split by how far along its fan each needs
+    samples (host NumPy; the fit's static shapes).
+
+    A reading ``z`` (a hit) depends on the cells up to ``z + cut_sigmas * sigma + step``: past it
+    the hit Gaussian is below ``exp(-cut_sigmas^2 / 2)``, and what is left, the short-reading
+    term of an echo beyond ``z``, is dropped: the fan past the cut is scored as if it were
+    empty (the no-echo case), which is what the prior holds those cells at unless some
+    other reading looks there.  A "too close" reading needs the fan up to its ``min_range``
+    plus the same margin; a "no echo" reading needs its whole fan.  Ignored readings (NaN) are
+    left out.  The lengths are rounded up to multiples of ``ceil(n_samples / n_classes)`` and
+    each class is padded with ignored readings to a multiple of ``pad`` readings.
+
+    Returns:
+        a tuple of ``(model, beams)`` pairs: ``model`` with its ``n_samples`` cut to the
+        class's length, ``beams`` the class's readings.  ``cut_sigmas=None`` keeps every
+        fan whole (one class).
+    """
+    kind, z = (np.asarray(a) for a in classify_readings(beams.range, beams.min_range, beams.max_range))
+    keep = kind != IGNORED
+    n = model.n_samples
+    if cut_sigmas is None:
+        length = np.full(kind.shape, n)
+    else:
+        need = np.ceil((z + float(cut_sigmas) * float(model.sigma) + model.step) / model.step)
+        size = max(1, int(math.ceil(n / n_classes)))
+        length = np.where(kind == NO_ECHO, n, np.minimum(np.ceil(need / size) * size, n)).astype(int)
+    out = []
+    for L in np.unique(length[keep]):
+        idx = np.nonzero(keep & (length == L))[0]
+        total = int(math.ceil(len(idx) / pad)) * pad
+        take = np.concatenate([idx, np.full(total - len(idx), idx[0])])
+        b = jax.tree_util.tree_map(lambda a: np.asarray(a)[take], beams)
+        rng = np.asarray(b.range, np.float32).copy()
+        rng[len(idx):] = np.nan
+        b = eqx.tree_at(lambda t: t.range, b, rng)
+        out.append((dataclasses.replace(model, n_samples=int(L)), b))
+    return tuple(out)
 
 
 class ForwardFit(eqx.Module):
@@ -392,18 +478,20 @@ class ForwardFit(eqx.Module):
 
 
 def _objective(x, args):
-    model, base, cells, pre, prior_logit, prior_weight = args
+    models, base, cells, pres, prior_logit, prior_weight = args
     logits = base.at[cells].set(x)
-    ll = jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0))(model, logits, pre))
+    ll = sum(jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0))(m, logits, pre))
+             for m, pre in zip(models, pres))
     prior = 0.5 * prior_weight * jnp.sum(jnp.square(x - prior_logit))
     return -(ll - prior)
 
 
 @eqx.filter_jit
-def _solve(model, grid, base, cells, tensor, beams, x0, prior_logit, prior_weight, rtol, atol, max_steps):
+def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, rtol, atol, max_steps):
     # the fans and their detection terms are fixed within a round: computed once, not per step
-    pre = prepare(model, grid, tensor, beams)
-    args = (model, base, cells, pre, prior_logit, prior_weight)
+    models = tuple(m for m, _ in classes)
+    pres = tuple(prepare(m, grid, tensor, b) for m, b in classes)
+    args = (models, base, cells, pres, prior_logit, prior_weight)
     solver = optx.LBFGS(rtol=rtol, atol=atol)
     sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
     return (sol.value, sol.result._value, sol.stats["num_steps"], -_objective(x0, args),
@@ -411,15 +499,15 @@ def _solve(model, grid, base, cells, tensor, beams, x0, prior_logit, prior_weigh
 
 
 @eqx.filter_jit
-def _total_ll(model, grid, logits, tensor, beams):
-    return jnp.sum(log_likelihoods(model, grid, logits, tensor, beams))
+def _total_ll(classes, grid, logits, tensor):
+    return sum(jnp.sum(log_likelihoods(m, grid, logits, tensor, b)) for m, b in classes)
 
 
 def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, *, fixed=None,
                     prior: float = 0.05, prior_weight: float = 0.01, camera_logit: float = 6.0,
                     rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
                     max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0,
-                    normal_sigma: float = 1.5) -> ForwardFit:
+                    normal_sigma: float = 1.5, cut_sigmas: float | None = 5.0) -> ForwardFit:
     """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
 
     Args:
@@ -440,6 +528,8 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
             map before each (the first from ``init_logits``).
         threshold: occupancy probability above which a cell is occupied.
         normal_sigma: smoothing of the structure tensor (cells, :func:`structure_tensor`).
+        cut_sigmas: each fan ends this many hit sigmas past its reading (see
+            :func:`length_classes`; None: whole fans).
         rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
             normalised per reading).
 
@@ -461,7 +551,12 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds!r}")
     prior_logit = math.log(prior / (1 - prior))
-    touched = touched_cells(model, grid, beams)
+    classes = length_classes(model, beams, cut_sigmas=cut_sigmas)
+    if not classes:
+        raise ValueError("beams holds no reading that carries weight (every range is NaN)")
+    touched = np.zeros((h, w), bool)
+    for m, b in classes:
+        touched |= touched_cells(m, grid, b)
     free_cells = np.nonzero((touched & ~fx).reshape(-1))[0].astype(np.int32)
     base = np.full(h * w, prior_logit, np.float32)
     base[fx.reshape(-1)] = camera_logit
@@ -471,17 +566,17 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     x = jnp.asarray(x0)
     logits = base_j.at[cells_j].set(x)
     tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
-    lls = [float(_total_ll(model, grid, logits, tensor, beams))]
+    lls = [float(_total_ll(classes, grid, logits, tensor))]
     results, steps, posts, seconds = [], [], [], 0.0
     for _ in range(rounds):
         t0 = time.perf_counter()
-        x, res, n, before, after = _solve(model, grid, base_j, cells_j, tensor, beams, x, jnp.float32(prior_logit),
+        x, res, n, before, after = _solve(classes, grid, base_j, cells_j, tensor, x, jnp.float32(prior_logit),
                                           jnp.float32(prior_weight), rtol, atol, max_steps)
         posts.append((float(before), float(after)))
         x.block_until_ready()
         seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
-        lls.append(float(_total_ll(model, grid, logits, tensor, beams)))
+        lls.append(float(_total_ll(classes, grid, logits, tensor)))
         tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
         results.append(int(res))
         steps.append(int(n))

@@ -231,3 +231,38 @@ def test_fit_rejects_maps_of_the_wrong_shape():
         F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), fixed=np.zeros((2, 2), bool))
     with pytest.raises(ValueError, match="prior"):
         F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), prior=1.0)
+
+
+def test_length_classes_drop_ignored_readings_and_pad_with_ignored_ones():
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=7)
+    beams = _some_beams()  # ranges 0.6, inf, 0.45, -inf, nan
+    classes = F.length_classes(model, beams, cut_sigmas=5.0, n_classes=4, pad=4)
+    kept = np.concatenate([np.asarray(b.range) for _, b in classes])
+    assert np.sum(~np.isnan(kept)) == 4  # the NaN reading is left out, every other kept once
+    assert all(np.asarray(b.range).shape[0] % 4 == 0 for _, b in classes)
+    by_len = {m.n_samples: np.asarray(b.range) for m, b in classes}
+    assert np.isinf(by_len[model.n_samples]).any()  # no echo: the whole fan
+    for n, r in by_len.items():
+        hits = r[np.isfinite(r)]
+        assert np.all(hits + 5 * 0.03 + 0.05 <= n * 0.05 + 1e-6)  # each hit's fan reaches past the cut
+    (one,) = F.length_classes(model, beams, cut_sigmas=None, pad=1)
+    assert one[0].n_samples == model.n_samples and np.asarray(one[1].range).shape[0] == 4
+
+
+def test_a_cut_fan_scores_a_reading_as_the_whole_fan_when_the_cone_past_it_is_empty():
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=7)
+    logits, tensor = _random_map(grid, 3)
+    yy, xx = np.mgrid[0:30, 0:30] * 0.05 + 0.025
+    for x, y, yaw, z in ((0.51, 0.52, 0.3, 0.3), (0.61, 0.41, 1.2, 0.45)):
+        beams = make_beams([x], [y], [yaw], np.array([z], np.float32), min_range=0.03, max_range=1.0, fov=FOV)
+        far = np.hypot(xx - x, yy - y) > z + 5 * 0.03 + 0.05 + 0.05  # past the cut (and its rounding)
+        L = jnp.where(jnp.asarray(far.reshape(-1)), -40.0, logits)
+        whole = float(F.log_likelihoods_jit(model, grid, L, tensor, beams)[0])
+        ((m, b),) = F.length_classes(model, beams, pad=1)
+        assert m.n_samples < model.n_samples
+        cut = float(F.log_likelihoods_jit(m, grid, L, tensor, b)[0])
+        np.testing.assert_allclose(cut, whole, rtol=1e-5, atol=1e-5)
+        # and with the map past the cut left as it was, the two differ: the cut is a real cut
+        assert float(F.log_likelihoods_jit(m, grid, logits, tensor, b)[0]) != float(
+            F.log_likelihoods_jit(model, grid, logits, tensor, beams)[0])

@@ -232,6 +232,46 @@ def glass_pane(model_cal, quick: bool):
     return rows, verdict
 
 
+def forward_model_from_fit(fit, max_range: float, **kw):
+    """The forward sensor model (:func:`jaxfusion.indoor.forward.forward_model`) with the beam
+    mixture that :func:`calibrate_srf08` fitted: the median over sensors of the hit sigma, the
+    short-reading rate and the four weights.  The range scale and bias are the sensors' own
+    and are not carried over (the glass-pane simulator reads true ranges); the incidence term
+    and the detection probability keep their defaults, which the range data do not identify
+    (a range log holds the echoes, not the cells that stayed silent).  ``kw`` overrides."""
+    from jaxfusion.indoor.forward import forward_model
+
+    v = {n: float(np.median(fit.value(n))) for n in ("sigma", "lambda_short", "w_hit", "w_short", "w_max", "w_rand")}
+    return forward_model(max_range=float(max_range), **{**v, **kw})
+
+
+def glass_pane_forward(model_fwd, seed: int = 0):
+    """Scenarios 1 and 2 mapped with the forward model (kinds ``forward`` and ``forward_fused``
+    of :func:`jaxfusion.eval.glass_panes.run_scenario_maps`) with its default parameters and
+    with ``model_fwd`` (:func:`forward_model_from_fit`); prints the metrics and, for every map,
+    PASS or FAIL under :func:`no_worse`.  Returns ``(rows, verdict)`` as :func:`glass_pane`'s."""
+    kinds = G.FORWARD_KINDS
+    rows, verdict = {}, {}
+    print(f"\n== glass-pane metrics, forward-model maps, seed {seed} (default vs calibrated beam mixture) ==")
+    print(_HEADER)
+    for name in ("scenario1", "scenario2"):
+        res = {tag: G.run_scenario_maps(name, seed, kinds=kinds, forward_model=m)
+               for tag, m in (("default", None), ("calibrated", model_fwd))}
+        by_kind = {}
+        for kind in kinds:
+            for tag in ("default", "calibrated"):
+                sm = dict(res[tag]["summary"][kind])
+                sm["fit"] = res[tag]["metrics"][kind]["forward"]
+                rows[f"{name}/{kind}/{tag}"] = sm
+                print(_row(name, kind, tag, sm))
+            by_kind[kind] = no_worse(res["default"]["summary"][kind], res["calibrated"]["summary"][kind])
+        verdict[name] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
+        for kind in kinds:
+            print(f"{name} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
+                  + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
+    return rows, verdict
+
+
 def office_holdout(model_cal, seed: int = 23):
     """The calibration office on a held-out run (:func:`calib.office_holdout_route`, another
     loop, the other way round, seed ``seed``), mapped ultrasound only with the glass-pane
@@ -368,7 +408,7 @@ def pioneer(data_dir: pathlib.Path | None):
 
 
 
-def run_calibration(out_dir, *, quick: bool = False, data_dir=None) -> dict:
+def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: bool = False) -> dict:
     """Every pipeline of this module in turn (printing each report), then the calibration JSON.
 
     Fits the range model (:func:`calibrate_srf08`), the inverse model with the opening angle
@@ -382,6 +422,8 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None) -> dict:
             :func:`calib.fusion_kwargs` read).
         quick: shorter simulated logs.
         data_dir: folder holding ``pioneer-8-sonar/`` (None or absent: that step is skipped).
+        forward: also map scenarios 1 and 2 with the forward model, default and with the
+            fitted beam mixture (:func:`glass_pane_forward`; a few minutes more).
 
     Returns:
         ``{"path": the JSON written, "doc": its content, "failed": [(fit, solver message)]}``:
@@ -396,6 +438,13 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None) -> dict:
     office_rows, office_verdict = office_holdout(inv.model)
     claim = all(v["pass_by_kind"][CLAIM_KIND] for v in pane_verdict.values())
     print(f"\ncalibrated no worse on the {CLAIM_KIND} glass-pane maps (scenarios 1 and 2): {'PASS' if claim else 'FAIL'}")
+    fwd = None
+    if forward:
+        model_fwd = forward_model_from_fit(rfit, max_range=3.0)
+        fwd_rows, fwd_verdict = glass_pane_forward(model_fwd)
+        fwd = {"model": {n: float(getattr(model_fwd, n)) for n in ("sigma", "lambda_short", "w_hit", "w_short",
+                                                                   "w_max", "w_rand")},
+               "metrics": fwd_rows, "no_worse": fwd_verdict}
     pio = pioneer(None if data_dir is None else pathlib.Path(data_dir))
 
     doc = {"inverse_model": model_to_params(inv.model), "fov": fov,
@@ -409,10 +458,12 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None) -> dict:
                           "rule": {"detection_tolerance": DETECTION_TOLERANCE, "width_tolerance_m": WIDTH_TOLERANCE_M}},
            "office_holdout": {"metrics": office_rows, "no_worse": office_verdict},
            "pioneer": pio}
+    if fwd is not None:
+        doc["glass_pane_forward"] = fwd
     path = save_params(pathlib.Path(out_dir) / "calibration.json", doc)
     print(f"\nwrote {path}")
     return {"path": path, "doc": doc, "failed": failed}
 
 
 __all__ = ["calibrate_srf08", "calibrate_inverse", "calibrate_underwater", "WIDTH_TOLERANCE_M", "DETECTION_TOLERANCE",
-           "no_worse", "CLAIM_KIND", "glass_pane", "office_holdout", "pioneer", "run_calibration"]
+           "no_worse", "CLAIM_KIND", "glass_pane", "forward_model_from_fit", "glass_pane_forward", "office_holdout", "pioneer", "run_calibration"]

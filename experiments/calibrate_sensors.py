@@ -43,7 +43,13 @@ Writes ``<out>/calibration.json`` (the file the mapping pipeline loads with
 message when a fit fails.  The work is :func:`calib.run_calibration` (``calib/_pipelines.py``);
 this script parses the arguments, runs it and reports failed fits.
 
-    python -m experiments.calibrate_sensors [--out out] [--quick]
+With ``--forward``, after step 4: scenarios 1 and 2 mapped with the forward model
+(:mod:`jaxfusion.indoor.forward`, after Thrun) with its default beam mixture and with the one
+step 1 fitted (:func:`calib.forward_model_from_fit`: the median over sensors of sigma, the
+short rate and the weights), under the same rule (:func:`calib.glass_pane_forward`); the
+JSON gains ``glass_pane_forward``.
+
+    python -m experiments.calibrate_sensors [--out out] [--quick] [--forward]
 """
 
 from __future__ import annotations
@@ -60,10 +66,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m experiments.calibrate_sensors", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default="out", help="output folder (calibration.json)")
     ap.add_argument("--quick", action="store_true", help="shorter simulated logs")
+    ap.add_argument("--forward", action="store_true",
+                    help="also map scenarios 1 and 2 with the forward model (Thrun 2003), default and with the "
+                         "fitted beam mixture (kinds forward, forward_fused)")
     ap.add_argument("--data", default=os.environ.get("JAXFUSION_DATA", str(pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data")),
                     help="folder holding pioneer-8-sonar/")
     args = ap.parse_args(argv)
-    res = calib.run_calibration(args.out, quick=args.quick, data_dir=pathlib.Path(args.data))
+    res = calib.run_calibration(args.out, quick=args.quick, data_dir=pathlib.Path(args.data),
+                                forward=args.forward)
     if res["failed"]:
         for what, m in res["failed"]:
             print(f"fit failed ({what}): {m}", file=sys.stderr)

@@ -33,12 +33,17 @@ paper gives its shape, Fig. 3, but no formula), and the filter threshold (0.9) a
 pre-processing of :mod:`jaxfusion.indoor.defaults` (see
 :func:`jaxfusion.eval.glass_panes.kind_params`).
 
-    python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N] [--quick] [--forward]
+    python -m experiments.glass_panes [--out out] [--scenarios scenario1 ...] [--seed N | --seeds N ...] [--quick] [--forward]
         [--frame-every N] [--no-voxel-grid] [--leaf-size M] [--max-voxels N] [--outlier-removal]
 
 ``--forward`` adds the forward-model maps (:mod:`jaxfusion.indoor.forward`, after Thrun, "Learning
 Occupancy Grid Maps with Forward Sensor Models"): ``forward`` (ultrasound only) and
 ``forward_fused`` (the camera's occupied cells as fixed evidence), rows of the same table.
+
+``--seeds 0 1 2 3`` maps every chosen scenario on each seed instead (no figures or
+recordings) and prints each number's range over the seeds, also written to
+``glass_panes_seeds.json``; with ``--forward``, e.g. ``python -m experiments.glass_panes
+--forward --seeds 0 1 2 3 --scenarios scenario1 scenario2``.
 
 ``--quick`` runs scenario 1 only without recordings (what ``make demo`` shows is
 :func:`jaxfusion.eval.glass_panes.demo`).
@@ -61,6 +66,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", default="out", help="output folder (default out/)")
     ap.add_argument("--scenarios", nargs="+", default=None, choices=SCENARIO_NAMES, help="scenarios to run (default all)")
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=None,
+                    help="map on each of these seeds instead (no figures or recordings) and print each number's "
+                         "range over them; writes glass_panes_seeds.json")
     ap.add_argument("--quick", action="store_true", help="scenario 1 only, no recordings")
     ap.add_argument("--no-record", action="store_true", help="skip the .rrd recordings")
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -88,9 +96,17 @@ def main(argv=None) -> dict:
     pre = {"frame_every": a.frame_every, "voxel_grid": not a.no_voxel_grid, "leaf_size": a.leaf_size,
            "max_voxels": a.max_voxels, "outlier_removal": a.outlier_removal}
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
+    kinds = G.ALL_KINDS if a.forward else G.KINDS
+    if a.seeds is not None:
+        if len(set(a.seeds)) != len(a.seeds):
+            ap.error("--seeds must be distinct")
+        res = G.run_seeds(a.out, scen, a.seeds, kinds=kinds, settings={"every": a.every, **pre}, verbose=True)
+        print(res["table"])
+        print(f"\n{len(a.seeds)} seed(s) in {res['seconds']:.1f} s; wrote:\n  {res['json']}")
+        return res
     res = G.run_experiment(a.out, scen, seed=a.seed, record=not (a.quick or a.no_record), figures=not a.no_figures,
                            settings={"every": a.every, **pre}, verbose=True,
-                           kinds=G.ALL_KINDS if a.forward else G.KINDS)
+                           kinds=kinds)
     print(res["table"])
     print(f"\n{len(res['results'])} scenario(s) in {res['seconds']:.1f} s; wrote:")
     for f in res["files"]:

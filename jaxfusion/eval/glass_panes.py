@@ -184,9 +184,12 @@ def open_recording(path, grid, truth, step_time, *, dt: float, kinds, pane: bool
     """The glass-pane recording (:class:`jaxfusion.viz.record.MapRecorder` with the metric panels
     of :func:`metric_panels` and each kind's colours), with every map unknown at step 0; returns
     it and each step's own time (:func:`jaxfusion.viz.record.distinct_times` of ``step_time``)."""
-    from jaxfusion.viz.record import MapRecorder, distinct_times  # rerun: imported when asked for
+    from jaxfusion.viz.record import MapRecorder, default_blueprint, distinct_times  # rerun: imported when asked for
 
-    rec = MapRecorder(path, grid, truth=truth, recording_id=recording_id, plots=metric_panels(kinds, pane))
+    plots = metric_panels(kinds, pane)
+    extra = tuple((f"map/{k}", f"{k} map (Thrun's forward model)") for k in kinds if k in FORWARD_KINDS)
+    blueprint = default_blueprint(grid.shape, plots, truth=truth is not None, extra_layers=extra) if extra else None
+    rec = MapRecorder(path, grid, truth=truth, recording_id=recording_id, plots=plots, blueprint=blueprint)
     _style_metrics(rec, kinds, pane)
     times = distinct_times(step_time, dt)  # the sub-steps of one bin get times of their own
     rec.set_time(0, times[0])
@@ -215,7 +218,7 @@ def record_chunk(rec, kind: str, summary: dict, end: int, times, *, robot=None, 
 
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
                       figures_dir=None, verbose: bool = False, model: SensorModel | None = None,
-                      kinds: tuple[str, ...] = KINDS) -> dict:
+                      kinds: tuple[str, ...] = KINDS, forward_model=None) -> dict:
     """Map one scenario three ways; optionally record it and draw the figures.
 
     Args:
@@ -223,6 +226,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         seed: the simulator's seed.
         settings: overrides of :data:`SETTINGS`.
         model: the ultrasound inverse model of every kind (see :func:`kind_params`).
+        forward_model: the :class:`jaxfusion.indoor.forward.ForwardModel` of the forward kinds
+            (None: :func:`jaxfusion.indoor.forward.forward_model`'s defaults).
         kinds: the map kinds to build, a subset of :data:`ALL_KINDS` (a forward kind brings the
             inverse kinds it starts from; figures are drawn for the
             kinds built; a recording's gate cases and cones come with ``"fused"``).
@@ -254,7 +259,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     step_time = np.asarray(info.step_time)
     rec = None
     if recording:
-        rec, step_time = open_recording(recording, grid, truth_any, step_time, dt=s["dt"], kinds=kinds,
+        rec, step_time = open_recording(recording, grid, truth_any, step_time, dt=s["dt"], kinds=kinds + fwd,
                                         pane=sc.pane is not None, recording_id=f"glass_panes_{name}_{seed}")
     out = {"metrics": {}, "summary": {}, "maps": {}, "grid": grid, "truth": truth, "log": log, "files": []}
     try:
@@ -282,7 +287,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             from jaxfusion.indoor.forward import forward_map
 
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
-            fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ)
+            fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
+                              model=forward_model)
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),
@@ -290,6 +296,10 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             out["metrics"][kind] = metrics
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}
+            if rec is not None:  # the fitted map and its metrics at the log's last step
+                end = int(step_time.shape[0])
+                record_chunk(rec, kind, out["summary"][kind], end, step_time)
+                rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             if verbose:
                 print(f"  {name} {kind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         kinds = kinds + fwd
@@ -382,6 +392,78 @@ def run_experiment(out_dir="out", scenarios=None, seed: int = 0, record: bool = 
             "seconds": time.perf_counter() - t0}
 
 
+#: the headline numbers whose range over seeds :func:`run_seeds` reports
+SEED_METRICS = ("pane_detection", "other_detection", "false_positive_cells", "pane_width")
+
+
+def run_seeds(out_dir="out", scenarios=None, seeds=(0, 1, 2, 3), *, kinds: tuple[str, ...] = KINDS,
+              settings: dict | None = None, verbose: bool = False) -> dict:
+    """The scenarios mapped on each of ``seeds`` (no figures or recordings): each seed's
+    :func:`map_summary` by scenario and kind, and the range (min, max) over the seeds of
+    :data:`SEED_METRICS`; writes ``glass_panes_seeds.json`` under ``out_dir``.
+
+    Returns:
+        ``{"per_seed": {seed: {scenario: {kind: summary}}}, "ranges": {scenario: {kind:
+        {metric: [min, max]}}}, "table": str, "json": path, "seconds": float}``.
+
+    Raises:
+        ValueError: for an unknown scenario or an empty or repeated list of seeds.
+    """
+    t0 = time.perf_counter()
+    seeds = [int(v) for v in seeds]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be a non-empty list of distinct ints, got {seeds!r}")
+    names = tuple(SCENARIO_NAMES if scenarios is None else scenarios)
+    for n in names:
+        if n not in SCENARIO_NAMES:
+            raise ValueError(f"scenarios must be among {SCENARIO_NAMES}, got {n!r}")
+    s = dict(SETTINGS, **(settings or {}))
+    per = {}
+    for seed in seeds:
+        per[seed] = {}
+        for n in names:
+            res = run_scenario_maps(n, seed, settings=s, verbose=verbose, kinds=kinds)
+            per[seed][n] = {k: _json_safe(v) for k, v in res["summary"].items()}
+            if "forward" in res["metrics"] or "forward_fused" in res["metrics"]:
+                for k in FORWARD_KINDS:
+                    if k in res["metrics"]:
+                        per[seed][n][k]["fit"] = _json_safe(res["metrics"][k]["forward"])
+    ranges = {}
+    for n in names:
+        ranges[n] = {}
+        for k in per[seeds[0]][n]:
+            ranges[n][k] = {}
+            for m in SEED_METRICS:
+                vals = [per[sd][n][k].get(m) for sd in seeds]
+                vals = [v for v in vals if v is not None]
+                if vals:
+                    ranges[n][k][m] = [min(vals), max(vals)]
+    jpath = _write_json(pathlib.Path(out_dir) / "glass_panes_seeds.json",
+                        {"seeds": seeds, "settings": s, "per_seed": {str(k): v for k, v in per.items()}, "ranges": ranges})
+    return {"per_seed": per, "ranges": ranges, "table": format_seed_table(ranges, seeds), "json": jpath,
+            "seconds": time.perf_counter() - t0}
+
+
+def format_seed_table(ranges: dict, seeds) -> str:
+    """The printed table of :func:`run_seeds`: per scenario and kind, ``min-max`` over the seeds."""
+    head = (f"{'scenario':<17}{'kind':<14}{'pane det':>13}{'other det':>13}{'FP cells':>11}{'pane width':>13}"
+            f"   seeds {','.join(map(str, seeds))}")
+    lines = [head, "-" * len(head)]
+
+    def rng(r, m, fmt):
+        if m not in r:
+            return "-"
+        lo, hi = r[m]
+        return f"{lo:{fmt}}-{hi:{fmt}}"
+
+    for n, by_kind in ranges.items():
+        for k in (k for k in ALL_KINDS if k in by_kind):
+            r = by_kind[k]
+            lines.append(f"{n:<17}{k:<14}{rng(r, 'pane_detection', '.2f'):>13}{rng(r, 'other_detection', '.2f'):>13}"
+                         f"{rng(r, 'false_positive_cells', 'd'):>11}{rng(r, 'pane_width', '.2f'):>13}")
+    return "\n".join(lines)
+
+
 def demo(out_dir="out") -> dict:
     """Scenario 1 end to end: prints the table, writes the PNGs, the JSON and the ``.rrd``,
     and says where they are and how to open them."""
@@ -397,4 +479,5 @@ def demo(out_dir="out") -> dict:
 
 __all__ = ["KINDS", "FORWARD_KINDS", "ALL_KINDS", "SETTINGS", "PREPROCESS_KEYS", "kind_params", "map_summary",
            "metric_panels", "open_recording", "record_chunk", "run_scenario_maps", "format_table", "run_experiment",
+           "SEED_METRICS", "run_seeds", "format_seed_table",
            "demo"]

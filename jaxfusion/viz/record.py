@@ -145,7 +145,8 @@ GATE_PANEL = PlotPanel("gate cases per step (beams)", ("gate/**",))
 _MAP_KEY = "light free · yellow occupied · dark unknown"
 
 
-def default_blueprint(shape: tuple[int, int] | None = None, plots=None, *, truth: bool = True) -> rrb.Blueprint:
+def default_blueprint(shape: tuple[int, int] | None = None, plots=None, *, truth: bool = True,
+                      extra_layers=()) -> rrb.Blueprint:
     """The layout of a map recording: the fused map, the camera and ultrasound layers side by
     side (each with the 1 m grid, the scale bar, the robot, the path and the cones), and below
     them one time-series panel per :class:`PlotPanel` of ``plots`` (default: everything under
@@ -156,8 +157,12 @@ def default_blueprint(shape: tuple[int, int] | None = None, plots=None, *, truth
             (``rrb.VisualBounds2D``), so it neither zooms onto the robot at the start nor jumps.
         plots: the :class:`PlotPanel` list (the gate panel is not added to a given list).
         truth: the recording draws the ground truth over the fused map (the title says so).
+        extra_layers: ``(entity, view name)`` pairs of further map layers (e.g. the forward
+            model's maps, :meth:`MapRecorder.log_layer`), each in a view of its own after the
+            three.
     """
-    layers = ("map/fused", "map/truth", "map/camera", "map/ultrasound")
+    extra_layers = tuple(extra_layers)
+    layers = ("map/fused", "map/truth", "map/camera", "map/ultrasound") + tuple(e for e, _ in extra_layers)
 
     def only(*shown):  # everything under map/ (grid, robot, path, cones) but the other layers
         return ["+ map/**", *(f"- {x}" for x in layers if x not in shown)]
@@ -173,6 +178,8 @@ def default_blueprint(shape: tuple[int, int] | None = None, plots=None, *, truth
                           contents=only("map/camera"), visual_bounds=bounds),
         rrb.Spatial2DView(name="ultrasound P(occupied): light 0 · dark 0.5 · yellow 1", origin="map",
                           contents=only("map/ultrasound"), visual_bounds=bounds),
+        *(rrb.Spatial2DView(name=f"{title} ({_MAP_KEY})", origin="map", contents=only(entity), visual_bounds=bounds)
+          for entity, title in extra_layers),
     )
     panels = [PlotPanel("metrics", ("metrics/**",)), GATE_PANEL] if plots is None else list(plots)
     views = [rrb.TimeSeriesView(name=pl.name, contents=list(pl.contents),
@@ -423,6 +430,14 @@ class MapRecorder:
         self.rec.log("map/camera", rr.SegmentationImage(self._flip(cam), draw_order=0.0))
         q = np.round(np.clip(np.nan_to_num(prob, nan=0.5), 0.0, 1.0) * PROB_LEVELS).astype(np.uint8)
         self.rec.log("map/ultrasound", rr.SegmentationImage(self._flip(q), draw_order=0.0))
+
+    def log_layer(self, entity: str, costmap) -> None:
+        """A further map layer ``entity`` (under ``map/``; ``(H, W)`` uint8, 0 free / 254
+        occupied / 255 unknown, indexed ``[iy, ix]``), on the costmap's colours."""
+        if not entity.startswith("map/"):
+            raise ValueError(f"entity must lie under map/, got {entity!r}")
+        cost = _check_map(entity, costmap, self.shape, np.uint8)
+        self.rec.log(entity, rr.SegmentationImage(self._flip(cost), draw_order=0.0))
 
     def log_unknown_maps(self) -> None:
         """Every map all unknown (costmap 255, probability 0.5): the start of a run."""

@@ -154,3 +154,30 @@ def test_lake_recording_grows_per_batch_and_spans_the_survey(tmp_path):
     got = R.read_recording(path)
     cov = got["metrics/coverage/grid"].values
     assert len(cov) == 3 and cov[0] < cov[1] < cov[2]
+
+
+def test_glass_pane_recording_shows_each_forward_map_in_a_view_of_its_own(tmp_path):
+    grid = jf.make_grid((0.0, 0.0), 0.05, (40, 60))
+    truth = np.zeros((40, 60), bool)
+    truth[20, 30:40] = True
+    step_time = np.array([0.1, 0.2, 0.3])
+    path = tmp_path / "fw.rrd"
+    rec, times = G.open_recording(path, grid, truth, step_time, dt=0.1, kinds=G.ALL_KINDS, pane=True,
+                                  recording_id="t")
+    summary = {"pane_detection": 0.5, "other_detection": 0.5, "false_positive_cells": 3,
+               "false_positive_fraction": 0.01, "pane_width": 1.0, "pane_real_width": 2.0}
+    for kind in G.KINDS:
+        G.record_chunk(rec, kind, summary, 3, times)
+    for kind in G.FORWARD_KINDS:
+        G.record_chunk(rec, kind, summary, 3, times)
+        rec.log_layer(f"map/{kind}", np.where(truth, 254, 0).astype(np.uint8))
+    with pytest.raises(ValueError, match="entity must lie under map/"):
+        rec.log_layer("forward", np.zeros((40, 60), np.uint8))
+    rec.close()
+    assert R.recording_problems(path) == []
+    views = R.blueprint_views(path)
+    assert sum(v["class"] == "2D" for v in views) == 5
+    got = R.read_recording(path)
+    for kind in G.FORWARD_KINDS:
+        assert np.array_equal(got[f"map/{kind}"].last, np.where(truth, 254, 0))
+        assert f"metrics/pane_detection/{kind}" in got

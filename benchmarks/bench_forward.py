@@ -9,7 +9,7 @@ timed fits.  Prints a table (readings, optimised cells, rounds, L-BFGS steps, re
 log-likelihood before and after, seconds) and, last, one JSON object
 ``{"forward_s": ..., "iterations": ..., "readings": ..., "cells": ...}`` (``forward_s`` the
 median seconds of a whole fit after compilation, ``iterations`` the L-BFGS steps of all its
-rounds; ``forward_cpu_s`` the process CPU time of that fit, the figure to compare on a shared
+rounds; ``forward_cpu_s`` the process CPU time of that fit (``*_range`` the min and max over the repeats), the figure to compare on a shared
 machine, and ``load`` the 1-minute load average at the end).
 
     python benchmarks/bench_forward.py [--seconds 60] [--repeats 1]
@@ -82,6 +82,8 @@ def main(argv=None) -> dict:
     print(table(rows, list(rows[0])))
     out = {"forward_s": round(med, 3), "iterations": int(sum(fit.steps)), "readings": n_read, "cells": n_cells,
            "first_fit_s": round(first, 3), "forward_cpu_s": round(cpu, 3),
+           "forward_s_range": [round(min(times), 3), round(max(times), 3)],
+           "forward_cpu_s_range": [round(min(cpus), 3), round(max(cpus), 3)],
            "load": round(os.getloadavg()[0], 2), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
     if not math.isfinite(med):
         raise SystemExit("no timing")

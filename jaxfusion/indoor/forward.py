@@ -405,6 +405,17 @@ def _touched(model, grid, beams):
     return jnp.zeros(n, bool).at[jnp.where(use, fans.cell, n)].set(True, mode="drop")
 
 
+def _bucket(n: int, unit: int) -> int:
+    """``n`` rounded up to a static size from a short ladder: a multiple of ``unit``, and past
+    four units one of 4-8 times a power of two units (at most a quarter wasted), so logs of
+    different lengths share compilations."""
+    u = max(1, -(-int(n) // unit))
+    if u > 4:
+        e = u.bit_length() - 3
+        u = -(-u // (1 << e)) << e
+    return u * unit
+
+
 def length_classes(model: ForwardModel, beams: Beams, *, cut_sigmas: float | None = 5.0, n_classes: int = 5,
                    pad: int = 32) -> tuple:
     """The readings of ``beams`` that carry weight, split by how far along its fan each needs
@@ -417,7 +428,8 @@ def length_classes(model: ForwardModel, beams: Beams, *, cut_sigmas: float | Non
     other reading looks there.  A "too close" reading needs the fan up to its ``min_range``
     plus the same margin; a "no echo" reading needs its whole fan.  Ignored readings (NaN) are
     left out.  The lengths are rounded up to multiples of ``ceil(n_samples / n_classes)`` and
-    each class is padded with ignored readings to a multiple of ``pad`` readings.
+    each class is padded with ignored readings to a size from a ladder of multiples of ``pad``
+    (:func:`_bucket`), so that logs of other lengths reuse the compiled fit.
 
     Returns:
         a tuple of ``(model, beams)`` pairs: ``model`` with its ``n_samples`` cut to the
@@ -436,7 +448,7 @@ def length_classes(model: ForwardModel, beams: Beams, *, cut_sigmas: float | Non
     out = []
     for L in np.unique(length[keep]):
         idx = np.nonzero(keep & (length == L))[0]
-        total = int(math.ceil(len(idx) / pad)) * pad
+        total = _bucket(len(idx), pad)
         take = np.concatenate([idx, np.full(total - len(idx), idx[0])])
         b = jax.tree_util.tree_map(lambda a: np.asarray(a)[take], beams)
         rng = np.asarray(b.range, np.float32).copy()
@@ -558,14 +570,19 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     for m, b in classes:
         touched |= touched_cells(m, grid, b)
     free_cells = np.nonzero((touched & ~fx).reshape(-1))[0].astype(np.int32)
-    base = np.full(h * w, prior_logit, np.float32)
-    base[fx.reshape(-1)] = camera_logit
     li = init.reshape(-1)[free_cells]
     x0 = np.where(li == 0, prior_logit, np.clip(init_gain * li, -init_clip, init_clip)).astype(np.float32)
+    # the unknowns padded to a ladder size (stable shapes across logs): the padding points at a
+    # spare cell ``h * w`` that no fan reads and sits at the prior, where its gradient is 0
+    n_pad = _bucket(free_cells.size, 1024) - free_cells.size
+    free_cells = np.concatenate([free_cells, np.full(n_pad, h * w, np.int32)])
+    x0 = np.concatenate([x0, np.full(n_pad, prior_logit, np.float32)])
+    base = np.full(h * w + 1, prior_logit, np.float32)
+    base[:-1][fx.reshape(-1)] = camera_logit
     base_j, cells_j = jnp.asarray(base), jnp.asarray(free_cells)
     x = jnp.asarray(x0)
     logits = base_j.at[cells_j].set(x)
-    tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
+    tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
     lls = [float(_total_ll(classes, grid, logits, tensor))]
     results, steps, posts, seconds = [], [], [], 0.0
     for _ in range(rounds):
@@ -577,10 +594,10 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
         lls.append(float(_total_ll(classes, grid, logits, tensor)))
-        tensor = structure_tensor(jax.nn.sigmoid(logits.reshape(h, w)), normal_sigma).reshape(3, -1)
+        tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
         results.append(int(res))
         steps.append(int(n))
-    L = logits.reshape(h, w)
+    L = logits[:-1].reshape(h, w)
     prob = jax.nn.sigmoid(L)
     known = jnp.asarray(touched | fx)
     return ForwardFit(logits=L, prob=prob, occupied=(prob > threshold) & known, known=known,

@@ -10,7 +10,8 @@ ultrasound layer; with the camera in use, the camera layer's occupied cells are 
 (the fused mode of :func:`jaxfusion.indoor.forward.forward_map`).
 
 Shapes stay stable across logs: the readings are padded with ignored beams (NaN range) up to a
-multiple of :data:`READING_BUCKET`, so logs of similar length reuse one compilation.
+multiple of :data:`READING_BUCKET`, and the fit pads its length classes and unknowns to a ladder of
+sizes, so logs of similar length often reuse one compilation (not always: each class has its own count).
 """
 
 from __future__ import annotations

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxfusion.codes import IGNORED, NO_ECHO, TOO_CLOSE
 from jaxfusion.core.beams import classify_readings, make_beams
@@ -266,3 +268,30 @@ def test_a_cut_fan_scores_a_reading_as_the_whole_fan_when_the_cone_past_it_is_em
         # and with the map past the cut left as it was, the two differ: the cut is a real cut
         assert float(F.log_likelihoods_jit(m, grid, logits, tensor, b)[0]) != float(
             F.log_likelihoods_jit(model, grid, logits, tensor, beams)[0])
+
+
+@settings(max_examples=200, deadline=None)
+@given(n=st.integers(0, 10**6), unit=st.integers(1, 2048))
+def test_shape_buckets_hold_n_waste_at_most_a_quarter_and_come_from_a_short_ladder(n, unit):
+    b = F._bucket(n, unit)
+    assert b % unit == 0 and b >= max(n, 1) and b >= unit
+    assert b <= max(4 * unit, 1.25 * -(-n // unit) * unit)
+    # a ladder: 4 sizes per doubling, so the sizes up to n number O(log n)
+    assert len({F._bucket(m, unit) for m in range(0, n + 1, max(1, n // 500))}) <= 4 * (n // unit + 1).bit_length() + 4
+
+
+def test_logs_of_other_lengths_mostly_reuse_the_fits_static_shapes():
+    """50 logs of 300-1280 readings: the length classes' padded sizes (the fit's static shapes)
+    repeat: fewer than half as many compilations as logs (with plain padding, one per log)."""
+    rng = np.random.default_rng(3)
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=7)
+    n = 1300
+    x, y, yaw = rng.uniform(0.4, 1.1, n), rng.uniform(0.4, 1.1, n), rng.uniform(-3, 3, n)
+    r = rng.uniform(0.1, 0.9, n).astype(np.float32)
+    laddered, plain = set(), set()
+    for m in range(300, 1300, 20):
+        beams = make_beams(x[:m], y[:m], yaw[:m], r[:m], min_range=0.03, max_range=1.0, fov=FOV)
+        classes = F.length_classes(model, beams)
+        laddered.add(tuple(sorted((c.n_samples, np.asarray(b.range).shape[0]) for c, b in classes)))
+        plain.add(tuple(sorted((c.n_samples, int(np.sum(~np.isnan(np.asarray(b.range))))) for c, b in classes)))
+    assert len(plain) == 50 and len(laddered) <= 25

@@ -17,6 +17,7 @@ from jaxfusion.core.grid import make_grid
 from jaxfusion.core.models import ForouherGaussian
 from jaxfusion.core.update import apply_sequential, beam_updates, expit, make_config
 from jaxfusion.indoor import forward as F
+from jaxfusion.replay.forward import pad_readings
 
 FOV = math.radians(35.0)
 
@@ -281,7 +282,7 @@ def test_shape_buckets_hold_n_waste_at_most_a_quarter_and_come_from_a_short_ladd
 
 
 def test_logs_of_other_lengths_mostly_reuse_the_fits_static_shapes():
-    """50 logs of 300-1280 readings: the length classes' padded sizes (the fit's static shapes)
+    """50 logs of 300-1280 readings (padded as replay pads them): the length classes' padded sizes (the fit's static shapes)
     repeat: fewer than half as many compilations as logs (with plain padding, one per log)."""
     rng = np.random.default_rng(3)
     model = F.forward_model(max_range=1.0, step=0.05, n_rays=7)
@@ -290,7 +291,7 @@ def test_logs_of_other_lengths_mostly_reuse_the_fits_static_shapes():
     r = rng.uniform(0.1, 0.9, n).astype(np.float32)
     laddered, plain = set(), set()
     for m in range(300, 1300, 20):
-        beams = make_beams(x[:m], y[:m], yaw[:m], r[:m], min_range=0.03, max_range=1.0, fov=FOV)
+        beams = pad_readings(make_beams(x[:m], y[:m], yaw[:m], r[:m], min_range=0.03, max_range=1.0, fov=FOV))
         classes = F.length_classes(model, beams)
         laddered.add(tuple(sorted((c.n_samples, np.asarray(b.range).shape[0]) for c, b in classes)))
         plain.add(tuple(sorted((c.n_samples, int(np.sum(~np.isnan(np.asarray(b.range))))) for c, b in classes)))

@@ -215,11 +215,276 @@ def voxel_downsample(points, mask, leaf_size, max_voxels: int):
 # statistical outlier removal
 
 
-def statistical_outlier_removal_kernel(points, mask, mean_k: int, std_mul, block: int = 256):
-    """Pure kernel of :func:`statistical_outlier_removal`; returns ``(keep, mean_dist, threshold)``."""
-    points = points.astype(jnp.float32)
-    n = points.shape[0]
-    valid, p = _valid_points(points, mask)
+# exact k nearest neighbours on a cell grid: after the voxel grid the points sit about one per
+# leaf, so a point's k nearest neighbours lie in a small block of cells around it
+
+_KEY_BITS = 10  # cell index bits per axis in the sort key: 1,024 cells along each axis
+_KEY_SPAN = 1 << _KEY_BITS
+_KEY_NONE = 1 << (3 * _KEY_BITS)  # sort key of an invalid point, after every cell
+_WIDE = 2  # stencil radius (cells) of the second pass
+_MAX_ITER = 64  # bisection steps on the k-th distance before a point goes to the brute force
+#: grid-search cell after a voxel grid, in leaves: on the surfaces a depth camera sees (about
+#: one centroid per leaf) the 51 nearest lie within about 4 leaves, and at 4 leaves 93 % of
+#: the points of ``benchmarks/bench_step.py``'s frame are settled by the first pass
+KNN_CELL_LEAVES = 4
+#: candidate slots of the first pass (the 3 x 3 x 3 cells of 4 leaves hold a median 283
+#: points of that frame)
+KNN_CAP = 320
+
+
+class KnnCounts(eqx.Module):
+    """How :func:`grid_knn_mean_distance_kernel` found each valid point's neighbours (int32).
+
+    Attributes:
+        n_stencil: points whose ``k`` nearest neighbours provably lie in the 3 x 3 x 3 cells
+            around them (exact).
+        n_wide: points that needed the 5 x 5 x 5 cells (exact).
+        n_bruteforce: points whose neighbours no stencil could guarantee (far outliers, cells
+            over the candidate slots, points beyond the key range): searched by brute force
+            against every point (exact).
+    """
+
+    n_stencil: Int[Array, ""]
+    n_wide: Int[Array, ""]
+    n_bruteforce: Int[Array, ""]
+
+
+def _stencil_candidates(skey, qcell, radius: int, cap: int):
+    """Sorted-order indices of the points in the ``(2 r + 1)^3`` cells around each query cell.
+
+    ``skey``: ``(N,)`` sorted cell keys; ``qcell``: ``(M, 3)`` int32 cell indices (x, y, z).  A
+    row of ``2 r + 1`` cells along x is one contiguous run of the sorted keys, found by two
+    binary searches; the runs are packed into ``cap`` slots (each run's id scattered at its
+    first slot, then a running maximum).  Returns ``(idx, ok, over)``: ``(M, cap)`` int32 and
+    bool, and ``(M,)`` bool, True where the runs held more than ``cap`` points (the list is
+    then incomplete).
+    """
+    r = radius
+    off = np.arange(-r, r + 1)
+    dz, dy = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
+    n_runs = dz.size
+    lim = _KEY_SPAN - 1
+    z = jnp.clip(qcell[:, 2:3] + jnp.asarray(dz, jnp.int32)[None, :], 0, lim)
+    y = jnp.clip(qcell[:, 1:2] + jnp.asarray(dy, jnp.int32)[None, :], 0, lim)
+    row = (z << (2 * _KEY_BITS)) | (y << _KEY_BITS)
+    x0 = jnp.clip(qcell[:, 0:1] - r, 0, lim)
+    x1 = jnp.clip(qcell[:, 0:1] + r, 0, lim)
+    start = jnp.searchsorted(skey, row | x0, side="left").astype(jnp.int32)
+    end = jnp.searchsorted(skey, row | x1, side="right").astype(jnp.int32)
+    lens = end - start
+    offs = jnp.cumsum(lens, axis=1) - lens
+    total = jnp.sum(lens, axis=1)
+    m = qcell.shape[0]
+    at = jnp.where((lens > 0) & (offs < cap), offs, cap)
+    rid = jnp.zeros((m, cap), jnp.int32).at[jnp.arange(m)[:, None], at].max(
+        jnp.broadcast_to(jnp.arange(n_runs, dtype=jnp.int32), (m, n_runs)), mode="drop")
+    run = lax.cummax(rid, axis=1)
+    j = jnp.arange(cap, dtype=jnp.int32)
+    idx = jnp.take_along_axis(start, run, axis=1) + j[None, :] - jnp.take_along_axis(offs, run, axis=1)
+    ok = j[None, :] < total[:, None]
+    return jnp.where(ok, idx, 0), ok, total > cap
+
+
+def _kth_sum(d2, ok, n_sel, g2):
+    """Sum of the square roots of the ``n_sel`` smallest ``d2`` of each row, when at least
+    ``n_sel`` of them are ``<= g2``, without a sort.  Returns ``(sum, exact)``; ``exact`` is
+    False where fewer than ``n_sel`` values lie within ``g2`` or the search did not settle.
+
+    A bracket ``(lo, hi]`` around the ``n_sel``-th value shrinks until the values it holds
+    settle the sum: all of them needed, all but the largest, only the smallest, or all equal
+    (no float between ``lo`` and ``hi``).  The next cut interpolates the counts at ``lo`` and
+    ``hi`` (within the middle 90 %): on a surface the count of neighbours grows about linearly
+    with the squared distance, so a few cuts do.
+    """
+    f32 = jnp.float32
+    d2 = jnp.where(ok, d2, f32(jnp.inf))
+    n_hi = jnp.sum((d2 <= g2[:, None]).astype(jnp.int32), axis=1)
+    enough = n_hi >= n_sel
+
+    def open_rows(lo, hi, n_lo, n_hi):
+        need, held = n_sel - n_lo, n_hi - n_lo
+        between = (f32(0.5) * (lo + hi) > lo) & (f32(0.5) * (lo + hi) < hi)
+        return enough & (need > 1) & (need < held - 1) & between
+
+    def cond(s):
+        lo, hi, n_lo, n_hi, it = s
+        return jnp.any(open_rows(lo, hi, n_lo, n_hi)) & (it < _MAX_ITER)
+
+    def body(s):
+        lo, hi, n_lo, n_hi, it = s
+        act = open_rows(lo, hi, n_lo, n_hi)
+        frac = (n_sel - n_lo).astype(f32) - f32(0.5)
+        frac = jnp.clip(frac / jnp.maximum(n_hi - n_lo, 1).astype(f32), f32(0.05), f32(0.95))
+        frac = jnp.where(it % 4 == 3, f32(0.5), frac)  # a plain halving now and then
+        mid = lo + (hi - lo) * frac
+        mid = jnp.where((mid > lo) & (mid < hi), mid, f32(0.5) * (lo + hi))
+        cnt = jnp.sum((d2 <= mid[:, None]).astype(jnp.int32), axis=1)
+        up = act & (cnt >= n_sel)
+        down = act & (cnt < n_sel)
+        return (jnp.where(down, mid, lo), jnp.where(up, mid, hi), jnp.where(down, cnt, n_lo),
+                jnp.where(up, cnt, n_hi), it + 1)
+
+    lo0 = jnp.full(g2.shape, -1e-30, f32)
+    lo, hi, n_lo, n_hi, _ = lax.while_loop(cond, body, (lo0, g2, jnp.zeros_like(n_hi), n_hi, jnp.int32(0)))
+    dist = jnp.sqrt(jnp.where(d2 <= hi[:, None], d2, 0.0))
+    below = d2 <= lo[:, None]
+    inside = ~below & (d2 <= hi[:, None])
+    s_lo = jnp.sum(jnp.where(below, dist, 0.0), axis=1)
+    s_hi = jnp.sum(jnp.where(below | inside, dist, 0.0), axis=1)
+    d_min = jnp.min(jnp.where(inside, dist, f32(jnp.inf)), axis=1)
+    d_max = jnp.max(jnp.where(inside, dist, f32(0.0)), axis=1)
+    need, held = n_sel - n_lo, n_hi - n_lo
+    s = jnp.where(need == held, s_hi, jnp.where(need == held - 1, s_hi - d_max,
+                  jnp.where(need == 1, s_lo + d_min, s_lo + need.astype(f32) * jnp.sqrt(jnp.maximum(hi, 0.0)))))
+    return s, enough & ~open_rows(lo, hi, n_lo, n_hi)
+
+
+def _guard2(q, fl, cell, radius: int):
+    """Squared radius around ``q`` that provably lies inside the cells ``fl - r .. fl + r``
+    (less a float32 rounding margin); 0 where there is none."""
+    c = jnp.float32(cell)
+    lo = (fl - radius) * c
+    hi = (fl + radius + 1) * c
+    g = jnp.minimum(jnp.min(q - lo, axis=-1), jnp.min(hi - q, axis=-1))
+    g = g - jnp.float32(1e-5) * (jnp.max(jnp.abs(q), axis=-1) + c)
+    return jnp.where(g > 0, g * g, jnp.float32(-1.0))
+
+
+def _select_block(qp, qfl, cp, cok, n_sel, cell, radius: int):
+    """``cp``: ``(B, 3, C)`` candidates, coordinates first (XLA's CPU backend vectorises the
+    distances along the candidates then, 6x faster than ``(B, C, 3)``)."""
+    d2 = sum((qp[:, a:a + 1] - cp[:, a, :]) ** 2 for a in range(3))
+    return _kth_sum(d2, cok, n_sel, _guard2(qp, qfl, cell, radius))
+
+
+def _blocked(f, block: int, *xs):
+    """``f`` over row blocks of ``xs`` with ``lax.map`` (rows padded to a whole block)."""
+    n = xs[0].shape[0]
+    nb = -(-n // block)
+    pad = nb * block - n
+    xs = [jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, block) + x.shape[1:])
+          for x in xs]
+    out = lax.map(lambda a: f(*a), tuple(xs))
+    return tuple(o.reshape((nb * block,) + o.shape[2:])[:n] for o in out)
+
+
+def grid_knn_mean_distance_kernel(points, valid, mean_k: int, cell: float, cap: int = 320,
+                                  max_cells: int | None = None, wide_slots: int = 2048,
+                                  brute_slots: int = 64):
+    """Mean distance of each valid point to its ``min(mean_k, n_valid - 1)`` nearest valid
+    neighbours (itself excluded), exactly as a brute-force search, on a grid of ``cell`` m.
+
+    Points are sorted by their cell (key ``(z, y, x)``, 10 bits each, around the cloud's mean
+    cell).  First pass: for each occupied cell, the points of the 3 x 3 x 3 cells around it
+    are gathered into ``cap`` slots (two binary searches per row of 3 cells); each point takes
+    the ``k`` smallest distances to its cell's candidates by bisection on the ``k``-th
+    distance, and the result is exact when at least ``k + 1`` candidates lie within the
+    distance ``G`` from the point to the block's boundary (no other point can be nearer).
+    Second pass, for up to ``wide_slots`` points the first could not guarantee: the same with
+    the 5 x 5 x 5 cells around the point (``4 cap`` slots).  The rest (up to
+    ``brute_slots``, else every point) by brute force.  Static shapes, no loop over points.
+
+    Args:
+        points: ``(N, 3)`` float32 points (m).
+        valid: ``(N,)`` bool.
+        mean_k: neighbours (static).
+        cell: grid cell (m, static); about the k-th neighbour distance is best.
+        cap: candidate slots of the first pass (static).
+        max_cells: static slots for occupied cells (default ``N // 8``, at least 1); points of
+            cells past them take the second pass.
+        wide_slots, brute_slots: static slots of the second pass and the brute force.
+
+    Returns:
+        ``(mean_dist, counts)``: ``(N,)`` float32 (0 for invalid points and when there is no
+        other valid point) and :class:`KnnCounts`.
+    """
+    f32 = jnp.float32
+    p = jnp.where(valid[:, None], points.astype(f32), f32(0.0))
+    n = p.shape[0]
+    n_valid = jnp.sum(valid.astype(jnp.int32))
+    n_nb = jnp.minimum(n_valid - 1, mean_k)
+    n_sel = n_nb + 1  # the point itself comes first, at distance 0
+    inv = f32(1.0) / f32(cell)
+    g = jnp.clip(p * inv, -_BIG, _BIG)
+    fl = jnp.floor(g)
+    nv = jnp.maximum(n_valid, 1).astype(f32)
+    base = jnp.floor(jnp.sum(jnp.where(valid[:, None], fl, 0.0), axis=0) / nv) - f32(_KEY_SPAN // 2)
+    rel_f = fl - base[None, :]
+    # the key range leaves room for the widest stencil; beyond it (or where float32 can no
+    # longer hold the cell index exactly) a point goes to the brute force
+    in_range = valid & jnp.all((rel_f >= _WIDE) & (rel_f <= _KEY_SPAN - 1 - _WIDE) & (jnp.abs(g) < 2.0**22), axis=-1)
+    rel = jnp.clip(rel_f, 0, _KEY_SPAN - 1).astype(jnp.int32)
+    key = (rel[:, 2] << (2 * _KEY_BITS)) | (rel[:, 1] << _KEY_BITS) | rel[:, 0]
+    key = jnp.where(valid, key, jnp.int32(_KEY_NONE))
+    skey, order = lax.sort((key, jnp.arange(n, dtype=jnp.int32)), num_keys=1)
+    sp, sfl, srel, sin = p[order], fl[order], rel[order], in_range[order]
+    svalid = valid[order]
+
+    # first pass: candidates per occupied cell, shared by the cell's points
+    t = max(1, n // 8) if max_cells is None else int(max_cells)
+    new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & svalid
+    cid = jnp.cumsum(new.astype(jnp.int32)) - 1
+    ucell = jnp.zeros((t, 3), jnp.int32).at[jnp.where(new, cid, t)].set(srel, mode="drop")
+    cidx, cok, cover = _stencil_candidates(skey, ucell, 1, cap)
+    cpts = jnp.transpose(sp[cidx], (0, 2, 1))  # (t, 3, cap)
+    row = jnp.clip(cid, 0, t - 1)
+
+    def first(qp, qfl, r):
+        return _select_block(qp, qfl, cpts[r], cok[r], n_sel, cell, 1)
+
+    s1, ok1 = _blocked(first, 256, sp, sfl, row)
+    ok1 = ok1 & sin & (cid < t) & ~cover[row] & svalid
+    sums = jnp.where(ok1, s1, 0.0)
+
+    # second pass: the 5 x 5 x 5 cells around each point left
+    need = svalid & ~ok1
+    w = min(n, int(wide_slots))
+    pos = jnp.nonzero(need, size=w, fill_value=n)[0]
+    taken = pos < n
+    pos_c = jnp.minimum(pos, n - 1)
+    widx, wok, wover = _stencil_candidates(skey, srel[pos_c], _WIDE, 4 * cap)
+
+    def second(qp, qfl, wi, wo):
+        return _select_block(qp, qfl, jnp.transpose(sp[wi], (0, 2, 1)), wo, n_sel, cell, _WIDE)
+
+    s2, ok2 = _blocked(second, 64, sp[pos_c], sfl[pos_c], widx, wok)
+    ok2 = ok2 & taken & ~wover & sin[pos_c]
+    sums = sums.at[jnp.where(ok2, pos, n)].set(s2, mode="drop")
+    done = svalid & (ok1 | jnp.zeros((n,), bool).at[jnp.where(ok2, pos, n)].set(True, mode="drop"))
+
+    # the rest by brute force: a few rows against every point, or (past brute_slots) all
+    left = svalid & ~done
+    n_left = jnp.sum(left.astype(jnp.int32))
+    b = min(n, int(brute_slots))
+    kk = min(mean_k + 1, n)
+    use = jnp.arange(kk, dtype=jnp.int32)[None, :] < n_sel
+
+    def brute_rows(qp):
+        d2 = jnp.sum((qp[:, None, :] - sp[None, :, :]) ** 2, axis=-1)
+        neg = lax.top_k(-jnp.where(svalid[None, :], d2, f32(jnp.inf)), kk)[0]
+        return (jnp.sum(jnp.where(use, jnp.sqrt(jnp.maximum(-neg, 0.0)), 0.0), axis=1),)
+
+    def few(sums):
+        bpos = jnp.nonzero(left, size=b, fill_value=n)[0]
+        (sb,) = brute_rows(sp[jnp.minimum(bpos, n - 1)])
+        return sums.at[bpos].set(sb, mode="drop")
+
+    def every(sums):
+        (sb,) = _blocked(brute_rows, 256, sp)
+        return jnp.where(left, sb, sums)
+
+    sums = lax.cond(n_left == 0, lambda s: s, lambda s: lax.cond(n_left <= b, few, every, s), sums)
+    md_sorted = jnp.where(svalid & (n_nb > 0), sums / jnp.maximum(n_nb, 1).astype(f32), 0.0)
+    mean_dist = jnp.zeros((n,), f32).at[order].set(md_sorted)
+    n1 = jnp.sum(ok1.astype(jnp.int32))
+    n2 = jnp.sum((done & ~ok1).astype(jnp.int32))
+    return mean_dist, KnnCounts(n_stencil=n1, n_wide=n2, n_bruteforce=n_left)
+
+
+def _bruteforce_mean_dist(p, valid, n_nb, mean_k: int, block: int):
+    """Mean distance to the ``n_nb`` nearest valid neighbours by brute force, in blocks of
+    ``block`` query points (``lax.top_k`` over every point)."""
+    n = p.shape[0]
     k = min(mean_k + 1, n)  # the query point itself comes first
     nb = -(-n // block)
     pad = nb * block - n
@@ -235,11 +500,25 @@ def statistical_outlier_removal_kernel(points, mask, mean_k: int, std_mul, block
     # CPU backend lower it as a full sort, 13x slower at 4,096 points
     neg = lax.map(one_block, q).reshape(nb * block, k)[:n]
     nd = jnp.sqrt(jnp.maximum(-neg[:, 1:], 0.0))  # drop the query point (distance 0)
-    n_valid = jnp.sum(valid.astype(jnp.int32))
-    n_nb = jnp.minimum(n_valid - 1, mean_k)  # fewer neighbours when the cloud is small
     use = jnp.arange(k - 1, dtype=jnp.int32)[None, :] < n_nb
     s = jnp.sum(jnp.where(use, nd, 0.0), axis=1)
-    mean_dist = jnp.where(valid & (n_nb > 0), s / jnp.maximum(n_nb, 1).astype(jnp.float32), 0.0)
+    return jnp.where(valid & (n_nb > 0), s / jnp.maximum(n_nb, 1).astype(jnp.float32), 0.0)
+
+
+def statistical_outlier_removal_kernel(points, mask, mean_k: int, std_mul, block: int = 256,
+                                       cell: float | None = None):
+    """Pure kernel of :func:`statistical_outlier_removal`; returns ``(keep, mean_dist, threshold)``.
+
+    ``cell`` (static): None for the brute-force neighbour search (quadratic in ``N``), or the
+    cell (m) of the exact grid search :func:`grid_knn_mean_distance_kernel`."""
+    points = points.astype(jnp.float32)
+    valid, p = _valid_points(points, mask)
+    n_valid = jnp.sum(valid.astype(jnp.int32))
+    n_nb = jnp.minimum(n_valid - 1, mean_k)  # fewer neighbours when the cloud is small
+    if cell is None:
+        mean_dist = _bruteforce_mean_dist(p, valid, n_nb, mean_k, block)
+    else:
+        mean_dist = grid_knn_mean_distance_kernel(p, valid, mean_k, cell, cap=KNN_CAP)[0]
     nv = jnp.maximum(n_valid, 1).astype(jnp.float32)
     mu = jnp.sum(jnp.where(valid, mean_dist, 0.0)) / nv
     var = jnp.sum(jnp.where(valid, (mean_dist - mu) ** 2, 0.0)) / jnp.maximum(nv - 1.0, 1.0)
@@ -249,17 +528,20 @@ def statistical_outlier_removal_kernel(points, mask, mean_k: int, std_mul, block
     return keep, mean_dist, thr
 
 
-_statistical_outlier_removal_jit = jax.jit(statistical_outlier_removal_kernel, static_argnums=(2, 4))
+_statistical_outlier_removal_jit = jax.jit(statistical_outlier_removal_kernel, static_argnums=(2, 4, 5))
 
 
-def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float = 1.0):
+def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float = 1.0, cell: float | None = None):
     """Statistical outlier removal exactly as PCL ``StatisticalOutlierRemoval`` (PCL >= 1.10).
 
     For each valid point, the mean Euclidean distance to its ``mean_k`` nearest valid
     neighbours, itself excluded; over the valid points, the mean ``mu`` and the sample
     standard deviation ``sigma`` (divisor ``N - 1``) of those distances; points with mean
-    distance ``<= mu + std_mul * sigma`` are kept.  Brute-force k-NN in blocks of 256 query
-    points (``lax.top_k``): meant for the few thousand points left after voxel down-sampling.
+    distance ``<= mu + std_mul * sigma`` are kept.  With ``cell`` None, brute-force k-NN in
+    blocks of 256 query points (``lax.top_k``), quadratic in ``N``; with a ``cell`` (m), the
+    exact grid search :func:`grid_knn_mean_distance_kernel` (same result, fast when the
+    points are spread about evenly, e.g. after the voxel grid; a cell of about the ``mean_k``-th
+    neighbour distance is best: :data:`KNN_CELL_LEAVES` leaves after a voxel grid).
     With fewer than ``mean_k + 1`` valid points each point averages over all the others
     (PCL's behaviour there is undefined); with one valid point it is kept.
 
@@ -268,6 +550,7 @@ def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float =
         mask: ``(N,)`` bool, True for points to use; NaN / inf points are treated as masked.
         mean_k: number of neighbours (static, >= 1; PCL's ``setMeanK``).
         std_mul: multiplier of the standard deviation (PCL's ``setStddevMulThresh``).
+        cell: None, or the grid search's cell (m, > 0).
 
     Returns:
         ``(keep, mean_dist, threshold)``: ``(N,)`` bool (a subset of the valid points),
@@ -276,7 +559,8 @@ def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float =
 
     Raises:
         ValueError: naming the argument, for a cloud not ``(N, 3)`` with ``N >= 2``, a mask
-            not ``(N,)`` bool, ``mean_k < 1`` or a non-finite ``std_mul``.
+            not ``(N,)`` bool, ``mean_k < 1``, a non-finite ``std_mul`` or a non-positive
+            ``cell``.
     """
     check_cloud(points, mask)
     if np.shape(points)[0] < 2:
@@ -289,8 +573,9 @@ def statistical_outlier_removal(points, mask, mean_k: int = 50, std_mul: float =
         raise ValueError(f"std_mul must be a finite number, got {std_mul!r}") from None
     if not math.isfinite(sm):
         raise ValueError(f"std_mul must be finite, got {std_mul!r}")
+    cl = None if cell is None else V.positive("cell", cell)
     return _statistical_outlier_removal_jit(jnp.asarray(points, jnp.float32), jnp.asarray(mask), int(mean_k),
-                                            jnp.float32(sm), 256)
+                                            jnp.float32(sm), 256, cl)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -408,8 +693,12 @@ def preprocess_kernel(points, mask, params: PreprocessParams):
     if params.outlier_removal and points.shape[0] >= 2:
         before, _ = _valid_points(points.astype(jnp.float32), mask)
 
+        # after the voxel grid the exact grid search; without it the brute force
+        cell = KNN_CELL_LEAVES * params.leaf_size if params.voxel_grid else None
+
         def sor(pm):
-            return statistical_outlier_removal_kernel(pm[0], pm[1], params.mean_k, jnp.float32(params.std_mul))[0]
+            return statistical_outlier_removal_kernel(pm[0], pm[1], params.mean_k, jnp.float32(params.std_mul),
+                                                      256, cell)[0]
 
         # an empty frame (a blinded camera) skips the neighbour search, the dearest stage
         keep = lax.cond(jnp.any(before), sor, lambda pm: before, (points, mask))
@@ -439,4 +728,5 @@ def frame_ordinals(camera_ids) -> np.ndarray:
 
 __all__ = ["PreprocessParams", "preprocess_params", "PreprocessCounts", "preprocess_kernel", "frame_ordinals",
            "zero_counts", "depth_to_points", "depth_to_points_kernel", "keep_frame", "voxel_downsample", "voxel_downsample_kernel",
-           "statistical_outlier_removal", "statistical_outlier_removal_kernel", "check_cloud"]
+           "statistical_outlier_removal", "statistical_outlier_removal_kernel", "check_cloud",
+           "grid_knn_mean_distance_kernel", "KnnCounts", "KNN_CELL_LEAVES", "KNN_CAP"]

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxfusion.indoor import preprocess as C
 from jaxfusion.reference import camera_numpy as R
@@ -109,6 +111,72 @@ def test_sor_under_jit_and_vmap_matches_reference():
         np.testing.assert_array_equal(np.asarray(keep[b]), rk)
 
 
+# ------------------------------------------------------------------------------ the exact grid k-NN
+
+
+def _mixed_cloud(seed, n, scale):
+    """A jittered plane lattice (at most one point per 0.1 m cell, as after a voxel grid), a
+    uniform blob and a few far outliers, all times ``scale``: a large scale leaves the cells
+    sparse for the grid's 0.2 m cell (wide stencil, brute force), a small one crowds them
+    (candidate overflow)."""
+    rng = np.random.default_rng(seed)
+    m = n // 2
+    lat = np.stack(np.meshgrid(np.arange(12), np.arange(12), np.arange(1), indexing="ij"), -1).reshape(-1, 3)
+    lat = lat[rng.permutation(len(lat))[:m]] * 0.1 + rng.uniform(0.0, 0.1, (m, 3))
+    blob = rng.uniform(-0.3, 0.3, (n - m - 3, 3)) + np.array([1.5, 0.5, 0.2])
+    far = rng.uniform(-40.0, 40.0, (3, 3))
+    pts = (np.concatenate([lat, blob, far]) * scale).astype(np.float32)
+    mask = rng.random(n) < 0.95
+    return pts, mask
+
+
+_knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48, wide_slots=32, brute_slots=8))
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.25, 4.0))
+def test_grid_knn_equals_the_bruteforce_reference_on_mixed_clouds(seed, scale):
+    pts, mask = _mixed_cloud(seed, 240, scale)
+    md, counts = _knn(pts, mask)
+    _, rmd, _ = R.sor_ref(pts, mask, 8, 1.0)
+    np.testing.assert_allclose(np.asarray(md), rmd, rtol=2e-5, atol=1e-6)
+    assert int(counts.n_stencil) + int(counts.n_wide) + int(counts.n_bruteforce) == int(mask.sum())
+
+
+def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough():
+    # scale 1: lattice points settle in the 3x3x3 cells, the blob's crowded cells overflow the
+    # 48 slots and take the 5x5x5 pass or the brute force, the far outliers the brute force
+    pts, mask = _mixed_cloud(3, 240, 1.0)
+    md, counts = _knn(pts, mask)
+    _, rmd, _ = R.sor_ref(pts, mask, 8, 1.0)
+    np.testing.assert_allclose(np.asarray(md), rmd, rtol=2e-5, atol=1e-6)
+    assert int(counts.n_stencil) > 0 and int(counts.n_wide) > 0 and int(counts.n_bruteforce) > 0
+    # a cell far below the spacing: no stencil can guarantee anything, more points are left
+    # than the 8 brute-force slots, and every point is searched by brute force
+    tiny = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.001, cap=48, wide_slots=32,
+                                                                brute_slots=8))
+    md2, c2 = tiny(pts, mask)
+    assert int(c2.n_bruteforce) > 8
+    np.testing.assert_allclose(np.asarray(md2), rmd, rtol=2e-5, atol=1e-6)
+
+
+def test_grid_outlier_removal_equals_bruteforce_on_a_voxelised_depth_frame():
+    # a camera 0.5 m above the floor looking at a wall 2 m away, 0.05 m voxel grid
+    v, u = np.mgrid[0:40, 0:60].astype(np.float32)
+    ry = (v - 19.5) / 50.0
+    d = np.minimum(np.where(ry > 1e-6, 0.5 / np.maximum(ry, 1e-6), np.inf), 2.0).astype(np.float32)
+    d[5, 7] = 0.6  # a stray return
+    pts, m = C.depth_to_points(d, 50.0, 50.0, 29.5, 19.5)
+    cent, vmask, _, _ = C.voxel_downsample(pts, m, 0.05, 1200)
+    keep_g, md_g, thr_g = C.statistical_outlier_removal(cent, vmask, mean_k=50, std_mul=1.0,
+                                                        cell=C.KNN_CELL_LEAVES * 0.05)
+    rkeep, rmd, rthr = R.sor_ref(np.asarray(cent), np.asarray(vmask), 50, 1.0)
+    np.testing.assert_allclose(np.asarray(md_g), rmd, rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(float(thr_g), rthr, rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(keep_g), rkeep)
+    assert not rkeep[np.argmin(np.abs(np.asarray(cent)[:, 0] - 0.6) + (~np.asarray(vmask)) * 9)]  # the stray return
+
+
 # ------------------------------------------------------------------------------ errors
 
 
@@ -128,6 +196,8 @@ def test_preprocessing_rejects_bad_arguments_naming_them():
         C.statistical_outlier_removal(pts, mask, std_mul=float("inf"))
     with pytest.raises(ValueError, match="std_mul must be a finite number"):
         C.statistical_outlier_removal(pts, mask, std_mul="x")
+    with pytest.raises(ValueError, match="cell must be > 0"):
+        C.statistical_outlier_removal(pts, mask, cell=0.0)
     with pytest.raises(ValueError, match="points must hold at least 2 points"):
         C.statistical_outlier_removal(pts[:1], mask[:1])
     with pytest.raises(ValueError, match="every_k must be an int >= 1"):

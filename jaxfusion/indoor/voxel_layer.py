@@ -324,41 +324,53 @@ _RAY_CHUNK = 2048
 def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int):
     """Set ``hit`` to 1 at every voxel visited by the rays (``steps < 0``: no ray).
 
-    Visit indices are computed by a ``lax.scan`` over chunks of :data:`_RAY_CHUNK` rays and
-    scattered once afterwards.  Both loop boundaries are there for speed on CPU: the per-ray
-    set-up becomes a loop input, materialised once (a single fused ``(N, n_visits)`` loop
-    makes XLA recompute the whole per-ray geometry at every visit), and the index array is a
-    loop output, which XLA cannot fuse into the serial scatter loop.  Invalid visits go to
-    the spare slot ``hit[-1]`` rather than out of bounds: XLA's CPU scatter is several times
-    slower when many indices are dropped.
+    A ray's cells depend only on its end cell (``ad``, ``sg``) and its step count, and a ray
+    with fewer steps to the same end cell visits a prefix of the longer one's cells; so only
+    the longest ray to each end cell is traced (one per cell, the first on ties), packed to
+    the front (a frame's 18,000 voxel-grid points of ``benchmarks/bench_step.py`` end in 6,056
+    cells).  Visit indices are computed by a loop over chunks of :data:`_RAY_CHUNK` packed
+    rays, as many chunks as there are rays left, and scattered chunk by chunk.  The loop
+    boundary is there for speed on CPU: the per-ray set-up becomes a loop input, materialised
+    once (a single fused ``(N, n_visits)`` loop makes XLA recompute the whole per-ray geometry
+    at every visit).  Invalid visits go to the spare slot ``hit[-1]`` rather than out of
+    bounds: XLA's CPU scatter is several times slower when many indices are dropped.
     """
     zd, h, w = shape
     n_cells = zd * h * w
     n = ad.shape[0]
+    # one ray per end cell: the longest, the first of equals
+    i1 = i0[None, :] + sg * ad
+    key = jnp.where(steps >= 0, (i1[:, 2] * h + i1[:, 1]) * w + i1[:, 0], n_cells)
+    longest = jnp.full((n_cells + 1,), -1, jnp.int32).at[key].max(steps, mode="promise_in_bounds")
+    is_long = (steps >= 0) & (longest[key] == steps)
+    ray = jnp.arange(n, dtype=jnp.int32)
+    first = jnp.full((n_cells + 1,), n, jnp.int32).at[jnp.where(is_long, key, n_cells)].min(
+        ray, mode="promise_in_bounds")
+    keep = is_long & (first[key] == ray)
+    n_keep = jnp.sum(keep.astype(jnp.int32))
     chunk = min(_RAY_CHUNK, n)
     n_chunks = -(-n // chunk)
-    pad = n_chunks * chunk - n
     per_ray = jnp.concatenate([ad, sg, steps[:, None]], axis=1)  # (N, 7) int32
-    per_ray = jnp.concatenate([per_ray, jnp.full((pad, 7), -1, jnp.int32)])
-    per_ray = per_ray.reshape(n_chunks, chunk, 7)
+    dst = jnp.where(keep, jnp.cumsum(keep.astype(jnp.int32)) - 1, n_chunks * chunk)
+    packed = jnp.full((n_chunks * chunk, 7), -1, jnp.int32).at[dst].set(per_ray, mode="drop")
 
     strides = jnp.asarray([1.0, float(w), float(h * w)], jnp.float32)
 
-    def body(acc, pr):
+    def body(c, acc):
+        pr = lax.dynamic_slice_in_dim(packed, c * chunk, chunk)
         cells, visit = bresenham_visits(i0, pr[:, 0:3], pr[:, 3:6], pr[:, 6], n_visits, max(shape))
         # flat index through a float32 dot (exact below 2**24 cells): XLA does not fuse a dot
         # into the scatter, so the index arithmetic runs vectorised instead of inside the
         # serial scatter loop
         if n_cells < 2**24:
-            xyz = jnp.stack([c.astype(jnp.float32) for c in cells], axis=-1)
+            xyz = jnp.stack([c_.astype(jnp.float32) for c_ in cells], axis=-1)
             flat = jnp.dot(xyz, strides, precision=lax.Precision.HIGHEST).astype(jnp.int32)
         else:
             flat = (cells[2] * h + cells[1]) * w + cells[0]
         idx = jnp.where(visit, jnp.clip(flat, 0, n_cells), n_cells).reshape(-1)
-        return acc.at[idx].set(jnp.uint8(1), mode="promise_in_bounds"), None
+        return acc.at[idx].set(jnp.uint8(1), mode="promise_in_bounds")
 
-    hit, _ = lax.scan(body, hit, per_ray)
-    return hit
+    return lax.fori_loop(0, (n_keep + chunk - 1) // chunk, body, hit)
 
 
 def update_kernel(voxels, grid: Grid, cloud, mask, pose, params: VoxelLayerParams):

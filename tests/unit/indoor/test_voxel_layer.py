@@ -84,6 +84,28 @@ def test_update_clearing_with_all_heights_matches_reference():
     _assert_update_matches(14, params)
 
 
+def test_rays_sharing_end_cells_clear_like_reference_also_when_cut_by_raytrace_range():
+    # 800 points crowded into a few end cells, at ranges either side of the 0.5 m raytrace
+    # range: rays to one cell differ only in their step count, and only the longest is traced
+    rng = np.random.default_rng(21)
+    n = 800
+    r = np.concatenate([rng.uniform(0.3, 0.5, n // 2), rng.uniform(0.5, 1.6, n - n // 2)])
+    az = rng.choice(np.linspace(-0.4, 0.4, 5), n) + rng.uniform(-0.01, 0.01, n)
+    el = rng.uniform(-0.1, 0.1, n)
+    pts = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], -1).astype(np.float32)
+    mask = rng.random(n) < 0.95
+    params = C.voxel_layer_params(z_voxels=6, z_resolution=0.1, min_obstacle_height=0.05,
+                                  max_obstacle_height=0.5, obstacle_range=1.2, raytrace_range=0.5)
+    pose = np.array([-0.3, 0.0, 0.25, 0.2, 0.0], np.float32)
+    vox = _random_voxels(22, params)
+    new, counts = C.update(jnp.asarray(vox), GRID, pts, mask, pose, params)
+    ref, rc = R.update_ref(vox, np.asarray(GRID.origin), GRID.resolution, pts, mask,
+                           np.asarray(as_pose_matrix(pose)), params)
+    np.testing.assert_array_equal(np.asarray(new), ref)
+    assert int(counts.n_clearing) == rc["n_clearing"] > 500
+    assert int(np.sum((np.asarray(vox) != VOXEL_FREE) & (ref == VOXEL_FREE))) > 20  # it did clear
+
+
 def test_update_under_jit_and_vmap_matches_reference():
     seeds = (15, 16, 17)
     clouds = [_cloud(s) for s in seeds]

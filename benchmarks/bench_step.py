@@ -3,20 +3,27 @@
 A 640 x 480 depth frame (a synthetic room: a wall 3 m ahead, a box, the floor cut by the
 voxel layer's obstacle heights) goes through Fig. 6's pre-processing, each stage timed on its
 own with the pipeline's settings (:mod:`jaxfusion.indoor.defaults`): temporal down-sampling
-(``keep_frame``), the voxel grid, statistical outlier removal.  Then one pipeline step -
-rolling-window recentre, the voxel grid and outlier removal of the frame, voxel marking and
-ray-trace clearing, the camera layer, 8 ultrasound beams through the A/B/C gate - and the
+(``keep_frame``), the voxel grid, statistical outlier removal (the exact grid k-NN search at the
+default voxel slots, with how many points each of its tiers settled, and at ``SOR_SLOTS`` slots
+against the old brute-force search, A/B alternated 3 times in this process).  Then one pipeline
+step - rolling-window recentre, the voxel grid and outlier removal of the frame, voxel marking
+and ray-trace clearing, the camera layer, 8 ultrasound beams through the A/B/C gate - and the
 merge, on the frame cut to 20,000 points at 0.03 m (what replay does to a large frame), with
-the pre-processing on (the default) and off.  Also a 100-step ``lax.scan`` with a frame
-every step, pre-processing on; the step with outlier removal on as well (at ``SOR_SLOTS``
-voxel slots: its exact neighbour search is quadratic in them); and each stage of a step
-jitted and timed on its own (:func:`stage_shares`: recentre, pre-processing, camera marking
-with Bresenham clearing and the camera layer, ultrasound update, the gate as the gated
-update's extra time, filter, merge) with its share of their sum, for both chains.  The last
-line is one JSON object ``{"ms_per_step": ..., "ms_per_step_no_preprocess": ...,
-"ms_per_step_scan": ..., "ms_temporal": ..., "ms_voxel_grid": ..., "ms_outlier_removal": ...,
-"ms_per_step_outlier_removal": ..., "stage_share_pct": {...},
-"stage_share_pct_outlier_removal": {...}}``.
+the default chain (voxel grid on, outlier removal off), the chain off, and the full Fig. 6
+chain (voxel grid and outlier removal on).  Also a 100-step ``lax.scan`` with a frame every
+step, default chain; and each stage of a step jitted and timed on its own
+(:func:`stage_shares`: recentre, pre-processing, camera marking with Bresenham clearing and the
+camera layer, ultrasound update, the gate as the gated update's extra time, filter, merge) with
+its share of their sum, for the default and the full chain.  ``ms`` is the median wall time,
+``cpu_ms`` the median process CPU time per call (all threads; the figure to compare on a shared
+machine).  The last line is one JSON object ``{"ms_per_step": ..., "ms_per_step_no_preprocess":
+..., "ms_per_step_scan": ..., "ms_temporal": ..., "ms_voxel_grid": ..., "ms_outlier_removal":
+..., "ms_outlier_removal_bruteforce": ..., "ms_outlier_removal_grid": ...,
+"cpu_ms_outlier_removal_bruteforce": [...], "cpu_ms_outlier_removal_grid": [...],
+"knn_counts": {...}, "ms_per_step_outlier_removal": ..., "cpu_ms_per_step": ...,
+"cpu_ms_per_step_outlier_removal": ..., "stage_share_pct": {...},
+"stage_share_pct_outlier_removal": {...}}`` (``ms_outlier_removal``: the grid search at the
+default slots; the ``_bruteforce`` / ``_grid`` pair at ``SOR_SLOTS``).
 
     python benchmarks/bench_step.py [--quick]
 """
@@ -24,6 +31,8 @@ line is one JSON object ``{"ms_per_step": ..., "ms_per_step_no_preprocess": ...,
 from __future__ import annotations
 
 import argparse
+import statistics
+import time
 
 import jax
 import jax.numpy as jnp
@@ -40,7 +49,18 @@ from jaxfusion.indoor.gate import fused_update, neighbour_filter
 FX = FY = 570.0
 CX, CY = 319.5, 239.5
 MAX_POINTS = 20_000
-SOR_SLOTS = 4096  # voxel slots when outlier removal is on (its neighbour search is quadratic in them)
+SOR_SLOTS = 4096  # voxel slots of the A/B of the outlier filter (the brute force is quadratic in them)
+
+
+def cpu_ms(fn, *args, repeats: int = 5) -> float:
+    """Median process CPU time (ms, all threads) of a warm, blocked call."""
+    jax.block_until_ready(fn(*args))
+    runs = []
+    for _ in range(repeats):
+        t = time.process_time()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.process_time() - t)
+    return statistics.median(runs) * 1e3
 
 
 def synthetic_depth(rng) -> np.ndarray:
@@ -86,7 +106,8 @@ def stage_shares(params, state, obs, reps: int, label: str):
     out = []
     for name, f, a in stages:
         comp, med, _ = timed(f, *a, repeats=reps)
-        out.append(dict(stage=f"  {label}: {name}", points=None, compile_s=comp, ms=med * 1e3))
+        out.append(dict(stage=f"  {label}: {name}", points=None, compile_s=comp, ms=med * 1e3,
+                        cpu_ms=cpu_ms(f, *a, repeats=reps)))
     ms = {r["stage"].split(": ", 1)[1]: r["ms"] for r in out}
     gate_ms = max(ms["ultrasound update with the A/B/C gate"] - ms["ultrasound update, no gate"], 0.0)
     parts = {"recentre": ms["rolling window recentre"], "preprocess": ms["Fig. 6 pre-processing of the frame"],
@@ -123,12 +144,27 @@ def main(argv=None):
     vox = jax.jit(lambda p, m: cam.voxel_downsample_kernel(p, m, inv, pp.max_voxels))
     comp_v, voxel_s, _ = timed(vox, raw, raw_mask, repeats=reps)
     vpts, vmask, n_vox, n_over = vox(raw, raw_mask)
-    sor = jax.jit(lambda p, m: cam.statistical_outlier_removal_kernel(p, m, pp.mean_k, jnp.float32(pp.std_mul))[0])
-    # outlier removal on the frame's first SOR_SLOTS voxels (quadratic in the slots: at the
-    # default 20,000 slots one call took 40 s on the shared 2-core machine)
+    cell = cam.KNN_CELL_LEAVES * pp.leaf_size
+    sor = jax.jit(lambda p, m: cam.statistical_outlier_removal_kernel(p, m, pp.mean_k, jnp.float32(pp.std_mul),
+                                                                      256, cell)[0])
+    brute = jax.jit(lambda p, m: cam.statistical_outlier_removal_kernel(p, m, pp.mean_k, jnp.float32(pp.std_mul))[0])
+    comp_o, sor_s, _ = timed(sor, vpts, vmask, repeats=reps)  # the grid search at the default slots
+    sor_cpu = cpu_ms(sor, vpts, vmask, repeats=reps)
+    n_kept = int(np.asarray(sor(vpts, vmask)).sum())
+    vvalid = vmask & jnp.all(jnp.isfinite(vpts), axis=-1)
+    knn = jax.jit(lambda p, m: cam.grid_knn_mean_distance_kernel(p, m, pp.mean_k, cell, cap=cam.KNN_CAP)[1])
+    counts = {k: int(v) for k, v in vars(knn(vpts, vvalid)).items()}
+    # A/B at SOR_SLOTS voxels (the frame's first ones): the brute force (quadratic) against the
+    # grid search, alternated 3 times, and whether they keep the same points
     spts, smask, _, _ = jax.jit(lambda p, m: cam.voxel_downsample_kernel(p, m, inv, SOR_SLOTS))(raw, raw_mask)
-    comp_o, sor_s, _ = timed(sor, spts, smask, repeats=reps)
-    n_kept = int(np.asarray(sor(spts, smask)).sum())
+    same = bool(np.array_equal(np.asarray(brute(spts, smask)), np.asarray(sor(spts, smask))))
+    ab = {"bruteforce": [], "grid": []}
+    ab_wall = {"bruteforce": [], "grid": []}
+    for _ in range(3):
+        for name, f in (("bruteforce", brute), ("grid", sor)):
+            ab[name].append(cpu_ms(f, spts, smask, repeats=3))
+            ab_wall[name].append(timed(f, spts, smask, repeats=3)[1] * 1e3)
+    comp_b = timed(brute, spts, smask, repeats=1)[0]
 
     @jax.jit
     def preprocess(depth):  # the old path: the frame cut to MAX_POINTS at 0.03 m, no outlier removal
@@ -150,6 +186,7 @@ def main(argv=None):
 
     one_j = jax.jit(one)
     comp_step, step_s, _ = timed(one_j, state, obs, repeats=5 if args.quick else 21)
+    step_cpu = cpu_ms(one_j, state, obs)
     off_j = jax.jit(lambda s, o: one(s, o, off))
     comp_off, off_s, _ = timed(off_j, state, obs, repeats=5 if args.quick else 21)
 
@@ -165,37 +202,51 @@ def main(argv=None):
         dict(stage="Fig. 6 temporal: keep_frame, 640 frames", points=640, compile_s=comp_t, ms=temporal_s * 1e3),
         dict(stage=f"Fig. 6 voxel grid {pp.leaf_size} m, 640x480", points=int(n_vox), compile_s=comp_v,
              ms=voxel_s * 1e3),
-        dict(stage=f"Fig. 6 outlier removal k={pp.mean_k}, {SOR_SLOTS} slots", points=n_kept, compile_s=comp_o,
-             ms=sor_s * 1e3),
+        dict(stage=f"Fig. 6 outlier removal k={pp.mean_k}, grid k-NN, {pp.max_voxels} slots", points=n_kept,
+             compile_s=comp_o, ms=sor_s * 1e3, cpu_ms=sor_cpu),
+        dict(stage=f"  outlier removal, brute force, {SOR_SLOTS} slots (A/B, 3x)", points=SOR_SLOTS,
+             compile_s=comp_b, ms=statistics.median(ab_wall["bruteforce"]), cpu_ms=statistics.median(ab["bruteforce"])),
+        dict(stage=f"  outlier removal, grid k-NN, {SOR_SLOTS} slots (A/B, 3x)", points=SOR_SLOTS,
+             ms=statistics.median(ab_wall["grid"]), cpu_ms=statistics.median(ab["grid"])),
         dict(stage="old cut: 640x480 -> 20k voxels at 0.03 m", points=npre, compile_s=comp_pre, ms=pre_s * 1e3),
-        dict(stage="step + merge, Fig. 6 chain on", points=npre, compile_s=comp_step, ms=step_s * 1e3, hz=1 / step_s),
-        dict(stage="step + merge, chain off", points=npre, compile_s=comp_off, ms=off_s * 1e3, hz=1 / off_s),
+        dict(stage="step + merge, default chain (voxel grid)", points=npre, compile_s=comp_step, ms=step_s * 1e3,
+             hz=1 / step_s, cpu_ms=step_cpu),
+        dict(stage="step + merge, chain off", points=npre, compile_s=comp_off, ms=off_s * 1e3, hz=1 / off_s,
+             cpu_ms=cpu_ms(off_j, state, obs)),
         dict(stage=f"{T}-step scan, per step", points=int(np.asarray(pmask).sum()), compile_s=comp_scan,
              ms=scan_s / T * 1e3, hz=T / scan_s),
     ]
-    sh_rows, shares, sum_ms = stage_shares(params, state, obs, reps, "chain on")
-    on = jf.fusion_params(outlier_removal=True, max_voxels=SOR_SLOTS)
-    sor_rows, sor_shares, sor_sum = stage_shares(on, jf.init_state(on, centre=(0.0, 0.0)), obs, 3,
-                                                 f"outlier removal on, {SOR_SLOTS} slots")
+    sh_rows, shares, sum_ms = stage_shares(params, state, obs, reps, "default chain")
+    on = jf.fusion_params(outlier_removal=True)
+    on_state = jf.init_state(on, centre=(0.0, 0.0))
+    sor_rows, sor_shares, sor_sum = stage_shares(on, on_state, obs, 3, "full chain (outlier removal on)")
     on_j = jax.jit(lambda s, o: one(s, o, on))
-    comp_on, on_s, _ = timed(on_j, jf.init_state(on, centre=(0.0, 0.0)), obs, repeats=3)
-    rows += [dict(stage=f"step + merge, voxel grid + outlier removal on ({SOR_SLOTS} slots)", points=npre,
-                  compile_s=comp_on, ms=on_s * 1e3, hz=1 / on_s)]
+    comp_on, on_s, _ = timed(on_j, on_state, obs, repeats=3)
+    on_cpu = cpu_ms(on_j, on_state, obs, repeats=3)
+    rows += [dict(stage="step + merge, full chain (voxel grid + outlier removal)", points=npre,
+                  compile_s=comp_on, ms=on_s * 1e3, hz=1 / on_s, cpu_ms=on_cpu)]
     rows += sh_rows + sor_rows
     print(f"machine: {machine()}")
     print(f"window {state.grid.shape[1]}x{state.grid.shape[0]} at 0.03 m, {params.voxels.z_voxels} z voxels; "
           f"{int(n_vox)} voxels at {pp.leaf_size} m from the frame ({int(n_over)} over the {pp.max_voxels} slots), "
-          f"{n_kept} kept by the outlier filter")
-    print(table(rows, ["stage", "points", "compile_s", "ms", "hz", "share_pct"]))
-    print(f"stage shares, chain on (% of the {sum_ms:.1f} ms the stages take alone): "
+          f"{n_kept} kept by the outlier filter; its k-NN tiers: {counts}; brute force and grid keep the same "
+          f"points at {SOR_SLOTS} slots: {same}")
+    print(table(rows, ["stage", "points", "compile_s", "ms", "cpu_ms", "hz", "share_pct"]))
+    print(f"stage shares, default chain (% of the {sum_ms:.1f} ms the stages take alone): "
           + ", ".join(f"{k} {v}" for k, v in shares.items()))
-    print(f"stage shares, outlier removal on (% of {sor_sum:.1f} ms): "
+    print(f"stage shares, full chain with outlier removal (% of {sor_sum:.1f} ms): "
           + ", ".join(f"{k} {v}" for k, v in sor_shares.items()))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     last_line({"ms_per_step": round(step_s * 1e3, 2), "ms_per_step_no_preprocess": round(off_s * 1e3, 2),
                "ms_per_step_scan": round(scan_s / T * 1e3, 2), "ms_temporal": round(temporal_s * 1e3, 3),
                "ms_voxel_grid": round(voxel_s * 1e3, 2), "ms_outlier_removal": round(sor_s * 1e3, 2),
-               "ms_per_step_outlier_removal": round(on_s * 1e3, 2), "stage_share_pct": shares,
+               "ms_outlier_removal_bruteforce": round(statistics.median(ab_wall["bruteforce"]), 2),
+               "ms_outlier_removal_grid": round(statistics.median(ab_wall["grid"]), 2),
+               "cpu_ms_outlier_removal_bruteforce": [round(v, 1) for v in ab["bruteforce"]],
+               "cpu_ms_outlier_removal_grid": [round(v, 1) for v in ab["grid"]],
+               "outlier_removal_same_keep": same, "knn_counts": counts,
+               "ms_per_step_outlier_removal": round(on_s * 1e3, 2), "cpu_ms_per_step": round(step_cpu, 2),
+               "cpu_ms_per_step_outlier_removal": round(on_cpu, 2), "stage_share_pct": shares,
                "stage_share_pct_outlier_removal": sor_shares})
 
 

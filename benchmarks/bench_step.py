@@ -22,7 +22,8 @@ machine).  The last line is one JSON object ``{"ms_per_step": ..., "ms_per_step_
 "cpu_ms_outlier_removal_bruteforce": [...], "cpu_ms_outlier_removal_grid": [...],
 "knn_counts": {...}, "ms_per_step_outlier_removal": ..., "cpu_ms_per_step": ...,
 "cpu_ms_per_step_outlier_removal": ..., "stage_share_pct": {...},
-"stage_share_pct_outlier_removal": {...}}`` (``ms_outlier_removal``: the grid search at the
+"stage_share_pct_outlier_removal": {...}, "stage_share_pct_cpu": {...},
+"stage_share_pct_outlier_removal_cpu": {...}}`` (shares by wall and by CPU time) (``ms_outlier_removal``: the grid search at the
 default slots; the ``_bruteforce`` / ``_grid`` pair at ``SOR_SLOTS``).
 
     python benchmarks/bench_step.py [--quick]
@@ -108,15 +109,19 @@ def stage_shares(params, state, obs, reps: int, label: str):
         comp, med, _ = timed(f, *a, repeats=reps)
         out.append(dict(stage=f"  {label}: {name}", points=None, compile_s=comp, ms=med * 1e3,
                         cpu_ms=cpu_ms(f, *a, repeats=reps)))
-    ms = {r["stage"].split(": ", 1)[1]: r["ms"] for r in out}
-    gate_ms = max(ms["ultrasound update with the A/B/C gate"] - ms["ultrasound update, no gate"], 0.0)
-    parts = {"recentre": ms["rolling window recentre"], "preprocess": ms["Fig. 6 pre-processing of the frame"],
-             "camera_marking": ms["camera marking + Bresenham clearing"] + ms["camera layer (voxel columns)"],
-             "ultrasound": ms["ultrasound update, no gate"], "gate": gate_ms,
-             "filter": ms["4-neighbour filter"],
-             "merge": max(ms["merge (filter included)"] - ms["4-neighbour filter"], 0.0)}
-    total = sum(parts.values())
-    shares = {k: round(100 * v / total, 1) for k, v in parts.items()}
+    def share(col):
+        ms = {r["stage"].split(": ", 1)[1]: r[col] for r in out}
+        gate_ms = max(ms["ultrasound update with the A/B/C gate"] - ms["ultrasound update, no gate"], 0.0)
+        parts = {"recentre": ms["rolling window recentre"], "preprocess": ms["Fig. 6 pre-processing of the frame"],
+                 "camera_marking": ms["camera marking + Bresenham clearing"] + ms["camera layer (voxel columns)"],
+                 "ultrasound": ms["ultrasound update, no gate"], "gate": gate_ms,
+                 "filter": ms["4-neighbour filter"],
+                 "merge": max(ms["merge (filter included)"] - ms["4-neighbour filter"], 0.0)}
+        total = sum(parts.values())
+        return {k: round(100 * v / total, 1) for k, v in parts.items()}, total
+
+    shares, total = share("ms")
+    cpu_shares, _ = share("cpu_ms")  # the shares to read on a shared machine
     for r in out:
         key = r["stage"].split(": ", 1)[1]
         r["share_pct"] = None
@@ -124,7 +129,7 @@ def stage_shares(params, state, obs, reps: int, label: str):
                         ("ultrasound", "ultrasound update, no gate")):
             if key == name:
                 r["share_pct"] = shares[k]
-    return out, shares, total
+    return out, shares, total, cpu_shares
 
 
 def main(argv=None):
@@ -216,10 +221,10 @@ def main(argv=None):
         dict(stage=f"{T}-step scan, per step", points=int(np.asarray(pmask).sum()), compile_s=comp_scan,
              ms=scan_s / T * 1e3, hz=T / scan_s),
     ]
-    sh_rows, shares, sum_ms = stage_shares(params, state, obs, reps, "default chain")
+    sh_rows, shares, sum_ms, cpu_sh = stage_shares(params, state, obs, reps, "default chain")
     on = jf.fusion_params(outlier_removal=True)
     on_state = jf.init_state(on, centre=(0.0, 0.0))
-    sor_rows, sor_shares, sor_sum = stage_shares(on, on_state, obs, 3, "full chain (outlier removal on)")
+    sor_rows, sor_shares, sor_sum, sor_cpu_sh = stage_shares(on, on_state, obs, 3, "full chain (outlier removal on)")
     on_j = jax.jit(lambda s, o: one(s, o, on))
     comp_on, on_s, _ = timed(on_j, on_state, obs, repeats=3)
     on_cpu = cpu_ms(on_j, on_state, obs, repeats=3)
@@ -236,6 +241,8 @@ def main(argv=None):
           + ", ".join(f"{k} {v}" for k, v in shares.items()))
     print(f"stage shares, full chain with outlier removal (% of {sor_sum:.1f} ms): "
           + ", ".join(f"{k} {v}" for k, v in sor_shares.items()))
+    print("stage shares by CPU time, default chain: " + ", ".join(f"{k} {v}" for k, v in cpu_sh.items()))
+    print("stage shares by CPU time, full chain: " + ", ".join(f"{k} {v}" for k, v in sor_cpu_sh.items()))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     last_line({"ms_per_step": round(step_s * 1e3, 2), "ms_per_step_no_preprocess": round(off_s * 1e3, 2),
                "ms_per_step_scan": round(scan_s / T * 1e3, 2), "ms_temporal": round(temporal_s * 1e3, 3),
@@ -247,7 +254,8 @@ def main(argv=None):
                "outlier_removal_same_keep": same, "knn_counts": counts,
                "ms_per_step_outlier_removal": round(on_s * 1e3, 2), "cpu_ms_per_step": round(step_cpu, 2),
                "cpu_ms_per_step_outlier_removal": round(on_cpu, 2), "stage_share_pct": shares,
-               "stage_share_pct_outlier_removal": sor_shares})
+               "stage_share_pct_outlier_removal": sor_shares, "stage_share_pct_cpu": cpu_sh,
+               "stage_share_pct_outlier_removal_cpu": sor_cpu_sh})
 
 
 if __name__ == "__main__":

@@ -36,12 +36,14 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       coarser than the map's cell can leave holes in the camera layer: a wall's centroids
       then lie 5 cm apart, and a 3 cm cell between two of them gets no point.
     * :data:`OUTLIER_REMOVAL` off; when on, :data:`MEAN_K` = 50 and :data:`STD_MUL` = 1.0, the
-      values of PCL's ``StatisticalOutlierRemoval`` tutorial.  Off because of its cost: the
-      neighbour search is brute force (exact, as PCL's result), quadratic in the voxel slots,
-      and even at 4,096 slots and a 0.05 m leaf it cost about 50 times a whole step without
-      it in ``benchmarks/bench_step.py``; switch it on with ``max_voxels`` of a few thousand.
-      The simulated depth noise is Gaussian (``1.2e-3 d^2``), without the stray returns
-      the filter is for.
+      values of PCL's ``StatisticalOutlierRemoval`` tutorial.  Off because of its cost: after
+      the voxel grid its neighbour search is an exact grid search
+      (:func:`jaxfusion.indoor.preprocess.grid_knn_mean_distance_kernel`, the same result as
+      the brute force, no longer quadratic in the slots), but on the 18,000-voxel frame of
+      ``benchmarks/bench_step.py`` it still takes about 170 ms of CPU per frame, about 11
+      times the rest of a step (15 ms), measured on the shared 2-core machine; it also adds
+      about 5 s of compile time to each jitted step.  The simulated depth noise is Gaussian
+      (``1.2e-3 d^2``), without the stray returns the filter is for.
 """
 
 from __future__ import annotations

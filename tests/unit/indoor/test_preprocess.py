@@ -133,6 +133,7 @@ def _mixed_cloud(seed, n, scale):
 _knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48, wide_slots=32, brute_slots=8))
 
 
+@pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 @settings(max_examples=15, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(0.25, 4.0))
 def test_grid_knn_equals_the_bruteforce_reference_on_mixed_clouds(seed, scale):
@@ -143,6 +144,7 @@ def test_grid_knn_equals_the_bruteforce_reference_on_mixed_clouds(seed, scale):
     assert int(counts.n_stencil) + int(counts.n_wide) + int(counts.n_bruteforce) == int(mask.sum())
 
 
+@pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough():
     # scale 1: lattice points settle in the 3x3x3 cells, the blob's crowded cells overflow the
     # 48 slots and take the 5x5x5 pass or the brute force, the far outliers the brute force
@@ -160,6 +162,7 @@ def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough(
     np.testing.assert_allclose(np.asarray(md2), rmd, rtol=2e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 def test_grid_outlier_removal_equals_bruteforce_on_a_voxelised_depth_frame():
     # a camera 0.5 m above the floor looking at a wall 2 m away, 0.05 m voxel grid
     v, u = np.mgrid[0:40, 0:60].astype(np.float32)
@@ -229,6 +232,7 @@ def test_chain_with_every_stage_off_is_the_identity():
     assert int(counts.n_overflow) == 0 and int(counts.n_outliers) == 0
 
 
+@pytest.mark.slow  # over 5 s on 2 cores since the chain compiles the grid k-NN search
 def test_chain_runs_voxel_grid_then_outlier_removal_each_switchable():
     pts, mask = _cloud(32, n=400)
     p, m = jnp.asarray(pts), jnp.asarray(mask)

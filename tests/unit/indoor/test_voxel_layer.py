@@ -84,6 +84,7 @@ def test_update_clearing_with_all_heights_matches_reference():
     _assert_update_matches(14, params)
 
 
+@pytest.mark.slow  # about 5 s on 2 cores: out of the fast subset
 def test_rays_sharing_end_cells_clear_like_reference_also_when_cut_by_raytrace_range():
     # 800 points crowded into a few end cells, at ranges either side of the 0.5 m raytrace
     # range: rays to one cell differ only in their step count, and only the longest is traced

@@ -10,7 +10,8 @@ fitting: the same 10-minute run written as a jaxfusion log (true poses), the sim
 a ``.map.npz`` reference at ``--ref-resolution`` (0.05 m, a usual lidar map's cell), and
 :func:`calib.calibrate_logs` on it (reading the log, the range model of every sensor against the
 reference's cell edges, the inverse model), every run after the first (which compiles); the
-range of ``--repeats`` runs is given.  Target: at most 10 s on 2 CPU cores.
+range of ``--repeats`` runs is given, with the median wall and CPU seconds of each stage
+(:attr:`calib.LogCalibration.timings`).  Target: at most 10 s on 2 CPU cores.
 
     python -m benchmarks.bench_calib [--repeats 3] [--skip-log]
 """
@@ -77,11 +78,13 @@ def fit_log(log, resolution: float, repeats: int) -> dict:
         occ = M.ground_truth(log.world, g).any
         ref = save_map(f"{d}/ref.map.npz", costmap=np.where(occ, 254, 0).astype(np.uint8), origin=(-0.2, -0.2),
                        resolution=resolution)
-        runs = []
+        runs, cpus, stages = [], [], []
         for _ in range(repeats + 1):  # the first compiles
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             cal = calib.calibrate_logs([f"{d}/run.jflog"], ref, holdout=0.0)
             runs.append(time.perf_counter() - t)
+            cpus.append(time.process_time() - c)
+            stages.append(cal.timings)
         n_seg = int(calib.segments_from_occupancy(occ, (-0.2, -0.2), resolution).a.shape[0])
     fov = np.degrees([s.fit.value("fov")[0] for s in cal.sensors])
     print(table([{"readings": cal.counts["fitted"], "ref_cells": f"{g.shape[0]}x{g.shape[1]}", "segments": n_seg,
@@ -89,8 +92,15 @@ def fit_log(log, resolution: float, repeats: int) -> dict:
                   "failed": len(cal.failed), "fov_deg_median": float(np.median(fov))}],
                 ["readings", "ref_cells", "segments", "first_s", "fit_log_s_min", "fit_log_s_max", "failed",
                  "fov_deg_median"]))
+    # per stage, the warm runs' median wall and CPU seconds (CPU over wall > 1: both cores busy)
+    names = list(stages[-1])
+    rows = [{"stage": k, "wall_s": float(np.median([st[k][0] for st in stages[1:]])),
+             "cpu_s": float(np.median([st[k][1] for st in stages[1:]]))} for k in names]
+    rows.append({"stage": "total", "wall_s": float(np.median(runs[1:])), "cpu_s": float(np.median(cpus[1:]))})
+    print(table(rows, ["stage", "wall_s", "cpu_s"]))
     return {"fit_log_s": [round(min(runs[1:]), 3), round(max(runs[1:]), 3)], "fit_log_first_s": round(runs[0], 3),
-            "fit_log_segments": n_seg}
+            "fit_log_cpu_s": round(float(np.median(cpus[1:])), 3), "fit_log_segments": n_seg,
+            "fit_log_stages_s": {r["stage"]: round(r["wall_s"], 3) for r in rows}}
 
 
 if __name__ == "__main__":

@@ -40,6 +40,7 @@ from ._beam_mixture import (
     range_data,
     range_data_from_simlog,
     ray_table,
+    ray_table_of,
     segment_neighbours,
     segments_from_occupancy,
     segments_from_world,
@@ -159,4 +160,4 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "HOLDOUT", "INVERSE_MODELS", "CalibrationInputError", "LogCalibration", "LogReadings", "Reference",
            "SensorFit", "calibrate_logs", "camera_reference", "check_frames", "read_log_readings", "read_reference",
            "SONAR_IDS", "write_pioneer_log", "TABLE_STEP_DEG", "RayTable", "expected_range_table", "ray_table",
-           "segment_neighbours"]
+           "segment_neighbours", "ray_table_of"]

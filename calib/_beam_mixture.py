@@ -26,6 +26,7 @@ assumed to span the sensor's height).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -260,11 +261,14 @@ def _first_surface(ang, x, y, seg: Segments):
     wx = (seg.a[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, M)
     wy = (seg.a[None, :, 1] - y[:, None])[:, None, :]
     denom = dx * ey - dy * ex
-    ok = jnp.abs(denom) > 1e-9
-    safe = jnp.where(ok, denom, 1.0)
-    t = (wx * ey - wy * ex) / safe
-    s = (wx * dy - wy * dx) / safe
-    hit = ok & (t > 1e-6) & (s >= 0.0) & (s <= 1.0)
+    # the crossing tests without a division (t > 1e-6 and 0 <= s <= 1 with both numerators
+    # multiplied by the sign of denom): one division, for the hits, instead of two everywhere
+    ad = jnp.abs(denom)
+    sg = jnp.where(denom < 0, -1.0, 1.0)
+    tn = (wx * ey - wy * ex) * sg
+    sn = (wx * dy - wy * dx) * sg
+    hit = (ad > 1e-9) & (tn > 1e-6 * ad) & (sn >= 0.0) & (sn <= ad)
+    t = tn / jnp.where(hit, ad, 1.0)
     # one integer min-reduction finds both the nearest crossing and its segment: the key is
     # the range quantised to 0.1 mm with the segment index in the low bits (a variadic
     # argmin does not vectorise on CPU)
@@ -377,9 +381,16 @@ def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chu
     return RayTable(first=first, step=step)
 
 
+def ray_table_of(data: RangeData, seg: Segments, *, step_deg: float = TABLE_STEP_DEG) -> RayTable:
+    """The :class:`RayTable` of every (padded) reading of ``data``, in its ``(S, N)`` order
+    flattened: one cast for all its sensors."""
+    return ray_table(np.asarray(data.x).reshape(-1), np.asarray(data.y).reshape(-1), np.asarray(data.yaw).reshape(-1),
+                     seg, step_deg=step_deg)
+
+
 def segment_neighbours(seg: Segments, *, k: int = 4) -> Array:
-    """``(M, k)`` int32: for each segment, up to ``k`` others that share an end point with it
-    (-1 pads), found on the host.  On an occupancy map's staircase edge a riser's neighbours are
+    """``(M, w)`` int32: for each segment, up to ``k`` others that share an end point with it
+    (-1 pads; ``w <= k`` is the most any segment has), found on the host.  On an occupancy map's staircase edge a riser's neighbours are
     the treads either side."""
     a, b = np.asarray(seg.a, np.float64), np.asarray(seg.b, np.float64)
     m = a.shape[0]
@@ -387,12 +398,18 @@ def segment_neighbours(seg: Segments, *, k: int = 4) -> Array:
     for i in range(m):  # a loop over segments (host, once per map)
         for p in (a[i], b[i]):
             ends.setdefault((round(float(p[0]), 5), round(float(p[1]), 5)), []).append(i)
-    out = np.full((m, k), -1, np.int32)
+    lists = []
     for i in range(m):
         nb = []
         for p in (a[i], b[i]):
             nb += [j for j in ends[(round(float(p[0]), 5), round(float(p[1]), 5))] if j != i and j not in nb]
-        out[i, :min(k, len(nb))] = nb[:k]
+        lists.append(nb[:k])
+    # as wide as the map needs (a room outline's edges have 2 each): every column is a candidate
+    # that expected_range_table evaluates per ray, and a column of -1 only costs
+    width = max(1, max((len(nb) for nb in lists), default=1))
+    out = np.full((m, width), -1, np.int32)
+    for i, nb in enumerate(lists):
+        out[i, :len(nb)] = nb
     return jnp.asarray(out)
 
 
@@ -448,18 +465,53 @@ def log_likelihood(m: BeamMixture, mu, z, min_range: float, max_range: float):
     return jnp.where(no_echo, ne, jnp.where(close, tc, cont))
 
 
-def _mu(half, xs, y, yaw, seg, n_rays, tau, table):
-    if table is None:
+def _mu_plain(half, xs, y, yaw, seg, tab, n_rays, tau, step):
+    if tab is None:
         return expected_range(half, xs, y, yaw, seg, n_rays=n_rays, tau=tau)
-    first, step, nbr = table
+    first, nbr = tab
     return expected_range_table(half, xs, y, yaw, seg, first, step, nbr, n_rays=n_rays, tau=tau)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7, 8))
+def _mu_fwd(half, xs, y, yaw, seg, tab, n_rays, tau, step):
+    return _mu_plain(half, xs, y, yaw, seg, tab, n_rays, tau, step)
+
+
+@_mu_fwd.defjvp
+def _mu_fwd_jvp(n_rays, tau, step, primals, tangents):
+    # ``mu`` depends on the parameters only through the scalar half-angle: its derivative
+    # d mu / d half is one forward-mode pass with a unit tangent, and the tangent out is that
+    # vector times the half-angle's tangent.  Reverse mode (BFGS's gradient) then only
+    # transposes a product instead of storing and replaying the ray casts (N x K x C).  The
+    # poses and the map are data: their tangents are not propagated.
+    half, xs, y, yaw, seg, tab = primals
+    mu, dmu = jax.jvp(lambda h: _mu_plain(h, xs, y, yaw, seg, tab, n_rays, tau, step), (half,),
+                      (jnp.ones_like(half),))
+    return mu, dmu * tangents[0]
+
+
+def _mu(half, xs, y, yaw, seg, n_rays, tau, table):
+    """Expected ranges at half-angle ``half``: differentiable in ``half`` only (forward mode)."""
+    tab, step = (None, 0.0) if table is None else ((table[0], table[2]), float(table[1]))
+    return _mu_fwd(half, xs, y, yaw, seg, tab, n_rays, tau, step)
+
+
+def _mu_taylor(half, xs, y, yaw, seg, n_rays, tau, table):
+    """``mu``, ``d mu / d half`` and ``d2 mu / d half2`` at ``half`` (nested forward mode)."""
+    tab, step = (None, 0.0) if table is None else ((table[0], table[2]), float(table[1]))
+    f = lambda h: _mu_plain(h, xs, y, yaw, seg, tab, n_rays, tau, step)  # noqa: E731
+    (mu, d1), (_, d2) = jax.jvp(lambda h: jax.jvp(f, (h,), (jnp.ones_like(h),)), (half,), (jnp.ones_like(half),))
+    return mu, d1, d2
+
+
+def _nll_of_mu(m, mu, z, mask, min_range, max_range):
+    return -jnp.sum(jnp.where(mask, log_likelihood(m, mu, z, min_range, max_range), 0.0))
 
 
 def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
     m = unpack(u)
     mu = _mu(m.fov / 2, xs, y, yaw, seg, n_rays, tau, table)
-    ll = log_likelihood(m, mu, z, min_range, max_range)
-    return -jnp.sum(jnp.where(mask, ll, 0.0))
+    return _nll_of_mu(m, mu, z, mask, min_range, max_range)
 
 
 _GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
@@ -481,7 +533,7 @@ def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, 
         sd = jnp.clip(jnp.where(jnp.isfinite(sd), sd, 0.05), 0.003, 1.0)
         h = fov / 2 / _HALF_MAX
         u = u_init.at[0].set(jnp.log(h) - jnp.log1p(-h)).at[1].set(jnp.log(sd)).at[2].set(0.0).at[3].set(b)
-        return u, _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table)
+        return u, _nll_of_mu(unpack(u), mu, z, mask, min_range, max_range)  # the same mu, not cast again
 
     fovs = jnp.radians(jnp.asarray(_GRID_FOV_DEG, jnp.float32))
     us, nll = jax.lax.map(at, fovs)
@@ -513,7 +565,18 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
     best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank), jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
     u, code, loss = us[best], codes[best], losses[best]
-    hess = jax.hessian(lambda v: _nll_sum(v, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))(u)
+    # the Hessian of the summed NLL at u: mu enters only through the half-angle, so its second-order
+    # Taylor expansion there (one nested forward pass) gives the same first and second derivatives
+    # as casting the rays under 8 x 8 directions
+    h0 = unpack(u).fov / 2
+    mu0, d1, d2 = _mu_taylor(h0, xs, y, yaw, seg, n_rays, tau, table)
+
+    def nll_quadratic(v):
+        m = unpack(v)
+        dh = m.fov / 2 - h0
+        return _nll_of_mu(m, mu0 + d1 * dh + 0.5 * d2 * jnp.square(dh), z, mask, min_range, max_range)
+
+    hess = jax.hessian(nll_quadratic)(u)
     hess = 0.5 * (hess + hess.T)
     cov_u = safe_inverse(hess)
     # physical parameters and the Jacobian of the (non-diagonal) map u -> physical, for the delta method
@@ -527,21 +590,34 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
 
 @eqx.filter_jit
 def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
-               max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None):
+               max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None, loop: str = "map"):
     if first is None:
         fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
             u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
             rtol=rtol, atol=atol, max_steps=max_steps, starts=starts)
-        return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask)
+        return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask)
     fn = lambda u, x, y, yaw, z, mk, fs: _fit_one(  # noqa: E731
         u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
         rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr))
-    return jax.vmap(fn)(u0, data.x, data.y, data.yaw, data.range, data.mask, first)
+    return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask, first)
+
+
+#: "map": one sensor's fit after another (each BFGS stops at its own step count); "vmap": all at once
+SENSOR_LOOP = "map"
+
+
+def _over_sensors(loop, fn, *args):
+    # under vmap every sensor's BFGS runs as many steps as the slowest one's (the batched while
+    # loop only masks the converged ones): 20-25 % more evaluations on the 8-sonar logs
+    if loop == "vmap":
+        return jax.vmap(fn)(*args)
+    return jax.lax.map(lambda a: fn(*a), args)
 
 
 def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | None = None,
                     n_rays: int = 15, tau: float = 0.002, rtol: float = 1e-4, atol: float = 1e-4,
-                    max_steps: int = 200, starts: str | None = None, table_step_deg: float | None = None) -> FitResult:
+                    max_steps: int = 200, starts: str | None = None, table_step_deg: float | None = None,
+                    table: RayTable | None = None) -> FitResult:
     """Fit the beam mixture of every sensor of ``data`` by maximum likelihood (BFGS, ``vmap``).
 
     Args:
@@ -557,6 +633,8 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
         tau: soft-min temperature (m).
         rtol, atol: BFGS tolerances (on the unconstrained vector and the mean NLL).
         max_steps: BFGS step limit; reaching it is reported as a result code.
+        table: a :class:`RayTable` already cast for ``data`` (:func:`ray_table_of`), used instead of
+            casting one for ``table_step_deg``.
         table_step_deg: None searches every segment for every ray at every step; a bearing step
             (deg) casts a :class:`RayTable` per reading once and looks the first surfaces up in it
             (:func:`expected_range_table`): for maps of many segments (an occupancy map's cell
@@ -587,19 +665,21 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
     u0 = jnp.broadcast_to(pack(init), (data.n_sensors, 8)).astype(jnp.float32)
     if not bool(jnp.all(jnp.isfinite(u0))):
         raise ValueError("init must hold finite parameters with fov in (0, pi) and positive sigma, scale, weights")
-    first, step = None, 0.0
-    if table_step_deg is not None:
+    if table is not None:
+        if not isinstance(table, RayTable) or tuple(table.first.shape[:1]) != (int(np.prod(data.range.shape)),):
+            raise ValueError(f"table must be the RayTable of data's {int(np.prod(data.range.shape))} padded readings "
+                             f"(ray_table_of(data, segments)), got {type(table).__name__}")
+    elif table_step_deg is not None:
         if not (float(table_step_deg) > 0 and math.isfinite(float(table_step_deg))):
             raise ValueError(f"table_step_deg must be > 0, got {table_step_deg!r}")
+        table = ray_table_of(data, segments, step_deg=float(table_step_deg))
+    first, step, nbr = None, 0.0, None
+    if table is not None:
         s_, n_ = data.range.shape
-        tab = ray_table(np.asarray(data.x).reshape(-1), np.asarray(data.y).reshape(-1), np.asarray(data.yaw).reshape(-1),
-                        segments, step_deg=float(table_step_deg))
-        first, step = tab.first.reshape(s_, n_, -1), tab.step
+        first, step = table.first.reshape(s_, n_, -1), table.step
         nbr = segment_neighbours(segments)
-    else:
-        nbr = None
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
-                                             float(atol), int(max_steps), starts, first, step, nbr)
+                                             float(atol), int(max_steps), starts, first, step, nbr, SENSOR_LOOP)
     return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
                      loss=loss, n=n)
 
@@ -607,4 +687,4 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
 __all__ = ["PARAM_NAMES", "Segments", "segments_from_world", "segments_from_occupancy", "RangeData",
            "range_data", "range_data_from_simlog", "BeamMixture", "beam_mixture", "pack", "unpack",
            "expected_range", "log_likelihood", "fit_range_model", "RayTable", "ray_table", "expected_range_table",
-           "TABLE_STEP_DEG", "segment_neighbours"]
+           "TABLE_STEP_DEG", "segment_neighbours", "ray_table_of"]

@@ -47,6 +47,7 @@ from ._beam_mixture import (
     fit_range_model,
     log_likelihood,
     range_data,
+    ray_table_of,
     segments_from_occupancy,
 )
 from ._inverse import fit_inverse_model, occupancy_table
@@ -356,6 +357,8 @@ class LogCalibration:
         failed: ``[(what, message, parameters at failure)]`` for every fit that did not succeed.
         doc: the calibration JSON (:func:`calib.save_params` layout) with ``calibration``
             recording the logs, the reference and the held-out figures.
+        timings: ``{stage: (wall s, CPU s)}`` of the stages, in order: ``read_logs``,
+            ``reference``, ``ray_table``, ``range_fit``, ``inverse_model``, ``held_out``.
     """
 
     sensors: list
@@ -365,6 +368,7 @@ class LogCalibration:
     held_out: dict
     failed: list
     doc: dict
+    timings: dict = dataclasses.field(default_factory=dict)
 
     def report(self) -> str:
         """The per-sensor tables, the inverse-model table and the held-out comparison, as printed."""
@@ -504,13 +508,16 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
     paths = [str(p) for p in logs]
     if not paths:
         raise ValueError("logs must name at least one log")
-    per_log = [read_log_readings(p, holdout=h) for p in paths]
-    if isinstance(reference, Reference):
-        ref = reference
-    elif str(reference) == "camera":
-        ref = camera_reference(paths, resolution=camera_resolution)
-    else:
-        ref = read_reference(reference)
+    timings = {}
+    with _Stage(timings, "read_logs"):
+        per_log = [read_log_readings(p, holdout=h) for p in paths]
+    with _Stage(timings, "reference"):
+        if isinstance(reference, Reference):
+            ref = reference
+        elif str(reference) == "camera":
+            ref = camera_reference(paths, resolution=camera_resolution)
+        else:
+            ref = read_reference(reference)
     counts = {"read": 0, "inside_reference": 0, "camera_observed": None, "fitted": 0, "held_out": 0}
     kept = []
     for r in per_log:
@@ -557,11 +564,15 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         data = range_data(sidx, train.x[sel], train.y[sel], train.yaw[sel], train.range[sel], min_range=lo,
                           max_range=hi, n_sensors=len(ids))
         fov0 = float(np.median(train.fov[sel]))
+        # first surfaces from a ray table cast once for all the group's sensors (an occupancy
+        # map has hundreds of cell edges)
+        with _Stage(timings, "ray_table") as st:
+            table = st.done(ray_table_of(data, seg, step_deg=TABLE_STEP_DEG))
         # the data-driven start only (a grid of opening angles, 8-130 deg, with the robust bias
         # and noise of each): a second start from the logged angle would double the cost
-        # first surfaces from a ray table cast once (an occupancy map has hundreds of cell edges)
-        fit = fit_range_model(data, seg, init=beam_mixture(fov=fov0), max_steps=int(max_steps), starts="grid",
-                              table_step_deg=TABLE_STEP_DEG)
+        with _Stage(timings, "range_fit") as st:
+            fit = st.done(fit_range_model(data, seg, init=beam_mixture(fov=fov0), max_steps=int(max_steps),
+                                          starts="grid", table=table))
         for k, i in enumerate(idx):
             fits[i] = (fit, k)
     range_json = {}
@@ -579,6 +590,7 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         range_json[sid] = dict(one.to_json(), identification=notes)
 
     # 2. the inverse model of the mapper, one for all sensors, at the median fitted opening angle
+    inverse_stage = _Stage(timings, "inverse_model").__enter__()
     fov_range = float(np.clip(np.median(rows[:, 0]), math.radians(1.0), MAX_MAP_FOV))
     beams_fit = _beams(train, fov_range)
     inv = None
@@ -595,9 +607,11 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         inv = _inside_bounds(inv)
     uses_width = model != "ForouherGaussian"
     fov_cal = min(float(2 * inv.width), MAX_MAP_FOV) if (inv is not None and uses_width) else fov_range
+    inverse_stage.__exit__(None, None, None)
 
     # 3. held out: default against calibrated
     held_fig = {}
+    held_stage = _Stage(timings, "held_out").__enter__()
     if len(held):
         default_rows = np.zeros_like(rows)
         for i, sid in enumerate(sensors):
@@ -612,6 +626,7 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         held_fig = {"readings": n_ll, "log_likelihood_per_reading": {"default": ll_d, "calibrated": ll_c},
                     "map": _agreement(ref, maps), "fov_deg": {"default": math.degrees(fov_default),
                                                              "calibrated": math.degrees(fov_cal)}}
+    held_stage.__exit__(None, None, None)
 
     doc = {"fov": fov_cal,
            "range_model": {"sensors": [{n: float(v) for n, v in zip(PARAM_NAMES, row)} for row in rows],
@@ -624,7 +639,33 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         doc["inverse_model"] = model_to_params(inv.model)
         doc["fits"]["inverse_model"] = inv.fit.to_json()
     return LogCalibration(sensors=sensor_fits, inverse=inv, fov=fov_cal, counts=counts, held_out=held_fig,
-                          failed=failed, doc=doc)
+                          failed=failed, doc=doc, timings=timings)
+
+
+class _Stage:
+    """Adds a stage's wall and CPU seconds to ``timings[name]`` (``done`` blocks on a result, so
+    that the work JAX dispatched is counted in the stage that did it)."""
+
+    def __init__(self, timings: dict, name: str):
+        self.timings, self.name = timings, name
+
+    def __enter__(self):
+        import time
+
+        self.t, self.c = time.perf_counter(), time.process_time()
+        return self
+
+    def done(self, value):
+        import jax
+
+        return jax.block_until_ready(value)
+
+    def __exit__(self, *exc):
+        import time
+
+        w, c = self.timings.get(self.name, (0.0, 0.0))
+        self.timings[self.name] = (w + time.perf_counter() - self.t, c + time.process_time() - self.c)
+        return False
 
 
 def _inside_bounds(inv):

@@ -137,6 +137,11 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
     cnt = np.zeros((n_d, n_theta))
     hit = np.zeros((n_d, n_theta))
     rsum = np.zeros((n_d, n_theta))
+    # only echoes are binned: the other readings (no echo, too close) are not rasterised at all
+    kind, _ = classify_readings(beams.range, beams.min_range, beams.max_range)
+    echo = np.nonzero(np.asarray(kind) == HIT)[0]
+    if echo.size < beams.range.shape[0]:
+        beams = jax.tree_util.tree_map(lambda a: a[echo], beams)
     n = beams.range.shape[0]
     for s in range(0, n, chunk):  # a loop over chunks of beams (memory)
         b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], beams)

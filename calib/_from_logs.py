@@ -745,7 +745,10 @@ def _report_lines(c: LogCalibration) -> list[str]:
             es = f"{e:10.4f}" if math.isfinite(e) else f"{'nan':>10}"
             out.append(f"{name:<17} {v:10.4f} {es}  {note}")
         out.append(f"optimistix: {inv.fit.messages()[0]} ({int(inv.fit.steps)} steps)")
-    out.append(f"calibrated mapper opening angle: {math.degrees(c.fov):.2f} deg")
+        out.append("one inverse model for all sensors: the mapper takes one model for every beam, so none is "
+                   "fitted per sensor")
+    out.append(f"calibrated mapper opening angle: {math.degrees(c.fov):.2f} deg (recorded as fov in the params file; "
+               "replay --params uses the inverse model and builds its beams with the log's own opening angles)")
     ho = c.held_out
     if ho:
         ll = ho["log_likelihood_per_reading"]

@@ -38,6 +38,7 @@ import tempfile
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from _common import last_line, machine, peak_rss_mib, table, timed
 
@@ -131,15 +132,37 @@ def _time_call(fn, args, min_time):
     return walls, (time.process_time() - c0) / len(walls)
 
 
+def evaluated_cells(cfg, grid, model, bb, chunk=128):
+    """Cells the one-pass update evaluates per beam for ``bb``: each chunk of ``chunk`` beams
+    (sorted by their own segment counts) runs at the smallest static count that holds its
+    largest beam (:func:`jaxfusion.core.raster2d.segment_sizes`), ``SEG_CELLS`` cells each."""
+    from jaxfusion.core import raster2d
+    from jaxfusion.core.beams import sanitise_beams
+
+    kind, R, bb = sanitise_beams(bb)
+    band = model.band(R, grid.resolution)
+    need = jax.jit(jax.vmap(lambda *a: jnp.sum(raster2d.prepare(cfg.window, grid, *a).seg_n)))(
+        bb.x, bb.y, bb.yaw, bb.fov / 2, R, band, kind, bb.max_range)
+    need = np.sort(np.asarray(need))
+    sizes = raster2d.segment_sizes(cfg.window)
+    n = len(need)
+    chunk = max(1, min(chunk, n))
+    pad = -n % chunk
+    need = np.concatenate([need, np.full(pad, need[-1])]).reshape(-1, chunk).max(axis=1)
+    per_chunk = np.asarray(sizes)[np.minimum(np.searchsorted(sizes, need), len(sizes) - 1)]
+    return float(per_chunk.sum() * chunk * raster2d.SEG_CELLS / n)
+
+
 def jax_section(args, rng):
     """``integrate_batched`` at each batch size: compile all, then interleaved timing rounds."""
     grid, model, cfg = setup()
     L0 = jf.empty_logodds(grid)
     fn = lambda bb, L: jf.integrate_batched(cfg, grid, model, bb, L)[0]  # noqa: E731
-    data, compile_s, cone_cells = {}, {}, None
+    data, compile_s, cone_cells, evaluated = {}, {}, None, {}
     for B in BATCHES:
         x, y, yaw, r = beams(rng, B)
         data[B] = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=MAX_RANGE, fov=FOV)
+        evaluated[B] = evaluated_cells(cfg, grid, model, data[B])
         if B == 1024:  # cells touched per beam, on a realistic batch
             upd = jax.jit(lambda bb: core_update.beam_updates(cfg, grid, model, bb))(data[B])
             cone_cells = float(np.mean(np.sum(np.asarray(upd.flat) < SIZE * SIZE, axis=(1, 2))))
@@ -163,7 +186,7 @@ def jax_section(args, rng):
         rows.append(dict(batch=B, impl="jax", compile_s=compile_s[B], calls=len(walls[B]), ms=med * 1e3,
                          cpu_ms=statistics.median(cpu[B]) * 1e3, beams_per_s=B / med,
                          lo=B / max(rounds[B]), hi=B / min(rounds[B]), cells_per_s=B * cone_cells / med,
-                         window_cells_per_s=B * cfg.window.size / med))
+                         evaluated=evaluated[B], evaluated_cells_per_s=B * evaluated[B] / med))
     return rows, dict(cone_cells=cone_cells, window=cfg.window)
 
 
@@ -201,10 +224,11 @@ def main(argv=None):
     w = info["window"]
     print(f"machine: {machine()}; load average {load0:.1f} before, {os.getloadavg()[0]:.1f} after")
     print(f"grid {SIZE}x{SIZE} at {RES} m, max range {MAX_RANGE} m, cone {math.degrees(FOV):.0f} deg, "
-          f"window {w.n_u}x{w.n_v} = {w.size} cells, {info['cone_cells']:.0f} cells touched per beam on average; "
+          f"window {w.n_u}x{w.n_v} = {w.size} cells, {info['cone_cells']:.0f} cells touched per beam on average "
+          f"('evaluated': cells the update evaluates per beam, in segments of the beam's own cone); "
           f"{ROUNDS} interleaved rounds of >= {MIN_TIME} s per batch")
     print(table(rows, ["batch", "impl", "compile_s", "calls", "ms", "cpu_ms", "beams_per_s", "lo", "hi",
-                       "cells_per_s", "window_cells_per_s", "x_numpy"]))
+                       "cells_per_s", "evaluated", "evaluated_cells_per_s", "x_numpy"]))
     print(f"peak RSS {peak_rss_mib():.0f} MiB")
     bps = {r_["batch"]: r_["beams_per_s"] for r_ in jax_rows}
     cpu_bps = {r_["batch"]: r_["batch"] / (r_["cpu_ms"] * 1e-3) for r_ in jax_rows}

@@ -27,6 +27,7 @@ the vertical, tested by the same dot products in the beam frame.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -303,6 +304,10 @@ class BeamPrep(eqx.Module):
     left to itself XLA fuses this arithmetic into the per-cell loop and recomputes it there.
     Scalars per beam, ``(n_u,)`` arrays per column (leading ``B`` axis for a batch).
     ``reach`` is how far the beam touches cells (m), for choosing a window of a set.
+    ``seg_o`` and ``seg_n`` lay the beam's own cone out in segments of :data:`SEG_CELLS`
+    cells (:func:`segment_cells`): column ``c`` holds ``seg_n[c]`` segments, the first starting
+    ``seg_o[c]`` cells after ``j0[c]``, numbered from ``seg_s[c]`` (the segments of the columns
+    before it).
     """
 
     k: Int[Array, "..."]
@@ -327,6 +332,9 @@ class BeamPrep(eqx.Module):
     line_ok: Array
     du_cells: Float[Array, "... U"]
     sv: Float[Array, "..."]
+    seg_o: Int[Array, "... U"]
+    seg_n: Int[Array, "... U"]
+    seg_s: Int[Array, "... U"]
 
 
 def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
@@ -362,19 +370,22 @@ def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind
     R = jnp.asarray(R, jnp.float32)
     band = jnp.asarray(band, jnp.float32)
     reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+    seg_o, seg_n = _own_columns(window, du_cells, c1, s1, c2, s2, reach / res, sv, j0)
     return BeamPrep(
         k=k, flip=(k == 1) | (k == 2), cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
         R=R, band=band, clear_limit=clear_limit, marks=marks, clears=clears, reach=reach, col=col,
         j0=j0, du=du, dv0=dv0, along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
-        line=line.astype(jnp.int32), line_ok=line_ok, du_cells=du_cells, sv=sv)
+        line=line.astype(jnp.int32), line_ok=line_ok, du_cells=du_cells, sv=sv, seg_o=seg_o, seg_n=seg_n,
+        seg_s=_cumsum(seg_n, block=False) - seg_n)
 
 
 def columns(pp: BeamPrep, n_u: int) -> BeamPrep:
     """The first ``n_u`` columns of a :class:`BeamPrep` (for a smaller window of a set)."""
     cut = lambda a: a[..., :n_u]  # noqa: E731
-    return eqx.tree_at(lambda p: (p.col, p.j0, p.du, p.dv0, p.along0, p.across0, p.line, p.line_ok, p.du_cells),
+    return eqx.tree_at(lambda p: (p.col, p.j0, p.du, p.dv0, p.along0, p.across0, p.line, p.line_ok, p.du_cells,
+                                  p.seg_o, p.seg_n, p.seg_s),
                        pp, tuple(cut(a) for a in (pp.col, pp.j0, pp.du, pp.dv0, pp.along0, pp.across0, pp.line,
-                                                  pp.line_ok, pp.du_cells)))
+                                                  pp.line_ok, pp.du_cells, pp.seg_o, pp.seg_n, pp.seg_s)))
 
 
 def run_offset(window: ConeWindow, pp: BeamPrep) -> Int[Array, "... U"]:
@@ -389,6 +400,151 @@ def run_offset(window: ConeWindow, pp: BeamPrep) -> Int[Array, "... U"]:
     chord = jnp.sqrt(jnp.maximum(rc * rc - pp.du_cells * pp.du_cells, 0.0))
     j0k = jnp.floor(pp.sv[..., None] - chord - 0.5).astype(jnp.int32) - 1
     return jnp.maximum(j0k - pp.j0, 0)
+
+
+#: cells per segment of :func:`segment_cells` (one block of XLA's vector loop, as :data:`RUN_LANES`)
+SEG_CELLS = 16
+#: cells of margin on either side of a column's interval of the cone, against float rounding
+#: (the class of each cell is still decided on its centre; the margin only widens what is tested)
+SEG_MARGIN = 0.5
+#: static segment counts of :func:`segment_sizes`: this many of growing reach, then the bound
+SEG_BUCKETS = 8
+
+
+def _cumsum(x: Int[Array, "... N"], block: bool = True) -> Int[Array, "... N"]:
+    """Inclusive cumulative sum along the last axis of small non-negative int32 counts
+    (totals below 2 ** 24), as float32 products with triangular matrices: with ``block``, in
+    blocks of 16 and then the blocks' totals, else as one ``N x N`` product (cheaper for the
+    columns of a batch of beams, dearer for long axes).  XLA's CPU ``cumsum`` (a reduce-window)
+    cost several times more than either (measured: 4.8 against 1.9 us a beam for a window's
+    columns)."""
+    hi = jax.lax.Precision.HIGHEST
+    n = x.shape[-1]
+    if not block:
+        tri = jnp.asarray(np.triu(np.ones((n, n))), jnp.float32)
+        return jnp.matmul(x.astype(jnp.float32), tri, precision=hi).astype(jnp.int32)
+    nb = -(-n // 16)
+    xb = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, nb * 16 - n)]).astype(jnp.float32)
+    xb = xb.reshape(x.shape[:-1] + (nb, 16))
+    inner = jnp.matmul(xb, jnp.asarray(np.triu(np.ones((16, 16))), jnp.float32), precision=hi)
+    off = jnp.matmul(inner[..., -1], jnp.asarray(np.triu(np.ones((nb, nb)), 1), jnp.float32), precision=hi)
+    out = (inner + off[..., None]).reshape(x.shape[:-1] + (nb * 16,))[..., :n]
+    return out.astype(jnp.int32)
+
+
+def _own_columns(window: ConeWindow, du_cells, c1, s1, c2, s2, reach_cells, sv, j0):
+    """Per column, where the beam's own cone (its reach and opening) lies, in segments of
+    :data:`SEG_CELLS` cells: ``(seg_o, seg_n)``, the first cell's offset from ``j0`` and the
+    number of segments.  A column never holds more than the window's ``n_v`` cells."""
+    lo, hi = _column_interval(du_cells, c1, s1, c2, s2, reach_cells)
+    jl = jnp.ceil(lo + sv - 0.5 - SEG_MARGIN)
+    jh = jnp.floor(hi + sv - 0.5 + SEG_MARGIN)
+    n = jnp.clip(jh - jl + 1.0, 0.0, float(window.n_v))
+    # past the reach the chord is 0 and the interval a point: no cell there
+    n = jnp.where(jnp.abs(du_cells) <= reach_cells + SEG_MARGIN, n, 0.0)
+    seg_n = jnp.ceil(n / SEG_CELLS).astype(jnp.int32)
+    # (clipped only so that an empty column's far-off bound converts to int32)
+    seg_o = jnp.clip(jl - j0.astype(jnp.float32), -window.n_v, 2 * window.n_v).astype(jnp.int32)
+    return seg_o, seg_n
+
+
+def segment_bound(window: ConeWindow) -> int:
+    """Most segments any beam of ``window`` needs: each column holds at most ``n_v`` cells."""
+    return window.n_u * -(-window.n_v // SEG_CELLS)
+
+
+@functools.lru_cache(maxsize=64)
+def segment_sizes(window: ConeWindow, buckets: int = SEG_BUCKETS) -> tuple[int, ...]:
+    """Static segment counts for :func:`segment_cells`, increasing: the most segments a cone of
+    the window's widest opening needs at ``reach * k / buckets`` (``k = 1 .. buckets``), sampled
+    over headings and sub-cell positions with a little slack, then :func:`segment_bound`.
+
+    The batched update gives each chunk of beams the smallest count that holds its largest
+    beam's own count, so these only decide speed; the last one holds any beam."""
+    res = window.resolution
+    half = window.max_half_angle
+    phi = np.linspace(-np.pi / 4, np.pi / 4, 91)[:, None, None, None]
+    frac = np.arange(4)[None, :, None, None] / 4.0
+    sv = np.arange(4)[None, None, :, None] / 4.0
+    du = window.u_start + np.arange(window.n_u)[None, None, None, :] + 0.5 - frac
+    bound = segment_bound(window)
+    out = []
+    for k in range(1, int(buckets) + 1):
+        rc = window.reach / res * k / buckets
+        lo, hi = _column_interval_np(du, phi, half, rc)
+        n = np.clip(np.floor(hi + sv - 0.5 + SEG_MARGIN) - np.ceil(lo + sv - 0.5 - SEG_MARGIN) + 1, 0, window.n_v)
+        n = np.where(np.abs(du) <= rc + SEG_MARGIN, n, 0)
+        most = int(np.max(np.sum(np.ceil(n / SEG_CELLS), axis=-1)))
+        out.append(min(bound, int(math.ceil(most * 1.02)) + 2))
+    return tuple(sorted(set(out) | {bound}))
+
+
+def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int) -> Raster:
+    """The cells of one beam's own cone in ``n_seg`` segments of :data:`SEG_CELLS` cells.
+
+    Where :func:`cells` evaluates the whole window (every column's run of ``n_v`` cells, most
+    of them outside a short or narrow cone), this evaluates only the cells of each column
+    that the beam's own cone can reach (``pp.seg_o``, ``pp.seg_n`` of :func:`prepare`, with
+    :data:`SEG_MARGIN`), laid out as consecutive segments of a column: segment ``s`` covers
+    cells ``seg_o + SEG_CELLS * i .. + SEG_CELLS - 1`` of its column (offsets from ``j0``), in
+    run order.  A cell's geometry and class are computed exactly as :func:`cells` computes
+    them (the same integer offset from ``j0``), so each cell of the cone is here once with the
+    values it has there; the segments past the beam's count, and the cells a segment holds
+    beyond its column's interval, are irrelevant (class 0; the former's runs go to the dump
+    row).  ``n_seg`` must be at least ``sum(pp.seg_n)`` (:func:`segment_sizes`).
+
+    Returns:
+        A :class:`Raster` of ``n_seg`` runs of :data:`SEG_CELLS` cells.
+    """
+    H, W = grid.shape
+    S = SEG_CELLS
+    res = jnp.float32(grid.resolution)
+    n_u = pp.col.shape[-1]
+    # column of segment s: how many columns end at or before it
+    end = pp.seg_s + pp.seg_n
+    s = jnp.arange(n_seg, dtype=jnp.int32)
+    c = jnp.minimum(_cumsum(jnp.zeros(n_seg, jnp.int32).at[end].add(1, mode="drop")), n_u - 1)
+    valid = s < end[-1]
+    i = s - pp.seg_s[c]
+    o0 = pp.seg_o[c] + S * i
+    # the per-segment values are materialised before the per-cell loop (fused into it, each
+    # cell would repeat its segment's gathers)
+    dv0, along0, across0, du, o0, valid = jax.lax.optimization_barrier(
+        (pp.dv0[c], pp.along0[c], pp.across0[c], pp.du[c], o0, valid))
+    t = jnp.arange(S, dtype=jnp.int32)[None, :]
+    o = o0[:, None] + jnp.where(pp.flip, S - 1 - t, t)  # v index - j0 of cell t
+    tf = o.astype(jnp.float32) * res
+    dv = dv0[:, None] + tf
+    along = along0[:, None] + tf * pp.sphi
+    across = across0[:, None] + tf * pp.cphi
+    du = du[:, None]
+    r = jnp.sqrt(du * du + dv * dv)
+    inside = along >= r * pp.cos_half
+    theta = bearing_narrow(across, along) if window.max_half_angle <= np.pi / 8 else bearing(across, along)
+    a2 = jnp.square(theta * pp.inv_half)
+    marks = (pp.marks & valid)[:, None]
+    clears = (pp.clears & valid)[:, None]
+    is_mark = inside & marks & (jnp.abs(r - pp.R) <= pp.band)
+    is_clear = inside & clears & (r < pp.clear_limit) & ~is_mark
+    cone = jnp.where(is_mark, MARKING, jnp.where(is_clear, CLEARING, IRRELEVANT)).astype(jnp.int8)
+
+    k = pp.k
+    j = pp.j0[c][:, None] + o
+    cc = pp.col[c][:, None]
+    ix = jnp.select([k == 0, k == 1, k == 2], [cc, -j - 1, -cc - 1], j)
+    iy = jnp.select([k == 0, k == 1, k == 2], [j, cc, -j - 1], -cc - 1)
+    inb = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    cls = jnp.where(inb, cone, IRRELEVANT).astype(jnp.int8)
+    flat = jnp.where(cls > 0, iy * W + ix, H * W).astype(jnp.int32)
+
+    j_first = pp.j0[c] + o0
+    first = jnp.where(pp.flip, -j_first - S, j_first)
+    run_len = jnp.where((k == 1) | (k == 3), W, H)
+    pad = window.pad
+    ok = valid & pp.line_ok[c] & (first >= -pad) & (first <= run_len)
+    row = jnp.where(ok, pp.line[c], H + W).astype(jnp.int32)
+    start = jnp.where(ok, first + pad, 0).astype(jnp.int32)
+    return Raster(row=row, start=start, flip=pp.flip, flat=flat, r=r, a2=a2, theta=theta, klass=cls, cone=cone)
 
 
 def cells(window: ConeWindow, grid: Grid, pp: BeamPrep, off: Int[Array, " U"] | None = None) -> Raster:
@@ -514,15 +670,18 @@ def run_buffer(grid: Grid, window: ConeWindow, field, fill) -> Array:
     return jnp.concatenate([top, mid, dump], axis=0)
 
 
-def gather_runs(buffer, window: ConeWindow, row, start) -> Array:
-    """Read ``(..., n_u, n_v)`` cells of a run buffer (:func:`run_buffer`) at run addresses
-    (in the layout of :func:`cells`)."""
+def gather_runs(buffer, window: ConeWindow, row, start, n: int | None = None) -> Array:
+    """Read ``(..., n_u, n)`` cells of a run buffer (:func:`run_buffer`) at run addresses
+    (in the layout of :func:`cells`; ``n`` cells a run, default ``window.n_v``, or
+    :data:`SEG_CELLS` for :func:`segment_cells`)."""
+    n = window.n_v if n is None else int(n)
     idx = jnp.stack([row.reshape(-1), start.reshape(-1)], axis=-1)
-    out = jax.lax.gather(buffer, idx, _RUN_GDN, slice_sizes=(1, window.n_v),
+    out = jax.lax.gather(buffer, idx, _RUN_GDN, slice_sizes=(1, n),
                          mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
-    return out.reshape(row.shape + (window.n_v,))
+    return out.reshape(row.shape + (n,))
 
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
+           "SEG_CELLS", "SEG_MARGIN", "SEG_BUCKETS", "segment_bound", "segment_sizes", "segment_cells",
            "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs"]

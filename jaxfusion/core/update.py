@@ -28,11 +28,9 @@ from jaxfusion.core.models import SensorModel, check_model
 from jaxfusion.core.raster2d import (
     CLEARING,
     MARKING,
+    SEG_CELLS,
     ConeWindow,
     add_runs,
-    beam_limits,
-    cells,
-    columns,
     cone_windows,
     crop_runs,
     gather_runs,
@@ -40,8 +38,9 @@ from jaxfusion.core.raster2d import (
     rasterise,
     run_buffer,
     run_buffer_shape,
-    run_offset,
     scatter_runs,
+    segment_cells,
+    segment_sizes,
 )
 
 P_EPS = 1e-6
@@ -317,8 +316,8 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     """
     if layer is not None and gate is None:
         raise ValueError("a layer needs a gate that reads it: pass gate=")
-    windows = config.windows
-    big = windows[-1]
+    big = config.window
+    sizes = segment_sizes(big)
     N, B = beams.range.shape
     if N * B == 0:  # an empty batch is a no-op (bar the clamp every update applies)
         empty = jnp.zeros((N, B), jnp.int32)
@@ -335,40 +334,37 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         g = Grid(origin=org, resolution=res, shape=grid_shape)
         return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
 
+    def prep(idx):
+        return jax.vmap(prep_one)(origin[idx], flat.x[idx], flat.y[idx], flat.yaw[idx], flat.fov[idx], R[idx],
+                                  band[idx], kind[idx], flat.max_range[idx])
+
     grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
     n = N * B
     C = max(1, min(chunk, n))
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
-    # sort the beams' scalars by reach and prepare them in that order (gathering the prepared
-    # per-column arrays instead was slower); the chunks' padding repeats the farthest beam with
-    # ``real`` False, which zeroes its increments and its tag
-    marks, clears, clear_limit = beam_limits(kind, R, flat.max_range, band)
-    reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
-    order = jnp.argsort(reach, stable=True) if len(windows) > 1 else jnp.arange(n)
+    # sort the beams by how many segments their own cone needs and prepare them in that order
+    # (XLA keeps only the counts of the first pass; gathering the prepared per-column arrays
+    # instead was slower); the chunks' padding repeats the largest beam with ``real`` False,
+    # which zeroes its increments and its tag
+    need = jnp.sum(prep(jnp.arange(n)).seg_n, axis=-1)
+    order = jnp.argsort(need, stable=True) if len(sizes) > 1 else jnp.arange(n)
     take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
-    prep = jax.vmap(prep_one)(origin[take], flat.x[take], flat.y[take], flat.yaw[take], flat.fov[take], R[take],
-                              band[take], kind[take], flat.max_range[take])
-    # each smaller window's run offsets, per beam here (inside a loop XLA would recompute them
-    # in the per-cell loop): one (n, n_u) array per window that starts at its own reach
-    own = [w for w in windows if w.own_start]
-    offs = tuple(jax.vmap(lambda p, w=w: run_offset(w, columns(p, w.n_u)))(prep) for w in own)
+    pp_all = prep(take)
 
     def chunked(a):
         return a.reshape((n_chunks, C) + a.shape[1:])
 
     rows_n, width = run_buffer_shape(grid, big)
-    xs = ((jax.tree_util.tree_map(chunked, prep), tuple(map(chunked, offs))), chunked(flat.confidence[take]),
-          chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
-    reaches = jnp.asarray([w.reach for w in windows], jnp.float32)
+    xs = (jax.tree_util.tree_map(chunked, pp_all), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n),
+          chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
     l_prior = logit(config.prior)
     layer_buf = None
     if layer is not None:
         layer_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(layer).reshape(N * rows_n, width)
 
-    def cells_of(window, k, ppo, conf, real, row0):
-        pp, off = ppo
-        ras = jax.vmap(lambda p, o: cells(window, grid, p, o))(pp, None if k is None else off[k])
+    def cells_of(n_seg, pp, conf, real, row0):
+        ras = jax.vmap(lambda p: segment_cells(big, grid, p, n_seg))(pp)
         row = ras.row + row0[:, None]
         marking = ras.cone == MARKING
         clearing = ras.cone == CLEARING
@@ -378,42 +374,39 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         if gate is None:
             case = marks.astype(jnp.int32)
         else:
-            cells_on = None if layer_buf is None else gather_runs(layer_buf, window, row, ras.start)
+            cells_on = None if layer_buf is None else gather_runs(layer_buf, big, row, ras.start, SEG_CELLS)
             case, veto = gate(marking, clearing, cells_on, marks)
             if veto is not None:
                 delta = jnp.where(marking & veto[:, None, None], 0.0, delta)
         delta = jnp.where(real[:, None, None], delta, 0.0)
         return row, ras.start, delta, case
 
-    # Chunks of beams sorted by reach need windows that never shrink, so the chunks of each
-    # window are one contiguous range: one loop per window (its static shape), no switch.
+    # Chunks of beams sorted by their segment counts need counts that never shrink, so the
+    # chunks of each static count are one contiguous range: one loop per count, no switch.
     # Inside a loop the chunk's cells are computed under a conditional whose two branches are
     # the same: its boundary keeps the chunk's inputs materialised (inlined, XLA fuses their
     # dynamic-slices into the per-cell loop, several times slower) and the run buffer stays
-    # outside it (XLA copies a conditional's large operands).  A switch between windows
-    # instead had to pad every branch's cells to the largest window, and a pad fused into the
-    # per-cell loop made it several times slower per cell.
-    chunk_reach = jnp.max(xs[0][0].reach, axis=1)
-    which = jnp.minimum(jnp.searchsorted(reaches, chunk_reach, side="left"), len(windows) - 1)
-    ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(windows) - 1)] + [jnp.int32(n_chunks)]
+    # outside it (XLA copies a conditional's large operands).
+    chunk_need = jnp.max(chunked(need[take]), axis=1)
+    which = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes, jnp.int32), chunk_need, side="left"), len(sizes) - 1)
+    ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(sizes) - 1)] + [jnp.int32(n_chunks)]
 
-    def window_loop(k, window, lo, hi, carry):
-        kk = own.index(window) if window.own_start else None
-        f = lambda ppo, conf, real, row0: cells_of(window, kk, ppo, conf, real, row0)  # noqa: E731
+    def size_loop(n_seg, lo, hi, carry):
+        f = lambda pp, conf, real, row0: cells_of(n_seg, pp, conf, real, row0)  # noqa: E731
 
         def body(ci, carry):
             buf, cases = carry
             x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
-            ppo, conf, real, row0, cidx = x
-            row, start, delta, case = jax.lax.cond(cidx < 0, f, f, ppo, conf, real, row0)
-            return add_runs(buf, window, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
+            pp, conf, real, row0, _ = jax.lax.optimization_barrier(x)
+            row, start, delta, case = f(pp, conf, real, row0)
+            return add_runs(buf, big, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
 
         return jax.lax.fori_loop(lo, hi, body, carry)
 
     carry = (jnp.zeros((N * rows_n, width), jnp.float32), jnp.zeros((n_chunks, C), jnp.int32))
     lo = jnp.int32(0)
-    for k, (window, hi) in enumerate(zip(windows, ends)):
-        carry = window_loop(k, window, lo, hi, carry)
+    for n_seg, hi in zip(sizes, ends):
+        carry = size_loop(n_seg, lo, hi, carry)
         lo = hi
     buf, cases = carry
     # the fold under a conditional (whose two branches are the same): its output is then

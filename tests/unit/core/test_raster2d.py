@@ -227,3 +227,66 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
             ones = (np.asarray(ras.cone) > 0).astype(np.float32)
             via = np.asarray(raster2d.scatter_runs(g, w, ras.row, ras.start, jnp.asarray(ones)))
             np.testing.assert_array_equal(via.ravel() > 0, got > 0)
+
+
+def _segments_and_window(g, window, x, y, yaw, rng_, fov, band, min_range, max_range):
+    kind, R = jf.classify_readings(jnp.asarray(rng_, jnp.float32), min_range, max_range)
+    n_seg = raster2d.segment_bound(window)
+
+    def one(*a):
+        pp = raster2d.prepare(window, g, *a)
+        return raster2d.cells(window, g, pp), raster2d.segment_cells(window, g, pp, n_seg), jnp.sum(pp.seg_n)
+
+    f = jax.jit(jax.vmap(one, in_axes=(0,) * 7 + (None,)))
+    return f(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
+             jnp.asarray(fov / 2, jnp.float32), R, jnp.full(len(x), band, jnp.float32), kind,
+             jnp.float32(max_range))
+
+
+@pytest.mark.parametrize("fov_max", [math.radians(40), math.radians(150)])
+def test_segments_hold_each_cone_cell_once_with_the_windows_geometry(fov_max):
+    """The batched update's segments (:func:`segment_cells`) hold exactly the cells the whole
+    window classifies as in the cone, each once, with the same class, range and bearing, and
+    their runs scatter onto exactly those cells; a beam never needs more segments than the
+    largest static count (:func:`segment_sizes`)."""
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    window = raster2d.cone_window(0.05, 1.2, fov_max, 0.1)
+    sizes = raster2d.segment_sizes(window)
+    assert list(sizes) == sorted(set(sizes)) and sizes[-1] == raster2d.segment_bound(window)
+    rng = np.random.default_rng(3)
+    n = 24
+    x, y, yaw, rng_, fov = _random_beams(rng, n, g, fov_max=fov_max)
+    yaw[:8] = rng.integers(0, 4, 8) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 8)  # widest spans
+    ras, seg, need = _segments_and_window(g, window, x, y, yaw, rng_, fov, 0.1, 0.02, 1.2)
+    assert int(np.max(np.asarray(need))) <= sizes[-1]
+    # cells outside the grid too: the runs of each beam's cone cells land on the same cells
+    via = jax.jit(jax.vmap(lambda r: raster2d.scatter_runs(g, window, r.row, r.start, (r.cone > 0).astype(jnp.float32))))
+    np.testing.assert_array_equal(np.asarray(via(seg)), np.asarray(via(ras)))
+    np.testing.assert_array_equal(np.sum(np.asarray(seg.cone) > 0, axis=(1, 2)), np.sum(np.asarray(ras.cone) > 0, axis=(1, 2)))
+    H, W = g.shape
+    for b in range(n):
+        wf, sf = np.asarray(ras.flat[b]).ravel(), np.asarray(seg.flat[b]).ravel()
+        wt, st = wf < H * W, sf < H * W
+        assert len(np.unique(sf[st])) == st.sum()  # each cell once
+        np.testing.assert_array_equal(np.sort(sf[st]), np.sort(wf[wt]))
+        order_w, order_s = np.argsort(wf[wt]), np.argsort(sf[st])
+        for field in ("klass", "r", "a2", "theta"):  # to float32 rounding (XLA may fuse differently)
+            a = np.asarray(getattr(ras, field)[b]).ravel()[wt][order_w]
+            c = np.asarray(getattr(seg, field)[b]).ravel()[st][order_s]
+            np.testing.assert_allclose(c, a, rtol=1e-5, atol=1e-6)
+
+
+def test_segments_evaluate_far_fewer_cells_than_the_window():
+    """For the benchmark's beams (35 deg, up to 3 m at 0.03 m) the segments of a beam hold
+    under a third of the window's cells on average (measured: 1,620 of 8,480)."""
+    g = jf.make_grid((0.0, 0.0), 0.03, (200, 200))
+    window = raster2d.cone_window(0.03, 3.0, math.radians(35), 0.09)
+    rng = np.random.default_rng(0)
+    n = 64
+    x, y = rng.uniform(0.5, 5.5, n), rng.uniform(0.5, 5.5, n)
+    yaw, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.2, 3.0, n)
+    kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, 3.0)
+    need = jax.jit(jax.vmap(lambda *a: jnp.sum(raster2d.prepare(window, g, *a).seg_n), in_axes=(0,) * 7 + (None,)))(
+        jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
+        jnp.full(n, math.radians(17.5), jnp.float32), R, 0.03 * R, kind, jnp.float32(3.0))
+    assert float(np.mean(np.asarray(need))) * raster2d.SEG_CELLS < window.size / 3

@@ -77,6 +77,27 @@ def test_batched_update_is_vmappable_over_maps():
     np.testing.assert_allclose(np.asarray(out[1]), np.asarray(one), atol=5e-5)
 
 
+@pytest.mark.parametrize("fov", [FOV, math.radians(140)])
+def test_one_pass_update_over_segments_equals_the_whole_window_update(fov):
+    """The one-pass batched update evaluates only each beam's own cone (segments) where
+    :func:`beam_updates` evaluates the whole window: same sums to float rounding, in narrow
+    and wide cones, every heading, hits, no-echo and too-close readings."""
+    model = jf.ForouherGaussian()
+    cfg = jf.make_config(RES, 2.0, fov, model, clamp_min=-60.0, clamp_max=60.0)
+    rng = np.random.default_rng(4)
+    n = 300
+    x, y = rng.uniform(-0.5, 3.5, n), rng.uniform(-0.5, 2.9, n)
+    yaw, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.01, 2.0, n)
+    r[rng.random(n) < 0.15] = np.inf
+    beams = jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=2.0, fov=rng.uniform(0.2, 1.0, n) * fov)
+    L0 = jf.empty_logodds(GRID)
+    whole = jax.jit(lambda b: core_update.apply_batched(cfg, GRID, L0, core_update.beam_updates(cfg, GRID, model, b)))
+    got, _ = jf.integrate_batched(cfg, GRID, model, beams, L0)
+    want = np.asarray(whole(beams))
+    assert np.abs(want).max() > 5.0  # the beams overlap: the sums are not trivial
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-5, rtol=1e-6)
+
+
 _cfg_wide = jf.make_config(RES, 2.0, FOV, jf.LeeSonarModel(), clamp_min=-60.0, clamp_max=60.0)
 _cfg_tight = jf.make_config(RES, 2.0, FOV, jf.LeeSonarModel())
 _beam = st.tuples(st.floats(0.0, 3.0), st.floats(0.0, 2.4), st.floats(-3.2, 3.2),

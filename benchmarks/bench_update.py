@@ -146,7 +146,7 @@ def evaluated_cells(cfg, grid, model, bb, chunk=128):
     need = np.sort(np.asarray(need))
     sizes = raster2d.segment_sizes(cfg.window)
     n = len(need)
-    chunk = max(1, min(chunk, n))
+    chunk = max(1, min(chunk, -(-n // 2)))  # as the update cuts its chunks
     pad = -n % chunk
     need = np.concatenate([need, np.full(pad, need[-1])]).reshape(-1, chunk).max(axis=1)
     per_chunk = np.asarray(sizes)[np.minimum(np.searchsorted(sizes, need), len(sizes) - 1)]

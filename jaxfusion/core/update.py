@@ -340,7 +340,9 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
 
     grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
     n = N * B
-    C = max(1, min(chunk, n))
+    # at least two chunks: a loop that runs once is inlined by XLA, which then fuses the
+    # preparation into the per-segment gathers (one chunk of 64 beams took 19 ms, two 2.3)
+    C = max(1, min(chunk, -(-n // 2)))
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
     # sort the beams by how many segments their own cone needs and prepare them in that order

@@ -77,6 +77,7 @@ def test_batched_update_is_vmappable_over_maps():
     np.testing.assert_allclose(np.asarray(out[1]), np.asarray(one), atol=5e-5)
 
 
+@pytest.mark.slow  # 8-10 s on 2 cores (two compilations of each kernel): out of the fast subset
 @pytest.mark.parametrize("fov", [FOV, math.radians(140)])
 def test_one_pass_update_over_segments_equals_the_whole_window_update(fov):
     """The one-pass batched update evaluates only each beam's own cone (segments) where

@@ -21,10 +21,8 @@ demo: $(STAMP)
 XDIST := -n $(or $(JOBS),2) --dist loadfile
 
 # the whole suite: lint, unit tests and the end-to-end runs (what CI runs)
-# the suite shares one fresh persistent compilation cache (workers and the CLI runs they start
-# compile each program once), removed afterwards, so no run depends on an earlier one
 test: $(STAMP) lint
-	@cache=$$(mktemp -d); JAXFUSION_CACHE_DIR=$$cache $(PY) -m pytest -q $(XDIST); rc=$$?; rm -rf $$cache; exit $$rc
+	$(PY) -m pytest -q $(XDIST)
 
 # the unit tests only (no tests/integration), for your own loop
 test-fast: $(STAMP)

@@ -14,13 +14,8 @@ settings.load_profile("jaxfusion")
 
 # the CLI turns on JAX's persistent compilation cache (jaxfusion.cache); in-process CLI tests
 # must not point this test process's JAX at ~/.cache, so the suite runs without it unless a
-# test sets the variable itself, or `make test` names a fresh folder for this run: then every
-# worker and every CLI process it starts shares that folder and compiles each program once
+# test sets the variable itself
 os.environ.setdefault("JAXFUSION_CACHE_DIR", "off")
-if os.environ["JAXFUSION_CACHE_DIR"] not in ("off", "0", "false", "no", ""):
-    from jaxfusion.cache import enable_compilation_cache
-
-    enable_compilation_cache(quiet=True)
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")

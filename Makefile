@@ -22,7 +22,7 @@ XDIST := -n $(or $(JOBS),2) --dist loadfile
 
 # the whole suite: lint, unit tests and the end-to-end runs (what CI runs)
 test: $(STAMP) lint
-	$(PY) -m pytest -q $(XDIST)
+	$(PY) -m pytest -q --durations=25 $(XDIST)
 
 # the unit tests only (no tests/integration), for your own loop
 test-fast: $(STAMP)

@@ -547,15 +547,18 @@ def _row_runs(g: _Geometry, origin, k: int, static: _Static) -> tuple[Int[Array,
     return idx, ends[-1]
 
 
-def _max_candidates(r_max: float, half_angle: float, res: float) -> int:
-    """Upper bound on the cell centres in a sector (radius ``r_max (1 + res)``, half-angle
-    ``half_angle``): each cell's square lies in the sector grown by ``res / sqrt 2``, whose area
-    is ``area + perimeter rho + pi rho^2`` (Steiner's formula for a convex set)."""
+def _sector_cells(r_max, half_angle, res: float):
+    """Upper bound (a float, or an array for arrays) on the cell centres in a sector (radius
+    ``r_max (1 + res)``, half-angle ``half_angle``), plus the rows it spans with each row's run
+    widened by a cell on each side and one rounding: each cell's square lies in the sector grown
+    by ``res / sqrt 2``, whose area is ``area + perimeter rho + pi rho^2`` (Steiner's formula
+    for a convex set)."""
     big_r = r_max * (1.0 + res) * (1.0 + 1e-6) + res
     a = half_angle * (1.0 + 1e-6) + 1e-6
     rho = res / math.sqrt(2.0)
     area = a * big_r**2 + (2.0 * big_r + 2.0 * a * big_r) * rho + math.pi * rho**2
-    return int(math.ceil(area / res**2)) + 16
+    rows = 2.0 * big_r / res + 3.0
+    return area / res**2 + 16.0 + 3.0 * rows + 1.0
 
 
 @eqx.filter_jit
@@ -574,16 +577,8 @@ def _run(poses, messages, origin, fences, fences_k, static: _Static):
     k = fences_k.shape[0]  # a run-time zero array (a derived one XLA would fold, see _rounded)
 
     # cell budgets: a reading's candidate cells are bounded by its own sector (see
-    # _max_candidates), so each reading takes the smallest of these static sizes that holds it
+    # _sector_cells), so each reading takes the smallest of these static sizes that holds it
     sizes = sorted({min(k, max(64, k >> s)) for s in (3, 2, 1)} | {k})
-
-    def bound(g):
-        rho = static.resolution / math.sqrt(2.0)
-        big_r = g.r * (1.0 + static.resolution) * (1.0 + 1e-6) + static.resolution
-        a = g.max_angle * (1.0 + 1e-6) + 1e-6
-        area = a * big_r**2 + (2.0 * big_r + 2.0 * a * big_r) * rho + math.pi * rho**2
-        rows = 2.0 * big_r / static.resolution + 3.0
-        return area / static.resolution**2 + 16.0 + 3.0 * rows + 1.0
 
     def sparse_of(kb):
         fk = fences_k[:kb]
@@ -617,7 +612,8 @@ def _run(poses, messages, origin, fences, fences_k, static: _Static):
     def apply(prob, item):
         g = _geometry(*item, origin, fence, static)
         prob = _mark_end(prob, g)
-        fits = jnp.asarray([bound(g) <= kb for kb in sizes[:-1]] + [True])
+        need = _sector_cells(g.r, g.max_angle, static.resolution)
+        fits = jnp.asarray([need <= kb for kb in sizes[:-1]] + [True])
         which = jnp.where(g.clear, 0, 1 + jnp.argmax(fits))
         prob, over = lax.switch(which, branches, prob, g)
         return prob, (g.rect, over)
@@ -709,9 +705,8 @@ def nav2_range_costmap(poses, ranges, min_range, max_range, field_of_view, grid:
     pz = np.concatenate([pz, np.zeros((pad, 3))])
     messages = np.concatenate([messages, np.tile(np.float32([-1.0, 0.0, 1.0, 0.5]), (pad, 1))])
     n_cells = static.window[0] * static.window[1]
-    # the sector's cells plus each row's run widened by a cell on each side (and one rounding)
-    k = min(n_cells, _max_candidates(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res)
-            + 3 * static.window[0])
+    # the widest sector's cells, each row's run widened by a cell on each side
+    k = min(n_cells, int(math.ceil(_sector_cells(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res))))
     with jax.enable_x64(True):
         args = (jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
                 jnp.asarray(org, jnp.float64), jnp.zeros(static.window, jnp.int64))

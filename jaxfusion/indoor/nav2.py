@@ -34,8 +34,9 @@ equal the C library's.  On GPU the transcendental functions differ in the last b
 Sparse, and still sequential: the sensor model is evaluated only on each reading's candidate
 cells (a superset of those inside the cone and nearer than ``r + dr``; elsewhere it is exactly
 0.5, which leaves every cost as it is), found per window row as the run where the row crosses
-the sector, and in a static cell budget sized to the reading's own range (the smallest of four
-sizes that a bound on its sector's cells fits), so a 0.5 m reading does not pay for a 3 m one;
+the sector, in blocks of 128 cells, as many as the reading's own candidates fill (a loop with a
+run-time trip count, so one body compiles whatever the range), so a 0.5 m reading does not pay
+for a 3 m one;
 a scan applies the readings' end-point marks and Bayes updates in order, so readings whose cones
 overlap compose exactly as Nav2 applies them one after another.
 
@@ -63,6 +64,8 @@ from jaxfusion.core.grid import Grid
 
 _SENSOR_TYPES = ("ALL", "VARIABLE", "FIXED")
 _DBL_MAX = float(np.finfo(np.float64).max)
+#: candidate cells a reading updates per loop step (see :func:`_run`)
+BLOCK = 128
 
 
 def _to_cost(p: float) -> int:
@@ -565,9 +568,9 @@ def _sector_cells(r_max, half_angle, res: float):
 def _run(poses, messages, origin, fences, fences_k, static: _Static):
     """All readings, bit for bit as one :func:`nav2_range_update` after another: a scan over
     the readings, each marking its end point and then updating only its candidate cells
-    (:func:`_row_runs`) in the smallest static budget that holds them (at most ``k`` cells,
-    ``k = fences_k.size``, a run-time zero array that keeps divisors opaque, see
-    :func:`_rounded`), or its whole window for a clearing reading. Returns the master and
+    (:func:`_row_runs`, at most ``k`` cells, ``k = fences_k.size``, a run-time zero array that
+    keeps divisors opaque, see :func:`_rounded`) in blocks of :data:`BLOCK` cells, as many as
+    its own count needs, or its whole window for a clearing reading. Returns the master and
     probability maps and the largest excess of a reading's candidates over its budget (> 0
     only if a bound slipped; the caller then reruns with the whole window)."""
     sy, sx = static.shape
@@ -576,29 +579,33 @@ def _run(poses, messages, origin, fences, fences_k, static: _Static):
     fence = fences[0, 0]
     k = fences_k.shape[0]  # a run-time zero array (a derived one XLA would fold, see _rounded)
 
-    # cell budgets: a reading's candidate cells are bounded by its own sector (see
-    # _sector_cells), so each reading takes the smallest of these static sizes that holds it
-    sizes = sorted({min(k, max(64, k >> s)) for s in (3, 2, 1)} | {k})
+    # a reading's candidate cells (at most k, see _sector_cells) are updated in blocks of
+    # `blk` cells, as many blocks as the reading's own count needs: one loop body whatever the
+    # range, so a 0.5 m reading does not pay for a 3 m one and the program compiles once (a
+    # ladder of static budgets, one switch branch each, cost 1.6x the compile time)
+    blk = min(k, BLOCK)
+    k_pad = -(-k // blk) * blk
+    fk = fences_k[:blk]
 
-    def sparse_of(kb):
-        fk = fences_k[:kb]
+    def sparse(prob, g):
+        idx, count = _row_runs(g, origin, k_pad, static)
 
-        def sparse(prob, g):
-            idx, count = _row_runs(g, origin, kb, static)
+        def block(i, prob):
+            bi = lax.dynamic_slice(idx, (i * blk,), (blk,))
             # the candidates' offsets recomputed (the same doubles) rather than gathered
-            kx, ky = g.x_start + idx % wx_, g.y_start + idx // wx_
+            kx, ky = g.x_start + bi % wx_, g.y_start + bi // wx_
             vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fk, static)
             if static.params.inflate_cone < 1.0:  # cells the triangle test skips keep their cost
                 vals = jnp.where(_in_triangle(g, kx, ky, static.params), vals, 0.5)
             # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
             # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
-            iy = jnp.where(idx < n_cells, g.y_start + idx // wx_, sy)  # padding: off the map
-            ix = g.x_start + idx % wx_
+            iy = jnp.where(bi < n_cells, g.y_start + bi // wx_, sy)  # padding: off the map
+            ix = g.x_start + bi % wx_
             prior = prob.at[iy, ix].get(mode="fill", fill_value=0)
-            prob = prob.at[iy, ix].set(_bayes(vals, prior, fence, fk), mode="drop")
-            return prob, count - kb
+            return prob.at[iy, ix].set(_bayes(vals, prior, fence, fk), mode="drop")
 
-        return sparse
+        n_blk = (jnp.minimum(count, k_pad) + blk - 1) // blk
+        return lax.fori_loop(0, n_blk, block, prob), count - k_pad
 
     def dense(prob, g):  # a clearing reading: sensor 0 on every visited cell
         win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
@@ -607,15 +614,10 @@ def _run(poses, messages, origin, fences, fences_k, static: _Static):
         prob = lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
         return prob, jnp.int64(-1)
 
-    branches = [dense] + [sparse_of(kb) for kb in sizes]
-
     def apply(prob, item):
         g = _geometry(*item, origin, fence, static)
         prob = _mark_end(prob, g)
-        need = _sector_cells(g.r, g.max_angle, static.resolution)
-        fits = jnp.asarray([need <= kb for kb in sizes[:-1]] + [True])
-        which = jnp.where(g.clear, 0, 1 + jnp.argmax(fits))
-        prob, over = lax.switch(which, branches, prob, g)
+        prob, over = lax.cond(g.clear, dense, sparse, prob, g)
         return prob, (g.rect, over)
 
     prob0 = jnp.full((sy, sx), _to_cost(0.5), jnp.uint8)

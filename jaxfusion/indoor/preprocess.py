@@ -123,26 +123,59 @@ def _valid_points(points, mask):
     return valid, jnp.where(valid[:, None], points, jnp.zeros((), points.dtype))
 
 
+_VOX_BITS = 10  # voxel index bits per axis of the voxel grid's packed sort key
+_VOX_NONE = 1 << (3 * _VOX_BITS)  # packed key of an invalid point, after every voxel
+
+
+def _voxel_segments(ijk, valid):
+    """Each point's voxel number in PCL's order (lexicographic ``(iz, iy, ix)``, ``-1`` for
+    invalid points) and the number of occupied voxels.
+
+    When the valid points span fewer than ``2**10`` voxels along every axis (30 m at a 3 cm
+    leaf) the three indices, relative to the smallest, pack into one int32 key: a sort of the
+    keys alone and a binary search of each point's key (XLA's CPU sort of one array is several
+    times faster than the three-key sort with a payload, which is the fallback for wider
+    clouds).  Both give the same numbering.
+    """
+    n = ijk.shape[0]
+    big = jnp.int32(np.iinfo(np.int32).max)
+    lo = jnp.min(jnp.where(valid[:, None], ijk, big), axis=0)
+    lim = jnp.int32(_VOX_NONE >> (2 * _VOX_BITS)) - 1
+    fits = jnp.all(~valid[:, None] | (ijk <= lo[None, :] + lim))  # no overflow: |ijk| <= 2**30
+
+    def packed(_):
+        rel = jnp.where(valid[:, None], ijk - lo[None, :], 0)
+        key = (rel[:, 2] << (2 * _VOX_BITS)) | (rel[:, 1] << _VOX_BITS) | rel[:, 0]
+        key = jnp.where(valid, key, jnp.int32(_VOX_NONE))
+        skey = jnp.sort(key)
+        new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & (skey < _VOX_NONE)
+        rank = jnp.cumsum(new.astype(jnp.int32)) - 1
+        seg = rank[jnp.searchsorted(skey, key, side="left")]
+        return jnp.where(valid, seg, -1), jnp.sum(new.astype(jnp.int32))
+
+    def general(_):
+        sent = jnp.where(valid[:, None], ijk, big)
+        kz, ky, kx, order = lax.sort((sent[:, 2], sent[:, 1], sent[:, 0], jnp.arange(n, dtype=jnp.int32)),
+                                     num_keys=3)
+        diff = (kz[1:] != kz[:-1]) | (ky[1:] != ky[:-1]) | (kx[1:] != kx[:-1])
+        new = jnp.concatenate([jnp.ones((1,), bool), diff]) & valid[order]
+        seg = jnp.cumsum(new.astype(jnp.int32)) - 1
+        seg = jnp.zeros((n,), jnp.int32).at[order].set(seg)
+        return jnp.where(valid, seg, -1), jnp.sum(new.astype(jnp.int32))
+
+    return lax.cond(fits, packed, general, None)
+
+
 def voxel_downsample_kernel(points, mask, inv_leaf, max_voxels: int):
     """Pure kernel of :func:`voxel_downsample` (``inv_leaf``: ``(3,)`` float32, 1 / leaf)."""
     points = points.astype(jnp.float32)
     valid, p = _valid_points(points, mask)
     g = jnp.clip(p * inv_leaf[None, :], -_BIG, _BIG)
     ijk = jnp.floor(g).astype(jnp.int32)
-    sentinel = jnp.int32(np.iinfo(np.int32).max)
-    ijk = jnp.where(valid[:, None], ijk, sentinel)
-    n = points.shape[0]
-    # order as PCL: by linear voxel index with x fastest, i.e. lexicographic (iz, iy, ix)
-    kz, ky, kx, order = lax.sort((ijk[:, 2], ijk[:, 1], ijk[:, 0], jnp.arange(n, dtype=jnp.int32)),
-                                 num_keys=3)
-    vs = valid[order]
-    ps = p[order]
-    diff = (kz[1:] != kz[:-1]) | (ky[1:] != ky[:-1]) | (kx[1:] != kx[:-1])
-    new = jnp.concatenate([jnp.ones((1,), bool), diff]) & vs
-    seg = jnp.cumsum(new.astype(jnp.int32)) - 1
-    n_vox = jnp.sum(new.astype(jnp.int32))
-    seg = jnp.where(vs & (seg < max_voxels), seg, max_voxels)
-    sums = jnp.zeros((max_voxels, 3), jnp.float32).at[seg].add(ps, mode="drop")
+    seg, n_vox = _voxel_segments(ijk, valid)
+    # each voxel's points are summed in their input order
+    seg = jnp.where((seg >= 0) & (seg < max_voxels), seg, max_voxels)
+    sums = jnp.zeros((max_voxels, 3), jnp.float32).at[seg].add(p, mode="drop")
     cnt = jnp.zeros((max_voxels,), jnp.int32).at[seg].add(1, mode="drop")
     out_mask = cnt > 0
     cent = sums / jnp.maximum(cnt, 1).astype(jnp.float32)[:, None]

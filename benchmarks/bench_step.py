@@ -23,7 +23,9 @@ machine).  The last line is one JSON object ``{"ms_per_step": ..., "ms_per_step_
 "knn_counts": {...}, "ms_per_step_outlier_removal": ..., "cpu_ms_per_step": ...,
 "cpu_ms_per_step_outlier_removal": ..., "stage_share_pct": {...},
 "stage_share_pct_outlier_removal": {...}, "stage_share_pct_cpu": {...},
-"stage_share_pct_outlier_removal_cpu": {...}}`` (shares by wall and by CPU time) (``ms_outlier_removal``: the grid search at the
+"stage_share_pct_outlier_removal_cpu": {...}}`` (shares by wall and by CPU time; each share dict also splits
+``preprocess`` into ``preprocess_voxel_grid`` and ``preprocess_outlier_removal``, the chain's
+time less the voxel grid's alone) (``ms_outlier_removal``: the grid search at the
 default slots; the ``_bruteforce`` / ``_grid`` pair at ``SOR_SLOTS``).
 
     python benchmarks/bench_step.py [--quick]
@@ -32,6 +34,7 @@ default slots; the ``_bruteforce`` / ``_grid`` pair at ``SOR_SLOTS``).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -84,6 +87,9 @@ def stage_shares(params, state, obs, reps: int, label: str):
     grid = moved.grid
     pre_j = jax.jit(lambda c, m: cam.preprocess_kernel(c, m, params.preprocess)[:2])
     pts, msk = pre_j(obs.cloud, obs.cloud_mask)
+    # the voxel grid alone (the outlier filter's share is the chain's time less this)
+    vg_only = dataclasses.replace(params.preprocess, outlier_removal=False)
+    vg_j = jax.jit(lambda c, m: cam.preprocess_kernel(c, m, vg_only)[:2])
     mark_j = jax.jit(lambda v, p, m: vl.update_kernel(v, grid, p, m, obs.camera_pose, params.voxels)[0])
     vox = mark_j(moved.voxels, pts, msk)
     layer_j = jax.jit(lambda v: vl.camera_layer_kernel(v, params.voxels))
@@ -97,6 +103,7 @@ def stage_shares(params, state, obs, reps: int, label: str):
     stages = [
         ("rolling window recentre", jax.jit(lambda s, r: _move(params, s, r).us_logodds), (state, obs.robot)),
         ("Fig. 6 pre-processing of the frame", pre_j, (obs.cloud, obs.cloud_mask)),
+        ("  of which the voxel grid", vg_j, (obs.cloud, obs.cloud_mask)),
         ("camera marking + Bresenham clearing", mark_j, (moved.voxels, pts, msk)),
         ("camera layer (voxel columns)", layer_j, (vox,)),
         ("ultrasound update, no gate", us_j, (obs.beams, L)),
@@ -112,13 +119,19 @@ def stage_shares(params, state, obs, reps: int, label: str):
     def share(col):
         ms = {r["stage"].split(": ", 1)[1]: r[col] for r in out}
         gate_ms = max(ms["ultrasound update with the A/B/C gate"] - ms["ultrasound update, no gate"], 0.0)
-        parts = {"recentre": ms["rolling window recentre"], "preprocess": ms["Fig. 6 pre-processing of the frame"],
+        pre_ms = ms["Fig. 6 pre-processing of the frame"]
+        vg_ms = pre_ms if not params.preprocess.outlier_removal else min(ms["  of which the voxel grid"], pre_ms)
+        parts = {"recentre": ms["rolling window recentre"], "preprocess": pre_ms,
                  "camera_marking": ms["camera marking + Bresenham clearing"] + ms["camera layer (voxel columns)"],
                  "ultrasound": ms["ultrasound update, no gate"], "gate": gate_ms,
                  "filter": ms["4-neighbour filter"],
                  "merge": max(ms["merge (filter included)"] - ms["4-neighbour filter"], 0.0)}
         total = sum(parts.values())
-        return {k: round(100 * v / total, 1) for k, v in parts.items()}, total
+        res = {k: round(100 * v / total, 1) for k, v in parts.items()}
+        # the pre-processing's split (its two parts add up to its share)
+        res["preprocess_voxel_grid"] = round(100 * vg_ms / total, 1)
+        res["preprocess_outlier_removal"] = round(100 * (pre_ms - vg_ms) / total, 1)
+        return res, total
 
     shares, total = share("ms")
     cpu_shares, _ = share("cpu_ms")  # the shares to read on a shared machine
@@ -126,6 +139,8 @@ def stage_shares(params, state, obs, reps: int, label: str):
         key = r["stage"].split(": ", 1)[1]
         r["share_pct"] = None
         for k, name in (("preprocess", "Fig. 6 pre-processing of the frame"), ("recentre", "rolling window recentre"),
+                        ("preprocess_voxel_grid", "  of which the voxel grid"),
+                        ("camera_marking", "camera marking + Bresenham clearing"),
                         ("ultrasound", "ultrasound update, no gate")):
             if key == name:
                 r["share_pct"] = shares[k]

@@ -123,47 +123,42 @@ def _valid_points(points, mask):
     return valid, jnp.where(valid[:, None], points, jnp.zeros((), points.dtype))
 
 
-_VOX_BITS = 10  # voxel index bits per axis of the voxel grid's packed sort key
-_VOX_NONE = 1 << (3 * _VOX_BITS)  # packed key of an invalid point, after every voxel
+#: PCL's ``VoxelGrid`` refuses a cloud whose bounding box holds this many voxels or more (its
+#: linear voxel index would overflow int32); our margin covers float32 rounding of the product
+_VOX_LIMIT = float(np.iinfo(np.int32).max) - 1024.0
 
 
 def _voxel_segments(ijk, valid):
-    """Each point's voxel number in PCL's order (lexicographic ``(iz, iy, ix)``, ``-1`` for
-    invalid points) and the number of occupied voxels.
+    """Each point's voxel number in PCL's order (by PCL's linear voxel index ``rx + ry dx + rz
+    dx dy`` of the indices relative to the smallest, ``-1`` for invalid points) and the number
+    of occupied voxels.
 
-    When the valid points span fewer than ``2**10`` voxels along every axis (30 m at a 3 cm
-    leaf) the three indices, relative to the smallest, pack into one int32 key: a sort of the
-    keys alone and a binary search of each point's key (XLA's CPU sort of one array is several
-    times faster than the three-key sort with a payload, which is the fallback for wider
-    clouds).  Both give the same numbering.
+    The linear index is one int32 key: a sort of the keys alone and a binary search of each
+    point's key (XLA's CPU sort of one array is several times faster than a three-key sort with
+    a payload).  Where the bounding box holds ``2**31`` voxels or more PCL warns "Leaf size is
+    too small for the input dataset. Integer indices would overflow" and returns the input
+    unfiltered; so does this (each valid point its own voxel, in input order).  The check is a
+    select, not a branch, so the kernel costs the same under ``vmap``.
     """
-    n = ijk.shape[0]
     big = jnp.int32(np.iinfo(np.int32).max)
     lo = jnp.min(jnp.where(valid[:, None], ijk, big), axis=0)
-    lim = jnp.int32(_VOX_NONE >> (2 * _VOX_BITS)) - 1
-    fits = jnp.all(~valid[:, None] | (ijk <= lo[None, :] + lim))  # no overflow: |ijk| <= 2**30
-
-    def packed(_):
-        rel = jnp.where(valid[:, None], ijk - lo[None, :], 0)
-        key = (rel[:, 2] << (2 * _VOX_BITS)) | (rel[:, 1] << _VOX_BITS) | rel[:, 0]
-        key = jnp.where(valid, key, jnp.int32(_VOX_NONE))
-        skey = jnp.sort(key)
-        new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & (skey < _VOX_NONE)
-        rank = jnp.cumsum(new.astype(jnp.int32)) - 1
-        seg = rank[jnp.searchsorted(skey, key, side="left")]
-        return jnp.where(valid, seg, -1), jnp.sum(new.astype(jnp.int32))
-
-    def general(_):
-        sent = jnp.where(valid[:, None], ijk, big)
-        kz, ky, kx, order = lax.sort((sent[:, 2], sent[:, 1], sent[:, 0], jnp.arange(n, dtype=jnp.int32)),
-                                     num_keys=3)
-        diff = (kz[1:] != kz[:-1]) | (ky[1:] != ky[:-1]) | (kx[1:] != kx[:-1])
-        new = jnp.concatenate([jnp.ones((1,), bool), diff]) & valid[order]
-        seg = jnp.cumsum(new.astype(jnp.int32)) - 1
-        seg = jnp.zeros((n,), jnp.int32).at[order].set(seg)
-        return jnp.where(valid, seg, -1), jnp.sum(new.astype(jnp.int32))
-
-    return lax.cond(fits, packed, general, None)
+    hi = jnp.max(jnp.where(valid[:, None], ijk, -big), axis=0)
+    dims_f = hi.astype(jnp.float32) - lo.astype(jnp.float32) + 1.0  # float: hi - lo may pass 2**31
+    fits = jnp.prod(jnp.maximum(dims_f, 1.0)) < _VOX_LIMIT
+    dims = jnp.where(fits, jnp.maximum(hi - lo + 1, 1), 1)
+    rel = jnp.where(valid[:, None] & fits, ijk - lo[None, :], 0)
+    key = rel[:, 0] + rel[:, 1] * dims[0] + rel[:, 2] * (dims[0] * dims[1])
+    key = jnp.where(valid, key, big)
+    skey = jnp.sort(key)
+    new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & (skey < big)
+    rank = jnp.cumsum(new.astype(jnp.int32)) - 1
+    seg = rank[jnp.searchsorted(skey, key, side="left")]
+    n_vox = jnp.sum(new.astype(jnp.int32))
+    # refused (PCL's overflow rule): the valid points unfiltered, in input order
+    unfiltered = jnp.cumsum(valid.astype(jnp.int32)) - 1
+    seg = jnp.where(fits, seg, unfiltered)
+    n_vox = jnp.where(fits, n_vox, jnp.sum(valid.astype(jnp.int32)))
+    return jnp.where(valid, seg, -1), n_vox
 
 
 def voxel_downsample_kernel(points, mask, inv_leaf, max_voxels: int):
@@ -218,7 +213,9 @@ def voxel_downsample(points, mask, leaf_size, max_voxels: int):
 
     Voxel ``(i, j, k) = floor(p * (1 / leaf))`` (in the frame of ``points``); outputs come in
     PCL's order, by linear voxel index with ``x`` fastest.  NaN / inf or masked points are
-    ignored.  Voxels beyond ``max_voxels`` (in that order) are dropped and reported.
+    ignored.  Voxels beyond ``max_voxels`` (in that order) are dropped and reported.  A cloud
+    whose bounding box holds ``2**31`` voxels or more comes back unfiltered, as PCL returns it
+    (its linear voxel index would overflow), each valid point its own voxel.
 
     Args:
         points: ``(N, 3)`` points in metres.

@@ -34,7 +34,9 @@ def random_cloud(seed, n=300, nan_frac=0.0):
 
 
 def voxel_downsample_ref(points, mask, leaf_size):
-    """PCL ``VoxelGrid``: returns ``(M, 3)`` float64 centroids in linear-voxel-index order."""
+    """PCL ``VoxelGrid``: returns ``(M, 3)`` float64 centroids in linear-voxel-index order; a
+    cloud whose bounding box holds ``2**31 - 1`` voxels or more comes back unfiltered, as PCL
+    (``Leaf size is too small for the input dataset. Integer indices would overflow``)."""
     p = np.asarray(points, np.float32)
     ok = np.asarray(mask, bool) & np.all(np.isfinite(p), axis=1)
     leaf = np.broadcast_to(np.asarray(leaf_size, np.float32), (3,))
@@ -45,6 +47,8 @@ def voxel_downsample_ref(points, mask, leaf_size):
     ijk = np.floor(q * inv[None, :]).astype(np.int64)
     mn = ijk.min(axis=0)
     dims = ijk.max(axis=0) - mn + 1
+    if int(np.prod(dims)) > np.iinfo(np.int32).max:
+        return q.astype(np.float64)
     rel = ijk - mn
     lin = rel[:, 0] + rel[:, 1] * dims[0] + rel[:, 2] * dims[0] * dims[1]
     order = np.argsort(lin, kind="stable")

@@ -56,17 +56,22 @@ def test_voxel_downsample_reports_overflow_and_keeps_first_voxels():
     np.testing.assert_allclose(np.asarray(cent), ref[:20], rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("spread", [1.0, 1e3], ids=["packed-key", "wide-fallback"])
-def test_voxel_downsample_matches_reference_on_narrow_and_wide_clouds(spread):
-    # a cloud within 2**10 leaves per axis takes the one-key sort, a wider one the three-key
-    # sort; both must give PCL's voxels in PCL's order, duplicates and negatives included
+@pytest.mark.parametrize("spread", [(1.0, 1.0), (1e3, 1.0), (1e3, 1e3)],
+                         ids=["small", "long-along-x", "too-many-voxels"])
+def test_voxel_downsample_matches_reference_on_small_long_and_too_wide_clouds(spread):
+    # PCL's linear voxel index in one int32 key: a cloud 2 km long in x still has its voxels
+    # (2**10 leaves per axis would not hold it); one whose bounding box holds 2**31 voxels or
+    # more comes back unfiltered, as PCL returns it; duplicates and negatives included
     pts, mask = _cloud(7, n=300)
-    pts = pts * np.float32(spread)
+    pts[:, 0] *= np.float32(spread[0])
+    pts[:, 1:] *= np.float32(spread[1])
     pts[::7] = pts[1::7][: len(pts[::7])]  # points sharing a voxel
     cent, out_mask, n_vox, _ = C.voxel_downsample(pts, mask, 0.05, 300)
     ref = R.voxel_downsample_ref(pts, mask, 0.05)
     assert int(n_vox) == len(ref) == int(out_mask.sum()) and bool(np.all(np.asarray(out_mask)[:len(ref)]))
     np.testing.assert_allclose(np.asarray(cent)[:len(ref)], ref, rtol=1e-5, atol=1e-6)
+    ok = mask & np.all(np.isfinite(pts), axis=1)
+    assert (len(ref) == int(ok.sum())) == (spread == (1e3, 1e3))  # only the last is refused
 
 
 def test_voxel_downsample_under_vmap_matches_reference():

@@ -184,3 +184,34 @@ def test_the_prior_reaches_the_glass_pane_maps():
     np.testing.assert_allclose(m["us_prob"][unobserved], 0.3, rtol=1e-5)
     assert np.all(m["costmap"][unobserved] == jf.NO_INFORMATION)
 
+
+
+@pytest.fixture(scope="module")
+def office_fit():
+    """The glass-pane robot's inverse model fitted on one loop of the office run, as the
+    calibration experiment fits it (its quick setting), at the opening angle the range fit
+    recovers (35 degrees)."""
+    import math
+
+    import calib
+
+    inv, _ = calib.calibrate_inverse(math.radians(35.0), quick=True)
+    assert inv.fit.messages() == ["successful"]
+    return inv
+
+
+def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(experiment, office_fit):
+    # The calibration experiment's claim: fitted on the office run, the model maps the glass-pane
+    # scenarios 1 and 2 of Forouher et al. through the fused pipeline no worse than the default
+    # (every condition of no_worse), and it cuts the ultrasound-only maps' false positives by more
+    # than 40 %.  The default model's maps are the experiment's own (same seed and settings).
+    import calib
+
+    _, res = experiment
+    for name in ("scenario1", "scenario2"):
+        d = res["results"][name]["summary"]
+        c = G.run_scenario_maps(name, 0, model=office_fit.model, kinds=("ultrasound", "fused"))["summary"]
+        assert calib.no_worse(d["fused"], c["fused"]) == [], name
+        assert c["fused"]["false_positive_cells"] < d["fused"]["false_positive_cells"], name
+        assert c["ultrasound"]["false_positive_cells"] < 0.6 * d["ultrasound"]["false_positive_cells"], name
+        assert c["ultrasound"]["pane_detection"] >= d["ultrasound"]["pane_detection"], name

@@ -175,31 +175,6 @@ def test_office_holdout_route_is_another_loop_and_bad_arguments_are_named():
         calib.office_calibration_log(duration=-1.0)
 
 
-@pytest.fixture(scope="module")
-def office_fit():
-    """The glass-pane robot's inverse model fitted on one loop of the office run, as the
-    experiment fits it (its quick setting)."""
-    inv, _ = calib.calibrate_inverse(TRUE_FOV, quick=True)  # the opening angle the range fit recovers
-    assert inv.fit.messages() == ["successful"]
-    return inv
-
-
-@pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
-def test_calibrated_inverse_model_is_no_worse_in_the_fused_glass_pane_maps(office_fit):
-    # The experiment's claim: fitted on the office run, the model maps the glass-pane scenarios 1
-    # and 2 of Forouher et al. through the fused pipeline no worse than the default (every
-    # condition of no_worse), and it cuts the ultrasound-only maps' false positives by more than 40 %.
-    from jaxfusion.eval import glass_panes as G
-    no_worse = calib.no_worse
-    for name in ("scenario1", "scenario2"):
-        d = G.run_scenario_maps(name, 0, kinds=("ultrasound", "fused"))["summary"]
-        c = G.run_scenario_maps(name, 0, model=office_fit.model, kinds=("ultrasound", "fused"))["summary"]
-        assert no_worse(d["fused"], c["fused"]) == [], name
-        assert c["fused"]["false_positive_cells"] < d["fused"]["false_positive_cells"], name
-        assert c["ultrasound"]["false_positive_cells"] < 0.6 * d["ultrasound"]["false_positive_cells"], name
-        assert c["ultrasound"]["pane_detection"] >= d["ultrasound"]["pane_detection"], name
-
-
 def _check_bounded_fit(fit, half):
     """Every value inside its bound, every error finite unless its parameter is flagged as
     pinned, and every pinned parameter named in the notes."""

@@ -33,8 +33,11 @@ class SensorModel(eqx.Module):
         raise NotImplementedError
 
     def max_band(self, max_range: float, resolution: float) -> float:
-        """Largest band over ``R <= max_range`` (host float), for sizing windows."""
-        return float(np.max(np.asarray(self.band(jnp.float32(max_range), resolution))))
+        """Largest band over ``R <= max_range`` (host float), for sizing windows; of a
+        per-sensor model (leaves stacked ``(S,)``), the largest over its sensors."""
+        n = n_stacked(self)
+        R = jnp.full((n,) if n else (), max_range, jnp.float32)
+        return float(np.max(np.asarray(self.band(R, resolution))))
 
     def prob(self, r, a2, theta, R, confidence, marking, resolution):  # pragma: no cover
         raise NotImplementedError
@@ -197,13 +200,42 @@ class TextbookModel(SensorModel):
         return 0.5 + (p - 0.5) * confidence
 
 
+def n_stacked(model: SensorModel) -> int:
+    """``S`` for a per-sensor model (every array leaf stacked ``(S,)``), 0 for a plain one.
+
+    Raises:
+        ValueError: for leaves of mixed shapes (some stacked, some not, or different ``S``).
+    """
+    import jax
+
+    shapes = {tuple(np.shape(a)) for a in jax.tree_util.tree_leaves(model)}
+    if shapes <= {()}:
+        return 0
+    if len(shapes) != 1 or len(next(iter(shapes))) != 1:
+        raise ValueError(f"{type(model).__name__}: a per-sensor model has every parameter of shape (S,), got "
+                         f"shapes {sorted(shapes)}")
+    return int(next(iter(shapes))[0])
+
+
 def check_model(model: SensorModel) -> SensorModel:
-    """Validate a model's parameters at the boundary (concrete values only).
+    """Validate a model's parameters at the boundary (concrete values only); a per-sensor
+    model (leaves stacked ``(S,)``) is checked sensor by sensor.
 
     Raises:
         ValueError: naming the parameter, for a probability outside (0, 1), a non-positive
             width, or ``p_min >= p_max``.
     """
+    n = n_stacked(model) if all(V.is_concrete(a) for a in _leaves(model)) else 0
+    if n:
+        import jax
+
+        for i in range(n):
+            try:
+                check_model(jax.tree_util.tree_map(lambda a: a[i], model))
+            except ValueError as e:
+                raise ValueError(f"sensor {i}: {e}") from None
+        return model
+
     def val(name):
         v = getattr(model, name)
         return float(np.asarray(v)) if V.is_concrete(v) else None
@@ -224,5 +256,11 @@ def check_model(model: SensorModel) -> SensorModel:
     return model
 
 
-__all__ = ["SensorModel", "ForouherGaussian", "Nav2RangeModel", "LeeSonarModel", "TextbookModel",
+def _leaves(model):
+    import jax
+
+    return jax.tree_util.tree_leaves(model)
+
+
+__all__ = ["n_stacked", "SensorModel", "ForouherGaussian", "Nav2RangeModel", "LeeSonarModel", "TextbookModel",
            "check_model"]

@@ -128,22 +128,60 @@ class BeamUpdates(eqx.Module):
     kind: Int[Array, " B"]
 
 
-def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams) -> BeamUpdates:
-    """Rasterise ``beams`` and evaluate ``model`` on their cells (pure kernel, not jitted)."""
+def stack_models(models) -> SensorModel:
+    """One model of ``S`` sensors: the models (all of one type) with their array leaves stacked
+    along a leading axis, ``(S,)``; pass it with a per-beam ``sensor`` index to the updates.
+
+    Raises:
+        ValueError: for no model, or models of different types.
+    """
+    models = list(models)
+    if not models:
+        raise ValueError("models must hold at least one SensorModel")
+    kinds = {type(m).__name__ for m in models}
+    if len(kinds) > 1:
+        raise ValueError(f"models must all be of one type to be stacked, got {sorted(kinds)}")
+    for i, m in enumerate(models):
+        try:
+            check_model(m)
+        except ValueError as e:
+            raise ValueError(f"models[{i}]: {e}") from None
+    return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *models)
+
+
+def model_of_beam(model: SensorModel, sensor) -> SensorModel:
+    """The per-sensor ``model`` (leaves ``(S,)``, :func:`stack_models`) gathered at each beam's
+    ``sensor`` index (any shape): leaves of ``sensor``'s shape."""
+    idx = jnp.asarray(sensor, jnp.int32)
+    return jax.tree_util.tree_map(lambda a: a[idx], model)
+
+
+def beam_updates(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
+                 sensor: Int[Array, " B"] | None = None) -> BeamUpdates:
+    """Rasterise ``beams`` and evaluate ``model`` on their cells (pure kernel, not jitted).
+
+    ``sensor``: optional ``(B,)`` index of each beam's model in a per-sensor ``model`` whose
+    leaves are stacked ``(S,)`` (:func:`stack_models`); None: one model for every beam."""
     kind, R, beams = sanitise_beams(beams)
     res = grid.resolution
-    band = model.band(R, res)
     l_prior = logit(config.prior)
 
-    def one(x, y, yaw, fov, R, band, kind, rmax, conf):
+    def one(model, x, y, yaw, fov, R, band, kind, rmax, conf):
         ras = rasterise(config.window, grid, x, y, yaw, fov / 2, R, band, kind, rmax)
         marking = ras.cone == MARKING
         p = model.prob(ras.r, ras.a2, ras.theta, R, conf, marking, res)
         delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
         return ras.row, ras.start, ras.flip, ras.flat, delta, marking, ras.cone == CLEARING
 
-    row, start, flip, flat, delta, marking, clearing = jax.vmap(one)(
-        beams.x, beams.y, beams.yaw, beams.fov, R, band, kind, beams.max_range, beams.confidence)
+    args = (beams.x, beams.y, beams.yaw, beams.fov, R)
+    rest = (kind, beams.max_range, beams.confidence)
+    if sensor is None:
+        band = model.band(R, res)
+        out = jax.vmap(lambda *a: one(model, *a))(*args, band, *rest)
+    else:  # each beam's own model, gathered per beam and mapped over with the beam
+        per = model_of_beam(model, sensor)
+        out = jax.vmap(one)(per, *args, per.band(R, res), *rest)
+    row, start, flip, flat, delta, marking, clearing = out
     return BeamUpdates(row=row, start=start, flip=flip, flat=flat, delta=delta, marking=marking,
                        clearing=clearing, kind=kind)
 
@@ -259,7 +297,8 @@ def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: B
 
 def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
                    logodds: Float[Array, "H W"], layer: Bool[Array, "H W"] | None = None, gate=None,
-                   chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
+                   chunk: int = 128, sensor: Int[Array, " B"] | None = None
+                   ) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The batched update as one pass: rasterise, evaluate the model, (gate,) slice-scatter.
 
     Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.core.raster2d.prepare`)
@@ -278,6 +317,9 @@ def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: 
             ``(C,)`` bool (the beam has an echo to mark); it returns a ``(C,)`` int32 tag and a
             ``(C,)`` bool ``veto`` (those beams' marking cells do not count) or None.  The
             fusion gate of Forouher et al. is :func:`jaxfusion.indoor.gate.fused_update`.
+        sensor: optional ``(B,)`` int index of each beam's model in a per-sensor ``model``
+            (leaves stacked ``(S,)``, :func:`stack_models`), gathered per beam; None: one model
+            for every beam (and the same program as before the option existed).
 
     Returns:
         ``(new_logodds, kind, tag)``: the clamped map, each beam's reading kind and its tag
@@ -287,13 +329,15 @@ def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: 
     one = lambda a: a[None]  # noqa: E731
     grids = Grid(origin=grid.origin[None], resolution=grid.resolution, shape=grid.shape)
     L, kind, tag = batched_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
-                                       None if layer is None else layer[None], gate, chunk=chunk)
+                                       None if layer is None else layer[None], gate, chunk=chunk,
+                                       sensor=None if sensor is None else sensor[None])
     return L[0], kind[0], tag[0]
 
 
 def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
                         logodds: Float[Array, "N H W"], layer: Bool[Array, "N H W"] | None = None, gate=None,
-                        chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
+                        chunk: int = 128, sensor: Int[Array, "N B"] | None = None
+                        ) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
     """:func:`batched_update` of ``N`` maps at once, one batch of ``B`` beams each.
 
     Args:
@@ -301,6 +345,7 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         beams: ``(N, B)`` beams, row ``n`` in map ``n``'s frame.
         logodds: ``(N, H, W)`` maps; layer: ``(N, H, W)`` layers for ``gate``, or None.
         gate: the per-beam rule of :func:`batched_update`, or None.
+        sensor: ``(N, B)`` per-beam model index, or None (see :func:`batched_update`).
 
     All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop of
     its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is
@@ -327,7 +372,12 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     flat = jax.tree_util.tree_map(lambda a: a.reshape((N * B,) + a.shape[2:]), beams)
     map_of = jnp.repeat(jnp.arange(N, dtype=jnp.int32), B)
     kind, R, flat = sanitise_beams(flat)
-    band = model.band(R, res)
+    if sensor is None:
+        band = model.band(R, res)
+        sid = None
+    else:  # per-beam models: each beam's parameters are gathered with its chunk (leaves (C,))
+        sid = jnp.asarray(sensor, jnp.int32).reshape(N * B)
+        band = model_of_beam(model, sid).band(R, res)
     origin = grids.origin[map_of]
 
     def prep_one(org, x, y, yaw, fov, R, band, kind, rmax):
@@ -359,18 +409,21 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
 
     rows_n, width = run_buffer_shape(grid, big)
     xs = (jax.tree_util.tree_map(chunked, pp_all), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n),
-          chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
+          chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32),
+          None if sid is None else chunked(sid[take]))
     l_prior = logit(config.prior)
     layer_buf = None
     if layer is not None:
         layer_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(layer).reshape(N * rows_n, width)
 
-    def cells_of(n_seg, pp, conf, real, row0):
+    def cells_of(n_seg, pp, conf, real, row0, sid_c):
         ras = jax.vmap(lambda p: segment_cells(big, grid, p, n_seg))(pp)
         row = ras.row + row0[:, None]
         marking = ras.cone == MARKING
         clearing = ras.cone == CLEARING
-        p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
+        # per-beam models: leaves (C, 1, 1), broadcast over each beam's cells
+        m = model if sid_c is None else jax.tree_util.tree_map(lambda a: a[:, None, None], model_of_beam(model, sid_c))
+        p = m.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
         delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
         marks = pp.marks & real
         if gate is None:
@@ -394,13 +447,13 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(sizes) - 1)] + [jnp.int32(n_chunks)]
 
     def size_loop(n_seg, lo, hi, carry):
-        f = lambda pp, conf, real, row0: cells_of(n_seg, pp, conf, real, row0)  # noqa: E731
+        f = lambda pp, conf, real, row0, sid_c: cells_of(n_seg, pp, conf, real, row0, sid_c)  # noqa: E731
 
         def body(ci, carry):
             buf, cases = carry
             x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
-            pp, conf, real, row0, _ = jax.lax.optimization_barrier(x)
-            row, start, delta, case = f(pp, conf, real, row0)
+            pp, conf, real, row0, _, sid_c = jax.lax.optimization_barrier(x)
+            row, start, delta, case = f(pp, conf, real, row0, sid_c)
             return add_runs(buf, big, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
 
         return jax.lax.fori_loop(lo, hi, body, carry)
@@ -424,16 +477,33 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
 
 
 @eqx.filter_jit
-def _integrate(config, grid, model, beams, logodds, sequential: bool):
+def _integrate(config, grid, model, beams, logodds, sequential: bool, sensor=None):
     if sequential:
-        upd = beam_updates(config, grid, model, beams)
+        upd = beam_updates(config, grid, model, beams, sensor)
         return apply_sequential(config, grid, logodds, upd), count_kinds(upd.kind)
-    out, kind, _ = batched_update(config, grid, model, beams, logodds)
+    out, kind, _ = batched_update(config, grid, model, beams, logodds, sensor=sensor)
     return out, count_kinds(kind)
 
 
+def _check_sensor(model: SensorModel, beams: Beams, sensor):
+    """``sensor``: None, or a ``(B,)`` int index into the ``(S,)`` leaves of a per-sensor model."""
+    if sensor is None:
+        return None
+    s = np.asarray(sensor)
+    if s.shape != np.shape(beams.range) or not np.issubdtype(s.dtype, np.integer):
+        raise ValueError(f"sensor must be a ({beams.n},) int array, got {s.dtype} of shape {s.shape}")
+    leaves = [a for a in jax.tree_util.tree_leaves(model) if hasattr(a, "shape")]
+    n_s = {int(np.shape(a)[0]) if np.ndim(a) else 0 for a in leaves}
+    if len(n_s) != 1 or 0 in n_s:
+        raise ValueError("a sensor index needs a per-sensor model (every leaf stacked (S,), see stack_models)")
+    (S,) = n_s
+    if s.size and (s.min() < 0 or s.max() >= S):
+        raise ValueError(f"sensor indices must lie in [0, {S}), got {int(s.min())}..{int(s.max())}")
+    return jnp.asarray(s, jnp.int32)
+
+
 def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
-                      logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+                      logodds: Float[Array, "H W"], sensor=None) -> tuple[Float[Array, "H W"], ReadingCounts]:
     """Integrate ``B`` beams at once: sum their log-odds increments, then clamp.
 
     Args:
@@ -442,6 +512,8 @@ def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beam
         model: the inverse sensor model.
         beams: ``B`` readings (:func:`make_beams`).
         logodds: ``(H, W)`` float32 map.
+        sensor: optional ``(B,)`` int index of each beam's model in a per-sensor ``model``
+            (:func:`stack_models`); None: ``model`` maps every beam.
 
     Returns:
         ``(new_logodds, counts)``: the clamped map and how many readings of each kind the batch
@@ -449,18 +521,21 @@ def integrate_batched(config: UpdateConfig, grid: Grid, model: SensorModel, beam
 
     Raises:
         ValueError: for a map of the wrong shape or dtype, a grid whose resolution differs from
-            the config's, or beams that reach past the config's window.
+            the config's, beams that reach past the config's window, or a ``sensor`` index
+            that does not fit the model.
     """
+    sensor = _check_sensor(model, beams, sensor)
     _check_inputs(config, grid, model, beams, logodds)
-    return _integrate(config, grid, model, beams, logodds, False)
+    return _integrate(config, grid, model, beams, logodds, False, sensor)
 
 
 def integrate_sequential(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
-                         logodds: Float[Array, "H W"]) -> tuple[Float[Array, "H W"], ReadingCounts]:
+                         logodds: Float[Array, "H W"], sensor=None) -> tuple[Float[Array, "H W"], ReadingCounts]:
     """Integrate beams one by one (``lax.scan``), clamping after each.  Same arguments and
     returns as :func:`integrate_batched`."""
+    sensor = _check_sensor(model, beams, sensor)
     _check_inputs(config, grid, model, beams, logodds)
-    return _integrate(config, grid, model, beams, logodds, True)
+    return _integrate(config, grid, model, beams, logodds, True, sensor)
 
 
 def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
@@ -468,7 +543,8 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
     return jnp.full(grid.shape, logit(V.probability("prior", prior)), jnp.float32)
 
 
-__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates", "gated_delta",
+__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "stack_models", "model_of_beam",
+           "beam_updates", "gated_delta",
            "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
            "integrate_sequential", "empty_logodds", "add_then_clamp", "add_then_clamp_sequential",
            "check_update_inputs"]

@@ -67,7 +67,9 @@ from ._inverse import (
     InverseFit,
     OccupancyTable,
     fit_inverse_model,
+    fit_inverse_models,
     occupancy_table,
+    occupancy_tables,
     predicted,
     target,
 )
@@ -147,7 +149,7 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "fit_range_model", "log_likelihood", "pack", "range_data", "range_data_from_simlog",
            "segments_from_occupancy", "segments_from_world", "unpack", "ANGLE_BOUND", "FREE_SCALE_BOUND",
            "PIN_FRACTION", "InverseFit", "OccupancyTable",
-           "fit_inverse_model", "occupancy_table", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
+           "fit_inverse_model", "fit_inverse_models", "occupancy_table", "occupancy_tables", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
            "beam_fov", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
            "pioneer_grid", "read_pioneer", "reference_map", "udacity_reference_map", "class_agreement", "FitResult", "result_message", "result_name",

@@ -113,18 +113,52 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
     Raises:
         ValueError: for a mask of the wrong shape, mixed opening angles, or no echo.
     """
+    fov = np.asarray(beams.fov)
+    if fov.size == 0 or np.ptp(fov) > 1e-6:
+        raise ValueError("beams must be non-empty and share one opening angle (fov)")
+    (table,) = occupancy_tables(grid, occupied, beams, np.zeros(fov.shape, np.int32), 1, d_min=d_min, d_max=d_max,
+                                n_theta=n_theta, chunk=chunk, mask=mask)
+    if table is None:
+        raise ValueError("beams hold no echo (HIT) whose cone meets the grid")
+    return table
+
+
+def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int, *, d_min: float = -1.0,
+                     d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None) -> list:
+    """:func:`occupancy_table` of each of ``n_sensors`` sensors in one pass over ``beams``:
+    beam ``k`` is binned into sensor ``sensor[k]``'s table, its bearing in bins of its own
+    half opening angle (the beams of one sensor share one opening angle; sensors may differ).
+    One window, of the widest opening angle, rasterises every beam.
+
+    Returns:
+        ``n_sensors`` tables; None for a sensor with no echo whose cone meets the grid.
+
+    Raises:
+        ValueError: for a mask of the wrong shape, a sensor index outside ``[0, n_sensors)``,
+            mixed opening angles within a sensor, or no beam.
+    """
     occ = np.asarray(occupied, bool)
     if occ.shape != tuple(grid.shape):
         raise ValueError(f"occupied must have the grid's shape {grid.shape}, got {occ.shape}")
     fov = np.asarray(beams.fov)
-    if fov.size == 0 or np.ptp(fov) > 1e-6:
-        raise ValueError("beams must be non-empty and share one opening angle (fov)")
+    sid = np.asarray(sensor)
+    S = int(n_sensors)
+    if fov.size == 0:
+        raise ValueError("beams must be non-empty")
+    if sid.shape != fov.shape or sid.min() < 0 or sid.max() >= S:
+        raise ValueError(f"sensor must be ({fov.size},) indices in [0, {S}), got shape {sid.shape}")
+    halves = np.zeros(S)
+    for k in range(S):
+        f = fov[sid == k]
+        if f.size and np.ptp(f) > 1e-6:
+            raise ValueError(f"the beams of sensor {k} must share one opening angle (fov)")
+        halves[k] = float(f[0]) / 2 if f.size else math.nan
     if not d_min < 0 < d_max:
         raise ValueError(f"need d_min < 0 < d_max, got {d_min!r}, {d_max!r}")
-    half = float(fov[0]) / 2
+    halves32 = halves.astype(np.float32)  # float32 bearings over float32 half-angles, as one table always did
     res = float(grid.resolution)
     rmax = float(np.max(np.asarray(beams.max_range)))
-    window = cone_window(res, rmax, float(fov[0]), d_max)
+    window = cone_window(res, rmax, float(np.max(fov)), d_max)
     n_d = int(round((d_max - d_min) / res))
     flat_occ = np.concatenate([occ.reshape(-1), [False]])
     if mask is None:
@@ -134,38 +168,46 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
         if m.shape != occ.shape:
             raise ValueError(f"mask must have the grid's shape {grid.shape}, got {m.shape}")
         flat_use = np.concatenate([m.reshape(-1), [False]])
-    cnt = np.zeros((n_d, n_theta))
-    hit = np.zeros((n_d, n_theta))
-    rsum = np.zeros((n_d, n_theta))
+    n_bins = S * n_d * n_theta
+    cnt = np.zeros(n_bins)
+    hit = np.zeros(n_bins)
+    rsum = np.zeros(n_bins)
     # only echoes are binned: the other readings (no echo, too close) are not rasterised at all
     kind, _ = classify_readings(beams.range, beams.min_range, beams.max_range)
     echo = np.nonzero(np.asarray(kind) == HIT)[0]
     if echo.size < beams.range.shape[0]:
         beams = jax.tree_util.tree_map(lambda a: a[echo], beams)
+        sid = sid[echo]
     n = beams.range.shape[0]
     for s in range(0, n, chunk):  # a loop over chunks of beams (memory)
         b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], beams)
         r, th, flat, klass, R, kind = (np.asarray(v) for v in _raster_cells(window, grid, b, jnp.float32(d_max)))
+        sc = sid[s:s + chunk]
         use = (klass > 0) & (kind == HIT)[:, None, None]
         d = r - R[:, None, None]
         i = np.floor((d - d_min) / res).astype(np.int64)
-        j = np.minimum(np.floor(th / half * n_theta).astype(np.int64), n_theta - 1)
+        j = np.minimum(np.floor(th / halves32[sc][:, None, None] * n_theta).astype(np.int64), n_theta - 1)
         use &= (i >= 0) & (i < n_d) & (j >= 0) & flat_use[np.minimum(flat, occ.size)]
-        idx = (i * n_theta + j)[use]
+        idx = ((sc[:, None, None] * n_d + i) * n_theta + j)[use]
         o = flat_occ[np.minimum(flat[use], occ.size)]
-        cnt += np.bincount(idx, minlength=n_d * n_theta).reshape(n_d, n_theta)
-        hit += np.bincount(idx, weights=o.astype(np.float64), minlength=n_d * n_theta).reshape(n_d, n_theta)
-        rsum += np.bincount(idx, weights=np.broadcast_to(R[:, None, None], d.shape)[use],
-                            minlength=n_d * n_theta).reshape(n_d, n_theta)
-    if cnt.sum() == 0:
-        raise ValueError("beams hold no echo (HIT) whose cone meets the grid")
-    safe = np.maximum(cnt, 1.0)
+        cnt += np.bincount(idx, minlength=n_bins)
+        hit += np.bincount(idx, weights=o.astype(np.float64), minlength=n_bins)
+        rsum += np.bincount(idx, weights=np.broadcast_to(R[:, None, None], d.shape)[use], minlength=n_bins)
+    cnt, hit, rsum = (a.reshape(S, n_d, n_theta) for a in (cnt, hit, rsum))
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
-    return OccupancyTable(d=f32(d_min + (np.arange(n_d) + 0.5) * res),
-                          theta=f32((np.arange(n_theta) + 0.5) * half / n_theta), freq=f32(hit / safe),
-                          count=f32(cnt), R=f32(np.where(cnt > 0, rsum / safe, 1.0)),
-                          base_rate=f32(hit.sum() / cnt.sum()), half_angle=half,
-                          resolution=res)
+    out = []
+    for k in range(S):
+        c, h, rs = cnt[k], hit[k], rsum[k]
+        if c.sum() == 0:
+            out.append(None)
+            continue
+        safe = np.maximum(c, 1.0)
+        half = float(halves[k])
+        out.append(OccupancyTable(d=f32(d_min + (np.arange(n_d) + 0.5) * res),
+                                  theta=f32((np.arange(n_theta) + 0.5) * half / n_theta), freq=f32(h / safe),
+                                  count=f32(c), R=f32(np.where(c > 0, rs / safe, 1.0)),
+                                  base_rate=f32(h.sum() / c.sum()), half_angle=half, resolution=res))
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -319,8 +361,7 @@ def predicted(model: SensorModel, width, table: OccupancyTable, uses_width: bool
     return p
 
 
-@eqx.filter_jit
-def _fit(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
+def _fit_core(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
     w = jnp.sqrt(table.count / jnp.maximum(jnp.mean(table.count), 1.0))
     goal = target(table)
 
@@ -354,6 +395,15 @@ def _fit(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rto
     se = jnp.where(free, se, jnp.nan)
     return (u, vals, se, pinned, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32),
             0.5 * jnp.sum(jnp.square(r)), n_eff.astype(jnp.int32))
+
+
+_fit = eqx.filter_jit(_fit_core)
+
+
+@eqx.filter_jit
+def _fit_many(u0, frozen, start: SensorModel, tables: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
+    """:func:`_fit_core` of ``S`` tables stacked along a leading axis, under ``vmap``."""
+    return jax.vmap(lambda u, f, t: _fit_core(u, f, start, t, spec, rtol, atol, max_steps))(u0, frozen, tables)
 
 
 class InverseFit(eqx.Module):
@@ -411,5 +461,86 @@ def fit_inverse_model(table: OccupancyTable, model: SensorModel, *, rounds: int 
     return InverseFit(model=fitted, width=jnp.asarray(width, jnp.float32), fit=fr)
 
 
-__all__ = ["OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
+def fit_inverse_models(tables, model: SensorModel, *, rounds: int = 2, rtol: float = 1e-5, atol: float = 1e-6,
+                       max_steps: int = 100) -> list:
+    """:func:`fit_inverse_model` of several tables at once (one per sensor, say), all under one
+    ``vmap``: one compilation and one solver loop for every table, however their opening angles
+    differ.  The tables must share their ``d`` bins, bearing-bin count and resolution.
+
+    A Forouher model is fitted with each table's bearings in units of its own half opening
+    angle (its widths' bounds are multiples of it), and the widths and their standard errors
+    scaled back to rad: the same least-squares problem as :func:`fit_inverse_model` solves, to
+    float rounding.  The rounds are :func:`fit_inverse_model`'s, per table: a table that has
+    finished keeps its result while the others run on.
+
+    Returns:
+        one :class:`InverseFit` per table, in order.
+
+    Raises:
+        ValueError: as :func:`fit_inverse_model`, and for no table or tables with other bins.
+    """
+    tables = list(tables)
+    if not tables or not all(isinstance(t, OccupancyTable) for t in tables):
+        raise ValueError("tables must be a non-empty list of OccupancyTable")
+    if int(rounds) < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds!r}")
+    t0 = tables[0]
+    for t in tables[1:]:
+        if t.freq.shape != t0.freq.shape or t.resolution != t0.resolution or not np.allclose(t.d, t0.d):
+            raise ValueError("tables must share their d bins, bearing-bin count and resolution")
+    forouher = isinstance(model, ForouherGaussian)
+    halves = [float(t.half_angle) for t in tables]
+    u0s, norm = [], []
+    for t, h in zip(tables, halves):
+        spec_t, u = _spec(model, h)
+        if forouher:  # widths in units of the half-angle: the spec at half 1, the start scaled
+            vals = [float(getattr(model, n)) / (h if n in _ANGLES else 1.0) for n in _FOROUHER]
+            spec_t = _forouher_spec(1.0)
+            u = _to_u(spec_t, vals)
+        u0s.append(u)
+        theta = t.theta / h if forouher else t.theta
+        norm.append(OccupancyTable(d=t.d, theta=theta, freq=t.freq, count=t.count, R=t.R, base_rate=t.base_rate,
+                                   half_angle=1.0, resolution=t.resolution))
+    spec = _forouher_spec(1.0) if forouher else _spec(model, 1.0)[0]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *norm)
+    S, P = len(tables), len(spec.names)
+    u = jnp.stack(u0s)
+    frozen = np.zeros((S, P), bool)
+    done = np.zeros(S, bool)
+    steps_total = np.zeros(S, np.int64)
+    kept = [None] * S
+    for k in range(int(rounds) + P):
+        out = _fit_many(u, jnp.asarray(frozen), model, stacked, spec, float(rtol), float(atol), int(max_steps))
+        out = [np.asarray(a) for a in out]
+        steps_total += np.where(done, 0, out[5])
+        now = out[3] != 0
+        for i in range(S):
+            if done[i]:
+                continue
+            kept[i] = tuple(a[i] for a in out)
+            if k + 1 >= int(rounds) and (int(out[4][i]) == 0 or np.array_equal(now[i], frozen[i])):
+                done[i] = True
+        if done.all():
+            break
+        frozen = np.where(done[:, None], frozen, now)
+        u = jnp.where(jnp.asarray(done)[:, None], u, jnp.asarray(out[0]))
+    fits = []
+    for i, h in enumerate(halves):
+        _, p, se, pinned, code, _, loss, n = kept[i]
+        spec_i = _spec(model, h)[0]
+        if forouher:
+            scale = np.array([h if nm in _ANGLES else 1.0 for nm in _FOROUHER], np.float32)
+            p, se = p * scale, se * scale
+        fitted, width = spec_i.build(model, jnp.asarray(p), h)
+        fr = FitResult(names=spec_i.names, units=spec_i.units, params=jnp.asarray(p), stderr=jnp.asarray(se),
+                       result=jnp.asarray(code), steps=jnp.asarray(steps_total[i], jnp.int32), loss=jnp.asarray(loss),
+                       n=jnp.asarray(n), bounds=spec_i.bounds, at_bound=jnp.asarray(pinned))
+        fits.append(InverseFit(model=fitted, width=jnp.asarray(width, jnp.float32), fit=fr))
+    return fits
+
+
+_ANGLES = ("sigma_theta", "sigma_theta_free")
+
+
+__all__ = ["occupancy_tables", "fit_inverse_models", "OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
            "FREE_SCALE_BOUND", "PIN_FRACTION"]

@@ -367,3 +367,39 @@ def test_no_worse_rule_names_each_broken_condition():
     assert [b.split(" ")[0] for b in broken] == ["pane", "other-object", "false", "pane"]
     assert "0.24 m > 0.20 m" in broken[-1]
     assert no_worse(base, dict(base, pane_detection=float("nan")))[0].startswith("pane detection nan")
+
+
+@pytest.mark.slow  # three solver compilations: over 5 s on 2 cores
+def test_batched_inverse_fits_of_tables_with_different_half_angles_equal_one_at_a_time():
+    true = jf.ForouherGaussian(amp_occ=0.3, amp_free=0.25, sigma_r=0.03, sigma_theta=0.15, sigma_theta_free=0.2,
+                               free_scale=0.7)
+    halves = [math.radians(17.5), math.radians(25.0)]
+    tables = [_forouher_table(true, h, seed=5 + k) for k, h in enumerate(halves)]
+    many = calib.fit_inverse_models(tables, jf.ForouherGaussian())
+    for t, h, m in zip(tables, halves, many):
+        one = calib.fit_inverse_model(t, jf.ForouherGaussian()).fit
+        assert m.fit.ok.all() and m.fit.notes() == one.notes()
+        # the same least squares with bearings in units of the half-angle: equal to float rounding
+        np.testing.assert_allclose(np.asarray(m.fit.params), np.asarray(one.params), rtol=2e-3)
+        np.testing.assert_allclose(np.asarray(m.fit.stderr), np.asarray(one.stderr), rtol=2e-2)
+        assert m.fit.to_json()["params"]["sigma_theta"]["bounds"] == [0.0, pytest.approx(calib.ANGLE_BOUND * h)]
+    with pytest.raises(ValueError, match="non-empty list of OccupancyTable"):
+        calib.fit_inverse_models([], jf.ForouherGaussian())
+
+
+def test_per_sensor_occupancy_tables_bin_each_sensor_at_its_own_opening_angle():
+    log, grid, beams = _calibration_run(10.0)
+    occ = ground_truth(log.world, grid).any
+    full = calib.occupancy_table(grid, occ, beams)
+    sensor = np.arange(beams.n) % 2
+    a, b = calib.occupancy_tables(grid, occ, beams, sensor, 2)
+    # one sensor's readings split in two: the counts add up to the one table, bit for bit
+    np.testing.assert_array_equal(np.asarray(a.count) + np.asarray(b.count), np.asarray(full.count))
+    (one,) = calib.occupancy_tables(grid, occ, beams, np.zeros(beams.n, np.int32), 1)
+    np.testing.assert_array_equal(np.asarray(one.freq), np.asarray(full.freq))
+    wide = eqx.tree_at(lambda q: q.fov, beams, jnp.where(jnp.asarray(sensor) == 1, beams.fov * 1.5, beams.fov))
+    a2, b2 = calib.occupancy_tables(grid, occ, wide, sensor, 2)
+    np.testing.assert_array_equal(np.asarray(a2.count), np.asarray(a.count))  # the wider window changes nothing
+    assert b2.half_angle == pytest.approx(1.5 * b.half_angle) and float(b2.count.sum()) > float(b.count.sum())
+    with pytest.raises(ValueError, match="the beams of sensor 0 must share one opening angle"):
+        calib.occupancy_tables(grid, occ, wide, np.zeros(beams.n, np.int32), 1)

@@ -83,6 +83,7 @@ from ._params_io import (
     model_from_params,
     model_to_params,
     save_params,
+    sensor_models,
     validate_params,
 )
 from ._pioneer import (
@@ -149,8 +150,9 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "fit_range_model", "log_likelihood", "pack", "range_data", "range_data_from_simlog",
            "segments_from_occupancy", "segments_from_world", "unpack", "ANGLE_BOUND", "FREE_SCALE_BOUND",
            "PIN_FRACTION", "InverseFit", "OccupancyTable",
-           "fit_inverse_model", "fit_inverse_models", "occupancy_table", "occupancy_tables", "predicted", "target", "FORMAT", "MODEL_TYPES", "VERSION",
-           "beam_fov", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
+           "fit_inverse_model", "fit_inverse_models", "occupancy_table", "occupancy_tables", "predicted", "target",
+           "FORMAT", "MODEL_TYPES", "VERSION",
+           "beam_fov", "sensor_models", "fusion_kwargs", "load_params", "model_from_params", "model_to_params", "save_params",
            "validate_params", "BEAM_WIDTH_RAD", "BEARINGS_DEG", "PioneerLog", "ReferenceMap", "occupied_iou",
            "pioneer_grid", "read_pioneer", "reference_map", "udacity_reference_map", "class_agreement", "FitResult", "result_message", "result_name",
            "SRF08_RING", "EchoLog", "calibration_route", "calibration_world", "echo_intensity_log",

@@ -16,8 +16,12 @@ The path from a recording to a fit, with an honest report of what the data ident
    occupied cells as line segments, each ray's first surface looked up in a ray table cast once
    per reading at 0.5 deg bearings, :func:`calib.expected_range_table`) and then the inverse model of the mapper in use
    (:func:`calib.fit_inverse_model`, Levenberg-Marquardt, against the reference's empirical
-   occupancy around the echoes, one model for all sensors at the median fitted opening angle,
-   as the mapper uses one model).  It then scores the default against the calibrated models
+   occupancy around the echoes): once for all sensors at their median fitted opening angle
+   (``inverse_model`` and ``fov`` of the params file, for sensors it does not name) and once per
+   sensor at its own (``sensors``: every sensor's table from one pass over the readings,
+   :func:`calib.occupancy_tables`, every sensor's fit under one ``vmap``,
+   :func:`calib.fit_inverse_models`; the mapper takes a per-sensor model with a per-beam
+   sensor index).  It then scores the default against the calibrated models
    on the held-out readings: the range model's log-likelihood per reading, and the map those
    readings build (:func:`jaxfusion.integrate_sequential` on the reference's grid, occupied
    where the log-odds are above 0, free below) against the reference: occupied and free IoU
@@ -38,6 +42,7 @@ import tempfile
 import numpy as np
 
 from jaxfusion.codes import FREE_COST, LETHAL
+from jaxfusion.core.update import stack_models
 
 from ._beam_mixture import (
     PARAM_NAMES,
@@ -50,7 +55,7 @@ from ._beam_mixture import (
     ray_table_of,
     segments_from_occupancy,
 )
-from ._inverse import fit_inverse_model, occupancy_table
+from ._inverse import fit_inverse_model, fit_inverse_models, occupancy_table, occupancy_tables
 from ._params_io import model_to_params
 from ._result import FitResult
 
@@ -349,8 +354,10 @@ class LogCalibration:
 
     Attributes:
         sensors: one :class:`SensorFit` per sensor (the range model).
-        inverse: the :class:`calib.InverseFit` of the mapper's model, or None when no echo was
-            left to fit it on.
+        inverse: the :class:`calib.InverseFit` of the mapper's model fitted to all sensors at
+            once (at their median opening angle), or None when no echo was left to fit it on.
+        per_sensor: ``{sensor id: (InverseFit, fov)}``: each sensor's own inverse model, fitted
+            at its own opening angle, and the opening angle its beams are mapped with (rad).
         fov: the opening angle the calibrated mapper uses (rad).
         counts: readings read, inside the reference's extent, used (camera-observed), fitted, held out.
         held_out: the held-out figures, default against calibrated (see the module docs).
@@ -369,6 +376,7 @@ class LogCalibration:
     failed: list
     doc: dict
     timings: dict = dataclasses.field(default_factory=dict)
+    per_sensor: dict = dataclasses.field(default_factory=dict)
 
     def report(self) -> str:
         """The per-sensor tables, the inverse-model table and the held-out comparison, as printed."""
@@ -420,15 +428,19 @@ def _model(name: str):
             "LeeSonarModel": jf.LeeSonarModel}[name]()
 
 
-def _map(ref: Reference, model, fov: float, r: LogReadings):
-    """Log-odds map of readings ``r`` on the reference's grid (the mapper, sequentially)."""
+def _map(ref: Reference, model, fov, r: LogReadings, sensor=None):
+    """Log-odds map of readings ``r`` on the reference's grid (the mapper, sequentially); with
+    ``sensor``, ``model`` is per sensor (:func:`jaxfusion.core.update.stack_models`) and
+    ``fov`` per reading."""
     import jaxfusion as jf
 
     grid = ref.grid
-    fov = min(float(fov), MAX_MAP_FOV)
-    cfg = jf.make_config(ref.resolution, float(np.max(r.max_range)), fov, model)
+    fov = np.minimum(np.asarray(fov, np.float64), MAX_MAP_FOV)
+    if len(r) == 0:
+        return np.asarray(jf.empty_logodds(grid))
+    cfg = jf.make_config(ref.resolution, float(np.max(r.max_range)), float(np.max(fov)), model)
     beams = jf.make_beams(r.x, r.y, r.yaw, r.range, min_range=r.min_range, max_range=r.max_range, fov=fov)
-    lo, _ = jf.integrate_sequential(cfg, grid, model, beams, jf.empty_logodds(grid))
+    lo, _ = jf.integrate_sequential(cfg, grid, model, beams, jf.empty_logodds(grid), sensor=sensor)
     return np.asarray(lo)
 
 
@@ -607,6 +619,31 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         inv = _inside_bounds(inv)
     uses_width = model != "ForouherGaussian"
     fov_cal = min(float(2 * inv.width), MAX_MAP_FOV) if (inv is not None and uses_width) else fov_range
+
+    # 2b. the inverse model of each sensor, at its own fitted opening angle: one pass over the
+    # readings for every sensor's table, every sensor's fit under one vmap
+    fov_s = np.clip(rows[:, 0], math.radians(1.0), MAX_MAP_FOV)
+    sidx = np.searchsorted(np.asarray(sensors, object), train.sensor).astype(np.int32)
+    per_inv = {}
+    try:
+        tables = occupancy_tables(ref.grid, ref.occupied, _beams(train, fov_s[sidx]), sidx, len(sensors), d_min=-1.0,
+                                  d_max=max(0.2, 2 * ref.resolution), n_theta=4, mask=ref.known)
+    except ValueError as e:
+        tables = [None] * len(sensors)
+        failed.append(("inverse model per sensor", " ".join(str(e).split()), {}))
+    have = [i for i, t in enumerate(tables) if t is not None]
+    if have:
+        for i, f in zip(have, fit_inverse_models([tables[i] for i in have], start, max_steps=int(max_steps))):
+            msg = f.fit.messages()[0]
+            if msg != "successful":
+                failed.append((f"inverse model ({model}), sensor {sensors[i]}", msg,
+                               {n: float(v) for n, v in zip(f.fit.names, np.asarray(f.fit.params))}))
+            f = _inside_bounds(f)
+            fov_i = min(float(2 * f.width), MAX_MAP_FOV) if uses_width else float(fov_s[i])
+            per_inv[sensors[i]] = (f, fov_i)
+    for i in sorted(set(range(len(sensors))) - set(have)):
+        failed.append((f"inverse model, sensor {sensors[i]}", "no echo whose cone meets the reference's known "
+                       "cells; the sensor keeps the all-sensor model", {}))
     inverse_stage.__exit__(None, None, None)
 
     # 3. held out: default against calibrated
@@ -621,11 +658,19 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
         ll_c, _ = _mean_ll(rows, sensors, held, seg, lambda i: rows[i, 0])
         fov_default = float(np.median(held.fov))
         maps = {"default": _map(ref, start, fov_default, held)}
+        fov_deg = {"default": math.degrees(fov_default)}
         if inv is not None:
-            maps["calibrated"] = _map(ref, inv.model, fov_cal, held)
+            # each held-out reading mapped with its sensor's own inverse model and opening angle
+            # (the all-sensor model where a sensor has none)
+            models = [per_inv.get(sid, (inv, fov_cal))[0].model for sid in sensors]
+            fovs = np.array([per_inv.get(sid, (inv, fov_cal))[1] for sid in sensors])
+            hidx = np.searchsorted(np.asarray(sensors, object), held.sensor).astype(np.int32)
+            known = np.isin(held.sensor, np.asarray(sensors, object))
+            h2 = held.select(known)
+            maps["calibrated"] = _map(ref, stack_models(models), fovs[hidx[known]], h2, sensor=hidx[known])
+            fov_deg["calibrated"] = float(np.degrees(np.median(fovs[hidx[known]]))) if known.any() else math.nan
         held_fig = {"readings": n_ll, "log_likelihood_per_reading": {"default": ll_d, "calibrated": ll_c},
-                    "map": _agreement(ref, maps), "fov_deg": {"default": math.degrees(fov_default),
-                                                             "calibrated": math.degrees(fov_cal)}}
+                    "map": _agreement(ref, maps), "fov_deg": fov_deg}
     held_stage.__exit__(None, None, None)
 
     doc = {"fov": fov_cal,
@@ -638,8 +683,11 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
     if inv is not None:
         doc["inverse_model"] = model_to_params(inv.model)
         doc["fits"]["inverse_model"] = inv.fit.to_json()
+    if per_inv:
+        doc["sensors"] = {sid: {"fov": fv, "inverse_model": model_to_params(f.model)} for sid, (f, fv) in per_inv.items()}
+        doc["fits"]["inverse_model_per_sensor"] = {sid: f.fit.to_json() for sid, (f, _) in per_inv.items()}
     return LogCalibration(sensors=sensor_fits, inverse=inv, fov=fov_cal, counts=counts, held_out=held_fig,
-                          failed=failed, doc=doc, timings=timings)
+                          failed=failed, doc=doc, timings=timings, per_sensor=per_inv)
 
 
 class _Stage:
@@ -695,10 +743,11 @@ def _inside_bounds(inv):
     return type(inv)(model=m, width=inv.width, fit=inv.fit)
 
 
-def _beams(r: LogReadings, fov: float):
+def _beams(r: LogReadings, fov):
     import jaxfusion as jf
 
-    return jf.make_beams(r.x, r.y, r.yaw, r.range, min_range=r.min_range, max_range=r.max_range, fov=float(fov))
+    return jf.make_beams(r.x, r.y, r.yaw, r.range, min_range=r.min_range, max_range=r.max_range,
+                         fov=np.asarray(fov, np.float64))
 
 
 def _concat(parts: list) -> LogReadings:
@@ -715,6 +764,20 @@ def _concat(parts: list) -> LogReadings:
 _SHOW = {"fov": ("deg", 180 / math.pi), "sigma": ("m", 1.0), "scale": ("", 1.0), "bias": ("m", 1.0),
          "lambda_short": ("1/m", 1.0), "w_hit": ("", 1.0), "w_short": ("", 1.0), "w_max": ("", 1.0),
          "w_rand": ("", 1.0)}
+
+
+def _inverse_lines(inv, title: str) -> list[str]:
+    """An inverse-model fit's table: value, standard error, "at bound / not identified"."""
+    out = [title, f"{'parameter':<17} {'value':>10} {'stderr':>10}  note"]
+    for j, name in enumerate(inv.fit.names):
+        v, e = float(np.asarray(inv.fit.params)[j]), float(np.asarray(inv.fit.stderr)[j])
+        side = {1: "upper", -1: "lower"}.get(int(inv.fit.pinned(name)))
+        note = f"at its {side} bound {inv.fit.bounds[j][1 if side == 'upper' else 0]:.4g} (not identified)" \
+            if side else ("not identified (singular curvature)" if not math.isfinite(e) else "")
+        es = f"{e:10.4f}" if math.isfinite(e) else f"{'nan':>10}"
+        out.append(f"{name:<17} {v:10.4f} {es}  {note}")
+    out.append(f"optimistix: {inv.fit.messages()[0]} ({int(inv.fit.steps)} steps)")
+    return out
 
 
 def _report_lines(c: LogCalibration) -> list[str]:
@@ -734,21 +797,17 @@ def _report_lines(c: LogCalibration) -> list[str]:
         out.append(f"optimistix: {s.fit.messages()[0]} ({int(np.asarray(s.fit.steps)[0])} steps)")
     inv = c.inverse
     if inv is not None:
-        out.append(f"\n== inverse model {type(inv.model).__name__} (Levenberg-Marquardt, all sensors, "
-                   f"{int(inv.fit.n)} occupancy bins) ==")
-        out.append(f"{'parameter':<17} {'value':>10} {'stderr':>10}  note")
-        for j, name in enumerate(inv.fit.names):
-            v, e = float(np.asarray(inv.fit.params)[j]), float(np.asarray(inv.fit.stderr)[j])
-            side = {1: "upper", -1: "lower"}.get(int(inv.fit.pinned(name)))
-            note = f"at its {side} bound {inv.fit.bounds[j][1 if side == 'upper' else 0]:.4g} (not identified)" \
-                if side else ("not identified (singular curvature)" if not math.isfinite(e) else "")
-            es = f"{e:10.4f}" if math.isfinite(e) else f"{'nan':>10}"
-            out.append(f"{name:<17} {v:10.4f} {es}  {note}")
-        out.append(f"optimistix: {inv.fit.messages()[0]} ({int(inv.fit.steps)} steps)")
-        out.append("one inverse model for all sensors: the mapper takes one model for every beam, so none is "
-                   "fitted per sensor")
-    out.append(f"calibrated mapper opening angle: {math.degrees(c.fov):.2f} deg (recorded as fov in the params file; "
-               "replay --params uses the inverse model and builds its beams with the log's own opening angles)")
+        out.extend(_inverse_lines(inv, f"\n== inverse model {type(inv.model).__name__} (Levenberg-Marquardt, all "
+                                       f"sensors, {int(inv.fit.n)} occupancy bins) =="))
+        out.append(f"all-sensor opening angle: {math.degrees(c.fov):.2f} deg (fov and inverse_model in the params "
+                   "file: what replay --params maps a sensor the file does not name with)")
+    for sid, (f, fov) in c.per_sensor.items():
+        out.extend(_inverse_lines(f, f"\n== sensor {sid}: inverse model {type(f.model).__name__} (Levenberg-Marquardt, "
+                                     f"{int(f.fit.n)} occupancy bins) =="))
+        out.append(f"opening angle mapped with: {math.degrees(fov):.2f} deg")
+    if c.per_sensor:
+        out.append("\nreplay --params maps each sensor named under sensors in the params file with its own inverse "
+                   "model and opening angle")
     ho = c.held_out
     if ho:
         ll = ho["log_likelihood_per_reading"]

@@ -542,5 +542,6 @@ def fit_inverse_models(tables, model: SensorModel, *, rounds: int = 2, rtol: flo
 _ANGLES = ("sigma_theta", "sigma_theta_free")
 
 
-__all__ = ["occupancy_tables", "fit_inverse_models", "OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
+__all__ = ["occupancy_tables", "fit_inverse_models",
+           "OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
            "FREE_SCALE_BOUND", "PIN_FRACTION"]

@@ -7,6 +7,8 @@ Layout (``format = "jaxfusion.calibration"``, ``version = 1``)::
       "inverse_model": {"type": "ForouherGaussian", "params": {"amp_occ": 0.37, ...}},
       "fov": 0.61,                                   # optional: beam opening angle (rad)
       "range_model": {"sensors": [{"fov": ..., "sigma": ..., ...}, ...]},   # optional
+      "sensors": {"/sonar:sonar0": {"fov": 0.6, "inverse_model": {"type": ..., "params": {...}}}},  # optional:
+                                                     # per sensor (topic:frame), what replay --params maps it with
       "underwater": {"absorption_db_per_m": 0.2, "reflection": {"Clay": 0.67}},  # optional
       "fits": {...}                                  # optional: FitResult.to_json() records
     }
@@ -114,6 +116,32 @@ def _num(doc_name, place, v, *, positive=False):
     return float(v)
 
 
+def _check_inverse(name, place, inv):
+    if not isinstance(inv, dict):
+        raise ValueError(f"{name}: at {place}: must be an object")
+    t = inv.get("type")
+    if not isinstance(t, str) or t not in MODEL_TYPES:
+        raise ValueError(f"{name}: at {place}.type: must be one of {sorted(MODEL_TYPES)}, got {t!r}")
+    ps = inv.get("params", {})
+    if not isinstance(ps, dict):
+        raise ValueError(f"{name}: at {place}.params: must be an object")
+    fields = MODEL_TYPES[t].__dataclass_fields__
+    for k, v in ps.items():
+        if k not in fields:
+            raise ValueError(f"{name}: at {place}.params.{k}: {t} has no parameter {k!r}")
+        _num(name, f"{place}.params.{k}", v)
+    try:
+        check_model(MODEL_TYPES[t](**ps))
+    except ValueError as e:
+        raise ValueError(f"{name}: at {place}.params: {e}") from None
+
+
+def _check_fov(name, place, v):
+    f = _num(name, place, v, positive=True)
+    if f >= math.pi:
+        raise ValueError(f"{name}: at {place}: must lie in (0, pi) rad, got {f!r}")
+
+
 def validate_params(doc, name: str = "<params>") -> dict:
     """Check the layout of a calibration dict (see the module docs); returns it.
 
@@ -126,29 +154,26 @@ def validate_params(doc, name: str = "<params>") -> dict:
         raise ValueError(f"{name}: at format: must be {FORMAT!r}, got {doc.get('format')!r}")
     if doc.get("version") != VERSION:
         raise ValueError(f"{name}: at version: must be {VERSION}, got {doc.get('version')!r}")
-    inv = doc.get("inverse_model")
-    if inv is not None:
-        if not isinstance(inv, dict):
-            raise ValueError(f"{name}: at inverse_model: must be an object")
-        t = inv.get("type")
-        if not isinstance(t, str) or t not in MODEL_TYPES:
-            raise ValueError(f"{name}: at inverse_model.type: must be one of {sorted(MODEL_TYPES)}, got {t!r}")
-        ps = inv.get("params", {})
-        if not isinstance(ps, dict):
-            raise ValueError(f"{name}: at inverse_model.params: must be an object")
-        fields = MODEL_TYPES[t].__dataclass_fields__
-        for k, v in ps.items():
-            if k not in fields:
-                raise ValueError(f"{name}: at inverse_model.params.{k}: {t} has no parameter {k!r}")
-            _num(name, f"inverse_model.params.{k}", v)
-        try:
-            check_model(MODEL_TYPES[t](**ps))
-        except ValueError as e:
-            raise ValueError(f"{name}: at inverse_model.params: {e}") from None
+    if doc.get("inverse_model") is not None:
+        _check_inverse(name, "inverse_model", doc["inverse_model"])
     if "fov" in doc and doc["fov"] is not None:
-        f = _num(name, "fov", doc["fov"], positive=True)
-        if f >= math.pi:
-            raise ValueError(f"{name}: at fov: must lie in (0, pi) rad, got {f!r}")
+        _check_fov(name, "fov", doc["fov"])
+    sensors = doc.get("sensors")
+    if sensors is not None:
+        if not isinstance(sensors, dict) or not sensors:
+            raise ValueError(f"{name}: at sensors: must be a non-empty object of sensor id -> "
+                             "{{fov, inverse_model}}")
+        types = set()
+        for sid, entry in sensors.items():
+            if not isinstance(entry, dict) or not isinstance(entry.get("inverse_model"), dict):
+                raise ValueError(f"{name}: at sensors.{sid}: must be an object with an inverse_model")
+            _check_inverse(name, f"sensors.{sid}.inverse_model", entry["inverse_model"])
+            types.add(entry["inverse_model"].get("type"))
+            if entry.get("fov") is not None:
+                _check_fov(name, f"sensors.{sid}.fov", entry["fov"])
+        if len(types) > 1:
+            raise ValueError(f"{name}: at sensors: every sensor's inverse model must be of one type (the mapper "
+                             f"maps all beams with one kind of model), got {sorted(types)}")
     rm = doc.get("range_model")
     if rm is not None:
         if not isinstance(rm, dict) or not isinstance(rm.get("sensors"), list):
@@ -210,6 +235,23 @@ def fusion_kwargs(params) -> dict:
     return out
 
 
+def sensor_models(params) -> dict:
+    """``{sensor id: (model, fov or None)}`` of a calibration's per-sensor section
+    (``sensors``, as ``calibrate ultrasound LOG --reference REF`` writes it); ``{}`` without one.
+
+    Raises:
+        ValueError: for a malformed file (see :func:`load_params`).
+    """
+    doc = _as_doc(params)
+    out = {}
+    for sid, entry in (doc.get("sensors") or {}).items():
+        inv = entry["inverse_model"]
+        fov = entry.get("fov")
+        out[str(sid)] = (check_model(MODEL_TYPES[inv["type"]](**inv.get("params", {}))),
+                         None if fov is None else float(fov))
+    return out
+
+
 def beam_fov(params, default: float) -> float:
     """The calibrated beam opening angle (rad), or ``default`` when the file has none."""
     doc = _as_doc(params)
@@ -217,4 +259,4 @@ def beam_fov(params, default: float) -> float:
 
 
 __all__ = ["FORMAT", "VERSION", "MODEL_TYPES", "model_to_params", "save_params", "load_params",
-           "validate_params", "model_from_params", "fusion_kwargs", "beam_fov"]
+           "validate_params", "model_from_params", "fusion_kwargs", "beam_fov", "sensor_models"]

@@ -100,20 +100,39 @@ def _params_from(args):
         except ValueError as e:
             raise InputError(str(e)) from None
     args.config_rolling = kw.get("rolling")  # replay's own default is a fixed grid; a config may ask for rolling
-    model = None
+    model, per_sensor = None, {}
     if getattr(args, "params", None):
         try:
             import calib
 
             model = calib.model_from_params(args.params)
+            per_sensor = calib.sensor_models(args.params)
         except (ValueError, OSError) as e:
             raise InputError(str(e)) from None
     if model is not None:
         kw["model"] = model
+    ids = None
+    if per_sensor:  # each named sensor with its own model and opening angle, the rest with the file's model
+        import dataclasses
+
+        from jaxfusion.core.update import stack_models
+
+        ids = tuple(per_sensor)
+        models = [m for m, _ in per_sensor.values()]
+        if type(models[0]) is not type(model):
+            raise InputError(f"{args.params}: the sensors' inverse models are {type(models[0]).__name__}s but "
+                             f"inverse_model is a {type(model).__name__}; both must be of one type")
+        kw["model"] = stack_models(models + [model])
+        fovs = tuple(f for _, f in per_sensor.values())
+        kw["max_fov"] = max([kw.get("max_fov", jf.fusion_params.__kwdefaults__["max_fov"])]
+                            + [f for f in fovs if f is not None])
     try:
-        return jf.fusion_params(**kw)
+        params = jf.fusion_params(**kw)
     except (ValueError, TypeError) as e:  # the message names the key and its range
         raise InputError(f"{args.config or args.params}: {e}") from None
+    if ids is not None:
+        params = dataclasses.replace(params, sensor_ids=ids, sensor_fov=fovs)
+    return params
 
 
 def _sources(paths):
@@ -215,6 +234,10 @@ def cmd_replay(args) -> int:
             return EXIT_USAGE
     params = _params_from(args)
     rolling = args.rolling or bool(args.config_rolling)
+    if args.mapper == "forward" and params.sensor_ids is not None:
+        print(f"usage error: --mapper forward maps every sensor with one model, and {args.params} holds a model per "
+              "sensor (sensors); use the default mapper", file=sys.stderr)
+        return EXIT_USAGE
     if args.mapper == "forward" and rolling:
         print("usage error: --mapper forward fits every reading of the run on its fixed grid; it cannot map in the "
               "rolling window (drop --rolling, or \"rolling\" from --config)", file=sys.stderr)

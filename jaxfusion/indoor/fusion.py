@@ -89,6 +89,12 @@ class FusionParams(eqx.Module):
         use_ultrasound: False drops ultrasound beams (camera-only maps).
         rolling: the window follows the robot (False: a fixed map).
         chunk: beams per scan step inside the ultrasound update.
+        sensor_ids: with a per-sensor ``model`` (leaves stacked ``(S,)``), the sensor id of each
+            of its first ``S - 1`` entries; the last maps every other sensor.  A log's beams
+            then carry their sensor's index (:class:`jaxfusion.replay.FileLogSource`).  None:
+            one model for every beam.
+        sensor_fov: with ``sensor_ids``, each named sensor's opening angle (rad) its beams are
+            built with, or None to keep the log's own.
     """
 
     update: UpdateConfig
@@ -101,6 +107,8 @@ class FusionParams(eqx.Module):
     use_ultrasound: bool = eqx.field(static=True, default=True)
     rolling: bool = eqx.field(static=True, default=D.ROLLING)
     chunk: int = eqx.field(static=True, default=64)
+    sensor_ids: tuple | None = eqx.field(static=True, default=None)
+    sensor_fov: tuple | None = eqx.field(static=True, default=None)
 
 
 def fusion_params(*, resolution: float = D.RESOLUTION, max_range: float = 3.0, max_fov: float = np.radians(40),
@@ -203,6 +211,8 @@ class Observation(eqx.Module):
         cloud_mask: ``(N,)`` bool, valid points.
         camera_pose: ``(4, 4)`` float32 camera-to-map transform.
         has_frame: ``()`` bool, a camera frame arrived this step.
+        sensor: optional ``(B,)`` int32 index of each beam's model in a per-sensor
+            ``FusionParams.model`` (leaves stacked ``(S,)``); None: one model for every beam.
     """
 
     robot: Float[Array, " 3"]
@@ -211,6 +221,7 @@ class Observation(eqx.Module):
     cloud_mask: Bool[Array, " N"]
     camera_pose: Float[Array, "4 4"]
     has_frame: Bool[Array, ""]
+    sensor: Int[Array, " B"] | None = None
 
 
 def make_observation(robot, beams: Beams, cloud=None, cloud_mask=None, camera_pose=None, *,
@@ -367,6 +378,18 @@ def check_observation(obs: Observation, lead: tuple = ()) -> None:
     b = need("beams.range", obs.beams.range, (None,))
     for f in ("x", "y", "yaw", "min_range", "max_range", "fov", "confidence", "z", "pitch", "fov_v"):
         need(f"beams.{f}", getattr(obs.beams, f), (b[n],))
+    if obs.sensor is not None:
+        need("sensor", obs.sensor, (b[n],))
+
+
+def _sensor(params: FusionParams, obs: Observation):
+    """The beams' sensor index when ``params`` maps each sensor with its own model."""
+    if params.sensor_ids is None:
+        return None
+    if obs.sensor is None:
+        raise ValueError("params map each sensor with its own model (sensor_ids), but the observations carry no "
+                         "sensor index (Observation.sensor); replay a jaxfusion log, whose readings name their sensor")
+    return obs.sensor
 
 
 def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[FusionState, StepInfo]:
@@ -380,7 +403,7 @@ def step(params: FusionParams, state: FusionState, obs: Observation) -> tuple[Fu
     vox, ccounts, pcounts, cam_occ, beams = _see(params, state, obs)
     L = state.us_logodds
     L_new, kind, gate = fused_update(params.update, state.grid, params.model, beams, L, cam_occ,
-                                     chunk=params.chunk)
+                                     chunk=params.chunk, sensor=_sensor(params, obs))
     seen = state.us_observed | (L_new != L)
     info = StepInfo(counts=count_kinds(kind), gate=gate, camera=ccounts, preprocess=pcounts)
     return FusionState(grid=state.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info
@@ -397,7 +420,7 @@ def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tu
     vox, ccounts, pcounts, cam_occ, beams = jax.vmap(lambda s, o: _see(params, s, o))(states, obs)
     L = states.us_logodds
     L_new, kind, gate = fused_update_many(params.update, states.grid, params.model, beams, L, cam_occ,
-                                          chunk=params.chunk)
+                                          chunk=params.chunk, sensor=_sensor(params, obs))
     seen = states.us_observed | (L_new != L)
     info = StepInfo(counts=jax.vmap(count_kinds)(kind), gate=gate, camera=ccounts, preprocess=pcounts)
     return FusionState(grid=states.grid, us_logodds=L_new, us_observed=seen, voxels=vox), info

@@ -64,7 +64,8 @@ def _gate(marking, clearing, camera_cells, marks):
 
 def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
                  logodds: Float[Array, "H W"], camera_occupied: Bool[Array, "H W"] | None = None,
-                 chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
+                 chunk: int = 128, sensor: Int[Array, " B"] | None = None
+                 ) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The gated batched update as one pass: rasterise, evaluate the model, gate, slice-scatter.
 
     Pure kernel (not jitted); the pass itself is :func:`jaxfusion.core.update.batched_update`.
@@ -84,13 +85,15 @@ def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Be
     one = lambda a: a[None]  # noqa: E731
     grids = Grid(origin=grid.origin[None], resolution=grid.resolution, shape=grid.shape)
     L, kind, gate = fused_update_many(config, grids, model, jax.tree_util.tree_map(one, beams), logodds[None],
-                                      None if camera_occupied is None else camera_occupied[None], chunk=chunk)
+                                      None if camera_occupied is None else camera_occupied[None], chunk=chunk,
+                                      sensor=None if sensor is None else sensor[None])
     return L[0], kind[0], gate[0]
 
 
 def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, beams: Beams,
                       logodds: Float[Array, "N H W"], camera_occupied: Bool[Array, "N H W"] | None = None,
-                      chunk: int = 128) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
+                      chunk: int = 128, sensor: Int[Array, "N B"] | None = None
+                      ) -> tuple[Float[Array, "N H W"], Int[Array, "N B"], Int[Array, "N B"]]:
     """:func:`fused_update` of ``N`` maps at once, one batch of ``B`` beams each
     (:func:`jaxfusion.core.update.batched_update_many` with the gate): every map gets the gate
     cases and reading kinds it would get alone, and the log-odds to float rounding.
@@ -103,7 +106,8 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     Returns:
         ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
     """
-    return batched_update_many(config, grids, model, beams, logodds, camera_occupied, _gate, chunk=chunk)
+    return batched_update_many(config, grids, model, beams, logodds, camera_occupied, _gate, chunk=chunk,
+                               sensor=sensor)
 
 
 def neighbour_filter(prob: Float[Array, "H W"], threshold) -> Bool[Array, "H W"]:

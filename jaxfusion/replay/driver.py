@@ -205,10 +205,14 @@ class FileLogSource:
     at ``leaf`` metres, then cut (counted in :attr:`points_cut`).  ``frame_every`` is Fig. 6's
     temporal down-sampling: of each camera's frames, numbered from the log's start, only
     ``0, k, 2k, ...`` are kept (the rest are counted in :attr:`frames_skipped`).
+    ``sensors`` (``FusionParams.sensor_ids``) gives each reading a sensor index,
+    ``Observation.sensor``: its sensor's place in ``sensors``, ``len(sensors)`` for a sensor
+    not named; ``sensor_fov`` replaces the opening angle of each named sensor's readings
+    (None entries keep the log's).  A named sensor the log lacks is a ``ValueError`` naming it.
     """
 
     def __init__(self, path, *, dt: float, chunk_s: float, leaf: float = 0.03, max_points: int = 20_000,
-                 frame_every: int = 1):
+                 frame_every: int = 1, sensors=None, sensor_fov=None):
         from jaxfusion.io.log import open_log
 
         self.path = pathlib.Path(path)
@@ -227,6 +231,15 @@ class FileLogSource:
         s = self.log.sensors
         self._mount = {sid: s.pose(sid) for sid in s.sensor_id}
         self._types = dict(zip(s.sensor_id, s.type))
+        self.sensors = None if sensors is None else tuple(str(v) for v in sensors)
+        self.sensor_fov = None if sensor_fov is None else tuple(sensor_fov)
+        if self.sensors is not None:
+            missing = [sid for sid in self.sensors if sid not in self._mount]
+            if missing:
+                have = sorted(k for k, t in self._types.items() if t != "camera")
+                raise ValueError(f"{self.path}: the params name sensor {missing[0]!r}, which the log lacks (its range "
+                                 f"sensors: {', '.join(have) or 'none'}); calibrate on this log's sensors, or drop "
+                                 f"{missing[0]!r} from the params' sensors")
         n_cams = sum(1 for t in s.type if t == "camera")
         self.steps_per_chunk = int(math.ceil(self.chunk_s / self.dt)) * max(1, n_cams)
         self.bins_per_chunk = int(math.ceil(self.chunk_s / self.dt))
@@ -259,6 +272,23 @@ class FileLogSource:
         """The fixed 2D grid of a replay of this log: its robot poses plus ``margin`` metres on
         each side, at ``resolution`` metres (see :func:`grid_around`)."""
         return grid_around(self._poses.x, self._poses.y, resolution, margin)
+
+    def _index_of(self, rng):
+        """Each reading's index into the per-sensor model (the last entry: sensors not named)."""
+        if self.sensors is None:
+            return None
+        pos = {sid: i for i, sid in enumerate(self.sensors)}
+        return np.array([pos.get(s, len(self.sensors)) for s in np.asarray(rng.sensor_id).tolist()], np.int32)
+
+    def _fov_of(self, rng):
+        """The readings' opening angles: a named sensor's own where it has one, else the log's."""
+        if self.sensors is None or self.sensor_fov is None:
+            return rng.fov
+        fov = np.array(rng.fov, np.float64, copy=True).reshape(-1)
+        for sid, f in zip(self.sensors, self.sensor_fov):
+            if f is not None:
+                fov[np.asarray(rng.sensor_id) == sid] = float(f)
+        return fov
 
     def _sensor_poses(self, t, sensor_id):
         """Map-frame sensor poses at times ``t`` (s since the log's start)."""
@@ -338,7 +368,8 @@ class FileLogSource:
             kw = dict(cam_time=cam_t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
         obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=us_t,
                                    us_pose=us_pose, us_range=rng.range, us_min_range=rng.min_range,
-                                   us_max_range=rng.max_range, us_fov=rng.fov, t0=a_rel, t1=b_rel,
+                                   us_max_range=rng.max_range, us_fov=self._fov_of(rng), t0=a_rel, t1=b_rel,
+                                   us_sensor=self._index_of(rng),
                                    n_bins=self.bins_per_chunk, max_beams=max_beams, max_points=max_points, **kw)
         if info.n_steps > steps:
             n_cams = sum(1 for t in self._types.values() if t == "camera")
@@ -385,7 +416,9 @@ def pad_observation(o: Observation, steps: int, max_beams: int, max_points: int,
     cpose[:T] = np.asarray(o.camera_pose)
     has = np.zeros(steps, bool)
     has[:T] = np.asarray(o.has_frame)
-    return Observation(robot=robot, beams=beams, cloud=cloud, cloud_mask=cmask, camera_pose=cpose, has_frame=has)
+    sensor = None if o.sensor is None else padb(o.sensor, 0)
+    return Observation(robot=robot, beams=beams, cloud=cloud, cloud_mask=cmask, camera_pose=cpose, has_frame=has,
+                       sensor=sensor)
 
 
 
@@ -726,7 +759,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     for s in sources:
         try:
             if isinstance(s, (str, os.PathLike)):
-                srcs.append(FileLogSource(s, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every))
+                srcs.append(FileLogSource(s, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every,
+                                          sensors=params.sensor_ids, sensor_fov=params.sensor_fov))
             elif hasattr(s, "chunk"):
                 srcs.append(s)
             else:

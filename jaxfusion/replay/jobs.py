@@ -163,7 +163,8 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     check_mapper(mapper, rolling=rolling)
     path, out = pathlib.Path(log), pathlib.Path(out)
     try:
-        src = FileLogSource(path, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every)
+        src = FileLogSource(path, dt=dt, chunk_s=chunk_s, frame_every=params.preprocess.frame_every,
+                            sensors=params.sensor_ids, sensor_fov=params.sensor_fov)
     except (ValueError, KeyError, OSError) as e:
         return LogReplay(path=path, name=path.name, error=str(e), bad_input=True)
     p = params

@@ -64,7 +64,7 @@ def _per(name, v, n, dtype=np.float32):
 
 
 def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us_min_range, us_max_range,
-                   us_fov, us_confidence=None, cam_time=None, cam_points=None, cam_mask=None, cam_pose=None,
+                   us_fov, us_confidence=None, us_sensor=None, cam_time=None, cam_points=None, cam_mask=None, cam_pose=None,
                    t0: float | None = None, t1: float | None = None, n_bins: int | None = None,
                    max_beams: int | None = None, max_points: int | None = None) -> tuple[Observation, TimelineInfo]:
     """Bin a log into ``T`` steps of ``dt`` seconds (see the module docs).
@@ -76,6 +76,8 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
             frame and ``(K,)`` readings (m).
         us_min_range, us_max_range, us_fov: scalars or ``(K,)`` (m, m, rad).
         us_confidence: optional ``(K,)`` weights in [0, 1].
+        us_sensor: optional ``(K,)`` int index of each reading's model in a per-sensor model
+            (``Observation.sensor``; padding beams get 0); None: no sensor index.
         cam_time, cam_points, cam_mask, cam_pose: optional ``(F,)``, ``(F, N, 3)`` camera-frame
             points, ``(F, N)`` bool and ``(F, 5)`` or ``(F, 4, 4)`` camera poses.
         t0, t1: time span (s); default the span of the data.  Pass times relative to a log's
@@ -154,6 +156,10 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
     bx[step_of, rank], by[step_of, rank], byaw[step_of, rank] = up[idx, 0], up[idx, 1], up[idx, 2]
     rmin[step_of, rank], rmax[step_of, rank], fov[step_of, rank] = lo[idx], hi[idx], fv[idx]
     conf[step_of, rank] = cf[idx]
+    sens = None
+    if us_sensor is not None:
+        sens = np.zeros((T, mb), np.int32)
+        sens[step_of, rank] = np.asarray(us_sensor, np.int32).reshape(K)[idx]
     if K:
         fill_max = float(np.max(hi))
         rmax[np.isnan(br)] = fill_max
@@ -203,7 +209,8 @@ def build_timeline(*, dt: float, pose_time, pose, us_time, us_pose, us_range, us
     pi = np.clip(np.searchsorted(pt, step_time, side="right") - 1, 0, len(pt) - 1)
     robot = ps[pi]
     obs = Observation(robot=jnp.asarray(robot), beams=beams, cloud=jnp.asarray(cloud), cloud_mask=jnp.asarray(cmask),
-                      camera_pose=jnp.asarray(cpose, jnp.float32), has_frame=jnp.asarray(has))
+                      camera_pose=jnp.asarray(cpose, jnp.float32), has_frame=jnp.asarray(has),
+                      sensor=None if sens is None else jnp.asarray(sens))
     info = TimelineInfo(step_time=step_time, n_steps=T, max_beams=mb, max_points=N, n_readings=int(keep_us.sum()),
                         n_frames=int(keep_cam.sum()), points_cut=points_cut,
                         max_frames_per_bin=int(frames_per_bin.max()) if has_cam else 0,

@@ -109,3 +109,72 @@ def test_pioneer_log_converts_and_calibrates_against_its_reference(shared_data, 
     assert doc["inverse_model"]["type"] == "TextbookModel"
     assert doc["range_model"]["sensor_ids"] == list(calib.SONAR_IDS)
     assert "== sensor sonar1:" in text
+
+
+def _two_cone_log(path, duration=20.0, narrow=math.radians(20.0), wide=math.radians(50.0)):
+    """One log of the 8-sensor ring whose sensors us0-us3 have a ``narrow`` cone and us4-us7 a
+    ``wide`` one: two seeded runs of the same route (true poses: the same in both) with their
+    readings merged by sensor."""
+    from jaxfusion.io.log import LogWriter
+
+    a = calib.srf08_calibration_log(fov=narrow, range_noise=TRUE_SIGMA, duration=duration, seed=4)
+    b = calib.srf08_calibration_log(fov=wide, range_noise=TRUE_SIGMA, duration=duration, seed=4)
+    assert np.array_equal(a.pose_true, b.pose_true)
+    us = a.ultrasound
+    keep_a, keep_b = a.us_sensor < 4, b.us_sensor >= 4
+    t = np.concatenate([a.us_time[keep_a], b.us_time[keep_b]])
+    order = np.argsort(t, kind="stable")
+    ids = np.array([f"us{int(s)}" for s in np.concatenate([a.us_sensor[keep_a], b.us_sensor[keep_b]])], object)
+    fov = np.concatenate([np.full(keep_a.sum(), narrow), np.full(keep_b.sum(), wide)])
+    rng = np.concatenate([a.us_range[keep_a], b.us_range[keep_b]])
+    with LogWriter(path, metadata={"source": "test", "scenario": "two cones"}) as w:
+        for i, (x, y, yaw) in enumerate(np.asarray(us.mounts, np.float64)):
+            w.add_sensor(f"us{i}", "ultrasound", x=float(x), y=float(y), z=float(us.z), yaw=float(yaw))
+        w.write_poses(a.pose_time, a.pose_true[:, 0], a.pose_true[:, 1], a.pose_true[:, 2])
+        w.write_ranges(t[order], ids[order], rng[order], min_range=us.min_range, max_range=us.max_range,
+                       fov=fov[order])
+    g = jf.make_grid((-0.2, -0.2), 0.02, (220, 320))
+    occ = M.ground_truth(a.world, g).any
+    ref = save_map(path.parent / "truth.map.npz", costmap=np.where(occ, 254, 0).astype(np.uint8), origin=(-0.2, -0.2),
+                   resolution=0.02)
+    return path, ref
+
+
+def test_two_cones_get_two_inverse_models_and_replay_maps_each_sensor_with_its_own(tmp_path, capsys):
+    log, ref = _two_cone_log(tmp_path / "two.jflog")
+    out = tmp_path / "p.json"
+    assert cli.main(["calibrate", "ultrasound", str(log), "--reference", str(ref), "--holdout", "0",
+                     "--out", str(out)]) == cli.EXIT_OK
+    text = capsys.readouterr().out
+    assert "== sensor us0: inverse model ForouherGaussian (Levenberg-Marquardt" in text
+    doc = calib.load_params(out)
+    s = doc["sensors"]
+    assert sorted(s) == [f"us{i}" for i in range(8)]
+    narrow = np.degrees([s[f"us{i}"]["fov"] for i in range(4)])
+    wide = np.degrees([s[f"us{i}"]["fov"] for i in range(4, 8)])
+    # two groups of fitted cones (20 s of a 50 deg cone pins each sensor's angle only to +-10 deg)
+    assert narrow.max() + 10.0 < wide.min(), (narrow, wide)
+    assert abs(np.median(narrow) - 20.0) < 2.0 and abs(np.median(wide) - 50.0) < 6.0, (narrow, wide)
+    fits = doc["fits"]["inverse_model_per_sensor"]
+    th = lambda i: fits[f"us{i}"]["params"]["sigma_theta"]  # noqa: E731
+    assert all(th(i)["stderr"] is None or th(i)["stderr"] > 0 for i in range(8))
+    assert th(0)["bounds"][1] < th(4)["bounds"][1]  # each sensor's widths bounded by its own cone
+    # replay: each sensor with its own model and opening angle, against the file's one model for all
+    shared = tmp_path / "shared.json"
+    calib.save_params(shared, {k: v for k, v in doc.items() if k != "sensors"})
+    for name, p in (("own", out), ("one", shared)):
+        assert cli.main(["replay", str(log), "--params", str(p), "--out", str(tmp_path / name),
+                         "--record-every", "0", "--dt", "0.5"]) == cli.EXIT_OK
+    capsys.readouterr()
+    with np.load(tmp_path / "own" / "two.jflog.map.npz") as a, np.load(tmp_path / "one" / "two.jflog.map.npz") as b:
+        assert a["costmap"].shape == b["costmap"].shape
+        differ = int(np.sum(a["costmap"] != b["costmap"]))
+    assert differ > 100, differ
+    # a params file naming a sensor the log lacks: exit 3, one line naming it
+    bad = dict(doc, sensors=dict(s, us9=s["us0"]))
+    calib.save_params(tmp_path / "bad.json", bad)
+    rc = cli.main(["replay", str(log), "--params", str(tmp_path / "bad.json"), "--out", str(tmp_path / "bad"),
+                   "--record-every", "0"])
+    err = capsys.readouterr().err
+    assert rc == cli.EXIT_INPUT
+    assert "the params name sensor 'us9', which the log lacks" in err and "two.jflog" in err

@@ -15,13 +15,13 @@ The path from a recording to a fit, with an honest report of what the data ident
    model of every sensor (:func:`calib.fit_range_model`, BFGS, against the reference's
    occupied cells as line segments, each ray's first surface looked up in a ray table cast once
    per reading at 0.5 deg bearings, :func:`calib.expected_range_table`) and then the inverse model of the mapper in use
-   (:func:`calib.fit_inverse_model`, Levenberg-Marquardt, against the reference's empirical
-   occupancy around the echoes): once for all sensors at their median fitted opening angle
-   (``inverse_model`` and ``fov`` of the params file, for sensors it does not name) and once per
-   sensor at its own (``sensors``: every sensor's table from one pass over the readings,
-   :func:`calib.occupancy_tables`, every sensor's fit under one ``vmap``,
-   :func:`calib.fit_inverse_models`; the mapper takes a per-sensor model with a per-beam
-   sensor index).  It then scores the default against the calibrated models
+   (Levenberg-Marquardt, against the reference's empirical occupancy around the echoes), per
+   sensor at its own fitted opening angle (``sensors`` in the params file; the mapper takes
+   a per-sensor model with a per-beam sensor index) and for all sensors at once (their tables
+   added up, bearings in units of each sensor's half-angle, at the median fitted angle:
+   ``inverse_model`` and ``fov``, for sensors the file does not name).  Every table comes from
+   one pass over the readings (:func:`calib.occupancy_tables`), every fit from one ``vmap``
+   (:func:`calib.fit_inverse_models`).  It then scores the default against the calibrated models
    on the held-out readings: the range model's log-likelihood per reading, and the map those
    readings build (:func:`jaxfusion.integrate_sequential` on the reference's grid, occupied
    where the log-odds are above 0, free below) against the reference: occupied and free IoU
@@ -55,7 +55,7 @@ from ._beam_mixture import (
     ray_table_of,
     segments_from_occupancy,
 )
-from ._inverse import fit_inverse_model, fit_inverse_models, occupancy_table, occupancy_tables
+from ._inverse import fit_inverse_models, occupancy_tables
 from ._params_io import model_to_params
 from ._result import FitResult
 
@@ -601,46 +601,41 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
             failed.append((f"range model, sensor {sid}", msg, {n: float(v) for n, v in zip(one.names, rows[i])}))
         range_json[sid] = dict(one.to_json(), identification=notes)
 
-    # 2. the inverse model of the mapper, one for all sensors, at the median fitted opening angle
+    # 2. the inverse model of the mapper: of each sensor at its own fitted opening angle, and of
+    # all sensors at once (their tables added up, bearings in units of each sensor's half-angle,
+    # mapped at the median angle); every table from one pass over the readings, every fit
+    # under one vmap
     inverse_stage = _Stage(timings, "inverse_model").__enter__()
     fov_range = float(np.clip(np.median(rows[:, 0]), math.radians(1.0), MAX_MAP_FOV))
-    beams_fit = _beams(train, fov_range)
-    inv = None
-    try:
-        table = occupancy_table(ref.grid, ref.occupied, beams_fit, d_min=-1.0, d_max=max(0.2, 2 * ref.resolution),
-                                n_theta=4, mask=ref.known)
-        inv = fit_inverse_model(table, start, max_steps=int(max_steps))
-    except ValueError as e:  # no echo whose cone meets the reference: reported, the range model stands
-        failed.append(("inverse model", " ".join(str(e).split()), {}))
-    if inv is not None and inv.fit.messages()[0] != "successful":
-        failed.append((f"inverse model ({model})", inv.fit.messages()[0],
-                       {n: float(v) for n, v in zip(inv.fit.names, np.asarray(inv.fit.params))}))
-    if inv is not None:
-        inv = _inside_bounds(inv)
     uses_width = model != "ForouherGaussian"
-    fov_cal = min(float(2 * inv.width), MAX_MAP_FOV) if (inv is not None and uses_width) else fov_range
-
-    # 2b. the inverse model of each sensor, at its own fitted opening angle: one pass over the
-    # readings for every sensor's table, every sensor's fit under one vmap
     fov_s = np.clip(rows[:, 0], math.radians(1.0), MAX_MAP_FOV)
     sidx = np.searchsorted(np.asarray(sensors, object), train.sensor).astype(np.int32)
-    per_inv = {}
+    inv, per_inv = None, {}
     try:
         tables = occupancy_tables(ref.grid, ref.occupied, _beams(train, fov_s[sidx]), sidx, len(sensors), d_min=-1.0,
-                                  d_max=max(0.2, 2 * ref.resolution), n_theta=4, mask=ref.known)
+                                  d_max=max(0.2, 2 * ref.resolution), n_theta=4, mask=ref.known,
+                                  pooled_half=fov_range / 2)
     except ValueError as e:
-        tables = [None] * len(sensors)
-        failed.append(("inverse model per sensor", " ".join(str(e).split()), {}))
+        tables = [None] * (len(sensors) + 1)
+        failed.append(("inverse model", " ".join(str(e).split()), {}))
     have = [i for i, t in enumerate(tables) if t is not None]
-    if have:
-        for i, f in zip(have, fit_inverse_models([tables[i] for i in have], start, max_steps=int(max_steps))):
-            msg = f.fit.messages()[0]
-            if msg != "successful":
-                failed.append((f"inverse model ({model}), sensor {sensors[i]}", msg,
-                               {n: float(v) for n, v in zip(f.fit.names, np.asarray(f.fit.params))}))
-            f = _inside_bounds(f)
-            fov_i = min(float(2 * f.width), MAX_MAP_FOV) if uses_width else float(fov_s[i])
+    if not have:
+        failed.append(("inverse model", "beams hold no echo (HIT) whose cone meets the reference's known cells", {}))
+    fits_inv = fit_inverse_models([tables[i] for i in have], start, max_steps=int(max_steps)) if have else []
+    for i, f in zip(have, fits_inv):
+        pooled = i == len(sensors)
+        msg = f.fit.messages()[0]
+        if msg != "successful":
+            failed.append((f"inverse model ({model})" + ("" if pooled else f", sensor {sensors[i]}"), msg,
+                           {n: float(v) for n, v in zip(f.fit.names, np.asarray(f.fit.params))}))
+        f = _inside_bounds(f)
+        fov_i = min(float(2 * f.width), MAX_MAP_FOV) if uses_width else float(fov_range if pooled else fov_s[i])
+        if pooled:
+            inv, fov_cal = f, fov_i
+        else:
             per_inv[sensors[i]] = (f, fov_i)
+    if inv is None:
+        fov_cal = fov_range
     for i in sorted(set(range(len(sensors))) - set(have)):
         failed.append((f"inverse model, sensor {sensors[i]}", "no echo whose cone meets the reference's known "
                        "cells; the sensor keeps the all-sensor model", {}))

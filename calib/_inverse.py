@@ -94,6 +94,54 @@ def _raster_cells(window, grid, beams: Beams, band):
     return r, th, flat, klass, R, kind
 
 
+@eqx.filter_jit
+def _bin_device(window, grid, beams: Beams, sid, halves, flat_occ, flat_use, d_max, d_min: float, n_d: int,
+                n_theta: int, n_sensors: int, chunk: int):
+    """Every beam's cone cells binned by ``(sensor, d, theta)`` on the device: ``lax.map`` over
+    chunks of ``chunk`` beams (padded with NaN readings, which bin nothing), each chunk's bins
+    added with a scatter-add; returns ``(count, occupied, sum of R)`` per bin (int32, int32,
+    float32).  The same arithmetic as the host's loop (float32 throughout), the sum of ``R``
+    in float32 instead of float64."""
+    n = beams.range.shape[0]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    res = grid.resolution
+    size = flat_occ.shape[0] - 1
+
+    def padded(a, fill):
+        return jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)]).reshape((n_chunks, chunk) + a.shape[1:])
+
+    bs = Beams(**{f: padded(getattr(beams, f), jnp.nan if f == "range" else getattr(beams, f)[0])
+                  for f in beams.__dataclass_fields__})
+    sc_all = padded(sid, 0)
+    n_bins = n_sensors * n_d * n_theta
+
+    def one_chunk(xs):
+        b, sc = xs
+        kind, R = classify_readings(b.range, b.min_range, b.max_range)
+
+        def one(x, y, yaw, fov, R, kind, rmax):
+            ras = rasterise(window, grid, x, y, yaw, fov / 2, R, d_max, kind, rmax)
+            return ras.r, ras.theta, ras.flat, ras.klass
+
+        r, th, flat, klass = jax.vmap(one)(b.x, b.y, b.yaw, b.fov, R, kind, b.max_range)
+        use = (klass > 0) & (kind == HIT)[:, None, None]
+        d = r - R[:, None, None]
+        i = jnp.floor((d - d_min) / res).astype(jnp.int32)
+        j = jnp.minimum(jnp.floor(th / halves[sc][:, None, None] * n_theta).astype(jnp.int32), n_theta - 1)
+        fl = jnp.minimum(flat, size)
+        use &= (i >= 0) & (i < n_d) & (j >= 0) & flat_use[fl]
+        idx = jnp.where(use, (sc[:, None, None] * n_d + i) * n_theta + j, n_bins)  # n_bins: dropped
+        o = flat_occ[fl] & use
+        cnt = jnp.zeros(n_bins, jnp.int32).at[idx].add(1, mode="drop")
+        hit = jnp.zeros(n_bins, jnp.int32).at[idx].add(o.astype(jnp.int32), mode="drop")
+        rs = jnp.zeros(n_bins, jnp.float32).at[idx].add(jnp.broadcast_to(R[:, None, None], d.shape), mode="drop")
+        return cnt, hit, rs
+
+    cnt, hit, rs = jax.lax.map(one_chunk, (bs, sc_all))
+    return cnt.sum(0), hit.sum(0), rs.sum(0)
+
+
 def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, d_max: float = 0.2,
                     n_theta: int = 6, chunk: int = 512, mask=None) -> OccupancyTable:
     """Bin the cone cells of every echo in ``beams`` and count the occupied ones.
@@ -124,14 +172,23 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
 
 
 def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int, *, d_min: float = -1.0,
-                     d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None) -> list:
+                     d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None,
+                     pooled_half: float | None = None, device: bool = True) -> list:
     """:func:`occupancy_table` of each of ``n_sensors`` sensors in one pass over ``beams``:
     beam ``k`` is binned into sensor ``sensor[k]``'s table, its bearing in bins of its own
     half opening angle (the beams of one sensor share one opening angle; sensors may differ).
     One window, of the widest opening angle, rasterises every beam.
 
+    ``device``: bin on the device (one compiled loop over chunks; counts exact, the bins' mean
+    reading summed in float32); False: the slow host loop (NumPy, float64 sums), the reference.
+
+    With ``pooled_half`` (rad), one more table at the end: every sensor's bins added up (each
+    beam's bearing in units of its own half-angle), with bearing-bin centres at that half-angle
+    (the all-sensor table; None when no sensor has an echo).
+
     Returns:
-        ``n_sensors`` tables; None for a sensor with no echo whose cone meets the grid.
+        ``n_sensors`` tables (and the pooled one); None for a sensor with no echo whose cone
+        meets the grid.
 
     Raises:
         ValueError: for a mask of the wrong shape, a sensor index outside ``[0, n_sensors)``,
@@ -179,7 +236,13 @@ def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int,
         beams = jax.tree_util.tree_map(lambda a: a[echo], beams)
         sid = sid[echo]
     n = beams.range.shape[0]
-    for s in range(0, n, chunk):  # a loop over chunks of beams (memory)
+    if device and n:
+        c, h, rs = _bin_device(window, grid, beams, jnp.asarray(sid, jnp.int32), jnp.asarray(halves32),
+                               jnp.asarray(flat_occ), jnp.asarray(flat_use), jnp.float32(d_max), float(d_min),
+                               n_d, int(n_theta), S, int(chunk))
+        cnt, hit, rsum = (np.asarray(a, np.float64) for a in (c, h, rs))
+        n = 0  # nothing left for the host loop
+    for s in range(0, n, chunk):  # the host's loop over chunks of beams (memory)
         b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], beams)
         r, th, flat, klass, R, kind = (np.asarray(v) for v in _raster_cells(window, grid, b, jnp.float32(d_max)))
         sc = sid[s:s + chunk]
@@ -196,13 +259,14 @@ def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int,
     cnt, hit, rsum = (a.reshape(S, n_d, n_theta) for a in (cnt, hit, rsum))
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
     out = []
-    for k in range(S):
-        c, h, rs = cnt[k], hit[k], rsum[k]
+    rows = [(cnt[k], hit[k], rsum[k], float(halves[k])) for k in range(S)]
+    if pooled_half is not None:
+        rows.append((cnt.sum(0), hit.sum(0), rsum.sum(0), float(pooled_half)))
+    for c, h, rs, half in rows:
         if c.sum() == 0:
             out.append(None)
             continue
         safe = np.maximum(c, 1.0)
-        half = float(halves[k])
         out.append(OccupancyTable(d=f32(d_min + (np.arange(n_d) + 0.5) * res),
                                   theta=f32((np.arange(n_theta) + 0.5) * half / n_theta), freq=f32(h / safe),
                                   count=f32(c), R=f32(np.where(c > 0, rs / safe, 1.0)),

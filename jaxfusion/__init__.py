@@ -60,6 +60,7 @@ from jaxfusion.core import (
     make_config,
     make_grid,
     rasterise,
+    stack_models,
     world_to_cell,
 )
 from jaxfusion.eval import GroundTruth, ground_truth, map_metrics
@@ -129,7 +130,7 @@ __all__ = [
     # core
     "Beams", "ForouherGaussian", "Grid", "LeeSonarModel", "Nav2RangeModel", "Raster", "ReadingCounts", "SensorModel",
     "TextbookModel", "UpdateConfig", "cell_centres", "check_model", "classify_readings", "count_kinds",
-    "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_beams", "make_config",
+    "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_beams", "make_config", "stack_models",
     "make_grid", "rasterise", "world_to_cell",
     # eval
     "GroundTruth", "ground_truth", "map_metrics",

@@ -35,9 +35,11 @@ from jaxfusion.core.update import (
     integrate_sequential,
     logit,
     make_config,
+    stack_models,
 )
 
 __all__ = ["Beams", "ReadingCounts", "classify_readings", "count_kinds", "make_beams", "sanitise_beams", "Grid", "cell_centres",
            "make_grid", "world_to_cell", "ForouherGaussian", "LeeSonarModel", "Nav2RangeModel", "SensorModel",
            "TextbookModel", "check_model", "Raster", "rasterise", "Raster3D", "rasterise_3d", "UpdateConfig",
-           "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_config"]
+           "empty_logodds", "expit", "integrate_batched", "integrate_sequential", "logit", "make_config",
+           "stack_models"]

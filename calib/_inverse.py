@@ -173,14 +173,17 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
 
 def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int, *, d_min: float = -1.0,
                      d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None,
-                     pooled_half: float | None = None, device: bool = True) -> list:
+                     pooled_half: float | None = None, device: bool = False) -> list:
     """:func:`occupancy_table` of each of ``n_sensors`` sensors in one pass over ``beams``:
     beam ``k`` is binned into sensor ``sensor[k]``'s table, its bearing in bins of its own
     half opening angle (the beams of one sensor share one opening angle; sensors may differ).
     One window, of the widest opening angle, rasterises every beam.
 
-    ``device``: bin on the device (one compiled loop over chunks; counts exact, the bins' mean
-    reading summed in float32); False: the slow host loop (NumPy, float64 sums), the reference.
+    ``device``: bin on the device (one compiled ``lax.map`` over chunks, scatter-adds; a cell on
+    a bin's edge may land in the next bin, float rounding, and the bins' mean reading is summed
+    in float32); False (default): the host loop (NumPy, float64 sums), the reference.  On 2
+    shared CPU cores the device binning took 2.2-2.5 s of CPU against the host's 1.8-2.0 s
+    (300 s of the 8-sonar bench log, interleaved, load 21), so the host loop stays the default.
 
     With ``pooled_half`` (rad), one more table at the end: every sensor's bins added up (each
     beam's bearing in units of its own half-angle), with bearing-bin centres at that half-angle

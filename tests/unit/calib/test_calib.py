@@ -408,8 +408,8 @@ def test_per_sensor_occupancy_tables_bin_each_sensor_at_its_own_opening_angle():
     # XLA rounds (r - R - d_min) / res its own way, so a cell on a bin's edge may land in the
     # next bin (2 of 240 bins moved one cell of ~1,600 in this run): the total is exact, each
     # bin's count within 0.2 %, its frequency within 0.002, its mean reading within 1e-3 relative
-    host = calib.occupancy_tables(grid, occ, wide, sensor, 2, device=False, chunk=64, pooled_half=0.3)
-    dev = calib.occupancy_tables(grid, occ, wide, sensor, 2, chunk=100, pooled_half=0.3)
+    host = calib.occupancy_tables(grid, occ, wide, sensor, 2, chunk=64, pooled_half=0.3)
+    dev = calib.occupancy_tables(grid, occ, wide, sensor, 2, device=True, chunk=100, pooled_half=0.3)
     for h, d in zip(host, dev):
         assert float(d.count.sum()) == float(h.count.sum())
         np.testing.assert_allclose(np.asarray(d.count), np.asarray(h.count), rtol=2e-3, atol=1)

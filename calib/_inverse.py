@@ -94,6 +94,54 @@ def _raster_cells(window, grid, beams: Beams, band):
     return r, th, flat, klass, R, kind
 
 
+@eqx.filter_jit
+def _bin_device(window, grid, beams: Beams, sid, halves, flat_occ, flat_use, d_max, d_min: float, n_d: int,
+                n_theta: int, n_sensors: int, chunk: int):
+    """Every beam's cone cells binned by ``(sensor, d, theta)`` on the device: ``lax.map`` over
+    chunks of ``chunk`` beams (padded with NaN readings, which bin nothing), each chunk's bins
+    added with a scatter-add; returns ``(count, occupied, sum of R)`` per bin (int32, int32,
+    float32).  The same arithmetic as the host's loop (float32 throughout), the sum of ``R``
+    in float32 instead of float64."""
+    n = beams.range.shape[0]
+    n_chunks = -(-n // chunk)
+    pad = n_chunks * chunk - n
+    res = grid.resolution
+    size = flat_occ.shape[0] - 1
+
+    def padded(a, fill):
+        return jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)]).reshape((n_chunks, chunk) + a.shape[1:])
+
+    bs = Beams(**{f: padded(getattr(beams, f), jnp.nan if f == "range" else getattr(beams, f)[0])
+                  for f in beams.__dataclass_fields__})
+    sc_all = padded(sid, 0)
+    n_bins = n_sensors * n_d * n_theta
+
+    def one_chunk(xs):
+        b, sc = xs
+        kind, R = classify_readings(b.range, b.min_range, b.max_range)
+
+        def one(x, y, yaw, fov, R, kind, rmax):
+            ras = rasterise(window, grid, x, y, yaw, fov / 2, R, d_max, kind, rmax)
+            return ras.r, ras.theta, ras.flat, ras.klass
+
+        r, th, flat, klass = jax.vmap(one)(b.x, b.y, b.yaw, b.fov, R, kind, b.max_range)
+        use = (klass > 0) & (kind == HIT)[:, None, None]
+        d = r - R[:, None, None]
+        i = jnp.floor((d - d_min) / res).astype(jnp.int32)
+        j = jnp.minimum(jnp.floor(th / halves[sc][:, None, None] * n_theta).astype(jnp.int32), n_theta - 1)
+        fl = jnp.minimum(flat, size)
+        use &= (i >= 0) & (i < n_d) & (j >= 0) & flat_use[fl]
+        idx = jnp.where(use, (sc[:, None, None] * n_d + i) * n_theta + j, n_bins)  # n_bins: dropped
+        o = flat_occ[fl] & use
+        cnt = jnp.zeros(n_bins, jnp.int32).at[idx].add(1, mode="drop")
+        hit = jnp.zeros(n_bins, jnp.int32).at[idx].add(o.astype(jnp.int32), mode="drop")
+        rs = jnp.zeros(n_bins, jnp.float32).at[idx].add(jnp.broadcast_to(R[:, None, None], d.shape), mode="drop")
+        return cnt, hit, rs
+
+    cnt, hit, rs = jax.lax.map(one_chunk, (bs, sc_all))
+    return cnt.sum(0), hit.sum(0), rs.sum(0)
+
+
 def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, d_max: float = 0.2,
                     n_theta: int = 6, chunk: int = 512, mask=None) -> OccupancyTable:
     """Bin the cone cells of every echo in ``beams`` and count the occupied ones.
@@ -113,18 +161,64 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
     Raises:
         ValueError: for a mask of the wrong shape, mixed opening angles, or no echo.
     """
+    fov = np.asarray(beams.fov)
+    if fov.size == 0 or np.ptp(fov) > 1e-6:
+        raise ValueError("beams must be non-empty and share one opening angle (fov)")
+    (table,) = occupancy_tables(grid, occupied, beams, np.zeros(fov.shape, np.int32), 1, d_min=d_min, d_max=d_max,
+                                n_theta=n_theta, chunk=chunk, mask=mask)
+    if table is None:
+        raise ValueError("beams hold no echo (HIT) whose cone meets the grid")
+    return table
+
+
+def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int, *, d_min: float = -1.0,
+                     d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None,
+                     pooled_half: float | None = None, device: bool = False) -> list:
+    """:func:`occupancy_table` of each of ``n_sensors`` sensors in one pass over ``beams``:
+    beam ``k`` is binned into sensor ``sensor[k]``'s table, its bearing in bins of its own
+    half opening angle (the beams of one sensor share one opening angle; sensors may differ).
+    One window, of the widest opening angle, rasterises every beam.
+
+    ``device``: bin on the device (one compiled ``lax.map`` over chunks, scatter-adds; a cell on
+    a bin's edge may land in the next bin, float rounding, and the bins' mean reading is summed
+    in float32); False (default): the host loop (NumPy, float64 sums), the reference.  On 2
+    shared CPU cores the device binning took 2.2-2.5 s of CPU against the host's 1.8-2.0 s
+    (300 s of the 8-sonar bench log, interleaved, load 21), so the host loop stays the default.
+
+    With ``pooled_half`` (rad), one more table at the end: every sensor's bins added up (each
+    beam's bearing in units of its own half-angle), with bearing-bin centres at that half-angle
+    (the all-sensor table; None when no sensor has an echo).
+
+    Returns:
+        ``n_sensors`` tables (and the pooled one); None for a sensor with no echo whose cone
+        meets the grid.
+
+    Raises:
+        ValueError: for a mask of the wrong shape, a sensor index outside ``[0, n_sensors)``,
+            mixed opening angles within a sensor, or no beam.
+    """
     occ = np.asarray(occupied, bool)
     if occ.shape != tuple(grid.shape):
         raise ValueError(f"occupied must have the grid's shape {grid.shape}, got {occ.shape}")
     fov = np.asarray(beams.fov)
-    if fov.size == 0 or np.ptp(fov) > 1e-6:
-        raise ValueError("beams must be non-empty and share one opening angle (fov)")
+    sid = np.asarray(sensor)
+    S = int(n_sensors)
+    if fov.size == 0:
+        raise ValueError("beams must be non-empty")
+    if sid.shape != fov.shape or sid.min() < 0 or sid.max() >= S:
+        raise ValueError(f"sensor must be ({fov.size},) indices in [0, {S}), got shape {sid.shape}")
+    halves = np.zeros(S)
+    for k in range(S):
+        f = fov[sid == k]
+        if f.size and np.ptp(f) > 1e-6:
+            raise ValueError(f"the beams of sensor {k} must share one opening angle (fov)")
+        halves[k] = float(f[0]) / 2 if f.size else math.nan
     if not d_min < 0 < d_max:
         raise ValueError(f"need d_min < 0 < d_max, got {d_min!r}, {d_max!r}")
-    half = float(fov[0]) / 2
+    halves32 = halves.astype(np.float32)  # float32 bearings over float32 half-angles, as one table always did
     res = float(grid.resolution)
     rmax = float(np.max(np.asarray(beams.max_range)))
-    window = cone_window(res, rmax, float(fov[0]), d_max)
+    window = cone_window(res, rmax, float(np.max(fov)), d_max)
     n_d = int(round((d_max - d_min) / res))
     flat_occ = np.concatenate([occ.reshape(-1), [False]])
     if mask is None:
@@ -134,38 +228,53 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
         if m.shape != occ.shape:
             raise ValueError(f"mask must have the grid's shape {grid.shape}, got {m.shape}")
         flat_use = np.concatenate([m.reshape(-1), [False]])
-    cnt = np.zeros((n_d, n_theta))
-    hit = np.zeros((n_d, n_theta))
-    rsum = np.zeros((n_d, n_theta))
+    n_bins = S * n_d * n_theta
+    cnt = np.zeros(n_bins)
+    hit = np.zeros(n_bins)
+    rsum = np.zeros(n_bins)
     # only echoes are binned: the other readings (no echo, too close) are not rasterised at all
     kind, _ = classify_readings(beams.range, beams.min_range, beams.max_range)
     echo = np.nonzero(np.asarray(kind) == HIT)[0]
     if echo.size < beams.range.shape[0]:
         beams = jax.tree_util.tree_map(lambda a: a[echo], beams)
+        sid = sid[echo]
     n = beams.range.shape[0]
-    for s in range(0, n, chunk):  # a loop over chunks of beams (memory)
+    if device and n:
+        c, h, rs = _bin_device(window, grid, beams, jnp.asarray(sid, jnp.int32), jnp.asarray(halves32),
+                               jnp.asarray(flat_occ), jnp.asarray(flat_use), jnp.float32(d_max), float(d_min),
+                               n_d, int(n_theta), S, int(chunk))
+        cnt, hit, rsum = (np.asarray(a, np.float64) for a in (c, h, rs))
+        n = 0  # nothing left for the host loop
+    for s in range(0, n, chunk):  # the host's loop over chunks of beams (memory)
         b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], beams)
         r, th, flat, klass, R, kind = (np.asarray(v) for v in _raster_cells(window, grid, b, jnp.float32(d_max)))
+        sc = sid[s:s + chunk]
         use = (klass > 0) & (kind == HIT)[:, None, None]
         d = r - R[:, None, None]
         i = np.floor((d - d_min) / res).astype(np.int64)
-        j = np.minimum(np.floor(th / half * n_theta).astype(np.int64), n_theta - 1)
+        j = np.minimum(np.floor(th / halves32[sc][:, None, None] * n_theta).astype(np.int64), n_theta - 1)
         use &= (i >= 0) & (i < n_d) & (j >= 0) & flat_use[np.minimum(flat, occ.size)]
-        idx = (i * n_theta + j)[use]
+        idx = ((sc[:, None, None] * n_d + i) * n_theta + j)[use]
         o = flat_occ[np.minimum(flat[use], occ.size)]
-        cnt += np.bincount(idx, minlength=n_d * n_theta).reshape(n_d, n_theta)
-        hit += np.bincount(idx, weights=o.astype(np.float64), minlength=n_d * n_theta).reshape(n_d, n_theta)
-        rsum += np.bincount(idx, weights=np.broadcast_to(R[:, None, None], d.shape)[use],
-                            minlength=n_d * n_theta).reshape(n_d, n_theta)
-    if cnt.sum() == 0:
-        raise ValueError("beams hold no echo (HIT) whose cone meets the grid")
-    safe = np.maximum(cnt, 1.0)
+        cnt += np.bincount(idx, minlength=n_bins)
+        hit += np.bincount(idx, weights=o.astype(np.float64), minlength=n_bins)
+        rsum += np.bincount(idx, weights=np.broadcast_to(R[:, None, None], d.shape)[use], minlength=n_bins)
+    cnt, hit, rsum = (a.reshape(S, n_d, n_theta) for a in (cnt, hit, rsum))
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
-    return OccupancyTable(d=f32(d_min + (np.arange(n_d) + 0.5) * res),
-                          theta=f32((np.arange(n_theta) + 0.5) * half / n_theta), freq=f32(hit / safe),
-                          count=f32(cnt), R=f32(np.where(cnt > 0, rsum / safe, 1.0)),
-                          base_rate=f32(hit.sum() / cnt.sum()), half_angle=half,
-                          resolution=res)
+    out = []
+    rows = [(cnt[k], hit[k], rsum[k], float(halves[k])) for k in range(S)]
+    if pooled_half is not None:
+        rows.append((cnt.sum(0), hit.sum(0), rsum.sum(0), float(pooled_half)))
+    for c, h, rs, half in rows:
+        if c.sum() == 0:
+            out.append(None)
+            continue
+        safe = np.maximum(c, 1.0)
+        out.append(OccupancyTable(d=f32(d_min + (np.arange(n_d) + 0.5) * res),
+                                  theta=f32((np.arange(n_theta) + 0.5) * half / n_theta), freq=f32(h / safe),
+                                  count=f32(c), R=f32(np.where(c > 0, rs / safe, 1.0)),
+                                  base_rate=f32(h.sum() / c.sum()), half_angle=half, resolution=res))
+    return out
 
 
 # ------------------------------------------------------------------------------------------
@@ -319,8 +428,7 @@ def predicted(model: SensorModel, width, table: OccupancyTable, uses_width: bool
     return p
 
 
-@eqx.filter_jit
-def _fit(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
+def _fit_core(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
     w = jnp.sqrt(table.count / jnp.maximum(jnp.mean(table.count), 1.0))
     goal = target(table)
 
@@ -354,6 +462,15 @@ def _fit(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec, rto
     se = jnp.where(free, se, jnp.nan)
     return (u, vals, se, pinned, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32),
             0.5 * jnp.sum(jnp.square(r)), n_eff.astype(jnp.int32))
+
+
+_fit = eqx.filter_jit(_fit_core)
+
+
+@eqx.filter_jit
+def _fit_many(u0, frozen, start: SensorModel, tables: OccupancyTable, spec: _Spec, rtol, atol, max_steps):
+    """:func:`_fit_core` of ``S`` tables stacked along a leading axis, under ``vmap``."""
+    return jax.vmap(lambda u, f, t: _fit_core(u, f, start, t, spec, rtol, atol, max_steps))(u0, frozen, tables)
 
 
 class InverseFit(eqx.Module):
@@ -411,5 +528,87 @@ def fit_inverse_model(table: OccupancyTable, model: SensorModel, *, rounds: int 
     return InverseFit(model=fitted, width=jnp.asarray(width, jnp.float32), fit=fr)
 
 
-__all__ = ["OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
+def fit_inverse_models(tables, model: SensorModel, *, rounds: int = 2, rtol: float = 1e-5, atol: float = 1e-6,
+                       max_steps: int = 100) -> list:
+    """:func:`fit_inverse_model` of several tables at once (one per sensor, say), all under one
+    ``vmap``: one compilation and one solver loop for every table, however their opening angles
+    differ.  The tables must share their ``d`` bins, bearing-bin count and resolution.
+
+    A Forouher model is fitted with each table's bearings in units of its own half opening
+    angle (its widths' bounds are multiples of it), and the widths and their standard errors
+    scaled back to rad: the same least-squares problem as :func:`fit_inverse_model` solves, to
+    float rounding.  The rounds are :func:`fit_inverse_model`'s, per table: a table that has
+    finished keeps its result while the others run on.
+
+    Returns:
+        one :class:`InverseFit` per table, in order.
+
+    Raises:
+        ValueError: as :func:`fit_inverse_model`, and for no table or tables with other bins.
+    """
+    tables = list(tables)
+    if not tables or not all(isinstance(t, OccupancyTable) for t in tables):
+        raise ValueError("tables must be a non-empty list of OccupancyTable")
+    if int(rounds) < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds!r}")
+    t0 = tables[0]
+    for t in tables[1:]:
+        if t.freq.shape != t0.freq.shape or t.resolution != t0.resolution or not np.allclose(t.d, t0.d):
+            raise ValueError("tables must share their d bins, bearing-bin count and resolution")
+    forouher = isinstance(model, ForouherGaussian)
+    halves = [float(t.half_angle) for t in tables]
+    u0s, norm = [], []
+    for t, h in zip(tables, halves):
+        spec_t, u = _spec(model, h)
+        if forouher:  # widths in units of the half-angle: the spec at half 1, the start scaled
+            vals = [float(getattr(model, n)) / (h if n in _ANGLES else 1.0) for n in _FOROUHER]
+            spec_t = _forouher_spec(1.0)
+            u = _to_u(spec_t, vals)
+        u0s.append(u)
+        theta = t.theta / h if forouher else t.theta
+        norm.append(OccupancyTable(d=t.d, theta=theta, freq=t.freq, count=t.count, R=t.R, base_rate=t.base_rate,
+                                   half_angle=1.0, resolution=t.resolution))
+    spec = _forouher_spec(1.0) if forouher else _spec(model, 1.0)[0]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *norm)
+    S, P = len(tables), len(spec.names)
+    u = jnp.stack(u0s)
+    frozen = np.zeros((S, P), bool)
+    done = np.zeros(S, bool)
+    steps_total = np.zeros(S, np.int64)
+    kept = [None] * S
+    for k in range(int(rounds) + P):
+        out = _fit_many(u, jnp.asarray(frozen), model, stacked, spec, float(rtol), float(atol), int(max_steps))
+        out = [np.asarray(a) for a in out]
+        steps_total += np.where(done, 0, out[5])
+        now = out[3] != 0
+        for i in range(S):
+            if done[i]:
+                continue
+            kept[i] = tuple(a[i] for a in out)
+            if k + 1 >= int(rounds) and (int(out[4][i]) == 0 or np.array_equal(now[i], frozen[i])):
+                done[i] = True
+        if done.all():
+            break
+        frozen = np.where(done[:, None], frozen, now)
+        u = jnp.where(jnp.asarray(done)[:, None], u, jnp.asarray(out[0]))
+    fits = []
+    for i, h in enumerate(halves):
+        _, p, se, pinned, code, _, loss, n = kept[i]
+        spec_i = _spec(model, h)[0]
+        if forouher:
+            scale = np.array([h if nm in _ANGLES else 1.0 for nm in _FOROUHER], np.float32)
+            p, se = p * scale, se * scale
+        fitted, width = spec_i.build(model, jnp.asarray(p), h)
+        fr = FitResult(names=spec_i.names, units=spec_i.units, params=jnp.asarray(p), stderr=jnp.asarray(se),
+                       result=jnp.asarray(code), steps=jnp.asarray(steps_total[i], jnp.int32), loss=jnp.asarray(loss),
+                       n=jnp.asarray(n), bounds=spec_i.bounds, at_bound=jnp.asarray(pinned))
+        fits.append(InverseFit(model=fitted, width=jnp.asarray(width, jnp.float32), fit=fr))
+    return fits
+
+
+_ANGLES = ("sigma_theta", "sigma_theta_free")
+
+
+__all__ = ["occupancy_tables", "fit_inverse_models",
+           "OccupancyTable", "occupancy_table", "target", "predicted", "InverseFit", "fit_inverse_model", "ANGLE_BOUND",
            "FREE_SCALE_BOUND", "PIN_FRACTION"]

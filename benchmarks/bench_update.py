@@ -134,8 +134,9 @@ def _time_call(fn, args, min_time):
 
 def evaluated_cells(cfg, grid, model, bb, chunk=128):
     """Cells the one-pass update evaluates per beam for ``bb``: each chunk of ``chunk`` beams
-    (sorted by their own segment counts) runs at the smallest static count that holds its
-    largest beam (:func:`jaxfusion.core.raster2d.segment_sizes`), ``SEG_CELLS`` cells each."""
+    (sorted by their own segment counts) runs as many blocks of ``SEG_BLOCK`` segments as its
+    largest beam needs (:func:`jaxfusion.core.update.batched_update_many`), ``SEG_CELLS``
+    cells a segment."""
     from jaxfusion.core import raster2d
     from jaxfusion.core.beams import sanitise_beams
 
@@ -144,12 +145,12 @@ def evaluated_cells(cfg, grid, model, bb, chunk=128):
     need = jax.jit(jax.vmap(lambda *a: jnp.sum(raster2d.prepare(cfg.window, grid, *a).seg_n)))(
         bb.x, bb.y, bb.yaw, bb.fov / 2, R, band, kind, bb.max_range)
     need = np.sort(np.asarray(need))
-    sizes = raster2d.segment_sizes(cfg.window)
     n = len(need)
     chunk = max(1, min(chunk, -(-n // 2)))  # as the update cuts its chunks
     pad = -n % chunk
     need = np.concatenate([need, np.full(pad, need[-1])]).reshape(-1, chunk).max(axis=1)
-    per_chunk = np.asarray(sizes)[np.minimum(np.searchsorted(sizes, need), len(sizes) - 1)]
+    G = raster2d.SEG_BLOCK
+    per_chunk = -(-need // G) * G
     return float(per_chunk.sum() * chunk * raster2d.SEG_CELLS / n)
 
 

@@ -27,7 +27,6 @@ the vertical, tested by the same dot products in the beam frame.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import equinox as eqx
@@ -407,8 +406,11 @@ SEG_CELLS = 16
 #: cells of margin on either side of a column's interval of the cone, against float rounding
 #: (the class of each cell is still decided on its centre; the margin only widens what is tested)
 SEG_MARGIN = 0.5
-#: static segment counts of :func:`segment_sizes`: this many of growing reach, then the bound
-SEG_BUCKETS = 8
+#: segments a beam's block holds in the batched update (:func:`segment_cells` with ``n_seg =
+#: SEG_BLOCK``): a chunk of beams runs as many blocks as its largest beam needs, so a beam
+#: evaluates at most ``SEG_BLOCK - 1`` segments past its cone's, and one loop body serves every
+#: count (one static count per segment size compiled one loop body each: twice the compile time)
+SEG_BLOCK = 16
 
 
 def _cumsum(x: Int[Array, "... N"], block: bool = True) -> Int[Array, "... N"]:
@@ -453,34 +455,10 @@ def segment_bound(window: ConeWindow) -> int:
     return window.n_u * -(-window.n_v // SEG_CELLS)
 
 
-@functools.lru_cache(maxsize=64)
-def segment_sizes(window: ConeWindow, buckets: int = SEG_BUCKETS) -> tuple[int, ...]:
-    """Static segment counts for :func:`segment_cells`, increasing: the most segments a cone of
-    the window's widest opening needs at ``reach * k / buckets`` (``k = 1 .. buckets``), sampled
-    over headings and sub-cell positions with a little slack, then :func:`segment_bound`.
-
-    The batched update gives each chunk of beams the smallest count that holds its largest
-    beam's own count, so these only decide speed; the last one holds any beam."""
-    res = window.resolution
-    half = window.max_half_angle
-    phi = np.linspace(-np.pi / 4, np.pi / 4, 91)[:, None, None, None]
-    frac = np.arange(4)[None, :, None, None] / 4.0
-    sv = np.arange(4)[None, None, :, None] / 4.0
-    du = window.u_start + np.arange(window.n_u)[None, None, None, :] + 0.5 - frac
-    bound = segment_bound(window)
-    out = []
-    for k in range(1, int(buckets) + 1):
-        rc = window.reach / res * k / buckets
-        lo, hi = _column_interval_np(du, phi, half, rc)
-        n = np.clip(np.floor(hi + sv - 0.5 + SEG_MARGIN) - np.ceil(lo + sv - 0.5 - SEG_MARGIN) + 1, 0, window.n_v)
-        n = np.where(np.abs(du) <= rc + SEG_MARGIN, n, 0)
-        most = int(np.max(np.sum(np.ceil(n / SEG_CELLS), axis=-1)))
-        out.append(min(bound, int(math.ceil(most * 1.02)) + 2))
-    return tuple(sorted(set(out) | {bound}))
-
-
-def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int) -> Raster:
-    """The cells of one beam's own cone in ``n_seg`` segments of :data:`SEG_CELLS` cells.
+def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int, first=0) -> Raster:
+    """The cells of one beam's own cone in ``n_seg`` segments of :data:`SEG_CELLS` cells,
+    from its segment number ``first`` on (an int or a traced int32 scalar: the batched update
+    walks a beam's segments in blocks of :data:`SEG_BLOCK`, one loop body for any count).
 
     Where :func:`cells` evaluates the whole window (every column's run of ``n_v`` cells, most
     of them outside a short or narrow cone), this evaluates only the cells of each column
@@ -491,7 +469,9 @@ def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int) -> R
     them (the same integer offset from ``j0``), so each cell of the cone is here once with the
     values it has there; the segments past the beam's count, and the cells a segment holds
     beyond its column's interval, are irrelevant (class 0; the former's runs go to the dump
-    row).  ``n_seg`` must be at least ``sum(pp.seg_n)`` (:func:`segment_sizes`).
+    row).  The beam's cone is covered when ``first + n_seg >= sum(pp.seg_n)``
+    (:func:`segment_bound` holds any beam); segments ``first ..`` of successive calls with
+    ``first = 0, n_seg, 2 n_seg, ..`` hold each cell once.
 
     Returns:
         A :class:`Raster` of ``n_seg`` runs of :data:`SEG_CELLS` cells.
@@ -500,10 +480,15 @@ def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int) -> R
     S = SEG_CELLS
     res = jnp.float32(grid.resolution)
     n_u = pp.col.shape[-1]
-    # column of segment s: how many columns end at or before it
+    # column of segment s: how many columns end at or before it, i.e. those ending before
+    # ``first`` plus a running count of the columns ending at each of the n_seg segments
     end = pp.seg_s + pp.seg_n
-    s = jnp.arange(n_seg, dtype=jnp.int32)
-    c = jnp.minimum(_cumsum(jnp.zeros(n_seg, jnp.int32).at[end].add(1, mode="drop")), n_u - 1)
+    first = jnp.asarray(first, jnp.int32)
+    s = first + jnp.arange(n_seg, dtype=jnp.int32)
+    rel = end - first
+    hist = jnp.zeros(n_seg, jnp.int32).at[jnp.where(rel >= 0, rel, n_seg)].add(1, mode="drop")
+    base = jnp.sum((rel < 0).astype(jnp.int32))
+    c = jnp.minimum(base + _cumsum(hist), n_u - 1)
     valid = s < end[-1]
     i = s - pp.seg_s[c]
     o0 = pp.seg_o[c] + S * i
@@ -682,6 +667,6 @@ def gather_runs(buffer, window: ConeWindow, row, start, n: int | None = None) ->
 
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
-           "SEG_CELLS", "SEG_MARGIN", "SEG_BUCKETS", "segment_bound", "segment_sizes", "segment_cells",
+           "SEG_CELLS", "SEG_MARGIN", "SEG_BLOCK", "segment_bound", "segment_cells",
            "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs"]

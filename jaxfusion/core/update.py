@@ -15,6 +15,9 @@ to ``[-30, 30]``, so they never give NaN or inf.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -28,6 +31,7 @@ from jaxfusion.core.models import SensorModel, check_model
 from jaxfusion.core.raster2d import (
     CLEARING,
     MARKING,
+    SEG_BLOCK,
     SEG_CELLS,
     ConeWindow,
     add_runs,
@@ -40,7 +44,6 @@ from jaxfusion.core.raster2d import (
     run_buffer_shape,
     scatter_runs,
     segment_cells,
-    segment_sizes,
 )
 
 P_EPS = 1e-6
@@ -257,27 +260,46 @@ def _check_inputs(config: UpdateConfig, grid: Grid, model: SensorModel, beams: B
                         half_angles={"fov": w.max_half_angle})
 
 
+class BeamGate(NamedTuple):
+    """A per-beam rule of :func:`batched_update` that reads a layer on each beam's cells.
+
+    Attributes:
+        flags: ``flags(marking, clearing, layer_cells) -> (C, F) bool``, per beam, from
+            ``(C, ...)`` bool arrays of some of its cells; a beam's flags are the OR over all
+            its cells (so any-reductions only).
+        decide: ``decide(flags, marks) -> (tag, veto)``: ``flags`` ``(C, F)`` bool (None
+            without a layer), ``marks`` ``(C,)`` bool; a ``(C,)`` int32 tag and a ``(C,)`` bool
+            ``veto`` (that beam's marking cells do not count) or None.
+    """
+
+    flags: Callable
+    decide: Callable
+
+
 def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
                    logodds: Float[Array, "H W"], layer: Bool[Array, "H W"] | None = None, gate=None,
                    chunk: int = 128) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The batched update as one pass: rasterise, evaluate the model, (gate,) slice-scatter.
 
-    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.core.raster2d.prepare`)
-    and sorted by how far they reach and cut into chunks of ``chunk`` beams; each chunk runs in
-    the smallest static window of ``config.windows`` that holds its farthest beam (one loop per
-    window over its chunks, which are contiguous once sorted), evaluates the cells and adds them
-    into a run buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo
-    is not evaluated over a long window.  The sum does not depend on the order, so sorting
-    changes nothing but speed.
+    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.core.raster2d.prepare`),
+    sorted by how many segments of :data:`~jaxfusion.core.raster2d.SEG_CELLS` cells their own
+    cone needs and cut into chunks of ``chunk`` beams; each chunk evaluates its beams' segments
+    in blocks of :data:`~jaxfusion.core.raster2d.SEG_BLOCK` (as many as its largest beam needs:
+    a dynamic trip count, so one loop body serves every count) and adds them into a run
+    buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo is not
+    evaluated over a long window.  The sum does not depend on the order, so sorting changes
+    nothing but speed.
 
     Args:
         layer: optional ``(H, W)`` bool layer that ``gate`` reads on each beam's cells.
-        gate: optional per-beam rule ``gate(marking, clearing, layer_cells, marks) -> (tag,
-            veto)`` over a chunk of ``C`` beams: ``marking``, ``clearing`` and ``layer_cells``
-            are ``(C, n_u, n_v)`` bool (``layer_cells`` None without a layer), ``marks`` is
-            ``(C,)`` bool (the beam has an echo to mark); it returns a ``(C,)`` int32 tag and a
-            ``(C,)`` bool ``veto`` (those beams' marking cells do not count) or None.  The
-            fusion gate of Forouher et al. is :func:`jaxfusion.indoor.gate.fused_update`.
+        gate: optional per-beam rule, a :class:`BeamGate`: over a chunk of ``C`` beams,
+            ``gate.flags(marking, clearing, layer_cells)`` (``(C, ...)`` bool cells of a block
+            of each beam's segments) gives ``(C, F)`` bool flags, OR-ed over the blocks (a
+            beam's cone spans several), and ``gate.decide(flags, marks)`` (``flags`` None
+            without a layer; ``marks``: ``(C,)`` bool, the beam has an echo to mark) a
+            ``(C,)`` int32 tag and a ``(C,)`` bool ``veto`` (those beams' marking cells do not
+            count) or None.  The fusion gate of Forouher et al. is
+            :func:`jaxfusion.indoor.gate.fused_update`.
 
     Returns:
         ``(new_logodds, kind, tag)``: the clamped map, each beam's reading kind and its tag
@@ -317,7 +339,6 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     if layer is not None and gate is None:
         raise ValueError("a layer needs a gate that reads it: pass gate=")
     big = config.window
-    sizes = segment_sizes(big)
     N, B = beams.range.shape
     if N * B == 0:  # an empty batch is a no-op (bar the clamp every update applies)
         empty = jnp.zeros((N, B), jnp.int32)
@@ -350,66 +371,71 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     # instead was slower); the chunks' padding repeats the largest beam with ``real`` False,
     # which zeroes its increments and its tag
     need = jnp.sum(prep(jnp.arange(n)).seg_n, axis=-1)
-    order = jnp.argsort(need, stable=True) if len(sizes) > 1 else jnp.arange(n)
+    order = jnp.argsort(need, stable=True)
     take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
     pp_all = prep(take)
 
     def chunked(a):
         return a.reshape((n_chunks, C) + a.shape[1:])
 
+    G = SEG_BLOCK
     rows_n, width = run_buffer_shape(grid, big)
+    # blocks of each chunk: as many as its largest beam's segments need
+    blocks = (jnp.max(chunked(need[take]), axis=1) + (G - 1)) // G
     xs = (jax.tree_util.tree_map(chunked, pp_all), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n),
-          chunked(map_of[take] * rows_n), jnp.arange(n_chunks, dtype=jnp.int32))
+          chunked(map_of[take] * rows_n), blocks)
     l_prior = logit(config.prior)
     layer_buf = None
     if layer is not None:
         layer_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(layer).reshape(N * rows_n, width)
 
-    def cells_of(n_seg, pp, conf, real, row0):
-        ras = jax.vmap(lambda p: segment_cells(big, grid, p, n_seg))(pp)
-        row = ras.row + row0[:, None]
+    def block_cells(b, pp, row0):
+        ras = jax.vmap(lambda p: segment_cells(big, grid, p, G, b * G))(pp)
+        return ras, ras.row + row0[:, None]
+
+    def block_delta(b, pp, conf, real, row0, veto):
+        ras, row = block_cells(b, pp, row0)
         marking = ras.cone == MARKING
-        clearing = ras.cone == CLEARING
         p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
-        delta = jnp.where(ras.cone > 0, _logit_fast(p) - l_prior, 0.0)
+        keep = (ras.cone > 0) & real[:, None, None]
+        if veto is not None:
+            keep = keep & ~(marking & veto[:, None, None])
+        return row, ras.start, jnp.where(keep, _logit_fast(p) - l_prior, 0.0)
+
+    def block_flags(b, pp, row0):
+        ras, row = block_cells(b, pp, row0)
+        cells_on = gather_runs(layer_buf, big, row, ras.start, SEG_CELLS)
+        return gate.flags(ras.cone == MARKING, ras.cone == CLEARING, cells_on)
+
+    # Chunk by chunk (one loop), each chunk's beams block by block of SEG_BLOCK segments (an
+    # inner loop of as many blocks as the chunk's largest beam needs): one loop body for any
+    # segment count.  A gate that reads a layer needs each beam's whole cone before its marking
+    # cells count, so it first walks the blocks for its flags (any-reductions per beam).
+    def body(ci, carry):
+        buf, cases = carry
+        x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
+        # (the boundary keeps the chunk's inputs materialised: fused into the per-cell loop,
+        # their dynamic-slices are recomputed there, several times slower)
+        pp, conf, real, row0, nb = jax.lax.optimization_barrier(x)
         marks = pp.marks & real
         if gate is None:
-            case = marks.astype(jnp.int32)
+            case, veto = marks.astype(jnp.int32), None
         else:
-            cells_on = None if layer_buf is None else gather_runs(layer_buf, big, row, ras.start, SEG_CELLS)
-            case, veto = gate(marking, clearing, cells_on, marks)
-            if veto is not None:
-                delta = jnp.where(marking & veto[:, None, None], 0.0, delta)
-        delta = jnp.where(real[:, None, None], delta, 0.0)
-        return row, ras.start, delta, case
+            flags = None
+            if layer_buf is not None:
+                shape = jax.eval_shape(lambda p, r: block_flags(0, p, r), pp, row0)
+                flags = jax.lax.fori_loop(0, nb, lambda b, f: f | block_flags(b, pp, row0),
+                                          jnp.zeros(shape.shape, jnp.bool_))
+            case, veto = gate.decide(flags, marks)
 
-    # Chunks of beams sorted by their segment counts need counts that never shrink, so the
-    # chunks of each static count are one contiguous range: one loop per count, no switch.
-    # Inside a loop the chunk's cells are computed under a conditional whose two branches are
-    # the same: its boundary keeps the chunk's inputs materialised (inlined, XLA fuses their
-    # dynamic-slices into the per-cell loop, several times slower) and the run buffer stays
-    # outside it (XLA copies a conditional's large operands).
-    chunk_need = jnp.max(chunked(need[take]), axis=1)
-    which = jnp.minimum(jnp.searchsorted(jnp.asarray(sizes, jnp.int32), chunk_need, side="left"), len(sizes) - 1)
-    ends = [jnp.sum(which <= k).astype(jnp.int32) for k in range(len(sizes) - 1)] + [jnp.int32(n_chunks)]
+        def add_block(b, buf):
+            return add_runs(buf, big, *block_delta(b, pp, conf, real, row0, veto))
 
-    def size_loop(n_seg, lo, hi, carry):
-        f = lambda pp, conf, real, row0: cells_of(n_seg, pp, conf, real, row0)  # noqa: E731
-
-        def body(ci, carry):
-            buf, cases = carry
-            x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
-            pp, conf, real, row0, _ = jax.lax.optimization_barrier(x)
-            row, start, delta, case = f(pp, conf, real, row0)
-            return add_runs(buf, big, row, start, delta), jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
-
-        return jax.lax.fori_loop(lo, hi, body, carry)
+        buf = jax.lax.fori_loop(0, nb, add_block, buf)
+        return buf, jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)
 
     carry = (jnp.zeros((N * rows_n, width), jnp.float32), jnp.zeros((n_chunks, C), jnp.int32))
-    lo = jnp.int32(0)
-    for n_seg, hi in zip(sizes, ends):
-        carry = size_loop(n_seg, lo, hi, carry)
-        lo = hi
+    carry = jax.lax.fori_loop(0, n_chunks, body, carry)
     buf, cases = carry
     # the fold under a conditional (whose two branches are the same): its output is then
     # materialised once; fused into each consumer instead (the caller's ``new != old`` as well
@@ -418,7 +444,7 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
         return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
 
-    out = jax.lax.cond(ends[0] < 0, fold, fold, buf, logodds)
+    out = jax.lax.cond(blocks[0] < 0, fold, fold, buf, logodds)
     cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])
     return out, kind.reshape(N, B), cases.reshape(N, B)
 
@@ -469,6 +495,6 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
 
 
 __all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "beam_updates", "gated_delta",
-           "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
+           "BeamGate", "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
            "integrate_sequential", "empty_logodds", "add_then_clamp", "add_then_clamp_sequential",
            "check_update_inputs"]

@@ -32,7 +32,7 @@ from jaxfusion.codes import GATE_A, GATE_B, GATE_C, GATE_NONE
 from jaxfusion.core.beams import Beams
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import SensorModel
-from jaxfusion.core.update import UpdateConfig, batched_update_many
+from jaxfusion.core.update import BeamGate, UpdateConfig, batched_update_many
 
 
 def gate_cases(marking, clearing, camera_occupied, marks) -> Int[Array, " B"]:
@@ -45,21 +45,31 @@ def gate_cases(marking, clearing, camera_occupied, marks) -> Int[Array, " B"]:
 
     Beams that do not mark (no echo, ignored) get ``GATE_NONE``.  Arrays are ``(B, ...)``.
     """
+    return _decide_cases(_flags(marking, clearing, camera_occupied), marks)
+
+
+def _flags(marking, clearing, camera_cells):
+    """Per beam: a camera-occupied cell in its marking area, in its clearing area (``(B, 2)``)."""
     ax = tuple(range(1, marking.ndim))
-    a = jnp.any(marking & camera_occupied, axis=ax)
-    b = jnp.any(clearing & camera_occupied, axis=ax)
-    case = jnp.where(a, GATE_A, jnp.where(b, GATE_B, GATE_C))
+    return jnp.stack([jnp.any(marking & camera_cells, axis=ax), jnp.any(clearing & camera_cells, axis=ax)], axis=-1)
+
+
+def _decide_cases(flags, marks):
+    case = jnp.where(flags[:, 0], GATE_A, jnp.where(flags[:, 1], GATE_B, GATE_C))
     return jnp.where(marks, case, GATE_NONE).astype(jnp.int32)
 
 
-def _gate(marking, clearing, camera_cells, marks):
+def _decide(flags, marks):
     """The gate as :func:`jaxfusion.core.update.batched_update` calls it: the case of each beam
     of a chunk, and the beams whose marking cells do not count (all but case C).  Without a
     camera layer every marking beam is case C and nothing is vetoed."""
-    if camera_cells is None:
+    if flags is None:
         return jnp.where(marks, GATE_C, GATE_NONE).astype(jnp.int32), None
-    case = gate_cases(marking, clearing, camera_cells, marks)
+    case = _decide_cases(flags, marks)
     return case, case != GATE_C
+
+
+_GATE = BeamGate(flags=_flags, decide=_decide)
 
 
 def fused_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: Beams,
@@ -103,7 +113,7 @@ def fused_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, bea
     Returns:
         ``(new_logodds, kind, gate)`` with shapes ``(N, H, W)``, ``(N, B)``, ``(N, B)``.
     """
-    return batched_update_many(config, grids, model, beams, logodds, camera_occupied, _gate, chunk=chunk)
+    return batched_update_many(config, grids, model, beams, logodds, camera_occupied, _GATE, chunk=chunk)
 
 
 def neighbour_filter(prob: Float[Array, "H W"], threshold) -> Bool[Array, "H W"]:

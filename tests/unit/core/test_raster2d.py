@@ -231,11 +231,15 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
 
 def _segments_and_window(g, window, x, y, yaw, rng_, fov, band, min_range, max_range):
     kind, R = jf.classify_readings(jnp.asarray(rng_, jnp.float32), min_range, max_range)
-    n_seg = raster2d.segment_bound(window)
+    G = raster2d.SEG_BLOCK
+    n_blocks = -(-raster2d.segment_bound(window) // G)
 
     def one(*a):
+        # the segments block by block, as the batched update walks them, laid end to end
         pp = raster2d.prepare(window, g, *a)
-        return raster2d.cells(window, g, pp), raster2d.segment_cells(window, g, pp, n_seg), jnp.sum(pp.seg_n)
+        blocks = jax.vmap(lambda f: raster2d.segment_cells(window, g, pp, G, f))(jnp.arange(n_blocks) * G)
+        seg = jax.tree_util.tree_map(lambda f: f[0] if f.ndim == 1 else f.reshape((-1,) + f.shape[2:]), blocks)
+        return raster2d.cells(window, g, pp), seg, jnp.sum(pp.seg_n)
 
     f = jax.jit(jax.vmap(one, in_axes=(0,) * 7 + (None,)))
     return f(jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
@@ -247,18 +251,18 @@ def _segments_and_window(g, window, x, y, yaw, rng_, fov, band, min_range, max_r
 def test_segments_hold_each_cone_cell_once_with_the_windows_geometry(fov_max):
     """The batched update's segments (:func:`segment_cells`) hold exactly the cells the whole
     window classifies as in the cone, each once, with the same class, range and bearing, and
-    their runs scatter onto exactly those cells; a beam never needs more segments than the
-    largest static count (:func:`segment_sizes`)."""
+    their runs scatter onto exactly those cells, when walked in blocks of :data:`SEG_BLOCK`
+    segments as the batched update walks them; a beam never needs more segments than
+    :func:`segment_bound`."""
     g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
     window = raster2d.cone_window(0.05, 1.2, fov_max, 0.1)
-    sizes = raster2d.segment_sizes(window)
-    assert list(sizes) == sorted(set(sizes)) and sizes[-1] == raster2d.segment_bound(window)
     rng = np.random.default_rng(3)
     n = 24
     x, y, yaw, rng_, fov = _random_beams(rng, n, g, fov_max=fov_max)
     yaw[:8] = rng.integers(0, 4, 8) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 8)  # widest spans
     ras, seg, need = _segments_and_window(g, window, x, y, yaw, rng_, fov, 0.1, 0.02, 1.2)
-    assert int(np.max(np.asarray(need))) <= sizes[-1]
+    assert int(np.max(np.asarray(need))) <= raster2d.segment_bound(window)
+    assert int(np.max(np.asarray(need))) > raster2d.SEG_BLOCK  # the beams span several blocks
     # cells outside the grid too: the runs of each beam's cone cells land on the same cells
     via = jax.jit(jax.vmap(lambda r: raster2d.scatter_runs(g, window, r.row, r.start, (r.cone > 0).astype(jnp.float32))))
     np.testing.assert_array_equal(np.asarray(via(seg)), np.asarray(via(ras)))

@@ -13,7 +13,9 @@ the median over all its calls; ``lo``/``hi`` are the slowest and fastest round's
 ``cpu_ms`` the process CPU time per call (less sensitive to other jobs than wall time; both
 cores' time counts; ``beams_per_cpu_s_*`` in the JSON line).  The machine line gives the load
 average before and after.  ``beams_per_s_1024_full`` is the headline ``beams_per_s_1024`` of a
-full run (None with ``--quick``).
+full run (None with ``--quick``).  ``compile_s`` (column and JSON key) is each batch's first call
+less a warm one, in this one process (the first batch also pays the process's first trace);
+``bench_compile_update.py`` measures it in fresh processes with the persistent cache off.
 
 Sections are functions returning table rows and JSON keys (:func:`jax_section`,
 :func:`numpy_section`); :func:`main` runs them and prints.
@@ -188,7 +190,7 @@ def jax_section(args, rng):
                          cpu_ms=statistics.median(cpu[B]) * 1e3, beams_per_s=B / med,
                          lo=B / max(rounds[B]), hi=B / min(rounds[B]), cells_per_s=B * cone_cells / med,
                          evaluated=evaluated[B], evaluated_cells_per_s=B * evaluated[B] / med))
-    return rows, dict(cone_cells=cone_cells, window=cfg.window)
+    return rows, dict(cone_cells=cone_cells, window=cfg.window, compile_s=compile_s)
 
 
 def numpy_section(args, rng):
@@ -237,6 +239,7 @@ def main(argv=None):
     last_line({"beams_per_s_1024": round(bps[1024]), "beams_per_s_1024_full": None if args.quick else round(bps[1024]),
                "beams_per_s_8192": round(bps[8192]), "ratio_vs_numpy": round(bps[8192] / np_bps, 1),
                "beams_per_cpu_s_1024": round(cpu_bps[1024]), "beams_per_cpu_s_8192": round(cpu_bps[8192]),
+               "compile_s": {str(B): round(v, 2) for B, v in info["compile_s"].items()},
                "quick": bool(args.quick), **nav2})
 
 

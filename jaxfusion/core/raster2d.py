@@ -409,8 +409,10 @@ SEG_MARGIN = 0.5
 #: segments a beam's block holds in the batched update (:func:`segment_cells` with ``n_seg =
 #: SEG_BLOCK``): a chunk of beams runs as many blocks as its largest beam needs, so a beam
 #: evaluates at most ``SEG_BLOCK - 1`` segments past its cone's, and one loop body serves every
-#: count (one static count per segment size compiled one loop body each: twice the compile time)
-SEG_BLOCK = 16
+#: count (one static count per segment size compiled one loop body each: twice the compile
+#: time).  32 rather than 16: each block pays a fixed cost (XLA's loop and its small per-beam
+#: ops); at 8192 beams 16 took 223 ms of CPU a call against 213 (one A/B on a loaded machine)
+SEG_BLOCK = 32
 
 
 def _cumsum(x: Int[Array, "... N"], block: bool = True) -> Int[Array, "... N"]:
@@ -455,7 +457,14 @@ def segment_bound(window: ConeWindow) -> int:
     return window.n_u * -(-window.n_v // SEG_CELLS)
 
 
-def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int, first=0) -> Raster:
+def segment_columns(pp: BeamPrep, n_seg: int) -> Int[Array, " S"]:
+    """Column of each of a beam's first ``n_seg`` segments (:func:`segment_cells`; past the
+    beam's last segment, its last column): how many columns end at or before it."""
+    end = pp.seg_s + pp.seg_n
+    return jnp.minimum(_cumsum(jnp.zeros(n_seg, jnp.int32).at[end].add(1, mode="drop")), pp.col.shape[-1] - 1)
+
+
+def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int, first=0, columns=None) -> Raster:
     """The cells of one beam's own cone in ``n_seg`` segments of :data:`SEG_CELLS` cells,
     from its segment number ``first`` on (an int or a traced int32 scalar: the batched update
     walks a beam's segments in blocks of :data:`SEG_BLOCK`, one loop body for any count).
@@ -471,7 +480,9 @@ def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int, firs
     beyond its column's interval, are irrelevant (class 0; the former's runs go to the dump
     row).  The beam's cone is covered when ``first + n_seg >= sum(pp.seg_n)``
     (:func:`segment_bound` holds any beam); segments ``first ..`` of successive calls with
-    ``first = 0, n_seg, 2 n_seg, ..`` hold each cell once.
+    ``first = 0, n_seg, 2 n_seg, ..`` hold each cell once.  ``columns``: these segments'
+    columns, ``segment_columns(pp, m)[first:first + n_seg]`` (``m >= first + n_seg``), when
+    already computed for all blocks (computed here otherwise).
 
     Returns:
         A :class:`Raster` of ``n_seg`` runs of :data:`SEG_CELLS` cells.
@@ -485,10 +496,13 @@ def segment_cells(window: ConeWindow, grid: Grid, pp: BeamPrep, n_seg: int, firs
     end = pp.seg_s + pp.seg_n
     first = jnp.asarray(first, jnp.int32)
     s = first + jnp.arange(n_seg, dtype=jnp.int32)
-    rel = end - first
-    hist = jnp.zeros(n_seg, jnp.int32).at[jnp.where(rel >= 0, rel, n_seg)].add(1, mode="drop")
-    base = jnp.sum((rel < 0).astype(jnp.int32))
-    c = jnp.minimum(base + _cumsum(hist), n_u - 1)
+    if columns is None:
+        rel = end - first
+        hist = jnp.zeros(n_seg, jnp.int32).at[jnp.where(rel >= 0, rel, n_seg)].add(1, mode="drop")
+        base = jnp.sum((rel < 0).astype(jnp.int32))
+        c = jnp.minimum(base + _cumsum(hist), n_u - 1)
+    else:
+        c = columns
     valid = s < end[-1]
     i = s - pp.seg_s[c]
     o0 = pp.seg_o[c] + S * i
@@ -667,6 +681,6 @@ def gather_runs(buffer, window: ConeWindow, row, start, n: int | None = None) ->
 
 
 __all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
-           "SEG_CELLS", "SEG_MARGIN", "SEG_BLOCK", "segment_bound", "segment_cells",
+           "SEG_CELLS", "SEG_MARGIN", "SEG_BLOCK", "segment_bound", "segment_columns", "segment_cells",
            "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs"]

@@ -43,7 +43,9 @@ from jaxfusion.core.raster2d import (
     run_buffer,
     run_buffer_shape,
     scatter_runs,
+    segment_bound,
     segment_cells,
+    segment_columns,
 )
 
 P_EPS = 1e-6
@@ -324,8 +326,9 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         logodds: ``(N, H, W)`` maps; layer: ``(N, H, W)`` layers for ``gate``, or None.
         gate: the per-beam rule of :func:`batched_update`, or None.
 
-    All ``N * B`` beams are sorted by reach (stably) and cut into chunks, each run by the loop of
-    its window (under ``vmap`` over maps every window would run for every chunk).  Each beam is
+    All ``N * B`` beams are sorted by their segment counts (stably) and cut into chunks, each
+    walking as many blocks as its own beams need (under ``vmap`` over maps every chunk would
+    walk the most blocks of any map).  Each beam is
     rasterised in its own map's frame and added into its map's rows of one stacked run buffer.
     A map's beams keep their relative order (a stable sort) and a cell's geometry is
     bit-identical in every window of a set, so every map gets the sums it would get alone, the
@@ -366,14 +369,14 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     C = max(1, min(chunk, -(-n // 2)))
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
-    # sort the beams by how many segments their own cone needs and prepare them in that order
-    # (XLA keeps only the counts of the first pass; gathering the prepared per-column arrays
-    # instead was slower); the chunks' padding repeats the largest beam with ``real`` False,
-    # which zeroes its increments and its tag
-    need = jnp.sum(prep(jnp.arange(n)).seg_n, axis=-1)
+    # sort the beams by how many segments their own cone needs; each chunk gathers its beams'
+    # prepared arrays (as cheap as slicing sorted ones, and the beams are prepared once); the
+    # chunks' padding repeats the largest beam with ``real`` False, which zeroes its increments
+    # and its tag
+    pp_all = prep(jnp.arange(n))
+    need = jnp.sum(pp_all.seg_n, axis=-1)
     order = jnp.argsort(need, stable=True)
     take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
-    pp_all = prep(take)
 
     def chunked(a):
         return a.reshape((n_chunks, C) + a.shape[1:])
@@ -382,19 +385,22 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     rows_n, width = run_buffer_shape(grid, big)
     # blocks of each chunk: as many as its largest beam's segments need
     blocks = (jnp.max(chunked(need[take]), axis=1) + (G - 1)) // G
-    xs = (jax.tree_util.tree_map(chunked, pp_all), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n),
-          chunked(map_of[take] * rows_n), blocks)
+    xs = (chunked(take), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n),
+          blocks)
     l_prior = logit(config.prior)
     layer_buf = None
     if layer is not None:
         layer_buf = jax.vmap(lambda c: run_buffer(grid, big, c, False))(layer).reshape(N * rows_n, width)
 
-    def block_cells(b, pp, row0):
-        ras = jax.vmap(lambda p: segment_cells(big, grid, p, G, b * G))(pp)
+    n_seg_all = -(-segment_bound(big) // G) * G
+
+    def block_cells(b, pp, cols, row0):
+        c = jax.lax.dynamic_slice_in_dim(cols, b * G, G, axis=1)
+        ras = jax.vmap(lambda p, c: segment_cells(big, grid, p, G, b * G, c))(pp, c)
         return ras, ras.row + row0[:, None]
 
-    def block_delta(b, pp, conf, real, row0, veto):
-        ras, row = block_cells(b, pp, row0)
+    def block_delta(b, pp, cols, conf, real, row0, veto):
+        ras, row = block_cells(b, pp, cols, row0)
         marking = ras.cone == MARKING
         p = model.prob(ras.r, ras.a2, ras.theta, pp.R[:, None, None], conf[:, None, None], marking, res)
         keep = (ras.cone > 0) & real[:, None, None]
@@ -402,8 +408,8 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
             keep = keep & ~(marking & veto[:, None, None])
         return row, ras.start, jnp.where(keep, _logit_fast(p) - l_prior, 0.0)
 
-    def block_flags(b, pp, row0):
-        ras, row = block_cells(b, pp, row0)
+    def block_flags(b, pp, cols, row0):
+        ras, row = block_cells(b, pp, cols, row0)
         cells_on = gather_runs(layer_buf, big, row, ras.start, SEG_CELLS)
         return gate.flags(ras.cone == MARKING, ras.cone == CLEARING, cells_on)
 
@@ -413,23 +419,26 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     # cells count, so it first walks the blocks for its flags (any-reductions per beam).
     def body(ci, carry):
         buf, cases = carry
-        x = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
+        idx, conf, real, row0, nb = (jax.lax.dynamic_index_in_dim(a, ci, keepdims=False) for a in xs)
         # (the boundary keeps the chunk's inputs materialised: fused into the per-cell loop,
-        # their dynamic-slices are recomputed there, several times slower)
-        pp, conf, real, row0, nb = jax.lax.optimization_barrier(x)
+        # their gathers are recomputed there, several times slower)
+        pp = jax.tree_util.tree_map(lambda a: a[idx], pp_all)
+        # the column of every segment, once for all the chunk's blocks
+        cols = jax.vmap(lambda p: segment_columns(p, n_seg_all))(pp)
+        pp, cols, conf, real, row0, nb = jax.lax.optimization_barrier((pp, cols, conf, real, row0, nb))
         marks = pp.marks & real
         if gate is None:
             case, veto = marks.astype(jnp.int32), None
         else:
             flags = None
             if layer_buf is not None:
-                shape = jax.eval_shape(lambda p, r: block_flags(0, p, r), pp, row0)
-                flags = jax.lax.fori_loop(0, nb, lambda b, f: f | block_flags(b, pp, row0),
+                shape = jax.eval_shape(lambda p, c, r: block_flags(0, p, c, r), pp, cols, row0)
+                flags = jax.lax.fori_loop(0, nb, lambda b, f: f | block_flags(b, pp, cols, row0),
                                           jnp.zeros(shape.shape, jnp.bool_))
             case, veto = gate.decide(flags, marks)
 
         def add_block(b, buf):
-            return add_runs(buf, big, *block_delta(b, pp, conf, real, row0, veto))
+            return add_runs(buf, big, *block_delta(b, pp, cols, conf, real, row0, veto))
 
         buf = jax.lax.fori_loop(0, nb, add_block, buf)
         return buf, jax.lax.dynamic_update_index_in_dim(cases, case, ci, 0)

@@ -229,9 +229,12 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
             np.testing.assert_array_equal(via.ravel() > 0, got > 0)
 
 
+_BLOCK = 8  # segments a block (smaller than the update's SEG_BLOCK, so these beams span several)
+
+
 def _segments_and_window(g, window, x, y, yaw, rng_, fov, band, min_range, max_range):
     kind, R = jf.classify_readings(jnp.asarray(rng_, jnp.float32), min_range, max_range)
-    G = raster2d.SEG_BLOCK
+    G = _BLOCK
     n_blocks = -(-raster2d.segment_bound(window) // G)
 
     def one(*a):
@@ -251,9 +254,8 @@ def _segments_and_window(g, window, x, y, yaw, rng_, fov, band, min_range, max_r
 def test_segments_hold_each_cone_cell_once_with_the_windows_geometry(fov_max):
     """The batched update's segments (:func:`segment_cells`) hold exactly the cells the whole
     window classifies as in the cone, each once, with the same class, range and bearing, and
-    their runs scatter onto exactly those cells, when walked in blocks of :data:`SEG_BLOCK`
-    segments as the batched update walks them; a beam never needs more segments than
-    :func:`segment_bound`."""
+    their runs scatter onto exactly those cells, when walked block by block as the batched
+    update walks them; a beam never needs more segments than :func:`segment_bound`."""
     g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
     window = raster2d.cone_window(0.05, 1.2, fov_max, 0.1)
     rng = np.random.default_rng(3)
@@ -262,7 +264,7 @@ def test_segments_hold_each_cone_cell_once_with_the_windows_geometry(fov_max):
     yaw[:8] = rng.integers(0, 4, 8) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 8)  # widest spans
     ras, seg, need = _segments_and_window(g, window, x, y, yaw, rng_, fov, 0.1, 0.02, 1.2)
     assert int(np.max(np.asarray(need))) <= raster2d.segment_bound(window)
-    assert int(np.max(np.asarray(need))) > raster2d.SEG_BLOCK  # the beams span several blocks
+    assert int(np.max(np.asarray(need))) > 2 * _BLOCK  # the beams span several blocks
     # cells outside the grid too: the runs of each beam's cone cells land on the same cells
     via = jax.jit(jax.vmap(lambda r: raster2d.scatter_runs(g, window, r.row, r.start, (r.cone > 0).astype(jnp.float32))))
     np.testing.assert_array_equal(np.asarray(via(seg)), np.asarray(via(ras)))

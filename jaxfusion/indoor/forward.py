@@ -296,6 +296,9 @@ class Prepared(eqx.Module):
         log_range: ``(K,)`` ``log p(z | first echo at r_k)``.
         log_none: ``()`` ``log p(z | no echo)``.
         used: ``()`` bool, the reading is not ignored.
+        valid: ``(R, K)`` bool, the sample counts (:class:`Fan`).
+        c2, s2: ``(R,)`` ``cos 2 phi``, ``sin 2 phi`` of each ray's bearing ``phi`` (for the
+            latent orientations, :func:`latent_detection`).
     """
 
     cell: Int[Array, "R K"]
@@ -303,6 +306,9 @@ class Prepared(eqx.Module):
     log_range: Float[Array, " K"]
     log_none: Float[Array, ""]
     used: Bool[Array, ""]
+    valid: Bool[Array, "R K"]
+    c2: Float[Array, " R"]
+    s2: Float[Array, " R"]
 
 
 def prepare_reading(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"], x, y, yaw, fov, range_,
@@ -313,8 +319,28 @@ def prepare_reading(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"]
     fan = fan_cells(model, grid, x, y, yaw, fov)
     cos_inc = incidence_cos(tensor[:, fan.cell], fan.dx[:, None], fan.dy[:, None])
     det = jnp.where(fan.valid, detection(model, cos_inc), 0.0)
+    c2 = fan.dx * fan.dx - fan.dy * fan.dy
+    s2 = 2.0 * fan.dx * fan.dy
     return Prepared(cell=fan.cell, det=det, log_range=_log_range(model, fan.r, z, kind, min_range, max_range),
-                    log_none=_log_none(model, z, kind, min_range, max_range), used=kind != IGNORED)
+                    log_none=_log_none(model, z, kind, min_range, max_range), used=kind != IGNORED,
+                    valid=fan.valid, c2=c2, s2=s2)
+
+
+def orientation_from_tensor(tensor: Float[Array, "3 N"]) -> Float[Array, " N"]:
+    """The angle (rad, in ``(-pi/2, pi/2]``) of each cell's dominant normal, the structure
+    tensor's main eigenvector (0 where the tensor is zero): the latent orientations' start."""
+    jxx, jxy, jyy = tensor[0], tensor[1], tensor[2]
+    return 0.5 * jnp.arctan2(2.0 * jxy, jxx - jyy)
+
+
+def latent_detection(model: ForwardModel, pre: Prepared, cos2t, sin2t):
+    """:func:`detection` of every sample of a :class:`Prepared` reading under per-cell surface
+    orientations, given as ``cos 2 theta``, ``sin 2 theta`` of the normal's angle ``theta`` gathered at
+    ``pre.cell`` (``(R, K)``): ``cos^2(inc) = (1 + cos 2(phi - theta)) / 2`` for the ray's
+    bearing ``phi``, smooth in ``theta``, and the same from either side of the surface."""
+    cc = 0.5 * (1.0 + cos2t * pre.c2[:, None] + sin2t * pre.s2[:, None])
+    cos_inc = jnp.sqrt(jnp.clip(cc, 0.0, 1.0) + 1e-12)
+    return jnp.where(pre.valid, detection(model, cos_inc), 0.0)
 
 
 def _first_core(s, lr, ln):
@@ -352,14 +378,19 @@ def _first_echo_bwd(res, g):
 _first_echo_ll.defvjp(_first_echo_fwd, _first_echo_bwd)
 
 
-def prepared_log_likelihood(model: ForwardModel, logits: Float[Array, " N"], pre: Prepared):
-    """``log p(reading | map)`` from a :class:`Prepared` reading (0 for an ignored one)."""
+def prepared_log_likelihood(model: ForwardModel, logits: Float[Array, " N"], pre: Prepared, orient=None):
+    """``log p(reading | map)`` from a :class:`Prepared` reading (0 for an ignored one).
+
+    ``orient``: None (the detection terms ``pre.det`` of the fixed normals), or ``(cos 2 theta,
+    sin 2 theta)``, each ``(N,)``, of per-cell normal angles ``theta`` (the latent
+    orientations, :func:`latent_detection`)."""
     lr, ln = pre.log_range, pre.log_none
+    det = pre.det if orient is None else latent_detection(model, pre, orient[0][pre.cell], orient[1][pre.cell])
     if model.fan == "first":
         # the sigmoid on the N cells (once, outside any vmap over readings), then the gather
-        ll = _first_echo_ll(jax.nn.sigmoid(logits)[pre.cell], pre.det, lr, ln)
+        ll = _first_echo_ll(jax.nn.sigmoid(logits)[pre.cell], det, lr, ln)
         return jnp.where(pre.used, ll, 0.0)
-    d = jnp.clip(jax.nn.sigmoid(logits[pre.cell]) * pre.det, 0.0, 1.0 - _EPS)  # (R, K)
+    d = jnp.clip(jax.nn.sigmoid(logits[pre.cell]) * det, 0.0, 1.0 - _EPS)  # (R, K)
     log_free = jnp.log1p(-d)  # (R, K)
     before = jnp.cumsum(log_free, axis=1) - log_free
     lk = jnp.log(jnp.maximum(d, 1e-30)) + before + lr[None, :]
@@ -476,6 +507,8 @@ class ForwardFit(eqx.Module):
             readings face many cells the prior pulls back (the prior is the price of a
             bounded problem).
         seconds: wall time of the solve rounds (s; the first call of a shape compiles too).
+        normal: ``(H, W)`` float32 angle (rad) of each cell's surface normal the fit ended with
+            (the latent orientations, or the structure tensor's under ``orientation="map"``).
     """
 
     logits: Float[Array, "H W"]
@@ -487,23 +520,33 @@ class ForwardFit(eqx.Module):
     log_likelihood: tuple
     log_posterior: tuple
     seconds: float
+    normal: Float[Array, "H W"]
 
 
 def _objective(x, args):
-    models, base, cells, pres, prior_logit, prior_weight = args
-    logits = base.at[cells].set(x)
-    ll = sum(jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0))(m, logits, pre))
+    models, base, cells, pres, prior_logit, prior_weight, base_theta, tcells, theta0, orient_weight = args
+    occ, theta = x
+    logits = base.at[cells].set(occ)
+    orient = None
+    prior = 0.5 * prior_weight * jnp.sum(jnp.square(occ - prior_logit))
+    if tcells is not None:  # the latent orientations: cos 2 theta, sin 2 theta once on the N cells
+        th = base_theta.at[tcells].set(theta)
+        orient = (jnp.cos(2.0 * th), jnp.sin(2.0 * th))
+        # a weak von Mises prior (period pi) around the map's structure-tensor normal: ~ w/2 dtheta^2
+        prior = prior + 0.25 * orient_weight * jnp.sum(1.0 - jnp.cos(2.0 * (theta - theta0)))
+    ll = sum(jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0, None))(m, logits, pre, orient))
              for m, pre in zip(models, pres))
-    prior = 0.5 * prior_weight * jnp.sum(jnp.square(x - prior_logit))
     return -(ll - prior)
 
 
 @eqx.filter_jit
-def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, rtol, atol, max_steps):
-    # the fans and their detection terms are fixed within a round: computed once, not per step
+def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, base_theta, tcells, theta0,
+           orient_weight, rtol, atol, max_steps):
+    # the fans (and, under fixed normals, their detection terms) are fixed within a round:
+    # computed once, not per step
     models = tuple(m for m, _ in classes)
     pres = tuple(prepare(m, grid, tensor, b) for m, b in classes)
-    args = (models, base, cells, pres, prior_logit, prior_weight)
+    args = (models, base, cells, pres, prior_logit, prior_weight, base_theta, tcells, theta0, orient_weight)
     solver = optx.LBFGS(rtol=rtol, atol=atol)
     sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
     return (sol.value, sol.result._value, sol.stats["num_steps"], -_objective(x0, args),
@@ -511,15 +554,24 @@ def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, rt
 
 
 @eqx.filter_jit
-def _total_ll(classes, grid, logits, tensor):
-    return sum(jnp.sum(log_likelihoods(m, grid, logits, tensor, b)) for m, b in classes)
+def _total_ll(classes, grid, logits, tensor, theta=None):
+    if theta is None:
+        return sum(jnp.sum(log_likelihoods(m, grid, logits, tensor, b)) for m, b in classes)
+    orient = (jnp.cos(2.0 * theta), jnp.sin(2.0 * theta))
+    f = lambda m, b: jax.vmap(lambda p: prepared_log_likelihood(m, logits, p, orient))(  # noqa: E731
+        prepare(m, grid, tensor, b))
+    return sum(jnp.sum(f(m, b)) for m, b in classes)
+
+
+ORIENTATIONS = ("latent", "map")
 
 
 def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, *, fixed=None,
                     prior: float = 0.05, prior_weight: float = 0.01, camera_logit: float = 6.0,
                     rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
                     max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0,
-                    normal_sigma: float = 1.5, cut_sigmas: float | None = 5.0) -> ForwardFit:
+                    normal_sigma: float = 1.5, cut_sigmas: float | None = 5.0,
+                    orientation: str = "latent", orientation_weight: float = 0.01) -> ForwardFit:
     """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
 
     Args:
@@ -544,6 +596,13 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
             :func:`length_classes`; None: whole fans).
         rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
             normalised per reading).
+        orientation: ``"latent"`` (default): every touched cell's surface normal is an unknown
+            of the fit beside its occupancy, started from the structure tensor of
+            ``init_logits``; ``"map"``: the normals are the structure tensor's of the map,
+            re-estimated before each round and held fixed within it.
+        orientation_weight: weight of the latent normals' prior around their start (a von
+            Mises density of period pi, ``w / 4 (1 - cos 2 (theta - theta_0))``, about ``w / 2
+            dtheta^2`` near it), which keeps the normals of cells no reading tells apart bounded.
 
     Raises:
         ValueError: naming the argument, for maps not of the grid's shape, a prior outside
@@ -562,6 +621,8 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         raise ValueError(f"prior_weight must be >= 0, got {prior_weight!r}")
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds!r}")
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation must be one of {ORIENTATIONS}, got {orientation!r}")
     prior_logit = math.log(prior / (1 - prior))
     classes = length_classes(model, beams, cut_sigmas=cut_sigmas)
     if not classes:
@@ -583,26 +644,40 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     x = jnp.asarray(x0)
     logits = base_j.at[cells_j].set(x)
     tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
-    lls = [float(_total_ll(classes, grid, logits, tensor))]
+    latent = orientation == "latent"
+    theta_base, tcells, th = None, None, None
+    if latent:
+        # the normals of every touched cell (camera cells too) are unknowns, padded like the cells
+        t_cells = np.nonzero(touched.reshape(-1))[0].astype(np.int32)
+        t_cells = np.concatenate([t_cells, np.full(_bucket(t_cells.size, 1024) - t_cells.size, h * w, np.int32)])
+        theta_base = jnp.concatenate([orientation_from_tensor(tensor), jnp.zeros(1)])
+        tcells = jnp.asarray(t_cells)
+        th = theta_base[tcells]
+    th0 = th
+    full_theta = lambda t: theta_base.at[tcells].set(t)  # noqa: E731
+    lls = [float(_total_ll(classes, grid, logits, tensor, full_theta(th) if latent else None))]
     results, steps, posts, seconds = [], [], [], 0.0
     for _ in range(rounds):
         t0 = time.perf_counter()
-        x, res, n, before, after = _solve(classes, grid, base_j, cells_j, tensor, x, jnp.float32(prior_logit),
-                                          jnp.float32(prior_weight), rtol, atol, max_steps)
+        (x, th), res, n, before, after = _solve(classes, grid, base_j, cells_j, tensor, (x, th),
+                                                jnp.float32(prior_logit), jnp.float32(prior_weight), theta_base,
+                                                tcells, th0, jnp.float32(orientation_weight), rtol, atol, max_steps)
         posts.append((float(before), float(after)))
         x.block_until_ready()
         seconds += time.perf_counter() - t0
         logits = base_j.at[cells_j].set(x)
-        lls.append(float(_total_ll(classes, grid, logits, tensor)))
-        tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
+        lls.append(float(_total_ll(classes, grid, logits, tensor, full_theta(th) if latent else None)))
+        if not latent:
+            tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
         results.append(int(res))
         steps.append(int(n))
     L = logits[:-1].reshape(h, w)
     prob = jax.nn.sigmoid(L)
     known = jnp.asarray(touched | fx)
+    normal = (full_theta(th)[:-1] if latent else orientation_from_tensor(tensor)).reshape(h, w)
     return ForwardFit(logits=L, prob=prob, occupied=(prob > threshold) & known, known=known,
                       result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls),
-                      log_posterior=tuple(posts), seconds=seconds)
+                      log_posterior=tuple(posts), seconds=seconds, normal=normal)
 
 
 def flat_beams(beams: Beams) -> Beams:
@@ -611,7 +686,8 @@ def flat_beams(beams: Beams) -> Beams:
 
 
 __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structure_tensor", "incidence_cos",
-           "detection", "reading_log_likelihood", "Prepared", "prepare_reading", "prepared_log_likelihood", "prepare",
+           "detection", "orientation_from_tensor", "latent_detection", "ORIENTATIONS",
+           "reading_log_likelihood", "Prepared", "prepare_reading", "prepared_log_likelihood", "prepare",
            "log_likelihoods", "log_likelihoods_jit", "touched_cells",
            "ForwardFit", "fit_forward_map", "flat_beams"]
 

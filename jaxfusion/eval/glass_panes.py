@@ -69,6 +69,7 @@ SETTINGS = {
     "min_obstacle_height": 0.05,
     "prior": 0.5,
     "every": 10,
+    "forward_checkpoints": 4,
     "frame_every": D.FRAME_EVERY,
     "voxel_grid": D.VOXEL_GRID,
     "leaf_size": D.LEAF_SIZE,
@@ -216,6 +217,21 @@ def record_chunk(rec, kind: str, summary: dict, end: int, times, *, robot=None, 
         rec.log_maps(*maps)
 
 
+def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
+    """The chunk ends (multiples of ``every`` below ``n_steps``) at which a recording also fits
+    the forward kinds, about ``n_steps * i / n`` for ``i = 1 .. n - 1`` (the fit at the log's end
+    comes on top): so their metrics in the recording are time series, as the inverse kinds' are.
+
+    Raises:
+        ValueError: for ``n`` or ``every`` below 1 or a negative ``n_steps``.
+    """
+    if n < 1 or every < 1 or n_steps < 0:
+        raise ValueError(f"n and every must be >= 1 and n_steps >= 0, got n={n!r}, every={every!r}, "
+                         f"n_steps={n_steps!r}")
+    ends = {min(n_steps, -(-(n_steps * i // n) // every) * every) for i in range(1, n)}
+    return tuple(sorted(e for e in ends if 0 < e < n_steps))
+
+
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
                       figures_dir=None, verbose: bool = False, model: SensorModel | None = None,
                       kinds: tuple[str, ...] = KINDS, forward_model=None) -> dict:
@@ -262,6 +278,11 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         rec, step_time = open_recording(recording, grid, truth_any, step_time, dt=s["dt"], kinds=kinds + fwd,
                                         pane=sc.pane is not None, recording_id=f"glass_panes_{name}_{seed}")
     out = {"metrics": {}, "summary": {}, "maps": {}, "grid": grid, "truth": truth, "log": log, "files": []}
+    n_steps = int(step_time.shape[0])
+    # with a recording, the forward kinds are also fitted at checkpoints over the log (the
+    # readings so far, from the inverse maps then), so their metrics are time series too
+    chk_at = forward_checkpoints(n_steps, every, int(s["forward_checkpoints"])) if rec is not None and fwd else ()
+    snaps = {}  # chunk end -> (ultrasound probability, camera occupied) at the checkpoints
     try:
         for kind in kinds:
             params = kind_params(kind, s, model)
@@ -270,6 +291,8 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                 mm = merged_jit(params, state)
                 occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
                 metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
+                if kind in ("ultrasound", "camera") and end in chk_at:
+                    snaps.setdefault(end, {})[kind] = occ if kind == "camera" else np.asarray(mm.us_prob)
                 if rec is not None:
                     record_chunk(rec, kind, map_summary(metrics, sc.pane), end, step_time, robot=robot, beams=beams,
                                  gate=np.asarray(infos.gate) if kind == "fused" else None,
@@ -286,6 +309,14 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         for kind in fwd:
             from jaxfusion.indoor.forward import forward_map
 
+            for end in sorted(snaps):  # the checkpoints before the log's end
+                part = jax.tree_util.tree_map(lambda a: a[:end], beams)  # noqa: B023
+                cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
+                fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model)
+                occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
+                record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
+                             step_time)
+                rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
                               model=forward_model)
@@ -297,7 +328,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}
             if rec is not None:  # the fitted map and its metrics at the log's last step
-                end = int(step_time.shape[0])
+                end = n_steps
                 record_chunk(rec, kind, out["summary"][kind], end, step_time)
                 rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             if verbose:

@@ -181,3 +181,33 @@ def test_glass_pane_recording_shows_each_forward_map_in_a_view_of_its_own(tmp_pa
     for kind in G.FORWARD_KINDS:
         assert np.array_equal(got[f"map/{kind}"].last, np.where(truth, 254, 0))
         assert f"metrics/pane_detection/{kind}" in got
+
+
+def test_forward_checkpoints_split_the_log_at_chunk_ends_before_its_end():
+    assert G.forward_checkpoints(200, 10, 4) == (50, 100, 150)
+    assert G.forward_checkpoints(95, 10, 4) == (30, 50, 80)  # rounded up to a chunk's end
+    assert G.forward_checkpoints(5, 10, 4) == () and G.forward_checkpoints(200, 10, 1) == ()
+    with pytest.raises(ValueError, match="every"):
+        G.forward_checkpoints(200, 0, 4)
+
+
+def test_forward_metrics_fitted_at_checkpoints_read_back_as_time_series(tmp_path):
+    grid = jf.make_grid((0.0, 0.0), 0.05, (40, 60))
+    truth = np.zeros((40, 60), bool)
+    truth[20, 30:40] = True
+    step_time = np.arange(1, 41) * 0.1
+    path = tmp_path / "fw.rrd"
+    rec, times = G.open_recording(path, grid, truth, step_time, dt=0.1, kinds=G.ALL_KINDS, pane=True,
+                                  recording_id="t")
+    ends = G.forward_checkpoints(40, 10, 4) + (40,)
+    for i, end in enumerate(ends):  # what run_scenario_maps logs per checkpoint fit
+        summary = {"pane_detection": 0.2 * (i + 1), "other_detection": 0.5, "false_positive_cells": 3,
+                   "false_positive_fraction": 0.01, "pane_width": 1.0, "pane_real_width": 2.0}
+        G.record_chunk(rec, "forward", summary, end, times)
+        rec.log_layer("map/forward", np.where(truth, 254, 0).astype(np.uint8))
+    rec.close()
+    got = R.read_recording(path)
+    series = got["metrics/pane_detection/forward"]
+    np.testing.assert_array_equal(series.steps, np.array(ends) - 1)
+    np.testing.assert_allclose(series.values, [0.2, 0.4, 0.6, 0.8])
+    assert len(got["map/forward"].steps) == 4

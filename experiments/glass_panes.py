@@ -39,7 +39,8 @@ pre-processing of :mod:`jaxfusion.indoor.defaults` (see
 ``--forward`` adds the forward-model maps (:mod:`jaxfusion.indoor.forward`, after Thrun, "Learning
 Occupancy Grid Maps with Forward Sensor Models"): ``forward`` (ultrasound only) and
 ``forward_fused`` (the camera's occupied cells as fixed evidence), rows of the same table, with
-their PNGs and, in each ``.rrd``, their fitted maps (one view each) and metrics at the log's end.
+their PNGs and, in each ``.rrd``, their fitted maps (one view each) and metrics, fitted at 3
+checkpoints over the log (the readings so far) and at its end, so they are time series too.
 
 ``--seeds 0 1 2 3`` maps every chosen scenario on each seed instead (no figures or
 recordings) and prints each number's range over the seeds, also written to

@@ -24,9 +24,21 @@ likelihood (``1 - 0.7^n``) and the runs close up (scenario 1, seed 0, ultrasound
 detection 0.70 at ``p_detect = 1``, 0.79 at 0.7, 0.87 at 0.5, 0.91 at 0.3, 0.94 at 0.2).  ``cos^2(inc) = d^T J d / lambda_max(J)`` where
 ``d`` is the bearing and ``J`` the cell's structure tensor (Gaussian-smoothed outer products of
 the occupancy gradient, :func:`structure_tensor`): a straight surface gives its normal,
-a corner, a blob or no structure gives ``cos = 1`` (diffuse).  ``J`` comes from the map
-(the starting map, then the map of the previous round, see :func:`fit_forward_map`) and is
-held fixed within a round.
+a corner, a blob or no structure gives ``cos = 1`` (diffuse).  Under ``orientation="map"``
+``J`` comes from the map (the starting map, then the map of the previous round, see
+:func:`fit_forward_map`) and is held fixed within a round.
+
+**Latent normals** (``orientation="latent"``, the default).  A map's structure tensor is a poor
+normal for the maps this fit makes and starts from: the inverse model paints arcs and the
+maximum-likelihood pane is a broken line, so on ``side_approach`` (seed 0) the tensor misread
+the pane's normal by a median 20-60 deg per cell, and nearly every reading that passed a pane
+cell and read longer (each of them past the true 50 deg limit) was scored as within it, which
+cleared the pane.  So each touched cell's normal angle ``theta`` is an unknown of the fit beside
+its occupancy (Thrun's paper and the issue name this option), started from the tensor's main
+eigenvector (:func:`orientation_from_tensor`), with ``cos^2(inc) = (1 + cos 2(phi - theta)) / 2``
+(:func:`latent_detection`, smooth, either side of a surface) and a weak von Mises prior around
+the start; a cell then stays occupied where one set of readings echoes from it and others,
+past its specular limit, pass it silently.
 
 **Ray-casting order** (``fan="first"``, the default).  The sonar reports the first echo of the
 whole cone (the simulator's, and the SRF08's, rule: the minimum over the fan), so the fan is

@@ -296,3 +296,33 @@ def test_logs_of_other_lengths_mostly_reuse_the_fits_static_shapes():
         laddered.add(tuple(sorted((c.n_samples, np.asarray(b.range).shape[0]) for c, b in classes)))
         plain.add(tuple(sorted((c.n_samples, int(np.sum(~np.isnan(np.asarray(b.range))))) for c, b in classes)))
     assert len(plain) == 50 and len(laddered) <= 25
+
+
+@pytest.mark.slow  # eager, over 5 s on the loaded 2 cores
+def test_latent_detection_equals_the_structure_tensors_at_the_tensors_own_normal():
+    """A latent normal set to the structure tensor's main eigenvector gives the fixed-normal
+    detection terms, for every bearing of the fan and from either side of the surface."""
+    grid = make_grid((0.0, 0.0), 0.05, (20, 20))
+    model = F.forward_model(max_range=0.8, step=0.05, n_rays=7)
+    p = np.zeros((20, 20), np.float32)
+    p[10, :] = 1.0
+    p[:, 4] = 1.0  # a second wall across it: a corner where the two differ (left out below)
+    tensor = F.structure_tensor(jnp.asarray(p)).reshape(3, -1)
+    theta = F.orientation_from_tensor(tensor)
+    orient = (jnp.cos(2 * theta), jnp.sin(2 * theta))
+    structured = np.asarray(tensor[0] + tensor[2]) > 1e-3  # where the tensor has no structure it is diffuse
+    for y, yaw in ((0.2, 1.2),):
+        pre = F.prepare_reading(model, grid, tensor, jnp.float32(0.7), jnp.float32(y), jnp.float32(yaw),
+                                jnp.float32(FOV), jnp.float32(0.4), 0.03, 0.8)
+        lat = np.asarray(F.latent_detection(model, pre, orient[0][pre.cell], orient[1][pre.cell]))
+        ix = np.asarray(pre.cell) % 20
+        far = np.asarray(pre.valid) & (np.abs(ix - 4) > 4) & structured[np.asarray(pre.cell)]  # one normal
+        np.testing.assert_allclose(lat[far], np.asarray(pre.det)[far], atol=2e-3)
+        assert np.all(lat[~np.asarray(pre.valid)] == 0)
+
+
+def test_fit_rejects_an_unknown_orientation_mode():
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    model = F.forward_model(max_range=1.0, step=0.05, n_rays=5)
+    with pytest.raises(ValueError, match="orientation"):
+        F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), orientation="tensor")

@@ -76,6 +76,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     ap.add_argument("--forward", action="store_true",
                     help="also map with the forward model (kinds forward and forward_fused, Thrun 2003)")
+    ap.add_argument("--latent-normals", action="store_true",
+                    help="forward kinds: each cell's surface normal an unknown of the fit (orientation='latent'; "
+                         "default: the map's structure tensor, held fixed within a round)")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
     ap.add_argument("--frame-every", type=int, default=G.SETTINGS["frame_every"],
                     help="Fig. 6 temporal down-sampling: keep every N-th frame of each camera (default %(default)s)")
@@ -96,7 +99,8 @@ def main(argv=None) -> dict:
     if a.max_voxels < 1:
         ap.error("--max-voxels must be >= 1")
     pre = {"frame_every": a.frame_every, "voxel_grid": not a.no_voxel_grid, "leaf_size": a.leaf_size,
-           "max_voxels": a.max_voxels, "outlier_removal": a.outlier_removal}
+           "max_voxels": a.max_voxels, "outlier_removal": a.outlier_removal,
+           "forward_orientation": "latent" if a.latent_normals else "map"}
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
     kinds = G.ALL_KINDS if a.forward else G.KINDS
     if a.seeds is not None:

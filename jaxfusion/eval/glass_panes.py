@@ -70,6 +70,7 @@ SETTINGS = {
     "prior": 0.5,
     "every": 10,
     "forward_checkpoints": 4,
+    "forward_orientation": "map",
     "frame_every": D.FRAME_EVERY,
     "voxel_grid": D.VOXEL_GRID,
     "leaf_size": D.LEAF_SIZE,
@@ -312,14 +313,15 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             for end in sorted(snaps):  # the checkpoints before the log's end
                 part = jax.tree_util.tree_map(lambda a: a[:end], beams)  # noqa: B023
                 cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
-                fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model)
+                fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model,
+                                  orientation=s["forward_orientation"])
                 occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
                 record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
                              step_time)
                 rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
-                              model=forward_model)
+                              model=forward_model, orientation=s["forward_orientation"])
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),

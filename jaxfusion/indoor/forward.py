@@ -28,7 +28,7 @@ a corner, a blob or no structure gives ``cos = 1`` (diffuse).  Under ``orientati
 ``J`` comes from the map (the starting map, then the map of the previous round, see
 :func:`fit_forward_map`) and is held fixed within a round.
 
-**Latent normals** (``orientation="latent"``, the default).  A map's structure tensor is a poor
+**Latent normals** (``orientation="latent"``, an option; ``"map"`` is the default).  A map's structure tensor is a poor
 normal for the maps this fit makes and starts from: the inverse model paints arcs and the
 maximum-likelihood pane is a broken line, so on ``side_approach`` (seed 0) the tensor misread
 the pane's normal by a median 20-60 deg per cell, and nearly every reading that passed a pane
@@ -583,7 +583,7 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
                     rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
                     max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0,
                     normal_sigma: float = 1.5, cut_sigmas: float | None = 5.0,
-                    orientation: str = "latent", orientation_weight: float = 0.01) -> ForwardFit:
+                    orientation: str = "map", orientation_weight: float = 0.01) -> ForwardFit:
     """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
 
     Args:
@@ -608,10 +608,12 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
             :func:`length_classes`; None: whole fans).
         rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
             normalised per reading).
-        orientation: ``"latent"`` (default): every touched cell's surface normal is an unknown
-            of the fit beside its occupancy, started from the structure tensor of
-            ``init_logits``; ``"map"``: the normals are the structure tensor's of the map,
-            re-estimated before each round and held fixed within it.
+        orientation: ``"map"`` (default): the normals are the structure tensor's of the map,
+            re-estimated before each round and held fixed within it; ``"latent"``: every
+            touched cell's surface normal is an unknown of the fit beside its occupancy,
+            started from the structure tensor of ``init_logits`` (keeps more of a pane met
+            at grazing angles, but on the benchmark's log it reaches no optimum within 300
+            steps a round and takes 80 s against 5 s, so it is not the default).
         orientation_weight: weight of the latent normals' prior around their start (a von
             Mises density of period pi, ``w / 4 (1 - cos 2 (theta - theta_0))``, about ``w / 2
             dtheta^2`` near it), which keeps the normals of cells no reading tells apart bounded.

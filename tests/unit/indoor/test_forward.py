@@ -302,7 +302,6 @@ def test_logs_of_other_lengths_mostly_reuse_the_fits_static_shapes():
     assert len(plain) == 50 and len(laddered) <= 25
 
 
-@pytest.mark.slow  # eager, over 5 s on the loaded 2 cores
 def test_latent_detection_equals_the_structure_tensors_at_the_tensors_own_normal():
     """A latent normal set to the structure tensor's main eigenvector gives the fixed-normal
     detection terms, for every bearing of the fan and from either side of the surface."""
@@ -311,16 +310,23 @@ def test_latent_detection_equals_the_structure_tensors_at_the_tensors_own_normal
     p = np.zeros((20, 20), np.float32)
     p[10, :] = 1.0
     p[:, 4] = 1.0  # a second wall across it: a corner where the two differ (left out below)
-    tensor = F.structure_tensor(jnp.asarray(p)).reshape(3, -1)
-    theta = F.orientation_from_tensor(tensor)
-    orient = (jnp.cos(2 * theta), jnp.sin(2 * theta))
-    structured = np.asarray(tensor[0] + tensor[2]) > 1e-3  # where the tensor has no structure it is diffuse
+
+    @jax.jit  # as the fit runs them (op by op it took minutes on 2 loaded cores)
+    def detections(p, y, yaw):
+        tensor = F.structure_tensor(p).reshape(3, -1)
+        theta = F.orientation_from_tensor(tensor)
+        pre = F.prepare_reading(model, grid, tensor, jnp.float32(0.7), y, yaw, jnp.float32(FOV), jnp.float32(0.4),
+                                0.03, 0.8)
+        lat = F.latent_detection(model, pre, jnp.cos(2 * theta)[pre.cell], jnp.sin(2 * theta)[pre.cell])
+        return tensor, pre, lat
+
     for y, yaw in ((0.2, 1.2),):
-        pre = F.prepare_reading(model, grid, tensor, jnp.float32(0.7), jnp.float32(y), jnp.float32(yaw),
-                                jnp.float32(FOV), jnp.float32(0.4), 0.03, 0.8)
-        lat = np.asarray(F.latent_detection(model, pre, orient[0][pre.cell], orient[1][pre.cell]))
+        tensor, pre, lat = detections(jnp.asarray(p), jnp.float32(y), jnp.float32(yaw))
+        structured = np.asarray(tensor[0] + tensor[2]) > 1e-3  # where the tensor has no structure it is diffuse
+        lat = np.asarray(lat)
         ix = np.asarray(pre.cell) % 20
         far = np.asarray(pre.valid) & (np.abs(ix - 4) > 4) & structured[np.asarray(pre.cell)]  # one normal
+        assert far.sum() > 10
         np.testing.assert_allclose(lat[far], np.asarray(pre.det)[far], atol=2e-3)
         assert np.all(lat[~np.asarray(pre.valid)] == 0)
 

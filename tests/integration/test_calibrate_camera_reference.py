@@ -55,7 +55,10 @@ def test_camera_reference_leaves_the_glass_pane_unknown(camera_log):
 def test_readings_that_end_on_the_pane_are_not_fitted_and_the_count_left_is_reported(camera_log, tmp_path, capsys):
     path, ref = camera_log
     out = tmp_path / "p.json"
-    rc = cli.main(["calibrate", "ultrasound", str(path), "--reference", "camera", "--out", str(out)])
+    # --holdout 0: the held-out maps are checked against a map reference in test_calibrate_logs;
+    # here the count of readings the camera leaves is the point (and the suite is over budget)
+    rc = cli.main(["calibrate", "ultrasound", str(path), "--reference", "camera", "--holdout", "0",
+                   "--out", str(out)])
     text = capsys.readouterr().out
     assert rc == cli.EXIT_OK
     m = re.search(r"readings: (\d+) read, (\d+) inside the reference's extent, (\d+) ending in cells the camera "
@@ -68,7 +71,7 @@ def test_readings_that_end_on_the_pane_are_not_fitted_and_the_count_left_is_repo
     row, col, ok = ref.cell(ex, ey)
     observed = ok & ref.known[row, col] & ref.inside(r.x, r.y)
     assert n_read == len(r) and n_cam == int(observed.sum()) < n_inside
-    assert n_fit + n_held == n_cam
+    assert n_fit == n_cam and n_held == 0
     # readings whose echo came from the pane (their end point within 3 cm of it) are all left out
     on_pane = np.isfinite(r.range) & (r.range < r.max_range) & (np.abs(ey - PANE[0][1]) < 0.03) \
         & (ex > PANE[0][0] + 0.05) & (ex < PANE[1][0] - 0.05)

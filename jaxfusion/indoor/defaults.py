@@ -40,8 +40,8 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       the voxel grid its neighbour search is an exact grid search
       (:func:`jaxfusion.indoor.preprocess.grid_knn_mean_distance_kernel`, the same result as
       the brute force, no longer quadratic in the slots), but on the 18,000-voxel frame of
-      ``benchmarks/bench_step.py`` it still takes about 170 ms of CPU per frame, about 11
-      times the rest of a step (15 ms), measured on the shared 2-core machine; it also adds
+      ``benchmarks/bench_step.py`` the full chain takes 277-349 ms of CPU per step against
+      16-18 ms for the rest (15-20 times; quiet 2-core machine, two runs); it also adds
       about 5 s of compile time to each jitted step.  The simulated depth noise is Gaussian
       (``1.2e-3 d^2``), without the stray returns the filter is for.
 """

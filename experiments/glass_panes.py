@@ -79,6 +79,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--latent-normals", action="store_true",
                     help="forward kinds: each cell's surface normal an unknown of the fit (orientation='latent'; "
                          "default: the map's structure tensor, held fixed within a round)")
+    ap.add_argument("--forward-fallback", choices=("inverse", "prior"), default=G.SETTINGS["forward_fallback"],
+                    help="forward kinds: the cells the readings leave to the prior take the inverse-model map's state "
+                         "(inverse, default) or stay at the prior (prior: free, and not known)")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
     ap.add_argument("--frame-every", type=int, default=G.SETTINGS["frame_every"],
                     help="Fig. 6 temporal down-sampling: keep every N-th frame of each camera (default %(default)s)")
@@ -100,7 +103,7 @@ def main(argv=None) -> dict:
         ap.error("--max-voxels must be >= 1")
     pre = {"frame_every": a.frame_every, "voxel_grid": not a.no_voxel_grid, "leaf_size": a.leaf_size,
            "max_voxels": a.max_voxels, "outlier_removal": a.outlier_removal,
-           "forward_orientation": "latent" if a.latent_normals else "map"}
+           "forward_orientation": "latent" if a.latent_normals else "map", "forward_fallback": a.forward_fallback}
     scen = ("scenario1",) if a.quick and a.scenarios is None else a.scenarios
     kinds = G.ALL_KINDS if a.forward else G.KINDS
     if a.seeds is not None:

@@ -71,6 +71,7 @@ SETTINGS = {
     "every": 10,
     "forward_checkpoints": 4,
     "forward_orientation": "map",
+    "forward_fallback": "inverse",
     "frame_every": D.FRAME_EVERY,
     "voxel_grid": D.VOXEL_GRID,
     "leaf_size": D.LEAF_SIZE,
@@ -233,6 +234,20 @@ def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
     return tuple(sorted(e for e in ends if 0 < e < n_steps))
 
 
+def _fallback(kind: str, s: dict, inverse: dict):
+    """The inverse-model map whose occupied cells a forward kind's ``prior_decided`` cells take
+    (``forward_fallback="inverse"``): the ultrasound layer for ``forward``, the gate's fused
+    map (the ultrasound layer where it was not built) for ``forward_fused``; None under
+    ``"prior"``."""
+    if s["forward_fallback"] == "prior":
+        return None
+    if s["forward_fallback"] != "inverse":
+        raise ValueError(f"forward_fallback must be 'inverse' or 'prior', got {s['forward_fallback']!r}")
+    if kind == "forward_fused" and "fused_occupied" in inverse:
+        return inverse["fused_occupied"]
+    return inverse["ultrasound_occupied"]
+
+
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
                       figures_dir=None, verbose: bool = False, model: SensorModel | None = None,
                       kinds: tuple[str, ...] = KINDS, forward_model=None) -> dict:
@@ -292,8 +307,9 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                 mm = merged_jit(params, state)
                 occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
                 metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
-                if kind in ("ultrasound", "camera") and end in chk_at:
+                if kind in ("ultrasound", "camera", "fused") and end in chk_at:
                     snaps.setdefault(end, {})[kind] = occ if kind == "camera" else np.asarray(mm.us_prob)
+                    snaps[end][f"{kind}_occupied"] = occ
                 if rec is not None:
                     record_chunk(rec, kind, map_summary(metrics, sc.pane), end, step_time, robot=robot, beams=beams,
                                  gate=np.asarray(infos.gate) if kind == "fused" else None,
@@ -314,18 +330,23 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                 part = jax.tree_util.tree_map(lambda a: a[:end], beams)  # noqa: B023
                 cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
                 fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model,
-                                  orientation=s["forward_orientation"])
+                                  orientation=s["forward_orientation"],
+                                  fallback_occupied=_fallback(kind, s, snaps[end]))
                 occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
                 record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
                              step_time)
                 rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
+            inv = {f"{k}_occupied": v["occupied"] for k, v in out["maps"].items()}
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
-                              model=forward_model, orientation=s["forward_orientation"])
+                              model=forward_model, orientation=s["forward_orientation"],
+                              fallback_occupied=_fallback(kind, s, inv))
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),
-                                  "log_likelihood": list(fit.log_likelihood), "seconds": fit.seconds}
+                                  "log_likelihood": list(fit.log_likelihood), "seconds": fit.seconds,
+                                  "prior_decided_cells": int(np.asarray(fit.prior_decided).sum()),
+                                  "fallback": s["forward_fallback"]}
             out["metrics"][kind] = metrics
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}

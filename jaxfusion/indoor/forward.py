@@ -412,6 +412,43 @@ def prepared_log_likelihood(model: ForwardModel, logits: Float[Array, " N"], pre
     return jnp.where(pre.used, ll, 0.0)
 
 
+def _ll_of_occupancy(model: ForwardModel, pe, det, pre: Prepared):
+    """``log p(reading | map)`` from the gathered occupancy ``pe`` (``(R, K)``) of its fan's cells."""
+    if model.fan == "first":
+        return _first_echo_ll(pe, det, pre.log_range, pre.log_none)
+    d = jnp.clip(pe * det, 0.0, 1.0 - _EPS)
+    log_free = jnp.log1p(-d)
+    before = jnp.cumsum(log_free, axis=1) - log_free
+    lk = jnp.where(d > 0, jnp.log(jnp.maximum(d, 1e-30)) + before + pre.log_range[None, :], -jnp.inf)
+    per_ray = jnp.logaddexp(jax.nn.logsumexp(lk, axis=1), jnp.sum(log_free, axis=1) + pre.log_none)
+    return jax.nn.logsumexp(per_ray) - math.log(model.n_rays)
+
+
+def data_influence(model: ForwardModel, grid: Grid, logits: Float[Array, " N"], tensor: Float[Array, "3 N"],
+                   beams: Beams, orient=None) -> Float[Array, " N"]:
+    """Per cell, ``sum_r |d log p(z_r | map) / d p_c|`` over the readings ``r`` of a flat batch:
+    how many nats the readings' log-likelihood moves per unit of the cell's occupancy
+    probability ``p_c`` at the map ``logits`` (``(N,)``; ``orient`` as in
+    :func:`prepared_log_likelihood`).
+
+    A first-echo sensor tells nothing about a cell that is never the nearest surface of a cone
+    and that no cone looks through before its echo: the inside of a concave corner (a pane's
+    foot at a wall, its end at a stand) and a pane's end seen only past the cones' nearest
+    points.  Such cells have (nearly) zero influence, and :func:`fit_forward_map` marks them
+    ``prior_decided``.  Taken in ``p`` rather than in the logit, so that a cell the fit drove to
+    0 or 1 still shows the readings that hold it there."""
+    pres = prepare(model, grid, tensor, beams)
+    p = jax.nn.sigmoid(logits)
+
+    def one(pre):
+        det = pre.det if orient is None else latent_detection(model, pre, orient[0][pre.cell], orient[1][pre.cell])
+        g = jax.grad(lambda pe: _ll_of_occupancy(model, pe, det, pre))(p[pre.cell])
+        return jnp.where(pre.valid & pre.used, jnp.abs(g), 0.0)
+
+    g = jax.vmap(one)(pres)
+    return jnp.zeros(logits.shape[0], g.dtype).at[pres.cell.reshape(-1)].add(g.reshape(-1))
+
+
 def prepare(model: ForwardModel, grid: Grid, tensor: Float[Array, "3 N"], beams: Beams) -> Prepared:
     """:func:`prepare_reading` of a flat ``(B,)`` batch (vmapped)."""
     f = lambda b: prepare_reading(model, grid, tensor, b.x, b.y, b.yaw, b.fov, b.range,  # noqa: E731
@@ -521,6 +558,15 @@ class ForwardFit(eqx.Module):
         seconds: wall time of the solve rounds (s; the first call of a shape compiles too).
         normal: ``(H, W)`` float32 angle (rad) of each cell's surface normal the fit ended with
             (the latent orientations, or the structure tensor's under ``orientation="map"``).
+        influence: ``(H, W)`` float32 :func:`data_influence` of the fitted map under the last
+            round's normals (nats per unit of occupancy probability).
+        prior_decided: ``(H, W)`` bool, touched cells (camera cells excepted) where the readings
+            are too weak to move the cell against the prior: moving it from the prior to
+            ``p = 0.5`` would gain, to first order, less log-likelihood (``influence * |0.5 -
+            prior|``) than the prior's penalty for the move (``prior_weight / 2 *
+            logit(prior)^2``).  A first-echo sensor leaves such cells in concave corners and at
+            pane ends seen only past the cones' nearest points (see :func:`data_influence`).
+            Those that end free are not ``known``: the readings never said they are free.
     """
 
     logits: Float[Array, "H W"]
@@ -533,6 +579,8 @@ class ForwardFit(eqx.Module):
     log_posterior: tuple
     seconds: float
     normal: Float[Array, "H W"]
+    influence: Float[Array, "H W"]
+    prior_decided: Bool[Array, "H W"]
 
 
 def _objective(x, args):
@@ -573,6 +621,12 @@ def _total_ll(classes, grid, logits, tensor, theta=None):
     f = lambda m, b: jax.vmap(lambda p: prepared_log_likelihood(m, logits, p, orient))(  # noqa: E731
         prepare(m, grid, tensor, b))
     return sum(jnp.sum(f(m, b)) for m, b in classes)
+
+
+@eqx.filter_jit
+def _influence(classes, grid, logits, tensor, theta=None):
+    orient = None if theta is None else (jnp.cos(2.0 * theta), jnp.sin(2.0 * theta))
+    return sum(data_influence(m, grid, logits, tensor, b, orient) for m, b in classes)
 
 
 ORIENTATIONS = ("latent", "map")
@@ -671,7 +725,9 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     full_theta = lambda t: theta_base.at[tcells].set(t)  # noqa: E731
     lls = [float(_total_ll(classes, grid, logits, tensor, full_theta(th) if latent else None))]
     results, steps, posts, seconds = [], [], [], 0.0
+    used_tensor = tensor
     for _ in range(rounds):
+        used_tensor = tensor
         t0 = time.perf_counter()
         (x, th), res, n, before, after = _solve(classes, grid, base_j, cells_j, tensor, (x, th),
                                                 jnp.float32(prior_logit), jnp.float32(prior_weight), theta_base,
@@ -687,11 +743,19 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         steps.append(int(n))
     L = logits[:-1].reshape(h, w)
     prob = jax.nn.sigmoid(L)
-    known = jnp.asarray(touched | fx)
+    influence = _influence(classes, grid, logits, used_tensor, full_theta(th) if latent else None)
+    influence = np.asarray(influence)[:-1].reshape(h, w)
+    # the readings' first-order gain for moving a cell from the prior to p = 0.5, against the
+    # prior's penalty for the same move
+    penalty = 0.5 * prior_weight * prior_logit ** 2
+    decided = touched & ~fx & (influence * abs(0.5 - prior) < penalty)
+    occupied = np.asarray(prob > threshold) & (touched | fx)
+    known = (touched | fx) & ~(decided & ~occupied)
     normal = (full_theta(th)[:-1] if latent else orientation_from_tensor(tensor)).reshape(h, w)
-    return ForwardFit(logits=L, prob=prob, occupied=(prob > threshold) & known, known=known,
+    return ForwardFit(logits=L, prob=prob, occupied=jnp.asarray(occupied), known=jnp.asarray(known),
                       result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls),
-                      log_posterior=tuple(posts), seconds=seconds, normal=normal)
+                      log_posterior=tuple(posts), seconds=seconds, normal=normal,
+                      influence=jnp.asarray(influence, jnp.float32), prior_decided=jnp.asarray(decided))
 
 
 def flat_beams(beams: Beams) -> Beams:
@@ -702,12 +766,12 @@ def flat_beams(beams: Beams) -> Beams:
 __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structure_tensor", "incidence_cos",
            "detection", "orientation_from_tensor", "latent_detection", "ORIENTATIONS",
            "reading_log_likelihood", "Prepared", "prepare_reading", "prepared_log_likelihood", "prepare",
-           "log_likelihoods", "log_likelihoods_jit", "touched_cells",
+           "log_likelihoods", "log_likelihoods_jit", "touched_cells", "data_influence",
            "ForwardFit", "fit_forward_map", "flat_beams"]
 
 
 def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
-                **fit_kw) -> ForwardFit:
+                fallback_occupied=None, **fit_kw) -> ForwardFit:
     """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
 
     Args:
@@ -718,14 +782,34 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
             (ultrasound only).  The returned ``occupied`` and ``known`` include them.
         model: the :class:`ForwardModel`; None builds :func:`forward_model` with the beams'
             largest ``max_range``.
+        fallback_occupied: ``(H, W)`` bool, an inverse-model map's occupied cells (the
+            pipeline's), or None.  Given, every ``prior_decided`` cell (one the readings leave
+            to the prior, :class:`ForwardFit`) takes its state from it: the forward map where
+            the readings decide, the inverse model where they cannot (concave corners, pane ends
+            past the cones' nearest points, which the inverse model's arcs paint).  The cells it
+            makes occupied are ``known``.  None: they stay at the prior (free, and not known).
         fit_kw: passed to :func:`fit_forward_map`.
+
+    Raises:
+        ValueError: for a ``fallback_occupied`` not of the grid's shape (and see
+            :func:`fit_forward_map`).
     """
     flat = flat_beams(beams)
     if model is None:
         model = forward_model(max_range=float(np.nanmax(np.asarray(flat.max_range))))
     p = np.clip(np.asarray(us_prob, np.float64), 1e-6, 1 - 1e-6)
     init = np.log(p / (1 - p)).astype(np.float32)
+    fb = None
+    if fallback_occupied is not None:
+        fb = np.asarray(fallback_occupied, bool)
+        if fb.shape != tuple(grid.shape):
+            raise ValueError(f"fallback_occupied must have shape {tuple(grid.shape)}, got {fb.shape}")
     fit = fit_forward_map(model, grid, flat, init, fixed=camera_occupied, **fit_kw)
+    if fb is not None:
+        dec = np.asarray(fit.prior_decided)
+        occ = np.where(dec, fb, np.asarray(fit.occupied))
+        fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit,
+                          (jnp.asarray(occ), jnp.asarray(np.asarray(fit.known) | (dec & occ))))
     if camera_occupied is not None:
         cam = jnp.asarray(camera_occupied, bool)
         fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit, (fit.occupied | cam, fit.known | cam))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -336,3 +337,50 @@ def test_fit_rejects_an_unknown_orientation_mode():
     model = F.forward_model(max_range=1.0, step=0.05, n_rays=5)
     with pytest.raises(ValueError, match="orientation"):
         F.fit_forward_map(model, grid, _some_beams(), np.zeros((30, 30)), orientation="tensor")
+
+
+def _corner():
+    """A wall along y = 0.1 m and a pane at right angles to it (x = 0.5 m, up to y = 0.85 m),
+    seen from the east at 0.8 m, as scenario 2's robot sees its pane: a concave corner."""
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    truth = np.zeros(grid.shape, bool)
+    truth[2, :] = True
+    truth[2:17, 10] = True
+    model = F.forward_model(max_range=1.5, step=0.05, n_rays=15)
+    xs, ys, yaws, rs = [], [], [], []
+    for y in np.arange(0.35, 0.6, 0.05):
+        for yaw in np.radians([165.0, 180.0, 195.0, 210.0]):
+            xs.append(1.3), ys.append(y), yaws.append(yaw)
+            rs.append(_cast(model, grid, truth, 1.3, y, yaw, max_range=1.5))
+    beams = make_beams(xs, ys, yaws, np.array(rs, np.float32), min_range=0.03, max_range=1.5, fov=FOV)
+    return grid, truth, model, beams
+
+
+@pytest.mark.slow  # over 5 s on 2 loaded cores (compilation)
+def test_a_first_echo_sensor_tells_nothing_about_the_inside_of_a_concave_corner():
+    grid, truth, model, beams = _corner()
+    logits = jnp.asarray(np.where(truth, 4.0, -4.0).reshape(-1), jnp.float32)
+    tensor = F.structure_tensor(jnp.asarray(truth, jnp.float32)).reshape(3, -1)
+    inf = np.asarray(eqx.filter_jit(F.data_influence)(model, grid, logits, tensor, beams)).reshape(30, 30)
+    assert inf[9, 10] > 0.5  # the pane cell the cones meet head-on: its echo
+    assert inf[9, 16] > 0.5  # a free cell in front of it: the cones look through it
+    # the pane's last cell at the wall is never the nearest surface of a cone, and no cone looks
+    # through it before its echo: what is left is the short-reading term behind the echoes
+    assert inf[3, 10] < 0.1 * inf[9, 10]
+
+
+@pytest.mark.slow  # two fits (L-BFGS compilation): over 5 s
+def test_cells_the_readings_leave_to_the_prior_are_unknown_or_taken_from_the_inverse_map():
+    grid, truth, model, beams = _corner()
+    init = np.where(truth, 2.0, -2.0).astype(np.float32)  # an inverse map that has the corner
+    p = 1.0 / (1.0 + np.exp(-init))
+    fit = F.forward_map(grid, beams, p, model=model, rounds=1)
+    dec, known, occ = (np.asarray(a) for a in (fit.prior_decided, fit.known, fit.occupied))
+    assert dec[3, 10] and not occ[3, 10] and not known[3, 10]  # left to the prior: free, not known
+    assert occ[9, 10] and known[9, 10] and not dec[9, 10]
+    fb = F.forward_map(grid, beams, p, model=model, rounds=1, fallback_occupied=truth)
+    focc, fknown = np.asarray(fb.occupied), np.asarray(fb.known)
+    assert focc[3, 10] and fknown[3, 10]  # the inverse map's state, and known (counted as observed)
+    np.testing.assert_array_equal(focc[~dec], occ[~dec])  # the readings' cells untouched
+    with pytest.raises(ValueError, match="fallback_occupied"):
+        F.forward_map(grid, beams, p, model=model, fallback_occupied=np.zeros((2, 2), bool))

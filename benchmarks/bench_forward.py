@@ -73,7 +73,7 @@ def main(argv=None) -> dict:
         times.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
     med = statistics.median(times)
-    n_cells = int(np.asarray(fit.known).sum())  # the unknowns: cells some (cut) fan samples
+    n_cells = int(np.asarray(fit.known | fit.prior_decided).sum())  # the unknowns: cells some (cut) fan samples
     cpu = statistics.median(cpus)
     rows = [{"readings": n_read, "cells": n_cells, "rounds": len(fit.steps), "steps": "+".join(map(str, fit.steps)),
              "result": ",".join(map(str, fit.result)), "ll start": fit.log_likelihood[0],

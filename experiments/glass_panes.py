@@ -41,6 +41,10 @@ Occupancy Grid Maps with Forward Sensor Models"): ``forward`` (ultrasound only) 
 ``forward_fused`` (the camera's occupied cells as fixed evidence), rows of the same table, with
 their PNGs and, in each ``.rrd``, their fitted maps (one view each) and metrics, fitted at 3
 checkpoints over the log (the readings so far) and at its end, so they are time series too.
+The cells the readings leave to the prior (``prior_decided``: concave corners, pane ends past
+the cones' nearest points) take the inverse-model map's state (the ultrasound layer for
+``forward``, the gate's fused map for ``forward_fused``); ``--forward-fallback prior`` leaves
+them at the prior (free) instead.
 
 ``--seeds 0 1 2 3`` maps every chosen scenario on each seed instead (no figures or
 recordings) and prints each number's range over the seeds, also written to

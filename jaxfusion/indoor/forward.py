@@ -74,6 +74,16 @@ from the inverse-model map, whose walls are already where the readings say.  Cel
 touches are left out of the unknowns; in fused mode the camera's occupied cells are fixed
 evidence (logit ``camera_logit``) and left out too.
 
+**Cells the readings leave to the prior.**  A first-echo sensor tells nothing about a cell
+that is never the nearest surface of a cone and that no cone looks through before its echo
+(the inside of a concave corner; a pane's end seen only past the cones' nearest points): its
+:func:`data_influence` is (nearly) zero and the prior alone decides it, which is why the fitted
+panes of the glass-pane scenarios came out short at their stands and at the wall.  The fit
+marks such cells ``prior_decided`` (the readings' first-order gain for moving the cell from the
+prior to ``p = 0.5`` is below the prior's penalty for the move); left free they are not
+``known``, and :func:`forward_map` can give them an inverse-model map's state instead
+(``fallback_occupied``).
+
 :func:`fit_forward_map` returns a :class:`ForwardFit` with the map, the result code, the steps
 and the final log-likelihood.
 """

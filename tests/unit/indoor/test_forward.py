@@ -384,3 +384,18 @@ def test_cells_the_readings_leave_to_the_prior_are_unknown_or_taken_from_the_inv
     np.testing.assert_array_equal(focc[~dec], occ[~dec])  # the readings' cells untouched
     with pytest.raises(ValueError, match="fallback_occupied"):
         F.forward_map(grid, beams, p, model=model, fallback_occupied=np.zeros((2, 2), bool))
+
+
+def test_the_glass_pane_experiments_forward_kinds_fall_back_on_their_own_inverse_map():
+    from jaxfusion.eval import glass_panes as G
+
+    us, fused = np.zeros((2, 2), bool), np.ones((2, 2), bool)
+    inv = {"ultrasound_occupied": us, "fused_occupied": fused}
+    s = dict(G.SETTINGS)
+    assert s["forward_fallback"] == "inverse"
+    assert G._fallback("forward", s, inv) is us
+    assert G._fallback("forward_fused", s, inv) is fused
+    assert G._fallback("forward_fused", s, {"ultrasound_occupied": us}) is us  # no gate map built
+    assert G._fallback("forward", dict(s, forward_fallback="prior"), inv) is None
+    with pytest.raises(ValueError, match="forward_fallback must be 'inverse' or 'prior', got 'both'"):
+        G._fallback("forward", dict(s, forward_fallback="both"), inv)

@@ -251,8 +251,11 @@ def voxel_downsample(points, mask, leaf_size, max_voxels: int):
 _KEY_BITS = 10  # cell index bits per axis in the sort key: 1,024 cells along each axis
 _KEY_SPAN = 1 << _KEY_BITS
 _KEY_NONE = 1 << (3 * _KEY_BITS)  # sort key of an invalid point, after every cell
-_WIDE = 2  # stencil radius (cells) of the second pass
-_MAX_ITER = 64  # bisection steps on the k-th distance before a point goes to the brute force
+_MAX_ITER = 64  # cuts of the k-th distance's bracket before a point goes to the next tier
+_CHUNK = 8  # points of one cell that share its candidates in the first pass
+_CHUNK_BLOCK = 8  # chunks per step of the first pass's loop (64 query rows)
+_WIDE_BLOCK = 32  # points per step of the second pass's loop
+_BRUTE_BLOCK = 64  # points per step of the brute force's loop
 #: grid-search cell after a voxel grid, in leaves: on the surfaces a depth camera sees (about
 #: one centroid per leaf) the 51 nearest lie within about 4 leaves, and at 4 leaves 93 % of
 #: the points of ``benchmarks/bench_step.py``'s frame are settled by the first pass
@@ -268,7 +271,7 @@ class KnnCounts(eqx.Module):
     Attributes:
         n_stencil: points whose ``k`` nearest neighbours provably lie in the 3 x 3 x 3 cells
             around them (exact).
-        n_wide: points that needed the 5 x 5 x 5 cells (exact).
+        n_wide: points that needed the second pass's 4 x 4 x 4 cells (exact).
         n_bruteforce: points whose neighbours no stencil could guarantee (far outliers, cells
             over the candidate slots, points beyond the key range): searched by brute force
             against every point (exact).
@@ -279,140 +282,150 @@ class KnnCounts(eqx.Module):
     n_bruteforce: Int[Array, ""]
 
 
-def _stencil_candidates(skey, qcell, radius: int, cap: int):
-    """Sorted-order indices of the points in the ``(2 r + 1)^3`` cells around each query cell.
+def _count(mask):
+    """Row counts of a ``(R, C)`` bool array as float32, by a matrix-vector product (on XLA's
+    CPU backend about 3x faster than a sum reduction of the same array)."""
+    return jnp.dot(mask.astype(jnp.float32), jnp.ones((mask.shape[1],), jnp.float32),
+                   precision=lax.Precision.HIGHEST)
 
-    ``skey``: ``(N,)`` sorted cell keys; ``qcell``: ``(M, 3)`` int32 cell indices (x, y, z).  A
-    row of ``2 r + 1`` cells along x is one contiguous run of the sorted keys, found by two
-    binary searches; the runs are packed into ``cap`` slots (each run's id scattered at its
-    first slot, then a running maximum).  Returns ``(idx, ok, over)``: ``(M, cap)`` int32 and
-    bool, and ``(M,)`` bool, True where the runs held more than ``cap`` points (the list is
-    then incomplete).
-    """
-    r = radius
-    off = np.arange(-r, r + 1)
+
+def _rowsum(x):
+    return jnp.dot(x, jnp.ones((x.shape[1],), jnp.float32), precision=lax.Precision.HIGHEST)
+
+
+def _runs(skey, qcell, lo_off, width: int):
+    """Start and length in the sorted keys of the ``width**2`` rows of ``width`` cells along x
+    of the ``width**3`` cells from ``qcell + lo_off`` (``(M, 3)`` int32 each): a row is one
+    contiguous run of the sorted keys, found by two binary searches."""
+    off = np.arange(width)
     dz, dy = (a.ravel() for a in np.meshgrid(off, off, indexing="ij"))
-    n_runs = dz.size
     lim = _KEY_SPAN - 1
-    z = jnp.clip(qcell[:, 2:3] + jnp.asarray(dz, jnp.int32)[None, :], 0, lim)
-    y = jnp.clip(qcell[:, 1:2] + jnp.asarray(dy, jnp.int32)[None, :], 0, lim)
+    first = qcell + lo_off
+    z = jnp.clip(first[:, 2:3] + jnp.asarray(dz, jnp.int32)[None, :], 0, lim)
+    y = jnp.clip(first[:, 1:2] + jnp.asarray(dy, jnp.int32)[None, :], 0, lim)
     row = (z << (2 * _KEY_BITS)) | (y << _KEY_BITS)
-    x0 = jnp.clip(qcell[:, 0:1] - r, 0, lim)
-    x1 = jnp.clip(qcell[:, 0:1] + r, 0, lim)
+    x0 = jnp.clip(first[:, 0:1], 0, lim)
+    x1 = jnp.clip(first[:, 0:1] + (width - 1), 0, lim)
     start = jnp.searchsorted(skey, row | x0, side="left").astype(jnp.int32)
     end = jnp.searchsorted(skey, row | x1, side="right").astype(jnp.int32)
-    lens = end - start
+    return start, end - start
+
+
+def _pack(start, lens, cap: int):
+    """Sorted-order indices ``(M, cap)`` of the runs ``start``, ``lens`` ``(M, R)`` laid end to
+    end, the mask of the slots used and the runs' total.  Slot ``j`` of run ``r`` holds
+    ``start_r + j - offset_r``: ``j`` plus a step that changes at each run's first slot, a sum
+    of ``R - 1`` compares (no scatter, no running maximum)."""
     offs = jnp.cumsum(lens, axis=1) - lens
     total = jnp.sum(lens, axis=1)
-    m = qcell.shape[0]
-    at = jnp.where((lens > 0) & (offs < cap), offs, cap)
-    rid = jnp.zeros((m, cap), jnp.int32).at[jnp.arange(m)[:, None], at].max(
-        jnp.broadcast_to(jnp.arange(n_runs, dtype=jnp.int32), (m, n_runs)), mode="drop")
-    run = lax.cummax(rid, axis=1)
-    j = jnp.arange(cap, dtype=jnp.int32)
-    idx = jnp.take_along_axis(start, run, axis=1) + j[None, :] - jnp.take_along_axis(offs, run, axis=1)
-    ok = j[None, :] < total[:, None]
-    return jnp.where(ok, idx, 0), ok, total > cap
+    delta = start - offs
+    j = jnp.arange(cap, dtype=jnp.int32)[None, :]
+    idx = j + delta[:, 0:1]
+    for r in range(1, start.shape[1]):
+        idx = idx + jnp.where(offs[:, r:r + 1] <= j, delta[:, r:r + 1] - delta[:, r - 1:r], 0)
+    ok = j < total[:, None]
+    return jnp.where(ok, idx, 0), ok, total
 
 
-def _kth_sum(d2, ok, n_sel, g2):
-    """Sum of the square roots of the ``n_sel`` smallest ``d2`` of each row, when at least
-    ``n_sel`` of them are ``<= g2``, without a sort.  Returns ``(sum, exact)``; ``exact`` is
-    False where fewer than ``n_sel`` values lie within ``g2`` or the search did not settle.
-
-    A bracket ``(lo, hi]`` around the ``n_sel``-th value shrinks until the values it holds
-    settle the sum: all of them needed, all but the largest, only the smallest, or all equal
-    (no float between ``lo`` and ``hi``).  The next cut interpolates the counts at ``lo`` and
-    ``hi`` (within the middle 90 %): on a surface the count of neighbours grows about linearly
-    with the squared distance, so a few cuts do.
-    """
-    f32 = jnp.float32
-    d2 = jnp.where(ok, d2, f32(jnp.inf))
-    n_hi = jnp.sum((d2 <= g2[:, None]).astype(jnp.int32), axis=1)
-    enough = n_hi >= n_sel
-
-    def open_rows(lo, hi, n_lo, n_hi):
-        need, held = n_sel - n_lo, n_hi - n_lo
-        between = (f32(0.5) * (lo + hi) > lo) & (f32(0.5) * (lo + hi) < hi)
-        return enough & (need > 1) & (need < held - 1) & between
-
-    def cond(s):
-        lo, hi, n_lo, n_hi, it = s
-        return jnp.any(open_rows(lo, hi, n_lo, n_hi)) & (it < _MAX_ITER)
-
-    def body(s):
-        lo, hi, n_lo, n_hi, it = s
-        act = open_rows(lo, hi, n_lo, n_hi)
-        frac = (n_sel - n_lo).astype(f32) - f32(0.5)
-        frac = jnp.clip(frac / jnp.maximum(n_hi - n_lo, 1).astype(f32), f32(0.05), f32(0.95))
-        frac = jnp.where(it % 4 == 3, f32(0.5), frac)  # a plain halving now and then
-        mid = lo + (hi - lo) * frac
-        mid = jnp.where((mid > lo) & (mid < hi), mid, f32(0.5) * (lo + hi))
-        cnt = jnp.sum((d2 <= mid[:, None]).astype(jnp.int32), axis=1)
-        up = act & (cnt >= n_sel)
-        down = act & (cnt < n_sel)
-        return (jnp.where(down, mid, lo), jnp.where(up, mid, hi), jnp.where(down, cnt, n_lo),
-                jnp.where(up, cnt, n_hi), it + 1)
-
-    lo0 = jnp.full(g2.shape, -1e-30, f32)
-    lo, hi, n_lo, n_hi, _ = lax.while_loop(cond, body, (lo0, g2, jnp.zeros_like(n_hi), n_hi, jnp.int32(0)))
-    dist = jnp.sqrt(jnp.where(d2 <= hi[:, None], d2, 0.0))
-    below = d2 <= lo[:, None]
-    inside = ~below & (d2 <= hi[:, None])
-    s_lo = jnp.sum(jnp.where(below, dist, 0.0), axis=1)
-    s_hi = jnp.sum(jnp.where(below | inside, dist, 0.0), axis=1)
-    d_min = jnp.min(jnp.where(inside, dist, f32(jnp.inf)), axis=1)
-    d_max = jnp.max(jnp.where(inside, dist, f32(0.0)), axis=1)
-    need, held = n_sel - n_lo, n_hi - n_lo
-    s = jnp.where(need == held, s_hi, jnp.where(need == held - 1, s_hi - d_max,
-                  jnp.where(need == 1, s_lo + d_min, s_lo + need.astype(f32) * jnp.sqrt(jnp.maximum(hi, 0.0)))))
-    return s, enough & ~open_rows(lo, hi, n_lo, n_hi)
-
-
-def _guard2(q, fl, cell, radius: int):
-    """Squared radius around ``q`` that provably lies inside the cells ``fl - r .. fl + r``
-    (less a float32 rounding margin); 0 where there is none."""
+def _guard2(q, lo_cell, hi_cell, cell):
+    """Squared radius around ``q`` that provably lies inside the cells from ``lo_cell`` up to
+    (not including) ``hi_cell`` (float cell indices, less a float32 rounding margin); -1 where
+    there is none."""
     c = jnp.float32(cell)
-    lo = (fl - radius) * c
-    hi = (fl + radius + 1) * c
-    g = jnp.minimum(jnp.min(q - lo, axis=-1), jnp.min(hi - q, axis=-1))
+    g = jnp.minimum(jnp.min(q - lo_cell * c, axis=-1), jnp.min(hi_cell * c - q, axis=-1))
     g = g - jnp.float32(1e-5) * (jnp.max(jnp.abs(q), axis=-1) + c)
     return jnp.where(g > 0, g * g, jnp.float32(-1.0))
 
 
-def _select_block(qp, qfl, cp, cok, n_sel, cell, radius: int):
-    """``cp``: ``(B, 3, C)`` candidates, coordinates first (XLA's CPU backend vectorises the
-    distances along the candidates then, 6x faster than ``(B, C, 3)``)."""
-    d2 = sum((qp[:, a:a + 1] - cp[:, a, :]) ** 2 for a in range(3))
-    return _kth_sum(d2, cok, n_sel, _guard2(qp, qfl, cell, radius))
+def _kth_sum(d2, n_sel, g2):
+    """Sum of the square roots of the ``n_sel`` smallest ``d2`` of each row (``+inf`` in unused
+    slots), when at least ``n_sel`` of them are ``<= g2``, without a sort.  Returns ``(sum,
+    exact)``; ``exact`` is False where fewer than ``n_sel`` values lie within ``g2`` or the
+    search did not settle in :data:`_MAX_ITER` cuts.
+
+    A bracket ``(lo, hi]`` around the ``n_sel``-th value shrinks until exactly ``n_sel`` values
+    are ``<= hi`` (their sum is the answer) or no float lies between ``lo`` and ``hi`` (the
+    values in the bracket all equal ``hi``).  Each cut interpolates the counts at ``lo`` and
+    ``hi`` (on a surface the count grows about linearly with the squared distance), with the
+    Illinois rule (the count of an end that stayed twice is halved towards the target) and a
+    plain halving every 6th cut.  Counts are float32 matrix-vector products: one pass over the
+    ``(R, C)`` block per cut.
+    """
+    f32 = jnp.float32
+    d2 = lax.optimization_barrier(d2)  # one copy of the distances, not one per consumer fusion
+    ns = n_sel.astype(f32)
+    tgt = ns - f32(0.5)
+    n_g = _count(d2 <= g2[:, None])
+    enough = n_g >= ns
+
+    def open_rows(st):
+        lo, hi, n_hi = st[0], st[1], st[3]
+        m = f32(0.5) * (lo + hi)
+        return enough & (n_hi != ns) & (m > lo) & (m < hi)
+
+    def cond(c):
+        st, it = c
+        return jnp.any(open_rows(st)) & (it < _MAX_ITER)
+
+    def body(c):
+        st, it = c
+        lo, hi, n_lo, n_hi, e_lo, e_hi, side = st
+        act = open_rows(st)
+        frac = jnp.clip((tgt - e_lo) / jnp.maximum(e_hi - e_lo, f32(1e-3)), f32(0.02), f32(0.98))
+        frac = jnp.where(it % 6 == 5, f32(0.5), frac)
+        mid = lo + (hi - lo) * frac
+        mid = jnp.where((mid > lo) & (mid < hi), mid, f32(0.5) * (lo + hi))
+        cnt = _count(d2 <= mid[:, None])
+        up = act & (cnt >= ns)
+        down = act & (cnt < ns)
+        e_lo = jnp.where(down, cnt, jnp.where(up & (side > 0), tgt - (tgt - e_lo) * f32(0.5), e_lo))
+        e_hi = jnp.where(up, cnt, jnp.where(down & (side < 0), tgt + (e_hi - tgt) * f32(0.5), e_hi))
+        side = jnp.where(up, f32(1), jnp.where(down, f32(-1), side))
+        return (jnp.stack([jnp.where(down, mid, lo), jnp.where(up, mid, hi), jnp.where(down, cnt, n_lo),
+                           jnp.where(up, cnt, n_hi), e_lo, e_hi, side]), it + 1)
+
+    z = jnp.zeros_like(n_g)
+    # rows of the state: lo, hi, count at lo, count at hi, the two counts the cut interpolates
+    # (Illinois), the end that moved last (+1 hi, -1 lo)
+    st0 = jnp.stack([jnp.full(g2.shape, -1e-30, f32), g2, z, n_g, z, n_g, z])
+    st, _ = lax.while_loop(cond, body, (st0, jnp.int32(0)))
+    lo, hi, n_lo, n_hi = st[0], st[1], st[2], st[3]
+    s_hi = _rowsum(jnp.where(d2 <= hi[:, None], jnp.sqrt(d2), 0.0))
+    exact = enough & ~open_rows(st)
+
+    def tie(_):
+        s_lo = _rowsum(jnp.where(d2 <= lo[:, None], jnp.sqrt(d2), 0.0))
+        return jnp.where(n_hi == ns, s_hi, s_lo + (ns - n_lo) * jnp.sqrt(jnp.maximum(hi, 0.0)))
+
+    s = lax.cond(jnp.any(exact & (n_hi != ns)), tie, lambda _: s_hi, None)
+    return s, exact
 
 
-def _blocked(f, block: int, *xs):
-    """``f`` over row blocks of ``xs`` with ``lax.map`` (rows padded to a whole block)."""
-    n = xs[0].shape[0]
-    nb = -(-n // block)
-    pad = nb * block - n
-    xs = [jnp.concatenate([x, jnp.zeros((pad,) + x.shape[1:], x.dtype)]).reshape((nb, block) + x.shape[1:])
-          for x in xs]
-    out = lax.map(lambda a: f(*a), tuple(xs))
-    return tuple(o.reshape((nb * block,) + o.shape[2:])[:n] for o in out)
+def _compacted(mask, block: int):
+    """Positions of ``mask``'s True entries first (then ``n``), padded to whole blocks, and
+    their number."""
+    n = mask.shape[0]
+    pos = jnp.nonzero(mask, size=n, fill_value=n)[0].astype(jnp.int32)
+    pad = -(-n // block) * block - n
+    return jnp.concatenate([pos, jnp.full((pad,), n, jnp.int32)]), jnp.sum(mask.astype(jnp.int32))
 
 
-def grid_knn_mean_distance_kernel(points, valid, mean_k: int, cell: float, cap: int = 320,
-                                  max_cells: int | None = None, wide_slots: int = 2048,
-                                  brute_slots: int = 64):
+def grid_knn_mean_distance_kernel(points, valid, mean_k: int, cell: float, cap: int = KNN_CAP,
+                                  max_cells: int | None = None, wide_cap: int | None = None):
     """Mean distance of each valid point to its ``min(mean_k, n_valid - 1)`` nearest valid
     neighbours (itself excluded), exactly as a brute-force search, on a grid of ``cell`` m.
 
     Points are sorted by their cell (key ``(z, y, x)``, 10 bits each, around the cloud's mean
-    cell).  First pass: for each occupied cell, the points of the 3 x 3 x 3 cells around it
-    are gathered into ``cap`` slots (two binary searches per row of 3 cells); each point takes
-    the ``k`` smallest distances to its cell's candidates by bisection on the ``k``-th
-    distance, and the result is exact when at least ``k + 1`` candidates lie within the
-    distance ``G`` from the point to the block's boundary (no other point can be nearer).
-    Second pass, for up to ``wide_slots`` points the first could not guarantee: the same with
-    the 5 x 5 x 5 cells around the point (``4 cap`` slots).  The rest (up to
-    ``brute_slots``, else every point) by brute force.  Static shapes, no loop over points.
+    cell).  First pass: each occupied cell's 3 x 3 x 3 cells are found once (two binary
+    searches per row of 3 cells) and packed into ``cap`` candidate slots; the cell's points,
+    in chunks of :data:`_CHUNK`, take their distances to those candidates as one block and the
+    sum of the ``k`` smallest without a sort (:func:`_kth_sum`); the result is exact when at
+    least ``k + 1`` candidates lie within the distance ``G`` from the point to the block's
+    boundary (no other point can be nearer).  Second pass, for the points the first could not
+    guarantee: the same with the 4 x 4 x 4 cells made of the point's cell and its nearer
+    neighbour along each axis (``wide_cap`` slots).  The rest by brute force.  Each pass is a
+    loop over blocks of the points it has to do (a dynamic trip count: the work follows the
+    points, not the static slots).  Static shapes, no loop over single points.
 
     Args:
         points: ``(N, 3)`` float32 points (m).
@@ -422,13 +435,14 @@ def grid_knn_mean_distance_kernel(points, valid, mean_k: int, cell: float, cap: 
         cap: candidate slots of the first pass (static).
         max_cells: static slots for occupied cells (default ``N // 8``, at least 1); points of
             cells past them take the second pass.
-        wide_slots, brute_slots: static slots of the second pass and the brute force.
+        wide_cap: candidate slots of the second pass (static, default ``2 cap``).
 
     Returns:
         ``(mean_dist, counts)``: ``(N,)`` float32 (0 for invalid points and when there is no
         other valid point) and :class:`KnnCounts`.
     """
     f32 = jnp.float32
+    wcap = 2 * int(cap) if wide_cap is None else int(wide_cap)
     p = jnp.where(valid[:, None], points.astype(f32), f32(0.0))
     n = p.shape[0]
     n_valid = jnp.sum(valid.astype(jnp.int32))
@@ -442,68 +456,91 @@ def grid_knn_mean_distance_kernel(points, valid, mean_k: int, cell: float, cap: 
     rel_f = fl - base[None, :]
     # the key range leaves room for the widest stencil; beyond it (or where float32 can no
     # longer hold the cell index exactly) a point goes to the brute force
-    in_range = valid & jnp.all((rel_f >= _WIDE) & (rel_f <= _KEY_SPAN - 1 - _WIDE) & (jnp.abs(g) < 2.0**22), axis=-1)
+    in_range = valid & jnp.all((rel_f >= 2) & (rel_f <= _KEY_SPAN - 3) & (jnp.abs(g) < 2.0**22), axis=-1)
     rel = jnp.clip(rel_f, 0, _KEY_SPAN - 1).astype(jnp.int32)
     key = (rel[:, 2] << (2 * _KEY_BITS)) | (rel[:, 1] << _KEY_BITS) | rel[:, 0]
     key = jnp.where(valid, key, jnp.int32(_KEY_NONE))
     skey, order = lax.sort((key, jnp.arange(n, dtype=jnp.int32)), num_keys=1)
-    sp, sfl, srel, sin = p[order], fl[order], rel[order], in_range[order]
-    svalid = valid[order]
+    sp, sg, sfl, srel, sin, svalid = p[order], g[order], fl[order], rel[order], in_range[order], valid[order]
 
-    # first pass: candidates per occupied cell, shared by the cell's points
+    # occupied cells (valid points sort first) and their 3 x 3 x 3 runs, once per cell
     t = max(1, n // 8) if max_cells is None else int(max_cells)
     new = jnp.concatenate([jnp.ones((1,), bool), skey[1:] != skey[:-1]]) & svalid
     cid = jnp.cumsum(new.astype(jnp.int32)) - 1
-    ucell = jnp.zeros((t, 3), jnp.int32).at[jnp.where(new, cid, t)].set(srel, mode="drop")
-    cidx, cok, cover = _stencil_candidates(skey, ucell, 1, cap)
-    cpts = jnp.transpose(sp[cidx], (0, 2, 1))  # (t, 3, cap)
-    row = jnp.clip(cid, 0, t - 1)
+    cbound = jnp.nonzero(new, size=t + 1, fill_value=n)[0].astype(jnp.int32)
+    cstart, cend = cbound[:t], jnp.minimum(cbound[1:], n_valid)
+    cidc = jnp.clip(cid, 0, t - 1)
+    rstart, rlen = _runs(skey, srel[jnp.minimum(cstart, n - 1)], jnp.full((t, 3), -1, jnp.int32), 3)
+    ctot = jnp.sum(rlen, axis=1)
 
-    def first(qp, qfl, r):
-        return _select_block(qp, qfl, cpts[r], cok[r], n_sel, cell, 1)
+    # first pass: chunks of up to _CHUNK points of one cell against the cell's candidates
+    P, G = _CHUNK, _CHUNK_BLOCK
+    pos = jnp.arange(n, dtype=jnp.int32) - cstart[cidc]  # place in the cell
+    first = svalid & (pos % P == 0) & (cid < t)
+    kpos, n_chunks = _compacted(first, G)
+    kposc = jnp.minimum(kpos, n - 1)
+    kcell = jnp.where(kpos < n, cid[kposc], 0)
+    kcnt = jnp.where(kpos < n, jnp.minimum(P, cend[kcell] - kpos), 0)
+    jp = jnp.arange(P, dtype=jnp.int32)
+    n_slots = kpos.shape[0]
 
-    s1, ok1 = _blocked(first, 256, sp, sfl, row)
-    ok1 = ok1 & sin & (cid < t) & ~cover[row] & svalid
-    sums = jnp.where(ok1, s1, 0.0)
+    def chunk_step(b, acc):
+        out_s, out_ok = acc
+        kp, kc, kn = (lax.dynamic_slice_in_dim(a, b * G, G) for a in (kposc, kcell, kcnt))
+        qi = jnp.minimum(kp[:, None] + jp[None, :], n - 1)  # (G, P)
+        use = (jp[None, :] < kn[:, None]) & (ctot[kc] <= cap)[:, None]
+        qp, qfl = sp[qi], sfl[qi]
+        idx, ok, _ = _pack(rstart[kc], rlen[kc], cap)
+        cp = jnp.transpose(sp[idx], (0, 2, 1))  # (G, 3, cap): XLA vectorises along the candidates
+        d2 = sum((qp[:, :, a:a + 1] - cp[:, None, a, :]) ** 2 for a in range(3))
+        d2 = jnp.where(ok[:, None, :], d2, f32(jnp.inf)).reshape(G * P, cap)
+        qf = qfl.reshape(G * P, 3)
+        g2 = jnp.where(use.reshape(-1), _guard2(qp.reshape(G * P, 3), qf - 1.0, qf + 2.0, cell), f32(-1.0))
+        s, ex = _kth_sum(d2, n_sel, g2)
+        return (lax.dynamic_update_slice_in_dim(out_s, s.reshape(G, P), b * G, 0),
+                lax.dynamic_update_slice_in_dim(out_ok, ex.reshape(G, P), b * G, 0))
 
-    # second pass: the 5 x 5 x 5 cells around each point left
-    need = svalid & ~ok1
-    w = min(n, int(wide_slots))
-    pos = jnp.nonzero(need, size=w, fill_value=n)[0]
-    taken = pos < n
-    pos_c = jnp.minimum(pos, n - 1)
-    widx, wok, wover = _stencil_candidates(skey, srel[pos_c], _WIDE, 4 * cap)
+    out_s, out_ok = lax.fori_loop(0, (n_chunks + G - 1) // G, chunk_step,
+                                  (jnp.zeros((n_slots, P), f32), jnp.zeros((n_slots, P), bool)))
+    chunk = jnp.clip(jnp.cumsum(first.astype(jnp.int32)) - 1, 0, n_slots - 1)
+    ok1 = out_ok[chunk, pos % P] & sin & svalid & (cid < t)
+    sums = jnp.where(ok1, out_s[chunk, pos % P], 0.0)
 
-    def second(qp, qfl, wi, wo):
-        return _select_block(qp, qfl, jnp.transpose(sp[wi], (0, 2, 1)), wo, n_sel, cell, _WIDE)
+    # second pass: the 4 x 4 x 4 cells of the point's cell and its nearer neighbour on each axis
+    wpos, n_need = _compacted(svalid & ~ok1, _WIDE_BLOCK)
 
-    s2, ok2 = _blocked(second, 64, sp[pos_c], sfl[pos_c], widx, wok)
-    ok2 = ok2 & taken & ~wover & sin[pos_c]
-    sums = sums.at[jnp.where(ok2, pos, n)].set(s2, mode="drop")
-    done = svalid & (ok1 | jnp.zeros((n,), bool).at[jnp.where(ok2, pos, n)].set(True, mode="drop"))
+    def wide_step(b, acc):
+        sums, done = acc
+        wp = lax.dynamic_slice_in_dim(wpos, b * _WIDE_BLOCK, _WIDE_BLOCK)
+        wpc = jnp.minimum(wp, n - 1)
+        qp, qfl = sp[wpc], sfl[wpc]
+        lo_off = (sg[wpc] - qfl >= 0.5).astype(jnp.int32) - 2
+        idx, ok, tot = _pack(*_runs(skey, srel[wpc], lo_off, 4), wcap)
+        cp = jnp.transpose(sp[idx], (0, 2, 1))
+        d2 = jnp.where(ok, sum((qp[:, a:a + 1] - cp[:, a, :]) ** 2 for a in range(3)), f32(jnp.inf))
+        lof = lo_off.astype(f32)
+        s, ex = _kth_sum(d2, n_sel, _guard2(qp, qfl + lof, qfl + lof + 4.0, cell))
+        at = jnp.where(ex & (wp < n) & (tot <= wcap) & sin[wpc], wp, n)
+        return sums.at[at].set(s, mode="drop"), done.at[at].set(True, mode="drop")
 
-    # the rest by brute force: a few rows against every point, or (past brute_slots) all
-    left = svalid & ~done
-    n_left = jnp.sum(left.astype(jnp.int32))
-    b = min(n, int(brute_slots))
+    sums, done2 = lax.fori_loop(0, (n_need + _WIDE_BLOCK - 1) // _WIDE_BLOCK, wide_step,
+                                (sums, jnp.zeros((n,), bool)))
+    done = ok1 | done2
+
+    # the rest by brute force, a block of points against every point at a time
+    bpos, n_left = _compacted(svalid & ~done, _BRUTE_BLOCK)
     kk = min(mean_k + 1, n)
-    use = jnp.arange(kk, dtype=jnp.int32)[None, :] < n_sel
+    use_k = jnp.arange(kk, dtype=jnp.int32)[None, :] < n_sel
 
-    def brute_rows(qp):
-        d2 = jnp.sum((qp[:, None, :] - sp[None, :, :]) ** 2, axis=-1)
+    def brute_step(b, sums):
+        bp = lax.dynamic_slice_in_dim(bpos, b * _BRUTE_BLOCK, _BRUTE_BLOCK)
+        qp = sp[jnp.minimum(bp, n - 1)]
+        d2 = sum((qp[:, None, a] - sp[None, :, a]) ** 2 for a in range(3))  # not a sum over a size-3 axis
         neg = lax.top_k(-jnp.where(svalid[None, :], d2, f32(jnp.inf)), kk)[0]
-        return (jnp.sum(jnp.where(use, jnp.sqrt(jnp.maximum(-neg, 0.0)), 0.0), axis=1),)
+        sb = jnp.sum(jnp.where(use_k, jnp.sqrt(jnp.maximum(-neg, 0.0)), 0.0), axis=1)
+        return sums.at[bp].set(sb, mode="drop")
 
-    def few(sums):
-        bpos = jnp.nonzero(left, size=b, fill_value=n)[0]
-        (sb,) = brute_rows(sp[jnp.minimum(bpos, n - 1)])
-        return sums.at[bpos].set(sb, mode="drop")
-
-    def every(sums):
-        (sb,) = _blocked(brute_rows, 256, sp)
-        return jnp.where(left, sb, sums)
-
-    sums = lax.cond(n_left == 0, lambda s: s, lambda s: lax.cond(n_left <= b, few, every, s), sums)
+    sums = lax.fori_loop(0, (n_left + _BRUTE_BLOCK - 1) // _BRUTE_BLOCK, brute_step, sums)
     md_sorted = jnp.where(svalid & (n_nb > 0), sums / jnp.maximum(n_nb, 1).astype(f32), 0.0)
     mean_dist = jnp.zeros((n,), f32).at[order].set(md_sorted)
     n1 = jnp.sum(ok1.astype(jnp.int32))

@@ -148,7 +148,7 @@ def _mixed_cloud(seed, n, scale):
     return pts, mask
 
 
-_knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48, wide_slots=32, brute_slots=8))
+_knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48))
 
 
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
@@ -171,12 +171,11 @@ def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough(
     _, rmd, _ = R.sor_ref(pts, mask, 8, 1.0)
     np.testing.assert_allclose(np.asarray(md), rmd, rtol=2e-5, atol=1e-6)
     assert int(counts.n_stencil) > 0 and int(counts.n_wide) > 0 and int(counts.n_bruteforce) > 0
-    # a cell far below the spacing: no stencil can guarantee anything, more points are left
-    # than the 8 brute-force slots, and every point is searched by brute force
-    tiny = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.001, cap=48, wide_slots=32,
-                                                                brute_slots=8))
+    # a cell far below the spacing: no stencil can guarantee anything and every point is
+    # searched by brute force (several blocks of the brute force's loop)
+    tiny = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.001, cap=48))
     md2, c2 = tiny(pts, mask)
-    assert int(c2.n_bruteforce) > 8
+    assert int(c2.n_bruteforce) == int(mask.sum()) > 64
     np.testing.assert_allclose(np.asarray(md2), rmd, rtol=2e-5, atol=1e-6)
 
 

@@ -282,15 +282,15 @@ class KnnCounts(eqx.Module):
     n_bruteforce: Int[Array, ""]
 
 
-def _count(mask):
-    """Row counts of a ``(R, C)`` bool array as float32, by a matrix-vector product (on XLA's
+def _rowsum(x, ones):
+    """Row sums of a ``(R, C)`` float32 array as a matrix-vector product with ``ones`` (on XLA's
     CPU backend about 3x faster than a sum reduction of the same array)."""
-    return jnp.dot(mask.astype(jnp.float32), jnp.ones((mask.shape[1],), jnp.float32),
-                   precision=lax.Precision.HIGHEST)
+    return jnp.dot(x, ones, precision=lax.Precision.HIGHEST)
 
 
-def _rowsum(x):
-    return jnp.dot(x, jnp.ones((x.shape[1],), jnp.float32), precision=lax.Precision.HIGHEST)
+def _count(mask, ones):
+    """Row counts of a ``(R, C)`` bool array as float32 (exact below 2**24)."""
+    return _rowsum(mask.astype(jnp.float32), ones)
 
 
 def _runs(skey, qcell, lo_off, width: int):
@@ -337,31 +337,47 @@ def _guard2(q, lo_cell, hi_cell, cell):
     return jnp.where(g > 0, g * g, jnp.float32(-1.0))
 
 
+def _rowmax(x):
+    """Row maxima of a ``(R, C)`` array as a tree of elementwise maxima of halves (loop fusions
+    on XLA's CPU backend, cheaper there than its max reduction)."""
+    c = x.shape[1]
+    while c > 1:
+        h = c // 2
+        m = jnp.maximum(x[:, :h], x[:, h:2 * h])
+        x = jnp.concatenate([m, x[:, 2 * h:]], axis=1) if c % 2 else m
+        c = x.shape[1]
+    return x[:, 0]
+
+
 def _kth_sum(d2, n_sel, g2):
     """Sum of the square roots of the ``n_sel`` smallest ``d2`` of each row (``+inf`` in unused
     slots), when at least ``n_sel`` of them are ``<= g2``, without a sort.  Returns ``(sum,
     exact)``; ``exact`` is False where fewer than ``n_sel`` values lie within ``g2`` or the
     search did not settle in :data:`_MAX_ITER` cuts.
 
-    A bracket ``(lo, hi]`` around the ``n_sel``-th value shrinks until exactly ``n_sel`` values
-    are ``<= hi`` (their sum is the answer) or no float lies between ``lo`` and ``hi`` (the
-    values in the bracket all equal ``hi``).  Each cut interpolates the counts at ``lo`` and
+    A bracket ``(lo, hi]`` around the ``n_sel``-th value shrinks until the values it holds
+    settle the sum: all of them needed, all but the largest, only the smallest, or all equal
+    (no float between ``lo`` and ``hi``).  Each cut interpolates the counts at ``lo`` and
     ``hi`` (on a surface the count grows about linearly with the squared distance), with the
-    Illinois rule (the count of an end that stayed twice is halved towards the target) and a
-    plain halving every 6th cut.  Counts are float32 matrix-vector products: one pass over the
-    ``(R, C)`` block per cut.
+    Illinois rule (the count of an end that stayed twice is halved towards the target, so the
+    cuts do not creep up on one side).  A count is a float32 matrix-vector product: one pass
+    over the ``(R, C)`` block per cut; the block's largest / smallest in the bracket only when
+    some row needs them.
     """
     f32 = jnp.float32
-    d2 = lax.optimization_barrier(d2)  # one copy of the distances, not one per consumer fusion
+    # one copy of the distances, not one per consumer fusion; the ones of the row sums made once,
+    # not in every cut
+    d2, ones = lax.optimization_barrier((d2, jnp.ones((d2.shape[1],), f32)))
     ns = n_sel.astype(f32)
     tgt = ns - f32(0.5)
-    n_g = _count(d2 <= g2[:, None])
+    n_g = _count(d2 <= g2[:, None], ones)
     enough = n_g >= ns
 
     def open_rows(st):
-        lo, hi, n_hi = st[0], st[1], st[3]
+        lo, hi, n_lo, n_hi = st[0], st[1], st[2], st[3]
         m = f32(0.5) * (lo + hi)
-        return enough & (n_hi != ns) & (m > lo) & (m < hi)
+        need, held = ns - n_lo, n_hi - n_lo
+        return enough & (need < held - 1) & (need > 1) & (m > lo) & (m < hi)
 
     def cond(c):
         st, it = c
@@ -372,10 +388,9 @@ def _kth_sum(d2, n_sel, g2):
         lo, hi, n_lo, n_hi, e_lo, e_hi, side = st
         act = open_rows(st)
         frac = jnp.clip((tgt - e_lo) / jnp.maximum(e_hi - e_lo, f32(1e-3)), f32(0.02), f32(0.98))
-        frac = jnp.where(it % 6 == 5, f32(0.5), frac)
         mid = lo + (hi - lo) * frac
         mid = jnp.where((mid > lo) & (mid < hi), mid, f32(0.5) * (lo + hi))
-        cnt = _count(d2 <= mid[:, None])
+        cnt = _count(d2 <= mid[:, None], ones)
         up = act & (cnt >= ns)
         down = act & (cnt < ns)
         e_lo = jnp.where(down, cnt, jnp.where(up & (side > 0), tgt - (tgt - e_lo) * f32(0.5), e_lo))
@@ -390,14 +405,20 @@ def _kth_sum(d2, n_sel, g2):
     st0 = jnp.stack([jnp.full(g2.shape, -1e-30, f32), g2, z, n_g, z, n_g, z])
     st, _ = lax.while_loop(cond, body, (st0, jnp.int32(0)))
     lo, hi, n_lo, n_hi = st[0], st[1], st[2], st[3]
-    s_hi = _rowsum(jnp.where(d2 <= hi[:, None], jnp.sqrt(d2), 0.0))
+    need, held = ns - n_lo, n_hi - n_lo
+    s_hi = _rowsum(jnp.where(d2 <= hi[:, None], jnp.sqrt(d2), 0.0), ones)
     exact = enough & ~open_rows(st)
 
-    def tie(_):
-        s_lo = _rowsum(jnp.where(d2 <= lo[:, None], jnp.sqrt(d2), 0.0))
-        return jnp.where(n_hi == ns, s_hi, s_lo + (ns - n_lo) * jnp.sqrt(jnp.maximum(hi, 0.0)))
+    def rare(_):
+        below = d2 <= lo[:, None]
+        inside = ~below & (d2 <= hi[:, None])
+        s_lo = _rowsum(jnp.where(below, jnp.sqrt(d2), 0.0), ones)
+        d_max = jnp.sqrt(jnp.maximum(_rowmax(jnp.where(inside, d2, f32(0.0))), 0.0))
+        d_min = jnp.sqrt(jnp.maximum(-_rowmax(jnp.where(inside, -d2, -f32(jnp.inf))), 0.0))
+        return jnp.where(need == held, s_hi, jnp.where(need == held - 1, s_hi - d_max,
+                         jnp.where(need == 1, s_lo + d_min, s_lo + need * jnp.sqrt(jnp.maximum(hi, 0.0)))))
 
-    s = lax.cond(jnp.any(exact & (n_hi != ns)), tie, lambda _: s_hi, None)
+    s = lax.cond(jnp.any(exact & (need != held)), rare, lambda _: s_hi, None)
     return s, exact
 
 

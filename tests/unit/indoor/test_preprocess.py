@@ -180,6 +180,21 @@ def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough(
 
 
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
+def test_grid_knn_under_vmap_matches_reference_with_each_cloud_its_own_tiers():
+    # replay's step_many vmaps the chain: each tier's loop runs to the batch's longest, and
+    # a cloud that needs no brute force still gets its own exact result
+    clouds = [_mixed_cloud(1, 240, 1.0), _mixed_cloud(2, 240, 3.0)]
+    f = jax.jit(jax.vmap(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48)))
+    md, counts = f(jnp.stack([c[0] for c in clouds]), jnp.stack([c[1] for c in clouds]))
+    for b, (p, m) in enumerate(clouds):
+        _, rmd, _ = R.sor_ref(p, m, 8, 1.0)
+        np.testing.assert_allclose(np.asarray(md[b]), rmd, rtol=2e-5, atol=1e-6)
+        got = int(counts.n_stencil[b]) + int(counts.n_wide[b]) + int(counts.n_bruteforce[b])
+        assert got == int(m.sum())
+    assert int(counts.n_stencil[0]) > 0 and int(counts.n_stencil[1]) == 0  # the sparse cloud: brute force
+
+
+@pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 def test_grid_outlier_removal_equals_bruteforce_on_a_voxelised_depth_frame():
     # a camera 0.5 m above the floor looking at a wall 2 m away, 0.05 m voxel grid
     v, u = np.mgrid[0:40, 0:60].astype(np.float32)

@@ -40,9 +40,11 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       the voxel grid its neighbour search is an exact grid search
       (:func:`jaxfusion.indoor.preprocess.grid_knn_mean_distance_kernel`, the same result as
       the brute force, no longer quadratic in the slots), but on the 18,000-voxel frame of
-      ``benchmarks/bench_step.py`` the full chain takes 277-349 ms of CPU per step against
-      16-18 ms for the rest (15-20 times; quiet 2-core machine, two runs); it also adds
-      about 5 s of compile time to each jitted step.  The simulated depth noise is Gaussian
+      ``benchmarks/bench_step.py`` the full chain takes 93-162 ms of CPU per step against
+      12-18 ms without it in the same runs (7-9 times; three runs on the shared 2-core
+      machine, load 6-14; before the search shared each cell's candidates among its points,
+      277-349 ms against 16-18 ms on the quiet machine); it also adds about 5 s of compile
+      time to each jitted step (quiet machine).  The simulated depth noise is Gaussian
       (``1.2e-3 d^2``), without the stray returns the filter is for.
 """
 

@@ -165,7 +165,7 @@ def test_grid_knn_equals_the_bruteforce_reference_on_mixed_clouds(seed, scale):
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough():
     # scale 1: lattice points settle in the 3x3x3 cells, the blob's crowded cells overflow the
-    # 48 slots and take the 5x5x5 pass or the brute force, the far outliers the brute force
+    # 48 slots and take the 4x4x4 pass or the brute force, the far outliers the brute force
     pts, mask = _mixed_cloud(3, 240, 1.0)
     md, counts = _knn(pts, mask)
     _, rmd, _ = R.sor_ref(pts, mask, 8, 1.0)

@@ -148,7 +148,7 @@ def _mixed_cloud(seed, n, scale):
     return pts, mask
 
 
-_knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48, wide_slots=32, brute_slots=8))
+_knn = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48))
 
 
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
@@ -165,19 +165,33 @@ def test_grid_knn_equals_the_bruteforce_reference_on_mixed_clouds(seed, scale):
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
 def test_grid_knn_uses_each_tier_and_stays_exact_when_the_stencil_is_not_enough():
     # scale 1: lattice points settle in the 3x3x3 cells, the blob's crowded cells overflow the
-    # 48 slots and take the 5x5x5 pass or the brute force, the far outliers the brute force
+    # 48 slots and take the 4x4x4 pass or the brute force, the far outliers the brute force
     pts, mask = _mixed_cloud(3, 240, 1.0)
     md, counts = _knn(pts, mask)
     _, rmd, _ = R.sor_ref(pts, mask, 8, 1.0)
     np.testing.assert_allclose(np.asarray(md), rmd, rtol=2e-5, atol=1e-6)
     assert int(counts.n_stencil) > 0 and int(counts.n_wide) > 0 and int(counts.n_bruteforce) > 0
-    # a cell far below the spacing: no stencil can guarantee anything, more points are left
-    # than the 8 brute-force slots, and every point is searched by brute force
-    tiny = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.001, cap=48, wide_slots=32,
-                                                                brute_slots=8))
+    # a cell far below the spacing: no stencil can guarantee anything and every point is
+    # searched by brute force (several blocks of the brute force's loop)
+    tiny = jax.jit(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.001, cap=48))
     md2, c2 = tiny(pts, mask)
-    assert int(c2.n_bruteforce) > 8
+    assert int(c2.n_bruteforce) == int(mask.sum()) > 64
     np.testing.assert_allclose(np.asarray(md2), rmd, rtol=2e-5, atol=1e-6)
+
+
+@pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset
+def test_grid_knn_under_vmap_matches_reference_with_each_cloud_its_own_tiers():
+    # replay's step_many vmaps the chain: each tier's loop runs to the batch's longest, and
+    # a cloud that needs no brute force still gets its own exact result
+    clouds = [_mixed_cloud(1, 240, 1.0), _mixed_cloud(2, 240, 3.0)]
+    f = jax.jit(jax.vmap(lambda p, m: C.grid_knn_mean_distance_kernel(p, m, 8, 0.2, cap=48)))
+    md, counts = f(jnp.stack([c[0] for c in clouds]), jnp.stack([c[1] for c in clouds]))
+    for b, (p, m) in enumerate(clouds):
+        _, rmd, _ = R.sor_ref(p, m, 8, 1.0)
+        np.testing.assert_allclose(np.asarray(md[b]), rmd, rtol=2e-5, atol=1e-6)
+        got = int(counts.n_stencil[b]) + int(counts.n_wide[b]) + int(counts.n_bruteforce[b])
+        assert got == int(m.sum())
+    assert int(counts.n_stencil[0]) > 0 and int(counts.n_stencil[1]) == 0  # the sparse cloud: brute force
 
 
 @pytest.mark.slow  # over 5 s on 2 cores (the grid search compiles in ~5 s): out of the fast subset

@@ -20,7 +20,7 @@ segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints
 memory and the machine; the last line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...,
 "pings_per_s_one_batch_per_call": ...}`` (the 10 m rows).
 
-    python benchmarks/bench_sonar3d.py [--quick]
+    python benchmarks/bench_sonar3d.py [--quick] [--segments K]
 """
 
 from __future__ import annotations
@@ -58,7 +58,10 @@ def pings(rng, n, max_range):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
+    ap.add_argument("--segments", type=int, default=None,
+                    help="window segments (default: make_sonar_config's; more run faster and compile longer)")
     args = ap.parse_args(argv)
+    seg_kw = {} if args.segments is None else {"segments": args.segments}
     grid = jf.make_grid((0.0, 0.0, -10.0), RES, SHAPE)
     model = jf.LeeSonarModel()
     B = 2048
@@ -67,7 +70,7 @@ def main(argv=None):
     K = 8  # batches per call on the survey path
     for max_range, per_call in ((10.0, K), (10.0, 1), (5.0, K), (5.0, 1)):
         scan, p = pings(np.random.default_rng(int(max_range)), B * per_call, max_range)
-        cfg = S.make_sonar_config(RES, max_range, FOV, FOV_V, model, max_tilt=scan.max_tilt + 1e-3)
+        cfg = S.make_sonar_config(RES, max_range, FOV, FOV_V, model, max_tilt=scan.max_tilt + 1e-3, **seg_kw)
         beams = jf.make_beams(p["x"], p["y"], p["yaw"], p["r"], z=p["z"], pitch=p["pitch"], min_range=0.3,
                               max_range=max_range, fov=FOV, fov_v=FOV_V, confidence=p["conf"])
         L0 = jnp.zeros(grid.shape, jnp.float32)

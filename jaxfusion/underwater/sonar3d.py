@@ -73,7 +73,7 @@ class Sonar3DConfig(eqx.Module):
 def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: float,
                       model: SensorModel, *, prior: float = 0.5, clamp_min: float = -2.0,
                       clamp_max: float = 3.5, max_tilt: float | None = None, chunk: int = 128,
-                      group: int = 256, segments: int = 12) -> Sonar3DConfig:
+                      group: int = 256, segments: int = 6) -> Sonar3DConfig:
     """Build a :class:`Sonar3DConfig` for beams up to ``max_range`` (m) and openings ``fov``
     (across) x ``fov_v`` (vertical) (rad), with ``model``'s marking band.
 
@@ -83,7 +83,13 @@ def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: fl
         chunk: beams per step of the scan over a batch.
         segments: how many segments of growing cross-section the window is split into along
             the beam axis (1 = one window); more cut the cells evaluated per beam (the more so
-            the more the ranges spread below ``max_range``) at the cost of compile time.
+            the more the ranges spread below ``max_range``) at the cost of compile time, since
+            each segment is a loop body of its own.  On the 2-core AMD EPYC, for
+            ``bench_sonar3d.py``'s 10 m pings (8 batches of 2048 a call, alternated in one
+            process, load 3-7): 12 segments compile in 25.1 s of CPU and map 6,800-7,600 pings
+            per CPU second, 6 in 14.1 s and 6,000-7,100, 4 in 12.0 s and 4,900-6,300.  A
+            survey mapped once (``jaxfusion terrain``) pays the compile every time its grid
+            shape is new, so the default is 6.
 
     Raises:
         ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,

@@ -81,15 +81,26 @@ def map_pings(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beam
     if on_batch is None:
         L, counts = integrate_survey_3d(config, grid, model, beams, L, batch=batch)
         return np.asarray(L), counts
-    batch = _check_batch(batch)
+    batch = min(_check_batch(batch), max(beams.n, 1))
     counts = ReadingCounts.zeros()
+    host = {f: np.asarray(getattr(beams, f)) for f in beams.__dataclass_fields__}  # slices on the host
     for i, s0 in enumerate(range(0, beams.n, batch)):
         sl = np.arange(s0, min(s0 + batch, beams.n))
-        part = Beams(**{f: getattr(beams, f)[s0:s0 + batch] for f in beams.__dataclass_fields__})
+        pad = batch - len(sl)
+        # the last batch is padded to the others' size with NaN readings of zero opening (IGNORED,
+        # they touch no cell, and are taken off the count), so every batch runs one compiled shape
+        part = Beams(**{f: _pad_tail(v[s0:s0 + batch], pad, np.nan if f == "range" else 0.0) for f, v in host.items()})
         L, c = integrate_batched_3d(config, grid, model, part, L)
-        counts = counts + c
+        counts = counts + ReadingCounts(c.hit, c.no_echo, c.too_close, c.ignored - pad)
         on_batch(i, grid, L, sl)
     return np.asarray(L), counts
+
+
+def _pad_tail(v, pad: int, fill: float):
+    """``v`` with ``pad`` entries of ``fill`` appended (``v`` itself when ``pad`` is 0)."""
+    if not pad:
+        return v
+    return np.concatenate([v, np.full((pad,) + v.shape[1:], fill, v.dtype)])
 
 
 def straight_segments(heading, t, *, max_rate_rad_s: float = 0.05, window_s: float = 2.0) -> np.ndarray:

@@ -84,7 +84,17 @@ def test_lawnmower_rejects_bad_settings():
     _ = math
 
 
-def test_survey_with_a_callback_per_batch_maps_what_one_call_maps():
+def test_survey_with_a_callback_per_batch_maps_what_one_call_maps(monkeypatch):
+    from jaxfusion.underwater import pipeline
+
+    sizes = []
+    batched = pipeline.integrate_batched_3d
+
+    def spy(config, grid, model, beams, L):
+        sizes.append(beams.n)
+        return batched(config, grid, model, beams, L)
+
+    monkeypatch.setattr(pipeline, "integrate_batched_3d", spy)
     lk = L.make_lake(2, 10, 10)
     rt = L.lawnmower(lk, spacing_m=3.0, seed=2)
     scan = MechanicalScan()
@@ -98,6 +108,8 @@ def test_survey_with_a_callback_per_batch_maps_what_one_call_maps():
     assert a.counts == b.counts and sum(a.counts.values()) == int(a.keep.sum())
     assert [i for i, _ in seen] == list(range(len(seen))) and len(seen) == -(-int(a.keep.sum()) // 300)
     np.testing.assert_array_equal(np.concatenate([sl for _, sl in seen]), np.nonzero(a.keep)[0])  # sl indexes pings
+    # the short last batch is padded with ignored readings: every batch has one compiled shape
+    assert int(a.keep.sum()) % 300 and sizes == [300] * len(seen)
 
 
 def test_lake_survey_harness_writes_table4_and_its_figures(tmp_path):

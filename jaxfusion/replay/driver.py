@@ -700,6 +700,18 @@ def _chunk_steps(src, i: int, steps: int, max_beams: int, max_points: int) -> Ch
 _HIT, _NO_ECHO, _TOO_CLOSE, _IGNORED = (METRIC_NAMES.index(k) for k in ("hit", "no_echo", "too_close", "ignored"))
 
 
+def static_size(n: int) -> int:
+    """``n`` rounded up to the next of eight sizes per octave (8, 9, ..., 15, 16, 18, ..., 30, 32,
+    36, ...; at least 8): the padded size of a step's beams or points, so that logs whose
+    largest step differs a little share one compiled step (and one persistent-cache entry)
+    while padding costs at most an eighth more slots."""
+    n = max(int(n), 1)
+    if n <= 8:
+        return 8
+    step = 1 << (n.bit_length() - 4)  # an eighth of the octave n lies in
+    return -(-n // step) * step
+
+
 def _ignored_readings_only(m: np.ndarray, readings: np.ndarray) -> np.ndarray:
     """``m`` (``(N, C, T, len(METRIC_NAMES))`` per-step metrics) with ``ignored`` counting
     readings only: a step's beams are padded to ``max_beams`` with NaN ranges, which the step
@@ -775,8 +787,10 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     steps = next((s.steps_per_chunk for s in srcs if isinstance(s, FileLogSource)),
                  int(math.ceil(chunk_s / dt)))
     n_chunks = max(-(-s.n_steps // steps) if not isinstance(s, FileLogSource) else s.n_chunks for s in srcs)
-    max_beams = max(s.max_beams for s in srcs)
-    max_points = max(max(s.max_points for s in srcs), 1)
+    # static sizes rounded up to one of eight steps per octave (at most 1/8 padding), so logs of
+    # one robot, whose busiest step and largest frame differ a little, run one compiled step
+    max_beams = static_size(max(s.max_beams for s in srcs))
+    max_points = static_size(max(max(s.max_points for s in srcs), 1))
     p0 = jax.tree_util.tree_map(lambda a: a[0], params) if stacked else params
 
     def init_one(src):

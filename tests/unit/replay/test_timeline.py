@@ -1,5 +1,7 @@
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from jaxfusion.replay.timeline import build_timeline
 
@@ -74,3 +76,12 @@ def test_frame_every_keeps_every_kth_frame_of_each_camera():
     assert half.n_frames == int(sum((n + 1) // 2 for n in per_cam))  # frames 0, 2, 4, ... of each camera
     with pytest.raises(ValueError, match="every_k must be an int >= 1"):
         observations_from_simlog(log, frame_every=0)
+
+
+@given(st.integers(1, 10**7))
+def test_static_sizes_pad_at_most_an_eighth_and_keep_their_order(n):
+    from jaxfusion.replay.driver import static_size
+
+    m = static_size(n)
+    assert m >= n and (m == 8 if n <= 8 else 8 * m <= 9 * n)
+    assert static_size(m) == m and static_size(n + 1) >= m  # a size is its own bucket; monotone

@@ -73,10 +73,11 @@ def test_fused_update_of_many_maps_equals_each_map_alone(buckets, chunk):
     many = jax.jit(lambda b, L, c: fused_update_many(cfg, grids, jf.ForouherGaussian(), b, L, c, chunk=chunk))
     out, kind, gate = many(stacked, L, camera)
     assert out.shape == (N,) + shape and kind.shape == gate.shape == (N, B)
+    # one compiled single-map update serves the N maps: the grid's origin is an argument
+    alone = jax.jit(lambda g, b, L, c: fused_update(cfg, g, jf.ForouherGaussian(), b, L, c, chunk=chunk))
     for n in range(N):
-        g = jf.make_grid(tuple(origins[n]), res, shape)
-        alone = jax.jit(lambda b, L, c, g=g: fused_update(cfg, g, jf.ForouherGaussian(), b, L, c, chunk=chunk))
-        o1, k1, g1 = alone(beams[n], L[n], camera[n])
+        g = jf.Grid(origin=jnp.asarray(origins[n]), resolution=res, shape=shape)
+        o1, k1, g1 = alone(g, beams[n], L[n], camera[n])
         np.testing.assert_allclose(np.asarray(out[n]), np.asarray(o1), rtol=0, atol=1e-6)
         np.testing.assert_array_equal(np.asarray(kind[n]), np.asarray(k1))
         np.testing.assert_array_equal(np.asarray(gate[n]), np.asarray(g1))

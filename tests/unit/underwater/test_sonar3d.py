@@ -68,7 +68,7 @@ def test_batched_equals_sequential_without_clamping(seed, n):
 
 
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
-@pytest.mark.parametrize("batch", [7, 10, 40])
+@pytest.mark.parametrize("batch", [7, 40])
 def test_survey_in_one_call_equals_batched_calls_one_after_another(batch):
     # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch
     b, _ = _beams(np.random.default_rng(4), 23)

@@ -460,6 +460,7 @@ def sweep_params(base: FusionParams, **values) -> FusionParams:
 
     Keywords name fields of ``base`` by path with ``__`` for ``.``: ``threshold=[...]``,
     ``model__sigma_r=[...]``, ``model__band_sigmas=[...]``; all lists have length ``C``.
+    With a per-sensor model (``base.sensor_ids``) a swept model value is every sensor's.
     The window is sized for the widest marking band of the sweep.
 
     Raises:
@@ -485,7 +486,11 @@ def sweep_params(base: FusionParams, **values) -> FusionParams:
                 return obj
 
             get(p)
-            p = eqx.tree_at(get, p, jnp.asarray(np.atleast_1d(v)[c], jnp.float32))
+            val = jnp.asarray(np.atleast_1d(v)[c], jnp.float32)
+            if base.sensor_ids is not None and path[0] == "model":
+                # a per-sensor model's leaves are stacked (S, ...): the swept value is every sensor's
+                val = jnp.broadcast_to(val, jnp.shape(get(p)))
+            p = eqx.tree_at(get, p, val)
         configs.append(p)
     # one window for all: the one sized for the widest band of the sweep
     from jaxfusion.core.update import make_config
@@ -683,9 +688,16 @@ def _load_state(path: pathlib.Path, like, key: str, srcs):
 
 
 def params_fingerprint(params) -> str:
-    """The array values of a parameter pytree as text: equal for equal settings (part of the
-    key that ties a saved replay state to the run that wrote it)."""
-    return str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), eqx.filter(params, eqx.is_array)))
+    """The array values of a parameter pytree as text, and the sensors its per-sensor models
+    name with their opening angles (``sensor_ids``, ``sensor_fov``: static fields, not
+    arrays): equal for equal settings (part of the key that ties a saved replay state to the
+    run that wrote it)."""
+    text = str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), eqx.filter(params, eqx.is_array)))
+    ids, fov = getattr(params, "sensor_ids", None), getattr(params, "sensor_fov", None)
+    if ids is None and fov is None:  # one model for every beam: the key runs without them had
+        return text
+    return text + json.dumps({"sensor_ids": None if ids is None else [str(i) for i in ids],
+                              "sensor_fov": None if fov is None else [None if f is None else float(f) for f in fov]})
 
 
 def _chunk_steps(src, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:

@@ -18,8 +18,11 @@ discrete/continuous one and the simulator's clipping is part of the model.
 
 Parameters are fitted by maximum likelihood with ``optimistix.minimise`` (BFGS) in an
 unconstrained vector ``u = [logit(half / (pi/2)), log sigma, log scale, bias, log lambda,
-z_hit, z_short, z_max]`` (``z_rand = 0``), every sensor of an array at once (``vmap``).
-A tiny ridge (``1e-4``) on the mixture logits and ``log lambda`` keeps unused components
+z_hit, z_short, z_max]`` (``z_rand = 0``), every sensor of an array in one compiled call.
+BFGS runs in coordinates ``v`` with ``u = start + T v``, ``T`` from the eigenvalues of the
+Hessian at the start (:func:`_preconditioner`), so that its first steps are nearly Newton's
+(in ``u`` itself, the bias's curvature is ~1e4 times the mixture logits' and BFGS can stop on
+a short step with the weights still at their start).  A tiny ridge (``1e-4``) on the mixture logits and ``log lambda`` keeps unused components
 from drifting to ``-inf``.  The vertical extent of objects is ignored (every surface is
 assumed to span the sensor's height).
 """
@@ -37,7 +40,7 @@ import optimistix as optx
 from jax.scipy.special import log_ndtr
 from jaxtyping import Array, Bool, Float
 
-from ._result import FitResult, result_code, safe_inverse
+from ._result import FitResult, StepLimitedMinimiser, result_code, safe_inverse, step_limit
 
 PARAM_NAMES = ("fov", "sigma", "scale", "bias", "lambda_short", "w_hit", "w_short", "w_max", "w_rand")
 PARAM_UNITS = ("rad", "m", "", "m", "1/m", "", "", "", "")
@@ -436,6 +439,46 @@ def expected_range_table(half_angle, x, y, yaw, seg: Segments, first, step: floa
     return _soft_min(t, n_rays, tau)
 
 
+def _table_mu_and_slope(half_angle, x, y, yaw, seg: Segments, first, step: float, neighbours, *,
+                        n_rays: int = 15, tau: float = 0.002):
+    """:func:`expected_range_table` and its derivative in ``half_angle``, written out: the same
+    candidates and crossings (``mu`` bitwise the same), and ``d mu / d half`` from
+    ``d t / d angle = t (dx ex + dy ey) / denom`` of each ray's nearest crossing (ties averaged,
+    as JAX's rule for a minimum does) through the soft minimum's weights.  What
+    ``jax.jvp`` of :func:`expected_range_table` gives, to float rounding, at about half its cost
+    (the generic forward pass carries a tangent through every candidate's arithmetic)."""
+    frac = _fractions(n_rays)
+    off = frac[None, :] * half_angle * jnp.ones_like(yaw)[:, None]  # (N, K)
+    ang = yaw[:, None] + off
+    n_b = first.shape[-1]
+    j0 = jnp.clip(jnp.floor((off + _HALF_MAX) / step).astype(jnp.int32), 0, n_b - 2)
+    c = jnp.stack([jnp.take_along_axis(first, j0, axis=-1), jnp.take_along_axis(first, j0 + 1, axis=-1)], -1)
+    nb = jnp.where((c >= 0)[..., None], neighbours[jnp.maximum(c, 0)], -1)  # (N, K, 2, k)
+    cand = jnp.concatenate([c, nb.reshape(c.shape[:-1] + (-1,))], axis=-1)  # (N, K, 2 + 2 k)
+    angc = jnp.broadcast_to(ang[..., None], cand.shape)
+    t = _crossing(angc, x, y, seg, cand, cand >= 0, check_span=True)
+    # the slope of each crossing in the ray's angle (0 where it is no crossing)
+    idx = jnp.maximum(cand, 0)
+    a, b = seg.a[idx], seg.b[idx]
+    ex, ey = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    dx, dy = jnp.cos(angc), jnp.sin(angc)
+    denom = dx * ey - dy * ex
+    real = t < _BIG
+    slope = jnp.where(real, t * (dx * ex + dy * ey) / jnp.where(real, denom, 1.0), 0.0)
+    t_ray = jnp.min(t, axis=-1)  # (N, K)
+    at = t == t_ray[..., None]
+    s_ray = jnp.sum(jnp.where(at, slope, 0.0), axis=-1) / jnp.sum(at, axis=-1).astype(slope.dtype)
+    ds = s_ray * frac[None, :]  # d t_ray / d half
+    if tau <= 0 or n_rays == 1:
+        mu = jnp.min(t_ray, axis=-1)
+        at_k = t_ray == mu[:, None]
+        return mu, jnp.sum(jnp.where(at_k, ds, 0.0), axis=-1) / jnp.sum(at_k, axis=-1).astype(ds.dtype)
+    tau32 = jnp.float32(tau)
+    lse = jax.nn.logsumexp(-t_ray / tau32, axis=-1)
+    w = jnp.exp(-t_ray / tau32 - lse[:, None])
+    return -tau32 * lse, jnp.sum(w * ds, axis=-1)
+
+
 def log_likelihood(m: BeamMixture, mu, z, min_range: float, max_range: float):
     """Per-reading log-likelihood of readings ``z`` (m, ``(N,)``) with expected ranges ``mu``
     under one sensor's mixture ``m`` (scalar fields).  See the module docs."""
@@ -484,10 +527,18 @@ def _mu_fwd_jvp(n_rays, tau, step, primals, tangents):
     # vector times the half-angle's tangent.  Reverse mode (BFGS's gradient) then only
     # transposes a product instead of storing and replaying the ray casts (N x K x C).  The
     # poses and the map are data: their tangents are not propagated.
+    # With a ray table the derivative is written out (:func:`_table_mu_and_slope`).
     half, xs, y, yaw, seg, tab = primals
-    mu, dmu = jax.jvp(lambda h: _mu_plain(h, xs, y, yaw, seg, tab, n_rays, tau, step), (half,),
-                      (jnp.ones_like(half),))
+    if tab is not None and ANALYTIC_SLOPE:
+        mu, dmu = _table_mu_and_slope(half, xs, y, yaw, seg, tab[0], step, tab[1], n_rays=n_rays, tau=tau)
+    else:
+        mu, dmu = jax.jvp(lambda h: _mu_plain(h, xs, y, yaw, seg, tab, n_rays, tau, step), (half,),
+                          (jnp.ones_like(half),))
     return mu, dmu * tangents[0]
+
+
+#: the table path's d mu / d half from :func:`_table_mu_and_slope` (False: ``jax.jvp``)
+ANALYTIC_SLOPE = True
 
 
 def _mu(half, xs, y, yaw, seg, n_rays, tau, table):
@@ -541,19 +592,65 @@ def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, 
     return us[jnp.argmin(nll)]
 
 
+def _nll_hessian(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
+    """The Hessian ``(8, 8)`` of the summed NLL at ``u``: ``mu`` enters only through the
+    half-angle, so its second-order Taylor expansion there (one nested forward pass) gives the
+    same first and second derivatives as casting the rays under 8 x 8 directions."""
+    h0 = unpack(u).fov / 2
+    mu0, d1, d2 = _mu_taylor(h0, xs, y, yaw, seg, n_rays, tau, table)
+
+    def nll_quadratic(v):
+        m = unpack(v)
+        dh = m.fov / 2 - h0
+        return _nll_of_mu(m, mu0 + d1 * dh + 0.5 * d2 * jnp.square(dh), z, mask, min_range, max_range)
+
+    hess = jax.hessian(nll_quadratic)(u)
+    return 0.5 * (hess + hess.T)
+
+
+#: the smallest curvature a preconditioned direction is given, relative to the largest
+_PRECOND_FLOOR = 1.0e-4
+
+
+def _preconditioner(hess):
+    """``T`` ``(8, 8)`` with ``T^T |H| T = I`` (``|H|``: the eigenvalues' magnitudes, floored at
+    :data:`_PRECOND_FLOOR` of the largest): BFGS in ``v`` (``u = start + T v``) starts from
+    an identity that is the objective's own curvature at the start instead of the unit one
+    (the bias's curvature, ``w_hit / sigma^2``, is ~1e4 times the mixture logits').  The
+    identity where the Hessian is not finite."""
+    lam, q = jnp.linalg.eigh(jnp.where(jnp.isfinite(hess), hess, 0.0))
+    mag = jnp.abs(lam)
+    mag = jnp.maximum(mag, _PRECOND_FLOOR * jnp.max(mag) + 1e-12)
+    t = q * jax.lax.rsqrt(mag)[None, :]
+    ok = jnp.all(jnp.isfinite(hess)) & jnp.all(jnp.isfinite(t)) & (jnp.max(jnp.abs(lam)) > 0)
+    return jnp.where(ok, t, jnp.eye(hess.shape[0], dtype=hess.dtype))
+
+
+#: BFGS in preconditioned coordinates (:func:`_preconditioner`); False: in ``u`` itself
+PRECONDITION = True
+
+
 def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau, rtol, atol, max_steps,
-             starts, table=None):
+             starts, table=None, precondition=True):
     n = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
     ridge_w = jnp.asarray([0, 0, 0, 0, 1, 1, 1, 1], jnp.float32) * _RIDGE
+    hess_of = lambda u: _nll_hessian(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table)  # noqa: E731
 
     def objective(u, centre):
         nll = _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table) / n
         return nll + jnp.sum(ridge_w * jnp.square(u - centre))
 
     def solve(start):
-        sol = optx.minimise(objective, optx.BFGS(rtol=rtol, atol=atol), start, args=start, max_steps=max_steps,
-                            throw=False)
-        return sol.value, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32), objective(sol.value, start)
+        if precondition:
+            t = _preconditioner(hess_of(start) / n + jnp.diag(2 * ridge_w))
+        else:
+            t = jnp.eye(start.shape[0], dtype=start.dtype)
+        fn = lambda v, c: objective(c + t @ v, c)  # noqa: E731
+        # the step limit an array (one compiled fit for every --max-steps)
+        sol = optx.minimise(fn, StepLimitedMinimiser(optx.BFGS(rtol=rtol, atol=atol), max_steps), jnp.zeros_like(start),
+                            args=start, max_steps=None, throw=False)
+        u = start + t @ sol.value
+        return u, result_code(sol), jnp.asarray(sol.stats["num_steps"], jnp.int32), objective(u, start)
 
     cand = []
     if starts in ("init", "both"):
@@ -565,19 +662,7 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
     best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank), jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
     u, code, loss = us[best], codes[best], losses[best]
-    # the Hessian of the summed NLL at u: mu enters only through the half-angle, so its second-order
-    # Taylor expansion there (one nested forward pass) gives the same first and second derivatives
-    # as casting the rays under 8 x 8 directions
-    h0 = unpack(u).fov / 2
-    mu0, d1, d2 = _mu_taylor(h0, xs, y, yaw, seg, n_rays, tau, table)
-
-    def nll_quadratic(v):
-        m = unpack(v)
-        dh = m.fov / 2 - h0
-        return _nll_of_mu(m, mu0 + d1 * dh + 0.5 * d2 * jnp.square(dh), z, mask, min_range, max_range)
-
-    hess = jax.hessian(nll_quadratic)(u)
-    hess = 0.5 * (hess + hess.T)
+    hess = hess_of(u)
     cov_u = safe_inverse(hess)
     # physical parameters and the Jacobian of the (non-diagonal) map u -> physical, for the delta method
     phys = lambda v: as_vector(unpack(v))  # noqa: E731
@@ -590,15 +675,17 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
 
 @eqx.filter_jit
 def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
-               max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None, loop: str = "map"):
+               max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None, loop: str = "map",
+               precondition: bool = True):
     if first is None:
         fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
             u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
-            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts)
+            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, precondition=precondition)
         return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask)
     fn = lambda u, x, y, yaw, z, mk, fs: _fit_one(  # noqa: E731
         u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
-        rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr))
+        rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr),
+        precondition=precondition)
     return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask, first)
 
 
@@ -615,7 +702,7 @@ def _over_sensors(loop, fn, *args):
 
 
 def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | None = None,
-                    n_rays: int = 15, tau: float = 0.002, rtol: float = 1e-4, atol: float = 1e-4,
+                    n_rays: int = 15, tau: float = 0.002, rtol: float = 1e-3, atol: float = 1e-3,
                     max_steps: int = 200, starts: str | None = None, table_step_deg: float | None = None,
                     table: RayTable | None = None) -> FitResult:
     """Fit the beam mixture of every sensor of ``data`` by maximum likelihood (BFGS, ``vmap``).
@@ -631,7 +718,9 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
             kept); default ``"grid"`` without ``init`` and ``"both"`` with one.
         n_rays: rays per cone in the expected range (static).
         tau: soft-min temperature (m).
-        rtol, atol: BFGS tolerances (on the unconstrained vector and the mean NLL).
+        rtol, atol: BFGS tolerances on the preconditioned vector (units in which the mean NLL's
+            curvature at the start is 1, so a standard error is about ``1 / sqrt(n)`` for ``n``
+            readings: ``1e-3`` is 0.07 of one at 4,800) and on the mean NLL.
         max_steps: BFGS step limit; reaching it is reported as a result code.
         table: a :class:`RayTable` already cast for ``data`` (:func:`ray_table_of`), used instead of
             casting one for ``table_step_deg``.
@@ -679,7 +768,8 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
         first, step = table.first.reshape(s_, n_, -1), table.step
         nbr = segment_neighbours(segments)
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
-                                             float(atol), int(max_steps), starts, first, step, nbr, SENSOR_LOOP)
+                                             float(atol), step_limit(max_steps), starts, first, step, nbr, SENSOR_LOOP,
+                                             bool(PRECONDITION))
     return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
                      loss=loss, n=n)
 
@@ -688,3 +778,4 @@ __all__ = ["PARAM_NAMES", "Segments", "segments_from_world", "segments_from_occu
            "range_data", "range_data_from_simlog", "BeamMixture", "beam_mixture", "pack", "unpack",
            "expected_range", "log_likelihood", "fit_range_model", "RayTable", "ray_table", "expected_range_table",
            "TABLE_STEP_DEG", "segment_neighbours", "ray_table_of"]
+

@@ -53,7 +53,7 @@ from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
 from jaxfusion.core.raster2d import cone_window, rasterise
 
-from ._result import FitResult, delta_stderr, result_code, safe_inverse
+from ._result import FitResult, StepLimitedLeastSquares, delta_stderr, result_code, safe_inverse, step_limit
 
 _SOFT_EDGE = math.radians(1.0)
 
@@ -440,8 +440,9 @@ def _fit_core(u0, frozen, start: SensorModel, table: OccupancyTable, spec: _Spec
         model, width = model_of(u)
         return (w * (predicted(model, width, table, spec.uses_width) - goal)).reshape(-1)
 
-    sol = optx.least_squares(resid, optx.LevenbergMarquardt(rtol=rtol, atol=atol), u0, max_steps=max_steps,
-                             throw=False)
+    # the step limit an array (one compiled fit for every --max-steps)
+    sol = optx.least_squares(resid, StepLimitedLeastSquares(optx.LevenbergMarquardt(rtol=rtol, atol=atol), max_steps),
+                             u0, max_steps=None, throw=False)
     u = jnp.where(frozen, u0, sol.value)
     vals = _values(spec, u)
     pinned = _at_bound(spec, vals)
@@ -516,7 +517,7 @@ def fit_inverse_model(table: OccupancyTable, model: SensorModel, *, rounds: int 
     frozen = np.zeros(len(spec.names), bool)
     for k in range(int(rounds) + len(spec.names)):  # restarts, then one per newly pinned parameter
         u, p, se, pinned, code, steps, loss, n = _fit(u, jnp.asarray(frozen), model, table, spec, float(rtol),
-                                                      float(atol), int(max_steps))
+                                                      float(atol), step_limit(max_steps))
         steps_total = steps_total + steps
         now = np.asarray(pinned) != 0
         if k + 1 >= int(rounds) and (int(code) == 0 or np.array_equal(now, frozen)):
@@ -577,7 +578,7 @@ def fit_inverse_models(tables, model: SensorModel, *, rounds: int = 2, rtol: flo
     steps_total = np.zeros(S, np.int64)
     kept = [None] * S
     for k in range(int(rounds) + P):
-        out = _fit_many(u, jnp.asarray(frozen), model, stacked, spec, float(rtol), float(atol), int(max_steps))
+        out = _fit_many(u, jnp.asarray(frozen), model, stacked, spec, float(rtol), float(atol), step_limit(max_steps))
         out = [np.asarray(a) for a in out]
         steps_total += np.where(done, 0, out[5])
         now = out[3] != 0

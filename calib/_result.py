@@ -37,6 +37,57 @@ def result_code(sol) -> Int[Array, "..."]:
     return jnp.asarray(sol.result._value, jnp.int32)
 
 
+class _StepLimited(optx.AbstractIterativeSolver):
+    """Wraps an optimistix solver with a step limit that is an array, not a static int: one
+    compiled fit serves every ``max_steps`` (``optx.minimise`` and ``optx.least_squares``
+    take theirs as a Python int, compiled into the loop).  Run it with ``max_steps=None``;
+    after ``limit`` steps without converging it stops with
+    ``RESULTS.nonlinear_max_steps_reached``, the code and message optimistix's own limit gives."""
+
+    solver: optx.AbstractIterativeSolver
+    limit: Int[Array, ""]
+
+    @property
+    def rtol(self):
+        return self.solver.rtol
+
+    @property
+    def atol(self):
+        return self.solver.atol
+
+    @property
+    def norm(self):
+        return self.solver.norm
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return self.solver.init(fn, y, args, options, f_struct, aux_struct, tags), jnp.array(0, jnp.int32)
+
+    def step(self, fn, y, args, options, state, tags):
+        new_y, inner, aux = self.solver.step(fn, y, args, options, state[0], tags)
+        return new_y, (inner, state[1] + 1), aux
+
+    def terminate(self, fn, y, args, options, state, tags):
+        done, result = self.solver.terminate(fn, y, args, options, state[0], tags)
+        out = (state[1] >= self.limit) & ~done & (result == optx.RESULTS.successful)
+        return done | out, optx.RESULTS.where(out, optx.RESULTS.nonlinear_max_steps_reached, result)
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return self.solver.postprocess(fn, y, aux, args, options, state[0], tags, result)
+
+
+class StepLimitedMinimiser(_StepLimited, optx.AbstractMinimiser):
+    """:class:`_StepLimited` for ``optx.minimise`` (BFGS)."""
+
+
+class StepLimitedLeastSquares(_StepLimited, optx.AbstractLeastSquaresSolver):
+    """:class:`_StepLimited` for ``optx.least_squares`` (Levenberg-Marquardt)."""
+
+
+def step_limit(max_steps) -> Int[Array, ""]:
+    """``max_steps`` (a positive int) as the array a step-limited solver takes."""
+    return jnp.asarray(int(max_steps), jnp.int32)
+
+
 class FitResult(eqx.Module):
     """Fitted parameters of one or a batch of fits.
 

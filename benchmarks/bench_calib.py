@@ -87,11 +87,12 @@ def fit_log(log, resolution: float, repeats: int) -> dict:
             stages.append(cal.timings)
         n_seg = int(calib.segments_from_occupancy(occ, (-0.2, -0.2), resolution).a.shape[0])
     fov = np.degrees([s.fit.value("fov")[0] for s in cal.sensors])
+    bfgs = int(sum(int(np.asarray(s.fit.steps)[0]) for s in cal.sensors))
     print(table([{"readings": cal.counts["fitted"], "ref_cells": f"{g.shape[0]}x{g.shape[1]}", "segments": n_seg,
                   "first_s": runs[0], "fit_log_s_min": min(runs[1:]), "fit_log_s_max": max(runs[1:]),
-                  "failed": len(cal.failed), "fov_deg_median": float(np.median(fov))}],
+                  "failed": len(cal.failed), "fov_deg_median": float(np.median(fov)), "bfgs_steps": bfgs}],
                 ["readings", "ref_cells", "segments", "first_s", "fit_log_s_min", "fit_log_s_max", "failed",
-                 "fov_deg_median"]))
+                 "fov_deg_median", "bfgs_steps"]))
     # per stage, the warm runs' median wall and CPU seconds (CPU over wall > 1: both cores busy)
     names = list(stages[-1])
     rows = [{"stage": k, "wall_s": float(np.median([st[k][0] for st in stages[1:]])),
@@ -99,7 +100,8 @@ def fit_log(log, resolution: float, repeats: int) -> dict:
     rows.append({"stage": "total", "wall_s": float(np.median(runs[1:])), "cpu_s": float(np.median(cpus[1:]))})
     print(table(rows, ["stage", "wall_s", "cpu_s"]))
     return {"fit_log_s": [round(min(runs[1:]), 3), round(max(runs[1:]), 3)], "fit_log_first_s": round(runs[0], 3),
-            "fit_log_cpu_s": round(float(np.median(cpus[1:])), 3), "fit_log_segments": n_seg,
+            "fit_log_cpu_s": round(float(np.median(cpus[1:])), 3), "fit_log_cpu_s_all": [round(c, 3) for c in cpus[1:]],
+            "fit_log_segments": n_seg, "fit_log_bfgs_steps": bfgs,
             "fit_log_stages_s": {r["stage"]: round(r["wall_s"], 3) for r in rows}}
 
 

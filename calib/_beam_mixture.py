@@ -442,11 +442,13 @@ def expected_range_table(half_angle, x, y, yaw, seg: Segments, first, step: floa
 def _table_mu_and_slope(half_angle, x, y, yaw, seg: Segments, first, step: float, neighbours, *,
                         n_rays: int = 15, tau: float = 0.002):
     """:func:`expected_range_table` and its derivative in ``half_angle``, written out: the same
-    candidates and crossings (``mu`` bitwise the same), and ``d mu / d half`` from
+    candidates and crossings (``mu`` to float rounding: 5e-7 m at 4 m, the two programs fuse
+    differently), and ``d mu / d half`` from
     ``d t / d angle = t (dx ex + dy ey) / denom`` of each ray's nearest crossing (ties averaged,
     as JAX's rule for a minimum does) through the soft minimum's weights.  What
-    ``jax.jvp`` of :func:`expected_range_table` gives, to float rounding, at about half its cost
-    (the generic forward pass carries a tangent through every candidate's arithmetic)."""
+    ``jax.jvp`` of :func:`expected_range_table` gives, to float rounding (within 5e-5 of the
+    largest slope), at 0.5-0.8 of its CPU time (the generic forward pass carries a tangent
+    through every candidate's arithmetic)."""
     frac = _fractions(n_rays)
     off = frac[None, :] * half_angle * jnp.ones_like(yaw)[:, None]  # (N, K)
     ang = yaw[:, None] + off

@@ -57,8 +57,10 @@ def test_simulated_log_recovers_the_true_opening_angle_and_range_noise(simulated
 
 def test_a_fit_that_fails_exits_1_with_the_solver_message_and_the_parameters(simulated, tmp_path, capsys):
     log, ref = simulated
+    # the default holdout, as the test above: the same shapes, so the fits compiled there serve
+    # (the step limit is an array, not a static int)
     rc = cli.main(["calibrate", "ultrasound", str(log), "--reference", str(ref), "--out", str(tmp_path / "p.json"),
-                   "--max-steps", "1", "--holdout", "0"])
+                   "--max-steps", "1"])
     err = capsys.readouterr().err
     assert rc == cli.EXIT_FAILED
     assert "fit failed (range model, sensor us0): nonlinear_max_steps_reached: The maximum number of steps" in err

@@ -642,9 +642,9 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
         nll = _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table) / n
         return nll + jnp.sum(ridge_w * jnp.square(u - centre))
 
-    def solve(start):
+    def solve(start, hess0):
         if precondition:
-            t = _preconditioner(hess_of(start) / n + jnp.diag(2 * ridge_w))
+            t = _preconditioner(hess0 / n + jnp.diag(2 * ridge_w))
         else:
             t = jnp.eye(start.shape[0], dtype=start.dtype)
         fn = lambda v, c: objective(c + t @ v, c)  # noqa: E731
@@ -659,12 +659,28 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
         cand.append(u0)
     if starts in ("grid", "both"):
         cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))
-    us, codes, steps, losses = jax.vmap(solve)(jnp.stack(cand))
-    # keep the successful start of lowest objective (a failure only when every start failed)
-    rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
-    best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank), jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
-    u, code, loss = us[best], codes[best], losses[best]
-    hess = hess_of(u)
+    cand = jnp.stack(cand)
+
+    def solve_all(pts, hs):
+        us, codes, steps, losses = jax.vmap(solve)(pts, hs)
+        # keep the successful start of lowest objective (a failure only when every start failed)
+        rank = jnp.where((codes == 0) & jnp.isfinite(losses), losses, jnp.inf)
+        best = jnp.where(jnp.any(jnp.isfinite(rank)), jnp.argmin(rank),
+                         jnp.argmin(jnp.where(jnp.isfinite(losses), losses, jnp.inf)))
+        return jnp.broadcast_to(us[best], pts.shape), codes[best], jnp.sum(steps), losses[best]
+
+    # The Hessian is needed twice, at the starts (the preconditioner) and at the optimum (the
+    # standard errors): one traced copy in a 2-step scan, the solve under a cond on the step,
+    # compiles in ~15 s less CPU than two copies.
+    def stage(carry, k):
+        pts = carry[0]
+        hs = jax.vmap(hess_of)(pts)
+        out = jax.lax.cond(k == 0, lambda c: solve_all(pts, hs), lambda c: c, carry)
+        return out, hs[0]
+
+    init = (cand, jnp.int32(0), jnp.int32(0), jnp.float32(0))
+    (pts, code, steps, loss), hs = jax.lax.scan(stage, init, jnp.arange(2))
+    u, hess = pts[0], hs[1]
     cov_u = safe_inverse(hess)
     # physical parameters and the Jacobian of the (non-diagonal) map u -> physical, for the delta method
     phys = lambda v: as_vector(unpack(v))  # noqa: E731
@@ -672,7 +688,7 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     var = jnp.einsum("ij,jk,ik->i", jac, jnp.where(jnp.isfinite(cov_u), cov_u, 0.0), jac)
     bad = jnp.einsum("ij,j->i", jnp.abs(jac), (~jnp.isfinite(jnp.diagonal(cov_u))).astype(jnp.float32)) > 0
     se = jnp.where(bad | (var < 0), jnp.nan, jnp.sqrt(jnp.maximum(var, 0.0)))
-    return phys(u), se, code, jnp.sum(steps), loss, jnp.sum(mask).astype(jnp.int32)
+    return phys(u), se, code, steps, loss, jnp.sum(mask).astype(jnp.int32)
 
 
 @eqx.filter_jit

@@ -688,16 +688,14 @@ def _load_state(path: pathlib.Path, like, key: str, srcs):
 
 
 def params_fingerprint(params) -> str:
-    """The array values of a parameter pytree as text, and the sensors its per-sensor models
-    name with their opening angles (``sensor_ids``, ``sensor_fov``: static fields, not
-    arrays): equal for equal settings (part of the key that ties a saved replay state to the
-    run that wrote it)."""
+    """The array values of a parameter pytree as text, then its static settings (the gate and
+    camera switches, the prior and clamps, the windows, the Fig. 6 stages, the sensors a
+    per-sensor model names with their opening angles: fields that are not arrays, held in the
+    pytree's structure): equal for equal settings (part of the key that ties a saved replay
+    state to the run that wrote it, so a resume with another ``--config`` is refused rather
+    than continued from the other run's map)."""
     text = str(jax.tree_util.tree_map(lambda a: np.asarray(a).tolist(), eqx.filter(params, eqx.is_array)))
-    ids, fov = getattr(params, "sensor_ids", None), getattr(params, "sensor_fov", None)
-    if ids is None and fov is None:  # one model for every beam: the key runs without them had
-        return text
-    return text + json.dumps({"sensor_ids": None if ids is None else [str(i) for i in ids],
-                              "sensor_fov": None if fov is None else [None if f is None else float(f) for f in fov]})
+    return text + str(jax.tree_util.tree_structure(params))
 
 
 def _chunk_steps(src, i: int, steps: int, max_beams: int, max_points: int) -> ChunkSteps:

@@ -24,13 +24,15 @@ def test_the_sensors_and_their_opening_angles_are_part_of_the_key():
     assert params_fingerprint(a) != params_fingerprint(_per_sensor(fov=(None,)))
 
 
-def test_one_model_for_every_beam_keeps_the_key_it_had():
-    import equinox as eqx
-    import jax
-
-    p = jf.fusion_params()
-    arrays = str(jax.tree_util.tree_map(lambda v: np.asarray(v).tolist(), eqx.filter(p, eqx.is_array)))
-    assert params_fingerprint(p) == arrays  # a saved state of such a run still resumes
+def test_every_static_setting_is_part_of_the_key():
+    # switches, prior and clamps are static fields, not arrays: a resume with another --config
+    # once matched the first run's key and continued from its map
+    base = params_fingerprint(jf.fusion_params())
+    assert base == params_fingerprint(jf.fusion_params())
+    for kw in (dict(gate=False), dict(use_camera=False), dict(prior=0.3), dict(clamp_max=3.0),
+               dict(voxel_grid=False), dict(outlier_removal=True), dict(rolling=False)):
+        assert params_fingerprint(jf.fusion_params(**kw)) != base, kw
+    assert params_fingerprint(jf.fusion_params(threshold=0.6)) != base  # an array, as before
 
 
 def test_a_swept_model_value_is_every_sensors_and_the_others_stay_per_sensor():

@@ -893,6 +893,6 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                         chunks_done=n_chunks, n_configs=C, sharded=sharded)
 
 
-__all__ = ["STATE_FILE", "params_fingerprint", "ChunkSteps", "ObservationSource", "FileLogSource", "simlog_source",
+__all__ = ["STATE_FILE", "params_fingerprint", "static_size", "ChunkSteps", "ObservationSource", "FileLogSource", "simlog_source",
            "grid_around", "pad_observation", "run_chunked",
            "sweep_params", "ReplayResult", "replay", "default_workers", "METRIC_NAMES", "metrics_by_name"]

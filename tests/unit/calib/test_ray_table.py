@@ -60,3 +60,26 @@ def test_table_lookup_matches_the_exact_search_under_jit():
         gb = float(jax.grad(lambda h: jnp.sum(calib.expected_range_table(h, x, y, yaw, seg, tab.first, tab.step,
                                                                            nbr)))(jnp.float32(half)))
         assert abs(ga - gb) < 0.05 * abs(ga) + 1.0, (half, ga, gb)
+
+
+def test_written_out_slope_of_the_table_range_equals_forward_mode_ad():
+    # the range fit's d mu / d half on the table path is written out (calib._beam_mixture
+    # ._table_mu_and_slope) instead of jax.jvp: it must give jax.jvp's value and slope
+    from calib._beam_mixture import _table_mu_and_slope
+
+    seg = _map()
+    x, y, yaw = _readings()
+    tab = calib.ray_table(x, y, yaw, seg)
+    nbr = calib.segment_neighbours(seg)
+
+    @jax.jit
+    def both(h):
+        ad = jax.jvp(lambda a: calib.expected_range_table(a, x, y, yaw, seg, tab.first, tab.step, nbr), (h,),
+                     (jnp.ones_like(h),))
+        return ad, _table_mu_and_slope(h, x, y, yaw, seg, tab.first, tab.step, nbr)
+
+    for half in (0.15, 0.3, 0.6):
+        (mu_ad, d_ad), (mu, d) = (tuple(np.asarray(v) for v in p) for p in both(jnp.float32(half)))
+        np.testing.assert_allclose(mu, mu_ad, rtol=0, atol=1e-5)
+        assert np.abs(d_ad).max() > 0.1  # the slope is not trivially zero
+        np.testing.assert_allclose(d, d_ad, rtol=0, atol=1e-4 * np.abs(d_ad).max())

@@ -252,7 +252,12 @@ def test_replay_counts_readings_not_the_padding_of_a_steps_beams(params, tmp_pat
     path, kinds = _log_of_ten_readings(tmp_path / "ten.jflog")
     src = FileLogSource(path, dt=0.1, chunk_s=0.4)
     assert src.max_beams > 3  # a step holds at most 3 readings: the rest of its beams is padding
-    r = replay([src], params, chunk_s=0.4)
+    widths = []
+    r = replay([src], params, chunk_s=0.4, on_steps=lambda ci, steps, gate: widths.append(gate.shape[-1]))
+    # and the step's beams are padded further, to a static size shared with similar logs
+    from jaxfusion.replay.driver import static_size
+
+    assert src.max_beams != static_size(src.max_beams) and set(widths) == {static_size(src.max_beams)}
     assert {k: int(r.step_metrics[k].sum()) for k in kinds} == kinds
     # and per step: the readings of each 0.1 s bin, whatever the padding
     per_step = sum(r.step_metrics[k][0, 0] for k in kinds)

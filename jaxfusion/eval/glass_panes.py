@@ -237,13 +237,15 @@ def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
 def _fallback(kind: str, s: dict, inverse: dict):
     """The inverse-model map whose occupied cells a forward kind's ``prior_decided`` cells take
     (``forward_fallback="inverse"``): the ultrasound layer for ``forward``, the gate's fused
-    map (the ultrasound layer where it was not built) for ``forward_fused``; None under
-    ``"prior"``."""
+    map for ``forward_fused`` (:func:`run_scenario_maps` builds it whenever ``forward_fused`` is
+    asked for); None under ``"prior"``."""
     if s["forward_fallback"] == "prior":
         return None
     if s["forward_fallback"] != "inverse":
         raise ValueError(f"forward_fallback must be 'inverse' or 'prior', got {s['forward_fallback']!r}")
-    if kind == "forward_fused" and "fused_occupied" in inverse:
+    if kind == "forward_fused":
+        if "fused_occupied" not in inverse:
+            raise ValueError("forward_fused's inverse fallback needs the gate's fused map, which was not built")
         return inverse["fused_occupied"]
     return inverse["ultrasound_occupied"]
 
@@ -276,9 +278,12 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     if not kinds or any(k not in ALL_KINDS for k in kinds):
         raise ValueError(f"kinds must be a non-empty subset of {ALL_KINDS}, got {kinds!r}")
     fwd = tuple(k for k in kinds if k in FORWARD_KINDS)
-    need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set())
-    kinds = tuple(k for k in KINDS if k in kinds or k in need)
     s = dict(SETTINGS, **(settings or {}))
+    # forward_fused needs the camera layer, and under the inverse fallback the gate's fused map
+    # (its prior-decided cells take that map's state, whichever kinds were asked for)
+    need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set()) | (
+        {"fused"} if "forward_fused" in fwd and s["forward_fallback"] == "inverse" else set())
+    kinds = tuple(k for k in KINDS if k in kinds or k in need)
     sc = get_scenario(name)
     log = run_scenario(name, seed)
     obs, info = observations_from_simlog(log, dt=s["dt"], frame_every=s["frame_every"])

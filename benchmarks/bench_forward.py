@@ -51,6 +51,8 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(prog="python benchmarks/bench_forward.py")
     ap.add_argument("--seconds", type=float, default=60.0, help="seconds of log (default 60)")
     ap.add_argument("--repeats", type=int, default=1, help="timed fits after the compiling one (default 1)")
+    ap.add_argument("--latent-normals", action="store_true",
+                    help="each cell's surface normal an unknown of the fit (orientation='latent')")
     a = ap.parse_args(argv)
     print(machine())
     log = make_log(a.seconds)
@@ -62,13 +64,14 @@ def main(argv=None) -> dict:
     us_prob = np.asarray(merged_jit(params, state).us_prob)
     beams = flat_beams(obs.beams)
     n_read = int(np.sum(np.isfinite(np.asarray(beams.range)) | np.isinf(np.asarray(beams.range))))
+    orient = "latent" if a.latent_normals else "map"
     t0 = time.perf_counter()
-    fit = forward_map(grid, beams, us_prob)
+    fit = forward_map(grid, beams, us_prob, orientation=orient)
     first = time.perf_counter() - t0
     times, cpus = [], []
     for _ in range(max(1, a.repeats)):
         t0, c0 = time.perf_counter(), time.process_time()
-        fit = forward_map(grid, beams, us_prob)
+        fit = forward_map(grid, beams, us_prob, orientation=orient)
         fit.prob.block_until_ready()
         times.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
@@ -76,7 +79,8 @@ def main(argv=None) -> dict:
     n_cells = int(np.asarray(fit.known | fit.prior_decided).sum())  # the unknowns: cells some (cut) fan samples
     cpu = statistics.median(cpus)
     rows = [{"readings": n_read, "cells": n_cells, "rounds": len(fit.steps), "steps": "+".join(map(str, fit.steps)),
-             "result": ",".join(map(str, fit.result)), "ll start": fit.log_likelihood[0],
+             "result": ",".join(map(str, fit.result)), "normal moves": "+".join(map(str, fit.normal_moves)) or "-",
+             "ll start": fit.log_likelihood[0],
              "ll end": fit.log_likelihood[-1], "first fit s": first, "fit s": med,
              "fit cpu s": cpu, "ms/step": 1e3 * med / max(1, sum(fit.steps))}]
     print(table(rows, list(rows[0])))
@@ -84,7 +88,8 @@ def main(argv=None) -> dict:
            "first_fit_s": round(first, 3), "forward_cpu_s": round(cpu, 3),
            "forward_s_range": [round(min(times), 3), round(max(times), 3)],
            "forward_cpu_s_range": [round(min(cpus), 3), round(max(cpus), 3)],
-           "load": round(os.getloadavg()[0], 2), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
+           "load": round(os.getloadavg()[0], 2), "orientation": orient, "result": list(fit.result),
+           "normal_moves": list(fit.normal_moves), "log_likelihood": round(float(fit.log_likelihood[-1]), 1)}
     if not math.isfinite(med):
         raise SystemExit("no timing")
     last_line(out)

@@ -591,32 +591,40 @@ class ForwardFit(eqx.Module):
     normal: Float[Array, "H W"]
     influence: Float[Array, "H W"]
     prior_decided: Bool[Array, "H W"]
+    normal_moves: tuple = ()
 
 
 def _objective(x, args):
-    models, base, cells, pres, prior_logit, prior_weight, base_theta, tcells, theta0, orient_weight = args
-    occ, theta = x
-    logits = base.at[cells].set(occ)
-    orient = None
-    prior = 0.5 * prior_weight * jnp.sum(jnp.square(occ - prior_logit))
-    if tcells is not None:  # the latent orientations: cos 2 theta, sin 2 theta once on the N cells
-        th = base_theta.at[tcells].set(theta)
-        orient = (jnp.cos(2.0 * th), jnp.sin(2.0 * th))
-        # a weak von Mises prior (period pi) around the map's structure-tensor normal: ~ w/2 dtheta^2
-        prior = prior + 0.25 * orient_weight * jnp.sum(1.0 - jnp.cos(2.0 * (theta - theta0)))
-    ll = sum(jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0, None))(m, logits, pre, orient))
-             for m, pre in zip(models, pres))
-    return -(ll - prior)
+    models, base, cells, pres, prior_logit, prior_weight = args
+    logits = base.at[cells].set(x)
+    prior = 0.5 * prior_weight * jnp.sum(jnp.square(x - prior_logit))
+    return -(_prepared_ll(models, pres, logits) - prior)
+
+
+def _prepared_ll(models, pres, logits):
+    return sum(jnp.sum(jax.vmap(prepared_log_likelihood, in_axes=(None, None, 0))(m, logits, pre))
+               for m, pre in zip(models, pres))
 
 
 @eqx.filter_jit
-def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, base_theta, tcells, theta0,
-           orient_weight, rtol, atol, max_steps):
-    # the fans (and, under fixed normals, their detection terms) are fixed within a round:
-    # computed once, not per step
-    models = tuple(m for m, _ in classes)
-    pres = tuple(prepare(m, grid, tensor, b) for m, b in classes)
-    args = (models, base, cells, pres, prior_logit, prior_weight, base_theta, tcells, theta0, orient_weight)
+def _prepare_classes(classes, grid, tensor):
+    """Every class's :func:`prepare` under the normals of ``tensor``."""
+    return tuple(prepare(m, grid, tensor, b) for m, b in classes)
+
+
+@eqx.filter_jit
+def _latent_prepared(models, pres, theta):
+    """``pres`` with their detection terms under per-cell normal angles ``theta`` (``(N + 1,)``)."""
+    c2, s2 = jnp.cos(2.0 * theta), jnp.sin(2.0 * theta)
+    return tuple(eqx.tree_at(lambda q: q.det, pre, jax.vmap(lambda q, m=m: latent_detection(m, q, c2[q.cell],
+                                                                                              s2[q.cell]))(pre))
+                 for m, pre in zip(models, pres))
+
+
+@eqx.filter_jit
+def _solve(models, pres, base, cells, x0, prior_logit, prior_weight, rtol, atol, max_steps):
+    # the fans and their detection terms are fixed within a solve: prepared once, not per step
+    args = (models, base, cells, pres, prior_logit, prior_weight)
     solver = optx.LBFGS(rtol=rtol, atol=atol)
     sol = optx.minimise(_objective, solver, x0, args=args, max_steps=max_steps, throw=False)
     return (sol.value, sol.result._value, sol.stats["num_steps"], -_objective(x0, args),
@@ -624,19 +632,98 @@ def _solve(classes, grid, base, cells, tensor, x0, prior_logit, prior_weight, ba
 
 
 @eqx.filter_jit
-def _total_ll(classes, grid, logits, tensor, theta=None):
-    if theta is None:
-        return sum(jnp.sum(log_likelihoods(m, grid, logits, tensor, b)) for m, b in classes)
-    orient = (jnp.cos(2.0 * theta), jnp.sin(2.0 * theta))
-    f = lambda m, b: jax.vmap(lambda p: prepared_log_likelihood(m, logits, p, orient))(  # noqa: E731
-        prepare(m, grid, tensor, b))
-    return sum(jnp.sum(f(m, b)) for m, b in classes)
+def _total_ll(models, pres, logits):
+    return _prepared_ll(models, pres, logits)
 
 
 @eqx.filter_jit
-def _influence(classes, grid, logits, tensor, theta=None):
-    orient = None if theta is None else (jnp.cos(2.0 * theta), jnp.sin(2.0 * theta))
-    return sum(data_influence(m, grid, logits, tensor, b, orient) for m, b in classes)
+def _influence(classes, grid, logits, tensor):
+    return sum(data_influence(m, grid, logits, tensor, b) for m, b in classes)
+
+
+def normal_tensor(theta: Float[Array, " N"]) -> Float[Array, "3 N"]:
+    """The rank-one structure tensor ``n n^T`` of normals at angles ``theta``: under it
+    :func:`incidence_cos` is ``|cos(phi - theta)|``, the latent orientations' incidence
+    (:func:`latent_detection`), so a fit with fixed latent normals is a fixed-normal fit."""
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([c * c, c * s, s * s])
+
+
+@eqx.filter_jit
+def _detection_gradients(models, pres, logits):
+    """Per class, every fan sample's ``d log p(z) / d det`` at the map ``logits`` (prepared
+    readings ``pres``), with its detection term, cell, ray's ``cos 2 phi``, ``sin 2 phi``, the
+    cell's occupancy and whether it counts (all ``(B, R, K)``)."""
+    p = jax.nn.sigmoid(logits)
+    out = []
+    for m, pres_m in zip(models, pres):
+
+        def one(pre, m=m):
+            pe = p[pre.cell]
+            g = jax.grad(lambda d: _ll_of_occupancy(m, pe, d, pre))(pre.det)
+            shape = pre.cell.shape
+            return (g, pre.det, pre.cell, jnp.broadcast_to(pre.c2[:, None], shape),
+                    jnp.broadcast_to(pre.s2[:, None], shape), pe, pre.valid & pre.used)
+
+        out.append(jax.vmap(one)(pres_m))
+    return out
+
+
+@eqx.filter_jit
+def _normal_gains(model, g, det, cell, c2, s2, theta, theta0, cand, orient_weight):
+    """Per cell, the posterior's gain for moving its normal alone to each candidate angle: the
+    grid ``cand`` (``(A,)``) and its prior's centre ``theta0`` (``(N,)``), as ``(A + 1, N)``.
+
+    A reading's likelihood is affine in one sample's detection term (each ring's ``1 - q`` is a
+    product of ``1 - p det`` over its bearings, and ``P(first at k)`` is affine in every one of
+    them), so moving one sample's term by ``D`` moves its log-likelihood by exactly
+    ``log(1 + g D)`` with ``g = d log p(z) / d det``; summed over the cell's samples (exact
+    for a cell met once per reading) plus the von Mises prior's change."""
+    n = theta.shape[0]
+
+    def gain(c2t, s2t):
+        cc = 0.5 * (1.0 + c2t * c2 + s2t * s2)
+        d_new = detection(model, jnp.sqrt(jnp.clip(cc, 0.0, 1.0) + 1e-12))
+        v = jnp.log(jnp.maximum(1.0 + g * (d_new - det), 1e-12))
+        return jnp.zeros(n, v.dtype).at[cell].add(v)
+
+    s_grid = jax.vmap(lambda a: gain(jnp.cos(2.0 * a), jnp.sin(2.0 * a)))(cand)  # (A, N)
+    s_home = gain(jnp.cos(2.0 * theta0)[cell], jnp.sin(2.0 * theta0)[cell])  # (N,)
+    vm = lambda t, t0: 0.25 * orient_weight * jnp.cos(2.0 * (t - t0))  # noqa: E731  (minus the prior)
+    g_grid = s_grid + vm(cand[:, None], theta0[None, :]) - vm(theta, theta0)[None, :]
+    g_home = s_home + 0.25 * orient_weight - vm(theta, theta0)
+    return jnp.concatenate([g_grid, g_home[None, :]], axis=0)
+
+
+def _normal_step(model, models, pres, logits, theta, theta0, tcell_mask, orient_weight, *, n_angles: int,
+                 p_min: float, tol: float):
+    """One block update of the latent normals at fixed occupancy: every touched cell's normal
+    moved on its own to the best of ``n_angles`` angles over ``[0, pi)`` (or back to its prior's
+    centre) by :func:`_normal_gains`, where that gains more than ``tol`` nats.  Only the
+    samples of cells above ``p_min`` occupancy enter (a freer cell's normal moves its
+    readings by less than ``p_min * p_detect`` per sample).  Returns ``(new theta, predicted
+    gain per cell)`` (host NumPy, ``(N + 1,)``; the gains are 0 where a normal stays)."""
+    n = theta.shape[0]
+    parts = _detection_gradients(models, pres, logits)
+    cols = [[] for _ in range(5)]
+    for g, det, cell, c2, s2, pe, use in parts:
+        g, pe, use = np.asarray(g), np.asarray(pe), np.asarray(use)
+        keep = np.nonzero((use & (pe > p_min) & (g != 0)).reshape(-1))[0]
+        for col, a in zip(cols, (g, det, cell, c2, s2)):
+            col.append(np.asarray(a).reshape(-1)[keep])
+    g, det, cell, c2, s2 = (np.concatenate(c) for c in cols)
+    pad = _bucket(max(1, g.size), 4096) - g.size
+    g, det, c2, s2 = (np.concatenate([a, np.zeros(pad, np.float32)]) for a in (g, det, c2, s2))
+    cell = np.concatenate([cell, np.full(pad, n - 1, np.int32)]).astype(np.int32)
+    cand = (np.arange(n_angles, dtype=np.float32) + 0.5) * np.float32(math.pi / n_angles) - np.float32(math.pi / 2)
+    gains = np.asarray(_normal_gains(model, jnp.asarray(g), jnp.asarray(det), jnp.asarray(cell), jnp.asarray(c2),
+                                     jnp.asarray(s2), jnp.asarray(theta), jnp.asarray(theta0), jnp.asarray(cand),
+                                     jnp.float32(orient_weight)))
+    best = np.argmax(gains, axis=0)
+    gain = gains[best, np.arange(n)]
+    move = tcell_mask & (gain > tol)
+    new = np.where(best < n_angles, cand[np.minimum(best, n_angles - 1)], theta0)
+    return np.where(move, new, theta).astype(np.float32), np.where(move, gain, 0.0)
 
 
 ORIENTATIONS = ("latent", "map")
@@ -647,7 +734,9 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
                     rounds: int = 2, threshold: float = 0.5, rtol: float = 1e-6, atol: float = 1e-3,
                     max_steps: int = 300, init_gain: float = 3.5, init_clip: float = 8.0,
                     normal_sigma: float = 1.5, cut_sigmas: float | None = 5.0,
-                    orientation: str = "map", orientation_weight: float = 0.01) -> ForwardFit:
+                    orientation: str = "map", orientation_weight: float = 0.01, latent_rounds: int = 8,
+                    n_angles: int = 36, normal_p_min: float = 0.02, normal_tol: float = 1e-3,
+                    latent_rtol: float = 1e-3) -> ForwardFit:
     """The maximum-likelihood map of ``beams`` under ``model`` (see the module docs).
 
     Args:
@@ -723,37 +812,87 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     logits = base_j.at[cells_j].set(x)
     tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
     latent = orientation == "latent"
-    theta_base, tcells, th = None, None, None
-    if latent:
-        # the normals of every touched cell (camera cells too) are unknowns, padded like the cells
-        t_cells = np.nonzero(touched.reshape(-1))[0].astype(np.int32)
-        t_cells = np.concatenate([t_cells, np.full(_bucket(t_cells.size, 1024) - t_cells.size, h * w, np.int32)])
-        theta_base = jnp.concatenate([orientation_from_tensor(tensor), jnp.zeros(1)])
-        tcells = jnp.asarray(t_cells)
-        th = theta_base[tcells]
-    th0 = th
-    full_theta = lambda t: theta_base.at[tcells].set(t)  # noqa: E731
-    lls = [float(_total_ll(classes, grid, logits, tensor, full_theta(th) if latent else None))]
-    results, steps, posts, seconds = [], [], [], 0.0
-    used_tensor = tensor
-    for _ in range(rounds):
-        used_tensor = tensor
-        t0 = time.perf_counter()
-        (x, th), res, n, before, after = _solve(classes, grid, base_j, cells_j, tensor, (x, th),
-                                                jnp.float32(prior_logit), jnp.float32(prior_weight), theta_base,
-                                                tcells, th0, jnp.float32(orientation_weight), rtol, atol, max_steps)
-        posts.append((float(before), float(after)))
-        x.block_until_ready()
-        seconds += time.perf_counter() - t0
-        logits = base_j.at[cells_j].set(x)
-        lls.append(float(_total_ll(classes, grid, logits, tensor, full_theta(th) if latent else None)))
-        if not latent:
-            tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
+    results, steps, posts, seconds, changes, lls = [], [], [], 0.0, [], []
+    args = (jnp.float32(prior_logit), jnp.float32(prior_weight), rtol, atol, max_steps)
+    models = tuple(m for m, _ in classes)
+    # the readings' log-likelihood is the solver's posterior plus the occupancy prior's penalty
+    penalty_of = lambda v: float(0.5 * prior_weight * np.sum(np.square(np.asarray(v, np.float64) - prior_logit)))  # noqa: E731
+
+    def solve(x, pres):
+        x1, res, n, before, after = _solve(models, pres, base_j, cells_j, x, *args)
+        x1.block_until_ready()
+        if not lls:
+            lls.append(float(before) + penalty_of(x))
         results.append(int(res))
         steps.append(int(n))
+        return x1, float(before), float(after), float(after) + penalty_of(x1)
+
+    if not latent:
+        used_tensor = tensor
+        for _ in range(rounds):
+            used_tensor = tensor
+            t0 = time.perf_counter()
+            x, before, after, ll = solve(x, _prepare_classes(classes, grid, tensor))
+            seconds += time.perf_counter() - t0
+            posts.append((before, after))
+            lls.append(ll)
+            logits = base_j.at[cells_j].set(x)
+            tensor = structure_tensor(jax.nn.sigmoid(logits[:-1].reshape(h, w)), normal_sigma).reshape(3, -1)
+        normal = orientation_from_tensor(tensor)
+    else:
+        # block coordinate ascent: the occupancy by L-BFGS under fixed normals (the fixed-normal
+        # fit, under the normals' rank-one tensor), then every cell's normal on its own
+        # (_normal_step), until a normal step gains less than normal_stop
+        theta0 = np.concatenate([np.asarray(orientation_from_tensor(tensor)), np.zeros(1, np.float32)])
+        theta = theta0.copy()
+        tmask = np.concatenate([touched.reshape(-1), [False]])
+        vm = lambda t: float(0.25 * orientation_weight * np.sum(1.0 - np.cos(2.0 * (t - theta0))))  # noqa: E731
+        pres = _prepare_classes(classes, grid, tensor)  # the fans, once
+        used = _latent_prepared(models, pres, jnp.asarray(theta))
+        last_post = -math.inf
+        for _ in range(latent_rounds):
+            t0 = time.perf_counter()
+            x, before, after, ll = solve(x, used)
+            if last_post == -math.inf:
+                last_post = before - vm(theta)
+            posts.append((before - vm(theta), after - vm(theta)))
+            logits = base_j.at[cells_j].set(x)
+            new, gain = _normal_step(model, models, used, logits, theta, theta0, tmask, orientation_weight,
+                                     n_angles=n_angles, p_min=normal_p_min, tol=normal_tol)
+            moved = new != theta
+            step_gain = 0.0
+            if moved.any():
+                # the cells' moves were each judged alone: keep them if together they raise the
+                # posterior, else only the larger half of the gains, and so on
+                post0 = ll - vm(theta)
+                for _halving in range(6):
+                    trial = _latent_prepared(models, pres, jnp.asarray(new))
+                    ll1 = float(_total_ll(models, trial, logits))
+                    step_gain = ll1 - vm(new) - post0
+                    if step_gain > 0:
+                        break
+                    moved &= gain > np.median(gain[moved])
+                    new = np.where(moved, new, theta)
+                else:
+                    moved[:] = False
+                if moved.any():
+                    theta, used, ll = new, trial, ll1
+                else:
+                    step_gain = 0.0
+            seconds += time.perf_counter() - t0
+            changes.append(int(moved.sum()))
+            lls.append(ll)
+            post = ll - vm(theta) - penalty_of(x)
+            # a round (the occupancy solve and the normal step) that raises the posterior by
+            # less than latent_rtol of it ends the ascent
+            if not moved.any() or post - last_post <= latent_rtol * abs(post):
+                break
+            last_post = post
+        normal = jnp.asarray(theta)[:-1]
+        used_tensor = normal_tensor(normal)
     L = logits[:-1].reshape(h, w)
     prob = jax.nn.sigmoid(L)
-    influence = _influence(classes, grid, logits, used_tensor, full_theta(th) if latent else None)
+    influence = _influence(classes, grid, logits, used_tensor)
     influence = np.asarray(influence)[:-1].reshape(h, w)
     # the readings' first-order gain for moving a cell from the prior to p = 0.5, against the
     # prior's penalty for the same move
@@ -761,11 +900,11 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     decided = touched & ~fx & (influence * abs(0.5 - prior) < penalty)
     occupied = np.asarray(prob > threshold) & (touched | fx)
     known = (touched | fx) & ~(decided & ~occupied)
-    normal = (full_theta(th)[:-1] if latent else orientation_from_tensor(tensor)).reshape(h, w)
     return ForwardFit(logits=L, prob=prob, occupied=jnp.asarray(occupied), known=jnp.asarray(known),
                       result=tuple(results), steps=tuple(steps), log_likelihood=tuple(lls),
-                      log_posterior=tuple(posts), seconds=seconds, normal=normal,
-                      influence=jnp.asarray(influence, jnp.float32), prior_decided=jnp.asarray(decided))
+                      log_posterior=tuple(posts), seconds=seconds, normal=normal.reshape(h, w),
+                      influence=jnp.asarray(influence, jnp.float32), prior_decided=jnp.asarray(decided),
+                      normal_moves=tuple(changes))
 
 
 def flat_beams(beams: Beams) -> Beams:

@@ -69,9 +69,11 @@ def test_forward_map_recovers_corridor_where_inverse_model_conflicts(orientation
     corridor[int(1.05 / 0.05):int(1.4 / 0.05), :] = True  # free space between the sensors and the wall
     inv_fp = int((inv > 0.6)[corridor].sum())
     assert inv_fp > 0  # the angled cones paint their short arcs into the corridor
-    fit = F.forward_map(grid, beams, inv, model=model, orientation=orientation)
-    # fixed normals converge (0); the latent ones stop at max_steps (7, a known shortfall)
-    assert all(r == 0 for r in fit.result) if orientation == "map" else all(r in (0, 7) for r in fit.result)
+    # whole fans (one length class: a third of the compilation of cut ones, the same property)
+    fit = F.forward_map(grid, beams, inv, model=model, orientation=orientation, cut_sigmas=None)
+    assert all(r == 0 for r in fit.result)  # every occupancy solve converges, fixed or latent normals
+    if orientation == "latent":  # the ascent ended on its own test, before its round limit
+        assert 1 <= len(fit.normal_moves) == len(fit.result) < 8
     assert fit.log_likelihood[-1] > fit.log_likelihood[0]
     # the posterior rises in the first round and never falls (a later round may start at its optimum)
     assert len(fit.log_posterior) == len(fit.result) and fit.log_posterior[0][1] > fit.log_posterior[0][0]
@@ -369,16 +371,17 @@ def test_a_first_echo_sensor_tells_nothing_about_the_inside_of_a_concave_corner(
     assert inf[3, 10] < 0.1 * inf[9, 10]
 
 
-@pytest.mark.slow  # two fits (L-BFGS compilation): over 5 s
+@pytest.mark.slow  # two fits of one shape (one L-BFGS compilation): over 5 s
 def test_cells_the_readings_leave_to_the_prior_are_unknown_or_taken_from_the_inverse_map():
     grid, truth, model, beams = _corner()
     init = np.where(truth, 2.0, -2.0).astype(np.float32)  # an inverse map that has the corner
     p = 1.0 / (1.0 + np.exp(-init))
-    fit = F.forward_map(grid, beams, p, model=model, rounds=1)
+    # whole fans: one length class, a third of the cut fans' compilation; the corner is as silent
+    fit = F.forward_map(grid, beams, p, model=model, rounds=1, cut_sigmas=None)
     dec, known, occ = (np.asarray(a) for a in (fit.prior_decided, fit.known, fit.occupied))
     assert dec[3, 10] and not occ[3, 10] and not known[3, 10]  # left to the prior: free, not known
     assert occ[9, 10] and known[9, 10] and not dec[9, 10]
-    fb = F.forward_map(grid, beams, p, model=model, rounds=1, fallback_occupied=truth)
+    fb = F.forward_map(grid, beams, p, model=model, rounds=1, cut_sigmas=None, fallback_occupied=truth)
     focc, fknown = np.asarray(fb.occupied), np.asarray(fb.known)
     assert focc[3, 10] and fknown[3, 10]  # the inverse map's state, and known (counted as observed)
     np.testing.assert_array_equal(focc[~dec], occ[~dec])  # the readings' cells untouched
@@ -395,7 +398,34 @@ def test_the_glass_pane_experiments_forward_kinds_fall_back_on_their_own_inverse
     assert s["forward_fallback"] == "inverse"
     assert G._fallback("forward", s, inv) is us
     assert G._fallback("forward_fused", s, inv) is fused
-    assert G._fallback("forward_fused", s, {"ultrasound_occupied": us}) is us  # no gate map built
+    with pytest.raises(ValueError, match="forward_fused's inverse fallback needs the gate's fused map"):
+        G._fallback("forward_fused", s, {"ultrasound_occupied": us})  # never the ultrasound layer instead
     assert G._fallback("forward", dict(s, forward_fallback="prior"), inv) is None
     with pytest.raises(ValueError, match="forward_fallback must be 'inverse' or 'prior', got 'both'"):
         G._fallback("forward", dict(s, forward_fallback="both"), inv)
+
+
+@eqx.filter_jit
+def _ll_and_detection_gradient(model, pe, det, pre):
+    return jax.value_and_grad(lambda d: F._ll_of_occupancy(model, pe, d, pre))(det)
+
+
+@given(seed=st.integers(0, 2**31 - 1))
+@settings(max_examples=10, deadline=None)
+def test_one_samples_detection_moves_a_readings_log_likelihood_by_log_1_plus_g_times_the_change(seed):
+    """What the latent normals' step relies on: a reading's likelihood is affine in any one
+    sample's detection term, so ``log(1 + g D)`` (``g = d log p / d det``) is its exact change."""
+    rng = np.random.default_rng(seed)
+    model = F.forward_model(max_range=1.0, step=0.1, n_rays=4)  # the first-echo fan, the fit's
+    r, k = model.n_rays, model.n_samples
+    pe = jnp.asarray(rng.uniform(0.0, 1.0, (r, k)), jnp.float32)
+    det = jnp.asarray(rng.uniform(0.0, 0.2, (r, k)), jnp.float32)
+    pre = F.Prepared(cell=jnp.zeros((r, k), jnp.int32), det=det,
+                     log_range=jnp.asarray(rng.normal(-2.0, 1.0, k), jnp.float32), log_none=jnp.float32(-3.0),
+                     used=jnp.bool_(True), valid=jnp.ones((r, k), bool), c2=jnp.zeros(r), s2=jnp.zeros(r))
+    ll, g = _ll_and_detection_gradient(model, pe, det, pre)
+    b, j = int(rng.integers(r)), int(rng.integers(k))
+    new = float(rng.uniform(0.0, 0.2))
+    want = float(_ll_and_detection_gradient(model, pe, det.at[b, j].set(new), pre)[0] - ll)
+    got = math.log(1.0 + float(g[b, j]) * (new - float(det[b, j])))
+    assert abs(got - want) <= 2e-4 + 2e-3 * abs(want)

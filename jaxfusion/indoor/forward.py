@@ -38,7 +38,11 @@ its occupancy (Thrun's paper and the issue name this option), started from the t
 eigenvector (:func:`orientation_from_tensor`), with ``cos^2(inc) = (1 + cos 2(phi - theta)) / 2``
 (:func:`latent_detection`, smooth, either side of a surface) and a weak von Mises prior around
 the start; a cell then stays occupied where one set of readings echoes from it and others,
-past its specular limit, pass it silently.
+past its specular limit, pass it silently.  One joint L-BFGS over occupancy and angles (their
+scales and curvatures far apart, the angles' sharp at the specular edge) never converged in
+300 steps; the fit alternates instead (block coordinate ascent, :func:`fit_forward_map`):
+the occupancy under fixed normals, then every normal on its own, exactly scored at a grid
+of angles, since a reading's likelihood is affine in any one sample's detection term.
 
 **Ray-casting order** (``fan="first"``, the default).  The sonar reports the first echo of the
 whole cone (the simulator's, and the SRF08's, rule: the minimum over the fan), so the fan is
@@ -764,12 +768,22 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         orientation: ``"map"`` (default): the normals are the structure tensor's of the map,
             re-estimated before each round and held fixed within it; ``"latent"``: every
             touched cell's surface normal is an unknown of the fit beside its occupancy,
-            started from the structure tensor of ``init_logits`` (keeps more of a pane met
-            at grazing angles, but on the benchmark's log it reaches no optimum within 300
-            steps a round and takes 80 s against 5 s, so it is not the default).
+            started from the structure tensor of ``init_logits`` and found by block coordinate
+            ascent: L-BFGS on the occupancy under fixed normals (the fixed-normal fit under the
+            normals' rank-one tensor, :func:`normal_tensor`), then every cell's normal on its
+            own over ``n_angles`` angles (:func:`_normal_gains`: a reading's likelihood is
+            affine in one sample's detection term, so ``log(1 + g D)`` is a move's exact gain
+            alone), the moves kept where together they raise the posterior; rounds end when
+            one raises the posterior by less than ``latent_rtol`` of it (or after
+            ``latent_rounds``).  ``rounds`` applies to ``"map"`` only.
         orientation_weight: weight of the latent normals' prior around their start (a von
             Mises density of period pi, ``w / 4 (1 - cos 2 (theta - theta_0))``, about ``w / 2
             dtheta^2`` near it), which keeps the normals of cells no reading tells apart bounded.
+        latent_rounds, latent_rtol: the latent ascent's round limit and stopping test.
+        n_angles: the latent normals' candidate angles over ``[0, pi)`` (and each cell's start).
+        normal_p_min: the latent normal step reads only the samples of cells above this
+            occupancy (a freer cell's normal moves a reading by less than ``p_min * p_detect``).
+        normal_tol: the least gain (nats) for which a latent normal moves.
 
     Raises:
         ValueError: naming the argument, for maps not of the grid's shape, a prior outside

@@ -198,6 +198,22 @@ def test_rasterise_covers_the_widest_column_span_at_diagonal_headings(quadrant):
                                0.1, 0.02, 1.2)
 
 
+@jax.jit
+def _window_cells(x, y, yaw, R):
+    """Each window of a set on the same beams, prepared with the largest one, jitted and
+    vmapped over the beams: ``(reach, flat, klass, via)`` per window."""
+    g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
+    windows = raster2d.cone_windows(0.05, 1.2, math.radians(40), 0.1, buckets=4)
+
+    def one(w, x, y, yaw, R):
+        pp = raster2d.prepare(windows[-1], g, x, y, yaw, math.radians(20), R, 0.1, jnp.int32(jf.HIT), 1.2)
+        ras = raster2d.cells(w, g, pp)
+        via = raster2d.scatter_runs(g, w, ras.row, ras.start, (ras.cone > 0).astype(jnp.float32))
+        return pp.reach, ras.flat, ras.klass, via
+
+    return [jax.vmap(lambda *a, w=w: one(w, *a))(x[k], y[k], yaw[k], R[k]) for k, w in enumerate(windows)]
+
+
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
     g = jf.make_grid((-0.4, 0.7), 0.05, (37, 45))
@@ -205,28 +221,28 @@ def test_each_window_of_a_set_covers_the_beams_it_is_chosen_for():
     assert [w.n_u for w in windows] == sorted(w.n_u for w in windows) and len(windows) == 4
     assert windows[-1].size == raster2d.cone_window(0.05, 1.2, math.radians(40), 0.1).size
     assert windows[0].size < windows[-1].size / 4
-    big = windows[-1]
     cx, cy = _grid_centres(g)
     H, W = g.shape
     rng = np.random.default_rng(5)
+    n = 36  # per window: a third at the diagonals (the widest column spans), the rest at any heading
+    beams = []
     for w in windows:
-        n = 36  # a third at the diagonals (the widest column spans), the rest at any heading
         yaw = np.concatenate([rng.integers(0, 4, 12) * np.pi / 2 + np.pi / 4 + rng.uniform(-0.05, 0.05, 12),
                               rng.uniform(-np.pi, np.pi, n - 12)])
         x, y = rng.uniform(-0.4, 1.8, n), rng.uniform(0.7, 2.55, n)
         R = np.concatenate([np.full(24, w.reach - 0.1 - 1e-3), rng.uniform(0.05, w.reach - 0.1 - 1e-3, n - 24)])
+        beams.append((x, y, yaw, R))
+    x, y, yaw, R = (np.stack([b[i] for b in beams]).astype(np.float32) for i in range(4))
+    for (x_, y_, yaw_, R_), w, (reach, flat_, cls_, via_) in zip(beams, windows, _window_cells(x, y, yaw, R)):
+        assert float(np.max(reach)) <= w.reach
         for b in range(n):
-            pp = raster2d.prepare(big, g, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jnp.int32(jf.HIT), 1.2)
-            assert float(pp.reach) <= w.reach
-            ras = raster2d.cells(w, g, pp)
-            flat, cls = np.asarray(ras.flat).ravel(), np.asarray(ras.klass).ravel()
+            flat, cls = np.asarray(flat_[b]).ravel(), np.asarray(cls_[b]).ravel()
             got = np.zeros(H * W, np.int32)
             got[flat[flat < H * W]] = cls[flat < H * W]
-            want, *_, margin = classify_cells_np(cx, cy, x[b], y[b], yaw[b], math.radians(20), R[b], 0.1, jf.HIT, 1.2)
+            want, *_, margin = classify_cells_np(cx, cy, x_[b], y_[b], yaw_[b], math.radians(20), R_[b], 0.1,
+                                                 jf.HIT, 1.2)
             assert not ((got.reshape(H, W) != want) & (margin > TOL)).any()
-            ones = (np.asarray(ras.cone) > 0).astype(np.float32)
-            via = np.asarray(raster2d.scatter_runs(g, w, ras.row, ras.start, jnp.asarray(ones)))
-            np.testing.assert_array_equal(via.ravel() > 0, got > 0)
+            np.testing.assert_array_equal(np.asarray(via_[b]).ravel() > 0, got > 0)
 
 
 _BLOCK = 8  # segments a block (smaller than the update's SEG_BLOCK, so these beams span several)

@@ -25,7 +25,7 @@ from benchmarks import _fuzz as F  # noqa: E402
 
 # cases per reader, sized so the whole file runs in about a minute on 2 loaded cores
 CASES = {"log": 60, "log_manifest": 120, "nmea0183": 300, "n2k": 300, "table": 300, "humminbird": 150,
-         "rosbag": 80, "params": 250, "rrd": 25, "config": 150}
+         "rosbag": 80, "params": 250, "rrd": 12, "config": 150}
 # rrd: each case starts the child process inspect reads in (about 3 s on 2 cores), so the suite
 # holds few of them; benchmarks/fuzz_readers.py runs 1,000
 

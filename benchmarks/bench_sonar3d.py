@@ -15,12 +15,14 @@ of 2048 pings, warm (compile time listed apart), median of repeats.  Two ways to
 The same pings through the NumPy reference
 (:func:`jaxfusion.reference.sonar3d_numpy.integrate_3d_numpy`, each beam over its cone's
 bounding box) on a sample in the same run, and the ratio.  Rows for the sonar set to 10 m (the
-headline: the grid's depth) and to 5 m; ``mean_cells_evaluated`` counts the cells of the window
-segments each ping's chunk runs (``ns_per_cell`` is per evaluated cell).  Prints a table, peak
+headline: the grid's depth) and to 5 m; ``mean_cells_evaluated`` counts the cells of the blocks
+of runs each ping's chunk walks (``ns_per_cell`` is per evaluated cell); ``compile_s`` is the
+first call's wall time less a warm call's, ``compile_cpu_s`` the CPU seconds of lowering and
+compiling the call.  Prints a table, peak
 memory and the machine; the last line is one JSON object ``{"pings_per_s": ..., "ratio_vs_numpy": ...,
 "pings_per_s_one_batch_per_call": ...}`` (the 10 m rows).
 
-    python benchmarks/bench_sonar3d.py [--quick] [--segments K]
+    python benchmarks/bench_sonar3d.py [--quick] [--block G]
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from _common import last_line, machine, peak_rss_mib, table, timed
 
 import jaxfusion as jf
 from jaxfusion.core.raster2d import beam_limits
-from jaxfusion.core.raster3d import segments_needed_3d
+from jaxfusion.core.raster3d import prepare_3d
 from jaxfusion.reference.sonar3d_numpy import integrate_3d_numpy
 from jaxfusion.underwater import scan as SC
 from jaxfusion.underwater import sonar3d as S
@@ -58,10 +60,10 @@ def pings(rng, n, max_range):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repeats, smaller NumPy sample")
-    ap.add_argument("--segments", type=int, default=None,
-                    help="window segments (default: make_sonar_config's; more run faster and compile longer)")
+    ap.add_argument("--block", type=int, default=None,
+                    help="runs of a beam's cone per loop step (default: make_sonar_config's)")
     args = ap.parse_args(argv)
-    seg_kw = {} if args.segments is None else {"segments": args.segments}
+    seg_kw = {} if args.block is None else {"block": args.block}
     grid = jf.make_grid((0.0, 0.0, -10.0), RES, SHAPE)
     model = jf.LeeSonarModel()
     B = 2048
@@ -78,6 +80,9 @@ def main(argv=None):
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
         else:
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_survey(cfg, grid, model, b, L, B)[0])
+        t = time.process_time()
+        fn.lower(beams, L0).compile()
+        comp_cpu = time.process_time() - t
         comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
         med = med / per_call
         p = {k: v[:B] for k, v in p.items()}
@@ -89,30 +94,34 @@ def main(argv=None):
         integrate_3d_numpy(np.zeros(SHAPE), np.asarray(grid.origin, np.float64), RES, dicts)
         np_rate = n_np / (time.perf_counter() - t)
         w = cfg.window
-        # cells evaluated per ping: the leading segments each chunk of reach-sorted beams needs
+        # cells evaluated per ping: the blocks of runs each chunk of beams (sorted by their
+        # runs) walks, as many as its largest beam needs
         kind, R = jf.classify_readings(beams.range, beams.min_range, beams.max_range)
         band = model.band(R, RES)
         marks, clears, clear_limit = beam_limits(kind, R, beams.max_range, band)
-        reach = np.sort(np.asarray(jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))))
-        C = min(cfg.chunk, B)
-        need = np.asarray(segments_needed_3d(cfg.segments, reach.reshape(-1, C).max(1)))
-        sizes = np.cumsum([sg.size for sg in cfg.segments])
-        cells = float(sizes[need - 1].mean())
+        reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
+        bp = jax.vmap(lambda *a: prepare_3d(w, grid, *a))(beams.x, beams.y, beams.z, beams.yaw, beams.pitch,
+                                                         beams.fov / 2, beams.fov_v / 2, reach)
+        need = np.sort(np.asarray(bp.run_n.sum(-1)))
+        C, G = min(cfg.chunk, B), cfg.block
+        blocks = -(-need.reshape(-1, C).max(1) // G)
+        cells = float(blocks.mean() * G * w.n_v)
         row = {"max_range_m": max_range, "batches_per_call": per_call, "batch": B, "window": f"{w.n_u}x{w.n_w}x{w.n_v}", "cells_per_ping": w.size,
-               "segments": len(cfg.segments), "mean_cells_evaluated": cells,
-               "compile_s": comp, "pings_per_s": B / med, "ns_per_cell": med / B / cells * 1e9,
+               "block": cfg.block, "mean_cells_evaluated": cells,
+               "compile_s": comp, "compile_cpu_s": comp_cpu, "pings_per_s": B / med, "ns_per_cell": med / B / cells * 1e9,
                "numpy_pings_per_s": np_rate, "ratio_vs_numpy": (B / med) / np_rate}
         rows.append(row)
         head = head or row
     print(f"machine: {machine()}")
     print(f"peak RSS: {peak_rss_mib():.0f} MiB; grid {SHAPE[2]} x {SHAPE[1]} x {SHAPE[0]} at {RES} m; "
           f"target 20,000 pings/s")
-    print(table(rows, ["max_range_m", "batches_per_call", "batch", "window", "cells_per_ping", "segments", "mean_cells_evaluated",
-                       "compile_s", "pings_per_s", "ns_per_cell",
+    print(table(rows, ["max_range_m", "batches_per_call", "batch", "window", "cells_per_ping", "block", "mean_cells_evaluated",
+                       "compile_s", "compile_cpu_s", "pings_per_s", "ns_per_cell",
                        "numpy_pings_per_s", "ratio_vs_numpy"]))
     one = rows[1]
     last_line({"pings_per_s": round(head["pings_per_s"], 1), "ratio_vs_numpy": round(head["ratio_vs_numpy"], 1),
-               "pings_per_s_one_batch_per_call": round(one["pings_per_s"], 1)})
+               "pings_per_s_one_batch_per_call": round(one["pings_per_s"], 1),
+               "compile_cpu_s": round(head["compile_cpu_s"], 2)})
 
 
 if __name__ == "__main__":

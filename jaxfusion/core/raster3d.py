@@ -53,7 +53,7 @@ from jaxtyping import Array, Float, Int
 from jaxfusion import _validate as V
 from jaxfusion.codes import CLEARING, IRRELEVANT, MARKING
 from jaxfusion.core.grid import Grid
-from jaxfusion.core.raster2d import beam_limits, bearing, bearing_narrow
+from jaxfusion.core.raster2d import _cumsum, beam_limits, bearing, bearing_narrow
 
 _SLACK, _MARGIN = 1.03, 2
 
@@ -71,9 +71,6 @@ class ConeWindow3D(eqx.Module):
         max_half_h, max_half_v: widest half opening angles the window covers (rad).
         max_tilt: largest angle (rad) between a beam axis and its dominant grid axis.
         n_u: slices along the dominant axis; n_w: columns per slice; n_v: cells per run.
-        u_start: the first slice (a *segment* of a window holds slices ``u_start`` to
-            ``u_start + n_u - 1``, see :func:`cone_segments_3d`); 0 for a whole window.
-        pad_v: run-buffer padding shared by all segments of a window (0: ``n_v``).
     """
 
     resolution: float = eqx.field(static=True)
@@ -84,13 +81,11 @@ class ConeWindow3D(eqx.Module):
     n_u: int = eqx.field(static=True)
     n_w: int = eqx.field(static=True)
     n_v: int = eqx.field(static=True)
-    u_start: int = eqx.field(static=True, default=0)
-    pad_v: int = eqx.field(static=True, default=0)
 
     @property
     def pad(self) -> int:
-        """Run-buffer padding (cells each side of a line): the full window's ``n_v``."""
-        return self.pad_v or self.n_v
+        """Run-buffer padding (cells each side of a line): ``n_v``."""
+        return self.n_v
 
     @property
     def size(self) -> int:
@@ -212,60 +207,6 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
                         max_tilt=tilt, n_u=n_u, n_w=n_w, n_v=n_v)
 
 
-def cone_segments_3d(window: ConeWindow3D, segments: int = 6) -> tuple[ConeWindow3D, ...]:
-    """Split ``window`` along its dominant axis into ``segments`` windows whose cross-section
-    grows with their distance from the sensor (the cone widens linearly).
-
-    Segment ``s`` holds slices ``u_start`` to ``u_start + n_u - 1`` of ``window``; its
-    ``n_w`` and ``n_v`` are sized as :func:`cone_window_3d` sizes the whole window but for the
-    segment's farthest slice, so together they hold every cell the whole window holds that a
-    beam can touch.  All share ``window``'s run-buffer padding (``pad_v``).  A beam whose cells
-    all lie within ``rho`` cells of the sensor needs only the segments with
-    ``u_start < rho + 1`` (:func:`segments_needed_3d`), so the same set doubles as a set of
-    windows of growing reach.  Short windows get fewer segments (at least 4 slices each).
-    """
-    k = int(segments)
-    if k < 1:
-        raise ValueError(f"segments must be >= 1, got {segments!r}")
-    full = window
-    k = max(1, min(k, full.n_u // 4))  # at least 4 slices a segment (compile time vs gain)
-    if k == 1:
-        return (ConeWindow3D(resolution=full.resolution, reach=full.reach, max_half_h=full.max_half_h,
-                             max_half_v=full.max_half_v, max_tilt=full.max_tilt, n_u=full.n_u, n_w=full.n_w,
-                             n_v=full.n_v, u_start=0, pad_v=full.pad),)
-    rc = full.reach / full.resolution
-    span_v, span_w = _size_np(full.max_half_h, full.max_half_v, full.max_tilt)
-
-    def dims(u0, u1):  # slices u0 .. u1 - 1: centres at most u1 - 0.5 cells away along u
-        rho = min(u1 - 0.5, rc + 1.0)
-        n_v = min(int(math.floor(rho * span_v * _SLACK)) + _MARGIN, full.n_v)
-        n_w = min(int(math.floor(rho * span_w * _SLACK)) + _MARGIN, full.n_w)
-        return n_w, n_v
-
-    # boundaries at n (i / k)^(2/3): finer near the sensor than equal lengths, as beams of every
-    # reach use the first segments (measured on the benchmark's ranges: fewer cells on average)
-    n = full.n_u
-    cuts = sorted({0, n} | {int(round(n * (i / k) ** (1.0 / 1.5))) for i in range(1, k)})
-    out = []
-    for u0, u1 in zip(cuts[:-1], cuts[1:]):
-        n_w, n_v = dims(u0, u1)
-        out.append(ConeWindow3D(resolution=full.resolution, reach=min((u1 + 0.5) * full.resolution, full.reach),
-                                max_half_h=full.max_half_h, max_half_v=full.max_half_v, max_tilt=full.max_tilt,
-                                n_u=u1 - u0, n_w=n_w, n_v=n_v, u_start=u0, pad_v=full.pad))
-    return tuple(out)
-
-
-def segments_needed_3d(segments: tuple[ConeWindow3D, ...], reach_m):
-    """How many leading segments of a :func:`cone_segments_3d` set hold every cell of beams
-    that touch cells up to ``reach_m`` (m) from the sensor (traced, elementwise; at least 1)."""
-    res = segments[0].resolution
-    starts = jnp.asarray([s.u_start for s in segments[1:]], jnp.float32)
-    # a cell of slice k lies more than k - 0.5 cells from the sensor along u; 0.5 cells of slack
-    rho = jnp.asarray(reach_m, jnp.float32)[..., None] / res + 1.0
-    starts = starts.reshape((1,) * (rho.ndim - 1) + starts.shape)
-    return 1 + jnp.sum(starts < rho, axis=-1).astype(jnp.int32)
-
-
 class Raster3D(eqx.Module):
     """The cells of one beam's 3D window (with a leading ``B`` axis for a batch).
 
@@ -325,11 +266,6 @@ class Columns3D(eqx.Module):
     start: Int[Array, "... U Wn"]
 
 
-def _pick(vals, i):
-    """``vals[i]`` for a traced axis index ``i`` over a tuple of three arrays."""
-    return jnp.where(i == 0, vals[0], jnp.where(i == 1, vals[1], vals[2]))
-
-
 def run_buffer_size_3d(grid: Grid, window: ConeWindow3D) -> int:
     """Length of the flat run buffer: x-lines ``D*H*(W+2n_v)``, y-lines ``D*W*(H+2n_v)``,
     z-lines ``H*W*(D+2n_v)``, then one dump run of ``n_v`` cells."""
@@ -347,33 +283,94 @@ def _run_offsets(grid: Grid, window: ConeWindow3D):
     return base_y, base_z, dump
 
 
-def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, half_v) -> Columns3D:
-    """Per-beam stage of :func:`rasterise_3d` (scalars in, ``(n_u, n_w)`` out; ``vmap`` it)."""
+class BeamSlices3D(eqx.Module):
+    """Per-beam and per-slice quantities of a beam's window (the cheap part of rasterising; a
+    leading ``B`` axis for a batch), from which the columns of the window (:func:`columns_3d`)
+    or of the beam's own cone run by run (:func:`run_columns_3d`) follow.  Distances in cells;
+    vectors in the beam's ``(u, v, w)`` axes.
+
+    Attributes:
+        perm: ``(3,)`` int32 the axes ``(u, v, w)``; s: ``+-1``, the beam's direction along ``u``.
+        a, h, b: ``(3,)`` the beam frame (:func:`beam_frame`); g: ``(3,)`` the sensor in cells.
+        avv, avw, aww, muu, qv, qw: the quadric cone's entries (:func:`_section`).
+        size: ``(3,)`` int32 the grid's cells along ``u``, ``v``, ``w``; base, stride_u,
+            stride_w: a run's offset in the run buffer is ``base + stride_u iu + stride_w iw
+            + iv0`` (its lines along ``v``, padded).
+        iu, rho: ``(n_u,)`` grid index along ``u`` of each slice and its centre plane's distance
+            along the beam's ``u`` direction; iw0: ``(n_u,)`` its first column along ``w``.
+        run_n: ``(n_u,)`` int32 columns of each slice that the beam's own cone (its reach and
+            opening) can touch, ``iw0 ..  iw0 + run_n - 1`` (at most ``n_w``; 0 past the reach);
+            run_s: ``(n_u,)`` the runs of the slices before it (the beam's runs are numbered
+            slice by slice, :func:`run_columns_3d`).
+    """
+
+    perm: Int[Array, "... 3"]
+    s: Float[Array, "..."]
+    a: Float[Array, "... 3"]
+    h: Float[Array, "... 3"]
+    b: Float[Array, "... 3"]
+    g: Float[Array, "... 3"]
+    avv: Float[Array, "..."]
+    avw: Float[Array, "..."]
+    aww: Float[Array, "..."]
+    muu: Float[Array, "..."]
+    qv: Float[Array, "..."]
+    qw: Float[Array, "..."]
+    size: Int[Array, "... 3"]
+    base: Int[Array, "..."]
+    stride_u: Int[Array, "..."]
+    stride_w: Int[Array, "..."]
+    iu: Int[Array, "... U"]
+    rho: Float[Array, "... U"]
+    iw0: Int[Array, "... U"]
+    run_n: Int[Array, "... U"]
+    run_s: Int[Array, "... U"]
+
+
+#: float slack (cells) past a beam's reach before a slice is left out of its own cone: the
+#: centres of a slice lie ``rho`` cells from the sensor along ``u``, never nearer in range
+REACH_SLACK = 0.25
+
+
+def _line_tables(grid: Grid, window: ConeWindow3D):
+    """Run-buffer layout per run axis ``v`` (rows): the base of its lines and the stride of a
+    grid index along x, y, z (1 along ``v``: consecutive cells), from :func:`_run_offsets`."""
     D, H, W = grid.shape
-    n_u, n_w, n_v = window.n_u, window.n_w, window.n_v
+    n = window.pad
+    base_y, base_z, _ = _run_offsets(grid, window)
+    strides = np.array([[1, W + 2 * n, H * (W + 2 * n)],
+                        [H + 2 * n, 1, W * (H + 2 * n)],
+                        [D + 2 * n, W * (D + 2 * n), 1]], np.int32)
+    return np.array([n, base_y + n, base_z + n], np.int32), strides
+
+
+def prepare_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, half_v, reach=None) -> BeamSlices3D:
+    """Per-beam stage of :func:`rasterise_3d` (scalars in; ``vmap`` it over beams).
+
+    ``reach`` (m): how far the beam touches cells (for :attr:`BeamSlices3D.run_n`); None: the
+    window's reach (every slice's columns of the section).
+    """
+    D, H, W = grid.shape
+    n_u, n_w = window.n_u, window.n_w
     res = jnp.float32(grid.resolution)
-    g = ((x - grid.origin[0]) / res, (y - grid.origin[1]) / res, (z - grid.origin[2]) / res)
+    g = jnp.stack([(x - grid.origin[0]) / res, (y - grid.origin[1]) / res, (z - grid.origin[2]) / res])
     a, h, b = beam_frame(yaw, pitch)
     M = _quadric(a, h, b, jnp.tan(half_h), jnp.tan(half_v))
-    absa = [jnp.abs(c) for c in a]
-    u = jnp.where((absa[0] >= absa[1]) & (absa[0] >= absa[2]), 0, jnp.where(absa[1] >= absa[2], 1, 2))
+    a, h, b = jnp.stack(a), jnp.stack(h), jnp.stack(b)
+    M = jnp.stack([jnp.stack(row) for row in M])
+    u = jnp.argmax(jnp.abs(a)).astype(jnp.int32)  # the first of equals, as a tie-break
     o1 = jnp.where(u == 0, 1, 0)
     o2 = jnp.where(u == 2, 1, 2)
-    m11 = _pick([M[i][i] for i in range(3)], o1)
-    m22 = _pick([M[i][i] for i in range(3)], o2)
-    v = jnp.where(m11 >= m22, o1, o2)
-    w = jnp.where(m11 >= m22, o2, o1)
+    thin = M[o1, o1] >= M[o2, o2]
+    v = jnp.where(thin, o1, o2)
+    w = jnp.where(thin, o2, o1)
+    perm = jnp.stack([u, v, w]).astype(jnp.int32)
+    Mp = M[perm][:, perm]
+    a, h, b, g = a[perm], h[perm], b[perm], g[perm]
 
-    def P(vec, i):
-        return _pick(vec, i)
-
-    def PM(i, j):
-        row = [P(M[r], j) for r in range(3)]
-        return P(row, i)
-
-    s = jnp.where(P(a, u) >= 0, 1.0, -1.0)
-    avv, avw, aww = PM(v, v), PM(v, w), PM(w, w)
-    muv, muw, muu = PM(u, v), PM(u, w), PM(u, u)
+    s = jnp.where(a[0] >= 0, 1.0, -1.0)
+    avv, avw, aww = Mp[1, 1], Mp[1, 2], Mp[2, 2]
+    muv, muw, muu = Mp[0, 1], Mp[0, 2], Mp[0, 0]
     det = jnp.maximum(avv * aww - avw * avw, 1e-30)
     qv, qw = s * muv, s * muw
     cw1 = -((-avw / det) * qv + (avv / det) * qw)
@@ -381,58 +378,117 @@ def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
     k1 = jnp.maximum(k1, 0.0)
     hw1 = jnp.sqrt(k1 * avv / det)  # half extent of the section along w at unit distance
 
-    gu, gv, gw = P(g, u), P(g, v), P(g, w)
-    kk = window.u_start + jnp.arange(n_u, dtype=jnp.int32)
+    gu, gw = g[0], g[2]
+    kk = jnp.arange(n_u, dtype=jnp.int32)
     si = jnp.where(s > 0, 1, -1).astype(jnp.int32)
     iu = jnp.floor(gu).astype(jnp.int32) + si * kk  # (n_u,)
     rho = s * (iu.astype(jnp.float32) + 0.5 - gu)  # distance along the beam's u direction
     rho_pos = jnp.maximum(rho, 0.0)
     wlo = rho_pos * (cw1 - hw1)
     iw0 = jnp.ceil(gw + wlo - 0.5).astype(jnp.int32) - 1
-    iw = iw0[:, None] + jnp.arange(n_w, dtype=jnp.int32)[None, :]  # (n_u, n_w)
-    dw = iw.astype(jnp.float32) + 0.5 - gw
-    rr = rho[:, None]
-    # v interval of the column's line inside the quadric cone: avv t^2 + 2 B t + C <= 0
-    B = avw * dw + rr * qv
-    C = aww * dw * dw + 2.0 * rr * qw * dw + rr * rr * muu
-    disc = B * B - avv * C
-    vlo = (-B - jnp.sqrt(jnp.maximum(disc, 0.0))) / avv
-    iv0 = jnp.ceil(gv + vlo - 0.5).astype(jnp.int32) - 1
-    n_p = window.pad
-    iv0 = jnp.clip(iv0, -2 * n_p - 2, 2**20)  # far-off columns: keep the arithmetic bounded
-    dv0 = iv0.astype(jnp.float32) + 0.5 - gv
-    du = jnp.broadcast_to(rr * s, dw.shape)
-    # the offset of the first cell in (x, y, z) order
-    comp = [jnp.where(u == i, du, jnp.where(v == i, dv0, dw)) for i in range(3)]
-    along0 = comp[0] * a[0] + comp[1] * a[1] + comp[2] * a[2]
-    h0 = comp[0] * h[0] + comp[1] * h[1]
-    b0 = comp[0] * b[0] + comp[1] * b[1] + comp[2] * b[2]
+    # the section's last column (one of margin, as the first): a column past it holds no cell
+    # of the bounding cone, which contains the beam's
+    iw1 = jnp.floor(gw + rho_pos * (cw1 + hw1) - 0.5).astype(jnp.int32) + 1
+    run_n = jnp.clip(iw1 - iw0 + 1, 0, n_w)
+    if reach is not None:
+        reach_c = jnp.asarray(reach, jnp.float32) / res
+        run_n = jnp.where((rho <= reach_c + REACH_SLACK) & (reach_c > 0), run_n, 0)
+    run_n = run_n.astype(jnp.int32)
+    bases, strides = _line_tables(grid, window)
+    row = jnp.asarray(strides)[v]
+    return BeamSlices3D(perm=perm, s=s, a=a, h=h, b=b, g=g, avv=avv, avw=avw, aww=aww, muu=muu, qv=qv, qw=qw,
+                        size=jnp.asarray(np.array([W, H, D], np.int32))[perm], base=jnp.asarray(bases)[v],
+                        stride_u=row[u], stride_w=row[w], iu=iu, rho=rho, iw0=iw0, run_n=run_n,
+                        run_s=_cumsum(run_n, block=False) - run_n)
 
-    # run-buffer addresses
-    base_y, base_z, dump = _run_offsets(grid, window)
-    iu_b = jnp.broadcast_to(iu[:, None], iw.shape)
-    idx = [jnp.where(u == i, iu_b, jnp.where(v == i, iv0, iw)) for i in range(3)]  # first cell
-    ix, iy, iz = idx
-    size = (W, H, D)
-    line_len = jnp.where(v == 0, W, jnp.where(v == 1, H, D))
-    first = _pick(idx, v)
-    ok_u = (_pick(idx, u) >= 0) & (_pick(idx, u) < _pick(size, u))
-    ok_w = (_pick(idx, w) >= 0) & (_pick(idx, w) < _pick(size, w))
-    ok = ok_u & ok_w & (first >= -n_p) & (first <= line_len + n_p - n_v)
-    off_x = (iz * H + iy) * (W + 2 * n_p) + ix + n_p
-    off_y = base_y + (iz * W + ix) * (H + 2 * n_p) + iy + n_p
-    off_z = base_z + (iy * W + ix) * (D + 2 * n_p) + iz + n_p
-    start = jnp.where(v == 0, off_x, jnp.where(v == 1, off_y, off_z))
-    start = jnp.where(ok, start, dump).astype(jnp.int32)
-    step = (_pick(a, v), _pick(h, v), _pick(b, v))
-    return Columns3D(along0=along0, h0=h0, b0=b0, step_a=step[0], step_h=step[1], step_b=step[2],
-                     iu=iu_b, iw=iw, iv0=iv0, perm=jnp.stack([u, v, w]).astype(jnp.int32), start=start)
+
+def _columns_at(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, k, iw, ok=None) -> Columns3D:
+    """The columns ``iw`` (grid index along ``w``) of slices ``k`` (``k`` and ``iw`` of one
+    shape): where each column's run starts and its first cell's offset.  One copy of the
+    arithmetic for the window (:func:`columns_3d`) and the runs (:func:`run_columns_3d`), so a
+    cell has the same geometry in both.  ``ok``: False sends a run to the dump run."""
+    n_v, n_p = window.n_v, window.pad
+    a, h, b, g = bp.a, bp.h, bp.b, bp.g
+    dw = iw.astype(jnp.float32) + 0.5 - g[2]
+    rr = bp.rho[k]
+    # v interval of the column's line inside the quadric cone: avv t^2 + 2 B t + C <= 0
+    B = bp.avw * dw + rr * bp.qv
+    C = bp.aww * dw * dw + 2.0 * rr * bp.qw * dw + rr * rr * bp.muu
+    disc = B * B - bp.avv * C
+    vlo = (-B - jnp.sqrt(jnp.maximum(disc, 0.0))) / bp.avv
+    iv0 = jnp.ceil(g[1] + vlo - 0.5).astype(jnp.int32) - 1
+    iv0 = jnp.clip(iv0, -2 * n_p - 2, 2**20)  # far-off columns: keep the arithmetic bounded
+    dv0 = iv0.astype(jnp.float32) + 0.5 - g[1]
+    du = rr * bp.s
+    # the offset of the first cell in the beam frame
+    along0 = du * a[0] + dv0 * a[1] + dw * a[2]
+    h0 = du * h[0] + dv0 * h[1] + dw * h[2]
+    b0 = du * b[0] + dv0 * b[1] + dw * b[2]
+    # run-buffer addresses (lines along v, padded by n_p cells each side)
+    iu = bp.iu[k]
+    inb = ((iu >= 0) & (iu < bp.size[0]) & (iw >= 0) & (iw < bp.size[2]) & (iv0 >= -n_p)
+           & (iv0 <= bp.size[1] + n_p - n_v))
+    if ok is not None:
+        inb = inb & ok
+    start = bp.base + bp.stride_u * iu + bp.stride_w * iw + iv0
+    _, _, dump = _run_offsets(grid, window)
+    start = jnp.where(inb, start, dump).astype(jnp.int32)
+    return Columns3D(along0=along0, h0=h0, b0=b0, step_a=a[1], step_h=h[1], step_b=b[1],
+                     iu=iu, iw=iw, iv0=iv0, perm=bp.perm, start=start)
+
+
+def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, half_v) -> Columns3D:
+    """Per-column stage of :func:`rasterise_3d` over the whole window (scalars in,
+    ``(n_u, n_w)`` out; ``vmap`` it)."""
+    bp = prepare_3d(window, grid, x, y, z, yaw, pitch, half_h, half_v)
+    k = jnp.broadcast_to(jnp.arange(window.n_u, dtype=jnp.int32)[:, None], (window.n_u, window.n_w))
+    iw = bp.iw0[:, None] + jnp.arange(window.n_w, dtype=jnp.int32)[None, :]  # (n_u, n_w)
+    return _columns_at(window, grid, bp, k, iw)
+
+
+#: runs of the beam's own cone a loop step of the batched 3D update evaluates per beam
+#: (:func:`run_columns_3d` with ``n_runs = RUN_BLOCK``): a chunk of beams walks as many blocks
+#: as its largest beam needs (a run-time trip count), so one loop body serves every reach
+RUN_BLOCK = 64
+
+
+def run_bound_3d(window: ConeWindow3D) -> int:
+    """Most runs any beam of ``window`` needs: every column of every slice."""
+    return window.n_u * window.n_w
+
+
+def run_columns_3d(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, n_runs: int, first=0) -> Columns3D:
+    """Runs ``first .. first + n_runs - 1`` of one beam's own cone (``first`` an int or a traced
+    int32 scalar): the batched update walks a beam's runs in blocks of :data:`RUN_BLOCK`.
+
+    A beam's runs are the columns its own cone can touch (:attr:`BeamSlices3D.run_n`), slice
+    by slice: run ``s`` is column ``iw0[k] + s - run_s[k]`` of the slice ``k`` with
+    ``run_s[k] <= s < run_s[k] + run_n[k]``, with the window's arithmetic for that column
+    (:func:`_columns_at`), so each cell of the cone is here once with the geometry it has in
+    the window; runs past the beam's last go to the dump run.  The beam's cone is covered when
+    ``first + n_runs >= sum(run_n)`` (:func:`run_bound_3d` holds any beam).
+
+    Returns:
+        :class:`Columns3D` of ``(n_runs,)`` runs (each ``n_v`` cells, :func:`cells_3d`).
+    """
+    n_u = window.n_u
+    first = jnp.asarray(first, jnp.int32)
+    end = bp.run_s + bp.run_n
+    # slice of run s: how many slices end at or before it, i.e. those ending before ``first``
+    # plus a running count of the slices ending at each of the n_runs runs
+    rel = end - first
+    hist = jnp.zeros(n_runs, jnp.int32).at[jnp.where(rel >= 0, rel, n_runs)].add(1, mode="drop")
+    base = jnp.sum((rel < 0).astype(jnp.int32))
+    k = jnp.minimum(base + _cumsum(hist), n_u - 1)
+    s = first + jnp.arange(n_runs, dtype=jnp.int32)
+    iw = bp.iw0[k] + (s - bp.run_s[k])
+    return _columns_at(window, grid, bp, k, iw, ok=s < end[-1])
 
 
 def cells_3d(window: ConeWindow3D, res, col: Columns3D, half_h, half_v, R, band, kind, max_range):
     """Per-cell stage: ``(r, a2, theta, cone)`` of one beam's ``(n_u, n_w, n_v)`` cells (no
     grid indices, the cheap path an update needs)."""
-    t = jnp.arange(window.n_v, dtype=jnp.float32)[None, None, :]
+    t = jnp.arange(window.n_v, dtype=jnp.float32).reshape((1,) * col.along0.ndim + (window.n_v,))
     along = col.along0[..., None] + t * col.step_a
     ph = col.h0[..., None] + t * col.step_h
     pb = col.b0[..., None] + t * col.step_b
@@ -469,12 +525,20 @@ def rasterise_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, 
         R: effective range (m) from :func:`classify_readings`; band: marking half-width (m).
         kind: reading kind; max_range: the sensor's maximum range (m).
     """
-    D, H, W = grid.shape
     col = columns_3d(window, grid, x, y, z, yaw, pitch, half_h, half_v)
+    return raster_of_columns_3d(window, grid, col, half_h, half_v, R, band, kind, max_range)
+
+
+def raster_of_columns_3d(window: ConeWindow3D, grid: Grid, col: Columns3D, half_h, half_v, R, band, kind,
+                         max_range) -> Raster3D:
+    """The :class:`Raster3D` of one beam's columns: the whole window's (:func:`columns_3d`,
+    as :func:`rasterise_3d`) or a block of its own cone's runs (:func:`run_columns_3d`; the
+    arrays are then ``(n_runs, n_v)``)."""
+    D, H, W = grid.shape
     r, a2, theta, cone = cells_3d(window, jnp.float32(grid.resolution), col, half_h, half_v, R, band,
                                   kind, max_range)
     u, v = col.perm[0], col.perm[1]
-    t = jnp.arange(window.n_v, dtype=jnp.int32)[None, None, :]
+    t = jnp.arange(window.n_v, dtype=jnp.int32).reshape((1,) * col.iv0.ndim + (window.n_v,))
     iv = col.iv0[..., None] + t
     iu = col.iu[..., None]
     iw = col.iw[..., None]
@@ -523,6 +587,6 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
     return crop_runs_3d(grid, window, add_runs_3d(buf, window, start, values))
 
 
-__all__ = ["ConeWindow3D", "cone_window_3d", "cone_segments_3d", "segments_needed_3d", "Raster3D", "Columns3D",
-           "rasterise_3d", "columns_3d", "cells_3d", "beam_frame", "run_buffer_size_3d", "scatter_runs_3d",
-           "add_runs_3d", "crop_runs_3d", "ALL_TILTS"]
+__all__ = ["ConeWindow3D", "cone_window_3d", "Raster3D", "Columns3D", "BeamSlices3D", "prepare_3d", "rasterise_3d",
+           "columns_3d", "run_columns_3d", "run_bound_3d", "raster_of_columns_3d", "RUN_BLOCK", "REACH_SLACK", "cells_3d", "beam_frame",
+           "run_buffer_size_3d", "scatter_runs_3d", "add_runs_3d", "crop_runs_3d", "ALL_TILTS"]

@@ -26,23 +26,23 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from jaxfusion import _validate as V
-from jaxfusion.codes import CLEARING, IGNORED, MARKING
+from jaxfusion.codes import CLEARING, MARKING
 from jaxfusion.core.beams import Beams, ReadingCounts, count_kinds, sanitise_beams
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import LeeSonarModel, SensorModel, check_model
 from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.core.raster3d import (
     ALL_TILTS,
+    RUN_BLOCK,
     ConeWindow3D,
     add_runs_3d,
     cells_3d,
-    columns_3d,
-    cone_segments_3d,
     cone_window_3d,
     crop_runs_3d,
+    prepare_3d,
     rasterise_3d,
     run_buffer_size_3d,
-    segments_needed_3d,
+    run_columns_3d,
 )
 from jaxfusion.core.update import add_then_clamp, add_then_clamp_sequential, check_update_inputs, logit
 from jaxfusion.underwater.scan import beam_axis
@@ -55,10 +55,11 @@ class Sonar3DConfig(eqx.Module):
         window: the static per-beam window (:func:`jaxfusion.core.raster3d.cone_window_3d`).
         prior: prior occupancy probability; clamp_min, clamp_max: log-odds bounds.
         chunk: beams rasterised together inside the scan over a batch (memory vs overhead).
-        group: kept for compatibility (a positive multiple of ``chunk``); the segmented update
-            computes per-column values per chunk and segment.
-        segments: the window split along the beam axis (:func:`cone_segments_3d`); each chunk
-            of beams sorted by reach runs only the leading segments it reaches.
+        group: kept for compatibility (a positive multiple of ``chunk``); the update computes
+            per-run values per chunk and block.
+        block: runs of each beam's own cone a loop step evaluates
+            (:data:`jaxfusion.core.raster3d.RUN_BLOCK`); each chunk of beams walks as many
+            blocks as its largest beam needs.
     """
 
     window: ConeWindow3D
@@ -67,13 +68,13 @@ class Sonar3DConfig(eqx.Module):
     clamp_max: float = eqx.field(static=True, default=3.5)
     chunk: int = eqx.field(static=True, default=128)
     group: int = eqx.field(static=True, default=256)
-    segments: tuple[ConeWindow3D, ...] = ()
+    block: int = eqx.field(static=True, default=RUN_BLOCK)
 
 
 def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: float,
                       model: SensorModel, *, prior: float = 0.5, clamp_min: float = -2.0,
                       clamp_max: float = 3.5, max_tilt: float | None = None, chunk: int = 128,
-                      group: int = 256, segments: int = 6) -> Sonar3DConfig:
+                      group: int = 256, block: int = RUN_BLOCK) -> Sonar3DConfig:
     """Build a :class:`Sonar3DConfig` for beams up to ``max_range`` (m) and openings ``fov``
     (across) x ``fov_v`` (vertical) (rad), with ``model``'s marking band.
 
@@ -81,33 +82,28 @@ def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: fl
         max_tilt: largest angle (rad) of a beam axis from its dominant grid axis (see
             :func:`jaxfusion.core.raster3d.cone_window_3d`); ``None`` = any orientation.
         chunk: beams per step of the scan over a batch.
-        segments: how many segments of growing cross-section the window is split into along
-            the beam axis (1 = one window); more cut the cells evaluated per beam (the more so
-            the more the ranges spread below ``max_range``) at the cost of compile time, since
-            each segment is a loop body of its own.  On the 2-core AMD EPYC, for
-            ``bench_sonar3d.py``'s 10 m pings (8 batches of 2048 a call, alternated in one
-            process, load 3-7): 12 segments compile in 25.1 s of CPU and map 6,800-7,600 pings
-            per CPU second, 6 in 14.1 s and 6,000-7,100, 4 in 12.0 s and 4,900-6,300.  A
-            survey mapped once (``jaxfusion terrain``) pays the compile every time its grid
-            shape is new, so the default is 6.
+        block: runs (columns of ``n_v`` cells) of a beam's own cone evaluated per loop step;
+            one loop body serves every reach, so the compile time does not grow with it.
 
     Raises:
         ValueError: naming the argument, for a prior outside (0, 1), ``clamp_min >= clamp_max``,
             a prior whose log-odds lie outside the clamp, a non-positive ``chunk`` / ``group``
-            or one that does not divide the other, or bad window settings.
+            or one that does not divide the other, a non-positive ``block``, or bad window
+            settings.
     """
     p, lo, hi = V.prior_in_clamp(prior, clamp_min, clamp_max)
     if int(chunk) != chunk or chunk < 1:
         raise ValueError(f"chunk must be a positive int, got {chunk!r}")
     if int(group) != group or group < chunk or group % chunk:
         raise ValueError(f"group must be a positive multiple of chunk ({chunk}), got {group!r}")
+    if isinstance(block, bool) or int(block) != block or block < 1:
+        raise ValueError(f"block must be a positive int, got {block!r}")
     check_model(model)
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)
     win = cone_window_3d(res, max_range, fov, fov_v, band, max_tilt)
-    segs = cone_segments_3d(win, segments)
     return Sonar3DConfig(window=win, prior=p, clamp_min=lo, clamp_max=hi, chunk=int(chunk), group=int(group),
-                         segments=segs)
+                         block=int(block))
 
 
 class BeamUpdates3D(eqx.Module):
@@ -160,69 +156,66 @@ def accumulate_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: 
                   ) -> tuple[Float[Array, "D H W"], Int[Array, " B"]]:
     """Sum of all beams' log-odds increments on the grid, and the reading kinds (pure kernel).
 
-    Beams are sorted by how far they reach (a few scalars each), padded to a multiple of
-    ``config.chunk`` with ignored readings and run through a ``lax.scan`` over chunks.  The
-    window is split along the beam axis into segments whose cross-section grows with range
-    (``config.segments``, :func:`jaxfusion.core.raster3d.cone_segments_3d`); each chunk runs only
-    the segments its farthest beam reaches (one ``lax.cond`` per segment): per segment the
-    per-column values, then the cells, slice-scattered into one run buffer carried through the
-    scan.  The sum does not depend on the order, so sorting changes nothing but speed.
+    Each beam is prepared once (:func:`jaxfusion.core.raster3d.prepare_3d`: its frame and, per
+    slice of the window, the columns its own cone can touch); beams are sorted by how many runs
+    (columns of ``n_v`` cells) their cone needs and cut into chunks of ``config.chunk``, and
+    each chunk walks its beams' runs in blocks of ``config.block``
+    (:func:`jaxfusion.core.raster3d.run_columns_3d`), as many blocks as its largest beam needs (a
+    run-time trip count): one loop body for every reach, slice-scattered into one run buffer.
+    A short echo is not evaluated over the whole window, nor a narrow section over the
+    widest one.  The sum does not depend on the order, so sorting changes nothing but speed.
     """
     res = grid.resolution
     win = config.window
-    segs = config.segments or (win,)
+    G = config.block
     kind, R, band, (x, y, z, yaw, pitch, fov, fov_v, conf, rmax) = _sanitise(beams, model, res)
     n = kind.shape[0]
-    C = max(1, min(config.chunk, n))
-    n_chunks = -(-n // C)
-    n_pad = n_chunks * C
     marks, clears, clear_limit = beam_limits(kind, R, rmax, band)
     reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
-    per_beam = [x, y, z, yaw, pitch, fov / 2, fov_v / 2, R, band, kind, rmax, conf, reach]
-    if len(segs) > 1:
-        order = jnp.argsort(reach)
-        per_beam = [v[order] for v in per_beam]
-    fills = [0.0, 0.0, 0.0, 0.0, 0.0, 0.05, 0.05, 0.0, 0.0, IGNORED, 1.0, 0.0, 0.0]
-    per_beam = [jnp.concatenate([v, jnp.full((n_pad - n,), f, v.dtype)]) for v, f in zip(per_beam, fills)]
-    per_beam = [v.reshape(n_chunks, C) for v in per_beam]
+    hh, hv = fov / 2, fov_v / 2
+    bp_all = jax.vmap(lambda *a: prepare_3d(win, grid, *a))(x, y, z, yaw, pitch, hh, hv, reach)
+    need = jnp.sum(bp_all.run_n, axis=-1)
+    # at least two chunks: a loop that runs once is inlined by XLA, which then fuses the
+    # chunk's gathers into the per-cell loop
+    C = max(1, min(config.chunk, -(-n // 2)))
+    n_chunks = -(-n // C)
+    pad = n_chunks * C - n
+    # the chunks' padding repeats the largest beam with ``real`` False, which zeroes its
+    # increments (and needs no block more than its own chunk walks)
+    order = jnp.argsort(need, stable=True)
+    take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
+
+    def chunked(a):
+        return a.reshape((n_chunks, C) + a.shape[1:])
+
+    blocks = (jnp.max(chunked(need[take]), axis=1) + (G - 1)) // G
+    xs = (chunked(take), chunked(jnp.arange(n + pad) < n), blocks)
     l0 = logit(config.prior)
     resf = jnp.float32(res)
 
-    def segment(seg):
-        def columns(x, y, z, yaw, pitch, hh, hv):
-            return jax.vmap(lambda *a: columns_3d(seg, grid, *a))(x, y, z, yaw, pitch, hh, hv)
+    def body(ci, buf):
+        idx, real, nb = jax.tree_util.tree_map(lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
+        per = jax.tree_util.tree_map(lambda a: a[idx], (bp_all, hh, hv, R, band, kind, rmax, conf))
+        # (the boundary keeps the chunk's inputs materialised: fused into the per-cell loop,
+        # their gathers are recomputed there)
+        per, real, nb = jax.lax.optimization_barrier((per, real, nb))
+        bp, *cell_args = per
 
-        def go(buf, m, x, y, z, yaw, pitch, hh, hv, R, band, kind, rmax, conf):
-            # materialise the per-column values (a conditional's result) so that the per-cell
-            # loop reads them instead of recomputing them per cell
-            col = jax.lax.cond(m >= 0, columns, columns, x, y, z, yaw, pitch, hh, hv)
+        def cells(col, hh, hv, R, band, kind, rmax, conf):
+            r, a2, theta, cone = cells_3d(win, resf, col, hh, hv, R, band, kind, rmax)
+            p = model.prob(r, a2, theta, R, conf, cone == MARKING, res)
+            return jnp.where(cone > 0, jnp.log(p / (1.0 - p)) - l0, 0.0)
 
-            def cells(col, hh, hv, R, band, kind, rmax, conf):
-                r, a2, theta, cone = cells_3d(seg, resf, col, hh, hv, R, band, kind, rmax)
-                p = model.prob(r, a2, theta, R, conf, cone == MARKING, res)
-                return jnp.where(cone > 0, jnp.log(p / (1.0 - p)) - l0, 0.0)
+        def add_block(b, buf):
+            col = jax.vmap(lambda p: run_columns_3d(win, grid, p, G, b * G))(bp)
+            delta = jax.vmap(cells)(col, *cell_args)
+            delta = jnp.where(real[:, None, None], delta, 0.0)
+            return add_runs_3d(buf, win, col.start, delta)
 
-            delta = jax.vmap(cells)(col, hh, hv, R, band, kind, rmax, conf)
-            return add_runs_3d(buf, seg, col.start, delta)
-        return go
-
-    def skip(buf, *args):
-        return buf
-
-    gos = [segment(sg) for sg in segs]
-
-    def chunk_body(buf, xs):
-        *args, reach, ci = xs
-        # with one segment: an index that is not a constant (the chunk counter), so the
-        # conditional stays and keeps the chunk's inputs materialised (inlined, XLA fuses the
-        # dynamic-slices into the per-cell loop and runs several times slower)
-        m = segments_needed_3d(segs, jnp.max(reach)) if len(segs) > 1 else (ci >= 0).astype(jnp.int32)
-        for s, go in enumerate(gos):
-            buf = jax.lax.cond(m > s, go, skip, buf, m, *args)
-        return buf, None
+        return jax.lax.fori_loop(0, nb, add_block, buf)
 
     buf = jnp.zeros((run_buffer_size_3d(grid, win),), jnp.float32)
-    buf, _ = jax.lax.scan(chunk_body, buf, (*per_beam, jnp.arange(n_chunks, dtype=jnp.int32)))
+    buf = jax.lax.fori_loop(0, n_chunks, body, buf)
     return crop_runs_3d(grid, win, buf), kind
 
 

@@ -11,11 +11,13 @@ import jaxfusion as jf
 from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.core.raster3d import (
     ALL_TILTS,
-    cone_segments_3d,
     cone_window_3d,
+    prepare_3d,
+    raster_of_columns_3d,
     rasterise_3d,
+    run_bound_3d,
+    run_columns_3d,
     scatter_runs_3d,
-    segments_needed_3d,
 )
 from jaxfusion.reference.sonar3d_numpy import classify_cells_3d_np
 from jaxfusion.reference.update_numpy import classify_readings_np
@@ -138,17 +140,18 @@ def _cells(window, args):
     return np.asarray(ras.flat), np.asarray(ras.klass)
 
 
+_BLOCK = 16  # runs a block (smaller than the update's RUN_BLOCK, so these beams span several)
+
+
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 @pytest.mark.parametrize("tilt", [None, math.radians(30)])
-def test_each_segment_set_covers_the_beams_it_is_chosen_for(tilt):
-    """The segments a beam's reach selects hold exactly the cells the whole window classifies
-    (itself checked against brute force above), each once; the others hold none of them."""
+def test_runs_of_each_beams_own_cone_hold_its_cells_once_with_the_windows_geometry(tilt):
+    """The runs the batched update walks, block by block (:func:`run_columns_3d`), hold exactly
+    the cells the whole window classifies (itself checked against brute force above), each
+    once, with the window's range and bearing; a beam never needs more runs than
+    :func:`run_bound_3d`, and short or narrow beams need far fewer than the window holds."""
     rng = np.random.default_rng(7)
     window = cone_window_3d(RES, RMAX, math.radians(40), math.radians(20), BAND, tilt)
-    segs = cone_segments_3d(window, 12)
-    assert len(segs) > 2 and segs[0].u_start == 0 and segs[-1].u_start + segs[-1].n_u == window.n_u
-    assert all(a.u_start + a.n_u == b.u_start for a, b in zip(segs[:-1], segs[1:]))
-    assert sum(s.size for s in segs) < window.size
     x, y, z, yaw, pitch, fh, fv, r = _beams(rng, 160, spread=0.6)
     if tilt is not None:  # keep the axes within the window's tilt
         from jaxfusion.underwater.scan import scan_beam_poses
@@ -160,28 +163,44 @@ def test_each_segment_set_covers_the_beams_it_is_chosen_for(tilt):
     args = [f32(v) for v in (x, y, z, yaw, pitch, fh / 2, fv / 2)] + [R, band, kind]
     marks, clears, clear_limit = beam_limits(kind, R, jnp.float32(RMAX), band)
     reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
-    need = np.asarray(segments_needed_3d(segs, reach))
-    assert need.min() >= 1 and need.max() <= len(segs) and len(set(need.tolist())) > 2
-    full_flat, full_cls = _cells(window, args)
-    per_seg = [_cells(sg, args) for sg in segs]
+    n_blocks = -(-run_bound_3d(window) // _BLOCK)
+
+    @jax.jit
+    def runs(x, y, z, yaw, pitch, hh, hv, R, band, kind, reach):
+        def one(x, y, z, yaw, pitch, hh, hv, R, band, kind, reach):
+            bp = prepare_3d(window, GRID, x, y, z, yaw, pitch, hh, hv, reach)
+            # the blocks one after another, as the update walks them, laid end to end
+            def block(k):
+                return raster_of_columns_3d(window, GRID, run_columns_3d(window, GRID, bp, _BLOCK, k * _BLOCK), hh, hv,
+                                            R, band, kind, jnp.float32(RMAX))
+            ras = jax.vmap(block)(jnp.arange(n_blocks, dtype=jnp.int32))
+            cells = lambda a: a.reshape((-1,) + a.shape[2:])  # noqa: E731
+            return cells(ras.flat), cells(ras.klass), cells(ras.r), jnp.sum(bp.run_n)
+        return jax.vmap(one)(x, y, z, yaw, pitch, hh, hv, R, band, kind, reach)
+
+    flat, cls, rr, need = (np.asarray(a) for a in runs(*args, reach))
+    ras = jax.jit(jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX))))(*args)
+    full_flat, full_cls, full_r = np.asarray(ras.flat), np.asarray(ras.klass), np.asarray(ras.r)
     D, H, W = GRID.shape
+    assert need.max() <= run_bound_3d(window) and len(set(need.tolist())) > 10
     n_cells = 0
     for b in range(len(x)):
         ok = full_flat[b] < D * H * W
-        want = dict(zip(full_flat[b][ok].tolist(), full_cls[b][ok].tolist()))
-        got = {}
-        for s_i, (flat, cls) in enumerate(per_seg):
-            ok = flat[b] < D * H * W
-            cells = flat[b][ok].tolist()
-            if s_i >= need[b]:
-                assert not cells, f"beam {b}: segment {s_i} not chosen but touches {len(cells)} cells"
-                continue
-            for c, k in zip(cells, cls[b][ok].tolist()):
-                assert c not in got, f"beam {b}: cell {c} in two segments"
-                got[c] = k
-        assert got == want, f"beam {b}: segments differ from the whole window"
-        n_cells += len(want)
-    assert n_cells > 300
+        order = np.argsort(full_flat[b][ok])
+        want = [a[b][ok][order] for a in (full_flat, full_cls, full_r)]
+        live = np.arange(flat.shape[1]) < need[b]  # runs past the beam's last hold none of its cells
+        assert not ((flat[b] < D * H * W) & ~live[:, None]).any(), f"beam {b}: a run past its last touches cells"
+        ok = flat[b] < D * H * W
+        order = np.argsort(flat[b][ok])
+        got = [a[b][ok][order] for a in (flat, cls, rr)]
+        assert len(np.unique(got[0])) == len(got[0]), f"beam {b}: a cell in two runs"
+        np.testing.assert_array_equal(got[0], want[0], err_msg=f"beam {b}: the runs hold other cells than the window")
+        np.testing.assert_array_equal(got[1], want[1], err_msg=f"beam {b}: a cell's class differs")
+        np.testing.assert_allclose(got[2], want[2], atol=1e-6, err_msg=f"beam {b}: a cell's range differs")
+        n_cells += len(want[0])
+    assert n_cells > 300  # the beams really touched the grid
+    # the runs' cells against the window's: every beam evaluates fewer, the mean far fewer
+    assert need.max() * window.n_v <= window.size and need.mean() * window.n_v < 0.5 * window.size
 
 
 @pytest.mark.parametrize("kw, match", [

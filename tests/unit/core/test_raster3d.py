@@ -1,5 +1,6 @@
 """3D pencil-beam rasterisation against a brute-force NumPy classification of the whole grid."""
 
+import functools
 import math
 
 import jax
@@ -52,14 +53,23 @@ def _beams(rng, n, spread):
     return (*pos, yaw, pitch, fh, fv, r)
 
 
-def _check(x, y, z, yaw, pitch, fh, fv, r, window, vmapped=True):
-    g = GRID
-    D, H, W = g.shape
+@functools.cache
+def _rasteriser(window):
+    """One jitted, vmapped :func:`rasterise_3d` per window, so tests of one window and batch
+    size share its compile."""
+    return jax.jit(jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX))))
+
+
+def _args(x, y, z, yaw, pitch, fh, fv, r):
     kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, RMAX)
     f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    args = [f32(v) for v in (x, y, z, yaw, pitch, fh / 2, fv / 2)] + [R, jnp.full(len(x), BAND, jnp.float32), kind]
-    fn = jax.jit(jax.vmap(lambda *a: rasterise_3d(window, g, *a, jnp.float32(RMAX))))
-    ras = fn(*args)
+    return [f32(v) for v in (x, y, z, yaw, pitch, fh / 2, fv / 2)] + [R, jnp.full(len(x), BAND, jnp.float32), kind]
+
+
+def _check(x, y, z, yaw, pitch, fh, fv, r, window):
+    g = GRID
+    D, H, W = g.shape
+    ras = _rasteriser(window)(*_args(x, y, z, yaw, pitch, fh, fv, r))
     cx, cy, cz = _centres(g)
     kn, Rn = classify_readings_np(r, 0.02, RMAX)
     n_cells = 0
@@ -120,11 +130,9 @@ def test_rasterise_3d_sonar_fan_with_limited_tilt():
 def test_scatter_runs_3d_puts_each_value_in_its_cell():
     rng = np.random.default_rng(4)
     window = cone_window_3d(RES, RMAX, math.radians(40), math.radians(20), BAND)
-    x, y, z, yaw, pitch, fh, fv, r = _beams(rng, 12, spread=0.2)
-    kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, RMAX)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
-    ras = jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX)))(
-        *[f32(v) for v in (x, y, z, yaw, pitch, fh / 2, fv / 2)], R, jnp.full(12, BAND, jnp.float32), kind)
+    # rasterised as many as the brute-force tests above (their compile), 12 of them scattered
+    ras = _rasteriser(window)(*_args(*_beams(rng, 160, spread=0.2)))
+    ras = jax.tree_util.tree_map(lambda a: a[:12], ras)
     vals = jnp.where(ras.klass > 0, ras.r, 0.0)
     got = np.asarray(jax.jit(lambda s, v: scatter_runs_3d(GRID, window, s, v))(ras.start, vals))
     want = np.zeros(GRID.shape).ravel()
@@ -132,12 +140,6 @@ def test_scatter_runs_3d_puts_each_value_in_its_cell():
     ok = flat < want.size
     np.add.at(want, flat[ok], np.asarray(vals).ravel()[ok])
     np.testing.assert_allclose(got.ravel(), want, atol=1e-5)
-
-
-def _cells(window, args):
-    fn = jax.jit(jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX))))
-    ras = fn(*args)
-    return np.asarray(ras.flat), np.asarray(ras.klass)
 
 
 _BLOCK = 16  # runs a block (smaller than the update's RUN_BLOCK, so these beams span several)
@@ -179,7 +181,7 @@ def test_runs_of_each_beams_own_cone_hold_its_cells_once_with_the_windows_geomet
         return jax.vmap(one)(x, y, z, yaw, pitch, hh, hv, R, band, kind, reach)
 
     flat, cls, rr, need = (np.asarray(a) for a in runs(*args, reach))
-    ras = jax.jit(jax.vmap(lambda *a: rasterise_3d(window, GRID, *a, jnp.float32(RMAX))))(*args)
+    ras = _rasteriser(window)(*args)
     full_flat, full_cls, full_r = np.asarray(ras.flat), np.asarray(ras.klass), np.asarray(ras.r)
     D, H, W = GRID.shape
     assert need.max() <= run_bound_3d(window) and len(set(need.tolist())) > 10

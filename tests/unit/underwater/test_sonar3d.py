@@ -68,19 +68,20 @@ def test_batched_equals_sequential_without_clamping(seed, n):
 
 
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
-@pytest.mark.parametrize("batch", [7, 40])
-def test_survey_in_one_call_equals_batched_calls_one_after_another(batch):
-    # 23 pings with NaN and +-inf readings; 7 leaves a short last batch, 40 is one batch
-    b, _ = _beams(np.random.default_rng(4), 23)
+@pytest.mark.parametrize("n, batch", [(36, 24), (24, 40)])
+def test_survey_in_one_call_equals_batched_calls_one_after_another(n, batch):
+    # pings with NaN and +-inf readings; 36 in batches of 24 leave a short last batch, 24 in
+    # batches of 40 are one batch (24-ping batches: the compile of the tests above)
+    b, _ = _beams(np.random.default_rng(4), n)
     L0 = jnp.asarray(np.random.default_rng(5).uniform(-3.0, 4.0, GRID.shape), jnp.float32)  # clamps on the way
     want, total = L0, jf.ReadingCounts.zeros()
-    for s in range(0, 23, batch):
+    for s in range(0, n, batch):
         part = jf.Beams(**{k: getattr(b, k)[s:s + batch] for k in b.__dataclass_fields__})
         want, c = S.integrate_batched_3d(CFG, GRID, MODEL, part, want)
         total = total + c
     got, counts = S.integrate_survey_3d(CFG, GRID, MODEL, b, L0, batch=batch)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
-    assert counts.as_dict() == total.as_dict() and sum(counts.as_dict().values()) == 23
+    assert counts.as_dict() == total.as_dict() and sum(counts.as_dict().values()) == n
 
 
 def test_nan_and_inf_readings_never_reach_the_map():

@@ -38,6 +38,13 @@ that is about 103 x 41 x 9 cells instead of a 203^3 cube.  Runs are addressed in
 buffer* (:func:`run_buffer_size_3d`): the grid laid out three times, as lines along x, along y
 and along z, each line padded by ``n_v`` cells on both sides, plus a dump run; an update is then
 one slice scatter-add of ``n_v`` cells per run (:func:`scatter_runs_3d`).
+
+**The beam's own runs.**  The window is sized for the longest and most tilted beam; the batched
+update evaluates only the runs a beam's own cone can touch (:func:`prepare_3d`,
+:func:`run_columns_3d`): per slice, the columns of the section of its own opening (one column of
+margin each side), up to its own reach, numbered slice by slice, and walked in blocks of
+:data:`RUN_BLOCK` runs with the window's per-column arithmetic (:func:`_columns_at`, one copy),
+so a cell has the same geometry either way.
 """
 
 from __future__ import annotations

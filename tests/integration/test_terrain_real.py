@@ -1,5 +1,7 @@
 """Terrain grids from the real recordings in ../shared/data (skipped where that folder is absent)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -44,7 +46,7 @@ def test_nmea_track_terrain_and_crossings(shared_data):
     assert c.n_pairs > 0 and c.raw_median_abs_m < 1.0 and np.isfinite(c.grid_median_abs_m)
 
 
-def test_terrain_io_errors_name_the_argument(shared_data, tmp_path):
+def test_terrain_io_errors_name_the_argument(shared_data, tmp_path, powell):
     with pytest.raises(ValueError, match="x, y and depth"):
         T.soundings_terrain(np.zeros(3), np.zeros(3), np.ones(2))
     with pytest.raises(ValueError, match="at least one finite"):
@@ -53,9 +55,9 @@ def test_terrain_io_errors_name_the_argument(shared_data, tmp_path):
         T.soundings_terrain(np.array([0.0, 5000.0]), np.zeros(2), np.ones(2), resolution=0.1, max_cells=1000)
     with pytest.raises(ValueError, match="beam must be one of"):
         T.humminbird_terrain(shared_data / "humminbird-lake-powell" / "test.DAT", beam="B009")
-    r = T.soundings_terrain(np.array([0.0, 1.0]), np.zeros(2), np.ones(2), resolution=0.25)
+    # a result without a CRS (soundings_terrain's default epsg=0): the module's map, its code taken off
     with pytest.raises(ValueError, match="result.epsg"):
-        G.write_geotiff(tmp_path / "x.tif", r)
+        G.write_geotiff(tmp_path / "x.tif", dataclasses.replace(powell, epsg=0, crs_wkt=""))
     with pytest.raises(ValueError, match="no sounding falls"):
         T.nmea_terrain(shared_data / "nmea-depth-signalk" / "plaka.log", centre=(-1e7, -1e7))
 

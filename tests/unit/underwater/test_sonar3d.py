@@ -139,6 +139,7 @@ def test_errors_name_the_argument():
     with pytest.raises(ValueError, match="exceed the window's max_tilt"):
         S.integrate_batched_3d(cfg_t, GRID, MODEL, tilted, L0)
     for kw, match in ((dict(prior=1.5), "prior"), (dict(clamp_min=1.0, clamp_max=0.0), "clamp_min"),
-                      (dict(prior=0.99), "outside the clamp"), (dict(chunk=0), "chunk"), (dict(group=6), "group")):
+                      (dict(prior=0.99), "outside the clamp"), (dict(chunk=0), "chunk"), (dict(group=6), "group"),
+                      (dict(block=0), "block must be a positive int"), (dict(block=2.5), "block must be")):
         with pytest.raises(ValueError, match=match):
             S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, **{"chunk": 4, **kw})

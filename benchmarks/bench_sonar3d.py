@@ -80,10 +80,10 @@ def main(argv=None):
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
         else:
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_survey(cfg, grid, model, b, L, B)[0])
-        t = time.process_time()
+        comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
+        t = time.process_time()  # compiled again, ahead of time (not from the call's cache)
         fn.lower(beams, L0).compile()
         comp_cpu = time.process_time() - t
-        comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
         med = med / per_call
         p = {k: v[:B] for k, v in p.items()}
         beams = jf.Beams(**{k: getattr(beams, k)[:B] for k in beams.__dataclass_fields__})

@@ -80,10 +80,15 @@ def main(argv=None):
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate(cfg, grid, model, b, L, False)[0])
         else:
             fn = jax.jit(lambda b, L, cfg=cfg: S._integrate_survey(cfg, grid, model, b, L, B)[0])
-        comp, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
-        t = time.process_time()  # compiled again, ahead of time (not from the call's cache)
-        fn.lower(beams, L0).compile()
-        comp_cpu = time.process_time() - t
+        # the first call (tracing and compiling) less a warm one, in wall and in CPU seconds
+        w, t = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(beams, L0))
+        first_w, first_c = time.perf_counter() - w, time.process_time() - t
+        t = time.process_time()
+        jax.block_until_ready(fn(beams, L0))
+        comp_cpu = max(first_c - (time.process_time() - t), 0.0)
+        _, med, _ = timed(fn, beams, L0, repeats=3 if args.quick else 7)
+        comp = max(first_w - med, 0.0)
         med = med / per_call
         p = {k: v[:B] for k, v in p.items()}
         beams = jf.Beams(**{k: getattr(beams, k)[:B] for k in beams.__dataclass_fields__})

@@ -51,7 +51,7 @@ from jaxfusion.codes import HIT
 from jaxfusion.core.beams import Beams, classify_readings
 from jaxfusion.core.grid import Grid
 from jaxfusion.core.models import ForouherGaussian, LeeSonarModel, SensorModel, TextbookModel
-from jaxfusion.core.raster2d import cone_window, rasterise
+from jaxfusion.core.raster2d import cone_window, gather_runs, rasterise, run_buffer
 
 from ._result import FitResult, StepLimitedLeastSquares, delta_stderr, result_code, safe_inverse, step_limit
 
@@ -142,6 +142,37 @@ def _bin_device(window, grid, beams: Beams, sid, halves, flat_occ, flat_use, d_m
     return cnt.sum(0), hit.sum(0), rs.sum(0)
 
 
+@eqx.filter_jit
+def _bin_index(window, grid, beams: Beams, band, sc, halves, code, d_min, res, n_d: int, n_theta: int):
+    """Each cone cell's bin of a chunk of ``B`` beams, computed where it is rasterised:
+    ``(B, n_u, n_v)`` int32 ``(beam * n_d * n_theta + i * n_theta + j) * 2 + occupied`` for a
+    binned cell, ``B * n_d * n_theta * 2`` (dropped) for the others.  ``code`` is the grid's
+    run buffer (:func:`jaxfusion.core.raster2d.run_buffer`) of ``occupied * 2 + use`` (int8),
+    read a run at a time (one slice per column instead of a gather per cell, which on XLA's CPU
+    costs three times the rasterisation).  The host's arithmetic (float32, ``d_min`` and ``res``
+    passed as values so that ``(d - d_min) / res`` is a division, as NumPy computes it), in one
+    fused pass instead of four arrays taken to the host."""
+    kind, R = classify_readings(beams.range, beams.min_range, beams.max_range)
+
+    def one(x, y, yaw, fov, R, kind, rmax):
+        ras = rasterise(window, grid, x, y, yaw, fov / 2, R, band, kind, rmax)
+        return ras.r, ras.theta, ras.klass, gather_runs(code, window, ras.row, ras.start)
+
+    r, th, klass, cd = jax.vmap(one)(beams.x, beams.y, beams.yaw, beams.fov, R, kind, beams.max_range)
+    use = (klass > 0) & (kind == HIT)[:, None, None]
+    d = r - R[:, None, None]
+    i = jnp.floor((d - d_min) / res).astype(jnp.int32)
+    j = jnp.minimum(jnp.floor(th / halves[sc][:, None, None] * n_theta).astype(jnp.int32), n_theta - 1)
+    use &= (i >= 0) & (i < n_d) & (j >= 0) & ((cd & 1) > 0)
+    n_b = beams.range.shape[0]
+    local = (jnp.arange(n_b, dtype=jnp.int32)[:, None, None] * n_d + i) * n_theta + j
+    return jnp.where(use, local * 2 + (cd >> 1).astype(jnp.int32), n_b * n_d * n_theta * 2), R
+
+
+#: :func:`occupancy_tables`'s default binning ("indexed", "numpy" or "device")
+BINNING = "indexed"
+
+
 def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, d_max: float = 0.2,
                     n_theta: int = 6, chunk: int = 512, mask=None) -> OccupancyTable:
     """Bin the cone cells of every echo in ``beams`` and count the occupied ones.
@@ -173,17 +204,23 @@ def occupancy_table(grid: Grid, occupied, beams: Beams, *, d_min: float = -1.0, 
 
 def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int, *, d_min: float = -1.0,
                      d_max: float = 0.2, n_theta: int = 6, chunk: int = 512, mask=None,
-                     pooled_half: float | None = None, device: bool = False) -> list:
+                     pooled_half: float | None = None, device: bool = False, binning: str | None = None) -> list:
     """:func:`occupancy_table` of each of ``n_sensors`` sensors in one pass over ``beams``:
     beam ``k`` is binned into sensor ``sensor[k]``'s table, its bearing in bins of its own
     half opening angle (the beams of one sensor share one opening angle; sensors may differ).
     One window, of the widest opening angle, rasterises every beam.
 
-    ``device``: bin on the device (one compiled ``lax.map`` over chunks, scatter-adds; a cell on
-    a bin's edge may land in the next bin, float rounding, and the bins' mean reading is summed
-    in float32); False (default): the host loop (NumPy, float64 sums), the reference.  On 2
-    shared CPU cores the device binning took 2.2-2.5 s of CPU against the host's 1.8-2.0 s
-    (300 s of the 8-sonar bench log, interleaved, load 21), so the host loop stays the default.
+    ``binning`` (default ``"indexed"``): each chunk of beams rasterised and every cell's bin
+    computed in one compiled pass (:func:`_bin_index`: one int32 per cell comes back instead of
+    four arrays), the bins counted on the host by one ``bincount`` per chunk over (beam, bin,
+    occupied), the per-beam counts then summed per sensor (float64, the mean reading from each
+    beam's ``R`` times its counts).  ``"numpy"``: the reference, the same arithmetic as NumPy
+    on the host.  ``"device"`` (or ``device=True``): one compiled ``lax.map`` over chunks with
+    scatter-adds (a cell on a bin's edge may land in the next bin, float rounding, and the bins'
+    mean reading is summed in float32).  On 2 shared CPU cores (the 10-minute 8-sonar bench
+    log) the indexed binning took about a third of the NumPy loop's CPU (see
+    ``benchmarks/bench_calib.py``), and the NumPy loop had taken 1.8-2.0 s against the device
+    binning's 2.2-2.5 s (300 s of that log, interleaved, load 21).
 
     With ``pooled_half`` (rad), one more table at the end: every sensor's bins added up (each
     beam's bearing in units of its own half-angle), with bearing-bin centres at that half-angle
@@ -239,13 +276,43 @@ def occupancy_tables(grid: Grid, occupied, beams: Beams, sensor, n_sensors: int,
         beams = jax.tree_util.tree_map(lambda a: a[echo], beams)
         sid = sid[echo]
     n = beams.range.shape[0]
+    binning = ("device" if device else BINNING) if binning is None else binning
+    if binning not in ("indexed", "numpy", "device"):
+        raise ValueError(f"binning must be 'indexed', 'numpy' or 'device', got {binning!r}")
+    device = binning == "device"
+    if binning == "indexed" and n:
+        nb = n_d * int(n_theta)
+        per = np.zeros((S, nb, 2))
+        rs_ = np.zeros((S, nb))
+        halves_j, dmin_j, res_j = jnp.asarray(halves32), jnp.float32(d_min), jnp.float32(res)
+        code = (flat_occ[:-1].astype(np.int8) * 2 + flat_use[:-1].astype(np.int8)).reshape(occ.shape)
+        code_j = run_buffer(grid, window, jnp.asarray(code), jnp.int8(0))
+        # every chunk ``chunk`` beams (the last padded with NaN readings, which bin nothing):
+        # one compiled shape
+        pad = (-n) % chunk
+        padded = Beams(**{f: jnp.concatenate([getattr(beams, f), jnp.full((pad,), jnp.nan if f == "range" else
+                                                                          getattr(beams, f)[0])])
+                          for f in beams.__dataclass_fields__})
+        sid_p = np.concatenate([sid, np.zeros(pad, sid.dtype)])
+        for s in range(0, n, chunk):  # the host's loop over chunks of beams (memory)
+            b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], padded)
+            sc = sid_p[s:s + chunk]
+            idx, R = _bin_index(window, grid, b, jnp.float32(d_max), jnp.asarray(sc, jnp.int32), halves_j, code_j,
+                                dmin_j, res_j, n_d, int(n_theta))
+            B = sc.shape[0]
+            c = np.bincount(np.asarray(idx).reshape(-1), minlength=B * nb * 2 + 1)[:B * nb * 2].reshape(B, nb, 2)
+            onehot = (sc[None, :] == np.arange(S)[:, None]).astype(np.float64)  # (S, B)
+            per += np.einsum("sb,bkc->skc", onehot, c)
+            rs_ += np.einsum("sb,bk->sk", onehot * np.asarray(R, np.float64)[None, :], c.sum(-1))
+        cnt, hit, rsum = per.sum(-1).reshape(-1), per[..., 1].reshape(-1), rs_.reshape(-1)
+        n = 0  # nothing left for the NumPy loop
     if device and n:
         c, h, rs = _bin_device(window, grid, beams, jnp.asarray(sid, jnp.int32), jnp.asarray(halves32),
                                jnp.asarray(flat_occ), jnp.asarray(flat_use), jnp.float32(d_max), float(d_min),
                                n_d, int(n_theta), S, int(chunk))
         cnt, hit, rsum = (np.asarray(a, np.float64) for a in (c, h, rs))
-        n = 0  # nothing left for the host loop
-    for s in range(0, n, chunk):  # the host's loop over chunks of beams (memory)
+        n = 0  # nothing left for the NumPy loop
+    for s in range(0, n, chunk):  # the NumPy reference: the host's loop over chunks of beams
         b = jax.tree_util.tree_map(lambda a: a[s:s + chunk], beams)
         r, th, flat, klass, R, kind = (np.asarray(v) for v in _raster_cells(window, grid, b, jnp.float32(d_max)))
         sc = sid[s:s + chunk]

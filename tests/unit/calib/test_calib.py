@@ -379,17 +379,24 @@ def test_per_sensor_occupancy_tables_bin_each_sensor_at_its_own_opening_angle():
     assert b2.half_angle == pytest.approx(1.5 * b.half_angle) and float(b2.count.sum()) > float(b.count.sum())
     with pytest.raises(ValueError, match="the beams of sensor 0 must share one opening angle"):
         calib.occupancy_tables(grid, occ, wide, np.zeros(beams.n, np.int32), 1)
-    # binned on the device against the host's NumPy loop (the reference): the same cells, but
-    # XLA rounds (r - R - d_min) / res its own way, so a cell on a bin's edge may land in the
-    # next bin (2 of 240 bins moved one cell of ~1,600 in this run): the total is exact, each
-    # bin's count within 0.2 %, its frequency within 0.002, its mean reading within 1e-3 relative
-    host = calib.occupancy_tables(grid, occ, wide, sensor, 2, chunk=64, pooled_half=0.3)
+    # binned on the device (scatter-adds) and indexed there (the default: bins computed where
+    # the cells are rasterised, counted on the host) against the host's NumPy loop (the
+    # reference): the same cells, but XLA rounds (r - R - d_min) / res its own way, so a cell on
+    # a bin's edge may land in the next bin (2 of 240 bins moved one cell of ~1,600 in this
+    # run): each bin's count within 0.2 %, its frequency within 0.002, its mean reading within
+    # 1e-3 relative
+    host = calib.occupancy_tables(grid, occ, wide, sensor, 2, chunk=64, pooled_half=0.3, binning="numpy")
     dev = calib.occupancy_tables(grid, occ, wide, sensor, 2, device=True, chunk=100, pooled_half=0.3)
-    for h, d in zip(host, dev):
+    idx = calib.occupancy_tables(grid, occ, wide, sensor, 2, chunk=100, pooled_half=0.3)
+    for h, d, i in zip(host, dev, idx):
         assert float(d.count.sum()) == float(h.count.sum())
-        np.testing.assert_allclose(np.asarray(d.count), np.asarray(h.count), rtol=2e-3, atol=1)
-        np.testing.assert_allclose(np.asarray(d.freq), np.asarray(h.freq), atol=2e-3)
-        np.testing.assert_allclose(np.asarray(d.R), np.asarray(h.R), rtol=1e-3)
+        for other in (d, i):
+            np.testing.assert_allclose(np.asarray(other.count), np.asarray(h.count), rtol=2e-3, atol=1)
+            np.testing.assert_allclose(np.asarray(other.freq), np.asarray(h.freq), atol=2e-3)
+            np.testing.assert_allclose(np.asarray(other.R), np.asarray(h.R), rtol=1e-3)
+        np.testing.assert_allclose(np.asarray(i.count).sum(), np.asarray(h.count).sum(), rtol=1e-4)
+    with pytest.raises(ValueError, match="binning must be 'indexed', 'numpy' or 'device', got 'gpu'"):
+        calib.occupancy_tables(grid, occ, wide, sensor, 2, binning="gpu")
     pooled = host[-1]
     np.testing.assert_array_equal(np.asarray(pooled.count), np.asarray(host[0].count) + np.asarray(host[1].count))
     assert pooled.half_angle == 0.3

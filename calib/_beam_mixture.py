@@ -105,6 +105,31 @@ def segments_from_occupancy(occupied, origin, resolution: float) -> Segments:
                     cos_max=jnp.zeros(len(a), jnp.float32))
 
 
+#: :func:`range_data` pads each sensor's readings to a multiple of this many (masked out)
+PAD_READINGS = 64
+
+
+def _bucket(n: int) -> int:
+    """The smallest ``2^k`` or ``3 * 2^(k-1)`` that is at least ``n`` (at most a third more)."""
+    n = max(int(n), 1)
+    p = 1 << (n - 1).bit_length()
+    return 3 * p // 4 if p >= 4 and 3 * p // 4 >= n else p
+
+
+def _padded_segments(seg: Segments, nbr) -> tuple[Segments, Array]:
+    """``seg`` and its neighbour table padded to :func:`_bucket` rows (degenerate segments at the
+    origin, no neighbours), for a fit that reads segments only where a ray table points: maps of
+    similar size then share one compiled fit, at no cost per step."""
+    m = int(seg.a.shape[0])
+    extra = _bucket(m) - m
+    if extra == 0:
+        return seg, nbr
+    z2 = jnp.zeros((extra, 2), seg.a.dtype)
+    return (Segments(a=jnp.concatenate([seg.a, z2]), b=jnp.concatenate([seg.b, z2]),
+                     cos_max=jnp.concatenate([seg.cos_max, jnp.zeros(extra, seg.cos_max.dtype)])),
+            jnp.concatenate([nbr, jnp.full((extra, nbr.shape[1]), -1, nbr.dtype)]))
+
+
 class RangeData(eqx.Module):
     """Readings of an array of ``S`` sensors, padded to ``N`` per sensor.
 
@@ -162,6 +187,7 @@ def range_data(sensor, x, y, yaw, range_, *, min_range: float, max_range: float,
     n_s = int(s.max()) + 1 if n_sensors is None else int(n_sensors)
     counts = np.bincount(s, minlength=n_s)[:n_s]
     n = max(int(counts.max()) if counts.size else 1, 1)
+    n = -(-n // PAD_READINGS) * PAD_READINGS  # shared shapes: logs of similar length share compiled fits
     out = {k: np.zeros((n_s, n), np.float32) for k in arrs}
     mask = np.zeros((n_s, n), bool)
     for i in range(n_s):  # a loop over sensors
@@ -568,12 +594,23 @@ def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, tab
 
 
 _GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
+#: the grid start looks at every k-th reading, k = max(1, N // GRID_START_READINGS) (static): a
+#: start only has to lie in the optimum's basin, and at 4,800 readings a sensor the 14 casts of
+#: the grid cost as much as 9 BFGS steps
+GRID_START_READINGS = 1024
 
 
-def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
+def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None,
+                grid_readings: int = GRID_START_READINGS):
     """A data-driven start: for each opening angle of a coarse grid, the robust bias
     (median of ``z - mu``) and noise (1.4826 MAD) of the echoes, scale 1; the grid point of
-    lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``."""
+    lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``.  On every
+    k-th reading only (:data:`GRID_START_READINGS`)."""
+    k = max(1, int(z.shape[0]) // int(grid_readings))
+    if k > 1:
+        xs, y, yaw, z, mask = xs[::k], y[::k], yaw[::k], z[::k], mask[::k]
+        if table is not None:
+            table = (table[0][::k],) + tuple(table[1:])
     echo = mask & (z >= min_range) & (z < max_range)
 
     def at(fov):
@@ -633,7 +670,7 @@ PRECONDITION = True
 
 
 def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau, rtol, atol, max_steps,
-             starts, table=None, precondition=True):
+             starts, table=None, precondition=True, grid_readings=GRID_START_READINGS):
     n = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
     ridge_w = jnp.asarray([0, 0, 0, 0, 1, 1, 1, 1], jnp.float32) * _RIDGE
     hess_of = lambda u: _nll_hessian(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table)  # noqa: E731
@@ -658,7 +695,8 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     if starts in ("init", "both"):
         cand.append(u0)
     if starts in ("grid", "both"):
-        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))
+        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table,
+                                grid_readings))
     cand = jnp.stack(cand)
 
     def solve_all(pts, hs):
@@ -694,16 +732,17 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
 @eqx.filter_jit
 def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
                max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None, loop: str = "map",
-               precondition: bool = True):
+               precondition: bool = True, grid_readings: int = GRID_START_READINGS):
     if first is None:
         fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
             u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
-            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, precondition=precondition)
+            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, precondition=precondition,
+            grid_readings=grid_readings)
         return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask)
     fn = lambda u, x, y, yaw, z, mk, fs: _fit_one(  # noqa: E731
         u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
         rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr),
-        precondition=precondition)
+        precondition=precondition, grid_readings=grid_readings)
     return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask, first)
 
 
@@ -784,10 +823,10 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
     if table is not None:
         s_, n_ = data.range.shape
         first, step = table.first.reshape(s_, n_, -1), table.step
-        nbr = segment_neighbours(segments)
+        segments, nbr = _padded_segments(segments, segment_neighbours(segments))
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
                                              float(atol), step_limit(max_steps), starts, first, step, nbr, SENSOR_LOOP,
-                                             bool(PRECONDITION))
+                                             bool(PRECONDITION), int(GRID_START_READINGS))
     return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
                      loss=loss, n=n)
 

@@ -283,6 +283,19 @@ def check_frames(readings: LogReadings, ref: Reference) -> None:
                                     "log's frame")
 
 
+#: camera references already built in this process, by the logs' files (see :func:`camera_reference`)
+_CAMERA_REFERENCES: dict = {}
+_CAMERA_REFERENCES_KEPT = 4
+
+
+def _files_key(p: pathlib.Path) -> tuple:
+    """What identifies a log's contents: every file under it, with its size and mtime."""
+    p = p.resolve()
+    files = sorted(f for f in p.rglob("*") if f.is_file()) if p.is_dir() else ([p] if p.exists() else [])
+    return (str(p),) + tuple((str(f.relative_to(p)) if f != p else "", f.stat().st_size, f.stat().st_mtime_ns)
+                             for f in files)
+
+
 def camera_reference(logs, *, resolution: float = 0.05, dt: float = 0.1) -> Reference:
     """The logs' own depth-camera layer as a reference: each log replayed through the fusion
     pipeline with the ultrasound off (:func:`jaxfusion.fusion_params` ``use_ultrasound=False``)
@@ -290,10 +303,31 @@ def camera_reference(logs, *, resolution: float = 0.05, dt: float = 0.1) -> Refe
     where one observed it and none marks it; every other cell (glass the camera sees through,
     anything out of its view) unknown.
 
+    Built once per process for the same logs (the same files, sizes and modification times),
+    resolution and ``dt``: a second call (``calibrate_logs(..., "camera")`` after a look at the
+    reference, say) returns the first one's :class:`Reference`, its arrays read-only.
+
     Raises:
         CalibrationInputError: naming the log, for a log without camera frames, or when the
             camera layer marks no cell.
     """
+    try:
+        key = (tuple(_files_key(pathlib.Path(p)) for p in logs), float(resolution), float(dt))
+    except OSError:
+        key = None
+    if key is not None and key in _CAMERA_REFERENCES:
+        return _CAMERA_REFERENCES[key]
+    ref = _camera_reference(logs, resolution=resolution, dt=dt)
+    for a in (ref.occupied, ref.free, ref.origin):
+        a.flags.writeable = False
+    if key is not None:
+        while len(_CAMERA_REFERENCES) >= _CAMERA_REFERENCES_KEPT:
+            _CAMERA_REFERENCES.pop(next(iter(_CAMERA_REFERENCES)))
+        _CAMERA_REFERENCES[key] = ref
+    return ref
+
+
+def _camera_reference(logs, *, resolution: float, dt: float) -> Reference:
     import jaxfusion as jf
     from jaxfusion.io.log import open_log
     from jaxfusion.replay.driver import grid_around, replay
@@ -365,7 +399,8 @@ class LogCalibration:
         doc: the calibration JSON (:func:`calib.save_params` layout) with ``calibration``
             recording the logs, the reference and the held-out figures.
         timings: ``{stage: (wall s, CPU s)}`` of the stages, in order: ``read_logs``,
-            ``reference``, ``ray_table``, ``range_fit``, ``inverse_model``, ``held_out``.
+            ``reference``, ``ray_table``, ``range_fit``, ``occupancy_tables`` (the inverse
+            model's empirical tables), ``inverse_model`` (its fits), ``held_out``.
     """
 
     sensors: list
@@ -605,7 +640,7 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
     # all sensors at once (their tables added up, bearings in units of each sensor's half-angle,
     # mapped at the median angle); every table from one pass over the readings, every fit
     # under one vmap
-    inverse_stage = _Stage(timings, "inverse_model").__enter__()
+    tables_stage = _Stage(timings, "occupancy_tables").__enter__()
     fov_range = float(np.clip(np.median(rows[:, 0]), math.radians(1.0), MAX_MAP_FOV))
     uses_width = model != "ForouherGaussian"
     fov_s = np.clip(rows[:, 0], math.radians(1.0), MAX_MAP_FOV)
@@ -618,6 +653,8 @@ def calibrate_logs(logs, reference, *, holdout: float = HOLDOUT, model: str = "F
     except ValueError as e:
         tables = [None] * (len(sensors) + 1)
         failed.append(("inverse model", " ".join(str(e).split()), {}))
+    tables_stage.__exit__(None, None, None)
+    inverse_stage = _Stage(timings, "inverse_model").__enter__()
     have = [i for i, t in enumerate(tables) if t is not None]
     if not have:
         failed.append(("inverse model", "beams hold no echo (HIT) whose cone meets the reference's known cells", {}))

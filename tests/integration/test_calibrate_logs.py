@@ -135,10 +135,12 @@ def _two_cone_log(path, duration=20.0, narrow=math.radians(20.0), wide=math.radi
         w.write_poses(a.pose_time, a.pose_true[:, 0], a.pose_true[:, 1], a.pose_true[:, 2])
         w.write_ranges(t[order], ids[order], rng[order], min_range=us.min_range, max_range=us.max_range,
                        fov=fov[order])
-    g = jf.make_grid((-0.2, -0.2), 0.02, (220, 320))
+    # the simulator's true map at 0.01 m, as for the simulated log above: the same map and, with
+    # 20 s against 70 % of 30 s, the same padded readings per sensor, so the fits compiled there serve
+    g = jf.make_grid((-0.2, -0.2), 0.01, (440, 640))
     occ = M.ground_truth(a.world, g).any
     ref = save_map(path.parent / "truth.map.npz", costmap=np.where(occ, 254, 0).astype(np.uint8), origin=(-0.2, -0.2),
-                   resolution=0.02)
+                   resolution=0.01)
     return path, ref
 
 

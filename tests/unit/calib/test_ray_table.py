@@ -44,21 +44,23 @@ def test_segment_neighbours_share_an_end_point():
     assert np.all(np.sum(nb >= 0, axis=1) >= 1)  # every edge of a closed outline touches another
 
 
-@pytest.mark.slow  # three compilations of each lookup and its gradient: about 15 s of CPU
+@pytest.mark.slow  # one compilation of each lookup with its gradient: about 5 s of CPU
 def test_table_lookup_matches_the_exact_search_under_jit():
     seg = _map()
     x, y, yaw = _readings()
     tab = calib.ray_table(x, y, yaw, seg)
     nbr = calib.segment_neighbours(seg)
-    exact = jax.jit(lambda h: calib.expected_range(h, x, y, yaw, seg))
-    table = jax.jit(lambda h: calib.expected_range_table(h, x, y, yaw, seg, tab.first, tab.step, nbr))
+    # the range and its summed gradient in one compiled program per lookup, for every half-angle
+    exact = jax.jit(lambda h: (calib.expected_range(h, x, y, yaw, seg),
+                               jax.grad(lambda a: jnp.sum(calib.expected_range(a, x, y, yaw, seg)))(h)))
+    table = jax.jit(lambda h: (calib.expected_range_table(h, x, y, yaw, seg, tab.first, tab.step, nbr),
+                               jax.grad(lambda a: jnp.sum(calib.expected_range_table(a, x, y, yaw, seg, tab.first,
+                                                                                      tab.step, nbr)))(h)))
     for half in (0.15, 0.3, 0.6):
-        a, b = np.asarray(exact(jnp.float32(half))), np.asarray(table(jnp.float32(half)))
+        (a, ga), (b, gb) = exact(jnp.float32(half)), table(jnp.float32(half))
+        a, b, ga, gb = np.asarray(a), np.asarray(b), float(ga), float(gb)
         close = np.abs(a - b) < 1e-3
         assert np.mean(close) > 0.99, (half, np.mean(close))
-        ga = float(jax.grad(lambda h: jnp.sum(calib.expected_range(h, x, y, yaw, seg)))(jnp.float32(half)))
-        gb = float(jax.grad(lambda h: jnp.sum(calib.expected_range_table(h, x, y, yaw, seg, tab.first, tab.step,
-                                                                           nbr)))(jnp.float32(half)))
         assert abs(ga - gb) < 0.05 * abs(ga) + 1.0, (half, ga, gb)
 
 

@@ -386,15 +386,59 @@ class RayTable(eqx.Module):
     step: float = eqx.field(static=True)
 
 
+#: segments per step of the ray table's scan over the map (:func:`_first_surface_scan`)
+TABLE_SEGMENT_BLOCK = 8
+
+
+def _first_surface_scan(ang, x, y, seg: Segments, block: int = TABLE_SEGMENT_BLOCK):
+    """:func:`_first_surface` as a ``lax.scan`` over blocks of ``block`` segments, the running
+    minimum key ``(N, K)`` carried: the same crossing tests and the same key, but XLA's CPU
+    no longer writes the ``N x K x M`` keys out before reducing them (it splits a long
+    reduction off its producer), so the work stays in cache (0.75-1.0 of the CPU time on the
+    bench map, alternated on the loaded machine).  The map is padded with degenerate segments
+    (``a = b``), which no ray meets.  Where a ray grazes a cell corner the two programs' float
+    rounding may pick the other edge (120 of 13.9 million bearings on the bench log)."""
+    m = int(seg.a.shape[0])
+    mp = -(-m // block) * block
+    z2 = jnp.zeros((mp - m, 2), seg.a.dtype)
+    a = jnp.concatenate([seg.a, z2])
+    e = jnp.concatenate([seg.b, z2]) - a
+    bits = max(1, int(mp - 1).bit_length())
+    limit = (2**31 - 1) >> bits
+    dx, dy = jnp.cos(ang)[..., None], jnp.sin(ang)[..., None]  # (N, K, 1)
+
+    def body(kmin, blk):
+        a_, e_, ids = blk
+        ex, ey = e_[None, None, :, 0], e_[None, None, :, 1]
+        wx = (a_[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, block)
+        wy = (a_[None, :, 1] - y[:, None])[:, None, :]
+        denom = dx * ey - dy * ex
+        ad = jnp.abs(denom)
+        sg = jnp.where(denom < 0, -1.0, 1.0)
+        tn = (wx * ey - wy * ex) * sg
+        sn = (wx * dy - wy * dx) * sg
+        hit = (ad > 1e-9) & (tn > 1e-6 * ad) & (sn >= 0.0) & (sn <= ad)
+        t = tn / jnp.where(hit, ad, 1.0)
+        q = jnp.floor(jnp.clip(t, 0.0, _BIG) * 1e4).astype(jnp.int32)
+        key = jnp.where(hit & (q < limit), q, limit) * (1 << bits) + ids[None, None, :]
+        return jnp.minimum(kmin, jnp.min(key, axis=-1)), None
+
+    nb = mp // block
+    k0 = jnp.full(ang.shape, jnp.iinfo(jnp.int32).max, jnp.int32)
+    kmin, _ = jax.lax.scan(body, k0, (a.reshape(nb, block, 2), e.reshape(nb, block, 2),
+                                      jnp.arange(mp, dtype=jnp.int32).reshape(nb, block)))
+    return kmin & ((1 << bits) - 1), (kmin >> bits) < limit
+
+
 @eqx.filter_jit
 def _table_chunk(x, y, yaw, seg: Segments, step: float, n_bearings: int):
     off = -_HALF_MAX + step * jnp.arange(n_bearings, dtype=jnp.float32)
     ang = yaw[:, None] + off[None, :]
-    first, has = _first_surface(ang, x, y, seg)
+    first, has = _first_surface_scan(ang, x, y, seg)
     return jnp.where(has, first, -1).astype(jnp.int32)
 
 
-def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chunk: int = 256) -> RayTable:
+def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chunk: int = 512) -> RayTable:
     """Cast the :class:`RayTable` of readings from ``(x, y, yaw)`` ``(N,)`` (m, m, rad): one
     ``N x J x M`` search, done once, in chunks of ``chunk`` readings (memory)."""
     step = math.radians(float(step_deg))
@@ -594,23 +638,10 @@ def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, tab
 
 
 _GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
-#: the grid start looks at every k-th reading, k = max(1, N // GRID_START_READINGS) (static): a
-#: start only has to lie in the optimum's basin, and at 4,800 readings a sensor the 14 casts of
-#: the grid cost as much as 9 BFGS steps
-GRID_START_READINGS = 1024
-
-
-def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None,
-                grid_readings: int = GRID_START_READINGS):
+def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
     """A data-driven start: for each opening angle of a coarse grid, the robust bias
     (median of ``z - mu``) and noise (1.4826 MAD) of the echoes, scale 1; the grid point of
-    lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``.  On every
-    k-th reading only (:data:`GRID_START_READINGS`)."""
-    k = max(1, int(z.shape[0]) // int(grid_readings))
-    if k > 1:
-        xs, y, yaw, z, mask = xs[::k], y[::k], yaw[::k], z[::k], mask[::k]
-        if table is not None:
-            table = (table[0][::k],) + tuple(table[1:])
+    lowest likelihood wins.  Mixture weights and ``lambda`` come from ``u_init``."""
     echo = mask & (z >= min_range) & (z < max_range)
 
     def at(fov):
@@ -670,7 +701,7 @@ PRECONDITION = True
 
 
 def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau, rtol, atol, max_steps,
-             starts, table=None, precondition=True, grid_readings=GRID_START_READINGS):
+             starts, table=None, precondition=True):
     n = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
     ridge_w = jnp.asarray([0, 0, 0, 0, 1, 1, 1, 1], jnp.float32) * _RIDGE
     hess_of = lambda u: _nll_hessian(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table)  # noqa: E731
@@ -695,8 +726,7 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
     if starts in ("init", "both"):
         cand.append(u0)
     if starts in ("grid", "both"):
-        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table,
-                                grid_readings))
+        cand.append(_grid_start(u0, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table))
     cand = jnp.stack(cand)
 
     def solve_all(pts, hs):
@@ -732,17 +762,16 @@ def _fit_one(u0, xs, y, yaw, z, mask, seg, *, min_range, max_range, n_rays, tau,
 @eqx.filter_jit
 def _fit_batch(u0, data: RangeData, seg: Segments, n_rays: int, tau: float, rtol: float, atol: float,
                max_steps: int, starts: str, first=None, step: float = 0.0, nbr=None, loop: str = "map",
-               precondition: bool = True, grid_readings: int = GRID_START_READINGS):
+               precondition: bool = True):
     if first is None:
         fn = lambda u, x, y, yaw, z, mk: _fit_one(  # noqa: E731
             u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
-            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, precondition=precondition,
-            grid_readings=grid_readings)
+            rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, precondition=precondition)
         return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask)
     fn = lambda u, x, y, yaw, z, mk, fs: _fit_one(  # noqa: E731
         u, x, y, yaw, z, mk, seg, min_range=data.min_range, max_range=data.max_range, n_rays=n_rays, tau=tau,
         rtol=rtol, atol=atol, max_steps=max_steps, starts=starts, table=(fs, step, nbr),
-        precondition=precondition, grid_readings=grid_readings)
+        precondition=precondition)
     return _over_sensors(loop, fn, u0, data.x, data.y, data.yaw, data.range, data.mask, first)
 
 
@@ -826,7 +855,7 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
         segments, nbr = _padded_segments(segments, segment_neighbours(segments))
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
                                              float(atol), step_limit(max_steps), starts, first, step, nbr, SENSOR_LOOP,
-                                             bool(PRECONDITION), int(GRID_START_READINGS))
+                                             bool(PRECONDITION))
     return FitResult(names=PARAM_NAMES, units=PARAM_UNITS, params=p, stderr=se, result=code, steps=steps,
                      loss=loss, n=n)
 

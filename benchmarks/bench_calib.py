@@ -9,7 +9,8 @@ warm fits; first call minus a warm one).  Target: at most 5 s on 2 CPU cores.
 fitting: the same 10-minute run written as a jaxfusion log (true poses), the simulator's map as
 a ``.map.npz`` reference at ``--ref-resolution`` (0.05 m, a usual lidar map's cell), and
 :func:`calib.calibrate_logs` on it (reading the log, the range model of every sensor against the
-reference's cell edges, the inverse model), every run after the first (which compiles); the
+reference's cell edges, the occupancy tables and the inverse model), every run after the first
+(which compiles); the
 range of ``--repeats`` runs is given, with the median wall and CPU seconds of each stage
 (:attr:`calib.LogCalibration.timings`).  Target: at most 10 s on 2 CPU cores.
 

@@ -105,6 +105,31 @@ def segments_from_occupancy(occupied, origin, resolution: float) -> Segments:
                     cos_max=jnp.zeros(len(a), jnp.float32))
 
 
+#: :func:`range_data` pads each sensor's readings to a multiple of this many (masked out)
+PAD_READINGS = 64
+
+
+def _bucket(n: int) -> int:
+    """The smallest ``2^k`` or ``3 * 2^(k-1)`` that is at least ``n`` (at most a third more)."""
+    n = max(int(n), 1)
+    p = 1 << (n - 1).bit_length()
+    return 3 * p // 4 if p >= 4 and 3 * p // 4 >= n else p
+
+
+def _padded_segments(seg: Segments, nbr) -> tuple[Segments, Array]:
+    """``seg`` and its neighbour table padded to :func:`_bucket` rows (degenerate segments at the
+    origin, no neighbours), for a fit that reads segments only where a ray table points: maps of
+    similar size then share one compiled fit, at no cost per step."""
+    m = int(seg.a.shape[0])
+    extra = _bucket(m) - m
+    if extra == 0:
+        return seg, nbr
+    z2 = jnp.zeros((extra, 2), seg.a.dtype)
+    return (Segments(a=jnp.concatenate([seg.a, z2]), b=jnp.concatenate([seg.b, z2]),
+                     cos_max=jnp.concatenate([seg.cos_max, jnp.zeros(extra, seg.cos_max.dtype)])),
+            jnp.concatenate([nbr, jnp.full((extra, nbr.shape[1]), -1, nbr.dtype)]))
+
+
 class RangeData(eqx.Module):
     """Readings of an array of ``S`` sensors, padded to ``N`` per sensor.
 
@@ -162,6 +187,7 @@ def range_data(sensor, x, y, yaw, range_, *, min_range: float, max_range: float,
     n_s = int(s.max()) + 1 if n_sensors is None else int(n_sensors)
     counts = np.bincount(s, minlength=n_s)[:n_s]
     n = max(int(counts.max()) if counts.size else 1, 1)
+    n = -(-n // PAD_READINGS) * PAD_READINGS  # shared shapes: logs of similar length share compiled fits
     out = {k: np.zeros((n_s, n), np.float32) for k in arrs}
     mask = np.zeros((n_s, n), bool)
     for i in range(n_s):  # a loop over sensors
@@ -360,15 +386,59 @@ class RayTable(eqx.Module):
     step: float = eqx.field(static=True)
 
 
+#: segments per step of the ray table's scan over the map (:func:`_first_surface_scan`)
+TABLE_SEGMENT_BLOCK = 8
+
+
+def _first_surface_scan(ang, x, y, seg: Segments, block: int = TABLE_SEGMENT_BLOCK):
+    """:func:`_first_surface` as a ``lax.scan`` over blocks of ``block`` segments, the running
+    minimum key ``(N, K)`` carried: the same crossing tests and the same key, but XLA's CPU
+    no longer writes the ``N x K x M`` keys out before reducing them (it splits a long
+    reduction off its producer), so the work stays in cache (0.75-1.0 of the CPU time on the
+    bench map, alternated on the loaded machine).  The map is padded with degenerate segments
+    (``a = b``), which no ray meets.  Where a ray grazes a cell corner the two programs' float
+    rounding may pick the other edge (120 of 13.9 million bearings on the bench log)."""
+    m = int(seg.a.shape[0])
+    mp = -(-m // block) * block
+    z2 = jnp.zeros((mp - m, 2), seg.a.dtype)
+    a = jnp.concatenate([seg.a, z2])
+    e = jnp.concatenate([seg.b, z2]) - a
+    bits = max(1, int(mp - 1).bit_length())
+    limit = (2**31 - 1) >> bits
+    dx, dy = jnp.cos(ang)[..., None], jnp.sin(ang)[..., None]  # (N, K, 1)
+
+    def body(kmin, blk):
+        a_, e_, ids = blk
+        ex, ey = e_[None, None, :, 0], e_[None, None, :, 1]
+        wx = (a_[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, block)
+        wy = (a_[None, :, 1] - y[:, None])[:, None, :]
+        denom = dx * ey - dy * ex
+        ad = jnp.abs(denom)
+        sg = jnp.where(denom < 0, -1.0, 1.0)
+        tn = (wx * ey - wy * ex) * sg
+        sn = (wx * dy - wy * dx) * sg
+        hit = (ad > 1e-9) & (tn > 1e-6 * ad) & (sn >= 0.0) & (sn <= ad)
+        t = tn / jnp.where(hit, ad, 1.0)
+        q = jnp.floor(jnp.clip(t, 0.0, _BIG) * 1e4).astype(jnp.int32)
+        key = jnp.where(hit & (q < limit), q, limit) * (1 << bits) + ids[None, None, :]
+        return jnp.minimum(kmin, jnp.min(key, axis=-1)), None
+
+    nb = mp // block
+    k0 = jnp.full(ang.shape, jnp.iinfo(jnp.int32).max, jnp.int32)
+    kmin, _ = jax.lax.scan(body, k0, (a.reshape(nb, block, 2), e.reshape(nb, block, 2),
+                                      jnp.arange(mp, dtype=jnp.int32).reshape(nb, block)))
+    return kmin & ((1 << bits) - 1), (kmin >> bits) < limit
+
+
 @eqx.filter_jit
 def _table_chunk(x, y, yaw, seg: Segments, step: float, n_bearings: int):
     off = -_HALF_MAX + step * jnp.arange(n_bearings, dtype=jnp.float32)
     ang = yaw[:, None] + off[None, :]
-    first, has = _first_surface(ang, x, y, seg)
+    first, has = _first_surface_scan(ang, x, y, seg)
     return jnp.where(has, first, -1).astype(jnp.int32)
 
 
-def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chunk: int = 256) -> RayTable:
+def ray_table(x, y, yaw, seg: Segments, *, step_deg: float = TABLE_STEP_DEG, chunk: int = 512) -> RayTable:
     """Cast the :class:`RayTable` of readings from ``(x, y, yaw)`` ``(N,)`` (m, m, rad): one
     ``N x J x M`` search, done once, in chunks of ``chunk`` readings (memory)."""
     step = math.radians(float(step_deg))
@@ -568,8 +638,6 @@ def _nll_sum(u, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, tab
 
 
 _GRID_FOV_DEG = (8.0, 12.0, 16.0, 20.0, 25.0, 30.0, 35.0, 40.0, 50.0, 60.0, 75.0, 90.0, 110.0, 130.0)
-
-
 def _grid_start(u_init, xs, y, yaw, z, mask, seg, min_range, max_range, n_rays, tau, table=None):
     """A data-driven start: for each opening angle of a coarse grid, the robust bias
     (median of ``z - mu``) and noise (1.4826 MAD) of the echoes, scale 1; the grid point of
@@ -784,7 +852,7 @@ def fit_range_model(data: RangeData, segments: Segments, *, init: BeamMixture | 
     if table is not None:
         s_, n_ = data.range.shape
         first, step = table.first.reshape(s_, n_, -1), table.step
-        nbr = segment_neighbours(segments)
+        segments, nbr = _padded_segments(segments, segment_neighbours(segments))
     p, se, code, steps, loss, n = _fit_batch(u0, data, segments, int(n_rays), float(tau), float(rtol),
                                              float(atol), step_limit(max_steps), starts, first, step, nbr, SENSOR_LOOP,
                                              bool(PRECONDITION))

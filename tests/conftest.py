@@ -3,6 +3,8 @@
 
 import os
 import pathlib
+import shutil
+import tempfile
 
 import jax
 import pytest
@@ -12,10 +14,24 @@ from hypothesis import settings
 settings.register_profile("jaxfusion", derandomize=True, print_blob=True)
 settings.load_profile("jaxfusion")
 
-# the CLI turns on JAX's persistent compilation cache (jaxfusion.cache); in-process CLI tests
-# must not point this test process's JAX at ~/.cache, so the suite runs without it unless a
-# test sets the variable itself
-os.environ.setdefault("JAXFUSION_CACHE_DIR", "off")
+# One persistent compilation cache for the whole run, shared by the xdist workers and by the
+# CLI processes the end-to-end tests start: most of the suite's time is XLA compiling, and many
+# files compile the same kernels at the same shapes (the fusion step of a scenario's grid, the
+# terrain update, the calibration's fits). The folder is new for each run (keyed by the pytest
+# process: xdist's controller, the parent of its workers), so every run starts cold as CI does,
+# and it is removed at the end; the CLI's own default (~/.cache) is never touched.
+# JAXFUSION_TEST_XLA_CACHE=off runs the suite without it; a test that sets JAXFUSION_CACHE_DIR
+# itself keeps its own folder.
+_RUN = os.getppid() if os.environ.get("PYTEST_XDIST_WORKER") else os.getpid()
+_TEST_CACHE = (None if os.environ.get("JAXFUSION_TEST_XLA_CACHE", "on").strip().lower() in ("off", "0", "no")
+               else pathlib.Path(tempfile.gettempdir()) / f"jaxfusion-test-xla-{_RUN}")
+if _TEST_CACHE is None:
+    os.environ.setdefault("JAXFUSION_CACHE_DIR", "off")
+else:
+    os.environ.setdefault("JAXFUSION_CACHE_DIR", str(_TEST_CACHE))
+    from jaxfusion.cache import enable_compilation_cache
+
+    enable_compilation_cache(quiet=True)  # where JAXFUSION_CACHE_DIR says ("off": none)
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 jax.config.update("jax_numpy_rank_promotion", "raise")
@@ -55,3 +71,10 @@ def column_grid():
     L[0, 0, 0] = 3.0
     L[0, 1, 1] = 0.5
     return g, L
+
+
+def pytest_unconfigure(config):
+    """The run's compilation cache goes when the run ends (by the xdist controller, or by a
+    run without workers)."""
+    if _TEST_CACHE is not None and not hasattr(config, "workerinput"):
+        shutil.rmtree(_TEST_CACHE, ignore_errors=True)

@@ -9,6 +9,7 @@ import sys
 import numpy as np
 import pytest
 
+from jaxfusion.cache import cache_dir
 from jaxfusion.io.maps import load_map
 from jaxfusion.replay.distributed import shard
 from jaxfusion.sim.scenarios import run_scenario
@@ -17,7 +18,10 @@ from jaxfusion.sim.to_log import write_simlog
 
 def _cli(*argv, cwd):
     # one compilation cache for both runs: the two processes load what the single run compiled
-    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXFUSION_CACHE_DIR=str(cwd / "cache"))
+    # (the test run's own cache, tests/conftest.py, where it has one, so what other tests
+    # compiled at these shapes serves too)
+    cache = cache_dir()
+    env = dict(os.environ, JAX_PLATFORMS="cpu", JAXFUSION_CACHE_DIR=str(cache or cwd / "cache"))
     return subprocess.run([sys.executable, "-m", "jaxfusion", *map(str, argv)], capture_output=True,
                           text=True, timeout=240, env=env, cwd=cwd)
 

@@ -285,10 +285,21 @@ def _first_surface(ang, x, y, seg: Segments):
 
     ``ang`` is ``(N, K)`` ray headings (rad) from ``(x, y)`` ``(N,)``."""
     dx, dy = jnp.cos(ang)[..., None], jnp.sin(ang)[..., None]  # (N, K, 1)
-    e = seg.b - seg.a
+    m = seg.a.shape[0]
+    bits = max(1, int(m - 1).bit_length())
+    kmin = jnp.min(_surface_keys(dx, dy, x, y, seg.a, seg.b - seg.a, jnp.arange(m, dtype=jnp.int32), bits), axis=-1)
+    return kmin & ((1 << bits) - 1), (kmin >> bits) < ((2**31 - 1) >> bits)
+
+
+def _surface_keys(dx, dy, x, y, a, e, ids, bits: int):
+    """``(N, K, M)`` int32 keys of rays ``(dx, dy)`` ``(N, K, 1)`` from ``(x, y)`` ``(N,)``
+    against segments ``a + s e`` (``(M, 2)`` each, indices ``ids``): the range quantised to
+    0.1 mm with the segment index in the low ``bits`` bits, the largest key where a ray misses,
+    so one integer min-reduction finds both the nearest crossing and its segment (a variadic
+    argmin does not vectorise on CPU)."""
     ex, ey = e[None, None, :, 0], e[None, None, :, 1]
-    wx = (seg.a[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, M)
-    wy = (seg.a[None, :, 1] - y[:, None])[:, None, :]
+    wx = (a[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, M)
+    wy = (a[None, :, 1] - y[:, None])[:, None, :]
     denom = dx * ey - dy * ex
     # the crossing tests without a division (t > 1e-6 and 0 <= s <= 1 with both numerators
     # multiplied by the sign of denom): one division, for the hits, instead of two everywhere
@@ -298,16 +309,9 @@ def _first_surface(ang, x, y, seg: Segments):
     sn = (wx * dy - wy * dx) * sg
     hit = (ad > 1e-9) & (tn > 1e-6 * ad) & (sn >= 0.0) & (sn <= ad)
     t = tn / jnp.where(hit, ad, 1.0)
-    # one integer min-reduction finds both the nearest crossing and its segment: the key is
-    # the range quantised to 0.1 mm with the segment index in the low bits (a variadic
-    # argmin does not vectorise on CPU)
-    m = seg.a.shape[0]
-    bits = max(1, int(m - 1).bit_length())
     q = jnp.floor(jnp.clip(t, 0.0, _BIG) * 1e4).astype(jnp.int32)
     limit = (2**31 - 1) >> bits
-    key = jnp.where(hit & (q < limit), q, limit) * (1 << bits) + jnp.arange(m, dtype=jnp.int32)[None, None, :]
-    kmin = jnp.min(key, axis=-1)
-    return kmin & ((1 << bits) - 1), (kmin >> bits) < limit
+    return jnp.where(hit & (q < limit), q, limit) * (1 << bits) + ids[None, None, :]
 
 
 def _crossing(ang, x, y, seg: Segments, idx, has, *, check_span: bool = False):
@@ -409,19 +413,7 @@ def _first_surface_scan(ang, x, y, seg: Segments, block: int = TABLE_SEGMENT_BLO
 
     def body(kmin, blk):
         a_, e_, ids = blk
-        ex, ey = e_[None, None, :, 0], e_[None, None, :, 1]
-        wx = (a_[None, :, 0] - x[:, None])[:, None, :]  # (N, 1, block)
-        wy = (a_[None, :, 1] - y[:, None])[:, None, :]
-        denom = dx * ey - dy * ex
-        ad = jnp.abs(denom)
-        sg = jnp.where(denom < 0, -1.0, 1.0)
-        tn = (wx * ey - wy * ex) * sg
-        sn = (wx * dy - wy * dx) * sg
-        hit = (ad > 1e-9) & (tn > 1e-6 * ad) & (sn >= 0.0) & (sn <= ad)
-        t = tn / jnp.where(hit, ad, 1.0)
-        q = jnp.floor(jnp.clip(t, 0.0, _BIG) * 1e4).astype(jnp.int32)
-        key = jnp.where(hit & (q < limit), q, limit) * (1 << bits) + ids[None, None, :]
-        return jnp.minimum(kmin, jnp.min(key, axis=-1)), None
+        return jnp.minimum(kmin, jnp.min(_surface_keys(dx, dy, x, y, a_, e_, ids, bits), axis=-1)), None
 
     nb = mp // block
     k0 = jnp.full(ang.shape, jnp.iinfo(jnp.int32).max, jnp.int32)

@@ -635,9 +635,8 @@ def _solve(models, pres, base, cells, x0, prior_logit, prior_weight, rtol, atol,
             -_objective(sol.value, args))
 
 
-@eqx.filter_jit
-def _total_ll(models, pres, logits):
-    return _prepared_ll(models, pres, logits)
+#: :func:`_prepared_ll` jitted, for the host's checks of a round's normal moves
+_total_ll = eqx.filter_jit(_prepared_ll)
 
 
 @eqx.filter_jit
@@ -763,8 +762,8 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
         normal_sigma: smoothing of the structure tensor (cells, :func:`structure_tensor`).
         cut_sigmas: each fan ends this many hit sigmas past its reading (see
             :func:`length_classes`; None: whole fans).
-        rtol, atol, max_steps: L-BFGS stopping settings (optimistix's, on the objective
-            normalised per reading).
+        rtol, atol, max_steps: L-BFGS stopping settings (optimistix's Cauchy test, on the
+            negative log-posterior summed over the readings, in nats, and on the logits).
         orientation: ``"map"`` (default): the normals are the structure tensor's of the map,
             re-estimated before each round and held fixed within it; ``"latent"``: every
             touched cell's surface normal is an unknown of the fit beside its occupancy,

@@ -36,6 +36,7 @@ import pathlib
 import sys
 import time
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -305,29 +306,45 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     chk_at = forward_checkpoints(n_steps, every, int(s["forward_checkpoints"])) if rec is not None and fwd else ()
     snaps = {}  # chunk end -> (ultrasound probability, camera occupied) at the checkpoints
     try:
-        for kind in kinds:
+        # The camera kind's voxel layer is the fused run's: the camera update never reads the
+        # ultrasound layer and this grid does not roll, and the camera kind's beams (all NaN)
+        # leave the ultrasound layer at its start.  So with both kinds asked for, the camera map
+        # is merged from the fused run's state with the ultrasound layer at its start, under the
+        # camera kind's params: the same maps, one compiled scan and one pass over the log fewer.
+        derived = {"fused": ("camera",)} if "camera" in kinds and "fused" in kinds else {}
+        scanned = tuple(k for k in kinds if not any(k in d for d in derived.values()))
+        for kind in scanned:
             params = kind_params(kind, s, model)
             start = init_state(params, grid=grid)
+            views = ((kind, params),) + tuple((k, kind_params(k, s, model)) for k in derived.get(kind, ()))
+            last = {}
             for end, state, infos in run_chunked(params, start, obs, every):
-                mm = merged_jit(params, state)
-                occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
-                metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
-                if kind in ("ultrasound", "camera", "fused") and end in chk_at:
-                    snaps.setdefault(end, {})[kind] = occ if kind == "camera" else np.asarray(mm.us_prob)
-                    snaps[end][f"{kind}_occupied"] = occ
-                if rec is not None:
-                    record_chunk(rec, kind, map_summary(metrics, sc.pane), end, step_time, robot=robot, beams=beams,
-                                 gate=np.asarray(infos.gate) if kind == "fused" else None,
-                                 maps=None if kind != "fused" else (
-                                     np.asarray(mm.costmap), np.asarray(camera_layer(state.voxels, params.voxels)),
-                                     np.asarray(mm.us_prob)))
-            out["metrics"][kind] = metrics
-            out["summary"][kind] = map_summary(metrics, sc.pane)
-            out["maps"][kind] = {"occupied": occ, "known": known, "costmap": np.asarray(mm.costmap),
-                                 "camera_layer": np.asarray(camera_layer(state.voxels, params.voxels)),
-                                 "us_prob": np.asarray(mm.us_prob)}
-            if verbose:
-                print(f"  {name} {kind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+                for vkind, vparams in views:
+                    vstate = state if vkind == kind else eqx.tree_at(
+                        lambda t: (t.us_logodds, t.us_observed), state, (start.us_logodds, start.us_observed))
+                    mm = merged_jit(vparams, vstate)
+                    occ, known = np.asarray(mm.occupied), np.asarray(mm.known)
+                    metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
+                    if vkind in ("ultrasound", "camera", "fused") and end in chk_at:
+                        snaps.setdefault(end, {})[vkind] = occ if vkind == "camera" else np.asarray(mm.us_prob)
+                        snaps[end][f"{vkind}_occupied"] = occ
+                    if rec is not None:
+                        record_chunk(rec, vkind, map_summary(metrics, sc.pane), end, step_time, robot=robot,
+                                     beams=beams, gate=np.asarray(infos.gate) if vkind == "fused" else None,
+                                     maps=None if vkind != "fused" else (
+                                         np.asarray(mm.costmap), np.asarray(camera_layer(vstate.voxels, vparams.voxels)),
+                                         np.asarray(mm.us_prob)))
+                    last[vkind] = (vparams, vstate, mm, occ, known, metrics)
+            for vkind, (vparams, vstate, mm, occ, known, metrics) in last.items():
+                out["metrics"][vkind] = metrics
+                out["summary"][vkind] = map_summary(metrics, sc.pane)
+                out["maps"][vkind] = {"occupied": occ, "known": known, "costmap": np.asarray(mm.costmap),
+                                      "camera_layer": np.asarray(camera_layer(vstate.voxels, vparams.voxels)),
+                                      "us_prob": np.asarray(mm.us_prob)}
+                if verbose:
+                    print(f"  {name} {vkind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
+        for part in ("metrics", "summary", "maps"):  # in the order of KINDS, as before
+            out[part] = {k: out[part][k] for k in kinds}
         for kind in fwd:
             from jaxfusion.indoor.forward import forward_map
 

@@ -221,6 +221,27 @@ def test_blind_frame_leaves_the_camera_layer_as_it_was():
     assert int(info.counts.ignored) == 1
 
 
+def test_camera_only_map_is_the_fused_runs_camera_layer_with_the_ultrasound_at_its_start():
+    # the glass-pane experiment takes its camera kind from the fused run's state on that ground
+    fused, cam_only = _params(), _params(use_ultrasound=False)
+    st = _state_with_camera(fused, free=False)
+    rng = np.random.default_rng(7)
+    pts = rng.uniform([4.0, 2.9, 0.1], [4.1, 3.1, 0.5], (16, 3)).astype(np.float32)  # a box 1 m ahead
+    b = jf.make_beams([3.0], [3.0], [0.0], [1.0], min_range=0.02, max_range=3.0, fov=FOV)
+    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    s_f, _ = jf.step_jit(fused, st, o)
+    s_c, _ = jf.step_jit(cam_only, st, o)
+    assert np.any(np.asarray(s_f.voxels) != np.asarray(st.voxels))  # the camera saw the box
+    assert np.any(np.asarray(s_f.us_logodds) != np.asarray(st.us_logodds))  # and the fused step the echo
+    np.testing.assert_array_equal(np.asarray(s_c.voxels), np.asarray(s_f.voxels))
+    np.testing.assert_array_equal(np.asarray(s_c.us_logodds), np.asarray(st.us_logodds))
+    np.testing.assert_array_equal(np.asarray(s_c.us_observed), np.asarray(st.us_observed))
+    derived = jf.FusionState(grid=s_f.grid, us_logodds=st.us_logodds, us_observed=st.us_observed, voxels=s_f.voxels)
+    for a, want in zip(jax.tree_util.tree_leaves(jf.merged_jit(cam_only, derived)),
+                       jax.tree_util.tree_leaves(jf.merged_jit(cam_only, s_c))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(want))
+
+
 def test_nan_points_are_dropped_and_counted():
     p = _params()
     st = _state_with_camera(p)

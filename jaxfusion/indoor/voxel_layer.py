@@ -318,56 +318,110 @@ def bresenham_cells(start, ends, max_length: int, n_visits: int, max_extent: int
     return bresenham_visits(i0, ad, sg, steps, n_visits, max_extent)
 
 
-_RAY_CHUNK = 2048
+_RAY_CHUNK = 512  # packed rays per step of the clearing loop (512 x n_visits slots fit in L2)
 
 
-def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int):
+def _longest_per_end_cell(key, steps, n_cells: int, n_visits: int, one_scatter: bool | None = None):
+    """True for one ray per end cell ``key``: the longest (``steps``), the first of equals;
+    ``steps < 0`` (no ray) never.  One scatter-max of ``steps * n + (n - 1 - ray)`` where that
+    fits int32 (``one_scatter`` None: decide by that; the tests force either path), else a
+    scatter-max of the steps and a scatter-min of the rays."""
+    n = steps.shape[0]
+    ray = jnp.arange(n, dtype=jnp.int32)
+    ok = steps >= 0
+    if one_scatter is None:
+        one_scatter = (n_visits + 2) * n < 2**31 - 1  # steps <= n_visits - 1 (max_ray_visits)
+    if one_scatter:
+        val = jnp.where(ok, jnp.minimum(steps, n_visits) * n + (n - 1 - ray), -1)
+        best = jnp.full((n_cells + 1,), -1, jnp.int32).at[key].max(val, mode="promise_in_bounds")
+        return ok & (best[key] == val)
+    longest = jnp.full((n_cells + 1,), -1, jnp.int32).at[key].max(steps, mode="promise_in_bounds")
+    is_long = ok & (longest[key] == steps)
+    first = jnp.full((n_cells + 1,), n, jnp.int32).at[jnp.where(is_long, key, n_cells)].min(
+        ray, mode="promise_in_bounds")
+    return is_long & (first[key] == ray)
+
+
+def _ray_coefficients(i0, ad, sg, steps, strides):
+    """Per-ray float32 coefficients of the flat cell index after ``j`` major-axis steps:
+    ``base + cm * j + c1 * floor(j * s1 + o1) + c2 * floor(j * s2 + o2)`` (the two minor axes;
+    the major axis moves ``j`` cells), and the steps; ``(N, 9)`` float32.
+
+    The minor axis with difference ``db`` has moved ``(da // 2 + j db) // da =
+    floor(((da // 2 + 0.5) + j db) / da)`` cells (the + 0.5 keeps the quotient ``0.5 / da``
+    away from an integer); with ``s = db / da`` and ``o = (da // 2 + 0.5) / da`` rounded to
+    float32, ``j s + o`` is off by less than ``(j + 1) * 1.2e-7 + ulp(j)``, under that margin
+    while ``max_extent * (n_visits + 1) < 2e6`` (:func:`bresenham_visits`)."""
+    f32 = jnp.float32
+    da_i = jnp.max(ad, axis=-1)
+    major = jnp.argmax(ad, axis=-1)  # an axis with ad == da (any one: it moves j cells)
+    m1, m2 = (major + 1) % 3, (major + 2) % 3
+    da = jnp.maximum(da_i, 1).astype(f32)
+    inv = f32(1.0) / da
+    o = ((da_i // 2).astype(f32) + f32(0.5)) * inv
+    coef = sg.astype(f32) * strides[None, :]  # signed stride per axis
+    take = lambda a, i: jnp.take_along_axis(a, i[:, None], axis=1)[:, 0]  # noqa: E731
+    base = jnp.sum(i0.astype(f32) * strides)
+    adf = ad.astype(f32)
+    return jnp.stack([jnp.broadcast_to(base, da.shape), take(coef, major),
+                      take(coef, m1), take(adf, m1) * inv, o,
+                      take(coef, m2), take(adf, m2) * inv, o, steps.astype(f32)], axis=1)
+
+
+def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int, float_path: bool | None = None,
+                   one_scatter: bool | None = None):
     """Set ``hit`` to 1 at every voxel visited by the rays (``steps < 0``: no ray).
 
     A ray's cells depend only on its end cell (``ad``, ``sg``) and its step count, and a ray
     with fewer steps to the same end cell visits a prefix of the longer one's cells; so only
     the longest ray to each end cell is traced (one per cell, the first on ties), packed to
-    the front (a frame's 18,000 voxel-grid points of ``benchmarks/bench_step.py`` end in 6,056
+    the front (a frame's 18,000 voxel-grid points of ``benchmarks/bench_step.py`` end in 4,263
     cells).  Visit indices are computed by a loop over chunks of :data:`_RAY_CHUNK` packed
     rays, as many chunks as there are rays left, and scattered chunk by chunk.  The loop
     boundary is there for speed on CPU: the per-ray set-up becomes a loop input, materialised
-    once (a single fused ``(N, n_visits)`` loop makes XLA recompute the whole per-ray geometry
-    at every visit).  Invalid visits go to the spare slot ``hit[-1]`` rather than out of
-    bounds: XLA's CPU scatter is several times slower when many indices are dropped.
+    once.  Where float32 is exact (:func:`_ray_coefficients`) each visit's flat index is a
+    float32 expression of ``j`` with two floors (the major axis moves ``j`` cells), behind an
+    optimisation barrier so that XLA does not fuse it into the serial scatter loop; else the
+    integer Bresenham of :func:`bresenham_visits`.  Invalid visits go to the spare slot
+    ``hit[-1]`` rather than out of bounds: XLA's CPU scatter is several times slower when many
+    indices are dropped.  ``float_path`` / ``one_scatter`` None choose by the shapes (the tests
+    force each path).
     """
     zd, h, w = shape
     n_cells = zd * h * w
     n = ad.shape[0]
-    # one ray per end cell: the longest, the first of equals
     i1 = i0[None, :] + sg * ad
     key = jnp.where(steps >= 0, (i1[:, 2] * h + i1[:, 1]) * w + i1[:, 0], n_cells)
-    longest = jnp.full((n_cells + 1,), -1, jnp.int32).at[key].max(steps, mode="promise_in_bounds")
-    is_long = (steps >= 0) & (longest[key] == steps)
-    ray = jnp.arange(n, dtype=jnp.int32)
-    first = jnp.full((n_cells + 1,), n, jnp.int32).at[jnp.where(is_long, key, n_cells)].min(
-        ray, mode="promise_in_bounds")
-    keep = is_long & (first[key] == ray)
+    keep = _longest_per_end_cell(key, steps, n_cells, n_visits, one_scatter)
     n_keep = jnp.sum(keep.astype(jnp.int32))
     chunk = min(_RAY_CHUNK, n)
     n_chunks = -(-n // chunk)
-    per_ray = jnp.concatenate([ad, sg, steps[:, None]], axis=1)  # (N, 7) int32
     dst = jnp.where(keep, jnp.cumsum(keep.astype(jnp.int32)) - 1, n_chunks * chunk)
-    packed = jnp.full((n_chunks * chunk, 7), -1, jnp.int32).at[dst].set(per_ray, mode="drop")
-
+    fast = max(shape) * (n_visits + 1) < 2_000_000 and n_cells < 2**23 if float_path is None else float_path
     strides = jnp.asarray([1.0, float(w), float(h * w)], jnp.float32)
+    if fast:
+        per_ray = _ray_coefficients(i0, ad, sg, steps, strides)
+        # empty slots: steps -1, so no visit
+        packed = jnp.zeros((n_chunks * chunk, 9), jnp.float32).at[:, 8].set(-1.0)
+        packed = packed.at[dst].set(per_ray, mode="drop")
+    else:
+        per_ray = jnp.concatenate([ad, sg, steps[:, None]], axis=1)  # (N, 7) int32
+        packed = jnp.full((n_chunks * chunk, 7), -1, jnp.int32).at[dst].set(per_ray, mode="drop")
 
     def body(c, acc):
         pr = lax.dynamic_slice_in_dim(packed, c * chunk, chunk)
-        cells, visit = bresenham_visits(i0, pr[:, 0:3], pr[:, 3:6], pr[:, 6], n_visits, max(shape))
-        # flat index through a float32 dot (exact below 2**24 cells): XLA does not fuse a dot
-        # into the scatter, so the index arithmetic runs vectorised instead of inside the
-        # serial scatter loop
-        if n_cells < 2**24:
-            xyz = jnp.stack([c_.astype(jnp.float32) for c_ in cells], axis=-1)
-            flat = jnp.dot(xyz, strides, precision=lax.Precision.HIGHEST).astype(jnp.int32)
+        if fast:
+            j = jnp.arange(n_visits, dtype=jnp.float32)[None, :]
+            col = [pr[:, k:k + 1] for k in range(9)]
+            flat = (col[0] + col[1] * j + col[2] * jnp.floor(j * col[3] + col[4])
+                    + col[5] * jnp.floor(j * col[6] + col[7]))
+            visit = j <= col[8]
+            idx = jnp.where(visit, jnp.clip(flat, 0.0, float(n_cells)), float(n_cells)).astype(jnp.int32)
         else:
+            cells, visit = bresenham_visits(i0, pr[:, 0:3], pr[:, 3:6], pr[:, 6], n_visits, max(shape))
             flat = (cells[2] * h + cells[1]) * w + cells[0]
-        idx = jnp.where(visit, jnp.clip(flat, 0, n_cells), n_cells).reshape(-1)
+            idx = jnp.where(visit, jnp.clip(flat, 0, n_cells), n_cells)
+        idx = lax.optimization_barrier(idx.reshape(-1))
         return acc.at[idx].set(jnp.uint8(1), mode="promise_in_bounds")
 
     return lax.fori_loop(0, (n_keep + chunk - 1) // chunk, body, hit)

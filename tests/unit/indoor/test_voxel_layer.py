@@ -59,6 +59,31 @@ def test_bresenham_integer_path_equals_float_path():
         np.testing.assert_array_equal(np.asarray(a)[np.asarray(fast[1])], np.asarray(b)[np.asarray(slow[1])])
 
 
+@pytest.mark.parametrize("float_path,one_scatter", [(False, False), (True, False)])
+def test_clearing_kernel_visits_the_cells_of_the_voxel_grid_loop_on_each_path(float_path, one_scatter):
+    # the integer index path and the two-scatter choice of one ray per end cell (large grids take
+    # them; the update tests above cover the float32 path with one scatter), against the union of
+    # voxel_grid's loop over the rays; many rays share end cells, some are cut by the range, some
+    # are no ray (steps -1)
+    rng = np.random.default_rng(23)
+    shape, n, max_len, n_visits = (6, 24, 28), 300, 12, 14  # n_visits: max_ray_visits at 12 cells
+    start = np.array([13.4, 11.7, 2.2], np.float32)
+    cells = rng.integers(0, [28, 24, 6], (40, 3))
+    ends = (cells[rng.integers(0, 40, n)] + rng.uniform(0, 1, (n, 3))).astype(np.float32)
+    i0, ad, sg, steps = C.bresenham_setup(jnp.asarray(start), jnp.asarray(ends), max_len)
+    no_ray = rng.random(n) < 0.1
+    steps = jnp.where(jnp.asarray(no_ray), -1, steps)
+    f = jax.jit(lambda st: C._clear_scatter(jnp.zeros((6 * 24 * 28 + 1,), jnp.uint8), i0, ad, sg, st, shape, n_visits,
+                                            float_path=float_path, one_scatter=one_scatter))
+    hit = np.asarray(f(steps))[:-1].reshape(shape)
+    want = np.zeros(shape, np.uint8)
+    for i in np.flatnonzero(~no_ray):
+        for x, y, z in R.bresenham_ref(*start, *ends[i], max_len):
+            want[z, y, x] = 1
+    np.testing.assert_array_equal(hit, want)
+    assert want.sum() > 100
+
+
 def _assert_update_matches(seed, params=PARAMS, nan_frac=0.0):
     pts, mask = _cloud(seed, nan_frac=nan_frac)
     pose = _pose(seed)

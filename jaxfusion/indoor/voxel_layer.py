@@ -343,29 +343,25 @@ def _longest_per_end_cell(key, steps, n_cells: int, n_visits: int, one_scatter: 
 
 
 def _ray_coefficients(i0, ad, sg, steps, strides):
-    """Per-ray float32 coefficients of the flat cell index after ``j`` major-axis steps:
-    ``base + cm * j + c1 * floor(j * s1 + o1) + c2 * floor(j * s2 + o2)`` (the two minor axes;
-    the major axis moves ``j`` cells), and the steps; ``(N, 9)`` float32.
+    """Per-ray float32 coefficients of the flat cell index after ``j`` major-axis steps,
+    ``base + sum_a c_a * floor(j * s_a + o)``, and the steps: ``(N, 9)`` float32 columns
+    ``base, c_x, s_x, c_y, s_y, c_z, s_z, o, steps``.
 
-    The minor axis with difference ``db`` has moved ``(da // 2 + j db) // da =
-    floor(((da // 2 + 0.5) + j db) / da)`` cells (the + 0.5 keeps the quotient ``0.5 / da``
-    away from an integer); with ``s = db / da`` and ``o = (da // 2 + 0.5) / da`` rounded to
-    float32, ``j s + o`` is off by less than ``(j + 1) * 1.2e-7 + ulp(j)``, under that margin
-    while ``max_extent * (n_visits + 1) < 2e6`` (:func:`bresenham_visits`)."""
+    An axis with difference ``db`` has moved ``(da // 2 + j db) // da = floor(((da // 2 + 0.5)
+    + j db) / da)`` cells (the + 0.5 keeps the quotient ``0.5 / da`` away from an integer);
+    with ``s = db / da`` and ``o = (da // 2 + 0.5) / da`` rounded to float32, ``j s + o`` is
+    off by less than ``(j + 1) * 1.2e-7 + ulp(j)``, under that margin while ``max_extent *
+    (n_visits + 1) < 2e6`` (as :func:`bresenham_visits`)."""
     f32 = jnp.float32
     da_i = jnp.max(ad, axis=-1)
-    major = jnp.argmax(ad, axis=-1)  # an axis with ad == da (any one: it moves j cells)
-    m1, m2 = (major + 1) % 3, (major + 2) % 3
     da = jnp.maximum(da_i, 1).astype(f32)
     inv = f32(1.0) / da
     o = ((da_i // 2).astype(f32) + f32(0.5)) * inv
     coef = sg.astype(f32) * strides[None, :]  # signed stride per axis
-    take = lambda a, i: jnp.take_along_axis(a, i[:, None], axis=1)[:, 0]  # noqa: E731
-    base = jnp.sum(i0.astype(f32) * strides)
-    adf = ad.astype(f32)
-    return jnp.stack([jnp.broadcast_to(base, da.shape), take(coef, major),
-                      take(coef, m1), take(adf, m1) * inv, o,
-                      take(coef, m2), take(adf, m2) * inv, o, steps.astype(f32)], axis=1)
+    s = ad.astype(f32) * inv[:, None]
+    base = jnp.broadcast_to(jnp.sum(i0.astype(f32) * strides), da.shape)
+    return jnp.stack([base, coef[:, 0], s[:, 0], coef[:, 1], s[:, 1], coef[:, 2], s[:, 2], o,
+                      steps.astype(f32)], axis=1)
 
 
 def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int, float_path: bool | None = None,
@@ -380,8 +376,10 @@ def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int, float_path: boo
     rays, as many chunks as there are rays left, and scattered chunk by chunk.  The loop
     boundary is there for speed on CPU: the per-ray set-up becomes a loop input, materialised
     once.  Where float32 is exact (:func:`_ray_coefficients`) each visit's flat index is a
-    float32 expression of ``j`` with two floors (the major axis moves ``j`` cells), behind an
-    optimisation barrier so that XLA does not fuse it into the serial scatter loop; else the
+    float32 expression of ``j``, one multiply-add and floor per axis (before: an ``(R, V, 3)``
+    stack of int32 cells and a float32 dot, 1.5x slower), behind an optimisation barrier so
+    that XLA does not fuse it into the serial scatter loop (a choice of the major axis to skip
+    its floor compiled 0.3 s slower and ran no faster); else the
     integer Bresenham of :func:`bresenham_visits`.  Invalid visits go to the spare slot
     ``hit[-1]`` rather than out of bounds: XLA's CPU scatter is several times slower when many
     indices are dropped.  ``float_path`` / ``one_scatter`` None choose by the shapes (the tests
@@ -413,8 +411,7 @@ def _clear_scatter(hit, i0, ad, sg, steps, shape, n_visits: int, float_path: boo
         if fast:
             j = jnp.arange(n_visits, dtype=jnp.float32)[None, :]
             col = [pr[:, k:k + 1] for k in range(9)]
-            flat = (col[0] + col[1] * j + col[2] * jnp.floor(j * col[3] + col[4])
-                    + col[5] * jnp.floor(j * col[6] + col[7]))
+            flat = col[0] + sum(col[c] * jnp.floor(j * col[c + 1] + col[7]) for c in (1, 3, 5))
             visit = j <= col[8]
             idx = jnp.where(visit, jnp.clip(flat, 0.0, float(n_cells)), float(n_cells)).astype(jnp.int32)
         else:

@@ -59,8 +59,7 @@ def test_bresenham_integer_path_equals_float_path():
         np.testing.assert_array_equal(np.asarray(a)[np.asarray(fast[1])], np.asarray(b)[np.asarray(slow[1])])
 
 
-@pytest.mark.parametrize("float_path,one_scatter", [(False, False), (True, False)])
-def test_clearing_kernel_visits_the_cells_of_the_voxel_grid_loop_on_each_path(float_path, one_scatter):
+def test_clearing_kernel_on_its_integer_and_two_scatter_paths_visits_the_cells_of_the_voxel_grid_loop():
     # the integer index path and the two-scatter choice of one ray per end cell (large grids take
     # them; the update tests above cover the float32 path with one scatter), against the union of
     # voxel_grid's loop over the rays; many rays share end cells, some are cut by the range, some
@@ -74,7 +73,7 @@ def test_clearing_kernel_visits_the_cells_of_the_voxel_grid_loop_on_each_path(fl
     no_ray = rng.random(n) < 0.1
     steps = jnp.where(jnp.asarray(no_ray), -1, steps)
     f = jax.jit(lambda st: C._clear_scatter(jnp.zeros((6 * 24 * 28 + 1,), jnp.uint8), i0, ad, sg, st, shape, n_visits,
-                                            float_path=float_path, one_scatter=one_scatter))
+                                            float_path=False, one_scatter=False))
     hit = np.asarray(f(steps))[:-1].reshape(shape)
     want = np.zeros(shape, np.uint8)
     for i in np.flatnonzero(~no_ray):

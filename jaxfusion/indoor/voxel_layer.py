@@ -349,9 +349,11 @@ def _ray_coefficients(i0, ad, sg, steps, strides):
 
     An axis with difference ``db`` has moved ``(da // 2 + j db) // da = floor(((da // 2 + 0.5)
     + j db) / da)`` cells (the + 0.5 keeps the quotient ``0.5 / da`` away from an integer);
-    with ``s = db / da`` and ``o = (da // 2 + 0.5) / da`` rounded to float32, ``j s + o`` is
-    off by less than ``(j + 1) * 1.2e-7 + ulp(j)``, under that margin while ``max_extent *
-    (n_visits + 1) < 2e6`` (as :func:`bresenham_visits`)."""
+    with ``s = db * fl(1 / da)`` and ``o = (da // 2 + 0.5) * fl(1 / da)`` in float32 (each
+    within ``1.2e-7`` of the true value, both <= 1), ``j s + o`` is off by less than about
+    ``(j + 1) * 2.4e-7`` (those two errors and the roundings of the product and the sum), under
+    the ``0.5 / da`` margin while ``max_extent * (n_visits + 1) < 2e6``.  The flat index sums
+    integers below ``2**24``, exact in float32 in any order."""
     f32 = jnp.float32
     da_i = jnp.max(ad, axis=-1)
     da = jnp.maximum(da_i, 1).astype(f32)

@@ -573,7 +573,10 @@ class ForwardFit(eqx.Module):
         normal: ``(H, W)`` float32 angle (rad) of each cell's surface normal the fit ended with
             (the latent orientations, or the structure tensor's under ``orientation="map"``).
         influence: ``(H, W)`` float32 :func:`data_influence` of the fitted map under the last
-            round's normals (nats per unit of occupancy probability).
+            round's normals (nats per unit of occupancy probability); under latent normals the
+            larger of that under the fitted normals and under their prior's centre (a cell
+            whose fitted normal hides it from the readings that look through it is not left
+            to the prior by them).
         prior_decided: ``(H, W)`` bool, touched cells (camera cells excepted) where the readings
             are too weak to move the cell against the prior: moving it from the prior to
             ``p = 0.5`` would gain, to first order, less log-likelihood (``influence * |0.5 -
@@ -715,6 +718,15 @@ def _normal_step(model, models, pres, logits, theta, theta0, tcell_mask, orient_
         for col, a in zip(cols, (g, det, cell, c2, s2)):
             col.append(np.asarray(a).reshape(-1)[keep])
     g, det, cell, c2, s2 = (np.concatenate(c) for c in cols)
+    # a cell whose samples could not gain ``tol`` whatever its normal is left out of the sweep
+    # (exactly: it would not move): a sample's gain is at most ``log(1 + g D) <= g D`` for the
+    # largest change ``D`` its detection term can make (to 0 or to p_detect), and the prior's
+    # gain at most its distance from its centre
+    p_det = float(model.p_detect)
+    room = np.maximum(g * (p_det - det), -g * det).clip(min=0.0)
+    bound = np.bincount(cell, room, minlength=n) + 0.25 * orient_weight * (1.0 - np.cos(2.0 * (theta - theta0)))
+    keep = (bound > tol)[cell]
+    g, det, cell, c2, s2 = (a[keep] for a in (g, det, cell, c2, s2))
     pad = _bucket(max(1, g.size), 4096) - g.size
     g, det, c2, s2 = (np.concatenate([a, np.zeros(pad, np.float32)]) for a in (g, det, c2, s2))
     cell = np.concatenate([cell, np.full(pad, n - 1, np.int32)]).astype(np.int32)
@@ -773,8 +785,8 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
             own over ``n_angles`` angles (:func:`_normal_gains`: a reading's likelihood is
             affine in one sample's detection term, so ``log(1 + g D)`` is a move's exact gain
             alone), the moves kept where together they raise the posterior; rounds end when
-            one raises the posterior by less than ``latent_rtol`` of it (or after
-            ``latent_rounds``).  ``rounds`` applies to ``"map"`` only.
+            one, or its normal step alone, raises the posterior by less than ``latent_rtol``
+            of it (or after ``latent_rounds``).  ``rounds`` applies to ``"map"`` only.
         orientation_weight: weight of the latent normals' prior around their start (a von
             Mises density of period pi, ``w / 4 (1 - cos 2 (theta - theta_0))``, about ``w / 2
             dtheta^2`` near it), which keeps the normals of cells no reading tells apart bounded.
@@ -897,8 +909,11 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
             lls.append(ll)
             post = ll - vm(theta) - penalty_of(x)
             # a round (the occupancy solve and the normal step) that raises the posterior by
-            # less than latent_rtol of it ends the ascent
-            if not moved.any() or post - last_post <= latent_rtol * abs(post):
+            # less than latent_rtol of it ends the ascent, and so does a normal step that
+            # gains less than that: the normals have settled, and the occupancy is the
+            # optimum under the normals before that step (another solve would start there)
+            if (not moved.any() or post - last_post <= latent_rtol * abs(post)
+                    or step_gain <= latent_rtol * abs(post)):
                 break
             last_post = post
         normal = jnp.asarray(theta)[:-1]
@@ -906,6 +921,13 @@ def fit_forward_map(model: ForwardModel, grid: Grid, beams: Beams, init_logits, 
     L = logits[:-1].reshape(h, w)
     prob = jax.nn.sigmoid(L)
     influence = _influence(classes, grid, logits, used_tensor)
+    if latent:
+        # a latent normal can hide a cell from every reading that looks through it (turn it
+        # past their specular limit), and the readings then seem to leave it to the prior; but
+        # under its normal's prior centre they say it is free.  The fit chose that normal, the
+        # geometry did not hide the cell: it is left to the prior only where the readings are
+        # silent under both normals
+        influence = jnp.maximum(influence, _influence(classes, grid, logits, normal_tensor(jnp.asarray(theta0)[:-1])))
     influence = np.asarray(influence)[:-1].reshape(h, w)
     # the readings' first-order gain for moving a cell from the prior to p = 0.5, against the
     # prior's penalty for the same move

@@ -429,3 +429,27 @@ def test_one_samples_detection_moves_a_readings_log_likelihood_by_log_1_plus_g_t
     want = float(_ll_and_detection_gradient(model, pe, det.at[b, j].set(new), pre)[0] - ll)
     got = math.log(1.0 + float(g[b, j]) * (new - float(det[b, j])))
     assert abs(got - want) <= 2e-4 + 2e-3 * abs(want)
+
+
+@pytest.mark.slow  # a latent fit's compilation: over 5 s
+def test_a_cell_its_own_latent_normal_hides_is_not_left_to_the_prior():
+    """Under latent normals the fit can turn a free cell's normal past the specular limit of
+    every reading that looks through it; the readings then seem silent about it, but under its
+    normal's prior centre they say it is free.  Such a cell is not ``prior_decided``, so the
+    inverse fallback does not paint it; the concave corner, silent whatever its normal, is."""
+    grid, truth, model, beams = _corner()
+    p = 1.0 / (1.0 + np.exp(-np.where(truth, 2.0, -2.0)))
+    everything = np.ones(grid.shape, bool)  # a fallback map that would paint every cell it is asked for
+    fit = F.forward_map(grid, beams, p, model=model, orientation="latent", cut_sigmas=None,
+                        fallback_occupied=everything)
+    assert all(r == 0 for r in fit.result) and sum(fit.normal_moves) > 0
+    logits = jnp.asarray(np.asarray(fit.logits).reshape(-1))
+    under_fitted = np.asarray(eqx.filter_jit(F.data_influence)(model, grid, logits, F.normal_tensor(
+        jnp.asarray(fit.normal).reshape(-1)), beams)).reshape(grid.shape)
+    penalty = 0.5 * 0.01 * math.log(0.05 / 0.95) ** 2
+    silent = np.asarray(fit.known) & (under_fitted * 0.45 < penalty)  # silent under the fitted normals alone
+    dec, occ = np.asarray(fit.prior_decided), np.asarray(fit.occupied)
+    hidden = silent & ~dec
+    assert hidden.sum() >= 10  # the situation arises: cells hidden by their own normals ...
+    assert not occ[hidden].any()  # ... stay free: the fallback did not paint them
+    assert dec[3, 10] and occ[3, 10]  # the corner is still left to the prior, and takes the fallback's state

@@ -42,7 +42,11 @@ past its specular limit, pass it silently.  One joint L-BFGS over occupancy and 
 scales and curvatures far apart, the angles' sharp at the specular edge) never converged in
 300 steps; the fit alternates instead (block coordinate ascent, :func:`fit_forward_map`):
 the occupancy under fixed normals, then every normal on its own, exactly scored at a grid
-of angles, since a reading's likelihood is affine in any one sample's detection term.
+of angles, since a reading's likelihood is affine in any one sample's detection term.  A latent
+normal can hide a free cell from every reading that looks through it (turned past their
+specular limit), which makes the readings look silent about it; the fit therefore leaves a cell
+to the prior (below) only where the readings are silent under its fitted normal and under the
+normal's prior centre alike.
 
 **Ray-casting order** (``fan="first"``, the default).  The sonar reports the first echo of the
 whole cone (the simulator's, and the SRF08's, rule: the minimum over the fan), so the fan is

@@ -167,7 +167,7 @@ def _size_np(half_h: float, half_v: float, max_tilt: float):
 
 
 def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_v: float,
-                   max_band: float = 0.0, max_tilt: float | None = None) -> ConeWindow3D:
+                   max_band: float = 0.0, max_tilt: float | None = None, run_multiple: int = 1) -> ConeWindow3D:
     """Size the static 3D window for beams up to ``max_range`` (m), opening angles up to
     ``max_fov`` across and ``max_fov_v`` vertically (rad), a marking band up to ``max_band``
     (m), at ``resolution`` (m).
@@ -178,10 +178,17 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
             down-looking sonar scanned +-30 deg across track needs ``radians(30)``, which makes
             the window several times smaller.  Beams tilted further are refused by the
             public update functions.
+        run_multiple: ``n_v`` (cells a run) rounded up to a multiple of it.  The batched 3D
+            update uses :data:`RUN_MULTIPLE`: a run whose length is a multiple of 4 is added
+            with whole vector loads and stores, one that is not with masked ones, which this
+            2-core AMD EPYC executes several times slower (a 5-cell run cost 35-58 ns to
+            scatter, an 8-cell one 19-20 and a 4-cell one 11).  The extra cells of a run lie
+            past the cone on its column, so they are irrelevant and change nothing.
 
     Raises:
         ValueError: for a non-positive resolution or range, a negative band, an opening angle
-            outside (0, pi), a tilt outside [0, 54.7 deg], or angles so wide that the cone
+            outside (0, pi), a tilt outside [0, 54.7 deg], a ``run_multiple`` that is not a
+            positive int, or angles so wide that the cone
             would reach 90 degrees from the dominant axis (``max_tilt`` plus the wider half
             angle must stay below 85 degrees).
     """
@@ -196,6 +203,8 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
     if not (band >= 0.0 and math.isfinite(band)):
         raise ValueError(f"max_band must be >= 0, got {max_band!r}")
     tilt = ALL_TILTS if max_tilt is None else float(max_tilt)
+    if isinstance(run_multiple, bool) or int(run_multiple) != run_multiple or run_multiple < 1:
+        raise ValueError(f"run_multiple must be a positive int, got {run_multiple!r}")
     if not (0.0 <= tilt <= ALL_TILTS + 1e-12):
         raise ValueError(f"max_tilt must lie in [0, {ALL_TILTS:.4f}] rad, got {max_tilt!r}")
     if tilt + max(fh, fv) / 2 >= math.radians(85.0):
@@ -208,6 +217,7 @@ def cone_window_3d(resolution: float, max_range: float, max_fov: float, max_fov_
     # cell centres up to reach + sqrt(3)/2 cells from the sensor may matter along u
     rho = rc + 1.0
     n_v = int(math.floor(rho * span_v * _SLACK)) + _MARGIN
+    n_v = -(-n_v // int(run_multiple)) * int(run_multiple)
     n_w = int(math.floor(rho * span_w * _SLACK)) + _MARGIN
     n_u = int(math.ceil(rc)) + 2
     return ConeWindow3D(resolution=res, reach=reach, max_half_h=fh / 2, max_half_v=fv / 2,
@@ -453,6 +463,10 @@ def columns_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
     return _columns_at(window, grid, bp, k, iw)
 
 
+#: cells a run of the batched 3D update is rounded up to a multiple of (``cone_window_3d``'s
+#: ``run_multiple``): whole vector loads and stores instead of masked ones
+RUN_MULTIPLE = 4
+
 #: runs of the beam's own cone a loop step of the batched 3D update evaluates per beam
 #: (:func:`run_columns_3d` with ``n_runs = RUN_BLOCK``): a chunk of beams walks as many blocks
 #: as its largest beam needs (a run-time trip count), so one loop body serves every reach
@@ -571,16 +585,41 @@ def add_runs_3d(buffer, window: ConeWindow3D, start, values):
                                mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)
 
 
-def crop_runs_3d(grid: Grid, window: ConeWindow3D, buffer) -> Float[Array, "D H W"]:
+def crop_runs_3d(grid: Grid, window: ConeWindow3D, buffer, used=None, into=None) -> Float[Array, "D H W"]:
     """Fold a flat run buffer back onto the ``(D, H, W)`` grid (sum of its three layouts;
-    :func:`jaxfusion.core.raster2d.crop_runs` in 3D)."""
+    :func:`jaxfusion.core.raster2d.crop_runs` in 3D).
+
+    Args:
+        used: optional ``(3,)`` bool, which layouts (run axes x, y, z) any run was added to;
+            the others are neither read nor transposed (a ``lax.switch`` over the 8 cases).
+            A down-looking sonar's runs lie along x or y, never z, whose layout is the most
+            costly to fold back (a transpose of a third of the buffer).
+        into: optional ``fn(sum) -> array`` applied to the sum inside each case, so that what
+            follows (the update's add and clamp) fuses with the fold instead of reading the sum
+            back from memory.
+    """
     D, H, W = grid.shape
     n = window.pad
     base_y, base_z, dump = _run_offsets(grid, window)
-    bx = buffer[:base_y].reshape(D, H, W + 2 * n)[:, :, n:n + W]
-    by = buffer[base_y:base_z].reshape(D, W, H + 2 * n)[:, :, n:n + H]
-    bz = buffer[base_z:dump].reshape(H, W, D + 2 * n)[:, :, n:n + D]
-    return bx + jnp.swapaxes(by, 1, 2) + jnp.transpose(bz, (2, 0, 1))
+    parts = (lambda b: b[:base_y].reshape(D, H, W + 2 * n)[:, :, n:n + W],
+             lambda b: jnp.swapaxes(b[base_y:base_z].reshape(D, W, H + 2 * n)[:, :, n:n + H], 1, 2),
+             lambda b: jnp.transpose(b[base_z:dump].reshape(H, W, D + 2 * n)[:, :, n:n + D], (2, 0, 1)))
+    into = (lambda a: a) if into is None else into
+    if used is None:
+        return into(parts[0](buffer) + parts[1](buffer) + parts[2](buffer))
+
+    def case(mask):
+        def go(b):
+            out = jnp.zeros((D, H, W), b.dtype)
+            for i in range(3):
+                if mask >> i & 1:
+                    out = out + parts[i](b)
+            return into(out)
+        return go
+
+    used = jnp.asarray(used)
+    index = jnp.sum(used.astype(jnp.int32) * jnp.asarray([1, 2, 4], jnp.int32))
+    return jax.lax.switch(index, [case(m) for m in range(8)], buffer)
 
 
 def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Array, "D H W"]:
@@ -595,5 +634,6 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
 
 
 __all__ = ["ConeWindow3D", "cone_window_3d", "Raster3D", "Columns3D", "BeamSlices3D", "prepare_3d", "rasterise_3d",
-           "columns_3d", "run_columns_3d", "run_bound_3d", "raster_of_columns_3d", "RUN_BLOCK", "REACH_SLACK", "cells_3d", "beam_frame",
+           "columns_3d", "run_columns_3d", "run_bound_3d", "raster_of_columns_3d", "RUN_BLOCK", "RUN_MULTIPLE", "REACH_SLACK", "cells_3d",
+           "beam_frame",
            "run_buffer_size_3d", "scatter_runs_3d", "add_runs_3d", "crop_runs_3d", "ALL_TILTS"]

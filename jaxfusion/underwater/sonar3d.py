@@ -34,6 +34,7 @@ from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.core.raster3d import (
     ALL_TILTS,
     RUN_BLOCK,
+    RUN_MULTIPLE,
     ConeWindow3D,
     add_runs_3d,
     cells_3d,
@@ -101,7 +102,7 @@ def make_sonar_config(resolution: float, max_range: float, fov: float, fov_v: fl
     check_model(model)
     res = V.positive("resolution", resolution)
     band = model.max_band(V.positive("max_range", max_range), res)
-    win = cone_window_3d(res, max_range, fov, fov_v, band, max_tilt)
+    win = cone_window_3d(res, max_range, fov, fov_v, band, max_tilt, run_multiple=RUN_MULTIPLE)
     return Sonar3DConfig(window=win, prior=p, clamp_min=lo, clamp_max=hi, chunk=int(chunk), group=int(group),
                          block=int(block))
 
@@ -154,7 +155,24 @@ def beam_updates_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams
 
 def accumulate_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams
                   ) -> tuple[Float[Array, "D H W"], Int[Array, " B"]]:
-    """Sum of all beams' log-odds increments on the grid, and the reading kinds (pure kernel).
+    """Sum of all beams' log-odds increments on the grid, and the reading kinds (pure kernel;
+    :func:`_accumulate_runs` folded back onto the grid)."""
+    buf, used, kind = _accumulate_runs(config, grid, model, beams)
+    return crop_runs_3d(grid, config.window, buf, used), kind
+
+
+def _add_clamp_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams, logodds):
+    """``add_then_clamp(logodds, accumulate_3d(...))`` with the clamp fused into the fold of the
+    run buffer; the new map and the reading kinds."""
+    buf, used, kind = _accumulate_runs(config, grid, model, beams)
+    out = crop_runs_3d(grid, config.window, buf, used,
+                       into=lambda a: add_then_clamp(logodds, a, config.clamp_min, config.clamp_max))
+    return out, kind
+
+
+def _accumulate_runs(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams):
+    """The run buffer of all beams' log-odds increments, which of its layouts (run axes x, y, z)
+    any beam's runs lie in (:func:`jaxfusion.core.raster3d.crop_runs_3d`), and the reading kinds.
 
     Each beam is prepared once (:func:`jaxfusion.core.raster3d.prepare_3d`: its frame and, per
     slice of the window, the columns its own cone can touch); beams are sorted by how many runs
@@ -216,7 +234,9 @@ def accumulate_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: 
 
     buf = jnp.zeros((run_buffer_size_3d(grid, win),), jnp.float32)
     buf = jax.lax.fori_loop(0, n_chunks, body, buf)
-    return crop_runs_3d(grid, win, buf), kind
+    axis = bp_all.perm[:, 1]
+    used = jnp.stack([jnp.any((axis == i) & (need > 0)) for i in range(3)])
+    return buf, used, kind
 
 
 def apply_sequential_3d(config: Sonar3DConfig, logodds: Float[Array, "D H W"], upd: BeamUpdates3D
@@ -253,8 +273,8 @@ def _integrate(config, grid, model, beams, logodds, sequential: bool):
     if sequential:
         upd = beam_updates_3d(config, grid, model, beams)
         return apply_sequential_3d(config, logodds, upd), count_kinds(upd.kind)
-    acc, kind = accumulate_3d(config, grid, model, beams)
-    return add_then_clamp(logodds, acc, config.clamp_min, config.clamp_max), count_kinds(kind)
+    out, kind = _add_clamp_3d(config, grid, model, beams, logodds)
+    return out, count_kinds(kind)
 
 
 def integrate_batched_3d(config: Sonar3DConfig, grid: Grid, model: SensorModel, beams: Beams,
@@ -296,8 +316,8 @@ def _integrate_survey(config, grid, model, beams, logodds, batch: int):
     stacked = Beams(**{f: split(getattr(beams, f), fills.get(f, 0.0)) for f in beams.__dataclass_fields__})
 
     def body(L, b):
-        acc, kind = accumulate_3d(config, grid, model, b)
-        return add_then_clamp(L, acc, config.clamp_min, config.clamp_max), count_kinds(kind)
+        out, kind = _add_clamp_3d(config, grid, model, b, L)
+        return out, count_kinds(kind)
 
     out, counts = jax.lax.scan(body, logodds, stacked)
     total = jax.tree_util.tree_map(lambda c: jnp.sum(c, axis=0), counts)

@@ -13,10 +13,12 @@ from jaxfusion.core.raster2d import beam_limits
 from jaxfusion.core.raster3d import (
     ALL_TILTS,
     cone_window_3d,
+    crop_runs_3d,
     prepare_3d,
     raster_of_columns_3d,
     rasterise_3d,
     run_bound_3d,
+    run_buffer_size_3d,
     run_columns_3d,
     scatter_runs_3d,
 )
@@ -209,7 +211,8 @@ def test_runs_of_each_beams_own_cone_hold_its_cells_once_with_the_windows_geomet
     (dict(resolution=0.0), "resolution"), (dict(max_range=-1.0), "max_range"),
     (dict(max_fov=0.0), "max_fov must"), (dict(max_fov_v=4.0), "max_fov_v"),
     (dict(max_band=-0.1), "max_band"), (dict(max_tilt=1.2), "max_tilt"),
-    (dict(max_fov=math.radians(120)), "too wide"),
+    (dict(max_fov=math.radians(120)), "too wide"), (dict(run_multiple=0), "run_multiple"),
+    (dict(run_multiple=2.5), "run_multiple"),
 ])
 def test_cone_window_3d_rejects_bad_arguments(kw, match):
     args = dict(resolution=0.1, max_range=2.0, max_fov=0.3, max_fov_v=0.1, max_band=0.1, max_tilt=None)
@@ -220,3 +223,31 @@ def test_cone_window_3d_rejects_bad_arguments(kw, match):
 
 def test_all_tilts_is_the_cube_diagonal():
     assert math.isclose(math.cos(ALL_TILTS), 1 / math.sqrt(3))
+
+
+def test_run_multiple_rounds_the_runs_up_and_keeps_the_rest():
+    base = cone_window_3d(0.1, 10.0, math.radians(20), math.radians(1.8), 0.15, math.radians(30))
+    wide = cone_window_3d(0.1, 10.0, math.radians(20), math.radians(1.8), 0.15, math.radians(30), run_multiple=4)
+    assert wide.n_v % 4 == 0 and base.n_v <= wide.n_v < base.n_v + 4
+    assert (wide.n_u, wide.n_w, wide.reach) == (base.n_u, base.n_w, base.reach)
+
+
+def test_crop_runs_3d_reads_only_the_used_layouts():
+    """With ``used``, a layout not flagged is left out: the fold equals the full fold of the
+    buffer with that layout zeroed, and ``into`` is applied to the sum (all 8 cases)."""
+    window = cone_window_3d(RES, 0.5, 0.3, 0.1, 0.1)
+    n = run_buffer_size_3d(GRID, window)
+    D, H, W = GRID.shape
+    p = window.pad
+    ends = np.cumsum([D * H * (W + 2 * p), D * W * (H + 2 * p), H * W * (D + 2 * p)])
+    full = jax.jit(lambda b: crop_runs_3d(GRID, window, b))
+    part = jax.jit(lambda b, u: crop_runs_3d(GRID, window, b, u, into=lambda a: a * 2.0))
+    for mask in range(8):
+        buf = np.random.default_rng(mask).normal(size=n).astype(np.float32)
+        used = np.array([mask >> i & 1 for i in range(3)], bool)
+        zeroed = buf.copy()
+        for i, (a, b) in enumerate(zip([0, *ends[:2]], ends)):
+            if not used[i]:
+                zeroed[a:b] = 0.0
+        np.testing.assert_allclose(np.asarray(part(jnp.asarray(buf), jnp.asarray(used))),
+                                   np.asarray(full(jnp.asarray(zeroed))) * 2.0, rtol=1e-6, atol=1e-6)

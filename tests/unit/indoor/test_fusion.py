@@ -30,10 +30,23 @@ def _state_with_camera(params, obstacles_xy=(), free=True):
                           voxels=jnp.asarray(vox))
 
 
-def _obs(x, y, yaw, r, robot=None):
-    b = jf.make_beams(np.atleast_1d(x), np.atleast_1d(y), np.atleast_1d(yaw), np.atleast_1d(r),
-                      min_range=0.02, max_range=3.0, fov=FOV)
-    return jf.make_observation(robot if robot is not None else (3.0, 3.0, 0.0), b)
+# The hand-made steps below share one observation shape, so each params compiles the step once
+# for the file: clouds padded (masked) to CLOUD points and beams to BEAMS with NaN readings,
+# which the step ignores (REP-117) and counts as ignored.
+CLOUD, BEAMS = 16, 2
+
+
+def _beams(x, y, yaw, r):
+    x, y, yaw, r = (np.atleast_1d(np.asarray(a, np.float64)) for a in (x, y, yaw, r))
+    pad = BEAMS - len(r)
+    x, y, yaw, r = (np.concatenate([a, np.full(pad, fill)]) for a, fill in ((x, 0.0), (y, 0.0), (yaw, 0.0),
+                                                                             (r, np.nan)))
+    return jf.make_beams(x, y, yaw, r, min_range=0.02, max_range=3.0, fov=FOV)
+
+
+def _obs(x, y, yaw, r, robot=None, **frame):
+    return jf.make_observation(robot if robot is not None else (3.0, 3.0, 0.0), _beams(x, y, yaw, r),
+                               max_points=CLOUD, **frame)
 
 
 def _areas(params, st, x, y, yaw, r):
@@ -139,7 +152,7 @@ def test_rolling_window_keeps_world_fixed_obstacles_in_place(move):
     st = jf.FusionState(grid=st.grid, us_logodds=st.us_logodds.at[110, 60].set(2.0),
                         us_observed=st.us_observed.at[110, 60].set(True), voxels=st.voxels)
     robot = (3.0 + move[0], 3.0 + move[1], 0.0)
-    st2, _ = jf.step_jit(p, st, jf.make_observation(robot, jf.make_beams([0.0], [0.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)))
+    st2, _ = jf.step_jit(p, st, _obs(0.0, 0.0, 0.0, np.nan, robot=robot))
     m = jf.merged_jit(p, st2)
     idx, ok = jf.world_to_cell(st2.grid, jnp.asarray(obst, jnp.float32))
     for (ix, iy), inside in zip(np.asarray(idx), np.asarray(ok)):
@@ -207,18 +220,17 @@ def test_run_over_a_log_equals_stepping():
         s, _ = jf.step_jit(p, s, o)
     np.testing.assert_allclose(np.asarray(final.us_logodds), np.asarray(s.us_logodds), atol=1e-6)
     np.testing.assert_array_equal(np.asarray(final.voxels), np.asarray(s.voxels))
-    assert infos.gate.shape == (5, 1)
+    assert infos.gate.shape == (5, BEAMS)
 
 
 def test_blind_frame_leaves_the_camera_layer_as_it_was():
     p = _params()
     st = _state_with_camera(p, [(3.3, 3.3)])
-    b = jf.make_beams([1.0], [3.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)
-    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=np.zeros((16, 3)), cloud_mask=np.zeros(16, bool),
-                            camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    o = _obs(1.0, 3.0, 0.0, np.nan, cloud=np.zeros((16, 3)), cloud_mask=np.zeros(16, bool),
+             camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
     st2, info = jf.step_jit(p, st, o)
     np.testing.assert_array_equal(np.asarray(st2.voxels), np.asarray(st.voxels))
-    assert int(info.counts.ignored) == 1
+    assert int(info.counts.ignored) == BEAMS  # its NaN reading and the padding's
 
 
 def test_camera_only_map_is_the_fused_runs_camera_layer_with_the_ultrasound_at_its_start():
@@ -227,8 +239,7 @@ def test_camera_only_map_is_the_fused_runs_camera_layer_with_the_ultrasound_at_i
     st = _state_with_camera(fused, free=False)
     rng = np.random.default_rng(7)
     pts = rng.uniform([4.0, 2.9, 0.1], [4.1, 3.1, 0.5], (16, 3)).astype(np.float32)  # a box 1 m ahead
-    b = jf.make_beams([3.0], [3.0], [0.0], [1.0], min_range=0.02, max_range=3.0, fov=FOV)
-    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    o = _obs(3.0, 3.0, 0.0, 1.0, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
     s_f, _ = jf.step_jit(fused, st, o)
     s_c, _ = jf.step_jit(cam_only, st, o)
     assert np.any(np.asarray(s_f.voxels) != np.asarray(st.voxels))  # the camera saw the box
@@ -246,8 +257,7 @@ def test_nan_points_are_dropped_and_counted():
     p = _params()
     st = _state_with_camera(p)
     pts = np.array([[1.0, 0.0, 0.5], [np.nan, 0.0, 0.5], [np.inf, 1.0, 0.2]], np.float32)
-    b = jf.make_beams([1.0], [3.0], [0.0], [np.nan], min_range=0.02, max_range=3.0, fov=FOV)
-    o = jf.make_observation((3.0, 3.0, 0.0), b, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
+    o = _obs(1.0, 3.0, 0.0, np.nan, cloud=pts, camera_pose=(3.0, 3.0, 0.5, 0.0, 0.0))
     _, info = jf.step_jit(p, st, o)
     assert int(info.camera.n_nonfinite) == 2 and int(info.camera.n_valid) == 1
 

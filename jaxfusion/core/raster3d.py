@@ -419,13 +419,11 @@ def prepare_3d(window: ConeWindow3D, grid: Grid, x, y, z, yaw, pitch, half_h, ha
                         run_s=_cumsum(run_n, block=False) - run_n)
 
 
-def _columns_at(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, k, iw, ok=None) -> Columns3D:
-    """The columns ``iw`` (grid index along ``w``) of slices ``k`` (``k`` and ``iw`` of one
-    shape): where each column's run starts and its first cell's offset.  One copy of the
-    arithmetic for the window (:func:`columns_3d`) and the runs (:func:`run_columns_3d`), so a
-    cell has the same geometry in both.  ``ok``: False sends a run to the dump run."""
-    n_v, n_p = window.n_v, window.pad
-    a, h, b, g = bp.a, bp.h, bp.b, bp.g
+def _first_cells(window: ConeWindow3D, bp: BeamSlices3D, k, iw):
+    """Grid index along ``v`` of the first cell of the runs of columns ``iw`` of slices ``k``:
+    one cell before the column's line enters the quadric cone (:func:`_columns_at`)."""
+    n_p = window.pad
+    g = bp.g
     dw = iw.astype(jnp.float32) + 0.5 - g[2]
     rr = bp.rho[k]
     # v interval of the column's line inside the quadric cone: avv t^2 + 2 B t + C <= 0
@@ -434,7 +432,28 @@ def _columns_at(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, k, iw, ok=No
     disc = B * B - bp.avv * C
     vlo = (-B - jnp.sqrt(jnp.maximum(disc, 0.0))) / bp.avv
     iv0 = jnp.ceil(g[1] + vlo - 0.5).astype(jnp.int32) - 1
-    iv0 = jnp.clip(iv0, -2 * n_p - 2, 2**20)  # far-off columns: keep the arithmetic bounded
+    return jnp.clip(iv0, -2 * n_p - 2, 2**20)  # far-off columns: keep the arithmetic bounded
+
+
+def _columns_at(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, k, iw, ok=None, iv0=None) -> Columns3D:
+    """The columns ``iw`` (grid index along ``w``) of slices ``k`` (``k`` and ``iw`` of one
+    shape): where each column's run starts and its first cell's offset.  One copy of the
+    arithmetic for the window (:func:`columns_3d`) and the runs (:func:`run_columns_3d`), so a
+    cell has the same geometry in both.  ``ok``: False sends a run to the dump run.
+
+    ``iv0``: the runs' first cells (:func:`_first_cells`) when the caller has them.  Both the
+    cells' geometry and the run's address follow from ``iv0``, and XLA recomputes an
+    elementwise value in every fusion that reads it (an optimisation barrier does not survive
+    the CPU pipeline), where the float expression under its ``ceil`` may round differently: a
+    column whose entry lies within an ulp of a cell boundary then has its values written one
+    cell off along ``v``.  The batched update therefore computes ``iv0`` one loop step ahead
+    and carries it (:func:`run_heads_3d`), so both read the same integers."""
+    n_v, n_p = window.n_v, window.pad
+    a, h, b, g = bp.a, bp.h, bp.b, bp.g
+    dw = iw.astype(jnp.float32) + 0.5 - g[2]
+    rr = bp.rho[k]
+    if iv0 is None:
+        iv0 = _first_cells(window, bp, k, iw)
     dv0 = iv0.astype(jnp.float32) + 0.5 - g[1]
     du = rr * bp.s
     # the offset of the first cell in the beam frame
@@ -478,20 +497,19 @@ def run_bound_3d(window: ConeWindow3D) -> int:
     return window.n_u * window.n_w
 
 
-def run_columns_3d(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, n_runs: int, first=0) -> Columns3D:
-    """Runs ``first .. first + n_runs - 1`` of one beam's own cone (``first`` an int or a traced
-    int32 scalar): the batched update walks a beam's runs in blocks of :data:`RUN_BLOCK`.
+class RunHeads3D(eqx.Module):
+    """Integers that fix a block of one beam's runs (:func:`run_heads_3d`): slice ``k``, column
+    ``iw``, first cell ``iv0`` along ``v`` and ``ok`` (False: the dump run), each ``(n_runs,)``."""
 
-    A beam's runs are the columns its own cone can touch (:attr:`BeamSlices3D.run_n`), slice
-    by slice: run ``s`` is column ``iw0[k] + s - run_s[k]`` of the slice ``k`` with
-    ``run_s[k] <= s < run_s[k] + run_n[k]``, with the window's arithmetic for that column
-    (:func:`_columns_at`), so each cell of the cone is here once with the geometry it has in
-    the window; runs past the beam's last go to the dump run.  The beam's cone is covered when
-    ``first + n_runs >= sum(run_n)`` (:func:`run_bound_3d` holds any beam).
+    k: Int[Array, "... N"]
+    iw: Int[Array, "... N"]
+    iv0: Int[Array, "... N"]
+    ok: Array
 
-    Returns:
-        :class:`Columns3D` of ``(n_runs,)`` runs (each ``n_v`` cells, :func:`cells_3d`).
-    """
+
+def run_heads_3d(window: ConeWindow3D, bp: BeamSlices3D, n_runs: int, first=0) -> RunHeads3D:
+    """Slice, column and first cell of runs ``first .. first + n_runs - 1`` of one beam's own
+    cone (see :func:`run_columns_3d`, which takes them as ``heads``)."""
     n_u = window.n_u
     first = jnp.asarray(first, jnp.int32)
     end = bp.run_s + bp.run_n
@@ -503,7 +521,30 @@ def run_columns_3d(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, n_runs: i
     k = jnp.minimum(base + _cumsum(hist), n_u - 1)
     s = first + jnp.arange(n_runs, dtype=jnp.int32)
     iw = bp.iw0[k] + (s - bp.run_s[k])
-    return _columns_at(window, grid, bp, k, iw, ok=s < end[-1])
+    return RunHeads3D(k=k, iw=iw, iv0=_first_cells(window, bp, k, iw), ok=s < end[-1])
+
+
+def run_columns_3d(window: ConeWindow3D, grid: Grid, bp: BeamSlices3D, n_runs: int, first=0,
+                   heads: RunHeads3D | None = None) -> Columns3D:
+    """Runs ``first .. first + n_runs - 1`` of one beam's own cone (``first`` an int or a traced
+    int32 scalar): the batched update walks a beam's runs in blocks of :data:`RUN_BLOCK`.
+
+    A beam's runs are the columns its own cone can touch (:attr:`BeamSlices3D.run_n`), slice
+    by slice: run ``s`` is column ``iw0[k] + s - run_s[k]`` of the slice ``k`` with
+    ``run_s[k] <= s < run_s[k] + run_n[k]``, with the window's arithmetic for that column
+    (:func:`_columns_at`), so each cell of the cone is here once with the geometry it has in
+    the window; runs past the beam's last go to the dump run.  The beam's cone is covered when
+    ``first + n_runs >= sum(run_n)`` (:func:`run_bound_3d` holds any beam).
+
+    ``heads``: the block's :func:`run_heads_3d` (``first`` and ``n_runs`` are then not used),
+    computed where they are materialised (the batched update carries them through its loop)
+    so that the cells' geometry and the runs' addresses read one ``iv0`` (:func:`_columns_at`).
+
+    Returns:
+        :class:`Columns3D` of ``(n_runs,)`` runs (each ``n_v`` cells, :func:`cells_3d`).
+    """
+    hd = run_heads_3d(window, bp, n_runs, first) if heads is None else heads
+    return _columns_at(window, grid, bp, hd.k, hd.iw, ok=hd.ok, iv0=hd.iv0)
 
 
 def cells_3d(window: ConeWindow3D, res, col: Columns3D, half_h, half_v, R, band, kind, max_range):
@@ -634,6 +675,6 @@ def scatter_runs_3d(grid: Grid, window: ConeWindow3D, start, values) -> Float[Ar
 
 
 __all__ = ["ConeWindow3D", "cone_window_3d", "Raster3D", "Columns3D", "BeamSlices3D", "prepare_3d", "rasterise_3d",
-           "columns_3d", "run_columns_3d", "run_bound_3d", "raster_of_columns_3d", "RUN_BLOCK", "RUN_MULTIPLE", "REACH_SLACK", "cells_3d",
-           "beam_frame",
+           "columns_3d", "run_columns_3d", "run_heads_3d", "RunHeads3D", "run_bound_3d", "raster_of_columns_3d",
+           "RUN_BLOCK", "RUN_MULTIPLE", "REACH_SLACK", "cells_3d", "beam_frame",
            "run_buffer_size_3d", "scatter_runs_3d", "add_runs_3d", "crop_runs_3d", "ALL_TILTS"]

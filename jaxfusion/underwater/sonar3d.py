@@ -44,6 +44,7 @@ from jaxfusion.core.raster3d import (
     rasterise_3d,
     run_buffer_size_3d,
     run_columns_3d,
+    run_heads_3d,
 )
 from jaxfusion.core.update import add_then_clamp, add_then_clamp_sequential, check_update_inputs, logit
 from jaxfusion.underwater.scan import beam_axis
@@ -224,13 +225,21 @@ def _accumulate_runs(config: Sonar3DConfig, grid: Grid, model: SensorModel, beam
             p = model.prob(r, a2, theta, R, conf, cone == MARKING, res)
             return jnp.where(cone > 0, jnp.log(p / (1.0 - p)) - l0, 0.0)
 
-        def add_block(b, buf):
-            col = jax.vmap(lambda p: run_columns_3d(win, grid, p, G, b * G))(bp)
+        def heads(b):
+            return jax.vmap(lambda p: run_heads_3d(win, p, G, b * G))(bp)
+
+        # each block's run heads (their first cells' integers) are computed one step ahead and
+        # carried, so the cells' geometry and the runs' addresses read the same values: XLA
+        # recomputes them in each fusion otherwise, and a float rounding apart there wrote a
+        # run one cell off (raster3d._columns_at)
+        def add_block(b, carry):
+            buf, hd = carry
+            col = jax.vmap(lambda p, h: run_columns_3d(win, grid, p, G, heads=h))(bp, hd)
             delta = jax.vmap(cells)(col, *cell_args)
             delta = jnp.where(real[:, None, None], delta, 0.0)
-            return add_runs_3d(buf, win, col.start, delta)
+            return add_runs_3d(buf, win, col.start, delta), heads(b + 1)
 
-        return jax.lax.fori_loop(0, nb, add_block, buf)
+        return jax.lax.fori_loop(0, nb, add_block, (buf, heads(0)))[0]
 
     buf = jnp.zeros((run_buffer_size_3d(grid, win),), jnp.float32)
     buf = jax.lax.fori_loop(0, n_chunks, body, buf)

@@ -143,3 +143,41 @@ def test_errors_name_the_argument():
                       (dict(block=0), "block must be a positive int"), (dict(block=2.5), "block must be")):
         with pytest.raises(ValueError, match=match):
             S.make_sonar_config(RES, RMAX, FOV, FOV_V, MODEL, **{"chunk": 4, **kw})
+
+
+# two of benchmarks/bench_sonar3d.py's 10 m pings (seed 10, pings 4800 and 7598), each twice:
+# a column of each enters the cone within an ulp of a cell boundary, where XLA's two fusions of
+# the batched update (the cells' values and the runs' addresses) once rounded the run's first
+# cell apart and wrote its values one cell off along v (0.80 log-odds a cell on the bench)
+_EDGE_PINGS = [dict(x=9.504847994774487, y=17.511914000608407, z=-0.2, yaw=-0.4529568939398594,
+                    pitch=-1.0471975511965979, range=9.9, confidence=0.8986515820389727),
+               dict(x=3.517134005394725, y=2.2220597809649725, z=-0.2, yaw=4.4887065534969,
+                    pitch=-1.1309733552923256, range=6.305838831106638, confidence=0.5517259544114654)] * 2
+
+
+def test_10m_pings_whose_run_starts_on_a_cell_boundary_match_the_reference_cell_by_cell():
+    from jaxfusion.reference.sonar3d_numpy import classify_cells_3d_np
+    from jaxfusion.reference.update_numpy import classify_readings_np
+
+    fov, fov_v = math.radians(20), math.radians(1.8)
+    grid = jf.make_grid((0.0, 0.0, -10.0), RES, (60, 200, 200))  # the bench's grid, its lower 6 m
+    cfg = S.make_sonar_config(RES, 10.0, fov, fov_v, MODEL, max_tilt=math.pi / 6 + 1e-3, clamp_min=-1e4,
+                              clamp_max=1e4)
+    dicts = [dict(p, min_range=0.3, max_range=10.0, fov=fov, fov_v=fov_v) for p in _EDGE_PINGS]
+    col = {k: np.array([p[k] for p in _EDGE_PINGS]) for k in _EDGE_PINGS[0]}
+    b = jf.make_beams(col["x"], col["y"], col["yaw"], col["range"], z=col["z"], pitch=col["pitch"], min_range=0.3,
+                      max_range=10.0, fov=fov, fov_v=fov_v, confidence=col["confidence"])
+    got, _ = S.integrate_batched_3d(cfg, grid, MODEL, b, jnp.zeros(grid.shape, jnp.float32))
+    origin = np.asarray(grid.origin, np.float64)
+    want = integrate_3d_numpy(np.zeros(grid.shape), origin, RES, dicts, clamp=(-1e4, 1e4))
+    assert np.abs(want).sum() > 1e3
+    # every cell off by more than float32 noise must lie on a class boundary of some ping
+    bad = np.argwhere(np.abs(np.asarray(got) - want) > 1e-3)
+    c = origin[::-1] + (bad + 0.5) * RES  # (z, y, x) centres
+    margin = np.full(len(bad), np.inf)
+    for p in dicts:
+        kind, R = classify_readings_np(np.array([p["range"]]), 0.3, 10.0)
+        cls, *_, m = classify_cells_3d_np(c[:, 2], c[:, 1], c[:, 0], p["x"], p["y"], p["z"], p["yaw"], p["pitch"],
+                                          fov / 2, fov_v / 2, float(R[0]), float(MODEL.eps), int(kind[0]), 10.0)
+        margin = np.minimum(margin, m)
+    assert np.all(margin < 1e-4), bad[margin >= 1e-4].tolist()

@@ -17,8 +17,9 @@ demo: $(STAMP)
 
 # pytest-xdist: one worker per core (JAX compiles on one thread, so a single process leaves
 # the second core idle most of the time); --dist loadfile keeps a file's module fixtures on one
-# worker, so each is built once
-XDIST := -n $(or $(JOBS),2) --dist loadfile
+# worker, so each is built once; --no-loadscope-reorder keeps the order tests/conftest.py gives
+# the files (longest first, from tests/file_seconds.json), so neither worker idles at the end
+XDIST := -n $(or $(JOBS),2) --dist loadfile --no-loadscope-reorder
 
 # the whole suite: lint, unit tests and the end-to-end runs (what CI runs)
 test: $(STAMP) lint

@@ -1,6 +1,7 @@
 """Test configuration: strict promotion as optimistix runs its tests, warnings are errors
 (set in pyproject.toml), fixed seeds, and a fixture for the shared real recordings."""
 
+import json
 import os
 import pathlib
 import shutil
@@ -48,13 +49,58 @@ def shared_data():
     return DATA.resolve()
 
 
+# Seconds each test file took in one worker of a measured `make test` (tests/file_seconds.json).
+# `make test` hands the files out longest first (`--dist loadfile --no-loadscope-reorder` and the
+# order below), so the last files to run are short and neither worker waits long for the other
+# at the end; xdist's own order (most tests first) can leave a file of one or two minute-long
+# end-to-end tests for last.  The figures set the order only, never what runs; a file they lack
+# (a new one) goes first, as if it were the longest.  JAXFUSION_TEST_SECONDS=write updates the
+# table with the files a run ran (the xdist controller sums each file's setup, call and teardown
+# durations); the others keep their figures.
+_SECONDS_FILE = pathlib.Path(__file__).resolve().parent / "file_seconds.json"
+
+
+def _file_seconds() -> dict:
+    try:
+        return {k: float(v) for k, v in json.loads(_SECONDS_FILE.read_text())["seconds"].items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+
+
 def pytest_collection_modifyitems(config, items):
     """Everything under ``tests/integration`` is an end-to-end run: it carries the ``slow``
-    marker, so ``pytest -m "not slow"`` (``make test-fast``) leaves it out."""
+    marker, so ``pytest -m "not slow"`` (``make test-fast``) leaves it out.  Files are ordered
+    longest first (:data:`_SECONDS_FILE`), each file's tests in their own order."""
     root = pathlib.Path(__file__).resolve().parent / "integration"
     for item in items:
         if root in pathlib.Path(str(item.fspath)).resolve().parents:
             item.add_marker(pytest.mark.slow)
+    seconds = _file_seconds()
+    if seconds:
+        new = max(seconds.values()) + 1.0
+        first = {}
+        for i, item in enumerate(items):
+            first.setdefault(item.nodeid.split("::", 1)[0], i)
+        items.sort(key=lambda it: (-seconds.get(it.nodeid.split("::", 1)[0], new), first[it.nodeid.split("::", 1)[0]]))
+
+
+_SPENT: dict = {}
+
+
+def pytest_runtest_logreport(report):
+    if os.environ.get("JAXFUSION_TEST_SECONDS") == "write":
+        f = report.nodeid.split("::", 1)[0]
+        _SPENT[f] = _SPENT.get(f, 0.0) + float(report.duration)
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if os.environ.get("JAXFUSION_TEST_SECONDS") == "write" and _SPENT and not hasattr(session.config, "workerinput"):
+        from jaxfusion.io.atomic import atomic_bytes
+
+        table = {"about": "seconds per test file in one worker of `make test` (2 workers, 2 cores); only the "
+                          "order in which the files run depends on it (tests/conftest.py)",
+                 "seconds": dict(sorted({**_file_seconds(), **{k: round(v, 1) for k, v in _SPENT.items()}}.items()))}
+        atomic_bytes(_SECONDS_FILE, (json.dumps(table, indent=1) + "\n").encode())
 
 
 @pytest.fixture

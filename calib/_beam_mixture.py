@@ -116,12 +116,20 @@ def _bucket(n: int) -> int:
     return 3 * p // 4 if p >= 4 and 3 * p // 4 >= n else p
 
 
+#: the fewest segment rows a ray-table fit is compiled for: the fit reads segments only where
+#: its table points, so rows cost nothing per step, and every map of up to this many segments
+#: (a room's walls, a camera reference's edges, a 0.05 m map of a small room) shares one
+#: compiled fit for a given log size
+MIN_TABLE_SEGMENTS = 512
+
+
 def _padded_segments(seg: Segments, nbr) -> tuple[Segments, Array]:
-    """``seg`` and its neighbour table padded to :func:`_bucket` rows (degenerate segments at the
-    origin, no neighbours), for a fit that reads segments only where a ray table points: maps of
-    similar size then share one compiled fit, at no cost per step."""
+    """``seg`` and its neighbour table padded to :func:`_bucket` rows, at least
+    :data:`MIN_TABLE_SEGMENTS` (degenerate segments at the origin, no neighbours), for a fit that
+    reads segments only where a ray table points: maps of similar size then share one compiled
+    fit, at no cost per step."""
     m = int(seg.a.shape[0])
-    extra = _bucket(m) - m
+    extra = _bucket(max(m, MIN_TABLE_SEGMENTS)) - m
     if extra == 0:
         return seg, nbr
     z2 = jnp.zeros((extra, 2), seg.a.dtype)

@@ -31,7 +31,6 @@ logs go on.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -546,13 +545,15 @@ def _is_stacked(params: FusionParams) -> bool:
     return jnp.ndim(params.threshold) == 1
 
 
-def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid, gates: bool = False):
+def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_valid):
     """Scan :func:`step_many` over one chunk: ``states`` ``(N, ...)``, ``obs`` ``(N, T, ...)``,
     ``n_valid`` ``(N,)`` int32 steps of each log in this chunk (the rest is padding); returns
-    the states and ``(N, T, metrics)`` int32, with ``gates`` the metrics and each beam's gate
-    case ``(N, T, B)`` int8 (0 past a log's end).  A step that is padding for every log (the
-    tail of the last chunk) is skipped (a real ``lax.cond``): padding changes nothing, and
-    would otherwise cost as much as a full step."""
+    the states and ``(metrics, gates)``: ``(N, T, metrics)`` int32 and each beam's gate case
+    ``(N, T, B)`` int8 (0 past a log's end).  The gate cases are always computed (an int8 per
+    beam and step), so a replay that records them and one that does not share one compiled
+    scan.  A step that is padding for every log (the tail of the last chunk) is skipped (a
+    real ``lax.cond``): padding changes nothing, and would otherwise cost as much as a full
+    step."""
     obs_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), obs)
     T = obs.robot.shape[1]
 
@@ -560,7 +561,7 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_v
         seen = jnp.sum(s.us_observed, axis=(-2, -1)).astype(jnp.int32)
         zeros = jnp.zeros(seen.shape + (len(METRIC_NAMES) - 1,), jnp.int32)
         m = jnp.concatenate([zeros, seen[..., None]], axis=-1)
-        return s, ((m, jnp.zeros(o.beams.range.shape, jnp.int8)) if gates else m)
+        return s, (m, jnp.zeros(o.beams.range.shape, jnp.int8))
 
     def live(s, o, t):
         s2, info = step_many(params, s, o)
@@ -574,7 +575,7 @@ def _scan_chunk(params: FusionParams, states: FusionState, obs: Observation, n_v
         live_log = (t < n_valid).reshape((-1,) + (1,) * (m.ndim - 1))
         observed = (jnp.arange(m.shape[-1]) == len(METRIC_NAMES) - 1).reshape((1,) * (m.ndim - 1) + (-1,))
         m = jnp.where(live_log | observed, m, 0)
-        return s2, ((m, jnp.where(live_log, g, 0).astype(jnp.int8)) if gates else m)
+        return s2, (m, jnp.where(live_log, g, 0).astype(jnp.int8))
 
     def body(s, x):
         o, t = x
@@ -602,27 +603,21 @@ def metrics_by_name(m) -> dict[str, np.ndarray]:
 # logs of a configuration stepped together by ``step_many`` (their beams as one batch, so the
 # window choice stays a real conditional); built once at import so that every replay reuses
 # the compilations of earlier ones with the same shapes
-def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid, gates: bool = False):
+def _scan_single(params: FusionParams, states: FusionState, obs: Observation, n_valid):
     # one configuration: drop the C axis rather than vmap over it (a size-1 vmap still turns
     # every dynamic slice into a gather)
-    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid, gates)
+    s, m = _scan_chunk(params, jax.tree_util.tree_map(lambda a: a[:, 0], states), obs, n_valid)
     return jax.tree_util.tree_map(lambda a: a[:, None], s), jax.tree_util.tree_map(lambda a: a[:, None], m)
 
 
-def _scan_sweep(gates: bool):
-    return jax.vmap(functools.partial(_scan_chunk, gates=gates), in_axes=(0, 1, None, None), out_axes=(1, 1))
-
-
 _RUN_SINGLE = eqx.filter_jit(_scan_single)
-_RUN_SWEEP = {g: eqx.filter_jit(_scan_sweep(g)) for g in (False, True)}
+_RUN_SWEEP = eqx.filter_jit(jax.vmap(_scan_chunk, in_axes=(0, 1, None, None), out_axes=(1, 1)))
 
 
-def _runner(params: FusionParams, stacked: bool, gates: bool = False):
-    """``run(params, states, obs, n_valid)`` of one chunk: metrics, and with ``gates`` each
-    beam's gate case too (``(metrics, gates)``)."""
-    if stacked:
-        return _RUN_SWEEP[bool(gates)]
-    return functools.partial(_RUN_SINGLE, gates=bool(gates))
+def _runner(params: FusionParams, stacked: bool):
+    """``run(params, states, obs, n_valid)`` of one chunk: the states and ``(metrics, gate
+    cases)``."""
+    return _RUN_SWEEP if stacked else _RUN_SINGLE
 
 
 def default_workers() -> int:
@@ -833,7 +828,7 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
                 metrics = [done_metrics]
             if sharding is not None:
                 states = jax.device_put(states, sharding)
-    run = _runner(params, stacked, gates=on_steps is not None)
+    run = _runner(params, stacked)
     if sharded:
         workers = 1
     elif workers is None:
@@ -846,9 +841,9 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
     pool = ThreadPoolExecutor(max_workers=G, thread_name_prefix="jaxfusion-replay") if G > 1 else None
 
     def run_group(g, obs, n_valid):
-        st, m = run(params, gstates[g], obs, n_valid)
+        st, (m, gates) = run(params, gstates[g], obs, n_valid)
         # waits for the group's computation in its own thread
-        return (st, *map(np.asarray, m)) if on_steps is not None else (st, np.asarray(m))
+        return st, np.asarray(m), (np.asarray(gates) if on_steps is not None else None)
 
     def joined():
         return gstates[0] if G == 1 else jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *gstates)

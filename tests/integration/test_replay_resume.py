@@ -45,18 +45,19 @@ def killed_and_resumed(tmp_path_factory):
     write_simlog(run_scenario("scenario2", 0, duration=3.0), log)
     cache = d / "xla"
     full, cut = d / "full", d / "cut"
-    # the uninterrupted run and the one to kill side by side (two processes, two cores)
+    # the uninterrupted run first: it fills the compilation cache, so the run to kill (and the
+    # resumed one) compile nothing (side by side, both compiled the same scan at once)
     a = _replay(log, full, cache)
+    _, err = a.communicate(timeout=300)
+    assert a.returncode == 0, err
     b = _replay(log, cut, cache)
     state = cut / f"{log.name}.state" / "replay_state.npz"
     t0 = time.monotonic()
     while not state.exists() and b.poll() is None and time.monotonic() - t0 < 300:
-        time.sleep(0.02)
+        time.sleep(0.005)
     b.send_signal(signal.SIGKILL)
     b.communicate()
     assert b.returncode == -signal.SIGKILL, "the run finished before it could be killed"
-    _, err = a.communicate(timeout=300)
-    assert a.returncode == 0, err
     killed_files = _files(cut)
     r = _replay(log, cut, cache, "--resume")
     out, err = r.communicate(timeout=300)

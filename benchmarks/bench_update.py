@@ -20,7 +20,7 @@ less a warm one, in this one process (the first batch also pays the process's fi
 Sections are functions returning table rows and JSON keys (:func:`jax_section`,
 :func:`numpy_section`); :func:`main` runs them and prints.
 
-    python benchmarks/bench_update.py [--quick]
+    python benchmarks/bench_update.py [--quick] [--nav2-only]
 
 Then (:func:`nav2_mode`) the Nav2-exact mode (``jf.nav2_range_costmap``) on 2,000 readings of
 the same geometry, against its NumPy port of Nav2's C++ (on a sample) and, where ``g++`` is
@@ -214,9 +214,17 @@ def numpy_section(args, rng):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller NumPy sample (the JAX timing is the same)")
+    ap.add_argument("--nav2-only", action="store_true",
+                    help="only the Nav2-exact mode against its NumPy port and the C++ loop")
     args = ap.parse_args(argv)
     rng = np.random.default_rng(0)
     load0 = os.getloadavg()[0]
+    if args.nav2_only:
+        print(f"machine: {machine()}; load average {load0:.1f} before")
+        nav2 = nav2_mode(args.quick)
+        print(f"load average {os.getloadavg()[0]:.1f} after")
+        last_line({"quick": bool(args.quick), "nav2_only": True, **nav2})
+        return
     jax_rows, info = jax_section(args, rng)
     np_rows = numpy_section(args, rng)
     np_bps = np_rows[0]["beams_per_s"]

@@ -36,7 +36,9 @@ cells (a superset of those inside the cone and nearer than ``r + dr``; elsewhere
 0.5, which leaves every cost as it is), found per window row as the run where the row crosses
 the sector, in blocks of 128 cells, as many as the reading's own candidates fill (a loop with a
 run-time trip count, so one body compiles whatever the range), so a 0.5 m reading does not pay
-for a 3 m one;
+for a 3 m one; a block finds its cells' rows by comparing them with the rows' cumulative run
+lengths, so a reading's cost goes with its own cells, not with the widest reading's budget; a
+clearing reading runs the same blocks over its visited cells with sensor probability 0;
 a scan applies the readings' end-point marks and Bayes updates in order, so readings whose cones
 overlap compose exactly as Nav2 applies them one after another.
 
@@ -500,16 +502,20 @@ def _touched(rects: Int[Array, "N 5"], shape: tuple[int, int]) -> Bool[Array, "H
     return count[:sy, :sx] > 0
 
 
-def _row_runs(g: _Geometry, origin, k: int, static: _Static) -> tuple[Int[Array, " k"], Int[Array, ""]]:
-    """Flat window indices (padded with ``wy * wx``) of a superset of the cells where the sensor
-    model may differ from 0.5: visited, not a clearing reading, and with the centre inside the
-    sector of radius ``r + dr`` and half-angle ``max_angle`` (slightly widened), one run per row.
+def _row_runs(g: _Geometry, origin, static: _Static) -> tuple[Int[Array, " wy"], Int[Array, " wy"]]:
+    """Each window row's run of cells to update, as ``(off, ends)``: ``ends`` the cumulative
+    run lengths (int32) and ``off`` such that the ``j``-th cell of the concatenated runs, in row
+    ``row`` (the number of ``ends <= j``), has column ``off[row] + j``.
 
-    Every other visited cell has ``gamma = 0`` or ``phi >= r + dr``, where the model is exactly
-    0.5 and the Bayes update leaves its cost as it is, so any superset gives the same map.  Each
-    row's run is where the row's line of cell centres crosses the sector (a disc and two
-    half-planes, convex since the half-angle is below 90 degrees), widened by a cell on each
-    side: ``wy`` scalar evaluations instead of ``wy * wx`` cell tests.
+    For a clearing reading the runs are the visited cells (bounding box, grid and window, the
+    whole row); otherwise a superset of the cells where the sensor model may differ from 0.5:
+    visited, with the centre inside the sector of radius ``r + dr`` and half-angle
+    ``max_angle`` (slightly widened).  Every other visited cell has ``gamma = 0`` or
+    ``phi >= r + dr``, where the model is exactly 0.5 and the Bayes update leaves its cost as it
+    is, so any superset gives the same map.  Each row's run is where the row's line of cell
+    centres crosses the sector (a disc and two half-planes, convex since the half-angle is below
+    90 degrees), widened by a cell on each side: ``wy`` scalar evaluations instead of
+    ``wy * wx`` cell tests.
     """
     sy, sx = static.shape
     wy, wx_ = static.window
@@ -537,93 +543,66 @@ def _row_runs(g: _Geometry, origin, k: int, static: _Static) -> tuple[Int[Array,
     big = 4.0 * (sx + wx_)
     first = jnp.ceil(jnp.clip(u_lo, -big, big)).astype(jnp.int64) - 1
     last = jnp.floor(jnp.clip(u_hi, -big, big)).astype(jnp.int64) + 1
+    in_sector = hi >= lo
+    # a clearing reading (sensor 0) updates every visited cell of its rows
+    first = jnp.where(g.clear, g.bx0, first)
+    last = jnp.where(g.clear, g.bx1, last)
+    in_sector = in_sector | g.clear
     first = jnp.maximum(first, jnp.maximum(g.bx0, g.x_start))
     last = jnp.minimum(last, jnp.minimum(jnp.minimum(g.bx1, sx - 1), g.x_start + wx_ - 1))
-    row_ok = (cy >= g.by0) & (cy <= g.by1) & (cy < sy) & g.run & g.no_wrap & ~g.clear
-    counts = jnp.where(row_ok & (hi >= lo), jnp.maximum(last - first + 1, 0), 0)
+    row_ok = (cy >= g.by0) & (cy <= g.by1) & (cy < sy) & g.run & g.no_wrap
+    counts = jnp.where(row_ok & in_sector, jnp.maximum(last - first + 1, 0), 0)
     ends = jnp.cumsum(counts)
-    j = jnp.arange(k, dtype=jnp.int64)
-    row = jnp.searchsorted(ends, j, side="right", method="scan").astype(jnp.int64)
-    rowc = jnp.minimum(row, wy - 1)
-    col = first[rowc] - g.x_start + j - (ends[rowc] - counts[rowc])
-    idx = jnp.where(j < ends[-1], rowc * wx_ + col, wy * wx_)
-    return idx, ends[-1]
-
-
-def _sector_cells(r_max, half_angle, res: float):
-    """Upper bound (a float, or an array for arrays) on the cell centres in a sector (radius
-    ``r_max (1 + res)``, half-angle ``half_angle``), plus the rows it spans with each row's run
-    widened by a cell on each side and one rounding: each cell's square lies in the sector grown
-    by ``res / sqrt 2``, whose area is ``area + perimeter rho + pi rho^2`` (Steiner's formula
-    for a convex set)."""
-    big_r = r_max * (1.0 + res) * (1.0 + 1e-6) + res
-    a = half_angle * (1.0 + 1e-6) + 1e-6
-    rho = res / math.sqrt(2.0)
-    area = a * big_r**2 + (2.0 * big_r + 2.0 * a * big_r) * rho + math.pi * rho**2
-    rows = 2.0 * big_r / res + 3.0
-    return area / res**2 + 16.0 + 3.0 * rows + 1.0
+    return (first - (ends - counts)).astype(jnp.int32), ends.astype(jnp.int32)
 
 
 @eqx.filter_jit
-def _run(poses, messages, origin, fences, fences_k, static: _Static):
+def _run(poses, messages, origin, fences, static: _Static):
     """All readings, bit for bit as one :func:`nav2_range_update` after another: a scan over
     the readings, each marking its end point and then updating only its candidate cells
-    (:func:`_row_runs`, at most ``k`` cells, ``k = fences_k.size``, a run-time zero array that
-    keeps divisors opaque, see :func:`_rounded`) in blocks of :data:`BLOCK` cells, as many as
-    its own count needs, or its whole window for a clearing reading. Returns the master and
-    probability maps and the largest excess of a reading's candidates over its budget (> 0
-    only if a bound slipped; the caller then reruns with the whole window)."""
+    (:func:`_row_runs`: the rows' runs across its sector, or its visited cells for a clearing
+    reading) in blocks of ``fences.size`` cells, as many as its own count needs (``fences`` is a
+    run-time zero array that keeps divisors opaque, see :func:`_rounded`).  The map is carried
+    flat with one spare cell at the end that the blocks' padding writes to.  Returns the master
+    and probability maps."""
     sy, sx = static.shape
-    wy, wx_ = static.window
-    n_cells = wy * wx_
-    fence = fences[0, 0]
-    k = fences_k.shape[0]  # a run-time zero array (a derived one XLA would fold, see _rounded)
+    wy = static.window[0]
+    fence = fences[0]
+    blk = fences.shape[0]
+    trash = sy * sx
 
-    # a reading's candidate cells (at most k, see _sector_cells) are updated in blocks of
-    # `blk` cells, as many blocks as the reading's own count needs: one loop body whatever the
-    # range, so a 0.5 m reading does not pay for a 3 m one and the program compiles once (a
-    # ladder of static budgets, one switch branch each, cost 1.6x the compile time)
-    blk = min(k, BLOCK)
-    k_pad = -(-k // blk) * blk
-    fk = fences_k[:blk]
-
-    def sparse(prob, g):
-        idx, count = _row_runs(g, origin, k_pad, static)
-
-        def block(i, prob):
-            bi = lax.dynamic_slice(idx, (i * blk,), (blk,))
-            # the candidates' offsets recomputed (the same doubles) rather than gathered
-            kx, ky = g.x_start + bi % wx_, g.y_start + bi // wx_
-            vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fk, static)
-            if static.params.inflate_cone < 1.0:  # cells the triangle test skips keep their cost
-                vals = jnp.where(_in_triangle(g, kx, ky, static.params), vals, 0.5)
-            # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
-            # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
-            iy = jnp.where(bi < n_cells, g.y_start + bi // wx_, sy)  # padding: off the map
-            ix = g.x_start + bi % wx_
-            prior = prob.at[iy, ix].get(mode="fill", fill_value=0)
-            return prob.at[iy, ix].set(_bayes(vals, prior, fence, fk), mode="drop")
-
-        n_blk = (jnp.minimum(count, k_pad) + blk - 1) // blk
-        return lax.fori_loop(0, n_blk, block, prob), count - k_pad
-
-    def dense(prob, g):  # a clearing reading: sensor 0 on every visited cell
-        win = lax.dynamic_slice(prob, (g.y_start, g.x_start), (wy, wx_))
-        _, _, mask = _window_cells(g, static)
-        cost = _bayes(jnp.zeros((wy, wx_)), win, fence, fences)
-        prob = lax.dynamic_update_slice(prob, jnp.where(mask, cost, win), (g.y_start, g.x_start))
-        return prob, jnp.int64(-1)
+    def block(g, off, ends, i, prob):
+        # the block's cells j of the concatenated runs: row = #(ends <= j), all rows at once
+        # (wy compares a cell; a binary search over the whole budget per reading cost more than
+        # the sensor model), column off[row] + j; no division by the window width
+        j = i * blk + jnp.arange(blk, dtype=jnp.int32)
+        row = jnp.minimum(jnp.sum(j[:, None] >= ends[None, :], axis=1, dtype=jnp.int32), wy - 1)
+        kx = off[row] + j
+        ky = g.y_start.astype(jnp.int32) + row
+        vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fences, static)
+        vals = jnp.where(g.clear, 0.0, vals)
+        if static.params.inflate_cone < 1.0:  # cells the triangle test skips keep their cost
+            vals = jnp.where(_in_triangle(g, kx.astype(jnp.int64), ky.astype(jnp.int64),
+                                          static.params), vals, 0.5)
+        # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
+        # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
+        flat = jnp.where(j < ends[-1], ky * sx + kx, trash)
+        prior = prob.at[flat].get(mode="promise_in_bounds")
+        return prob.at[flat].set(_bayes(vals, prior, fence, fences), mode="promise_in_bounds")
 
     def apply(prob, item):
         g = _geometry(*item, origin, fence, static)
-        prob = _mark_end(prob, g)
-        prob, over = lax.cond(g.clear, dense, sparse, prob, g)
-        return prob, (g.rect, over)
+        t = jnp.where(g.t_in, g.t_iy * sx + g.t_ix, trash)  # the end point's cell: 233
+        prob = prob.at[t].set(jnp.uint8(233), mode="promise_in_bounds")
+        off, ends = _row_runs(g, origin, static)
+        n_blk = (ends[-1] + blk - 1) // blk
+        prob = lax.fori_loop(0, n_blk, lambda i, p: block(g, off, ends, i, p), prob)
+        return prob, g.rect
 
-    prob0 = jnp.full((sy, sx), _to_cost(0.5), jnp.uint8)
-    prob, (rects, over) = lax.scan(apply, prob0, (poses, messages))
-    master = nav2_master(prob, _touched(rects, static.shape), static.params)
-    return master, prob, jnp.max(over)
+    prob0 = jnp.full((sy * sx + 1,), _to_cost(0.5), jnp.uint8)
+    prob, rects = lax.scan(apply, prob0, (poses, messages))
+    prob = prob[:trash].reshape(sy, sx)
+    return nav2_master(prob, _touched(rects, static.shape), static.params), prob
 
 
 def _per_reading(name: str, value, n: int, *, allow_inf: bool) -> np.ndarray:
@@ -706,15 +685,11 @@ def nav2_range_costmap(poses, ranges, min_range, max_range, field_of_view, grid:
     pad = -n % chunk
     pz = np.concatenate([pz, np.zeros((pad, 3))])
     messages = np.concatenate([messages, np.tile(np.float32([-1.0, 0.0, 1.0, 0.5]), (pad, 1))])
-    n_cells = static.window[0] * static.window[1]
-    # the widest sector's cells, each row's run widened by a cell on each side
-    k = min(n_cells, int(math.ceil(_sector_cells(float(np.max(np.abs(rmax))), float(np.max(fov)) / 2.0, res))))
     with jax.enable_x64(True):
-        args = (jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
-                jnp.asarray(org, jnp.float64), jnp.zeros(static.window, jnp.int64))
-        master, prob, most = _run(*args, jnp.zeros((k,), jnp.int64), static)
-        if int(most) > 0:  # the bounds are a proof; this only guards against a slip in them
-            master, prob, _ = _run(*args, jnp.zeros((n_cells,), jnp.int64), static)
+        master, prob = _run(jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
+                            jnp.asarray(org, jnp.float64),
+                            jnp.zeros((min(BLOCK, static.window[0] * static.window[1]),), jnp.int64),
+                            static)
     return master, prob
 
 

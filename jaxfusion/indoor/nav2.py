@@ -34,11 +34,12 @@ equal the C library's.  On GPU the transcendental functions differ in the last b
 Sparse, and still sequential: the sensor model is evaluated only on each reading's candidate
 cells (a superset of those inside the cone and nearer than ``r + dr``; elsewhere it is exactly
 0.5, which leaves every cost as it is), found per window row as the run where the row crosses
-the sector, in blocks of 128 cells, as many as the reading's own candidates fill (a loop with a
-run-time trip count, so one body compiles whatever the range), so a 0.5 m reading does not pay
-for a 3 m one; a block finds its cells' rows by comparing them with the rows' cumulative run
-lengths, so a reading's cost goes with its own cells, not with the widest reading's budget; a
-clearing reading runs the same blocks over its visited cells with sensor probability 0;
+the sector, cut into segments of 8 cells, in blocks of 16 segments, as many as the reading's
+own candidates fill (a loop with a run-time trip count, so one body compiles whatever the range),
+so a 0.5 m reading does not pay for a 3 m one; a block finds its segments' rows by comparing
+them with the rows' cumulative segment counts, so a reading's cost goes with its own cells, not
+with the widest reading's budget; a clearing reading runs the same blocks over its visited cells
+with sensor probability 0;
 a scan applies the readings' end-point marks and Bayes updates in order, so readings whose cones
 overlap compose exactly as Nav2 applies them one after another.
 
@@ -68,6 +69,8 @@ _SENSOR_TYPES = ("ALL", "VARIABLE", "FIXED")
 _DBL_MAX = float(np.finfo(np.float64).max)
 #: candidate cells a reading updates per loop step (see :func:`_run`)
 BLOCK = 128
+#: a block is BLOCK // SEGMENT segments, each SEGMENT consecutive cells of one row's run
+SEGMENT = 8
 
 
 def _to_cost(p: float) -> int:
@@ -503,9 +506,8 @@ def _touched(rects: Int[Array, "N 5"], shape: tuple[int, int]) -> Bool[Array, "H
 
 
 def _row_runs(g: _Geometry, origin, static: _Static) -> tuple[Int[Array, " wy"], Int[Array, " wy"]]:
-    """Each window row's run of cells to update, as ``(off, ends)``: ``ends`` the cumulative
-    run lengths (int32) and ``off`` such that the ``j``-th cell of the concatenated runs, in row
-    ``row`` (the number of ``ends <= j``), has column ``off[row] + j``.
+    """Each window row's run of cells to update, as ``(first, count)`` (int32): the run's first
+    column (a map index) and its length, 0 for rows with nothing to update.
 
     For a clearing reading the runs are the visited cells (bounding box, grid and window, the
     whole row); otherwise a superset of the cells where the sensor model may differ from 0.5:
@@ -552,8 +554,7 @@ def _row_runs(g: _Geometry, origin, static: _Static) -> tuple[Int[Array, " wy"],
     last = jnp.minimum(last, jnp.minimum(jnp.minimum(g.bx1, sx - 1), g.x_start + wx_ - 1))
     row_ok = (cy >= g.by0) & (cy <= g.by1) & (cy < sy) & g.run & g.no_wrap
     counts = jnp.where(row_ok & in_sector, jnp.maximum(last - first + 1, 0), 0)
-    ends = jnp.cumsum(counts)
-    return (first - (ends - counts)).astype(jnp.int32), ends.astype(jnp.int32)
+    return first.astype(jnp.int32), counts.astype(jnp.int32)
 
 
 @eqx.filter_jit
@@ -568,17 +569,25 @@ def _run(poses, messages, origin, fences, static: _Static):
     sy, sx = static.shape
     wy = static.window[0]
     fence = fences[0]
-    blk = fences.shape[0]
+    seg = SEGMENT
+    n_seg = fences.shape[0] // seg
     trash = sy * sx
 
-    def block(g, off, ends, i, prob):
-        # the block's cells j of the concatenated runs: row = #(ends <= j), all rows at once
-        # (wy compares a cell; a binary search over the whole budget per reading cost more than
-        # the sensor model), column off[row] + j; no division by the window width
-        j = i * blk + jnp.arange(blk, dtype=jnp.int32)
-        row = jnp.minimum(jnp.sum(j[:, None] >= ends[None, :], axis=1, dtype=jnp.int32), wy - 1)
-        kx = off[row] + j
-        ky = g.y_start.astype(jnp.int32) + row
+    def block(g, first, count, seg_ends, i, prob):
+        # A block is n_seg segments of `seg` consecutive cells of one row's run each (a run
+        # is cut into ceil(count / seg) of them; seg_ends counts them cumulatively over rows).
+        # A segment's row is #(seg_ends <= s): wy compares a segment, not a cell (a cell-wise
+        # lookup, 128 x wy compares a block, ran 12 % slower though the segments' rounding
+        # adds 13 % cells; a binary search over the widest reading's budget for every reading
+        # took about half of the run time).
+        s = i * n_seg + jnp.arange(n_seg, dtype=jnp.int32)
+        row = jnp.minimum(jnp.sum(s[:, None] >= seg_ends[None, :], axis=1, dtype=jnp.int32),
+                          wy - 1)
+        n_row = (count[row] + (seg - 1)) // seg
+        at = ((s - (seg_ends[row] - n_row)) * seg)[:, None] + jnp.arange(seg, dtype=jnp.int32)[None, :]
+        ok = ((s < seg_ends[-1])[:, None] & (at < count[row][:, None])).reshape(-1)
+        kx = (first[row][:, None] + at).reshape(-1)
+        ky = jnp.repeat(g.y_start.astype(jnp.int32) + row, seg)
         vals = _sensor(g, *_cell_offsets(g, kx, ky, origin, fence, static), fence, fences, static)
         vals = jnp.where(g.clear, 0.0, vals)
         if static.params.inflate_cone < 1.0:  # cells the triangle test skips keep their cost
@@ -586,7 +595,7 @@ def _run(poses, messages, origin, fences, static: _Static):
                                           static.params), vals, 0.5)
         # every other visited cell has sensor 0.5, which leaves each cost 0..254 as it is
         # (s p / (s p + (1 - s)(1 - p)) truncates back to c for all c, checked in the tests)
-        flat = jnp.where(j < ends[-1], ky * sx + kx, trash)
+        flat = jnp.where(ok, ky * sx + kx, trash)
         prior = prob.at[flat].get(mode="promise_in_bounds")
         return prob.at[flat].set(_bayes(vals, prior, fence, fences), mode="promise_in_bounds")
 
@@ -594,9 +603,10 @@ def _run(poses, messages, origin, fences, static: _Static):
         g = _geometry(*item, origin, fence, static)
         t = jnp.where(g.t_in, g.t_iy * sx + g.t_ix, trash)  # the end point's cell: 233
         prob = prob.at[t].set(jnp.uint8(233), mode="promise_in_bounds")
-        off, ends = _row_runs(g, origin, static)
-        n_blk = (ends[-1] + blk - 1) // blk
-        prob = lax.fori_loop(0, n_blk, lambda i, p: block(g, off, ends, i, p), prob)
+        first, count = _row_runs(g, origin, static)
+        seg_ends = jnp.cumsum((count + (seg - 1)) // seg)
+        n_blk = (seg_ends[-1] + n_seg - 1) // n_seg
+        prob = lax.fori_loop(0, n_blk, lambda i, p: block(g, first, count, seg_ends, i, p), prob)
         return prob, g.rect
 
     prob0 = jnp.full((sy * sx + 1,), _to_cost(0.5), jnp.uint8)
@@ -688,8 +698,7 @@ def nav2_range_costmap(poses, ranges, min_range, max_range, field_of_view, grid:
     with jax.enable_x64(True):
         master, prob = _run(jnp.asarray(pz, jnp.float64), jnp.asarray(messages, jnp.float32),
                             jnp.asarray(org, jnp.float64),
-                            jnp.zeros((min(BLOCK, static.window[0] * static.window[1]),), jnp.int64),
-                            static)
+                            jnp.zeros((BLOCK,), jnp.int64), static)
     return master, prob
 
 

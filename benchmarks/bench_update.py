@@ -24,7 +24,8 @@ Sections are functions returning table rows and JSON keys (:func:`jax_section`,
 
 Then (:func:`nav2_mode`) the Nav2-exact mode (``jf.nav2_range_costmap``) on 2,000 readings of
 the same geometry, against its NumPy port of Nav2's C++ (on a sample) and, where ``g++`` is
-there, Nav2's update loop compiled from ``nav2_range_layer.cpp``, all on the same readings.
+there, Nav2's update loop compiled from ``nav2_range_layer.cpp``, all on the same readings;
+``--nav2-only`` runs this part alone.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import argparse
 import math
 import os
 import pathlib
+import resource
 import shutil
 import statistics
 import subprocess
@@ -42,7 +44,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _common import last_line, machine, peak_rss_mib, table, timed
+from _common import last_line, machine, peak_rss_mib, table
 
 import jaxfusion as jf
 from jaxfusion.core import update as core_update
@@ -64,8 +66,11 @@ def beams(rng, n):
 def nav2_mode(quick: bool) -> dict:
     """Readings/s of the Nav2-exact mode, its NumPy port and the C++ update loop, same readings.
 
-    Each figure is over >= 3 runs (the C++ one of all the readings per run, the port on a sample:
-    its cost is linear in readings); prints a table and returns the JSON keys."""
+    The JAX mode and the C++ loop (where ``g++`` is there) alternate in ``ROUNDS`` rounds, each
+    JAX call and each C++ pass over all the readings timed on its own (wall, and CPU time: the
+    process's for JAX, the child's for the C++), so a burst of load falls on both alike; the
+    port runs on a sample (its cost is linear in readings).  Prints a table and returns the
+    JSON keys (``*_per_cpu_s`` and ``nav2_vs_cpp_cpu`` from the CPU times)."""
     from jaxfusion.reference.nav2_numpy import nav2_range_costmap_reference
 
     rng = np.random.default_rng(1)
@@ -74,10 +79,40 @@ def nav2_mode(quick: bool) -> dict:
     poses = np.column_stack([x, y, yaw])
     grid = jf.make_grid((0.0, 0.0), RES, (SIZE, SIZE))
     fn = lambda: jf.nav2_range_costmap(poses, r, 0.02, MAX_RANGE, FOV, grid)  # noqa: E731
-    comp, med, runs = timed(fn, repeats=3 if quick else 5)
-    jax_rps = [n / t for t in runs]
-    rows = [dict(impl="jax nav2 mode", readings=n, compile_s=comp, readings_per_s=n / med,
-                 low=min(jax_rps), high=max(jax_rps))]
+    cxx = shutil.which("g++")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = pathlib.Path(tmp)
+        if cxx is not None:
+            src = pathlib.Path(__file__).with_name("nav2_range_layer.cpp")
+            subprocess.run([cxx, "-O2", "-o", tmp / "nav2", src], check=True)
+            fov = np.float32(FOV)
+            table_ = np.column_stack([poses, r, np.full(n, 0.02), np.full(n, MAX_RANGE), np.full(n, fov)])
+            table_.astype(np.float64).tofile(tmp / "readings.f64")
+        calls = 3 if quick else 5
+        t = time.perf_counter()
+        master, prob = jax.block_until_ready(fn())
+        first = time.perf_counter() - t
+        jax_wall, jax_cpu, cpp_rps, cpp_cpu = [], [], [], []
+        for _ in range(ROUNDS):
+            for _ in range(calls):
+                t, c = time.perf_counter(), time.process_time()
+                jax.block_until_ready(fn())
+                jax_wall.append(time.perf_counter() - t)
+                jax_cpu.append(time.process_time() - c)
+            if cxx is not None:
+                c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                res = subprocess.run([tmp / "nav2", tmp / "readings.f64", str(SIZE), str(SIZE), "0", "0", str(RES),
+                                      "1.2", str(calls), tmp / "maps.u8"], check=True, capture_output=True, text=True)
+                c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+                cpp_rps += [float(v) for v in res.stdout.split()[1:]]
+                cpp_cpu.append((c1.ru_utime + c1.ru_stime - c0.ru_utime - c0.ru_stime) / calls)
+        if cxx is not None:
+            maps = np.fromfile(tmp / "maps.u8", np.uint8).reshape(2, SIZE, SIZE)
+    med = statistics.median(jax_wall)
+    jax_rps = [n / t for t in jax_wall]
+    jax_cpu_rps = n / statistics.median(jax_cpu)
+    rows = [dict(impl="jax nav2 mode", readings=n, compile_s=max(first - med, 0.0), readings_per_s=n / med,
+                 low=min(jax_rps), high=max(jax_rps), per_cpu_s=jax_cpu_rps)]
     n_np = 30 if quick else 100
     np_rps = []
     for _ in range(3):
@@ -88,30 +123,22 @@ def nav2_mode(quick: bool) -> dict:
     np_med = float(np.median(np_rps))
     rows.append(dict(impl="numpy port", readings=n_np, readings_per_s=np_med, low=min(np_rps),
                      high=max(np_rps)))
-    out = {"nav2_readings_per_s": round(n / med), "nav2_vs_numpy_port": round(n / med / np_med, 1)}
-    cxx = shutil.which("g++")
+    out = {"nav2_readings_per_s": round(n / med), "nav2_readings_per_cpu_s": round(jax_cpu_rps),
+           "nav2_vs_numpy_port": round(n / med / np_med, 1)}
     if cxx is not None:
-        with tempfile.TemporaryDirectory() as tmp:
-            tmp = pathlib.Path(tmp)
-            src = pathlib.Path(__file__).with_name("nav2_range_layer.cpp")
-            subprocess.run([cxx, "-O2", "-o", tmp / "nav2", src], check=True)
-            fov = np.float32(FOV)
-            table_ = np.column_stack([poses, r, np.full(n, 0.02), np.full(n, MAX_RANGE), np.full(n, fov)])
-            table_.astype(np.float64).tofile(tmp / "readings.f64")
-            res = subprocess.run([tmp / "nav2", tmp / "readings.f64", str(SIZE), str(SIZE), "0", "0", str(RES),
-                                  "1.2", "3", tmp / "maps.u8"], check=True, capture_output=True, text=True)
-            cpp_rps = [float(v) for v in res.stdout.split()[1:]]
-            maps = np.fromfile(tmp / "maps.u8", np.uint8).reshape(2, SIZE, SIZE)
-        master, prob = fn()
         same = bool(np.array_equal(maps[0], np.asarray(prob)) and np.array_equal(maps[1], np.asarray(master)))
         cpp_med = float(np.median(cpp_rps))
+        cpp_cpu_rps = n / statistics.median(cpp_cpu)
         rows.append(dict(impl="C++ update loop (g++ -O2)", readings=n, readings_per_s=cpp_med,
-                         low=min(cpp_rps), high=max(cpp_rps), maps_equal_jax=same))
-        out.update(nav2_cpp_readings_per_s=round(cpp_med), nav2_vs_cpp=round(n / med / cpp_med, 2),
+                         low=min(cpp_rps), high=max(cpp_rps), per_cpu_s=cpp_cpu_rps, maps_equal_jax=same))
+        out.update(nav2_cpp_readings_per_s=round(cpp_med), nav2_cpp_readings_per_cpu_s=round(cpp_cpu_rps),
+                   nav2_vs_cpp=round(n / med / cpp_med, 2), nav2_vs_cpp_cpu=round(jax_cpu_rps / cpp_cpu_rps, 2),
                    nav2_cpp_maps_equal=same)
     print(f"Nav2-exact mode: {n} readings into {SIZE}x{SIZE} at {RES} m, ranges 0.2-{MAX_RANGE} m, "
-          f"cone {math.degrees(FOV):.0f} deg; one update cycle per reading")
-    print(table(rows, ["impl", "readings", "compile_s", "readings_per_s", "low", "high", "maps_equal_jax"]))
+          f"cone {math.degrees(FOV):.0f} deg; one update cycle per reading; JAX and C++ alternated in "
+          f"{ROUNDS} rounds of {calls} passes ('per_cpu_s': readings per CPU second)")
+    print(table(rows, ["impl", "readings", "compile_s", "readings_per_s", "low", "high", "per_cpu_s",
+                       "maps_equal_jax"]))
     return out
 
 

@@ -175,6 +175,23 @@ def test_kernel_equals_reference_cell_for_cell(seed):
     assert master.dtype == jnp.uint8 and master.shape == shape
 
 
+def test_benchmark_geometry_runs_across_many_blocks_match_reference():
+    """Readings as in bench_update (35 deg, up to 3 m at 0.03 m): long rows' runs cut into many
+    segments and blocks, overlapping cones, one reading reaching off the grid and one clearing at
+    max range, cell for cell as the plain-Python port."""
+    poses = np.array([[0.4, 1.0, 0.2], [0.6, 1.1, 0.0], [1.2, 0.3, 1.4], [2.0, 2.0, 2.6],
+                      [0.9, 1.2, -0.7]])
+    ranges = [2.9, 2.4, 1.7, 3.0, 0.6]
+    args = (poses, ranges, [0.02] * 5, [3.0] * 5, [math.radians(35)] * 5)
+    params = dict(clear_on_max_reading=True)
+    got = nav2_range_costmap(*args, make_grid((0.0, 0.0), 0.03, (80, 90)),
+                             Nav2RangeParams(**params))
+    want = R.nav2_range_costmap_reference(*args, (0.0, 0.0), 0.03, (80, 90), **params)
+    np.testing.assert_array_equal(np.asarray(got[1]), want[1])
+    np.testing.assert_array_equal(np.asarray(got[0]), want[0])
+    assert np.count_nonzero(want[1] != 127) > 2000  # the cones updated a good part of the map
+
+
 def test_long_ranges_where_tanh_saturates_match_reference():
     """Ranges of 12-20 m (``tanh`` near 1, where float rounding decides the cost) stay exact."""
     rng = np.random.default_rng(99)

@@ -444,8 +444,8 @@ def nav2_range_update(prob: UInt8[Array, "H W"], pose: Float[Array, " 3"],
                       ) -> tuple[UInt8[Array, "H W"], Int[Array, " 5"]]:
     """One ``processRangeMsg`` on the probability-cost map; pure, un-jitted, float64.
 
-    Every window cell is evaluated; :func:`nav2_range_costmap` runs the same arithmetic batched
-    (the sensor model of many readings at once, only where it is not exactly 0.5).
+    Every window cell is evaluated; :func:`nav2_range_costmap` runs the same arithmetic on each
+    reading's candidate cells only (elsewhere the sensor model is exactly 0.5).
 
     Args:
         prob: ``(H, W)`` uint8 probability costs (``p * 254``), indexed ``[iy, ix]``.

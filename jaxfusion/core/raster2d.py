@@ -336,11 +336,35 @@ class BeamPrep(eqx.Module):
     seg_s: Int[Array, "... U"]
 
 
-def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
-    """Per-beam stage of :func:`rasterise` (same arguments); ``vmap`` it over beams.  With a
-    window set, prepare with the largest window: the smaller ones use its first columns."""
+class BeamScalars(eqx.Module):
+    """The per-beam scalars of :func:`prepare` (leading ``B`` axis for a batch): the beam in its
+    turned frame (``k`` quarter turns, sensor at ``(su, sv)`` cells, cone edges ``(c1, s1)`` and
+    ``(c2, s2)``), its classes' limits and reach.  :func:`prepare_columns` derives the
+    per-column quantities from them; the batched update sorts and slices these few scalars
+    rather than a beam's ``n_u`` columns of each per-column array."""
+
+    k: Int[Array, "..."]
+    cphi: Float[Array, "..."]
+    sphi: Float[Array, "..."]
+    cos_half: Float[Array, "..."]
+    inv_half: Float[Array, "..."]
+    c1: Float[Array, "..."]
+    s1: Float[Array, "..."]
+    c2: Float[Array, "..."]
+    s2: Float[Array, "..."]
+    su: Float[Array, "..."]
+    sv: Float[Array, "..."]
+    R: Float[Array, "..."]
+    band: Float[Array, "..."]
+    clear_limit: Float[Array, "..."]
+    marks: Array
+    clears: Array
+    reach: Float[Array, "..."]
+
+
+def prepare_beam(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamScalars:
+    """The per-beam scalars of :func:`prepare` (same arguments); ``vmap`` it over beams."""
     res = jnp.float32(grid.resolution)
-    H, W = grid.shape
     gx = (x - grid.origin[0]) / res
     gy = (y - grid.origin[1]) / res
     # turn by k quarter turns so the axis is within 45 degrees of u; (u, v) are then
@@ -354,28 +378,59 @@ def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind
     ca, sa = jnp.cos(half_angle), jnp.sin(half_angle)
     c1, s1 = cphi * ca + sphi * sa, sphi * ca - cphi * sa  # edge at phi - alpha
     c2, s2 = cphi * ca - sphi * sa, sphi * ca + cphi * sa  # edge at phi + alpha
-
-    col = jnp.floor(su).astype(jnp.int32) + window.u_start + jnp.arange(window.n_u, dtype=jnp.int32)
-    du_cells = col.astype(jnp.float32) + 0.5 - su
-    lo, _ = _column_interval(du_cells, c1, s1, c2, s2, jnp.float32(window.reach) / res)
-    j0 = jnp.floor(lo + sv - 0.5).astype(jnp.int32) - 1  # first v index of each column
-    du = du_cells * res
-    dv0 = (j0.astype(jnp.float32) + 0.5 - sv) * res
-    # run lines: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
-    line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
-    x_run = (k == 1) | (k == 3)
-    line_ok = jnp.where(x_run, (line >= 0) & (line < H), (line >= H) & (line < H + W))
     marks, clears, clear_limit = beam_limits(kind, R, max_range, band)
     R = jnp.asarray(R, jnp.float32)
     band = jnp.asarray(band, jnp.float32)
     reach = jnp.where(marks, R + band, jnp.where(clears, clear_limit, 0.0))
-    seg_o, seg_n = _own_columns(window, du_cells, c1, s1, c2, s2, reach / res, sv, j0)
+    return BeamScalars(k=k, cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle, c1=c1, s1=s1, c2=c2,
+                       s2=s2, su=su, sv=sv, R=R, band=band, clear_limit=clear_limit, marks=marks, clears=clears,
+                       reach=reach)
+
+
+def _column_du(window: ConeWindow, bs: BeamScalars):
+    col = jnp.floor(bs.su).astype(jnp.int32) + window.u_start + jnp.arange(window.n_u, dtype=jnp.int32)
+    return col, col.astype(jnp.float32) + 0.5 - bs.su
+
+
+def segment_count(window: ConeWindow, grid: Grid, bs: BeamScalars) -> Int[Array, ""]:
+    """How many segments of :data:`SEG_CELLS` cells one beam's own cone needs, ``sum(seg_n)``
+    of :func:`prepare_columns` (the batched update's sort key), without the other columns'
+    quantities."""
+    _, du_cells = _column_du(window, bs)
+    res = jnp.float32(grid.resolution)
+    _, seg_n = _own_columns(window, du_cells, bs.c1, bs.s1, bs.c2, bs.s2, bs.reach / res, bs.sv, None)
+    return jnp.sum(seg_n)
+
+
+def prepare_columns(window: ConeWindow, grid: Grid, bs: BeamScalars) -> BeamPrep:
+    """The per-column quantities of one beam's window from its :func:`prepare_beam` scalars:
+    the :class:`BeamPrep` that :func:`prepare` gives."""
+    res = jnp.float32(grid.resolution)
+    H, W = grid.shape
+    k = bs.k
+    col, du_cells = _column_du(window, bs)
+    lo, _ = _column_interval(du_cells, bs.c1, bs.s1, bs.c2, bs.s2, jnp.float32(window.reach) / res)
+    j0 = jnp.floor(lo + bs.sv - 0.5).astype(jnp.int32) - 1  # first v index of each column
+    du = du_cells * res
+    dv0 = (j0.astype(jnp.float32) + 0.5 - bs.sv) * res
+    # run lines: x-runs (k = 1, 3) live in buffer row iy, y-runs (k = 0, 2) in row H + ix
+    line = jnp.select([k == 0, k == 1, k == 2], [H + col, col, H - col - 1], -col - 1)
+    x_run = (k == 1) | (k == 3)
+    line_ok = jnp.where(x_run, (line >= 0) & (line < H), (line >= H) & (line < H + W))
+    seg_o, seg_n = _own_columns(window, du_cells, bs.c1, bs.s1, bs.c2, bs.s2, bs.reach / res, bs.sv, j0)
     return BeamPrep(
-        k=k, flip=(k == 1) | (k == 2), cphi=cphi, sphi=sphi, cos_half=ca, inv_half=1.0 / half_angle,
-        R=R, band=band, clear_limit=clear_limit, marks=marks, clears=clears, reach=reach, col=col,
-        j0=j0, du=du, dv0=dv0, along0=du * cphi + dv0 * sphi, across0=dv0 * cphi - du * sphi,
-        line=line.astype(jnp.int32), line_ok=line_ok, du_cells=du_cells, sv=sv, seg_o=seg_o, seg_n=seg_n,
+        k=k, flip=(k == 1) | (k == 2), cphi=bs.cphi, sphi=bs.sphi, cos_half=bs.cos_half, inv_half=bs.inv_half,
+        R=bs.R, band=bs.band, clear_limit=bs.clear_limit, marks=bs.marks, clears=bs.clears, reach=bs.reach,
+        col=col, j0=j0, du=du, dv0=dv0, along0=du * bs.cphi + dv0 * bs.sphi, across0=dv0 * bs.cphi - du * bs.sphi,
+        line=line.astype(jnp.int32), line_ok=line_ok, du_cells=du_cells, sv=bs.sv, seg_o=seg_o, seg_n=seg_n,
         seg_s=_cumsum(seg_n, block=False) - seg_n)
+
+
+def prepare(window: ConeWindow, grid: Grid, x, y, yaw, half_angle, R, band, kind, max_range) -> BeamPrep:
+    """Per-beam stage of :func:`rasterise` (same arguments); ``vmap`` it over beams.  With a
+    window set, prepare with the largest window: the smaller ones use its first columns.
+    The same as :func:`prepare_columns` of :func:`prepare_beam`."""
+    return prepare_columns(window, grid, prepare_beam(window, grid, x, y, yaw, half_angle, R, band, kind, max_range))
 
 
 def columns(pp: BeamPrep, n_u: int) -> BeamPrep:
@@ -447,6 +502,8 @@ def _own_columns(window: ConeWindow, du_cells, c1, s1, c2, s2, reach_cells, sv, 
     # past the reach the chord is 0 and the interval a point: no cell there
     n = jnp.where(jnp.abs(du_cells) <= reach_cells + SEG_MARGIN, n, 0.0)
     seg_n = jnp.ceil(n / SEG_CELLS).astype(jnp.int32)
+    if j0 is None:
+        return None, seg_n
     # (clipped only so that an empty column's far-off bound converts to int32)
     seg_o = jnp.clip(jl - j0.astype(jnp.float32), -window.n_v, 2 * window.n_v).astype(jnp.int32)
     return seg_o, seg_n
@@ -680,7 +737,8 @@ def gather_runs(buffer, window: ConeWindow, row, start, n: int | None = None) ->
     return out.reshape(row.shape + (n,))
 
 
-__all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "prepare", "columns", "cells",
+__all__ = ["ConeWindow", "cone_window", "cone_windows", "Raster", "BeamPrep", "BeamScalars", "prepare",
+           "prepare_beam", "prepare_columns", "segment_count", "columns", "cells",
            "SEG_CELLS", "SEG_MARGIN", "SEG_BLOCK", "segment_bound", "segment_columns", "segment_cells",
            "rasterise", "run_offset", "add_runs", "crop_runs", "beam_limits", "bearing",
            "run_buffer_shape", "scatter_runs", "run_buffer", "gather_runs"]

@@ -38,7 +38,8 @@ from jaxfusion.core.raster2d import (
     cone_windows,
     crop_runs,
     gather_runs,
-    prepare,
+    prepare_beam,
+    prepare_columns,
     rasterise,
     run_buffer,
     run_buffer_shape,
@@ -46,6 +47,7 @@ from jaxfusion.core.raster2d import (
     segment_bound,
     segment_cells,
     segment_columns,
+    segment_count,
 )
 
 P_EPS = 1e-6
@@ -406,11 +408,7 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
 
     def prep_one(org, x, y, yaw, fov, R, band, kind, rmax):
         g = Grid(origin=org, resolution=res, shape=grid_shape)
-        return prepare(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
-
-    def prep(idx):
-        return jax.vmap(prep_one)(origin[idx], flat.x[idx], flat.y[idx], flat.yaw[idx], flat.fov[idx], R[idx],
-                                  band[idx], kind[idx], flat.max_range[idx])
+        return prepare_beam(big, g, x, y, yaw, fov / 2, R, band, kind, rmax)
 
     grid = Grid(origin=grids.origin[0], resolution=res, shape=grid_shape)  # shape and resolution only
     n = N * B
@@ -419,12 +417,13 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     C = max(1, min(chunk, -(-n // 2)))
     n_chunks = -(-n // C)
     pad = n_chunks * C - n
-    # sort the beams by how many segments their own cone needs; each chunk gathers its beams'
-    # prepared arrays (as cheap as slicing sorted ones, and the beams are prepared once); the
-    # chunks' padding repeats the largest beam with ``real`` False, which zeroes its increments
-    # and its tag
-    pp_all = prep(jnp.arange(n))
-    need = jnp.sum(pp_all.seg_n, axis=-1)
+    # sort the beams by how many segments their own cone needs; only the beams' scalars are
+    # sorted and cut into chunks (a beam's columns are prepared inside its chunk's loop step:
+    # gathering each chunk's columns of all beams' prepared arrays cost more than preparing
+    # them there); the chunks' padding repeats the largest beam with ``real`` False, which
+    # zeroes its increments and its tag
+    bs_all = jax.vmap(prep_one)(origin, flat.x, flat.y, flat.yaw, flat.fov, R, band, kind, flat.max_range)
+    need = jax.vmap(lambda b: segment_count(big, grid, b))(bs_all)
     order = jnp.argsort(need, stable=True)
     take = jnp.concatenate([order, jnp.broadcast_to(order[-1:], (pad,))]) if pad else order
 
@@ -433,10 +432,8 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
 
     G = SEG_BLOCK
     rows_n, width = run_buffer_shape(grid, big)
-    # blocks of each chunk: as many as its largest beam's segments need
-    blocks = (jnp.max(chunked(need[take]), axis=1) + (G - 1)) // G
-    xs = (chunked(take), chunked(flat.confidence[take]), chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n),
-          blocks, None if sid is None else chunked(sid[take]))
+    xs = (jax.tree_util.tree_map(lambda a: chunked(a[take]), bs_all), chunked(flat.confidence[take]),
+          chunked(jnp.arange(n + pad) < n), chunked(map_of[take] * rows_n), None if sid is None else chunked(sid[take]))
     l_prior = logit(config.prior)
     layer_buf = None
     if layer is not None:
@@ -471,13 +468,16 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
     # cells count, so it first walks the blocks for its flags (any-reductions per beam).
     def body(ci, carry):
         buf, cases = carry
-        idx, conf, real, row0, nb, sid_c = jax.tree_util.tree_map(
+        bs, conf, real, row0, sid_c = jax.tree_util.tree_map(
             lambda a: jax.lax.dynamic_index_in_dim(a, ci, keepdims=False), xs)
-        # (the boundary keeps the chunk's inputs materialised: fused into the per-cell loop,
-        # their gathers are recomputed there, several times slower)
-        pp = jax.tree_util.tree_map(lambda a: a[idx], pp_all)
+        pp = jax.vmap(lambda b: prepare_columns(big, grid, b))(bs)
+        # blocks of the chunk: as many as its largest beam's segments need (counted on the
+        # columns prepared here; the sort key only has to be close, for speed)
+        nb = (jnp.max(jnp.sum(pp.seg_n, axis=-1)) + (G - 1)) // G
         # the column of every segment, once for all the chunk's blocks
         cols = jax.vmap(lambda p: segment_columns(p, n_seg_all))(pp)
+        # (the boundary keeps the chunk's prepared columns materialised: fused into the
+        # per-cell loop, their gathers are recomputed there, several times slower)
         pp, cols, conf, real, row0, nb, sid_c = jax.lax.optimization_barrier((pp, cols, conf, real, row0, nb, sid_c))
         marks = pp.marks & real
         if gate is None:
@@ -506,7 +506,7 @@ def batched_update_many(config: UpdateConfig, grids: Grid, model: SensorModel, b
         acc = jax.vmap(lambda b: crop_runs(grid, big, b))(buf.reshape(N, rows_n, width))
         return jnp.clip(logodds + acc, config.clamp_min, config.clamp_max)
 
-    out = jax.lax.cond(blocks[0] < 0, fold, fold, buf, logodds)
+    out = jax.lax.cond(need[0] < 0, fold, fold, buf, logodds)
     cases = jnp.zeros(n, jnp.int32).at[order].set(cases.reshape(-1)[:n])
     return out, kind.reshape(N, B), cases.reshape(N, B)
 

@@ -312,3 +312,28 @@ def test_segments_evaluate_far_fewer_cells_than_the_window():
         jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
         jnp.full(n, math.radians(17.5), jnp.float32), R, 0.03 * R, kind, jnp.float32(3.0))
     assert float(np.mean(np.asarray(need))) * raster2d.SEG_CELLS < window.size / 3
+
+
+def test_segment_count_is_the_prepared_columns_segment_total():
+    """The batched update sorts beams by :func:`segment_count` of their :func:`prepare_beam`
+    scalars (computed apart from the columns) and prepares each chunk's columns with
+    :func:`prepare_columns`: the count equals those columns' ``sum(seg_n)``, beam by beam."""
+    g = jf.make_grid((0.0, 0.0), 0.03, (200, 200))
+    window = raster2d.cone_window(0.03, 3.0, math.radians(35), 0.09)
+    rng = np.random.default_rng(5)
+    n = 256
+    x, y = rng.uniform(0.5, 5.5, n), rng.uniform(0.5, 5.5, n)
+    yaw, r = rng.uniform(-np.pi, np.pi, n), rng.uniform(0.2, 3.0, n)
+    yaw[:32] = rng.integers(0, 4, 32) * np.pi / 2 + np.pi / 4  # the widest column spans
+    r[:8] = np.inf
+    kind, R = jf.classify_readings(jnp.asarray(r, jnp.float32), 0.02, 3.0)
+
+    def both(*a):
+        bs = raster2d.prepare_beam(window, g, *a, jnp.float32(3.0))
+        return raster2d.segment_count(window, g, bs), jnp.sum(raster2d.prepare_columns(window, g, bs).seg_n)
+
+    count, total = jax.jit(jax.vmap(both))(
+        jnp.asarray(x, jnp.float32), jnp.asarray(y, jnp.float32), jnp.asarray(yaw, jnp.float32),
+        jnp.full(n, math.radians(17.5), jnp.float32), R, 0.03 * R, kind)
+    assert int(np.min(np.asarray(count))) > 0
+    np.testing.assert_array_equal(np.asarray(count), np.asarray(total))

@@ -324,9 +324,12 @@ def batched_update(config: UpdateConfig, grid: Grid, model: SensorModel, beams: 
                    ) -> tuple[Float[Array, "H W"], Int[Array, " B"], Int[Array, " B"]]:
     """The batched update as one pass: rasterise, evaluate the model, (gate,) slice-scatter.
 
-    Pure kernel (not jitted).  Beams are prepared per beam (:func:`jaxfusion.core.raster2d.prepare`),
-    sorted by how many segments of :data:`~jaxfusion.core.raster2d.SEG_CELLS` cells their own
-    cone needs and cut into chunks of ``chunk`` beams; each chunk evaluates its beams' segments
+    Pure kernel (not jitted).  Each beam's scalars are prepared
+    (:func:`jaxfusion.core.raster2d.prepare_beam`), the beams sorted by how many segments of
+    :data:`~jaxfusion.core.raster2d.SEG_CELLS` cells their own cone needs
+    (:func:`~jaxfusion.core.raster2d.segment_count`) and cut into chunks of ``chunk`` beams;
+    each chunk prepares its beams' columns (:func:`~jaxfusion.core.raster2d.prepare_columns`)
+    and evaluates their segments
     in blocks of :data:`~jaxfusion.core.raster2d.SEG_BLOCK` (as many as its largest beam needs:
     a dynamic trip count, so one loop body serves every count) and adds them into a run
     buffer.  The ``(B, n_u, n_v)`` cell arrays never exist at once, and a short echo is not

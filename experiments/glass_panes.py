@@ -43,8 +43,10 @@ their PNGs and, in each ``.rrd``, their fitted maps (one view each) and metrics,
 checkpoints over the log (the readings so far) and at its end, so they are time series too.
 The cells the readings leave to the prior (``prior_decided``: concave corners, pane ends past
 the cones' nearest points) take the inverse-model map's state (the ultrasound layer for
-``forward``, the gate's fused map for ``forward_fused``); ``--forward-fallback prior`` leaves
-them at the prior (free) instead.
+``forward``, the gate's fused map for ``forward_fused``); ``--forward-fallback band`` gives it
+only to those within the inverse model's range band (0.08 m) of a surface the readings decided
+(farther ones, where the inverse model's arc would extend structure no reading confirmed, stay
+at the prior: free, not known), ``--forward-fallback prior`` to none.
 
 ``--seeds 0 1 2 3`` maps every chosen scenario on each seed instead (no figures or
 recordings) and prints each number's range over the seeds, also written to
@@ -83,9 +85,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--latent-normals", action="store_true",
                     help="forward kinds: each cell's surface normal an unknown of the fit (orientation='latent'; "
                          "default: the map's structure tensor, held fixed within a round)")
-    ap.add_argument("--forward-fallback", choices=("inverse", "prior"), default=G.SETTINGS["forward_fallback"],
+    ap.add_argument("--forward-fallback", choices=G.FORWARD_FALLBACKS, default=G.SETTINGS["forward_fallback"],
                     help="forward kinds: the cells the readings leave to the prior take the inverse-model map's state "
-                         "(inverse, default) or stay at the prior (prior: free, and not known)")
+                         "in every such cell (inverse, default), only within its range band of a surface the readings "
+                         "decided (band; the rest stay at the prior), or stay at the prior (prior: free, and not known)")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
     ap.add_argument("--frame-every", type=int, default=G.SETTINGS["frame_every"],
                     help="Fig. 6 temporal down-sampling: keep every N-th frame of each camera (default %(default)s)")

@@ -235,20 +235,37 @@ def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
     return tuple(sorted(e for e in ends if 0 < e < n_steps))
 
 
+#: the forward kinds' fallbacks for the cells the readings leave to the prior (``prior_decided``):
+#: ``"inverse"`` (default) the inverse-model map's state in every such cell, ``"band"`` only within
+#: the inverse model's range band of a surface the readings decided (the rest free, not known:
+#: scenario 2's pane no longer widens past its free end, but the foot's corner cells 4-5 cells
+#: from the decided pane and wall are left unknown), ``"prior"`` none (free, not known)
+FORWARD_FALLBACKS = ("band", "inverse", "prior")
+
+
 def _fallback(kind: str, s: dict, inverse: dict):
     """The inverse-model map whose occupied cells a forward kind's ``prior_decided`` cells take
-    (``forward_fallback="inverse"``): the ultrasound layer for ``forward``, the gate's fused
-    map for ``forward_fused`` (:func:`run_scenario_maps` builds it whenever ``forward_fused`` is
-    asked for); None under ``"prior"``."""
+    (``forward_fallback="band"`` or ``"inverse"``): the ultrasound layer for ``forward``, the
+    gate's fused map for ``forward_fused`` (:func:`run_scenario_maps` builds it whenever
+    ``forward_fused`` is asked for); None under ``"prior"``."""
+    if s["forward_fallback"] not in FORWARD_FALLBACKS:
+        raise ValueError(f"forward_fallback must be one of {FORWARD_FALLBACKS}, got {s['forward_fallback']!r}")
     if s["forward_fallback"] == "prior":
         return None
-    if s["forward_fallback"] != "inverse":
-        raise ValueError(f"forward_fallback must be 'inverse' or 'prior', got {s['forward_fallback']!r}")
     if kind == "forward_fused":
         if "fused_occupied" not in inverse:
             raise ValueError("forward_fused's inverse fallback needs the gate's fused map, which was not built")
         return inverse["fused_occupied"]
     return inverse["ultrasound_occupied"]
+
+
+def _fallback_reach(s: dict, model: SensorModel | None, max_range: float) -> float | None:
+    """:func:`jaxfusion.indoor.forward.forward_map`'s ``fallback_reach`` (m): under ``"band"``
+    the ultrasound inverse model's range band (``SensorModel.max_band``, 0.08 m for the
+    default two-Gaussian model), else None (every prior-decided cell, or none)."""
+    if s["forward_fallback"] != "band":
+        return None
+    return float(kind_params("ultrasound", s, model).model.max_band(max_range, s["resolution"]))
 
 
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
@@ -283,7 +300,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
     # forward_fused needs the camera layer, and under the inverse fallback the gate's fused map
     # (its prior-decided cells take that map's state, whichever kinds were asked for)
     need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set()) | (
-        {"fused"} if "forward_fused" in fwd and s["forward_fallback"] == "inverse" else set())
+        {"fused"} if "forward_fused" in fwd and s["forward_fallback"] != "prior" else set())
     kinds = tuple(k for k in KINDS if k in kinds or k in need)
     sc = get_scenario(name)
     log = run_scenario(name, seed)
@@ -345,6 +362,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                     print(f"  {name} {vkind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         for part in ("metrics", "summary", "maps"):  # in the order of KINDS, as before
             out[part] = {k: out[part][k] for k in kinds}
+        reach = _fallback_reach(s, model, float(np.nanmax(np.asarray(beams.max_range)))) if fwd else None
         for kind in fwd:
             from jaxfusion.indoor.forward import forward_map
 
@@ -353,7 +371,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                 cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
                 fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model,
                                   orientation=s["forward_orientation"],
-                                  fallback_occupied=_fallback(kind, s, snaps[end]))
+                                  fallback_occupied=_fallback(kind, s, snaps[end]), fallback_reach=reach)
                 occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
                 record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
                              step_time)
@@ -362,13 +380,13 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             inv = {f"{k}_occupied": v["occupied"] for k, v in out["maps"].items()}
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
                               model=forward_model, orientation=s["forward_orientation"],
-                              fallback_occupied=_fallback(kind, s, inv))
+                              fallback_occupied=_fallback(kind, s, inv), fallback_reach=reach)
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),
                                   "log_likelihood": list(fit.log_likelihood), "seconds": fit.seconds,
                                   "prior_decided_cells": int(np.asarray(fit.prior_decided).sum()),
-                                  "fallback": s["forward_fallback"]}
+                                  "fallback": s["forward_fallback"], "fallback_reach": reach}
             out["metrics"][kind] = metrics
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}

@@ -90,7 +90,10 @@ panes of the glass-pane scenarios came out short at their stands and at the wall
 marks such cells ``prior_decided`` (the readings' first-order gain for moving the cell from the
 prior to ``p = 0.5`` is below the prior's penalty for the move); left free they are not
 ``known``, and :func:`forward_map` can give them an inverse-model map's state instead
-(``fallback_occupied``).
+(``fallback_occupied``), in every such cell or (``fallback_reach``, the inverse model's range
+band) only within that band of a surface the readings decided (:func:`fallback_cells`): the
+readings cannot tell the inverse model's arc past a pane's free end from the pane's own last
+cells, and the band keeps the arc from extending structure that no reading confirmed.
 
 :func:`fit_forward_map` returns a :class:`ForwardFit` with the map, the result code, the steps
 and the final log-likelihood.
@@ -958,8 +961,58 @@ __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structu
            "ForwardFit", "fit_forward_map", "flat_beams"]
 
 
+def within_reach(mask, reach_cells: float) -> np.ndarray:
+    """``(H, W)`` bool: the cells whose centre lies within ``reach_cells`` cells (Euclidean,
+    centre to centre) of a cell of ``mask`` (host NumPy; ``mask`` itself included).
+
+    Raises:
+        ValueError: for a negative or non-finite ``reach_cells``.
+    """
+    m = np.asarray(mask, bool)
+    if not (math.isfinite(reach_cells) and reach_cells >= 0):
+        raise ValueError(f"reach_cells must be a finite number >= 0, got {reach_cells!r}")
+    k = int(math.floor(reach_cells))
+    h, w = m.shape
+    pad = np.pad(m, k)
+    out = np.zeros_like(m)
+    for dy in range(-k, k + 1):
+        for dx in range(-k, k + 1):
+            if dy * dy + dx * dx <= reach_cells * reach_cells + 1e-9:
+                out |= pad[k + dy:k + dy + h, k + dx:k + dx + w]
+    return out
+
+
+def fallback_cells(fit: ForwardFit, resolution: float, reach: float | None) -> np.ndarray:
+    """``(H, W)`` bool: the ``prior_decided`` cells of ``fit`` that may take an inverse-model
+    map's state (:func:`forward_map`'s ``fallback_occupied``).
+
+    ``reach`` None: every one.  A number (m): only those within ``reach`` of a surface the
+    readings did decide (a cell occupied in ``fit`` and not ``prior_decided``, the camera's fixed
+    cells included).  A first-echo sensor leaves to the prior both a decided surface's hidden
+    part (a concave corner's inside, a pane's cells beside the cells its echoes hold) and the
+    inverse model's arc beyond a surface's end (scenario 2's free pane end, seen only at the
+    echo's range, where the arc past the end and the pane's own last cells are worth the same
+    ~0.02 nats a cell to the readings): the readings cannot tell them apart.  The inverse model
+    marks a surface within its range band of where the readings put it, so within that band
+    (``SensorModel.max_band``) its occupied cells are taken as the decided surface's, and farther
+    ones, which would extend structure no reading confirmed, stay at the prior (free, not known).
+
+    Raises:
+        ValueError: for a negative ``reach`` or a non-positive ``resolution``.
+    """
+    dec = np.asarray(fit.prior_decided, bool)
+    if reach is None:
+        return dec
+    if not (math.isfinite(reach) and reach >= 0):
+        raise ValueError(f"fallback_reach must be None or a finite number >= 0 (m), got {reach!r}")
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise ValueError(f"resolution must be > 0, got {resolution!r}")
+    decided = np.asarray(fit.occupied, bool) & ~dec
+    return dec & within_reach(decided, reach / resolution)
+
+
 def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
-                fallback_occupied=None, **fit_kw) -> ForwardFit:
+                fallback_occupied=None, fallback_reach: float | None = None, **fit_kw) -> ForwardFit:
     """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
 
     Args:
@@ -976,10 +1029,15 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
             the readings decide, the inverse model where they cannot (concave corners, pane ends
             past the cones' nearest points, which the inverse model's arcs paint).  The cells it
             makes occupied are ``known``.  None: they stay at the prior (free, and not known).
+        fallback_reach: None (default): every ``prior_decided`` cell takes the fallback's state;
+            a distance (m, the inverse model's range band, ``SensorModel.max_band``): only
+            those within it of a surface the readings decided (:func:`fallback_cells`); the
+            rest stay at the prior, free and not known.
         fit_kw: passed to :func:`fit_forward_map`.
 
     Raises:
-        ValueError: for a ``fallback_occupied`` not of the grid's shape (and see
+        ValueError: for a ``fallback_occupied`` not of the grid's shape, a negative
+            ``fallback_reach`` (and see
             :func:`fit_forward_map`).
     """
     flat = flat_beams(beams)
@@ -988,13 +1046,15 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
     p = np.clip(np.asarray(us_prob, np.float64), 1e-6, 1 - 1e-6)
     init = np.log(p / (1 - p)).astype(np.float32)
     fb = None
+    if fallback_reach is not None and not (math.isfinite(fallback_reach) and fallback_reach >= 0):
+        raise ValueError(f"fallback_reach must be None or a finite number >= 0 (m), got {fallback_reach!r}")
     if fallback_occupied is not None:
         fb = np.asarray(fallback_occupied, bool)
         if fb.shape != tuple(grid.shape):
             raise ValueError(f"fallback_occupied must have shape {tuple(grid.shape)}, got {fb.shape}")
     fit = fit_forward_map(model, grid, flat, init, fixed=camera_occupied, **fit_kw)
     if fb is not None:
-        dec = np.asarray(fit.prior_decided)
+        dec = fallback_cells(fit, float(grid.resolution), fallback_reach)
         occ = np.where(dec, fb, np.asarray(fit.occupied))
         fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit,
                           (jnp.asarray(occ), jnp.asarray(np.asarray(fit.known) | (dec & occ))))
@@ -1004,4 +1064,4 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
     return fit
 
 
-__all__ += ["forward_map"]
+__all__ += ["within_reach", "fallback_cells", "forward_map"]

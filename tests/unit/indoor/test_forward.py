@@ -396,13 +396,82 @@ def test_the_glass_pane_experiments_forward_kinds_fall_back_on_their_own_inverse
     inv = {"ultrasound_occupied": us, "fused_occupied": fused}
     s = dict(G.SETTINGS)
     assert s["forward_fallback"] == "inverse"
-    assert G._fallback("forward", s, inv) is us
-    assert G._fallback("forward_fused", s, inv) is fused
+    for fb in ("band", "inverse"):
+        assert G._fallback("forward", dict(s, forward_fallback=fb), inv) is us
+        assert G._fallback("forward_fused", dict(s, forward_fallback=fb), inv) is fused
     with pytest.raises(ValueError, match="forward_fused's inverse fallback needs the gate's fused map"):
         G._fallback("forward_fused", s, {"ultrasound_occupied": us})  # never the ultrasound layer instead
     assert G._fallback("forward", dict(s, forward_fallback="prior"), inv) is None
-    with pytest.raises(ValueError, match="forward_fallback must be 'inverse' or 'prior', got 'both'"):
+    with pytest.raises(ValueError, match=r"forward_fallback must be one of \('band', 'inverse', 'prior'\), got 'both'"):
         G._fallback("forward", dict(s, forward_fallback="both"), inv)
+    # under "band" the reach is the inverse model's range band: 2 sigma_r of the two-Gaussian model
+    band = dict(s, forward_fallback="band")
+    assert G._fallback_reach(band, None, 3.0) == pytest.approx(2.0 * 0.04)
+    assert G._fallback_reach(band, ForouherGaussian(sigma_r=0.05, band_sigmas=3.0), 3.0) == pytest.approx(0.15)
+    assert G._fallback_reach(s, None, 3.0) is None
+
+
+def _fit_of(occupied, prior_decided):
+    """A :class:`ForwardFit` with the given occupied and prior-decided cells (what
+    :func:`F.fallback_cells` reads) and placeholders elsewhere."""
+    z = jnp.zeros(occupied.shape, jnp.float32)
+    return F.ForwardFit(logits=z, prob=z, occupied=jnp.asarray(occupied), known=jnp.asarray(~prior_decided),
+                        result=(0,), steps=(1,), log_likelihood=(0.0,), log_posterior=((0.0, 0.0),), seconds=0.0,
+                        normal=z, influence=z, prior_decided=jnp.asarray(prior_decided))
+
+
+def test_the_fallback_paints_the_inverse_map_only_within_its_band_of_a_surface_the_readings_decided():
+    """Scenario 2's free pane end: the readings decide the pane (a column of cells), but leave
+    to the prior both the cells beside it and the inverse model's arc past its end (no reading
+    looks through either).  Within the band (0.08 m, 2.67 cells of 0.03 m) of the decided pane
+    the fallback takes the inverse map's state; the arc farther out stays free and not known.
+    With no reach (the old fallback) the arc is painted and the pane grows past its end."""
+    res = 0.03
+    occ = np.zeros((20, 20), bool)
+    occ[0:10, 5] = True  # the pane the readings decided, rows 0-9
+    dec = np.zeros_like(occ)
+    dec[:, 2:14] = ~occ[:, 2:14]  # everything around it is left to the prior
+    inverse = occ.copy()
+    inverse[0:10, 4] = True  # the inverse model's mark beside the pane (its thickness)
+    arc = [(10 + i, 6 + i) for i in range(6)]  # its arc past the pane's end, diagonally away
+    for r, c in arc:
+        inverse[r, c] = True
+    fit = _fit_of(occ, dec)
+    near = F.fallback_cells(fit, res, 0.08)
+    assert near[0:10, 4].all()  # beside the decided pane: within the band
+    assert near[10, 6] and not near[11, 7]  # the arc's first cell (1.4 cells away) and its second (2.8)
+    assert not near[occ].any()  # decided cells are never the fallback's
+    np.testing.assert_array_equal(F.fallback_cells(fit, res, None), dec)  # no reach: every one
+    assert not F.fallback_cells(fit, res, 0.0).any()  # a zero band: none (the prior fallback)
+    with pytest.raises(ValueError, match="fallback_reach must be None or a finite number >= 0"):
+        F.fallback_cells(fit, res, -0.01)
+    with pytest.raises(ValueError, match="resolution must be > 0"):
+        F.fallback_cells(fit, 0.0, 0.08)
+    # through forward_map's own rule (the part after the fit): what the pane's extent becomes
+    for reach, rows in ((0.08, 11), (None, 16)):
+        cells = F.fallback_cells(fit, res, reach)
+        painted = np.where(cells, inverse, occ)
+        assert np.nonzero(painted.any(axis=1))[0].max() + 1 == rows
+
+
+@given(seed=st.integers(0, 2**31 - 1), reach=st.floats(0.0, 4.0))
+@settings(max_examples=25, deadline=None)
+def test_within_reach_matches_a_brute_force_distance_test(seed, reach):
+    m = np.random.default_rng(seed).random((9, 11)) < 0.08
+    got = F.within_reach(m, reach)
+    iy, ix = np.nonzero(m)
+    yy, xx = np.mgrid[0:9, 0:11]
+    d2 = (yy[..., None] - iy) ** 2 + (xx[..., None] - ix) ** 2
+    want = (d2 <= reach * reach + 1e-9).any(axis=-1) if iy.size else np.zeros_like(m)
+    np.testing.assert_array_equal(got, want)
+
+
+def test_within_reach_and_forward_map_reject_a_negative_reach():
+    with pytest.raises(ValueError, match="reach_cells must be a finite number >= 0, got -1"):
+        F.within_reach(np.zeros((3, 3), bool), -1)
+    grid = make_grid((0.0, 0.0), 0.05, (30, 30))
+    with pytest.raises(ValueError, match="fallback_reach must be None or a finite number >= 0 \\(m\\), got nan"):
+        F.forward_map(grid, _some_beams(), np.full((30, 30), 0.5), fallback_reach=float("nan"))
 
 
 @eqx.filter_jit

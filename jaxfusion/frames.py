@@ -129,7 +129,15 @@ def as_pose_matrix(pose) -> Float[Array, "4 4"]:
     p = jnp.asarray(pose, jnp.float32)
     if shp == (4, 4):
         return p
+    if shp == (5,):
+        # one compiled call on the host, where pose_matrix's ~30 eager operations cost ~4 ms (the
+        # simulator and the replay call this once per camera frame); the same float32 values:
+        # with roll 0 every product the compiler may fuse multiplies by an exact 1 or 0
+        return _pose5(p)
     return pose_matrix(*[p[i] for i in range(shp[0])])
+
+
+_pose5 = jax.jit(lambda p: pose_matrix(p[0], p[1], p[2], p[3], p[4]))
 
 
 def transform_points(pose: Float[Array, "4 4"], points: Float[Array, "N 3"]) -> Float[Array, "N 3"]:

@@ -27,6 +27,7 @@ the vertical, tested by the same dot products in the beam frame.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -89,12 +90,15 @@ def _lanes(n: int) -> int:
     return -(-int(n) // RUN_LANES) * RUN_LANES
 
 
+@functools.lru_cache(maxsize=512)
 def _max_column_span(reach_cells: float, half_angle: float) -> float:
     """Largest length (cells) of a column's intersection with a cone of radius ``reach_cells``
     and half angle ``half_angle`` whose axis is within 45 degrees of the column normal,
     sampled densely (the span is Lipschitz in both arguments; a 1-cell margin is added by the
     caller).  Every window's runs start where a cone of its own reach enters the column
-    (:func:`run_offset` for the smaller windows of a :func:`cone_windows` set)."""
+    (:func:`run_offset` for the smaller windows of a :func:`cone_windows` set).  Memoised: the
+    dense sample costs ~0.1 s of NumPy, and every :func:`jaxfusion.fusion_params` /
+    :func:`jaxfusion.make_config` sizes its windows with it (4 calls a config)."""
     phi = np.linspace(-np.pi / 4, np.pi / 4, 721)[:, None]
     lo_u = -reach_cells if half_angle > np.pi / 4 else 0.0
     du = np.linspace(lo_u, reach_cells, 4001)[None, :]

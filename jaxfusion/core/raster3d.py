@@ -49,6 +49,7 @@ so a cell has the same geometry either way.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -132,10 +133,12 @@ def _section(M, s, u, v, w):
     return cv, cw, k, avv, avw, aww, det
 
 
+@functools.lru_cache(maxsize=256)
 def _size_np(half_h: float, half_v: float, max_tilt: float):
     """Largest run span along ``v`` and column span along ``w`` (per unit distance along
     ``u``) over all beam headings and elevations within ``max_tilt`` of their dominant axis,
-    sampled densely (both are Lipschitz in the angles; the caller adds margins)."""
+    sampled densely (both are Lipschitz in the angles; the caller adds margins).  Memoised:
+    the sample costs ~0.2 s of NumPy and every 3D configuration sizes its window with it."""
     yaw = np.linspace(-np.pi, np.pi, 721)[:, None]
     pitch = np.linspace(-np.pi / 2, np.pi / 2, 361)[None, :]
     yaw, pitch = np.broadcast_arrays(yaw, pitch)

@@ -210,10 +210,12 @@ def record_chunk(rec, kind: str, summary: dict, end: int, times, *, robot=None, 
     rec.log_metrics(_by_metric(summary, kind))
     if gate is not None:
         first = end - gate.shape[0]
+        # to the host once: indexing a device array per step and field dispatches a slice each
+        robot, beams = np.asarray(robot), jax.tree_util.tree_map(np.asarray, beams)
         for k in range(first, end):
             rec.set_time(k, times[k])
             rec.log_pose(robot[k])
-            b = jax.tree_util.tree_map(lambda x: np.asarray(x[k]), beams)
+            b = jax.tree_util.tree_map(lambda x: x[k], beams)
             rec.log_beams(b.x, b.y, b.yaw, b.fov, _cone_radius(b), gate[k - first])
     if maps is not None:
         rec.set_time(end - 1, times[end - 1])

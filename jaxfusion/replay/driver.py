@@ -46,7 +46,7 @@ import numpy as np
 
 from jaxfusion.core.beams import Beams
 from jaxfusion.core.grid import Grid, grid_2d
-from jaxfusion.frames import compose_mount, pose_matrix
+from jaxfusion.frames import as_pose_matrix, compose_mount, pose_matrix
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
 from jaxfusion.indoor.fusion import run as _run_log
 from jaxfusion.indoor.preprocess import frame_ordinals, keep_frame, voxel_downsample
@@ -358,12 +358,12 @@ class FileLogSource:
                 pts[f, :len(c)], msk[f, :len(c)] = c, True
             cam_t = clouds.t - self.t0
             cx, cy, cyaw = _interp_pose(cam_t, self._pose_t, self._poses.x, self._poses.y, self._poses.yaw)
-            mats = []
+            mats, mounts = [], {}
             for f, sid in enumerate(clouds.sensor_id):
-                mx, my, mz, myaw, mpitch, mroll = self._mount[sid]
-                robot = np.asarray(pose_matrix(cx[f], cy[f], 0.0, cyaw[f], 0.0))
-                mount = np.asarray(pose_matrix(mx, my, mz, myaw, mpitch, mroll))
-                mats.append(robot @ mount)
+                if sid not in mounts:
+                    mounts[sid] = np.asarray(pose_matrix(*self._mount[sid]))
+                robot = np.asarray(as_pose_matrix(np.array([cx[f], cy[f], 0.0, cyaw[f], 0.0])))
+                mats.append(robot @ mounts[sid])
             kw = dict(cam_time=cam_t, cam_points=pts, cam_mask=msk, cam_pose=np.stack(mats))
         obs, info = build_timeline(dt=self.dt, pose_time=pt, pose=np.stack([px, py, pyaw], 1), us_time=us_t,
                                    us_pose=us_pose, us_range=rng.range, us_min_range=rng.min_range,

@@ -20,8 +20,10 @@ TRUE_SIGMA = 0.02
 
 
 def _log(**kw):
+    # 60 s, as `calibrate ultrasound --simulated --quick` (the same array, truth and world): the
+    # same padded shapes, so the range fit compiled by the CLI's test serves this file's fits
     return calib.srf08_calibration_log(fov=TRUE_FOV, range_noise=TRUE_SIGMA, scale=1.02, bias=0.03,
-                                       duration=40.0, seed=11, **kw)
+                                       duration=60.0, seed=11, **kw)
 
 
 @pytest.fixture(scope="module")

@@ -299,7 +299,7 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         raise ValueError(f"kinds must be a non-empty subset of {ALL_KINDS}, got {kinds!r}")
     fwd = tuple(k for k in kinds if k in FORWARD_KINDS)
     s = dict(SETTINGS, **(settings or {}))
-    # forward_fused needs the camera layer, and under the inverse fallback the gate's fused map
+    # forward_fused needs the camera layer, and under the inverse or band fallback the gate's fused map
     # (its prior-decided cells take that map's state, whichever kinds were asked for)
     need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set()) | (
         {"fused"} if "forward_fused" in fwd and s["forward_fallback"] != "prior" else set())

@@ -963,7 +963,9 @@ __all__ = ["FANS", "ForwardModel", "forward_model", "Fan", "fan_cells", "structu
 
 def within_reach(mask, reach_cells: float) -> np.ndarray:
     """``(H, W)`` bool: the cells whose centre lies within ``reach_cells`` cells (Euclidean,
-    centre to centre) of a cell of ``mask`` (host NumPy; ``mask`` itself included).
+    centre to centre) of a cell of ``mask`` (host NumPy; ``mask`` itself included).  One pass
+    per row offset (a row's cells within the disc's half-width there, by a running sum), so the
+    cost grows as ``reach_cells * H * W``.
 
     Raises:
         ValueError: for a negative or non-finite ``reach_cells``.
@@ -971,14 +973,22 @@ def within_reach(mask, reach_cells: float) -> np.ndarray:
     m = np.asarray(mask, bool)
     if not (math.isfinite(reach_cells) and reach_cells >= 0):
         raise ValueError(f"reach_cells must be a finite number >= 0, got {reach_cells!r}")
-    k = int(math.floor(reach_cells))
     h, w = m.shape
-    pad = np.pad(m, k)
+    r2 = float(reach_cells) * float(reach_cells) + 1e-9
+    k = min(int(math.floor(math.sqrt(r2))), h - 1)  # a row offset of h or more meets no row
     out = np.zeros_like(m)
     for dy in range(-k, k + 1):
-        for dx in range(-k, k + 1):
-            if dy * dy + dx * dx <= reach_cells * reach_cells + 1e-9:
-                out |= pad[k + dy:k + dy + h, k + dx:k + dx + w]
+        half = min(int(math.floor(math.sqrt(r2 - dy * dy))), w - 1)
+        # rows of mask shifted by dy (rows moved in from beyond the map are empty)
+        rows = np.zeros_like(m)
+        if dy >= 0:
+            rows[dy:] = m[:h - dy]
+        else:
+            rows[:h + dy] = m[-dy:]
+        # any cell of the row within [x - half, x + half]
+        cs = np.concatenate([np.zeros((h, 1), np.int32), np.cumsum(rows, axis=1, dtype=np.int32)], axis=1)
+        x = np.arange(w)
+        out |= (cs[:, np.minimum(x + half + 1, w)] - cs[:, np.maximum(x - half, 0)]) > 0
     return out
 
 
@@ -1011,6 +1021,24 @@ def fallback_cells(fit: ForwardFit, resolution: float, reach: float | None) -> n
     return dec & within_reach(decided, reach / resolution)
 
 
+def _fallback_mask(fallback_occupied, shape: tuple) -> np.ndarray:
+    fb = np.asarray(fallback_occupied, bool)
+    if fb.shape != shape:
+        raise ValueError(f"fallback_occupied must have shape {shape}, got {fb.shape}")
+    return fb
+
+
+def with_fallback(fit: ForwardFit, fallback_occupied, resolution: float, reach: float | None) -> ForwardFit:
+    """``fit`` with its :func:`fallback_cells` given the state of ``fallback_occupied`` (``(H,
+    W)`` bool, an inverse-model map); those of them that come out occupied become ``known``.
+    What :func:`forward_map` does after the fit."""
+    fb = _fallback_mask(fallback_occupied, tuple(np.shape(fit.occupied)))
+    dec = fallback_cells(fit, resolution, reach)
+    occ = np.where(dec, fb, np.asarray(fit.occupied))
+    return eqx.tree_at(lambda f: (f.occupied, f.known), fit,
+                       (jnp.asarray(occ), jnp.asarray(np.asarray(fit.known) | (dec & occ))))
+
+
 def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
                 fallback_occupied=None, fallback_reach: float | None = None, **fit_kw) -> ForwardFit:
     """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
@@ -1037,7 +1065,7 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
 
     Raises:
         ValueError: for a ``fallback_occupied`` not of the grid's shape, a negative
-            ``fallback_reach`` (and see
+            ``fallback_reach``, a ``fallback_reach`` without ``fallback_occupied`` (and see
             :func:`fit_forward_map`).
     """
     flat = flat_beams(beams)
@@ -1049,19 +1077,17 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
     if fallback_reach is not None and not (math.isfinite(fallback_reach) and fallback_reach >= 0):
         raise ValueError(f"fallback_reach must be None or a finite number >= 0 (m), got {fallback_reach!r}")
     if fallback_occupied is not None:
-        fb = np.asarray(fallback_occupied, bool)
-        if fb.shape != tuple(grid.shape):
-            raise ValueError(f"fallback_occupied must have shape {tuple(grid.shape)}, got {fb.shape}")
+        fb = _fallback_mask(fallback_occupied, tuple(grid.shape))  # before the fit, not after it
+    elif fallback_reach is not None:
+        raise ValueError(f"fallback_reach needs fallback_occupied (the inverse-model map it draws from), got "
+                         f"fallback_reach={fallback_reach!r} and fallback_occupied=None")
     fit = fit_forward_map(model, grid, flat, init, fixed=camera_occupied, **fit_kw)
     if fb is not None:
-        dec = fallback_cells(fit, float(grid.resolution), fallback_reach)
-        occ = np.where(dec, fb, np.asarray(fit.occupied))
-        fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit,
-                          (jnp.asarray(occ), jnp.asarray(np.asarray(fit.known) | (dec & occ))))
+        fit = with_fallback(fit, fb, float(grid.resolution), fallback_reach)
     if camera_occupied is not None:
         cam = jnp.asarray(camera_occupied, bool)
         fit = eqx.tree_at(lambda f: (f.occupied, f.known), fit, (fit.occupied | cam, fit.known | cam))
     return fit
 
 
-__all__ += ["within_reach", "fallback_cells", "forward_map"]
+__all__ += ["within_reach", "fallback_cells", "with_fallback", "forward_map"]

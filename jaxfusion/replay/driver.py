@@ -755,8 +755,8 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
             ``on_chunk``, to look at its steps one by one (e.g. a recording's robot path and
             cones): ``steps`` holds one :class:`ChunkSteps` per log (in the order of
             :attr:`ReplayResult.names`), ``gate`` each beam's gate case, ``(N, C, steps,
-            max_beams)`` int8 (:mod:`jaxfusion.codes`; 0 for padding).  Asking for it makes
-            the scan return the gate cases too (another compilation).
+            max_beams)`` int8 (:mod:`jaxfusion.codes`; 0 for padding).  The scan always
+            computes the gate cases; without ``on_steps`` they are not copied to the host.
         progress: ``callback(done, total)`` for progress bars.
         workers: host threads that each step a contiguous group of the logs (a positive int;
             default: on the CPU backend, the cores this process may use, at most ``N``; else

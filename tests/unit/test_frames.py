@@ -167,3 +167,15 @@ def test_optical_from_body_maps_forward_left_up_to_z_minus_x_minus_y():
 def test_as_pose_matrix_rejects_bad_poses_naming_them(pose, match):
     with pytest.raises(ValueError, match=match):
         F.as_pose_matrix(pose)
+
+
+def test_as_pose_matrix_of_a_five_vector_is_the_eager_pose_matrix_bit_for_bit():
+    # the (5,) path is one compiled call; the simulator, the timeline and the log reader build
+    # every camera frame's pose with it, so it must give the eager pose_matrix's float32 values
+    rng = np.random.default_rng(7)
+    poses = np.concatenate([rng.uniform(-60.0, 60.0, (40, 3)), rng.uniform(-7.0, 7.0, (40, 2))], axis=1)
+    poses[:4, 3:] = [[0.0, 0.0], [np.pi / 2, 0.0], [-np.pi, 0.3], [1e-3, -np.pi / 2]]
+    for p in poses.astype(np.float32):
+        got = np.asarray(F.as_pose_matrix(p))
+        want = np.asarray(F.pose_matrix(*[jnp.float32(v) for v in p]))
+        np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))

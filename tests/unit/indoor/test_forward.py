@@ -447,14 +447,19 @@ def test_the_fallback_paints_the_inverse_map_only_within_its_band_of_a_surface_t
         F.fallback_cells(fit, res, -0.01)
     with pytest.raises(ValueError, match="resolution must be > 0"):
         F.fallback_cells(fit, 0.0, 0.08)
-    # through forward_map's own rule (the part after the fit): what the pane's extent becomes
+    # through forward_map's own step after the fit (with_fallback): what the pane's extent becomes
     for reach, rows in ((0.08, 11), (None, 16)):
         cells = F.fallback_cells(fit, res, reach)
-        painted = np.where(cells, inverse, occ)
+        got = F.with_fallback(fit, inverse, res, reach)
+        painted = np.asarray(got.occupied)
+        np.testing.assert_array_equal(painted, np.where(cells, inverse, np.asarray(fit.occupied)))
+        np.testing.assert_array_equal(np.asarray(got.known), np.asarray(fit.known) | (cells & inverse))
         assert np.nonzero(painted.any(axis=1))[0].max() + 1 == rows
+    with pytest.raises(ValueError, match=r"fallback_occupied must have shape \(\d+, \d+\), got \(3, 3\)"):
+        F.with_fallback(fit, np.zeros((3, 3), bool), res, 0.08)
 
 
-@given(seed=st.integers(0, 2**31 - 1), reach=st.floats(0.0, 4.0))
+@given(seed=st.integers(0, 2**31 - 1), reach=st.floats(0.0, 15.0))  # past the map's sides too
 @settings(max_examples=25, deadline=None)
 def test_within_reach_matches_a_brute_force_distance_test(seed, reach):
     m = np.random.default_rng(seed).random((9, 11)) < 0.08
@@ -472,6 +477,8 @@ def test_within_reach_and_forward_map_reject_a_negative_reach():
     grid = make_grid((0.0, 0.0), 0.05, (30, 30))
     with pytest.raises(ValueError, match="fallback_reach must be None or a finite number >= 0 \\(m\\), got nan"):
         F.forward_map(grid, _some_beams(), np.full((30, 30), 0.5), fallback_reach=float("nan"))
+    with pytest.raises(ValueError, match="fallback_reach needs fallback_occupied"):
+        F.forward_map(grid, _some_beams(), np.full((30, 30), 0.5), fallback_reach=0.08)
 
 
 @eqx.filter_jit

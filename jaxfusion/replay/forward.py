@@ -101,7 +101,7 @@ class ForwardReplay:
             (the camera's fixed cells included in fused mode).
         prob: ``(H, W)`` float32 occupancy probability.
         readings: the readings fitted (padding excluded).
-        fused: the camera's occupied cells were fixed evidence.
+        fused: camera-occupied cells were fixed evidence (False without a camera, or where it saw no obstacle).
         result: per round, the optimistix result code (0 = successful).
         steps: per round, L-BFGS steps.
         log_likelihood: sum log-likelihood of the readings at the start and after each round.
@@ -171,7 +171,8 @@ def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=
     fit = forward_map(grid, pad_readings(beams, bucket), us_prob, camera_occupied=camera_occupied, model=model,
                       **fit_kw)
     return ForwardReplay(occupied=np.asarray(fit.occupied), known=np.asarray(fit.known),
-                         prob=np.asarray(fit.prob, np.float32), readings=n, fused=camera_occupied is not None,
+                         prob=np.asarray(fit.prob, np.float32), readings=n,
+                         fused=camera_occupied is not None and bool(np.any(camera_occupied)),
                          result=tuple(fit.result), steps=tuple(fit.steps),
                          log_likelihood=tuple(fit.log_likelihood), log_posterior=tuple(fit.log_posterior),
                          seconds=float(fit.seconds))

@@ -86,3 +86,13 @@ def test_help_states_the_defaults_and_where_replay_differs(capsys):
     out = " ".join(capsys.readouterr().out.split())
     assert f"threshold {D.THRESHOLD}" in out and "frame_every" in out and "mean_k" in out
     assert "rolling window (the pipeline's default map)" in out and "fixed grid" in out
+
+
+def test_a_reader_that_goes_away_ends_the_command_with_exit_1_and_no_traceback(monkeypatch, capsys):
+    # `jaxfusion inspect x.rrd | head`: the pipe closes while the command still prints
+    def prints_into_a_closed_pipe(args):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "cmd_inspect", prints_into_a_closed_pipe)
+    assert cli.main(["inspect", "x.rrd"]) == cli.EXIT_FAILED
+    assert "Traceback" not in capsys.readouterr().err

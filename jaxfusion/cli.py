@@ -441,7 +441,7 @@ def _experiment_lake_survey(args) -> int:
     (:func:`jaxfusion.eval.lake_survey.run_experiment`), printed as the experiment prints it."""
     from jaxfusion.eval import lake_survey as LS
 
-    ap = argparse.ArgumentParser(prog="jaxfusion experiment lake_survey", description=LS.__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="jaxfusion experiment lake_survey", description=_plain(LS.__doc__))
     ap.add_argument("--out", default=args.out or "out", help="output folder (default: out)")
     ap.add_argument("--quick", action="store_true", help="a 20 x 20 m lake")
     ap.add_argument("--seed", type=int, default=0)
@@ -780,8 +780,8 @@ def cmd_export(args) -> int:
 # ---- parser -----------------------------------------------------------------------------------
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="jaxfusion", description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1])
+    ap = argparse.ArgumentParser(prog="jaxfusion", description=_plain(__doc__),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__.split("\n\n", 1)[1].replace("``", ""))
     sub = ap.add_subparsers(dest="command", required=True, metavar="SUBCOMMAND")
 
     p = sub.add_parser("demo", help="glass-pane scenario 1 end to end: table, PNG, rerun recording")
@@ -974,6 +974,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="output path without extension (default: next to the map)")
     p.set_defaults(fn=cmd_export)
     return ap
+
+
+def _plain(doc: str) -> str:
+    """A docstring's first paragraph as one line of plain text for ``--help`` (no reST markup)."""
+    first = doc.strip().split("\n\n")[0]
+    return " ".join(first.replace("``", "").split())
 
 
 def main(argv=None) -> int:

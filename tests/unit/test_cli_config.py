@@ -96,3 +96,14 @@ def test_a_reader_that_goes_away_ends_the_command_with_exit_1_and_no_traceback(m
     monkeypatch.setattr(cli, "cmd_inspect", prints_into_a_closed_pipe)
     assert cli.main(["inspect", "x.rrd"]) == cli.EXIT_FAILED
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_help_texts_are_plain_text_without_rest_markup(capsys):
+    # the descriptions come from docstrings: ``jaxfusion`` must print as jaxfusion
+    parser = cli.build_parser()
+    texts = [parser.format_help()] + [p.format_help() for p in parser._subparsers._group_actions[0].choices.values()]
+    with pytest.raises(SystemExit):
+        cli.main(["experiment", "lake_survey", "--help"])
+    texts.append(capsys.readouterr().out)
+    assert all("``" not in t and ":func:" not in t for t in texts)
+    assert "The jaxfusion command." in texts[0]

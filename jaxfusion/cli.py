@@ -169,7 +169,8 @@ def _print_log_result(run) -> None:
         print(f"{run.name}: complete already (--resume); nothing changed; map {run.map}")
         return
     sm = run.readings
-    print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
+    print(f"{run.name}: {sm['hit']} echoes, {sm['no_echo']} no-echo, {sm['too_close']} too close, "
+          f"{sm['ignored']} ignored (NaN or out of range), gate A/B/C {sm['gate_A']}/{sm['gate_B']}/"
           f"{sm['gate_C']}; map {run.map}")
     if run.forward is not None:
         f = run.forward
@@ -278,6 +279,14 @@ def _floats(s: str):
         raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {s!r}") from None
 
 
+def _occupied_per_log(names, counts) -> str:
+    """A sweep row's occupied cells as a person reads them: ``occupied 1998`` for one log,
+    ``occupied a.jflog 1998, b.jflog 2040`` (each log's own map) for several."""
+    if len(counts) == 1:
+        return f"occupied {counts[0]}"
+    return "occupied " + ", ".join(f"{n} {c}" for n, c in zip(names, counts))
+
+
 def cmd_sweep(args) -> int:
     """Every log under every combination of the swept values; bad logs are reported as
     ``replay`` reports them (one ``error:`` line each; exit 3 when no log is usable, 1 when
@@ -304,8 +313,8 @@ def cmd_sweep(args) -> int:
     if table.failed:
         print(f"{len(table.failed)} of {len(paths)} logs failed", file=sys.stderr)
     for row in table.rows:
-        print(f"threshold {row['threshold']:5.2f}  sigma_r {row['sigma_r']:6.3f}  occupied {row['occupied_cells']}  "
-              f"gate C {row['gate_C']}")
+        print(f"threshold {row['threshold']:5.2f}  sigma_r {row['sigma_r']:6.3f}  "
+              f"{_occupied_per_log(table.names, row['occupied_cells'])}  gate C {row['gate_C']} beams")
     if args.out:
         table.save(args.out)
     return EXIT_FAILED if table.failed else EXIT_OK

@@ -216,7 +216,26 @@ def test_sweep_with_a_bad_log_among_good_ones_exits_1_and_names_it(replayed, tmp
     assert "Traceback" not in err
 
 
-def test_replay_summary_counts_each_reading_of_the_log_once(tmp_path):
+def test_sweep_prints_each_logs_occupied_cells_by_name_as_sweep_json_holds_them(replayed, tmp_path, capsys):
+    import re
+    import shutil
+
+    d, log, out, rc = replayed
+    other = tmp_path / "copy.jflog"
+    shutil.copytree(log, other)
+    assert cli.main(["sweep", str(log), str(other), "--chunk-s", "1.5", "--threshold", "0.6,0.7",
+                     "--sigma-r", "0.04", "--out", str(tmp_path / "o")]) == cli.EXIT_OK
+    lines = capsys.readouterr().out.splitlines()
+    rows = json.loads((tmp_path / "o" / "sweep.json").read_text())["rows"]
+    assert len(lines) == len(rows) == 2
+    for line, row in zip(lines, rows):
+        a, b = row["occupied_cells"]
+        assert a > 0 and a == b  # a copy of the log maps the same
+        assert re.fullmatch(rf"threshold +{row['threshold']:.2f}  sigma_r +0\.040  "
+                            rf"occupied s2\.jflog {a}, copy\.jflog {b}  gate C {row['gate_C']} beams", line), line
+
+
+def test_replay_summary_counts_each_reading_of_the_log_once_and_prints_the_ignored_ones(tmp_path, capsys):
     from jaxfusion.io.log import LogWriter
 
     # 7 readings (3 hits, a NaN, a no-echo, one too close, one out of range), up to 3 a step
@@ -231,6 +250,9 @@ def test_replay_summary_counts_each_reading_of_the_log_once(tmp_path):
     readings = json.loads((tmp_path / "o" / "replay_summary.json").read_text())["logs"][str(log)]["readings"]
     assert {k: readings[k] for k in ("hit", "no_echo", "too_close", "ignored")} == \
         {"hit": 3, "no_echo": 1, "too_close": 1, "ignored": 2}
+    # the line a user reads says so too: the NaN and the 5 m reading (beyond max_range 4) ignored
+    (line,) = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("seven.jflog: ")]
+    assert "3 echoes, 1 no-echo, 1 too close, 2 ignored (NaN or out of range), gate A/B/C " in line
 
 
 def test_replay_recording_is_stamped_with_the_logs_own_times_and_carries_the_path_and_cones(tmp_path):

@@ -43,7 +43,7 @@ def _sweep(log, params, capsys) -> int:
                    "--sigma-r", str(SIGMA_R), "--dt", "0.5"])
     out = capsys.readouterr().out
     assert rc == cli.EXIT_OK, out
-    (m,) = re.findall(r"occupied \[(\d+)\]", out)
+    (m,) = re.findall(r"  occupied (\d+)  gate C \d+ beams$", out, flags=re.M)
     return int(m)
 
 

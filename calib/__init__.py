@@ -107,6 +107,7 @@ from ._pipelines import (
     calibrate_inverse,
     calibrate_srf08,
     calibrate_underwater,
+    check_seeds,
     forward_model_from_fit,
     glass_pane,
     glass_pane_forward,
@@ -167,4 +168,4 @@ __all__ = ["PARAM_NAMES", "BeamMixture", "RangeData", "Segments", "beam_mixture"
            "HOLDOUT", "INVERSE_MODELS", "CalibrationInputError", "LogCalibration", "LogReadings", "Reference",
            "SensorFit", "calibrate_logs", "camera_reference", "check_frames", "read_log_readings", "read_reference",
            "SONAR_IDS", "write_pioneer_log", "TABLE_STEP_DEG", "RayTable", "expected_range_table", "ray_table",
-           "segment_neighbours", "ray_table_of"]
+           "segment_neighbours", "ray_table_of", "check_seeds"]

@@ -177,16 +177,16 @@ CLAIM_KIND = "fused"
 
 
 def _row(label: str, kind: str, tag: str, sm: dict) -> str:
-    return (f"{label:<10} {kind:<11} {tag:<11} {sm['pane_detection']:>8.3f} {sm['other_detection']:>9.3f} "
+    return (f"{label:<16} {kind:<11} {tag:<11} {sm['pane_detection']:>8.3f} {sm['other_detection']:>9.3f} "
             f"{sm['false_positive_cells']:>8d} {sm['false_positive_fraction']:>8.4f} "
             f"{sm['pane_width']:>10.2f} {sm['pane_real_width']:>5.2f}")
 
 
-_HEADER = (f"{'map':<10} {'kind':<11} {'model':<11} {'pane det':>8} {'other det':>9} {'FP cells':>8} "
+_HEADER = (f"{'map':<16} {'kind':<11} {'model':<11} {'pane det':>8} {'other det':>9} {'FP cells':>8} "
            f"{'FP frac':>8} {'pane width':>10} {'real':>5}")
 
 
-def glass_pane(model_cal, quick: bool):
+def glass_pane(model_cal, quick: bool, seeds=(0,)):
     """The glass-pane scenarios 1 and 2 of Forouher et al. mapped as users run them
     (:func:`jaxfusion.eval.glass_panes.run_scenario_maps`: 0.1 s steps, 0.03 m fixed grid,
     filter threshold 0.9), ultrasound only and fused, with the default
@@ -201,35 +201,66 @@ def glass_pane(model_cal, quick: bool):
     few cells of small objects.  The default's widths and the filter threshold were chosen on
     these scenarios (:func:`jaxfusion.eval.glass_panes.kind_params`).  In the fused map the gate
     keeps what the camera sees and decides where the pane ends, and there the calibrated
-    model is no worse (seed 0, which this maps; over seeds 1-3 in 5 of 6 runs, the sixth
-    reading scenario 2's pane 6 cm wider).
+    model is no worse on seed 0; the README gives seeds 1-3 (``seeds``).
+
+    Args:
+        model_cal: the calibrated inverse model.
+        quick: unused here (the scenarios have one length), kept for the pipeline's signature.
+        seeds: the simulator seeds to map (default ``(0,)``; :func:`check_seeds`).
 
     Returns:
-        ``(rows, verdict)``: the summaries by ``"<scenario>/<kind>/<model>"``, and per scenario
-        ``{"pass_by_kind": {kind: bool}, "broken_by_kind": {kind: [lines]}}``.
+        ``(rows, verdict)``: the summaries by ``"<scenario>/<kind>/<model>"`` (seed 0) or
+        ``"<scenario>/seed<k>/<kind>/<model>"`` (seed ``k``, :func:`_seed_key`), and per
+        scenario (and seed, the same way) ``{"pass_by_kind": {kind: bool}, "broken_by_kind":
+        {kind: [lines]}}``.
     """
+    seeds = check_seeds(seeds)
     kinds = ("ultrasound", "fused")
     rows, verdict = {}, {}
-    print("\n== glass-pane metrics, experiments.glass_panes pipeline, seed 0 (default vs calibrated) ==")
+    print(f"\n== glass-pane metrics, experiments.glass_panes pipeline, {_seeds_text(seeds)} (default vs calibrated) ==")
     print(f"rule 'no worse': pane and other-object detection not lower by more than {DETECTION_TOLERANCE}, "
           f"false-positive cells not more, |pane width - real| not larger by more than one cell "
           f"({WIDTH_TOLERANCE_M:.2f} m); shown for every map, claimed for the {CLAIM_KIND} maps")
     print(_HEADER)
-    for name in ("scenario1", "scenario2"):
-        res = {tag: G.run_scenario_maps(name, 0, model=m, kinds=kinds)["summary"]
-               for tag, m in (("default", None), ("calibrated", model_cal))}
-        by_kind = {}
-        for kind in kinds:
-            for tag in ("default", "calibrated"):
-                rows[f"{name}/{kind}/{tag}"] = res[tag][kind]
-                print(_row(name, kind, tag, res[tag][kind]))
-            by_kind[kind] = no_worse(res["default"][kind], res["calibrated"][kind])
-        verdict[name] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
-        for kind in kinds:
-            print(f"{name} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
-                  + (" (the claim)" if kind == CLAIM_KIND else " (shown)")
-                  + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
+    for seed in seeds:
+        for name in ("scenario1", "scenario2"):
+            key = _seed_key(name, seed)
+            res = {tag: G.run_scenario_maps(name, seed, model=m, kinds=kinds)["summary"]
+                   for tag, m in (("default", None), ("calibrated", model_cal))}
+            by_kind = {}
+            for kind in kinds:
+                for tag in ("default", "calibrated"):
+                    rows[f"{key}/{kind}/{tag}"] = res[tag][kind]
+                    print(_row(key, kind, tag, res[tag][kind]))
+                by_kind[kind] = no_worse(res["default"][kind], res["calibrated"][kind])
+            verdict[key] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
+            for kind in kinds:
+                print(f"{key} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
+                      + (" (the claim)" if kind == CLAIM_KIND else " (shown)")
+                      + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
     return rows, verdict
+
+
+def check_seeds(seeds) -> tuple[int, ...]:
+    """``seeds`` as a tuple of distinct ints >= 0 (a ``ValueError`` naming it otherwise)."""
+    try:
+        out = tuple(seeds)
+    except TypeError:
+        raise ValueError(f"seeds must be a sequence of ints >= 0, got {seeds!r}") from None
+    if not out or any(isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0 for k in out) \
+            or len(set(out)) != len(out):
+        raise ValueError(f"seeds must be a non-empty sequence of distinct ints >= 0, got {seeds!r}")
+    return tuple(int(k) for k in out)
+
+
+def _seed_key(name: str, seed: int) -> str:
+    """A scenario's key in the rows and verdicts: the name for seed 0 (the keys
+    ``calibration.json`` always had), ``name/seed<k>`` for the others."""
+    return name if seed == 0 else f"{name}/seed{seed}"
+
+
+def _seeds_text(seeds) -> str:
+    return f"seed {seeds[0]}" if len(seeds) == 1 else "seeds " + ", ".join(map(str, seeds))
 
 
 def forward_model_from_fit(fit, max_range: float, **kw):
@@ -245,30 +276,34 @@ def forward_model_from_fit(fit, max_range: float, **kw):
     return forward_model(max_range=float(max_range), **{**v, **kw})
 
 
-def glass_pane_forward(model_fwd, seed: int = 0):
+def glass_pane_forward(model_fwd, seeds=(0,)):
     """Scenarios 1 and 2 mapped with the forward model (kinds ``forward`` and ``forward_fused``
     of :func:`jaxfusion.eval.glass_panes.run_scenario_maps`) with its default parameters and
     with ``model_fwd`` (:func:`forward_model_from_fit`); prints the metrics and, for every map,
-    PASS or FAIL under :func:`no_worse`.  Returns ``(rows, verdict)`` as :func:`glass_pane`'s."""
+    PASS or FAIL under :func:`no_worse`.  Returns ``(rows, verdict)`` as :func:`glass_pane`'s
+    (the same keys per seed)."""
+    seeds = check_seeds(seeds)
     kinds = G.FORWARD_KINDS
     rows, verdict = {}, {}
-    print(f"\n== glass-pane metrics, forward-model maps, seed {seed} (default vs calibrated beam mixture) ==")
+    print(f"\n== glass-pane metrics, forward-model maps, {_seeds_text(seeds)} (default vs calibrated beam mixture) ==")
     print(_HEADER)
-    for name in ("scenario1", "scenario2"):
-        res = {tag: G.run_scenario_maps(name, seed, kinds=kinds, forward_model=m)
-               for tag, m in (("default", None), ("calibrated", model_fwd))}
-        by_kind = {}
-        for kind in kinds:
-            for tag in ("default", "calibrated"):
-                sm = dict(res[tag]["summary"][kind])
-                sm["fit"] = res[tag]["metrics"][kind]["forward"]
-                rows[f"{name}/{kind}/{tag}"] = sm
-                print(_row(name, kind, tag, sm))
-            by_kind[kind] = no_worse(res["default"]["summary"][kind], res["calibrated"]["summary"][kind])
-        verdict[name] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
-        for kind in kinds:
-            print(f"{name} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
-                  + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
+    for seed in seeds:
+        for name in ("scenario1", "scenario2"):
+            key = _seed_key(name, seed)
+            res = {tag: G.run_scenario_maps(name, seed, kinds=kinds, forward_model=m)
+                   for tag, m in (("default", None), ("calibrated", model_fwd))}
+            by_kind = {}
+            for kind in kinds:
+                for tag in ("default", "calibrated"):
+                    sm = dict(res[tag]["summary"][kind])
+                    sm["fit"] = res[tag]["metrics"][kind]["forward"]
+                    rows[f"{key}/{kind}/{tag}"] = sm
+                    print(_row(key, kind, tag, sm))
+                by_kind[kind] = no_worse(res["default"]["summary"][kind], res["calibrated"]["summary"][kind])
+            verdict[key] = {"pass_by_kind": {k: not v for k, v in by_kind.items()}, "broken_by_kind": by_kind}
+            for kind in kinds:
+                print(f"{key} {kind}: {'PASS' if not by_kind[kind] else 'FAIL'} calibrated no worse than default"
+                      + ("" if not by_kind[kind] else " -- " + "; ".join(by_kind[kind])))
     return rows, verdict
 
 
@@ -408,7 +443,8 @@ def pioneer(data_dir: pathlib.Path | None):
 
 
 
-def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: bool = False) -> dict:
+def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: bool = False,
+                    seeds=(0,)) -> dict:
     """Every pipeline of this module in turn (printing each report), then the calibration JSON.
 
     Fits the range model (:func:`calibrate_srf08`), the inverse model with the opening angle
@@ -424,24 +460,28 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
         data_dir: folder holding ``pioneer-8-sonar/`` (None or absent: that step is skipped).
         forward: also map scenarios 1 and 2 with the forward model, default and with the
             fitted beam mixture (:func:`glass_pane_forward`; a few minutes more).
+        seeds: the simulator seeds of the glass-pane maps (default ``(0,)``; each seed
+            maps scenarios 1 and 2 twice, about a minute).
 
     Returns:
         ``{"path": the JSON written, "doc": its content, "failed": [(fit, solver message)]}``:
         ``failed`` lists the fits whose solver did not succeed (the JSON is written anyway).
     """
+    seeds = check_seeds(seeds)  # before the fits, so a bad value costs nothing
     _, rfit, truth = calibrate_srf08(quick)
     inv, fov = calibrate_inverse(float(np.median(rfit.value("fov"))), quick)
     ufit = calibrate_underwater(quick)
     failed = [(what, m) for what, f in (("range model", rfit), ("inverse model", inv.fit), ("underwater", ufit))
               for m in f.messages() if m != "successful"]
-    pane, pane_verdict = glass_pane(inv.model, quick)
+    pane, pane_verdict = glass_pane(inv.model, quick, seeds)
     office_rows, office_verdict = office_holdout(inv.model)
     claim = all(v["pass_by_kind"][CLAIM_KIND] for v in pane_verdict.values())
-    print(f"\ncalibrated no worse on the {CLAIM_KIND} glass-pane maps (scenarios 1 and 2): {'PASS' if claim else 'FAIL'}")
+    print(f"\ncalibrated no worse on the {CLAIM_KIND} glass-pane maps (scenarios 1 and 2, {_seeds_text(seeds)}): "
+          f"{'PASS' if claim else 'FAIL'}")
     fwd = None
     if forward:
         model_fwd = forward_model_from_fit(rfit, max_range=3.0)
-        fwd_rows, fwd_verdict = glass_pane_forward(model_fwd)
+        fwd_rows, fwd_verdict = glass_pane_forward(model_fwd, seeds)
         fwd = {"model": {n: float(getattr(model_fwd, n)) for n in ("sigma", "lambda_short", "w_hit", "w_short",
                                                                    "w_max", "w_rand")},
                "metrics": fwd_rows, "no_worse": fwd_verdict}
@@ -466,4 +506,4 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
 
 
 __all__ = ["calibrate_srf08", "calibrate_inverse", "calibrate_underwater", "WIDTH_TOLERANCE_M", "DETECTION_TOLERANCE",
-           "no_worse", "CLAIM_KIND", "glass_pane", "forward_model_from_fit", "glass_pane_forward", "office_holdout", "pioneer", "run_calibration"]
+           "no_worse", "CLAIM_KIND", "glass_pane", "check_seeds", "forward_model_from_fit", "glass_pane_forward", "office_holdout", "pioneer", "run_calibration"]

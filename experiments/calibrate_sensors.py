@@ -21,7 +21,7 @@ What it does and prints:
 3. Simulates 881L-like echo intensities over Table 2 bottoms and fits the absorption (dB/m)
    and reflection coefficients, printed beside the paper's 0.2 dB/m and Table 2.
 4. Maps the glass-pane scenarios 1 and 2 of Forouher et al. the way ``experiments.glass_panes`` does
-   (ultrasound only and fused) with the default and the calibrated inverse model, prints the
+   (ultrasound only and fused; seed 0, or each of ``--seeds``) with the default and the calibrated inverse model, prints the
    metrics and PASS or FAIL under the stated rule :func:`calib.no_worse` for every map (a FAIL
    names the broken conditions; it does not change the exit status, which is about fits).
    The claim "calibrated no worse" is made for the fused maps, the system's output and the
@@ -49,7 +49,7 @@ step 1 fitted (:func:`calib.forward_model_from_fit`: the median over sensors of 
 short rate and the weights), under the same rule (:func:`calib.glass_pane_forward`); the
 JSON gains ``glass_pane_forward``.
 
-    python -m experiments.calibrate_sensors [--out out] [--quick] [--forward]
+    python -m experiments.calibrate_sensors [--out out] [--quick] [--forward] [--seeds 0 1 2 3]
 """
 
 from __future__ import annotations
@@ -71,9 +71,15 @@ def main(argv=None) -> int:
                          "fitted beam mixture (kinds forward, forward_fused)")
     ap.add_argument("--data", default=os.environ.get("JAXFUSION_DATA", str(pathlib.Path(__file__).resolve().parents[1] / ".." / "shared" / "data")),
                     help="folder holding pioneer-8-sonar/")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="K",
+                    help="simulator seeds of the glass-pane maps (default 0; e.g. --seeds 0 1 2 3)")
     args = ap.parse_args(argv)
+    try:
+        seeds = calib.check_seeds(args.seeds)
+    except ValueError as e:
+        ap.error(str(e))  # exit 2, before minutes of fitting
     res = calib.run_calibration(args.out, quick=args.quick, data_dir=pathlib.Path(args.data),
-                                forward=args.forward)
+                                forward=args.forward, seeds=seeds)
     if res["failed"]:
         for what, m in res["failed"]:
             print(f"fit failed ({what}): {m}", file=sys.stderr)

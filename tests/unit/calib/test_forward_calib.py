@@ -30,3 +30,28 @@ def test_forward_model_from_fit_takes_the_median_beam_mixture_over_sensors():
 def test_forward_model_from_fit_keeps_the_models_checks():
     with pytest.raises(ValueError, match="max_range"):
         calib.forward_model_from_fit(_Fit(), max_range=0.0)
+
+
+def test_check_seeds_accepts_distinct_non_negative_ints_in_order():
+    assert calib.check_seeds([0, 3, 1]) == (0, 3, 1)
+    assert calib.check_seeds((np.int64(2),)) == (2,)
+
+
+@pytest.mark.parametrize("bad", [[], [-1], [0, 0], [1.5], [True], 3, None])
+def test_check_seeds_names_seeds_for_a_bad_value(bad):
+    with pytest.raises(ValueError, match="seeds must be"):
+        calib.check_seeds(bad)
+
+
+def test_seed_keys_keep_seed_zeros_old_names_and_name_the_others():
+    from calib._pipelines import _seed_key
+    assert _seed_key("scenario1", 0) == "scenario1"
+    assert _seed_key("scenario2", 3) == "scenario2/seed3"
+
+
+def test_calibrate_sensors_refuses_a_repeated_seed_as_a_usage_error_before_fitting(capsys):
+    from experiments import calibrate_sensors
+    with pytest.raises(SystemExit) as e:
+        calibrate_sensors.main(["--seeds", "1", "1", "--out", "/nonexistent/never-written"])
+    assert e.value.code == 2
+    assert "seeds must be" in capsys.readouterr().err

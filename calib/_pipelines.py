@@ -506,4 +506,5 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
 
 
 __all__ = ["calibrate_srf08", "calibrate_inverse", "calibrate_underwater", "WIDTH_TOLERANCE_M", "DETECTION_TOLERANCE",
-           "no_worse", "CLAIM_KIND", "glass_pane", "check_seeds", "forward_model_from_fit", "glass_pane_forward", "office_holdout", "pioneer", "run_calibration"]
+           "no_worse", "CLAIM_KIND", "glass_pane", "check_seeds", "forward_model_from_fit", "glass_pane_forward",
+           "office_holdout", "pioneer", "run_calibration"]

@@ -87,8 +87,9 @@ def main(argv=None) -> dict:
                          "default: the map's structure tensor, held fixed within a round)")
     ap.add_argument("--forward-fallback", choices=G.FORWARD_FALLBACKS, default=G.SETTINGS["forward_fallback"],
                     help="forward kinds: the cells the readings leave to the prior take the inverse-model map's state "
-                         "in every such cell (inverse, default), only within its range band of a surface the readings "
-                         "decided (band; the rest stay at the prior), or stay at the prior (prior: free, and not known)")
+                         "in every such cell (inverse), only within its range band of a surface the readings "
+                         "decided (band; the rest stay at the prior), or stay at the prior (prior: free, and not known); "
+                         "auto (default): band where the camera holds cells (forward_fused), inverse otherwise")
     ap.add_argument("--every", type=int, default=G.SETTINGS["every"], help="log the maps every N steps")
     ap.add_argument("--frame-every", type=int, default=G.SETTINGS["frame_every"],
                     help="Fig. 6 temporal down-sampling: keep every N-th frame of each camera (default %(default)s)")

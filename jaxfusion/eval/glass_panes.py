@@ -72,7 +72,7 @@ SETTINGS = {
     "every": 10,
     "forward_checkpoints": 4,
     "forward_orientation": "map",
-    "forward_fallback": "inverse",
+    "forward_fallback": "auto",
     "frame_every": D.FRAME_EVERY,
     "voxel_grid": D.VOXEL_GRID,
     "leaf_size": D.LEAF_SIZE,
@@ -237,22 +237,31 @@ def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
     return tuple(sorted(e for e in ends if 0 < e < n_steps))
 
 
-#: the forward kinds' fallbacks for the cells the readings leave to the prior (``prior_decided``):
-#: ``"inverse"`` (default) the inverse-model map's state in every such cell, ``"band"`` only within
-#: the inverse model's range band of a surface the readings decided (the rest free, not known:
-#: scenario 2's pane no longer widens past its free end, but the foot's corner cells 4-5 cells
-#: from the decided pane and wall are left unknown), ``"prior"`` none (free, not known)
-FORWARD_FALLBACKS = ("band", "inverse", "prior")
+#: the forward kinds' fallbacks for the cells the readings leave to the prior (``prior_decided``,
+#: :data:`jaxfusion.indoor.defaults.FORWARD_FALLBACKS`): ``"auto"`` (default) ``"band"`` for
+#: ``forward_fused`` where the camera holds cells and ``"inverse"`` otherwise
+#: (:func:`jaxfusion.indoor.forward.fallback_for`, the reasons in :mod:`jaxfusion.indoor.defaults`);
+#: ``"inverse"`` the inverse-model map's state in every such cell, ``"band"`` only within the
+#: inverse model's range band of a surface the readings decided (the rest free, not known:
+#: scenario 2's pane no longer widens past its free end, but ultrasound only the foot's corner
+#: cells 4-5 cells from the decided pane and wall are left unknown), ``"prior"`` none (free, not known)
+FORWARD_FALLBACKS = D.FORWARD_FALLBACKS
 
 
-def _fallback(kind: str, s: dict, inverse: dict):
+def _resolved(kind: str, s: dict, camera_occupied) -> str:
+    """The fallback forward kind ``kind`` uses under ``s["forward_fallback"]`` (``"auto"``
+    resolved by whether the camera holds cells in ``forward_fused``'s map)."""
+    from jaxfusion.indoor.forward import fallback_for
+
+    return fallback_for(s["forward_fallback"], camera_occupied if kind == "forward_fused" else None)
+
+
+def _fallback(kind: str, s: dict, inverse: dict, fallback: str):
     """The inverse-model map whose occupied cells a forward kind's ``prior_decided`` cells take
-    (``forward_fallback="band"`` or ``"inverse"``): the ultrasound layer for ``forward``, the
-    gate's fused map for ``forward_fused`` (:func:`run_scenario_maps` builds it whenever
-    ``forward_fused`` is asked for); None under ``"prior"``."""
-    if s["forward_fallback"] not in FORWARD_FALLBACKS:
-        raise ValueError(f"forward_fallback must be one of {FORWARD_FALLBACKS}, got {s['forward_fallback']!r}")
-    if s["forward_fallback"] == "prior":
+    under ``fallback`` (:func:`_resolved`; ``"band"`` or ``"inverse"``): the ultrasound layer for
+    ``forward``, the gate's fused map for ``forward_fused`` (:func:`run_scenario_maps` builds it
+    whenever ``forward_fused`` is asked for); None under ``"prior"``."""
+    if fallback == "prior":
         return None
     if kind == "forward_fused":
         if "fused_occupied" not in inverse:
@@ -261,11 +270,11 @@ def _fallback(kind: str, s: dict, inverse: dict):
     return inverse["ultrasound_occupied"]
 
 
-def _fallback_reach(s: dict, model: SensorModel | None, max_range: float) -> float | None:
+def _fallback_reach(fallback: str, s: dict, model: SensorModel | None, max_range: float) -> float | None:
     """:func:`jaxfusion.indoor.forward.forward_map`'s ``fallback_reach`` (m): under ``"band"``
     the ultrasound inverse model's range band (``SensorModel.max_band``, 0.08 m for the
     default two-Gaussian model), else None (every prior-decided cell, or none)."""
-    if s["forward_fallback"] != "band":
+    if fallback != "band":
         return None
     return float(kind_params("ultrasound", s, model).model.max_band(max_range, s["resolution"]))
 
@@ -299,7 +308,9 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         raise ValueError(f"kinds must be a non-empty subset of {ALL_KINDS}, got {kinds!r}")
     fwd = tuple(k for k in kinds if k in FORWARD_KINDS)
     s = dict(SETTINGS, **(settings or {}))
-    # forward_fused needs the camera layer, and under the inverse or band fallback the gate's fused map
+    if s["forward_fallback"] not in FORWARD_FALLBACKS:
+        raise ValueError(f"forward_fallback must be one of {FORWARD_FALLBACKS}, got {s['forward_fallback']!r}")
+    # forward_fused needs the camera layer, and under any fallback but "prior" the gate's fused map
     # (its prior-decided cells take that map's state, whichever kinds were asked for)
     need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set()) | (
         {"fused"} if "forward_fused" in fwd and s["forward_fallback"] != "prior" else set())
@@ -364,31 +375,34 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
                     print(f"  {name} {vkind}: {time.perf_counter() - t0:.1f} s", file=sys.stderr)
         for part in ("metrics", "summary", "maps"):  # in the order of KINDS, as before
             out[part] = {k: out[part][k] for k in kinds}
-        reach = _fallback_reach(s, model, float(np.nanmax(np.asarray(beams.max_range)))) if fwd else None
+        rmax = float(np.nanmax(np.asarray(beams.max_range))) if fwd else None
         for kind in fwd:
             from jaxfusion.indoor.forward import forward_map
 
             for end in sorted(snaps):  # the checkpoints before the log's end
                 part = jax.tree_util.tree_map(lambda a: a[:end], beams)  # noqa: B023
                 cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
+                fb = _resolved(kind, s, cam_occ)
                 fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model,
-                                  orientation=s["forward_orientation"],
-                                  fallback_occupied=_fallback(kind, s, snaps[end]), fallback_reach=reach)
+                                  orientation=s["forward_orientation"], fallback_occupied=_fallback(kind, s, snaps[end], fb),
+                                  fallback_reach=_fallback_reach(fb, s, model, rmax))
                 occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
                 record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
                              step_time)
                 rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
             inv = {f"{k}_occupied": v["occupied"] for k, v in out["maps"].items()}
+            fb = _resolved(kind, s, cam_occ)
+            reach = _fallback_reach(fb, s, model, rmax)
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
                               model=forward_model, orientation=s["forward_orientation"],
-                              fallback_occupied=_fallback(kind, s, inv), fallback_reach=reach)
+                              fallback_occupied=_fallback(kind, s, inv, fb), fallback_reach=reach)
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),
                                   "log_likelihood": list(fit.log_likelihood), "seconds": fit.seconds,
                                   "prior_decided_cells": int(np.asarray(fit.prior_decided).sum()),
-                                  "fallback": s["forward_fallback"], "fallback_reach": reach}
+                                  "fallback": fb, "fallback_reach": reach}
             out["metrics"][kind] = metrics
             out["summary"][kind] = map_summary(metrics, sc.pane)
             out["maps"][kind] = {"occupied": occ, "known": known, "us_prob": np.asarray(fit.prob)}

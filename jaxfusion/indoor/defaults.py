@@ -20,6 +20,25 @@ Filter
     cells at 0.6, 366 at 0.7, 212 at 0.8 and 106 at 0.9, while the pane's detection in scenario
     1 only falls from 0.985 to 0.955 (see :func:`jaxfusion.eval.glass_panes.kind_params`).
 
+Forward mapper (:mod:`jaxfusion.indoor.forward`, after Thrun)
+    The cells its readings leave to the prior (``prior_decided``) take an inverse-model map's
+    state (:func:`jaxfusion.indoor.forward.forward_map`'s fallback); which cells depends on the
+    map (:func:`jaxfusion.indoor.forward.fallback_for` resolves ``"auto"``):
+
+    * :data:`FORWARD_FALLBACK_FUSED` = ``"band"`` when camera cells are held fixed: only the
+      cells within the inverse model's range band of a surface the readings (or the camera)
+      decided.  The gate's fused map, the fallback there, has already dropped the arc cells
+      the band would drop at a pane's foot, so the band only removes what no reading confirmed
+      past a surface.  Measured on the glass-pane scenarios (17 Dec): against the inverse
+      fallback no worse on any number of any scenario on seed 0 nor of scenarios 1 and 2 on
+      seeds 0-3; scenario 2's pane 1.05-1.20 m wide instead of 1.23-1.26, wall_protrusions'
+      false positives 5 instead of 65 (seed 0).
+    * :data:`FORWARD_FALLBACK_ULTRASOUND` = ``"inverse"`` without a camera: every prior-decided
+      cell.  The band there leaves the pane foot's corner cells (which no reading reaches and
+      only the inverse model's arcs paint) unknown on seeds 1-3, so pane detection falls to
+      0.943-0.971 against the inverse model's 1.000, against the rule that the forward map be
+      no worse than the inverse model on every number.
+
 Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
     The paper names the stages (temporal and spatial down-sampling, a statistical outlier
     filter) but none of their parameters.
@@ -59,6 +78,14 @@ ROLLING = True
 #: occupancy probability above which the 4-neighbour filter marks a cell (measured, see above)
 THRESHOLD = 0.9
 
+#: the forward mapper's fallbacks for prior-decided cells: ``"auto"`` (the two below, by map),
+#: ``"band"``, ``"inverse"``, ``"prior"`` (none: free, not known)
+FORWARD_FALLBACKS = ("auto", "band", "inverse", "prior")
+#: the forward mapper's fallback where camera cells are held fixed (see above)
+FORWARD_FALLBACK_FUSED = "band"
+#: the forward mapper's fallback for an ultrasound-only map (see above)
+FORWARD_FALLBACK_ULTRASOUND = "inverse"
+
 #: temporal down-sampling: keep every FRAME_EVERY-th frame of each camera (1: all)
 FRAME_EVERY = 1
 #: spatial down-sampling with a voxel grid on or off
@@ -75,4 +102,5 @@ MEAN_K = 50
 STD_MUL = 1.0
 
 __all__ = ["RESOLUTION", "WINDOW_M", "ROLLING", "THRESHOLD", "FRAME_EVERY", "VOXEL_GRID", "LEAF_SIZE", "MAX_VOXELS",
-           "OUTLIER_REMOVAL", "MEAN_K", "STD_MUL"]
+           "OUTLIER_REMOVAL", "MEAN_K", "STD_MUL", "FORWARD_FALLBACKS", "FORWARD_FALLBACK_FUSED",
+           "FORWARD_FALLBACK_ULTRASOUND"]

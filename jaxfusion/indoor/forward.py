@@ -116,6 +116,7 @@ from jaxtyping import Array, Bool, Float, Int
 from jaxfusion.codes import HIT, IGNORED, NO_ECHO, TOO_CLOSE
 from jaxfusion.core.beams import Beams, classify_readings
 from jaxfusion.core.grid import Grid
+from jaxfusion.indoor import defaults as D
 
 FANS = ("first", "mixture")
 _EPS = 1.0e-6
@@ -1039,6 +1040,28 @@ def with_fallback(fit: ForwardFit, fallback_occupied, resolution: float, reach: 
                        (jnp.asarray(occ), jnp.asarray(np.asarray(fit.known) | (dec & occ))))
 
 
+#: the fallbacks of a forward map's prior-decided cells: ``"auto"`` (:func:`fallback_for`),
+#: ``"band"`` (the inverse map's state within its range band of a decided surface), ``"inverse"``
+#: (its state in every such cell), ``"prior"`` (none: free, not known)
+FALLBACKS = D.FORWARD_FALLBACKS
+
+
+def fallback_for(fallback: str, camera_occupied=None) -> str:
+    """The fallback a forward map uses: ``fallback`` itself, or for ``"auto"`` the default of
+    the map's kind (:mod:`jaxfusion.indoor.defaults`): ``"band"`` where camera cells are held
+    fixed (``camera_occupied`` given with an occupied cell), ``"inverse"`` otherwise.
+
+    Raises:
+        ValueError: for a ``fallback`` not in :data:`FALLBACKS`.
+    """
+    if fallback not in FALLBACKS:
+        raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+    if fallback != "auto":
+        return fallback
+    fused = camera_occupied is not None and bool(np.any(np.asarray(camera_occupied)))
+    return D.FORWARD_FALLBACK_FUSED if fused else D.FORWARD_FALLBACK_ULTRASOUND
+
+
 def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
                 fallback_occupied=None, fallback_reach: float | None = None, **fit_kw) -> ForwardFit:
     """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
@@ -1090,4 +1113,4 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
     return fit
 
 
-__all__ += ["within_reach", "fallback_cells", "with_fallback", "forward_map"]
+__all__ += ["within_reach", "fallback_cells", "with_fallback", "FALLBACKS", "fallback_for", "forward_map"]

@@ -102,6 +102,8 @@ class ForwardReplay:
         prob: ``(H, W)`` float32 occupancy probability.
         readings: the readings fitted (padding excluded).
         fused: camera-occupied cells were fixed evidence (False without a camera, or where it saw no obstacle).
+        fallback: what the cells the readings leave to the prior took (``"band"``, ``"inverse"``
+            or ``"prior"``; :func:`jaxfusion.indoor.forward.fallback_for`).
         result: per round, the optimistix result code (0 = successful).
         steps: per round, L-BFGS steps.
         log_likelihood: sum log-likelihood of the readings at the start and after each round.
@@ -115,6 +117,7 @@ class ForwardReplay:
     prob: np.ndarray
     readings: int
     fused: bool
+    fallback: str
     result: tuple
     steps: tuple
     log_likelihood: tuple
@@ -128,7 +131,7 @@ class ForwardReplay:
 
     def summary(self) -> dict:
         """The JSON-ready record ``replay_summary.json`` keeps under ``forward``."""
-        return {"readings": self.readings, "fused": self.fused, "result": list(self.result),
+        return {"readings": self.readings, "fused": self.fused, "fallback": self.fallback, "result": list(self.result),
                 "converged": self.converged, "steps": list(self.steps),
                 "log_likelihood": [float(v) for v in self.log_likelihood],
                 "log_posterior": [[float(a), float(b)] for a, b in self.log_posterior],
@@ -136,8 +139,9 @@ class ForwardReplay:
                 "occupied_cells": int(self.occupied.sum()), "known_cells": int(self.known.sum())}
 
 
-def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=None,
-                       bucket: int = READING_BUCKET, **fit_kw) -> ForwardReplay:
+def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=None, fallback_occupied=None,
+                       fallback: str = "auto", inverse_model=None, bucket: int = READING_BUCKET,
+                       **fit_kw) -> ForwardReplay:
     """The forward-model map of every reading of ``src`` on ``grid``.
 
     Args:
@@ -147,6 +151,14 @@ def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=
         camera_occupied: ``(H, W)`` bool camera-occupied cells held fixed, or None.
         model: a :class:`jaxfusion.indoor.forward.ForwardModel` (default: its defaults with the
             readings' largest max range).
+        fallback_occupied: ``(H, W)`` bool, the replay's own (inverse-model) map, whose state the
+            cells the readings leave to the prior take under ``fallback``; None: none does.
+        fallback: :data:`jaxfusion.indoor.forward.FALLBACKS`; ``"auto"`` (default) the band where
+            the camera holds cells and every such cell otherwise
+            (:func:`jaxfusion.indoor.forward.fallback_for`, the reasons in
+            :mod:`jaxfusion.indoor.defaults`).
+        inverse_model: the replay's ultrasound inverse model, whose range band
+            (``SensorModel.max_band``) the ``"band"`` fallback reaches; needed only then.
         bucket: readings are padded to a multiple of this (see the module docs).
         fit_kw: passed to :func:`jaxfusion.indoor.forward.fit_forward_map`.
 
@@ -168,11 +180,20 @@ def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=
         raise ValueError(f"us_prob must have the grid's shape {shape}, got {np.shape(us_prob)}")
     if camera_occupied is not None and np.shape(camera_occupied) != shape:
         raise ValueError(f"camera_occupied must have the grid's shape {shape}, got {np.shape(camera_occupied)}")
+    from jaxfusion.indoor.forward import fallback_for
+
+    fb = fallback_for(fallback, camera_occupied) if fallback_occupied is not None else "prior"
+    reach = None
+    if fb == "band":
+        if inverse_model is None:
+            raise ValueError("the band fallback needs inverse_model (the replay's ultrasound model, whose range band "
+                             "it reaches)")
+        reach = float(inverse_model.max_band(float(np.nanmax(np.asarray(beams.max_range))), float(grid.resolution)))
     fit = forward_map(grid, pad_readings(beams, bucket), us_prob, camera_occupied=camera_occupied, model=model,
-                      **fit_kw)
+                      fallback_occupied=None if fb == "prior" else fallback_occupied, fallback_reach=reach, **fit_kw)
     return ForwardReplay(occupied=np.asarray(fit.occupied), known=np.asarray(fit.known),
                          prob=np.asarray(fit.prob, np.float32), readings=n,
-                         fused=camera_occupied is not None and bool(np.any(camera_occupied)),
+                         fused=camera_occupied is not None and bool(np.any(camera_occupied)), fallback=fb,
                          result=tuple(fit.result), steps=tuple(fit.steps),
                          log_likelihood=tuple(fit.log_likelihood), log_posterior=tuple(fit.log_posterior),
                          seconds=float(fit.seconds))

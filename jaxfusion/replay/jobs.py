@@ -248,9 +248,10 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             from jaxfusion.replay.forward import forward_map_of_log
 
             cam = np.asarray(m.camera_occupied) if p.use_camera else None
-            # cells the readings leave to the prior keep the pipeline's state (forward_map's fallback)
+            # cells the readings leave to the prior keep the pipeline's state (forward_map's fallback:
+            # within the inverse model's band of a decided surface with a camera, everywhere without)
             fr = forward_map_of_log(src, grid, np.asarray(m.us_prob), camera_occupied=cam,
-                                    fallback_occupied=np.asarray(m.occupied))
+                                    fallback_occupied=np.asarray(m.occupied), inverse_model=p.model)
             inverse_map = save_map(out / f"{src.name}.inverse.map.npz", costmap=np.asarray(m.costmap),
                                    origin=origin, resolution=res_m, us_prob=np.asarray(m.us_prob))
             costmap = np.where(fr.occupied, LETHAL, np.where(fr.known, FREE_COST, NO_INFORMATION)).astype(np.uint8)

@@ -29,6 +29,9 @@ def test_replay_with_the_forward_mapper_writes_the_fitted_map_and_keeps_the_inve
     entry = json.loads((d / "fwd" / "replay_summary.json").read_text())["logs"][str(log)]
     f = entry["forward"]
     assert entry["mapper"] == "forward" and f["fused"] is True
+    # with the camera's cells fixed the unsettled cells take the inverse map only within its band
+    assert f["fallback"] == "band" and "from the inverse map (within its range band of a decided surface)" in out
+    assert "with the camera fixed" in out
     assert f["readings"] == entry["readings"]["hit"] + entry["readings"]["no_echo"] + \
         entry["readings"]["too_close"] + entry["readings"]["ignored"]
     # every round raised what it maximises (3 s of readings against thousands of cells: the
@@ -52,3 +55,16 @@ def test_the_forward_mapper_in_the_rolling_window_is_a_usage_error(scenario_log,
     assert rc == cli.EXIT_USAGE
     assert "cannot map in the rolling window" in capsys.readouterr().err
     assert not (d / "roll").exists()
+
+
+def test_a_forward_replay_without_a_camera_takes_the_inverse_map_in_every_unsettled_cell(scenario_log, capsys):
+    d, log = scenario_log
+    cfg = d / "no_camera.json"
+    cfg.write_text(json.dumps({"use_camera": False}))
+    rc = cli.main(["replay", str(log), "--chunk-s", "1.5", "--record-every", "0", "--out", str(d / "nocam"),
+                   "--mapper", "forward", "--config", str(cfg)])
+    assert rc == cli.EXIT_OK
+    out = capsys.readouterr().out
+    f = json.loads((d / "nocam" / "replay_summary.json").read_text())["logs"][str(log)]["forward"]
+    assert f["fused"] is False and f["fallback"] == "inverse"
+    assert "from the inverse map (every such cell)" in out and "with the camera fixed" not in out

@@ -395,20 +395,40 @@ def test_the_glass_pane_experiments_forward_kinds_fall_back_on_their_own_inverse
     us, fused = np.zeros((2, 2), bool), np.ones((2, 2), bool)
     inv = {"ultrasound_occupied": us, "fused_occupied": fused}
     s = dict(G.SETTINGS)
-    assert s["forward_fallback"] == "inverse"
+    assert s["forward_fallback"] == "auto"
     for fb in ("band", "inverse"):
-        assert G._fallback("forward", dict(s, forward_fallback=fb), inv) is us
-        assert G._fallback("forward_fused", dict(s, forward_fallback=fb), inv) is fused
+        assert G._fallback("forward", s, inv, fb) is us
+        assert G._fallback("forward_fused", s, inv, fb) is fused
     with pytest.raises(ValueError, match="forward_fused's inverse fallback needs the gate's fused map"):
-        G._fallback("forward_fused", s, {"ultrasound_occupied": us})  # never the ultrasound layer instead
-    assert G._fallback("forward", dict(s, forward_fallback="prior"), inv) is None
-    with pytest.raises(ValueError, match=r"forward_fallback must be one of \('band', 'inverse', 'prior'\), got 'both'"):
-        G._fallback("forward", dict(s, forward_fallback="both"), inv)
+        G._fallback("forward_fused", s, {"ultrasound_occupied": us}, "inverse")  # never the ultrasound layer instead
+    assert G._fallback("forward", s, inv, "prior") is None
+    with pytest.raises(ValueError, match=r"fallback must be one of \('auto', 'band', 'inverse', 'prior'\), got 'both'"):
+        G._resolved("forward", dict(s, forward_fallback="both"), None)
+    with pytest.raises(ValueError, match=r"forward_fallback must be one of .*got 'both'"):
+        G.run_scenario_maps("scenario1", settings={"forward_fallback": "both"}, kinds=("forward",))
+    # "auto": the band where the camera holds cells, the inverse map's every cell otherwise
+    cam = np.zeros((2, 2), bool)
+    assert G._resolved("forward_fused", s, cam | True) == "band"
+    assert G._resolved("forward_fused", s, cam) == "inverse"  # a camera that saw nothing: ultrasound only
+    assert G._resolved("forward", s, cam | True) == "inverse"  # the ultrasound kind ignores the camera
+    assert G._resolved("forward_fused", dict(s, forward_fallback="inverse"), cam | True) == "inverse"
     # under "band" the reach is the inverse model's range band: 2 sigma_r of the two-Gaussian model
-    band = dict(s, forward_fallback="band")
-    assert G._fallback_reach(band, None, 3.0) == pytest.approx(2.0 * 0.04)
-    assert G._fallback_reach(band, ForouherGaussian(sigma_r=0.05, band_sigmas=3.0), 3.0) == pytest.approx(0.15)
-    assert G._fallback_reach(s, None, 3.0) is None
+    assert G._fallback_reach("band", s, None, 3.0) == pytest.approx(2.0 * 0.04)
+    assert G._fallback_reach("band", s, ForouherGaussian(sigma_r=0.05, band_sigmas=3.0), 3.0) == pytest.approx(0.15)
+    assert G._fallback_reach("inverse", s, None, 3.0) is None
+
+
+def test_fallback_for_resolves_auto_by_whether_camera_cells_are_held_fixed():
+    from jaxfusion.indoor import defaults as D
+
+    assert F.FALLBACKS == D.FORWARD_FALLBACKS
+    assert F.fallback_for("auto", None) == D.FORWARD_FALLBACK_ULTRASOUND == "inverse"
+    assert F.fallback_for("auto", np.zeros((3, 3), bool)) == "inverse"
+    assert F.fallback_for("auto", np.eye(3, dtype=bool)) == D.FORWARD_FALLBACK_FUSED == "band"
+    for fb in ("band", "inverse", "prior"):
+        assert F.fallback_for(fb, np.eye(3, dtype=bool)) == fb and F.fallback_for(fb, None) == fb
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        F.fallback_for("nearest", None)
 
 
 def _fit_of(occupied, prior_decided):

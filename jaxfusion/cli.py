@@ -1000,9 +1000,10 @@ def _plain(doc: str) -> str:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     args.argv = [str(a) for a in (sys.argv[1:] if argv is None else argv)]
-    from jaxfusion.cache import enable_compilation_cache
+    if args.fn not in (cmd_inspect, cmd_export):  # the two that compile nothing start without JAX
+        from jaxfusion.cache import enable_compilation_cache
 
-    enable_compilation_cache()  # JAXFUSION_CACHE_DIR moves it or switches it off
+        enable_compilation_cache()  # JAXFUSION_CACHE_DIR moves it or switches it off
     try:
         return int(args.fn(args) or 0)
     except InputError as e:

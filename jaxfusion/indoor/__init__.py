@@ -15,42 +15,23 @@ One module per stage, in pipeline order:
 * :mod:`~jaxfusion.indoor.nav2`: Nav2's RangeSensorLayer, reproduced cell for cell.
 
 Poses and frames (camera poses, sensor mounts) are :mod:`jaxfusion.frames`.
+
+The names below are imported from their modules on first use (:func:`jaxfusion._lazy.attach`),
+so :mod:`jaxfusion.indoor.defaults` can be read without starting JAX.
 """
 
-from jaxfusion.indoor.fusion import (
-    FusionParams,
-    FusionState,
-    MergedMap,
-    Observation,
-    StepInfo,
-    beams_from_mounts,
-    fusion_params,
-    init_state,
-    make_observation,
-    merge,
-    merged,
-    merged_jit,
-    run,
-    step,
-    step_jit,
-    step_many,
-)
-from jaxfusion.indoor.gate import fused_update, gate_cases, neighbour_filter
-from jaxfusion.indoor.nav2 import Nav2RangeParams, nav2_range_costmap
-from jaxfusion.indoor.preprocess import (
-    PreprocessCounts,
-    PreprocessParams,
-    depth_to_points,
-    keep_frame,
-    preprocess_params,
-    statistical_outlier_removal,
-    voxel_downsample,
-)
-from jaxfusion.indoor.voxel_layer import VoxelLayerParams, camera_layer, init_voxels, voxel_layer_params
+from jaxfusion._lazy import attach
 
-__all__ = ["PreprocessCounts", "PreprocessParams", "preprocess_params",
-           "fused_update", "gate_cases", "VoxelLayerParams", "camera_layer", "depth_to_points", "init_voxels",
-           "keep_frame", "statistical_outlier_removal", "voxel_downsample", "voxel_layer_params", "FusionParams",
-           "FusionState", "MergedMap", "Observation", "StepInfo", "beams_from_mounts", "fusion_params",
-           "init_state", "make_observation", "merge", "merged", "merged_jit", "neighbour_filter", "run", "step",
-           "step_jit", "step_many", "Nav2RangeParams", "nav2_range_costmap"]
+__getattr__, __dir__, __all__ = attach(__name__, {
+    "jaxfusion.indoor.fusion": (
+        "FusionParams", "FusionState", "MergedMap", "Observation", "StepInfo", "beams_from_mounts", "fusion_params",
+        "init_state", "make_observation", "merge", "merged", "merged_jit", "run", "step", "step_jit", "step_many",
+    ),
+    "jaxfusion.indoor.gate": ("fused_update", "gate_cases", "neighbour_filter"),
+    "jaxfusion.indoor.nav2": ("Nav2RangeParams", "nav2_range_costmap"),
+    "jaxfusion.indoor.preprocess": (
+        "PreprocessCounts", "PreprocessParams", "depth_to_points", "keep_frame", "preprocess_params",
+        "statistical_outlier_removal", "voxel_downsample",
+    ),
+    "jaxfusion.indoor.voxel_layer": ("VoxelLayerParams", "camera_layer", "init_voxels", "voxel_layer_params"),
+}, ("defaults", "forward", "fusion", "gate", "nav2", "preprocess", "voxel_layer"))

@@ -58,6 +58,7 @@ import json
 import math
 import os
 import pathlib
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -66,10 +67,11 @@ import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from jaxfusion.codes import GATE_NAMES
-from jaxfusion.core.grid import Grid
 from jaxfusion.io.atomic import TMP_PREFIX, PendingFile
 from jaxfusion.viz._rrd import RecordingError, _chunks, _inspect, _not_loading  # noqa: F401 -- public here
-from jaxfusion.viz.png import cone_polygon
+
+if TYPE_CHECKING:  # the grid is imported where it is checked: reading a recording needs no JAX
+    from jaxfusion.core.grid import Grid
 
 #: colour of each gate case (none, A, B, C), for the cones and the gate plot alike
 GATE_COLOURS = ((150, 150, 150), (40, 160, 40), (230, 120, 20), (220, 30, 30))
@@ -258,6 +260,8 @@ class MapRecorder:
 
     def _set_grid(self, path, grid: Grid) -> None:
         """The output path and the map grid (checked: a 2D :class:`Grid`)."""
+        from jaxfusion.core.grid import Grid  # here, not at the top: reading a recording needs no JAX
+
         if not isinstance(grid, Grid) or grid.ndim != 2:
             raise ValueError(f"grid must be a 2D Grid, got {grid!r}")
         self.path = os.fspath(path)
@@ -415,6 +419,8 @@ class MapRecorder:
         for k, label in enumerate(GATE_LABELS):
             self._row(f"gate/{label}", "scalar", float(np.sum(g[reading] == k)))
         ok = np.isfinite(r)
+        from jaxfusion.viz.png import cone_polygon
+
         strips = [self.to_pixels(cone_polygon(*v)) for v in zip(x[ok], y[ok], yaw[ok], fov[ok], r[ok])]
         if strips:
             self._row("map/cones", "strips", (strips, [GATE_COLOURS[c] for c in g[ok]]))

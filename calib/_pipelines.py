@@ -461,7 +461,7 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
         forward: also map scenarios 1 and 2 with the forward model, default and with the
             fitted beam mixture (:func:`glass_pane_forward`; a few minutes more).
         seeds: the simulator seeds of the glass-pane maps (default ``(0,)``; each seed
-            maps scenarios 1 and 2 twice, about a minute).
+            maps scenarios 1 and 2 twice, about a minute, several more with ``forward``).
 
     Returns:
         ``{"path": the JSON written, "doc": its content, "failed": [(fit, solver message)]}``:
@@ -484,7 +484,7 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
         fwd_rows, fwd_verdict = glass_pane_forward(model_fwd, seeds)
         fwd = {"model": {n: float(getattr(model_fwd, n)) for n in ("sigma", "lambda_short", "w_hit", "w_short",
                                                                    "w_max", "w_rand")},
-               "metrics": fwd_rows, "no_worse": fwd_verdict}
+               "seeds": list(seeds), "metrics": fwd_rows, "no_worse": fwd_verdict}
     pio = pioneer(None if data_dir is None else pathlib.Path(data_dir))
 
     doc = {"inverse_model": model_to_params(inv.model), "fov": fov,
@@ -493,7 +493,7 @@ def run_calibration(out_dir, *, quick: bool = False, data_dir=None, forward: boo
            "underwater": {"absorption_db_per_m": float(ufit.value("absorption_db_per_m")),
                           "reflection": {n[2:]: float(ufit.value(n)) for n in ufit.names[1:]}},
            "fits": {"range_model": rfit.to_json(), "inverse_model": inv.fit.to_json(), "underwater": ufit.to_json()},
-           "glass_pane": {"metrics": pane, "no_worse": pane_verdict,
+           "glass_pane": {"seeds": list(seeds), "metrics": pane, "no_worse": pane_verdict,
                           "claim": {"kind": CLAIM_KIND, "pass": claim},
                           "rule": {"detection_tolerance": DETECTION_TOLERANCE, "width_tolerance_m": WIDTH_TOLERANCE_M}},
            "office_holdout": {"metrics": office_rows, "no_worse": office_verdict},

@@ -43,10 +43,14 @@ their PNGs and, in each ``.rrd``, their fitted maps (one view each) and metrics,
 checkpoints over the log (the readings so far) and at its end, so they are time series too.
 The cells the readings leave to the prior (``prior_decided``: concave corners, pane ends past
 the cones' nearest points) take the inverse-model map's state (the ultrasound layer for
-``forward``, the gate's fused map for ``forward_fused``); ``--forward-fallback band`` gives it
-only to those within the inverse model's range band (0.08 m) of a surface the readings decided
-(farther ones, where the inverse model's arc would extend structure no reading confirmed, stay
-at the prior: free, not known), ``--forward-fallback prior`` to none.
+``forward``, the gate's fused map for ``forward_fused``).  By default (``--forward-fallback
+auto``, :func:`jaxfusion.indoor.forward.fallback_for`) every such cell does in an
+ultrasound-only map (``inverse``), and where the camera holds cells only those within the inverse
+model's range band (0.08 m) of a surface the readings decided (``band``: farther ones, where the
+inverse model's arc would extend structure no reading confirmed, stay at the prior: free, not
+known); ``--forward-fallback inverse`` / ``band`` sets one for both, ``prior`` gives it to none.
+Each checkpoint resolves ``auto`` on its own camera map, so an early one without camera cells
+takes the inverse fallback.
 
 ``--seeds 0 1 2 3`` maps every chosen scenario on each seed instead (no figures or
 recordings) and prints each number's range over the seeds, also written to

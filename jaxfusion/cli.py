@@ -178,14 +178,13 @@ def _print_log_result(run) -> None:
         print(f"{run.name}: forward map of {f['readings']} readings{' with the camera fixed' if f['fused'] else ''}: "
               f"{state} in {sum(f['steps'])} L-BFGS steps, log-posterior {f['log_posterior'][0][0]:.1f} -> "
               f"{f['log_posterior'][-1][1]:.1f} nats (readings' log-likelihood {f['log_likelihood'][0]:.1f} -> "
-              f"{f['log_likelihood'][-1]:.1f}), {f['occupied_cells']} occupied cells, cells the readings leave to "
-              f"the prior from the inverse map ({_FALLBACK_WORDS.get(f.get('fallback'), f.get('fallback'))}); "
-              f"inverse map {run.inverse_map}")
+              f"{f['log_likelihood'][-1]:.1f}), {f['occupied_cells']} occupied cells, the cells the readings leave "
+              f"to the prior {_FALLBACK_WORDS.get(f.get('fallback'), f.get('fallback'))}; inverse map {run.inverse_map}")
 
 
-#: how the replay line names a forward map's fallback (jaxfusion.indoor.forward.fallback_for)
-_FALLBACK_WORDS = {"band": "within its range band of a decided surface", "inverse": "every such cell",
-                   "prior": "none: left free"}
+#: how the replay line says what a forward map's unsettled cells took (forward.resolve_fallback)
+_FALLBACK_WORDS = {"band": "from the inverse map within its range band of a decided surface",
+                   "inverse": "from the inverse map in every such cell", "prior": "left to the prior (free)"}
 
 
 def _without_processes(argv: list) -> list:

@@ -248,20 +248,13 @@ def forward_checkpoints(n_steps: int, every: int, n: int) -> tuple[int, ...]:
 FORWARD_FALLBACKS = D.FORWARD_FALLBACKS
 
 
-def _resolved(kind: str, s: dict, camera_occupied) -> str:
-    """The fallback forward kind ``kind`` uses under ``s["forward_fallback"]`` (``"auto"``
-    resolved by whether the camera holds cells in ``forward_fused``'s map)."""
-    from jaxfusion.indoor.forward import fallback_for
-
-    return fallback_for(s["forward_fallback"], camera_occupied if kind == "forward_fused" else None)
-
-
-def _fallback(kind: str, s: dict, inverse: dict, fallback: str):
+def _fallback(kind: str, s: dict, inverse: dict):
     """The inverse-model map whose occupied cells a forward kind's ``prior_decided`` cells take
-    under ``fallback`` (:func:`_resolved`; ``"band"`` or ``"inverse"``): the ultrasound layer for
+    (unless ``s["forward_fallback"]`` is ``"prior"``: None): the ultrasound layer for
     ``forward``, the gate's fused map for ``forward_fused`` (:func:`run_scenario_maps` builds it
-    whenever ``forward_fused`` is asked for); None under ``"prior"``."""
-    if fallback == "prior":
+    whenever ``forward_fused`` is asked for).  Which of those cells take it is
+    :func:`jaxfusion.indoor.forward.resolve_fallback`'s."""
+    if s["forward_fallback"] == "prior":
         return None
     if kind == "forward_fused":
         if "fused_occupied" not in inverse:
@@ -270,13 +263,15 @@ def _fallback(kind: str, s: dict, inverse: dict, fallback: str):
     return inverse["ultrasound_occupied"]
 
 
-def _fallback_reach(fallback: str, s: dict, model: SensorModel | None, max_range: float) -> float | None:
-    """:func:`jaxfusion.indoor.forward.forward_map`'s ``fallback_reach`` (m): under ``"band"``
-    the ultrasound inverse model's range band (``SensorModel.max_band``, 0.08 m for the
-    default two-Gaussian model), else None (every prior-decided cell, or none)."""
-    if fallback != "band":
-        return None
-    return float(kind_params("ultrasound", s, model).model.max_band(max_range, s["resolution"]))
+def _fallback_args(kind: str, s: dict, inverse: dict, camera_occupied, model: SensorModel | None, max_range: float):
+    """``(name, fallback_occupied, fallback_reach)`` of a forward kind's fit
+    (:func:`jaxfusion.indoor.forward.resolve_fallback` on the ultrasound inverse model, ``auto``
+    resolved on the camera cells ``forward_fused`` holds fixed)."""
+    from jaxfusion.indoor.forward import resolve_fallback
+
+    return resolve_fallback(s["forward_fallback"], camera_occupied if kind == "forward_fused" else None,
+                            _fallback(kind, s, inverse), kind_params("ultrasound", s, model).model, max_range,
+                            s["resolution"])
 
 
 def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None, recording=None,
@@ -308,8 +303,10 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
         raise ValueError(f"kinds must be a non-empty subset of {ALL_KINDS}, got {kinds!r}")
     fwd = tuple(k for k in kinds if k in FORWARD_KINDS)
     s = dict(SETTINGS, **(settings or {}))
-    if s["forward_fallback"] not in FORWARD_FALLBACKS:
-        raise ValueError(f"forward_fallback must be one of {FORWARD_FALLBACKS}, got {s['forward_fallback']!r}")
+    if fwd:  # a bad setting fails here, before the simulation
+        from jaxfusion.indoor.forward import fallback_for
+
+        fallback_for(s["forward_fallback"])
     # forward_fused needs the camera layer, and under any fallback but "prior" the gate's fused map
     # (its prior-decided cells take that map's state, whichever kinds were asked for)
     need = ({"ultrasound"} if fwd else set()) | ({"camera"} if "forward_fused" in fwd else set()) | (
@@ -382,21 +379,19 @@ def run_scenario_maps(name: str, seed: int = 0, *, settings: dict | None = None,
             for end in sorted(snaps):  # the checkpoints before the log's end
                 part = jax.tree_util.tree_map(lambda a: a[:end], beams)  # noqa: B023
                 cam_occ = snaps[end].get("camera") if kind == "forward_fused" else None
-                fb = _resolved(kind, s, cam_occ)
+                _, fb_occ, reach = _fallback_args(kind, s, snaps[end], cam_occ, model, rmax)
                 fit = forward_map(grid, part, snaps[end]["ultrasound"], camera_occupied=cam_occ, model=forward_model,
-                                  orientation=s["forward_orientation"], fallback_occupied=_fallback(kind, s, snaps[end], fb),
-                                  fallback_reach=_fallback_reach(fb, s, model, rmax))
+                                  orientation=s["forward_orientation"], fallback_occupied=fb_occ, fallback_reach=reach)
                 occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
                 record_chunk(rec, kind, map_summary(M.map_metrics(occ, known, truth, pane=sc.pane), sc.pane), end,
                              step_time)
                 rec.log_layer(f"map/{kind}", np.where(known, np.where(occ, 254, 0), 255).astype(np.uint8))
             cam_occ = out["maps"]["camera"]["occupied"] if kind == "forward_fused" else None
             inv = {f"{k}_occupied": v["occupied"] for k, v in out["maps"].items()}
-            fb = _resolved(kind, s, cam_occ)
-            reach = _fallback_reach(fb, s, model, rmax)
+            fb, fb_occ, reach = _fallback_args(kind, s, inv, cam_occ, model, rmax)
             fit = forward_map(grid, beams, out["maps"]["ultrasound"]["us_prob"], camera_occupied=cam_occ,
-                              model=forward_model, orientation=s["forward_orientation"],
-                              fallback_occupied=_fallback(kind, s, inv, fb), fallback_reach=reach)
+                              model=forward_model, orientation=s["forward_orientation"], fallback_occupied=fb_occ,
+                              fallback_reach=reach)
             occ, known = np.asarray(fit.occupied), np.asarray(fit.known)
             metrics = M.map_metrics(occ, known, truth, pane=sc.pane)
             metrics["forward"] = {"result": list(fit.result), "steps": list(fit.steps),

@@ -59,11 +59,10 @@ Camera pre-processing (Fig. 6, :mod:`jaxfusion.indoor.preprocess`)
       the voxel grid its neighbour search is an exact grid search
       (:func:`jaxfusion.indoor.preprocess.grid_knn_mean_distance_kernel`, the same result as
       the brute force, no longer quadratic in the slots), but on the 18,000-voxel frame of
-      ``benchmarks/bench_step.py`` the full chain takes 93-162 ms of CPU per step against
-      12-18 ms without it in the same runs (7-9 times; three runs on the shared 2-core
-      machine, load 6-14; before the search shared each cell's candidates among its points,
-      277-349 ms against 16-18 ms on the quiet machine); it also adds about 5 s of compile
-      time to each jitted step (quiet machine).  The simulated depth noise is Gaussian
+      ``benchmarks/bench_step.py`` a step with the full chain takes 94-106 ms (165-180 ms of
+      CPU) against 8.5-9.5 ms (14-16 ms of CPU) without it, 10-12 times as long (three quiet
+      runs on the 2-core machine, 17 Dec 23:35 UTC); it also adds about 5 s of compile time
+      to each jitted step.  The simulated depth noise is Gaussian
       (``1.2e-3 d^2``), without the stray returns the filter is for.
 """
 

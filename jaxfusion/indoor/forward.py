@@ -1062,6 +1062,38 @@ def fallback_for(fallback: str, camera_occupied=None) -> str:
     return D.FORWARD_FALLBACK_FUSED if fused else D.FORWARD_FALLBACK_ULTRASOUND
 
 
+def resolve_fallback(fallback: str, camera_occupied, fallback_occupied, inverse_model, max_range: float,
+                     resolution: float) -> tuple[str, object, float | None]:
+    """What :func:`forward_map` gets for a fallback setting: ``(name, fallback_occupied,
+    fallback_reach)``.
+
+    Args:
+        fallback: a setting of :data:`FALLBACKS` (``"auto"`` resolved by :func:`fallback_for`).
+        camera_occupied: the fit's fixed camera cells, or None (ultrasound only).
+        fallback_occupied: the inverse-model map the cells left to the prior would take, or None.
+        inverse_model: the ultrasound inverse model whose range band the ``"band"`` fallback
+            reaches (``SensorModel.max_band(max_range, resolution)``).
+        max_range, resolution: the readings' largest max range and the grid's cell (m).
+
+    Returns:
+        ``("prior", None, None)`` under ``"prior"`` or without a ``fallback_occupied``;
+        ``("inverse", fallback_occupied, None)``; ``("band", fallback_occupied, reach)``.
+
+    Raises:
+        ValueError: for a ``fallback`` not in :data:`FALLBACKS`, or ``"band"`` without an
+            ``inverse_model``.
+    """
+    fb = fallback_for(fallback, camera_occupied)
+    if fb == "prior" or fallback_occupied is None:
+        return "prior", None, None
+    if fb == "inverse":
+        return fb, fallback_occupied, None
+    if inverse_model is None:
+        raise ValueError("the band fallback needs inverse_model (the ultrasound inverse model, whose range band it "
+                         "reaches)")
+    return fb, fallback_occupied, float(inverse_model.max_band(float(max_range), float(resolution)))
+
+
 def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, model: ForwardModel | None = None,
                 fallback_occupied=None, fallback_reach: float | None = None, **fit_kw) -> ForwardFit:
     """:func:`fit_forward_map` from an inverse-model ultrasound layer: the usual entry point.
@@ -1113,4 +1145,5 @@ def forward_map(grid: Grid, beams: Beams, us_prob, *, camera_occupied=None, mode
     return fit
 
 
-__all__ += ["within_reach", "fallback_cells", "with_fallback", "FALLBACKS", "fallback_for", "forward_map"]
+__all__ += ["within_reach", "fallback_cells", "with_fallback", "FALLBACKS", "fallback_for", "resolve_fallback",
+            "forward_map"]

@@ -103,7 +103,8 @@ class ForwardReplay:
         readings: the readings fitted (padding excluded).
         fused: camera-occupied cells were fixed evidence (False without a camera, or where it saw no obstacle).
         fallback: what the cells the readings leave to the prior took (``"band"``, ``"inverse"``
-            or ``"prior"``; :func:`jaxfusion.indoor.forward.fallback_for`).
+            or ``"prior"``; :func:`jaxfusion.indoor.forward.resolve_fallback`).
+        fallback_reach: the band's reach (m) under ``"band"``, else None.
         result: per round, the optimistix result code (0 = successful).
         steps: per round, L-BFGS steps.
         log_likelihood: sum log-likelihood of the readings at the start and after each round.
@@ -118,6 +119,7 @@ class ForwardReplay:
     readings: int
     fused: bool
     fallback: str
+    fallback_reach: float | None
     result: tuple
     steps: tuple
     log_likelihood: tuple
@@ -131,7 +133,8 @@ class ForwardReplay:
 
     def summary(self) -> dict:
         """The JSON-ready record ``replay_summary.json`` keeps under ``forward``."""
-        return {"readings": self.readings, "fused": self.fused, "fallback": self.fallback, "result": list(self.result),
+        return {"readings": self.readings, "fused": self.fused, "fallback": self.fallback,
+                "fallback_reach": self.fallback_reach, "result": list(self.result),
                 "converged": self.converged, "steps": list(self.steps),
                 "log_likelihood": [float(v) for v in self.log_likelihood],
                 "log_posterior": [[float(a), float(b)] for a, b in self.log_posterior],
@@ -180,20 +183,16 @@ def forward_map_of_log(src, grid: Grid, us_prob, *, camera_occupied=None, model=
         raise ValueError(f"us_prob must have the grid's shape {shape}, got {np.shape(us_prob)}")
     if camera_occupied is not None and np.shape(camera_occupied) != shape:
         raise ValueError(f"camera_occupied must have the grid's shape {shape}, got {np.shape(camera_occupied)}")
-    from jaxfusion.indoor.forward import fallback_for
+    from jaxfusion.indoor.forward import resolve_fallback
 
-    fb = fallback_for(fallback, camera_occupied) if fallback_occupied is not None else "prior"
-    reach = None
-    if fb == "band":
-        if inverse_model is None:
-            raise ValueError("the band fallback needs inverse_model (the replay's ultrasound model, whose range band "
-                             "it reaches)")
-        reach = float(inverse_model.max_band(float(np.nanmax(np.asarray(beams.max_range))), float(grid.resolution)))
+    fb, fb_occ, reach = resolve_fallback(fallback, camera_occupied, fallback_occupied, inverse_model,
+                                         float(np.nanmax(np.asarray(beams.max_range))), float(grid.resolution))
     fit = forward_map(grid, pad_readings(beams, bucket), us_prob, camera_occupied=camera_occupied, model=model,
-                      fallback_occupied=None if fb == "prior" else fallback_occupied, fallback_reach=reach, **fit_kw)
+                      fallback_occupied=fb_occ, fallback_reach=reach, **fit_kw)
     return ForwardReplay(occupied=np.asarray(fit.occupied), known=np.asarray(fit.known),
                          prob=np.asarray(fit.prob, np.float32), readings=n,
                          fused=camera_occupied is not None and bool(np.any(camera_occupied)), fallback=fb,
+                         fallback_reach=reach,
                          result=tuple(fit.result), steps=tuple(fit.steps),
                          log_likelihood=tuple(fit.log_likelihood), log_posterior=tuple(fit.log_posterior),
                          seconds=float(fit.seconds))

@@ -40,6 +40,7 @@ import numpy as np
 
 from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
 from jaxfusion.indoor import camera_layer
+from jaxfusion.indoor import defaults as D
 from jaxfusion.indoor.fusion import FusionParams, merged
 from jaxfusion.io.atomic import atomic_bytes, atomic_write_if_changed, remove_leftovers
 from jaxfusion.io.log import LogError
@@ -151,7 +152,10 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
         mapper: ``"inverse"`` (the fusion pipeline's map) or ``"forward"``: then the
             pipeline's map is the start of a forward-model fit over every reading of the log
             (:mod:`jaxfusion.replay.forward`), ``<name>.map.npz`` is the forward map and
-            ``<name>.inverse.map.npz`` the pipeline's.  Needs the fixed grid (not ``rolling``).
+            ``<name>.inverse.map.npz`` the pipeline's; the cells the readings leave to the prior
+            take the pipeline's state, with camera cells only within the inverse model's range
+            band of a decided surface (:func:`jaxfusion.indoor.forward.fallback_for`).  Needs
+            the fixed grid (not ``rolling``).
 
     Returns:
         A :class:`LogReplay`; a log that cannot be opened or replayed gives one with
@@ -175,8 +179,10 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     state_dir = out / f"{src.name}.state"
     map_file, rrd_file = out / f"{src.name}.map.npz", out / f"{src.name}.rrd"
     recording = rrd_file if record_every > 0 and grid is not None else None
+    # a forward map also depends on its fallback rule: a folder finished under another rule is redone
+    how = mapper if mapper != "forward" else f"forward:{D.FORWARD_FALLBACK_FUSED}/{D.FORWARD_FALLBACK_ULTRASOUND}"
     key = hashlib.sha256(json.dumps([src.name, float(dt), float(chunk_s), bool(rolling), int(record_every),
-                                     params_fingerprint(p), mapper]).encode()).hexdigest()
+                                     params_fingerprint(p), how]).encode()).hexdigest()
     if resume:
         done = _finished(state_dir, key, map_file, recording)
         if done is not None:  # nothing left to do: every file stays as it is

@@ -206,26 +206,21 @@ def test_sweep_reports_a_bad_log_as_replay_does(replayed, tmp_path, capsys, whic
     assert line.startswith("error: ") and piece in line
 
 
-def test_sweep_with_a_bad_log_among_good_ones_exits_1_and_names_it(replayed, tmp_path, capsys):
-    d, log, out, rc = replayed
-    bad = _log_without_poses(tmp_path / "still.jflog")
-    assert cli.main(["sweep", str(log), str(bad), "--chunk-s", "1.5", "--threshold", "0.6",
-                     "--sigma-r", "0.04"]) == cli.EXIT_FAILED
-    err = capsys.readouterr().err
-    assert f"error: {bad}: the log has no robot poses" in err and "1 of 2 logs failed" in err
-    assert "Traceback" not in err
-
-
-def test_sweep_prints_each_logs_occupied_cells_by_name_as_sweep_json_holds_them(replayed, tmp_path, capsys):
+def test_sweep_names_a_bad_log_exits_1_and_prints_each_good_logs_occupied_cells_as_sweep_json_holds_them(
+        replayed, tmp_path, capsys):
     import re
     import shutil
 
     d, log, out, rc = replayed
     other = tmp_path / "copy.jflog"
     shutil.copytree(log, other)
-    assert cli.main(["sweep", str(log), str(other), "--chunk-s", "1.5", "--threshold", "0.6,0.7",
-                     "--sigma-r", "0.04", "--out", str(tmp_path / "o")]) == cli.EXIT_OK
-    lines = capsys.readouterr().out.splitlines()
+    bad = _log_without_poses(tmp_path / "still.jflog")
+    assert cli.main(["sweep", str(log), str(bad), str(other), "--chunk-s", "1.5", "--threshold", "0.6,0.7",
+                     "--sigma-r", "0.04", "--out", str(tmp_path / "o")]) == cli.EXIT_FAILED
+    cap = capsys.readouterr()
+    assert f"error: {bad}: the log has no robot poses" in cap.err and "1 of 3 logs failed" in cap.err
+    assert "Traceback" not in cap.err
+    lines = cap.out.splitlines()
     rows = json.loads((tmp_path / "o" / "sweep.json").read_text())["rows"]
     assert len(lines) == len(rows) == 2
     for line, row in zip(lines, rows):

@@ -30,7 +30,7 @@ def test_replay_with_the_forward_mapper_writes_the_fitted_map_and_keeps_the_inve
     f = entry["forward"]
     assert entry["mapper"] == "forward" and f["fused"] is True
     # with the camera's cells fixed the unsettled cells take the inverse map only within its band
-    assert f["fallback"] == "band" and "from the inverse map (within its range band of a decided surface)" in out
+    assert f["fallback"] == "band" and "to the prior from the inverse map within its range band of a decided surface" in out
     assert "with the camera fixed" in out
     assert f["readings"] == entry["readings"]["hit"] + entry["readings"]["no_echo"] + \
         entry["readings"]["too_close"] + entry["readings"]["ignored"]
@@ -67,4 +67,4 @@ def test_a_forward_replay_without_a_camera_takes_the_inverse_map_in_every_unsett
     out = capsys.readouterr().out
     f = json.loads((d / "nocam" / "replay_summary.json").read_text())["logs"][str(log)]["forward"]
     assert f["fused"] is False and f["fallback"] == "inverse"
-    assert "from the inverse map (every such cell)" in out and "with the camera fixed" not in out
+    assert "to the prior from the inverse map in every such cell" in out and "with the camera fixed" not in out

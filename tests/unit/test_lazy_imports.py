@@ -35,6 +35,32 @@ def test_the_cli_answers_help_usage_errors_inspect_and_export_without_jax(argv, 
     assert out == {"rc": code, "jax": False}
 
 
+def test_inspecting_a_real_recording_and_exporting_a_real_map_import_no_jax(tmp_path):
+    import numpy as np
+
+    from jaxfusion import make_grid, viz
+    from jaxfusion.io.maps import save_map
+
+    grid = make_grid((0.0, 0.0), 0.1, (8, 8))
+    with viz.MapRecorder(tmp_path / "r.rrd", grid) as rec:  # a recording as replay writes one
+        rec.set_time(0, 0.0)
+        rec.log_maps(np.zeros((8, 8), np.uint8), np.full((8, 8), 255, np.uint8), np.full((8, 8), 0.5, np.float32))
+    m = save_map(tmp_path / "m.map.npz", costmap=np.zeros((8, 8), np.uint8), origin=(0.0, 0.0), resolution=0.1)
+    out = _run("import contextlib, io, json, sys\nfrom jaxfusion import cli\nbuf = io.StringIO()\n"
+               "with contextlib.redirect_stdout(buf):\n"
+               f"    a = cli.main(['inspect', {str(tmp_path / 'r.rrd')!r}])\n"
+               f"    b = cli.main(['export', {str(m)!r}, '--format', 'costmap', '-o', {str(tmp_path / 'c')!r}])\n"
+               "print(json.dumps({'rc': [a, b], 'loads': 'loads;' in buf.getvalue(), 'jax': 'jax' in sys.modules}))")
+    assert out == {"rc": [0, 0], "loads": True, "jax": False}
+
+
+def test_a_submodule_is_an_attribute_of_its_lazy_package():
+    out = _run("import json, sys\nimport jaxfusion.indoor as I\nbefore = 'jaxfusion.indoor.forward' in sys.modules\n"
+               "f = I.forward.forward_map\nprint(json.dumps({'before': before, 'after': 'jaxfusion.indoor.forward' in "
+               "sys.modules}))")
+    assert out == {"before": False, "after": True}
+
+
 def test_every_public_name_imports_on_first_use_and_is_then_bound():
     import jaxfusion
     import jaxfusion.indoor

@@ -396,26 +396,24 @@ def test_the_glass_pane_experiments_forward_kinds_fall_back_on_their_own_inverse
     inv = {"ultrasound_occupied": us, "fused_occupied": fused}
     s = dict(G.SETTINGS)
     assert s["forward_fallback"] == "auto"
-    for fb in ("band", "inverse"):
-        assert G._fallback("forward", s, inv, fb) is us
-        assert G._fallback("forward_fused", s, inv, fb) is fused
+    for fb in ("auto", "band", "inverse"):
+        assert G._fallback("forward", dict(s, forward_fallback=fb), inv) is us
+        assert G._fallback("forward_fused", dict(s, forward_fallback=fb), inv) is fused
     with pytest.raises(ValueError, match="forward_fused's inverse fallback needs the gate's fused map"):
-        G._fallback("forward_fused", s, {"ultrasound_occupied": us}, "inverse")  # never the ultrasound layer instead
-    assert G._fallback("forward", s, inv, "prior") is None
+        G._fallback("forward_fused", s, {"ultrasound_occupied": us})  # never the ultrasound layer instead
+    assert G._fallback("forward", dict(s, forward_fallback="prior"), inv) is None
     with pytest.raises(ValueError, match=r"fallback must be one of \('auto', 'band', 'inverse', 'prior'\), got 'both'"):
-        G._resolved("forward", dict(s, forward_fallback="both"), None)
-    with pytest.raises(ValueError, match=r"forward_fallback must be one of .*got 'both'"):
         G.run_scenario_maps("scenario1", settings={"forward_fallback": "both"}, kinds=("forward",))
-    # "auto": the band where the camera holds cells, the inverse map's every cell otherwise
+    # what each kind's fit gets: "auto" is the band (2 sigma_r of the default two-Gaussian model)
+    # on the gate's map where the camera holds cells, the inverse map's every cell otherwise
     cam = np.zeros((2, 2), bool)
-    assert G._resolved("forward_fused", s, cam | True) == "band"
-    assert G._resolved("forward_fused", s, cam) == "inverse"  # a camera that saw nothing: ultrasound only
-    assert G._resolved("forward", s, cam | True) == "inverse"  # the ultrasound kind ignores the camera
-    assert G._resolved("forward_fused", dict(s, forward_fallback="inverse"), cam | True) == "inverse"
-    # under "band" the reach is the inverse model's range band: 2 sigma_r of the two-Gaussian model
-    assert G._fallback_reach("band", s, None, 3.0) == pytest.approx(2.0 * 0.04)
-    assert G._fallback_reach("band", s, ForouherGaussian(sigma_r=0.05, band_sigmas=3.0), 3.0) == pytest.approx(0.15)
-    assert G._fallback_reach("inverse", s, None, 3.0) is None
+    assert G._fallback_args("forward_fused", s, inv, cam | True, None, 3.0) == ("band", fused, pytest.approx(0.08))
+    assert G._fallback_args("forward_fused", s, inv, cam, None, 3.0) == ("inverse", fused, None)  # saw nothing
+    assert G._fallback_args("forward", s, inv, cam | True, None, 3.0) == ("inverse", us, None)  # camera ignored
+    wide = ForouherGaussian(sigma_r=0.05, band_sigmas=3.0)
+    assert G._fallback_args("forward", dict(s, forward_fallback="band"), inv, None, wide, 3.0)[2] == pytest.approx(0.15)
+    assert G._fallback_args("forward_fused", dict(s, forward_fallback="prior"), inv, cam | True, None, 3.0) == \
+        ("prior", None, None)
 
 
 def test_fallback_for_resolves_auto_by_whether_camera_cells_are_held_fixed():
@@ -429,6 +427,20 @@ def test_fallback_for_resolves_auto_by_whether_camera_cells_are_held_fixed():
         assert F.fallback_for(fb, np.eye(3, dtype=bool)) == fb and F.fallback_for(fb, None) == fb
     with pytest.raises(ValueError, match="fallback must be one of"):
         F.fallback_for("nearest", None)
+
+
+def test_resolve_fallback_gives_forward_map_the_map_and_the_reach_of_each_setting():
+    occ, cam = np.eye(3, dtype=bool), np.eye(3, dtype=bool)
+    model = ForouherGaussian()  # sigma_r 0.04, two sigmas: a band of 0.08 m
+    assert F.resolve_fallback("auto", cam, occ, model, 3.0, 0.03) == ("band", occ, pytest.approx(0.08))
+    assert F.resolve_fallback("auto", None, occ, None, 3.0, 0.03) == ("inverse", occ, None)
+    assert F.resolve_fallback("inverse", cam, occ, None, 3.0, 0.03) == ("inverse", occ, None)
+    assert F.resolve_fallback("prior", cam, occ, model, 3.0, 0.03) == ("prior", None, None)
+    assert F.resolve_fallback("auto", cam, None, model, 3.0, 0.03) == ("prior", None, None)  # no map to take
+    with pytest.raises(ValueError, match="the band fallback needs inverse_model"):
+        F.resolve_fallback("band", None, occ, None, 3.0, 0.03)
+    with pytest.raises(ValueError, match="fallback must be one of"):
+        F.resolve_fallback("nearest", None, None, None, 3.0, 0.03)  # checked even with no map
 
 
 def _fit_of(occupied, prior_decided):

@@ -179,7 +179,7 @@ def _print_log_result(run) -> None:
               f"{state} in {sum(f['steps'])} L-BFGS steps, log-posterior {f['log_posterior'][0][0]:.1f} -> "
               f"{f['log_posterior'][-1][1]:.1f} nats (readings' log-likelihood {f['log_likelihood'][0]:.1f} -> "
               f"{f['log_likelihood'][-1]:.1f}), {f['occupied_cells']} occupied cells, the cells the readings leave "
-              f"to the prior {_FALLBACK_WORDS.get(f.get('fallback'), f.get('fallback'))}; inverse map {run.inverse_map}")
+              f"to the prior {_FALLBACK_WORDS[f['fallback']]}; inverse map {run.inverse_map}")
 
 
 #: how the replay line says what a forward map's unsettled cells took (forward.resolve_fallback)

@@ -179,10 +179,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
     state_dir = out / f"{src.name}.state"
     map_file, rrd_file = out / f"{src.name}.map.npz", out / f"{src.name}.rrd"
     recording = rrd_file if record_every > 0 and grid is not None else None
-    # a forward map also depends on its fallback rule: a folder finished under another rule is redone
-    how = mapper if mapper != "forward" else f"forward:{D.FORWARD_FALLBACK_FUSED}/{D.FORWARD_FALLBACK_ULTRASOUND}"
-    key = hashlib.sha256(json.dumps([src.name, float(dt), float(chunk_s), bool(rolling), int(record_every),
-                                     params_fingerprint(p), how]).encode()).hexdigest()
+    key = resume_key(src.name, dt, chunk_s, rolling, record_every, p, mapper)
     if resume:
         done = _finished(state_dir, key, map_file, recording)
         if done is not None:  # nothing left to do: every file stays as it is
@@ -282,6 +279,17 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
                                         "inverse_map": None if inverse_map is None else str(inverse_map)})
     shutil.rmtree(state_dir / SEGMENTS_DIR, ignore_errors=True)
     return run
+
+
+def resume_key(name: str, dt: float, chunk_s: float, rolling: bool, record_every: int, params: FusionParams,
+               mapper: str) -> str:
+    """What a finished replay folder must match for ``--resume`` to leave it as it is: the log,
+    the step, the chunks, the window, the recording, the settings and the mapper; a forward map
+    also depends on its fallback rule (:mod:`jaxfusion.indoor.defaults`), so a folder finished
+    under another rule is redone."""
+    how = mapper if mapper != "forward" else f"forward:{D.FORWARD_FALLBACK_FUSED}/{D.FORWARD_FALLBACK_ULTRASOUND}"
+    return hashlib.sha256(json.dumps([name, float(dt), float(chunk_s), bool(rolling), int(record_every),
+                                      params_fingerprint(params), how]).encode()).hexdigest()
 
 
 def _finished(state_dir: pathlib.Path, key: str, map_file: pathlib.Path, recording) -> dict | None:

@@ -81,3 +81,18 @@ def test_a_log_without_ultrasound_readings_is_bad_input_for_the_forward_mapper(t
     grid = src.fixed_grid(0.03, 1.0)
     with pytest.raises(LogError, match="seven.jflog: the log has no ultrasound reading"):
         forward_map_of_log(src, grid, np.full(grid.shape, 0.5, np.float32))
+
+
+def test_resume_redoes_a_forward_map_finished_under_another_fallback_rule(monkeypatch):
+    import jaxfusion as jf
+    from jaxfusion.indoor import defaults as D
+    from jaxfusion.replay.jobs import resume_key
+
+    p = jf.fusion_params()
+    args = ("log", 0.1, 30.0, False, 1, p)
+    inverse, forward = resume_key(*args, "inverse"), resume_key(*args, "forward")
+    assert resume_key(*args, "forward") == forward and forward != inverse
+    monkeypatch.setattr(D, "FORWARD_FALLBACK_FUSED", "inverse")  # the rule before the band became the default
+    assert resume_key(*args, "forward") != forward
+    assert resume_key(*args, "inverse") == inverse  # the pipeline's own map does not depend on it
+    assert resume_key("log", 0.2, 30.0, False, 1, p, "inverse") != inverse

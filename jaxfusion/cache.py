@@ -23,8 +23,12 @@ import sys
 
 ENV = "JAXFUSION_CACHE_DIR"
 _OFF = {"off", "0", "false", "no", ""}
-#: compilations shorter than this are not written (they cost less than reading them back)
-MIN_COMPILE_SECONDS = 0.2
+#: compilations shorter than this are not written.  0: every one is.  A call that maps also runs
+#: about 70 small programs outside its jitted kernels (array set-up, conversions), each 40-50 ms
+#: to compile on the 2-core AMD EPYC and 10-15 ms to read back; at the 0.2 s threshold used
+#: before, none was kept, and a second `jaxfusion replay` of a 3 s log took 15.7 s against 12.4 s
+#: now (18 Dec, loaded machine, one run each).
+MIN_COMPILE_SECONDS = 0.0
 
 
 def cache_dir(environ=None) -> pathlib.Path | None:

@@ -33,21 +33,22 @@ def test_an_unwritable_folder_warns_and_leaves_the_cache_off(tmp_path, capsys):
 
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_the_cache_keeps_a_compiled_kernel_for_the_next_process(tmp_path):
-    # a fresh process with the cache on writes the executables it compiled; a second one finds
-    # them (it writes nothing new) and computes the same result
+    # a fresh process with the cache on writes the executables it compiled, the small ones too
+    # (an eager add compiles in milliseconds; MIN_COMPILE_SECONDS = 0 keeps it); a second one
+    # finds them (it writes nothing new) and computes the same result
     script = (
         "import jax, jax.numpy as jnp, numpy as np\n"
         "from jaxfusion.cache import enable_compilation_cache\n"
         "enable_compilation_cache()\n"
-        "jax.config.update('jax_persistent_cache_min_compile_time_secs', 0.0)\n"
         "f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) ** 2))\n"
-        "print(float(f(jnp.arange(1000.0))[-1]))\n"
+        "print(float(f(jnp.arange(1000.0))[-1]), int((jnp.arange(7) + 1)[-1]))\n"
     )
     env = dict(os.environ, **{ENV: str(tmp_path / "cache")})
     first = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert first.returncode == 0, first.stderr[-2000:]
     entries = [p for p in (tmp_path / "cache").rglob("*") if p.is_file()]
     assert entries, "the first process wrote nothing to the cache"
+    assert any(p.name.startswith("jit_add-") for p in entries), [p.name for p in entries]  # the small one too
     second = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stderr[-2000:]
     assert first.stdout == second.stdout

@@ -53,12 +53,16 @@ from jaxfusion.core.raster2d import (
 P_EPS = 1e-6
 
 
+# logit and expit are jitted so that a call outside a kernel (a state's prior, a map's
+# probabilities) runs one compiled program, not one per operation
+@jax.jit
 def logit(p):
     """Log-odds of probability ``p`` (clipped to ``[1e-6, 1 - 1e-6]``; never inf or NaN)."""
     p = jnp.clip(jnp.nan_to_num(jnp.asarray(p, jnp.float32), nan=0.5), P_EPS, 1.0 - P_EPS)
     return jnp.log(p) - jnp.log1p(-p)
 
 
+@jax.jit
 def expit(l):
     """Probability from log-odds ``l`` (NaN maps to 0.5)."""
     l = jnp.clip(jnp.nan_to_num(jnp.asarray(l, jnp.float32), nan=0.0), -30.0, 30.0)

@@ -26,8 +26,8 @@ _OFF = {"off", "0", "false", "no", ""}
 #: compilations shorter than this are not written.  0: every one is.  A call that maps also runs
 #: about 50 small programs outside its jitted kernels (array set-up, conversions), each 30-50 ms
 #: to compile on the 2-core AMD EPYC and 10-15 ms to read back.  At the 0.2 s threshold used
-#: before, none was kept: `benchmarks/bench_cold_start.py`'s second replay took 11.9-12.4 s
-#: against 9.5-10.2 s now (18 Dec, quiet, alternating runs; README, Benchmarks).
+#: before, none was kept: `benchmarks/bench_cold_start.py`'s second replay took 11.9-12.4 s then
+#: (the final merge also ran op by op) against 9.5-10.2 s now (18 Dec, quiet, alternating runs).
 MIN_COMPILE_SECONDS = 0.0
 
 

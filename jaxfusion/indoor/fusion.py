@@ -427,14 +427,7 @@ def step_many(params: FusionParams, states: FusionState, obs: Observation) -> tu
 
 
 def merged(params: FusionParams, state: FusionState) -> MergedMap:
-    """The fused map of a state."""
-    return _merged(params, state)
-
-
-@eqx.filter_jit
-def _merged(params: FusionParams, state: FusionState) -> MergedMap:
-    # one compiled program: op by op, the camera layer, the filter and the merge were ~20 small
-    # programs, compiled afresh (30-50 ms each) by every process that maps
+    """The fused map of a state (a kernel; :data:`merged_jit` outside one)."""
     layer = cam.camera_layer_kernel(state.voxels, params.voxels)
     if not params.use_camera:
         layer = jnp.full_like(layer, NO_INFORMATION)

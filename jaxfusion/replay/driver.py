@@ -535,10 +535,17 @@ class ReplayResult:
 
     def merged(self, params: FusionParams, log: int = 0, config: int = 0):
         """The merged map of one log under one configuration."""
-        st = jax.tree_util.tree_map(lambda a: a[log, config], self.states)
         p = params if self.n_configs == 1 and not _is_stacked(params) else \
             jax.tree_util.tree_map(lambda a: a[config], params) if _is_stacked(params) else params
-        return merged(p, st)
+        return _merged_at(p, self.states, np.asarray(log, np.int32), np.asarray(config, np.int32))
+
+
+@eqx.filter_jit
+def _merged_at(params: FusionParams, states: FusionState, log, config):
+    """:func:`merged` of one log and configuration of a result's states, as one compiled program
+    for any ``log`` and ``config`` (op by op, the slicing, the camera layer, the filter and the
+    merge were about 25 programs, each compiled afresh by every process that maps)."""
+    return merged(params, jax.tree_util.tree_map(lambda a: a[log, config], states))
 
 
 def _is_stacked(params: FusionParams) -> bool:

@@ -41,7 +41,7 @@ import numpy as np
 from jaxfusion.codes import FREE_COST, LETHAL, NO_INFORMATION
 from jaxfusion.indoor import camera_layer
 from jaxfusion.indoor import defaults as D
-from jaxfusion.indoor.fusion import FusionParams, merged
+from jaxfusion.indoor.fusion import FusionParams, merged_jit
 from jaxfusion.io.atomic import atomic_bytes, atomic_write_if_changed, remove_leftovers
 from jaxfusion.io.log import LogError
 from jaxfusion.replay.driver import (
@@ -221,7 +221,7 @@ def replay_to_folder(log, params: FusionParams, out, *, dt: float = 0.1, chunk_s
             import jax
 
             st = jax.tree_util.tree_map(lambda a: a[0, 0], states)
-            mm = merged(p, st)
+            mm = merged_jit(p, st)
             layer = np.asarray(camera_layer(st.voxels, p.voxels))  # unknown where the camera never looked
             recorder.set_time(last["step"], last["time"])
             recorder.log_path()

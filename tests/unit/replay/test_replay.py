@@ -298,3 +298,23 @@ def test_file_source_keeps_every_kth_frame_of_each_camera_across_chunks(tmp_path
     # a resumed replay reads from a later chunk first: the frame count is carried over
     resumed = FileLogSource(path, dt=0.1, chunk_s=0.5, frame_every=3)
     assert frames(resumed, range(2, resumed.n_chunks)) == {i: in_order[i] for i in range(2, third.n_chunks)}
+
+
+def test_a_replays_merged_map_is_one_compiled_program(params, caplog):
+    # the map at the end of every replay: op by op the camera layer, the filter and the merge
+    # were about 20 programs, each compiled afresh by every process that maps
+    import logging
+
+    from jaxfusion.replay.driver import ReplayResult
+
+    st = jf.init_state(params, grid=jf.make_grid((0.0, 0.0), 0.03, (37, 41)))  # a shape no other test maps
+    states = jax.tree_util.tree_map(lambda a: np.stack([np.asarray(a)] * 2)[:, None], st)  # 2 logs, 1 config
+    res = ReplayResult(names=["x", "y"], states=states, step_metrics={}, failed=[], chunks_done=1, n_configs=1,
+                       sharded=False)
+    with jax.log_compiles(), caplog.at_level(logging.WARNING, logger="jax"):
+        maps = [res.merged(params, i) for i in range(2)]  # one program for every log
+        jax.block_until_ready(maps[-1].costmap)
+    compiles = [r.getMessage() for r in caplog.records if "Finished XLA compilation" in r.getMessage()]
+    assert len(compiles) == 1 and "_merged_at" in compiles[0], compiles
+    for m in maps:
+        np.testing.assert_array_equal(np.asarray(m.costmap), np.asarray(jf.merged(params, st).costmap))

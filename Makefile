@@ -7,9 +7,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test test-fast lint bench clean
 
+# uv resolves and installs the same wheels as pip in about 17 s against pip's 70 s on the 2-core
+# machine (18 Dec, a fresh venv, warm download caches); where uv cannot be installed, pip does it
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	( $(PY) -m pip install --quiet --disable-pip-version-check uv && \
+	  $(PY) -m uv pip install --quiet --python $(PY) -e '.[test]' ) || \
+	  $(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -74,22 +74,32 @@ def _logit_fast(p):
     return jnp.log(p / (1.0 - p))
 
 
+def as_f32(v) -> np.ndarray:
+    """``v`` as a float32 NumPy array: a setting held as an array leaf, so that configurations
+    differing only in its value share one compiled program (and can be swept)."""
+    return np.asarray(v, np.float32)
+
+
 class UpdateConfig(eqx.Module):
-    """Static settings of a log-odds update.
+    """Settings of a log-odds update.
 
     Attributes:
         windows: the static per-beam windows, of growing reach (:func:`cone_windows`); the
             last one holds any beam.
-        max_range: the largest sensor range the windows were sized for (m).
+        max_range: the largest sensor range the windows were sized for (m; static).
         prior: prior occupancy probability (the map's "unknown").
         clamp_min, clamp_max: log-odds clamping bounds.
+
+    ``prior`` and the clamps are float32 array leaves, not static fields: a map at another
+    prior or clamp runs the program compiled for the first one (the windows and the range set
+    the shapes, so they stay static).
     """
 
     windows: tuple[ConeWindow, ...]
     max_range: float = eqx.field(static=True, default=0.0)
-    prior: float = eqx.field(static=True, default=0.5)
-    clamp_min: float = eqx.field(static=True, default=-2.0)
-    clamp_max: float = eqx.field(static=True, default=3.5)
+    prior: Float[Array, ""] = eqx.field(default=0.5, converter=as_f32)
+    clamp_min: Float[Array, ""] = eqx.field(default=-2.0, converter=as_f32)
+    clamp_max: Float[Array, ""] = eqx.field(default=3.5, converter=as_f32)
 
     @property
     def window(self) -> ConeWindow:
@@ -585,7 +595,7 @@ def empty_logodds(grid: Grid, prior: float = 0.5) -> Float[Array, "..."]:
     return jnp.full(grid.shape, logit(V.probability("prior", prior)), jnp.float32)
 
 
-__all__ = ["logit", "expit", "UpdateConfig", "make_config", "BeamUpdates", "stack_models", "model_of_beam",
+__all__ = ["logit", "expit", "as_f32", "UpdateConfig", "make_config", "BeamUpdates", "stack_models", "model_of_beam",
            "beam_updates", "gated_delta",
            "BeamGate", "batched_update", "batched_update_many", "apply_batched", "apply_sequential", "integrate_batched",
            "integrate_sequential", "empty_logodds", "add_then_clamp", "add_then_clamp_sequential",

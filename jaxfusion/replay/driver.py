@@ -46,6 +46,7 @@ import numpy as np
 
 from jaxfusion.core.beams import Beams
 from jaxfusion.core.grid import Grid, grid_2d
+from jaxfusion.core.update import logit
 from jaxfusion.frames import as_pose_matrix, compose_mount, pose_matrix
 from jaxfusion.indoor.fusion import FusionParams, FusionState, Observation, init_state, merged, step_many
 from jaxfusion.indoor.fusion import run as _run_log
@@ -458,12 +459,14 @@ def sweep_params(base: FusionParams, **values) -> FusionParams:
     """``C`` configurations differing in array parameters, stacked along a leading axis.
 
     Keywords name fields of ``base`` by path with ``__`` for ``.``: ``threshold=[...]``,
-    ``model__sigma_r=[...]``, ``model__band_sigmas=[...]``; all lists have length ``C``.
+    ``model__sigma_r=[...]``, ``model__band_sigmas=[...]``, ``update__prior=[...]`` (each
+    configuration's map starts at its own prior); all lists have length ``C``.
     With a per-sensor model (``base.sensor_ids``) a swept model value is every sensor's.
     The window is sized for the widest marking band of the sweep.
 
     Raises:
-        ValueError: for lists of different lengths or an unknown field.
+        ValueError: for lists of different lengths, an unknown field, or a swept prior or clamp
+            that :func:`jaxfusion.core.update.make_config` refuses.
     """
     if not values:
         raise ValueError("sweep_params needs at least one field to sweep")
@@ -496,11 +499,12 @@ def sweep_params(base: FusionParams, **values) -> FusionParams:
 
     bands = [float(cfg.model.max_band(base.update.max_range, base.update.window.resolution)) for cfg in configs]
     widest = configs[int(np.argmax(bands))]
-    upd = make_config(base.update.window.resolution, base.update.max_range, 2 * base.update.window.max_half_angle,
-                      widest.model,
-                      prior=base.update.prior, clamp_min=base.update.clamp_min, clamp_max=base.update.clamp_max,
-                      buckets=len(base.update.windows))
-    configs = [eqx.tree_at(lambda q: q.update, cfg, upd) for cfg in configs]
+    # each configuration keeps its own prior and clamp (``update__prior=[...]`` sweeps them),
+    # checked together as make_config checks them
+    configs = [eqx.tree_at(lambda q: q.update, cfg, make_config(
+        base.update.window.resolution, base.update.max_range, 2 * base.update.window.max_half_angle, widest.model,
+        prior=float(cfg.update.prior), clamp_min=float(cfg.update.clamp_min), clamp_max=float(cfg.update.clamp_max),
+        buckets=len(base.update.windows))) for cfg in configs]
     arrays = [eqx.filter(cfg, eqx.is_array) for cfg in configs]
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *arrays)
     return eqx.combine(stacked, eqx.filter(configs[0], eqx.is_array, inverse=True))
@@ -812,6 +816,9 @@ def replay(sources: Sequence, params: FusionParams, *, dt: float = 0.1, chunk_s:
 
     one = [init_one(s) for s in srcs]
     states = jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.stack([x] * C) for x in xs]), *one)
+    if stacked:  # each configuration starts at its own prior (a swept ``update__prior``)
+        l0 = logit(jnp.asarray(params.update.prior, jnp.float32)).reshape(1, C, 1, 1)
+        states = eqx.tree_at(lambda s: s.us_logodds, states, jnp.broadcast_to(l0, states.us_logodds.shape))
     N = len(srcs)
     devices = jax.devices()
     sharded = bool(shard) if shard is not None else (len(devices) > 1 and N % len(devices) == 0)

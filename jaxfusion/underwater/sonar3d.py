@@ -46,16 +46,18 @@ from jaxfusion.core.raster3d import (
     run_columns_3d,
     run_heads_3d,
 )
-from jaxfusion.core.update import add_then_clamp, add_then_clamp_sequential, check_update_inputs, logit
+from jaxfusion.core.update import add_then_clamp, add_then_clamp_sequential, as_f32, check_update_inputs, logit
 from jaxfusion.underwater.scan import beam_axis
 
 
 class Sonar3DConfig(eqx.Module):
-    """Static settings of a 3D update.
+    """Settings of a 3D update.
 
     Attributes:
         window: the static per-beam window (:func:`jaxfusion.core.raster3d.cone_window_3d`).
-        prior: prior occupancy probability; clamp_min, clamp_max: log-odds bounds.
+        prior: prior occupancy probability; clamp_min, clamp_max: log-odds bounds (float32
+            array leaves, as in :class:`jaxfusion.core.update.UpdateConfig`: another prior or
+            clamp runs the same compiled program).
         chunk: beams rasterised together inside the scan over a batch (memory vs overhead).
         group: kept for compatibility (a positive multiple of ``chunk``); the update computes
             per-run values per chunk and block.
@@ -65,9 +67,9 @@ class Sonar3DConfig(eqx.Module):
     """
 
     window: ConeWindow3D
-    prior: float = eqx.field(static=True, default=0.5)
-    clamp_min: float = eqx.field(static=True, default=-2.0)
-    clamp_max: float = eqx.field(static=True, default=3.5)
+    prior: Float[Array, ""] = eqx.field(default=0.5, converter=as_f32)
+    clamp_min: Float[Array, ""] = eqx.field(default=-2.0, converter=as_f32)
+    clamp_max: Float[Array, ""] = eqx.field(default=3.5, converter=as_f32)
     chunk: int = eqx.field(static=True, default=128)
     group: int = eqx.field(static=True, default=256)
     block: int = eqx.field(static=True, default=RUN_BLOCK)

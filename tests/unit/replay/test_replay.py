@@ -63,13 +63,17 @@ def test_chunking_does_not_change_the_result(logs, params):
 
 @pytest.mark.slow  # over 5 s on 2 cores: out of the fast subset
 def test_sweep_over_configurations_equals_separate_runs(logs, params):
-    ps = sweep_params(params, threshold=[0.55, 0.7], model__sigma_r=[0.03, 0.05])
+    # the prior too: an array leaf, so each configuration starts its map at its own
+    ps = sweep_params(params, threshold=[0.55, 0.7], model__sigma_r=[0.03, 0.05], update__prior=[0.5, 0.3])
     r = replay(logs[:1], ps, chunk_s=1.0)
     assert r.n_configs == 2
-    for c, (thr, sig) in enumerate([(0.55, 0.03), (0.7, 0.05)]):
-        single = jf.fusion_params(threshold=thr, model=jf.ForouherGaussian(sigma_r=sig))
+    for c, (thr, sig, prior) in enumerate([(0.55, 0.03, 0.5), (0.7, 0.05, 0.3)]):
+        single = jf.fusion_params(threshold=thr, model=jf.ForouherGaussian(sigma_r=sig), prior=prior)
         one = replay(logs[:1], single, chunk_s=1.0)
-        np.testing.assert_array_equal(np.asarray(r.merged(ps, 0, c).costmap), np.asarray(one.merged(single).costmap))
+        a, b = r.merged(ps, 0, c), one.merged(single)
+        np.testing.assert_array_equal(np.asarray(a.costmap), np.asarray(b.costmap))
+        np.testing.assert_allclose(np.asarray(a.us_prob), np.asarray(b.us_prob), atol=1e-6)
+    assert np.isclose(float(np.asarray(r.merged(ps, 0, 1).us_prob)[~np.asarray(r.states.us_observed[0, 1])][0]), 0.3)
 
 
 def test_sweep_params_rejects_unknown_fields_and_ragged_lists(params):
@@ -77,6 +81,8 @@ def test_sweep_params_rejects_unknown_fields_and_ragged_lists(params):
         sweep_params(params, model__nope=[1.0])
     with pytest.raises(ValueError, match="same length"):
         sweep_params(params, threshold=[0.5, 0.6], model__sigma_r=[0.03])
+    with pytest.raises(ValueError, match=r"prior must be a probability in \(0, 1\), got 1.5"):
+        sweep_params(params, update__prior=[0.5, 1.5])
 
 
 def test_interrupted_replay_resumes_from_its_last_chunk(logs, params, tmp_path):
